@@ -1,0 +1,36 @@
+"""Models: least squares on terms, multivariate orthogonal function (MOF) selection, statistics.
+
+``fit(data, response=..., factors=[...], max_order=...)`` selects terms by MOF with PSE;
+``fit(data, response=..., terms=[...])`` fits the given terms by least squares.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+from ..errors import BadInput
+from ..terms import Term
+from .linear import Model, fit_terms
+
+__all__ = ["Model", "fit", "fit_terms"]
+
+
+def fit(
+    data: Any,
+    response: str,
+    factors: Sequence[str] | None = None,
+    max_order: int | None = None,
+    terms: Sequence[str | Term] | str | None = None,
+    **options: Any,
+) -> Model:
+    """Fit a model of ``response``: MOF selection over ``factors`` or least squares on ``terms``."""
+    if terms is not None:
+        if factors is not None:
+            raise BadInput("fit: give either factors (MOF selection) or terms, not both")
+        return fit_terms(data, response, terms, **options)
+    if not factors:
+        raise BadInput("fit: give the factors to select terms from, or explicit terms")
+    from .mof import fit_mof
+
+    return fit_mof(data, response, list(factors), max_order=max_order or 3, **options)

@@ -1,0 +1,355 @@
+"""Least-squares models on explicit terms, and the Model object every fit returns.
+
+``y = X theta + v``; theta = (X'X)^-1 X'y computed by QR, covariance s^2 (X'X)^-1 (Klein &
+Morelli Eq. 23), PSE = rss/N + 2 sigma_max^2 p / N.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy import stats
+
+from .. import data as tsdata
+from ..errors import BadInput
+from ..terms import Term, design_matrix, parse_terms, term_variables
+
+
+@dataclass
+class Model:
+    """A fitted linear-in-parameters model ``response = sum_j coefficients[j] * terms[j]``.
+
+    Carries its statistics; ``summary()`` prints them, ``to_json()`` gives the CONVENTIONS
+    shape. ``covariance`` is s^2 (X'X)^-1 for white residuals (replaced by the
+    coloured-residual estimate when ``info['covariance'] == 'coloured'``).
+    """
+
+    response: str
+    terms: list[Term]
+    coefficients: np.ndarray
+    covariance: np.ndarray
+    n_points: int
+    rms_fit: float
+    pse: float
+    r2: float
+    r2_adj: float
+    sigma: float
+    noise_sigma: float | None = None
+    press: float | None = None
+    lack_of_fit: dict | None = None
+    ranges: dict[str, list[float]] = field(default_factory=dict)
+    info: dict[str, Any] = field(default_factory=dict)
+    history: list[dict[str, Any]] = field(default_factory=list)
+
+    # -- evaluation -------------------------------------------------------------------
+    @property
+    def variables(self) -> list[str]:
+        return term_variables(self.terms)
+
+    @property
+    def std_errors(self) -> np.ndarray:
+        return np.sqrt(np.clip(np.diag(self.covariance), 0.0, None))
+
+    @property
+    def dof(self) -> int:
+        return self.n_points - len(self.terms)
+
+    def design_matrix(self, data: Any) -> np.ndarray:
+        return design_matrix(self.terms, _table(data))
+
+    def predict(self, data: Any) -> np.ndarray:
+        """Model values at every row of ``data``."""
+        return self.design_matrix(data) @ self.coefficients
+
+    def interval(
+        self, data: Any, level: float = 0.95, kind: str = "prediction"
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Lower and upper bounds: confidence (of the mean) or prediction (of a new point).
+
+        half width = t_{dof} * sqrt(x' Cov x (+ s^2 for prediction)).
+        """
+        if kind not in ("prediction", "confidence"):
+            raise BadInput(f"interval kind {kind!r}: expected prediction or confidence")
+        X = self.design_matrix(data)
+        var = np.einsum("ij,jk,ik->i", X, self.covariance, X)
+        if kind == "prediction":
+            var = var + self.sigma**2
+        t = stats.t.ppf(0.5 + level / 2, max(self.dof, 1))
+        y = X @ self.coefficients
+        half = t * np.sqrt(var)
+        return y - half, y + half
+
+    # -- serialisation ------------------------------------------------------------------
+    def to_json(self) -> dict[str, Any]:
+        """The CONVENTIONS model shape (plain JSON types)."""
+        return {
+            "response": self.response,
+            "terms": [str(t) for t in self.terms],
+            "coefficients": [float(c) for c in self.coefficients],
+            "std_errors": [float(s) for s in self.std_errors],
+            "n_points": int(self.n_points),
+            "rms_fit": float(self.rms_fit),
+            "pse": float(self.pse),
+            "r2": float(self.r2),
+            "r2_adj": float(self.r2_adj),
+            "sigma": float(self.sigma),
+            "noise_sigma": None if self.noise_sigma is None else float(self.noise_sigma),
+            "press": None if self.press is None else float(self.press),
+            "lack_of_fit": self.lack_of_fit,
+            "covariance": [[float(x) for x in row] for row in self.covariance],
+            "ranges": {k: [float(a), float(b)] for k, (a, b) in self.ranges.items()},
+            "info": _jsonable(self.info),
+            "history": _jsonable(self.history),
+        }
+
+    @classmethod
+    def from_json(cls, obj: dict[str, Any] | str | os.PathLike) -> Model:
+        """Rebuild a model from ``to_json()`` output, a JSON string or a file path."""
+        what = "model"
+        if isinstance(obj, (str, os.PathLike)) and not str(obj).lstrip().startswith("{"):
+            path = Path(obj)
+            what = f"model {path}"
+            if not path.exists():
+                raise BadInput(f"{what}: no such file")
+            try:
+                obj = json.loads(path.read_text(encoding="utf-8"))
+            except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+                raise BadInput(f"{what}: not valid JSON ({exc})") from None
+        elif isinstance(obj, str):
+            try:
+                obj = json.loads(obj)
+            except json.JSONDecodeError as exc:
+                raise BadInput(f"{what}: not valid JSON ({exc})") from None
+        if not isinstance(obj, dict):
+            raise BadInput(f"{what}: expected a JSON object")
+        for key in ("response", "terms", "coefficients"):
+            if key not in obj:
+                raise BadInput(f"{what}: missing key {key!r}")
+        terms = parse_terms(list(obj["terms"]))
+        coef = np.asarray(obj["coefficients"], dtype=float)
+        if coef.shape != (len(terms),):
+            raise BadInput(f"{what}: {len(terms)} terms but {coef.size} coefficients")
+        p = len(terms)
+        if "covariance" in obj and obj["covariance"] is not None:
+            cov = np.asarray(obj["covariance"], dtype=float).reshape(p, p)
+        else:
+            se = np.asarray(obj.get("std_errors") or np.zeros(p), dtype=float)
+            cov = np.diag(se**2)
+        rms = float(obj.get("rms_fit", np.nan))
+        return cls(
+            response=str(obj["response"]),
+            terms=terms,
+            coefficients=coef,
+            covariance=cov,
+            n_points=int(obj.get("n_points", 0)),
+            rms_fit=rms,
+            pse=float(obj.get("pse", np.nan)),
+            r2=float(obj.get("r2", np.nan)),
+            r2_adj=float(obj.get("r2_adj", np.nan)),
+            sigma=float(obj.get("sigma", rms)),
+            noise_sigma=obj.get("noise_sigma"),
+            press=obj.get("press"),
+            lack_of_fit=obj.get("lack_of_fit"),
+            ranges={k: list(v) for k, v in (obj.get("ranges") or {}).items()},
+            info=dict(obj.get("info") or {}),
+            history=list(obj.get("history") or []),
+        )
+
+    def save(self, path: str | os.PathLike) -> Path:
+        """Write ``to_json()`` to ``path`` atomically."""
+        return tsdata.write_text(path, json.dumps(self.to_json(), indent=2) + "\n")
+
+    def summary(self) -> str:
+        """A statsmodels-style table of terms, coefficients and fit statistics."""
+        lines = [
+            f"Model for {self.response}: {len(self.terms)} terms, {self.n_points} points"
+            f" ({self.info.get('method', 'least squares')})",
+            f"  rms fit {self.rms_fit:.4g}   PSE {self.pse:.4g}   R^2 {self.r2:.5f}"
+            f"   adj R^2 {self.r2_adj:.5f}",
+            "  noise sigma from replicates: "
+            + ("none (no replicates)" if self.noise_sigma is None else f"{self.noise_sigma:.4g}"),
+        ]
+        if self.lack_of_fit:
+            lof = self.lack_of_fit
+            lines.append(f"  lack of fit: F = {lof['F']:.3g}, p = {lof['p']:.3g}")
+        lines.append(f"  {'term':<28}{'coefficient':>14}{'std error':>12}{'t':>9}")
+        for t, c, s in zip(self.terms, self.coefficients, self.std_errors, strict=True):
+            tval = c / s if s > 0 else np.inf
+            lines.append(f"  {str(t):<28}{c:>14.6g}{s:>12.3g}{tval:>9.1f}")
+        return "\n".join(lines)
+
+    def __str__(self) -> str:
+        return self.summary()
+
+
+def _jsonable(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _jsonable(obj.tolist())
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, float) and not np.isfinite(obj):
+        return None
+    if isinstance(obj, Term):
+        return str(obj)
+    return obj
+
+
+def _table(data: Any):
+    """Data as something columns can be read from (DataFrame or Dataset), loaded if a path."""
+    if isinstance(data, (str, os.PathLike)):
+        return tsdata.load(data)
+    return data
+
+
+def finite_rows(
+    data: Any, columns: Sequence[str], *, exclude_nonfinite: bool = False
+) -> np.ndarray:
+    """Boolean mask of rows where all ``columns`` are finite.
+
+    Without ``exclude_nonfinite``, any non-finite row is a :class:`BadInput` naming the columns.
+    """
+    df = tsdata.to_frame(data)
+    missing = [c for c in columns if c not in df.columns]
+    if missing:
+        raise BadInput(f"data has no column {missing[0]!r}")
+    values = df[list(columns)].to_numpy(dtype=float)
+    ok = np.all(np.isfinite(values), axis=1)
+    if not ok.all() and not exclude_nonfinite:
+        bad_cols = [
+            c for c, col in zip(columns, values.T, strict=True) if not np.isfinite(col).all()
+        ]
+        raise BadInput(
+            f"{int((~ok).sum())} rows have NaN or inf in {', '.join(bad_cols)}"
+            " (exclude them explicitly with exclude_nonfinite=True / --drop-nonfinite)"
+        )
+    return ok
+
+
+def predicted_squared_error(rss: float, n: int, p: int, sigma_max2: float) -> float:
+    """PSE = rss/N + 2 sigma_max^2 p / N (Morelli 1995)."""
+    return rss / n + 2.0 * sigma_max2 * p / n
+
+
+def fit_terms(
+    data: Any,
+    response: str,
+    terms: Sequence[str | Term] | str,
+    *,
+    exclude_nonfinite: bool = False,
+    sigma_max2: float | None = None,
+    method: str = "least squares",
+) -> Model:
+    """Ordinary least squares on explicit terms, with the statistics every fit carries."""
+    table = _table(data)
+    terms = parse_terms(terms)
+    if not terms:
+        raise BadInput("terms: the model needs at least one term")
+    variables = term_variables(terms)
+    mask = finite_rows(table, [response, *variables], exclude_nonfinite=exclude_nonfinite)
+    frame = tsdata.to_frame(table).loc[mask].reset_index(drop=True)
+    y = frame[response].to_numpy(dtype=float)
+    X = design_matrix(terms, frame)
+    n, p = X.shape
+    if n < p:
+        raise BadInput(f"{n} points cannot fit {p} terms (need at least as many points as terms)")
+    for j, t in enumerate(terms):
+        if (
+            not t.is_constant
+            and np.ptp(X[:, j]) == 0
+            and np.any(X[:, j] != 0)
+            and any(u.is_constant for u in terms)
+        ):
+            raise BadInput(f"term {str(t)!r} is constant over the data (collinear with '1')")
+        if not np.any(X[:, j]):
+            raise BadInput(f"term {str(t)!r} is zero at every point")
+    Q, R = np.linalg.qr(X)
+    diag = np.abs(np.diag(R))
+    col_norm = np.linalg.norm(X, axis=0)
+    rel = diag / np.where(col_norm > 0, col_norm, 1.0)
+    if np.any(rel < 1e-10):
+        j = int(np.argmin(rel))
+        raise BadInput(
+            f"term {str(terms[j])!r} is a linear combination of the others over this data"
+        )
+    theta = np.linalg.solve(R, Q.T @ y)
+    resid = y - X @ theta
+    rss = float(resid @ resid)
+    dof = n - p
+    s2 = rss / dof if dof > 0 else np.nan
+    Rinv = np.linalg.solve(R, np.eye(p))
+    xtx_inv = Rinv @ Rinv.T
+    cov = (s2 if np.isfinite(s2) else 0.0) * xtx_inv
+    has_const = any(t.is_constant for t in terms)
+    tss = float(np.sum((y - y.mean()) ** 2)) if has_const else float(y @ y)
+    r2 = 1.0 - rss / tss if tss > 0 else 1.0
+    r2_adj = 1.0 - (1.0 - r2) * (n - int(has_const)) / dof if dof > 0 else np.nan
+    leverage = np.einsum("ij,ij->i", Q, Q)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        press = (
+            float(np.sum((resid / (1.0 - leverage)) ** 2)) if np.all(leverage < 1 - 1e-12) else None
+        )
+
+    # noise from replicates; terms in non-grouping covariates are removed from y first, so
+    # a drift term does not inflate the pure error.
+    group_vars = tsdata.design_factors(frame, variables)
+    sigma_pe, lof = None, None
+    if group_vars:
+        groups = tsdata.replicate_groups(frame, group_vars)
+        covar_terms = [j for j, t in enumerate(terms) if set(t.variables) - set(group_vars)]
+        y_pe = y - X[:, covar_terms] @ theta[covar_terms] if covar_terms else y
+        ss_pe, df_pe = tsdata.pure_error(y_pe, groups)
+        if df_pe > 0:
+            sigma_pe = float(np.sqrt(ss_pe / df_pe))
+            df_lof = dof - df_pe
+            if df_lof > 0 and ss_pe > 0:
+                ss_lof = max(rss - ss_pe, 0.0)
+                F = (ss_lof / df_lof) / (ss_pe / df_pe)
+                lof = {
+                    "F": float(F),
+                    "p": float(stats.f.sf(F, df_lof, df_pe)),
+                    "df_lof": int(df_lof),
+                    "df_pe": int(df_pe),
+                    "ss_lof": ss_lof,
+                    "ss_pe": ss_pe,
+                }
+    if sigma_max2 is None:
+        sigma_max2, bound = (
+            (sigma_pe**2, "replicates") if sigma_pe is not None else (float(s2), "residual")
+        )
+    else:
+        bound = "given"
+    pse = predicted_squared_error(rss, n, p, float(sigma_max2) if np.isfinite(sigma_max2) else 0.0)
+    ranges = {v: [float(frame[v].min()), float(frame[v].max())] for v in variables}
+    return Model(
+        response=response,
+        terms=list(terms),
+        coefficients=theta,
+        covariance=cov,
+        n_points=n,
+        rms_fit=float(np.sqrt(rss / n)),
+        pse=float(pse),
+        r2=float(r2),
+        r2_adj=float(r2_adj),
+        sigma=float(np.sqrt(s2)) if np.isfinite(s2) else 0.0,
+        noise_sigma=sigma_pe,
+        press=press,
+        lack_of_fit=lof,
+        ranges=ranges,
+        info={
+            "method": method,
+            "sigma_max2": float(sigma_max2) if np.isfinite(sigma_max2) else None,
+            "sigma_max2_source": bound,
+            "n_excluded": int((~mask).sum()),
+            "replicate_factors": group_vars,
+        },
+    )
