@@ -272,7 +272,7 @@ def write_table(data: Any, path: str | os.PathLike) -> Path:
     elif suffix == ".nc":
         ds = annotate(load(data).copy())
         with atomic_path(path) as tmp:
-            ds.to_netcdf(tmp, engine="h5netcdf")
+            ds.to_netcdf(tmp, engine="netcdf4")
     else:
         raise BadInput(f"output {path}: expected a .csv or .nc file name")
     return path
