@@ -276,3 +276,25 @@ def write_table(data: Any, path: str | os.PathLike) -> Path:
     else:
         raise BadInput(f"output {path}: expected a .csv or .nc file name")
     return path
+
+
+def bundled_file(folder: str, name: str) -> Path:
+    """A file of the repository's ``rigs/`` or ``designs/`` folder, shipped with the package.
+
+    Installed wheels carry them as ``tunnelsid.rigs`` / ``tunnelsid.designs``; an editable
+    install reads them from the repository checkout.
+    """
+    if folder not in ("rigs", "designs"):
+        raise BadInput(f"bundled folder {folder!r}: expected rigs or designs")
+    import importlib.resources
+
+    try:
+        candidate = Path(str(importlib.resources.files(f"tunnelsid.{folder}") / name))
+        if candidate.exists():
+            return candidate
+    except ModuleNotFoundError:
+        pass
+    candidate = Path(__file__).resolve().parents[1] / folder / name
+    if not candidate.exists():
+        raise BadInput(f"bundled file {folder}/{name} is missing from this installation")
+    return candidate
