@@ -12,8 +12,18 @@ from typing import Any
 from ..errors import BadInput
 from ..terms import Term
 from .linear import Model, fit_terms
+from .mof import fit_mof
+from .sufficient import CandidateBasis, Selection, SufficientStatistics
 
-__all__ = ["Model", "fit", "fit_terms"]
+__all__ = [
+    "CandidateBasis",
+    "Model",
+    "Selection",
+    "SufficientStatistics",
+    "fit",
+    "fit_mof",
+    "fit_terms",
+]
 
 
 def fit(
@@ -31,6 +41,4 @@ def fit(
         return fit_terms(data, response, terms, **options)
     if not factors:
         raise BadInput("fit: give the factors to select terms from, or explicit terms")
-    from .mof import fit_mof
-
     return fit_mof(data, response, list(factors), max_order=max_order or 3, **options)

@@ -1,0 +1,163 @@
+"""MOF selection with PSE stopping: term recovery, noise bounds, sufficient statistics."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+import tunnelsid as ts
+from tunnelsid.errors import BadInput
+from tunnelsid.model import SufficientStatistics, fit_mof
+from tunnelsid.terms import parse_terms
+
+# A lift-like truth in physical units over alpha [-4, 20], beta [-10, 10], de [-20, 20] deg:
+# seven terms, none centred at zero in alpha, so the scaled selection must be mapped back and
+# pruned to find the physical terms.
+TRUTH = {
+    "1": 0.12,
+    "alpha": 0.075,
+    "alpha^2": -0.0012,
+    "alpha^3": 2.0e-5,
+    "alpha*beta": 0.0006,
+    "de": 0.008,
+    "alpha*de": -0.0002,
+}
+RANGES = {"alpha": (-4.0, 20.0), "beta": (-10.0, 10.0), "de": (-20.0, 20.0)}
+
+
+def _truth(df: pd.DataFrame, truth: dict[str, float] = TRUTH) -> np.ndarray:
+    y = np.zeros(len(df))
+    for text, c in truth.items():
+        y += c * parse_terms([text])[0].evaluate(df)
+    return y
+
+
+def _design(rng: np.random.Generator, n: int, replicates: int = 1) -> pd.DataFrame:
+    base = {f: rng.uniform(lo, hi, n) for f, (lo, hi) in RANGES.items()}
+    df = pd.DataFrame(base)
+    return pd.concat([df] * replicates, ignore_index=True)
+
+
+def _recovery(model: ts.Model, truth: dict[str, float]) -> tuple[int, int]:
+    true = set(parse_terms(list(truth)))
+    got = set(model.terms)
+    return len(true - got), len(got - true)
+
+
+def test_mof_finds_all_true_terms_with_at_most_one_spurious_in_90_percent_of_seeds():
+    # 150 points, sigma 0.004: the weakest true term (alpha*de) has t ~ 15 in the true model,
+    # far above the Bonferroni entry level (F ~ 11, t ~ 3.4) -> identifiable.
+    ok, trials, spurious_total = 0, 40, 0
+    for seed in range(trials):
+        rng = np.random.default_rng(seed)
+        df = _design(rng, 150)
+        df["CL"] = _truth(df) + rng.normal(0, 0.004, len(df))
+        model = fit_mof(df, "CL", ["alpha", "beta", "de"], max_order=3)
+        missed, spurious = _recovery(model, TRUTH)
+        ok += missed == 0 and spurious <= 1
+        spurious_total += spurious
+    print(f"\nMOF recovery: {ok}/{trials} seeds exact-or-one-spurious, {spurious_total} spurious")
+    assert ok >= 0.9 * trials
+    # Bonferroni at 5 % family-wise: well under one spurious term per fit on average
+    assert spurious_total <= 0.25 * trials
+
+
+def test_mof_uses_the_replicate_noise_bound_and_reports_it():
+    rng = np.random.default_rng(7)
+    df = _design(rng, 60, replicates=3)
+    df["CL"] = _truth(df) + rng.normal(0, 0.004, len(df))
+    model = fit_mof(df, "CL", ["alpha", "beta", "de"], max_order=3)
+    bound = model.info["selection"]["noise_bound"]
+    assert bound["source"] == "replicates"
+    assert bound["noise_dof"] == 120  # 180 points in 60 groups
+    # the pure-error sigma estimates the true 0.004 within its chi-square spread (120 dof)
+    assert bound["noise_var"] == pytest.approx(0.004**2, rel=0.35)
+    assert model.info["sigma_max2"] == pytest.approx(bound["sigma_max2"])
+    assert model.noise_sigma == pytest.approx(0.004, rel=0.2)
+    missed, spurious = _recovery(model, TRUTH)
+    assert missed == 0 and spurious <= 1
+
+
+def test_mof_on_pure_noise_rarely_keeps_a_term():
+    # family-wise 5 %: over 40 seeds expect ~2 fits with any term; binomial P(> 6) ~ 1 %
+    fits_with_terms = 0
+    for seed in range(40):
+        rng = np.random.default_rng(100 + seed)
+        df = _design(rng, 80)
+        df["CL"] = 0.3 + rng.normal(0, 0.01, len(df))
+        model = fit_mof(df, "CL", ["alpha", "beta", "de"], max_order=3)
+        fits_with_terms += len(model.terms) > 1
+    print(f"\npure noise: {fits_with_terms}/40 fits kept a term")
+    assert fits_with_terms <= 6
+
+
+def test_chunked_and_point_by_point_statistics_give_the_same_model_as_in_memory():
+    rng = np.random.default_rng(3)
+    df = _design(rng, 120)
+    df["CL"] = _truth(df) + rng.normal(0, 0.004, len(df))
+    whole = fit_mof(df, "CL", ["alpha", "beta", "de"], max_order=3)
+    ranges = {f: (df[f].min(), df[f].max()) for f in RANGES}
+    chunks = SufficientStatistics.for_factors(list(RANGES), "CL", 3, ranges=ranges)
+    for idx in np.array_split(np.arange(len(df)), 7):
+        chunks.update(df.iloc[idx])
+    live = SufficientStatistics.for_factors(list(RANGES), "CL", 3, ranges=ranges, method="qr")
+    for _, row in df.iterrows():
+        live.update(row.to_dict())
+    for acc in (chunks, live):
+        model = acc.fit()
+        assert acc.n == len(df)
+        assert model.terms == whole.terms
+        # same least-squares problem: coefficients agree to rounding of the normal equations
+        np.testing.assert_allclose(model.coefficients, whole.coefficients, rtol=1e-7, atol=1e-12)
+        assert model.rms_fit == pytest.approx(whole.rms_fit, rel=1e-8)
+        np.testing.assert_allclose(model.std_errors, whole.std_errors, rtol=1e-6)
+
+
+def test_merge_of_two_accumulators_equals_one_pass():
+    rng = np.random.default_rng(4)
+    df = _design(rng, 90)
+    df["CL"] = _truth(df) + rng.normal(0, 0.004, len(df))
+    ranges = {f: RANGES[f] for f in RANGES}
+    one = SufficientStatistics.for_factors(list(RANGES), "CL", 3, ranges=ranges, z_shift=0.5)
+    one.update(df)
+    a = SufficientStatistics.for_factors(list(RANGES), "CL", 3, ranges=ranges, z_shift=0.5)
+    b = SufficientStatistics.for_factors(list(RANGES), "CL", 3, ranges=ranges, z_shift=0.5)
+    a.update(df.iloc[:40])
+    b.update(df.iloc[40:])
+    a.merge(b)
+    np.testing.assert_allclose(a.gram, one.gram, rtol=1e-12, atol=1e-9)
+
+
+def test_mapping_back_to_physical_units_is_exact():
+    # an exact cubic in x on [30, 50] (centre 40): scaled selection picks s, s^2, s^3 and the
+    # expansion must reproduce the physical coefficients to rounding.
+    x = np.linspace(30, 50, 41)
+    y = 1.5 - 0.2 * x + 0.01 * x**2 - 1e-4 * x**3
+    model = fit_mof(pd.DataFrame({"x": x, "y": y}), "y", ["x"], max_order=4, sigma_max2=1e-20)
+    coef = dict(zip(map(str, model.terms), model.coefficients, strict=True))
+    assert set(coef) == {"1", "x", "x^2", "x^3"}
+    np.testing.assert_allclose(
+        [coef["1"], coef["x"], coef["x^2"], coef["x^3"]], [1.5, -0.2, 0.01, -1e-4], rtol=1e-6
+    )
+
+
+def test_candidate_with_too_few_levels_is_skipped_not_fatal():
+    # de at three levels: s^3 = s exactly, s^4 = s^2; selection must skip the collinear ones
+    rng = np.random.default_rng(5)
+    df = pd.DataFrame({"alpha": rng.uniform(0, 10, 60), "de": rng.choice([-10.0, 0.0, 10.0], 60)})
+    df["Cm"] = 0.02 - 0.01 * df.alpha + 0.0004 * df.de**2 + rng.normal(0, 1e-3, 60)
+    model = fit_mof(df, "Cm", ["alpha", "de"], max_order=4)
+    assert {"1", "alpha", "de^2"} <= {str(t) for t in model.terms}
+
+
+def test_mof_bad_input_is_one_line():
+    df = pd.DataFrame({"alpha": [1.0, 2.0, np.nan, 4.0], "beta": 0.0, "CL": [1.0, 2, 3, 4]})
+    with pytest.raises(BadInput, match="NaN or inf in alpha"):
+        fit_mof(df, "CL", ["alpha"])
+    with pytest.raises(BadInput, match="'beta' does not vary"):
+        fit_mof(df.dropna(), "CL", ["alpha", "beta"])
+    with pytest.raises(BadInput, match="no column 'gamma'"):
+        fit_mof(df, "CL", ["gamma"])
+    m = fit_mof(df, "CL", ["alpha"], exclude_nonfinite=True, max_order=1)
+    assert m.n_points == 3 and m.info["n_excluded"] == 1

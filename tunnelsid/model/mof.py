@@ -1,0 +1,138 @@
+"""Multivariate orthogonal function (MOF) modelling with PSE stopping (Morelli 1995).
+
+``fit_mof`` selects a parsimonious polynomial model of a response over the factors' polynomial
+space from the data alone:
+
+1. candidates: every monomial with per-factor order <= ``per_factor`` and total order <=
+   ``max_order`` in the factors centred and scaled to [-1, 1];
+2. one pass over the data accumulates the Gram matrix of [X z] (:class:`SufficientStatistics`);
+3. greedy forward selection of orthogonal functions by error reduction (z.p)^2/(p.p),
+   modified Gram-Schmidt applied twice per step so the functions stay orthogonal;
+4. PSE = rss/N + 2 sigma_max^2 p/N over the whole path, stop at its minimum; sigma_max^2 from
+   the replicates' pure error when the design has replicates (see :func:`noise_bound`);
+5. exact expansion to ordinary polynomial terms in physical units, pruning of physical terms
+   whose removal lowers PSE (with a refit each time), final least squares through
+   ``fit_terms`` so statistics are computed in one place.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+
+from .. import data as tsdata
+from ..errors import BadInput
+from ..terms import Term, parse_terms
+from .linear import Model, _table, finite_rows, fit_terms
+from .sufficient import SufficientStatistics
+
+#: Rows per chunk when accumulating the Gram matrix (bounds the working memory to
+#: CHUNK_ROWS x candidates doubles).
+CHUNK_ROWS = 32768
+
+
+def fit_mof(
+    data: Any,
+    response: str,
+    factors: Sequence[str],
+    max_order: int = 3,
+    per_factor: Mapping[str, int] | None = None,
+    sigma_max2: float | None = None,
+    exclude_nonfinite: bool = False,
+    *,
+    noise_bound: str = "bonferroni",
+    alpha: float = 0.05,
+    force: Sequence[str | Term] = ("1",),
+    candidates: Sequence[str | Term] = (),
+    max_terms: int | None = None,
+    prune: bool = True,
+    method: str = "gram",
+    chunk_rows: int = CHUNK_ROWS,
+) -> Model:
+    """Select and fit a polynomial model of ``response`` in ``factors`` by MOF with PSE.
+
+    ``per_factor`` caps each factor's own power; ``sigma_max2`` overrides the PSE bound;
+    ``noise_bound`` picks the rule when it is derived from a noise estimate (``bonferroni``:
+    a noise candidate enters with family-wise probability <= ``alpha``; ``5sigma``: Morelli's
+    25 sigma^2; ``sigma``: sigma^2). ``force`` lists terms always kept (the constant by
+    default); ``candidates`` adds further terms (spline hinges ``max(alpha-12,0)^2``,
+    covariates) to the polynomial ones. ``model.info['selection']`` records the bound used,
+    the orthogonal functions chosen, the PSE path and the physical terms pruned.
+    """
+    table = _table(data)
+    frame = tsdata.to_frame(table)
+    factors = list(factors)
+    if isinstance(factors, str):
+        factors = [f.strip() for f in factors.split(",")]
+    extra = parse_terms(list(candidates)) if candidates else []
+    needed = list(dict.fromkeys([response, *factors, *(v for t in extra for v in t.variables)]))
+    for name in needed:
+        if name not in frame.columns:
+            raise BadInput(f"data has no column {name!r}")
+    mask = finite_rows(frame, needed, exclude_nonfinite=exclude_nonfinite)
+    frame = frame.loc[mask].reset_index(drop=True)
+    n = len(frame)
+    if n < 2:
+        raise BadInput(f"{n} usable points: MOF needs at least 2")
+    cols = {v: frame[v].to_numpy(dtype=float) for v in needed}
+    ranges = {f: (float(cols[f].min()), float(cols[f].max())) for f in factors}
+    extra_scale = None
+    if extra:
+        rms = [float(np.sqrt(np.mean(t.evaluate(cols, n) ** 2))) for t in extra]
+        for t, r in zip(extra, rms, strict=True):
+            if r == 0:
+                raise BadInput(f"candidate {str(t)!r} is zero at every point")
+        extra_scale = rms
+    z = cols[response]
+    ss = SufficientStatistics.for_factors(
+        factors,
+        response,
+        max_order,
+        ranges=ranges,
+        per_factor=per_factor,
+        extra=extra,
+        extra_scale=extra_scale,
+        method=method,
+        z_shift=float(np.mean(z)),
+    )
+    step = max(int(chunk_rows), 1)
+    for start in range(0, n, step):
+        ss.update({v: c[start : start + step] for v, c in cols.items()})
+
+    # noise from replicates: groups over the design factors (commanded values where present)
+    noise_var = noise_dof = None
+    group_vars = tsdata.design_factors(frame, factors)
+    if group_vars:
+        groups = tsdata.replicate_groups(frame, group_vars)
+        ss_pe, df_pe = tsdata.pure_error(z, groups)
+        if df_pe > 0 and ss_pe > 0:
+            noise_var, noise_dof = ss_pe / df_pe, df_pe
+    sel = ss.select(
+        sigma_max2=sigma_max2,
+        noise_var=noise_var,
+        noise_dof=noise_dof,
+        noise_source="replicates",
+        noise_bound=noise_bound,
+        alpha=alpha,
+        force=force,
+        max_terms=max_terms,
+        prune=prune,
+    )
+    model = fit_terms(
+        frame,
+        response,
+        sel.terms,
+        sigma_max2=sel.bound.sigma_max2,
+        method="MOF",
+    )
+    model.info["sigma_max2_source"] = sel.bound.source
+    model.info["n_excluded"] = int((~mask).sum())
+    model.info["candidates"] = {
+        **ss.basis.to_json(),
+        "max_order": int(max_order),
+        "per_factor": dict(per_factor or {}),
+    }
+    model.info["selection"] = sel.info()
+    return model
