@@ -1,0 +1,645 @@
+"""Diagnosis of a model against measurements: residuals, noise, lack of fit, worst regions,
+and the ranked missing effects (CONVENTIONS, JSON shape "Diagnosis").
+
+    >>> d = diagnose(points, model)          # doctest: +SKIP
+    >>> d.suggestions[0].effect, d.suggestions[0].terms
+    ('sideslip/alpha coupling', [Term('alpha*beta')])
+    >>> better = d.add("s1")                 # the refit, with the history of versions
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import xarray as xr
+from scipy import stats
+
+from .. import data as tsdata
+from ..errors import BadInput
+from ..model.linear import Model, fit_terms
+from ..terms import Term, format_number, parse_terms, term_variables
+from .search import Searcher, build_families, column_roles, describe, nice_step
+
+
+@dataclass
+class Suggestion:
+    """One missing effect: its terms, the refit's error and the significance test.
+
+    ``p_single`` is the partial-F p of the terms added to the model's terms and to the terms
+    of the better-ranked significant suggestions (for s1: to the model's terms alone);
+    ``p_value = min(1, m * p_single)`` is Bonferroni-corrected over the m candidate groups
+    searched; ``significant`` is ``p_value < level``. ``F`` and ``df`` are the test of the
+    terms added to the model alone.
+    """
+
+    id: str
+    effect: str
+    explanation: str
+    kind: str
+    variables: list[str]
+    terms: list[Term]
+    rms_after: float
+    pse_after: float
+    p_value: float
+    significant: bool
+    p_single: float
+    F: float
+    df: tuple[int, int]
+    test_against: str
+    explained: float  # fraction of the residual sum of squares the terms remove
+    validation_rms_after: float | None = None
+    knot: float | None = None
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "id": self.id,
+            "effect": self.effect,
+            "explanation": self.explanation,
+            "kind": self.kind,
+            "variables": list(self.variables),
+            "terms": [str(t) for t in self.terms],
+            "rms_after": _f(self.rms_after),
+            "pse_after": _f(self.pse_after),
+            "validation_rms_after": _f(self.validation_rms_after),
+            "p_value": _f(self.p_value),
+            "significant": bool(self.significant),
+            "p_single": _f(self.p_single),
+            "F": _f(self.F),
+            "df": [int(self.df[0]), int(self.df[1])],
+            "test_against": self.test_against,
+            "explained": _f(self.explained),
+        }
+
+
+@dataclass
+class Diagnosis:
+    """The comparison of a model with measurements. See :func:`diagnose`."""
+
+    response: str
+    model: Model
+    frame: pd.DataFrame
+    predicted: np.ndarray
+    residuals: np.ndarray
+    rms_residual: float
+    noise_sigma: float | None
+    lack_of_fit: dict[str, Any] | None
+    suggestions: list[Suggestion]
+    worst: list[dict[str, Any]]
+    n_candidates: int
+    level: float
+    factors: list[str]
+    covariates: list[str]
+    rms_refit: float
+    options: dict[str, Any] = field(default_factory=dict)
+
+    # -- queries -------------------------------------------------------------------------
+    @property
+    def at_noise_floor(self) -> bool:
+        """True when no candidate effect is significant."""
+        return not any(s.significant for s in self.suggestions)
+
+    @property
+    def statement(self) -> str:
+        """One plain sentence: what is missing, or that the model is at the noise floor."""
+        noise = "no replicates" if self.noise_sigma is None else f"noise {self.noise_sigma:.3g}"
+        if self.at_noise_floor:
+            text = (
+                f"The model is at the noise floor: no candidate effect is significant at the"
+                f" {self.level:g} family-wise level ({self.n_candidates} candidate groups"
+                f" searched; rms {self.rms_residual:.3g}, {noise})."
+            )
+            lof = self.lack_of_fit
+            if lof and lof.get("p") is not None and lof["p"] < self.level:
+                text += (
+                    f" But the lack-of-fit test against pure error fails (p = {lof['p']:.2g}):"
+                    " an effect outside the searched families may be missing."
+                )
+            return text
+        s = self.suggestions[0]
+        return (
+            f"The model misses {s.effect} ({s.id}): adding {', '.join(map(str, s.terms))}"
+            f" takes the rms from {self.rms_refit:.3g} to {s.rms_after:.3g} ({noise})."
+        )
+
+    @property
+    def history(self) -> list[dict[str, Any]]:
+        """The model's earlier versions and the model itself, oldest first."""
+        return history_rows(self.model)
+
+    def suggestion(self, key: str) -> Suggestion:
+        """A suggestion by id (``s1``) or by its effect name (case-insensitive)."""
+        found = _match_suggestion(self.suggestions, key)
+        if found is None:
+            raise BadInput(
+                f"suggestion {key!r}: not found (have "
+                + ", ".join(f"{s.id} {s.effect!r}" for s in self.suggestions)
+                + ")"
+            )
+        return found
+
+    def add(self, key: str, *, label: str | None = None) -> Model:
+        """The model refit with the suggestion's terms added; its history holds this model."""
+        s = self.suggestion(key)
+        new = [t for t in s.terms if t not in self.model.terms]
+        return refit_with(
+            self.frame, self.model, new, label=label or f"+ {s.id}: {s.effect}", source=s.id
+        )
+
+    # -- output --------------------------------------------------------------------------
+    def to_json(self) -> dict[str, Any]:
+        """The CONVENTIONS "Diagnosis" shape, plus statement, counts and the history."""
+        lof = None
+        if self.lack_of_fit:
+            lof = {k: _f(v) if isinstance(v, float) else v for k, v in self.lack_of_fit.items()}
+        return {
+            "response": self.response,
+            "n_points": int(self.frame.shape[0]),
+            "model_terms": [str(t) for t in self.model.terms],
+            "rms_residual": _f(self.rms_residual),
+            "noise_sigma": _f(self.noise_sigma),
+            "lack_of_fit": lof,
+            "suggestions": [s.to_json() for s in self.suggestions],
+            "worst": [_jsonable(w) for w in self.worst],
+            "at_noise_floor": self.at_noise_floor,
+            "statement": self.statement,
+            "n_candidates": int(self.n_candidates),
+            "level": float(self.level),
+            "history": _jsonable(self.history),
+        }
+
+    def summary(self) -> str:
+        """A text report for people."""
+        lines = [
+            f"Diagnosis of {self.response}: model of {len(self.model.terms)} terms on"
+            f" {self.frame.shape[0]} points",
+            f"  rms residual {self.rms_residual:.4g}   noise sigma from replicates "
+            + ("none (no replicates)" if self.noise_sigma is None else f"{self.noise_sigma:.4g}"),
+        ]
+        lof = self.lack_of_fit
+        if lof:
+            lines.append(
+                f"  lack of fit against pure error: F = {lof['F']:.3g}, p = {lof['p']:.3g}"
+                f" (df {lof['df_lof']}, {lof['df_pe']})"
+            )
+        if self.worst:
+            lines.append("  worst regions (error above the noise):")
+            for w in self.worst:
+                lines.append(
+                    f"    {region_text(w['where'])}: rms {w['rms']:.3g} ({w['ratio']:.1f} x)"
+                )
+        lines.append(
+            f"  missing effects, best first ({self.n_candidates} candidate groups searched,"
+            f" family-wise level {self.level:g}):"
+        )
+        if not self.suggestions:
+            lines.append("    (no candidate reduced the error)")
+        for s in self.suggestions:
+            flag = "SIGNIFICANT" if s.significant else "not significant"
+            lines.append(
+                f"    {s.id}: {s.effect} [{', '.join(map(str, s.terms))}]  rms after"
+                f" {s.rms_after:.4g}  PSE after {s.pse_after:.4g}  p {s.p_value:.2g}  {flag}"
+            )
+            lines.append(f"        {s.explanation}")
+        lines.append("  " + self.statement)
+        return "\n".join(lines)
+
+    def __str__(self) -> str:
+        return self.summary()
+
+    def write_html(self, path: str | os.PathLike, *, title: str | None = None) -> Path:
+        """The self-contained HTML report of this diagnosis (see tunnelsid.report)."""
+        from ..report import diagnosis_section, history_section, write_report
+
+        sections = [diagnosis_section(self)]
+        if len(self.history) > 1:
+            sections.append(history_section(self.history, noise_sigma=self.noise_sigma))
+        return write_report(
+            path, title=title or f"tunnelsid diagnosis of {self.response}", sections=sections
+        )
+
+
+# --------------------------------------------------------------------------------------
+# the entry point
+
+
+def diagnose(
+    data: Any,
+    model: Any,
+    *,
+    level: float = 0.01,
+    exclude: Sequence[str] = (),
+    max_suggestions: int = 10,
+    knots: int = 40,
+    f_enter: float = 4.0,
+    exclude_nonfinite: bool = False,
+) -> Diagnosis:
+    """Compare ``model`` with ``data`` and rank the missing effects.
+
+    ``data``: DataFrame, point-table Dataset, dynamic (run, time) Dataset or path;
+    ``model``: a Model, its JSON dict or a path. ``level``: family-wise significance level of
+    the suggestions (Bonferroni over the candidate groups searched). ``exclude``: columns not
+    to search. ``knots``: about how many knot positions to scan per factor.
+    The search is described in :mod:`tunnelsid.diagnose.search`.
+    """
+    model = as_model(model)
+    if not 0 < level < 1:
+        raise BadInput(f"level {level!r}: expected a probability between 0 and 1")
+    frame = as_frame(data)
+    resp = model.response
+    if resp not in frame.columns:
+        raise BadInput(f"data has no column {resp!r} (the model's response)")
+    needed = [resp, *model.variables]
+    from ..model.linear import finite_rows
+
+    mask = finite_rows(frame, needed, exclude_nonfinite=exclude_nonfinite)
+    frame = frame.loc[mask].reset_index(drop=True)
+    n = frame.shape[0]
+    if n <= len(model.terms):
+        raise BadInput(f"{n} points cannot test a model of {len(model.terms)} terms")
+    y = frame[resp].to_numpy(dtype=float)
+    predicted = model.predict(frame)
+    residuals = y - predicted
+    rms = float(np.sqrt(np.mean(residuals**2)))
+
+    searcher = Searcher(frame, resp, model.terms, f_enter=f_enter)
+    p0 = searcher.p0
+    noise2 = searcher.s2_pe0
+    noise = math.sqrt(noise2) if noise2 is not None else None
+    lof = _lack_of_fit(searcher)
+    resid_var = searcher.rss0 / (n - p0) if n > p0 else float(np.var(y))
+    sigma_max2 = noise2 if noise2 is not None else resid_var
+
+    families = build_families(frame, resp, model.terms, exclude=exclude, knots=knots)
+    m = max(sum(len(f.groups) for f in families), 1)
+    results = [r for r in (searcher.search(f, sigma_max2) for f in families) if r is not None]
+    suggestions = _rank(frame, model, searcher, results, m, level, sigma_max2)[:max_suggestions]
+
+    factors = list(model.variables)
+    roles = column_roles(frame, resp, factors, exclude)
+    covariates = list(dict.fromkeys(roles["numeric"] + roles["sweep"] + roles["category"]))
+    worst = worst_regions(
+        frame, residuals, factors, noise if noise is not None else math.sqrt(resid_var), level
+    )
+    return Diagnosis(
+        response=resp,
+        model=model,
+        frame=frame,
+        predicted=predicted,
+        residuals=residuals,
+        rms_residual=rms,
+        noise_sigma=noise,
+        lack_of_fit=lof,
+        suggestions=suggestions,
+        worst=worst,
+        n_candidates=m,
+        level=level,
+        factors=factors,
+        covariates=covariates,
+        rms_refit=float(np.sqrt(searcher.rss0 / n)),
+        options={"exclude": list(exclude), "knots": knots, "f_enter": f_enter},
+    )
+
+
+def _lack_of_fit(s: Searcher) -> dict[str, Any] | None:
+    """F = (SS_lof / df_lof) / (SS_pe / df_pe), SS_lof = RSS - SS_pe, for the model's terms."""
+    if s.s2_pe0 is None:
+        return None
+    df_lof = s.n - s.p0 - s.df_pe0
+    if df_lof <= 0:
+        return None
+    ss_lof = max(s.rss0 - s.ss_pe0, 0.0)
+    F = (ss_lof / df_lof) / s.s2_pe0
+    return {
+        "F": float(F),
+        "p": float(stats.f.sf(F, df_lof, s.df_pe0)),
+        "df_lof": int(df_lof),
+        "df_pe": int(s.df_pe0),
+        "ss_lof": float(ss_lof),
+        "ss_pe": float(s.ss_pe0),
+    }
+
+
+def _rank(frame, model, searcher, results, m, level, sigma_max2) -> list[Suggestion]:
+    """Order by PSE; test each effect given the better-ranked significant ones."""
+    n, p0 = searcher.n, searcher.p0
+    seen: set[frozenset] = set()
+    rows = []
+    for r in results:
+        key = frozenset(r.terms)
+        if key in seen:
+            continue
+        seen.add(key)
+        pse = r.rss / n + 2.0 * sigma_max2 * (p0 + r.q) / n
+        rows.append((pse, r))
+    rows.sort(key=lambda row: row[0])
+    accepted: list[Term] = []
+    tested = []
+    for pse, r in rows:
+        p_single = r.p_single if not accepted else searcher.conditional_p(accepted, r.terms)
+        p_adj = min(1.0, p_single * m)
+        significant = p_adj < level
+        if significant:
+            accepted += [t for t in r.terms if t not in accepted]
+        tested.append((not significant, pse, r, p_single, p_adj))
+    tested.sort(key=lambda row: (row[0], row[1]))
+    out = []
+    for i, (not_sig, pse, r, p_single, p_adj) in enumerate(tested, start=1):
+        effect, why = describe(r)
+        variables = list(dict.fromkeys(term_variables(r.terms)))
+        val = _press_rms(frame, model.response, list(model.terms) + r.terms)
+        out.append(
+            Suggestion(
+                id=f"s{i}",
+                effect=effect,
+                explanation=why,
+                kind=r.family.kind,
+                variables=variables,
+                terms=list(r.terms),
+                rms_after=float(np.sqrt(r.rss / n)),
+                pse_after=float(pse),
+                p_value=float(p_adj),
+                significant=not not_sig,
+                p_single=float(p_single),
+                F=float(r.F),
+                df=(r.df_num, r.df_den),
+                test_against=r.denominator,
+                explained=float(1.0 - r.rss / searcher.rss0) if searcher.rss0 > 0 else 0.0,
+                validation_rms_after=val,
+                knot=r.knot,
+            )
+        )
+    return out
+
+
+def _press_rms(frame: pd.DataFrame, response: str, terms: list[Term]) -> float | None:
+    """Leave-one-out (PRESS) rms of the refit: sqrt(sum (e_i / (1 - h_ii))^2 / N)."""
+    from ..terms import design_matrix
+
+    X = design_matrix(terms, frame)
+    y = frame[response].to_numpy(dtype=float)
+    Q, R = np.linalg.qr(X)
+    if np.any(np.abs(np.diag(R)) < 1e-12 * np.linalg.norm(X, axis=0).clip(1e-300)):
+        return None
+    e = y - Q @ (Q.T @ y)
+    h = np.einsum("ij,ij->i", Q, Q)
+    if np.any(h > 1 - 1e-10):
+        return None
+    return float(np.sqrt(np.mean((e / (1 - h)) ** 2)))
+
+
+# --------------------------------------------------------------------------------------
+# regions where the error exceeds the noise
+
+
+def worst_regions(
+    frame: pd.DataFrame,
+    residuals: np.ndarray,
+    factors: Sequence[str],
+    sigma: float,
+    level: float = 0.01,
+    max_regions: int = 6,
+) -> list[dict[str, Any]]:
+    """Boxes of the factor space whose rms residual exceeds the noise.
+
+    Each factor's range is cut into 1-2-5 bins (and each pair of factors into a grid); a
+    box with n_b >= 3 points is flagged when sum(e^2)/sigma^2 > chi2_{n_b} at ``level``
+    Bonferroni-corrected over all boxes. Returns the flagged boxes, worst rms first:
+    ``[{"where": {"alpha": [12, 16]}, "rms": ..., "ratio": rms/sigma, "n_points": ...}]``.
+    """
+    if not sigma or sigma <= 0 or not factors:
+        return []
+    e = np.asarray(residuals, dtype=float)
+    n = e.size
+    cuts = {}
+    for x in factors:
+        v = frame[x].to_numpy(dtype=float)
+        nb = int(np.clip(round(n / 12), 3, 8))
+        cuts[x] = (v, _edges(v, nb))
+    span = {x: (float(np.min(cuts[x][0])), float(np.max(cuts[x][0]))) for x in factors}
+    boxes = []
+    for x in factors:
+        v, edges = cuts[x]
+        for a, b in zip(edges[:-1], edges[1:], strict=True):
+            boxes.append(({x: [a, b]}, _in(v, a, b, edges)))
+    fl = list(factors)
+    for i, x in enumerate(fl):
+        for z in fl[i + 1 :]:
+            vx, ex = cuts[x][0], _edges(cuts[x][0], 4)
+            vz, ez = cuts[z][0], _edges(cuts[z][0], 4)
+            for a, b in zip(ex[:-1], ex[1:], strict=True):
+                for c, d in zip(ez[:-1], ez[1:], strict=True):
+                    boxes.append(({x: [a, b], z: [c, d]}, _in(vx, a, b, ex) & _in(vz, c, d, ez)))
+    boxes = [(w, m) for w, m in boxes if m.sum() >= 3]
+    if not boxes:
+        return []
+    out = []
+    for where, m in boxes:
+        nb = int(m.sum())
+        ss = float(np.sum(e[m] ** 2))
+        p = float(stats.chi2.sf(ss / sigma**2, nb)) * len(boxes)
+        if p < level:
+            r = math.sqrt(ss / nb)
+            out.append(
+                {
+                    "where": {
+                        k: [max(float(a), span[k][0]), min(float(b), span[k][1])]
+                        for k, (a, b) in where.items()
+                    },
+                    "rms": r,
+                    "ratio": r / sigma,
+                    "n_points": nb,
+                    "p_value": min(p, 1.0),
+                }
+            )
+    out.sort(key=lambda w: -w["rms"])
+    return out[:max_regions]
+
+
+def _edges(v: np.ndarray, nb: int) -> np.ndarray:
+    lo, hi = float(np.min(v)), float(np.max(v))
+    if hi <= lo:
+        return np.array([lo, hi])
+    step = nice_step(hi - lo, nb)
+    a = math.floor(lo / step + 1e-9) * step
+    b = math.ceil(hi / step - 1e-9) * step
+    return np.round(np.arange(a, b + step / 2, step), 10)
+
+
+def _in(v: np.ndarray, a: float, b: float, edges: np.ndarray) -> np.ndarray:
+    last = b >= edges[-1] - 1e-12
+    return (v >= a) & ((v <= b) if last else (v < b))
+
+
+def region_text(where: dict[str, Sequence[float]]) -> str:
+    return ", ".join(f"{k} {format_number(a)} .. {format_number(b)}" for k, (a, b) in where.items())
+
+
+# --------------------------------------------------------------------------------------
+# model versions
+
+
+def version_entry(model: Model, label: str | None = None) -> dict[str, Any]:
+    """One row of the model history: label, terms, rms_fit, PSE, validation rms, LOF p."""
+    press_rms = None
+    if model.press is not None and model.n_points > 0:
+        press_rms = float(math.sqrt(model.press / model.n_points))
+    lof = model.lack_of_fit or {}
+    if label is None:
+        label = model.info.get("label") or ("start" if not model.history else None)
+        label = label or f"v{len(model.history) + 1}"
+    return {
+        "label": str(label),
+        "terms": [str(t) for t in model.terms],
+        "n_terms": len(model.terms),
+        "rms_fit": _f(model.rms_fit),
+        "pse": _f(model.pse),
+        "press_rms": press_rms,
+        "validation_rms": press_rms,
+        "lack_of_fit_p": _f(lof.get("p")),
+        "noise_sigma": _f(model.noise_sigma),
+    }
+
+
+def history_rows(model: Model) -> list[dict[str, Any]]:
+    """``model.history`` followed by the model's own entry (oldest first)."""
+    return [dict(h) for h in model.history] + [version_entry(model)]
+
+
+def refit_with(
+    data: Any,
+    base: Model,
+    additions: Sequence[Term],
+    *,
+    label: str | None = None,
+    source: str | None = None,
+) -> Model:
+    """Least squares on ``base.terms + additions``; the result's history ends with ``base``."""
+    terms = list(base.terms) + [t for t in additions if t not in base.terms]
+    new = fit_terms(data, base.response, terms)
+    new.history = history_rows(base)
+    added = [str(t) for t in additions if t not in base.terms]
+    new.info["label"] = label or ("+ " + ", ".join(added) if added else "refit")
+    new.info["added_terms"] = added
+    if source:
+        new.info["added_from"] = source
+    return new
+
+
+# --------------------------------------------------------------------------------------
+# --add items for `tunnelsid fit --add`
+
+_ID = re.compile(r"^s\d+$", re.IGNORECASE)
+
+
+def expand_additions(
+    data: Any, model: Any, items: Iterable[str], *, diagnosis: Diagnosis | None = None
+) -> list[Term]:
+    """Resolve ``--add`` items to the terms to add to ``model``.
+
+    Each item is a suggestion id (``s1``), an effect name (``"sideslip/alpha coupling"``,
+    matched case-insensitively, also by its leading words such as ``"stall break"``) or a
+    comma-separated term list (``"alpha*beta,alpha^2*beta"``). Ids and names run
+    :func:`diagnose` on ``data`` and ``model`` once (or use ``diagnosis``). Terms already in
+    the model, or given twice, are dropped.
+    """
+    model = as_model(model)
+    frame = None
+    out: list[Term] = []
+    for raw in items:
+        item = str(raw).strip()
+        if not item:
+            raise BadInput("--add: empty item")
+        terms: list[Term] | None = None
+        if not _ID.match(item):
+            try:
+                terms = parse_terms(item)
+            except BadInput:
+                terms = None
+            if terms is not None:
+                frame = frame if frame is not None else as_frame(data)
+                missing = [v for v in term_variables(terms) if v not in frame.columns]
+                if missing:
+                    raise BadInput(f"--add {item!r}: data has no column {missing[0]!r}")
+        if terms is None:
+            if diagnosis is None:
+                diagnosis = diagnose(data, model)
+            terms = diagnosis.suggestion(item).terms
+        for t in terms:
+            if t not in model.terms and t not in out:
+                out.append(t)
+    return out
+
+
+def _match_suggestion(suggestions: Sequence[Suggestion], key: str) -> Suggestion | None:
+    k = " ".join(key.lower().split())
+    for s in suggestions:
+        if s.id.lower() == k:
+            return s
+    for s in suggestions:
+        if s.effect.lower() == k:
+            return s
+    for s in suggestions:
+        e = s.effect.lower()
+        if e.startswith(k) or e.split(":")[0].strip() == k:
+            return s
+    return None
+
+
+# --------------------------------------------------------------------------------------
+# inputs
+
+
+def as_model(model: Any) -> Model:
+    """A Model from a Model, its JSON dict, a JSON string or a path."""
+    if isinstance(model, Model):
+        return model
+    if isinstance(model, (dict, str, os.PathLike)):
+        return Model.from_json(model)
+    raise BadInput(f"model: expected a Model, a JSON dict or a path, got {type(model).__name__}")
+
+
+def as_frame(data: Any) -> pd.DataFrame:
+    """A point table as a DataFrame; dynamic (run, time) Datasets are flattened to rows.
+
+    A dynamic Dataset becomes one row per (run, time) sample with ``run`` and ``time``
+    columns, as the CONVENTIONS dynamic CSV form.
+    """
+    if isinstance(data, pd.DataFrame):
+        return data.reset_index(drop=True)
+    ds = tsdata.load(data) if not isinstance(data, xr.Dataset) else data
+    if "point" in ds.dims:
+        return tsdata.to_frame(ds)
+    if "time" in ds.dims:
+        keep = [k for k, v in ds.data_vars.items() if set(v.dims) <= set(ds.dims) and v.ndim]
+        df = ds[keep].to_dataframe().reset_index()
+        return df
+    raise BadInput(f"data: expected a point dimension or (run, time), got dims {dict(ds.sizes)}")
+
+
+def _f(x: Any) -> float | None:
+    if x is None:
+        return None
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def _jsonable(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, (np.floating, float)):
+        return _f(obj)
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    return obj

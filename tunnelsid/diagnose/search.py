@@ -1,0 +1,506 @@
+"""The missing-effect search: candidate families, greedy refits, partial F tests.
+
+Everything is a pure function of a point table (DataFrame) and the model's terms.
+
+A *family* is one physical effect (an interaction of two factors, a break in one factor, a
+recorded covariate, the sweep direction, a block label, ...) holding candidate *groups* of
+terms. Within a family, groups are added greedily to the model's terms while the predicted
+squared error falls (``PSE = RSS/N + 2 sigma_max^2 p / N``, one sigma_max^2 for all families)
+and the group's partial F exceeds ``f_enter``. The family's final group is tested by the
+partial F
+
+    F = ((RSS_0 - RSS_1) / q) / s^2
+
+with s^2 the pure-error variance from replicates (adjusted for the covariate terms of the
+augmented model) where the data has replicates, else the residual mean square of the
+augmented model; the p-value is Bonferroni-corrected over the number of candidate groups
+searched in all families (``p_value = min(1, m p)``).
+
+Categorical labels with k levels l_1 < ... < l_k (block, run, ...) are represented exactly on
+their levels by the terms ``v, max(v-l_2,0), ..., max(v-l_{k-1},0)``: together with the
+constant they take any set of values at the k levels, i.e. they span the k-1 indicator
+columns, so a block offset is written in the ordinary term syntax and refits on the user's
+own data with no added columns.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+from scipy import stats
+
+from .. import data as tsdata
+from ..terms import Factor, Term, design_matrix, parse_term, term_variables
+from . import effects
+
+#: Columns never used as regressors (they label points or are other measurements).
+NEVER_REGRESSORS = {"point", "replicate", "run_order_set"}
+#: Label columns searched as categorical offsets.
+CATEGORY_NAMES = ("block", "run", "config", "configuration", "entry", "day")
+#: Other measured outputs (never explain one response by another).
+OUTPUT_NAMES = set(tsdata.COEFFICIENTS) | {"NF", "AF", "SF", "RM", "PM", "YM", "CN", "CA", "CC"}
+
+
+@dataclass
+class Family:
+    """One physical effect and the candidate groups of terms that could represent it."""
+
+    kind: str  # order | interaction | break | covariate | sweep | category
+    variables: tuple[str, ...]
+    groups: list[tuple[Term, ...]]
+    max_groups: int = 4
+
+
+@dataclass
+class Result:
+    """A family's best group: terms, fit statistics and test."""
+
+    family: Family
+    terms: list[Term]
+    rss: float
+    q: int
+    F: float
+    df_num: int
+    df_den: int
+    p_single: float
+    denominator: str  # "pure error" | "residual"
+    noise_sigma: float | None
+    knot: float | None = None
+    knot_var: str | None = None
+
+
+# --------------------------------------------------------------------------------------
+# building the candidate families
+
+
+def _distinct(x: np.ndarray) -> np.ndarray:
+    return np.unique(np.round(x[np.isfinite(x)], 9))
+
+
+def nice_step(span: float, n: int) -> float:
+    """A 1-2-5 step close to span / n."""
+    raw = span / max(n, 1)
+    if raw <= 0:
+        return 1.0
+    e = math.floor(math.log10(raw))
+    for m in (1.0, 2.0, 2.5, 5.0, 10.0):
+        if m * 10**e >= raw * 0.999:
+            return m * 10**e
+    return 10 ** (e + 1)
+
+
+def knot_grid(x: np.ndarray, n: int = 40, margin: float = 0.1) -> np.ndarray:
+    """Knots at multiples of a 1-2-5 step inside [min + margin*span, max - margin*span]."""
+    lo, hi = float(np.nanmin(x)), float(np.nanmax(x))
+    span = hi - lo
+    if span <= 0:
+        return np.array([])
+    step = nice_step(span, n)
+    a, b = lo + margin * span, hi - margin * span
+    k0, k1 = math.ceil(a / step - 1e-9), math.floor(b / step + 1e-9)
+    knots = np.arange(k0, k1 + 1) * step
+    # at least 3 points on each side of a knot, or it fits single points
+    ok = [(np.sum(x < c) >= 3 and np.sum(x > c) >= 3) for c in knots]
+    return np.round(knots[np.asarray(ok, dtype=bool)], 12) if len(knots) else knots
+
+
+def hinge(var: str, knot: float, direction: int = 1, power: int = 1) -> Term:
+    return Term((Factor(var, power, float(knot), direction),))
+
+
+def level_basis(var: str, levels: Sequence[float]) -> tuple[Term, ...]:
+    """Terms spanning every set of offsets at the levels of a label (see module doc)."""
+    levels = sorted(levels)
+    out = [parse_term(var)]
+    out += [hinge(var, lv, +1, 1) for lv in levels[1:-1]]
+    return tuple(out)
+
+
+def column_roles(
+    frame: pd.DataFrame, response: str, model_vars: Sequence[str], exclude: Sequence[str] = ()
+) -> dict[str, list[str]]:
+    """Sort the data's columns into the roles the search uses.
+
+    Returns ``{"numeric": [...], "sweep": [...], "category": [...]}``; model variables,
+    the response, other measured outputs, ``*_set``/``*_std`` twins, ``point`` and
+    ``replicate`` labels, constant and non-finite columns are left out.
+    """
+    skip = set(exclude) | {response} | NEVER_REGRESSORS | OUTPUT_NAMES | set(model_vars)
+    cols = [c for c in frame.columns if isinstance(c, str)]
+    if "time" in cols:
+        skip.add("run_order")
+    numeric, sweeps, cats = [], [], []
+    for c in cols:
+        if c in skip or c.endswith("_set") or c.endswith("_std") or c.startswith("bridge_"):
+            continue
+        if not pd.api.types.is_numeric_dtype(frame[c]) or pd.api.types.is_bool_dtype(frame[c]):
+            continue
+        x = frame[c].to_numpy(dtype=float)
+        if not np.all(np.isfinite(x)):
+            continue
+        levels = _distinct(x)
+        if levels.size < 2:
+            continue
+        if c == "sweep":
+            sweeps.append(c)
+            continue
+        integer = np.allclose(levels, np.round(levels))
+        few = 3 <= levels.size <= min(12, len(x) // 3)
+        if c in CATEGORY_NAMES:
+            if levels.size == 2 or few:
+                cats.append(c)
+            else:
+                numeric.append(c)  # many runs: a trend, not offsets
+            continue
+        numeric.append(c)
+        if integer and few and c not in tsdata.FACTOR_NAMES and not c.startswith("d_"):
+            cats.append(c)
+    return {"numeric": numeric, "sweep": sweeps, "category": cats}
+
+
+def build_families(
+    frame: pd.DataFrame,
+    response: str,
+    base_terms: Sequence[Term],
+    *,
+    exclude: Sequence[str] = (),
+    knots: int = 40,
+) -> list[Family]:
+    """Every candidate family for the data and the model (see the module doc)."""
+    base = list(base_terms)
+    have = set(base)
+    model_vars = term_variables(base)
+    nonconst = [t for t in base if not t.is_constant]
+    order = max([t.degree for t in base] + [1])
+
+    def new(ts: Sequence[Term]) -> tuple[Term, ...] | None:
+        kept = tuple(t for t in ts if t not in have)
+        return kept or None
+
+    fams: list[Family] = []
+    for x in model_vars:
+        d = max([t.power_of(x) for t in base] + [0])
+        groups = [g for g in (new([parse_term(f"{x}^{d + 1}")]),) if g]
+        if d + 2 <= 5:
+            g = new([parse_term(f"{x}^{d + 2}")])
+            if g:
+                groups.append(g)
+        if groups and _distinct(frame[x].to_numpy(dtype=float)).size > d + 1:
+            fams.append(Family("order", (x,), groups, max_groups=2))
+    for i, x in enumerate(model_vars):
+        for z in model_vars[i + 1 :]:
+            top = min(max(order, 2) + 1, 4)
+            groups = []
+            for a in range(1, top):
+                for b in range(1, top - a + 1):
+                    g = new([parse_term(f"{x}^{a}*{z}^{b}")])
+                    if g:
+                        groups.append(g)
+            if groups:
+                fams.append(Family("interaction", (x, z), groups, max_groups=3))
+    for x in model_vars:
+        xv = frame[x].to_numpy(dtype=float)
+        if _distinct(xv).size < 6:
+            continue
+        scan = []
+        for c in knot_grid(xv, knots):
+            for direction in (1, -1):
+                for k in (1, 2):
+                    g = new([hinge(x, c, direction, k)])
+                    if g:
+                        scan.append(g)
+        if scan:
+            fams.append(Family("break", (x,), scan, max_groups=2))
+
+    roles = column_roles(frame, response, model_vars, exclude)
+    for v in roles["numeric"]:
+        vt = parse_term(v)
+        groups = [(vt,)]
+        if _distinct(frame[v].to_numpy(dtype=float)).size > 2:
+            groups.append((parse_term(f"{v}^2"),))
+        groups += [(vt * t,) for t in nonconst]
+        fams.append(Family("covariate", (v,), groups, max_groups=3))
+    for v in roles["sweep"]:
+        vt = parse_term(v)
+        groups = [(vt,)] + [(vt * t,) for t in nonconst]
+        if _distinct(frame[v].to_numpy(dtype=float)).size > 2:
+            groups.append((parse_term(f"{v}^2"),))
+        scan = []
+        for x in model_vars:
+            xv = frame[x].to_numpy(dtype=float)
+            if _distinct(xv).size < 6:
+                continue
+            for c in knot_grid(xv, knots):
+                for direction in (1, -1):
+                    scan.append((vt * hinge(x, c, direction),))
+        fams.append(Family("sweep", (v,), groups + scan, max_groups=3))
+    for v in roles["category"]:
+        levels = _distinct(frame[v].to_numpy(dtype=float))
+        basis = level_basis(v, levels)
+        groups = [basis] + [tuple(b * t for b in basis) for t in nonconst]
+        fams.append(Family("category", (v,), groups, max_groups=2))
+    return fams
+
+
+# --------------------------------------------------------------------------------------
+# evaluation
+
+
+class Searcher:
+    """Refits of the model's terms plus candidate groups on one point table.
+
+    Holds the base QR and caches of term columns and replicate groups; no global state.
+    """
+
+    def __init__(
+        self,
+        frame: pd.DataFrame,
+        response: str,
+        base_terms: Sequence[Term],
+        *,
+        f_enter: float = 4.0,
+        min_df_pe: int = 3,
+    ) -> None:
+        self.frame = frame
+        self.response = response
+        self.base = list(base_terms)
+        self.base_vars = term_variables(self.base)
+        self.y = frame[response].to_numpy(dtype=float)
+        self.n = self.y.size
+        self.f_enter = f_enter
+        self.min_df_pe = min_df_pe
+        self._cols: dict[Term, np.ndarray] = {}
+        self._groups: dict[tuple[str, ...], tuple[tuple[str, ...], np.ndarray]] = {}
+        X0 = self.columns(self.base)
+        self.Q0, _ = np.linalg.qr(X0)
+        self.p0 = X0.shape[1]
+        self.r0 = self.y - self.Q0 @ (self.Q0.T @ self.y)
+        self.rss0 = float(self.r0 @ self.r0)
+        ss, df = self.pure_error(self.base, [])
+        self.df_pe0 = df
+        self.s2_pe0 = ss / df if df >= min_df_pe and ss > 0 else None
+        self.ss_pe0 = ss
+
+    # columns ---------------------------------------------------------------------------
+    def columns(self, terms: Sequence[Term]) -> np.ndarray:
+        out = np.empty((self.n, len(terms)))
+        for j, t in enumerate(terms):
+            col = self._cols.get(t)
+            if col is None:
+                col = design_matrix([t], self.frame)[:, 0]
+                self._cols[t] = col
+            out[:, j] = col
+        return out
+
+    def groups_for(self, variables: Sequence[str]) -> tuple[tuple[str, ...], np.ndarray]:
+        key = tuple(dict.fromkeys(variables))
+        if key not in self._groups:
+            gv = tuple(tsdata.design_factors(self.frame, list(key)))
+            labels = tsdata.replicate_groups(self.frame, gv) if gv else np.arange(self.n)
+            self._groups[key] = (gv, labels)
+        return self._groups[key]
+
+    def pure_error(self, base: Sequence[Term], extra: Sequence[Term]) -> tuple[float, int]:
+        """Pure-error SS and df with covariates: within-group residual of y on covariates.
+
+        Groups are the replicate groups of the design factors of all the terms; the terms
+        in other variables (time, temperatures, ...) are regressed out within groups
+        (Frisch-Waugh), so a drift does not count as noise.
+        """
+        terms = list(base) + list(extra)
+        gv, labels = self.groups_for(term_variables(terms))
+        cov = [t for t in terms if set(t.variables) - set(gv)]
+        _, inv, counts = np.unique(labels, return_inverse=True, return_counts=True)
+        df = self.n - counts.size
+        if df <= 0:
+            return 0.0, 0
+
+        def demean(v: np.ndarray) -> np.ndarray:
+            means = np.bincount(inv, weights=v) / counts
+            return v - means[inv]
+
+        yd = demean(self.y)
+        if cov:
+            C = self.columns(cov)
+            Cd = np.column_stack([demean(C[:, j]) for j in range(C.shape[1])])
+            Qc, rank = _orth(Cd)
+            yd = yd - Qc @ (Qc.T @ yd)
+            df -= rank
+        if df <= 0:
+            return 0.0, 0
+        return float(yd @ yd), int(df)
+
+    # greedy family search ----------------------------------------------------------------
+    def search(self, family: Family, sigma_max2: float) -> Result | None:
+        """Greedy forward selection of the family's groups with PSE stopping."""
+        n = self.n
+        Q, r = self.Q0, self.r0
+        rss, p = self.rss0, self.p0
+        pse = rss / n + 2.0 * sigma_max2 * p / n
+        chosen: list[tuple[Term, ...]] = []
+        for _step in range(family.max_groups):
+            best = None
+            for g in family.groups:
+                if g in chosen:
+                    continue
+                red, Zq = self._reduction(Q, r, g)
+                if Zq is None:
+                    continue
+                q = Zq.shape[1]
+                new_pse = (rss - red) / n + 2.0 * sigma_max2 * (p + q) / n
+                if best is None or new_pse < best[0]:
+                    best = (new_pse, red, g, Zq)
+            if best is None:
+                break
+            new_pse, red, g, Zq = best
+            if family.kind in ("break", "sweep") and len(g) == 1:
+                g, red, Zq, new_pse = self._refine_knot(
+                    Q, r, g, red, Zq, new_pse, rss, p, sigma_max2
+                )
+            q = Zq.shape[1]
+            den = self.s2_pe0 if self.s2_pe0 is not None else (rss - red) / max(n - p - q, 1)
+            if new_pse >= pse or den <= 0 or (red / q) / den < self.f_enter:
+                break
+            chosen.append(g)
+            Q = np.column_stack([Q, Zq])
+            r = r - Zq @ (Zq.T @ r)
+            rss, p, pse = float(r @ r), p + q, new_pse
+        if not chosen:
+            return None
+        terms = list(dict.fromkeys(t for g in chosen for t in g))
+        return self.test(family, terms, rss, p - self.p0)
+
+    def _reduction(
+        self, Q: np.ndarray, r: np.ndarray, group: Sequence[Term]
+    ) -> tuple[float, np.ndarray | None]:
+        Z = self.columns(group)
+        Zp = Z - Q @ (Q.T @ Z)
+        Zq, rank = _orth(Zp, reference=Z)
+        if rank == 0:
+            return 0.0, None
+        proj = Zq.T @ r
+        return float(proj @ proj), Zq
+
+    def _refine_knot(self, Q, r, g, red, Zq, new_pse, rss, p, sigma_max2):
+        """Move the knot of a single hinge term to the best of a finer local grid."""
+        term = g[0]
+        hinges = [f for f in term.factors if f.is_hinge]
+        if len(hinges) != 1:
+            return g, red, Zq, new_pse
+        h = hinges[0]
+        xv = self.frame[h.var].to_numpy(dtype=float)
+        step = nice_step(float(np.ptp(xv)), 40)
+        fine = nice_step(float(np.ptp(xv)), 200)
+        best = (new_pse, red, g, Zq)
+        for c in np.arange(h.knot - step, h.knot + step + fine / 2, fine):
+            c = float(np.round(c / fine) * fine)
+            if np.sum(xv < c) < 3 or np.sum(xv > c) < 3:
+                continue
+            others = tuple(f for f in term.factors if f is not h)
+            cand = (Term(others) * Term((Factor(h.var, h.power, c, h.direction),)),)
+            red_c, Zc = self._reduction(Q, r, cand)
+            if Zc is None:
+                continue
+            pse_c = (rss - red_c) / self.n + 2.0 * sigma_max2 * (p + Zc.shape[1]) / self.n
+            if pse_c < best[0] - 1e-15:
+                best = (pse_c, red_c, cand, Zc)
+        return best[2], best[1], best[3], best[0]
+
+    def conditional_p(self, given: Sequence[Term], terms: Sequence[Term]) -> float:
+        """Partial-F p of ``terms`` added to the model's terms plus ``given`` (unadjusted).
+
+        Used to test a lower-ranked effect once the better-ranked significant ones are in,
+        so an effect that only shadows a bigger one is not flagged.
+        """
+        base = list(self.base) + [t for t in given if t not in self.base]
+        new = [t for t in terms if t not in base]
+        if not new:
+            return 1.0
+        Qb, rank_b = _orth(self.columns(base))
+        rb = self.y - Qb @ (Qb.T @ self.y)
+        red, Zq = self._reduction(Qb, rb, new)
+        if Zq is None:
+            return 1.0
+        q = Zq.shape[1]
+        rss1 = float(rb @ rb) - red
+        ss_pe, df_pe = self.pure_error(base, new)
+        if df_pe >= self.min_df_pe and ss_pe > 0:
+            den, df_den = ss_pe / df_pe, df_pe
+        else:
+            df_den = self.n - rank_b - q
+            if df_den <= 0:
+                return 1.0
+            den = rss1 / df_den
+        if den <= 0:
+            return 0.0
+        return float(stats.f.sf((red / q) / den, q, df_den))
+
+    def test(self, family: Family, terms: list[Term], rss: float, q: int) -> Result:
+        """Partial F of ``terms`` added to the model, against pure error where possible."""
+        n = self.n
+        ss_pe, df_pe = self.pure_error(self.base, terms)
+        if df_pe >= self.min_df_pe and ss_pe > 0:
+            den, df_den, kind = ss_pe / df_pe, df_pe, "pure error"
+            noise = math.sqrt(ss_pe / df_pe)
+        else:
+            df_den = n - self.p0 - q
+            den, kind, noise = (rss / df_den if df_den > 0 else np.nan), "residual", None
+        num = max(self.rss0 - rss, 0.0) / max(q, 1)
+        F = num / den if den and np.isfinite(den) and den > 0 else np.inf
+        p = float(stats.f.sf(F, q, df_den)) if np.isfinite(F) and df_den > 0 else 0.0
+        knot, knot_var = None, None
+        for t in terms:
+            for f in t.factors:
+                if f.is_hinge and family.kind in ("break", "sweep"):
+                    knot, knot_var = f.knot, f.var
+                    break
+            if knot is not None:
+                break
+        return Result(
+            family, terms, rss, q, float(F), q, int(df_den), p, kind, noise, knot, knot_var
+        )
+
+
+def _orth(Z: np.ndarray, reference: np.ndarray | None = None) -> tuple[np.ndarray, int]:
+    """Orthonormal basis of the columns of Z that are not (numerically) zero.
+
+    A column counts when its norm is above 1e-8 of the matching ``reference`` column's
+    norm (the column before projection), so terms already in the model's span are dropped.
+    """
+    if Z.size == 0:
+        return Z, 0
+    ref = np.linalg.norm(reference if reference is not None else Z, axis=0)
+    ref = np.where(ref > 0, ref, 1.0)
+    Qz, R = np.linalg.qr(Z)
+    keep = np.abs(np.diag(R)) > 1e-8 * ref
+    if not keep.any():
+        return Qz[:, :0], 0
+    # re-orthogonalise only the kept columns (drops dependent ones cleanly)
+    Qk, Rk = np.linalg.qr(Z[:, keep])
+    good = np.abs(np.diag(Rk)) > 1e-8 * ref[keep]
+    return Qk[:, good], int(good.sum())
+
+
+def describe(result: Result) -> tuple[str, str]:
+    """The physical effect name and sentence of why for a family's result."""
+    fam = result.family
+    tvars = term_variables(result.terms)
+    if fam.kind == "order":
+        x = fam.variables[0]
+        return effects.higher_order(x, max(t.power_of(x) for t in result.terms) - 1)
+    if fam.kind == "interaction":
+        return effects.interaction(*fam.variables)
+    if fam.kind == "break":
+        return effects.break_in(fam.variables[0], result.knot if result.knot is not None else 0)
+    v = fam.variables[0]
+    if fam.kind == "sweep":
+        name, why = effects.sweep(result.knot_var, result.knot)
+    elif fam.kind == "category":
+        name, why = effects.category(v)
+    else:
+        name, why = effects.covariate(v)
+    return name, effects.with_interactions(why, v, tvars)
