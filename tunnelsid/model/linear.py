@@ -14,11 +14,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from scipy import stats
+from scipy import linalg, stats
 
 from .. import data as tsdata
 from ..errors import BadInput
 from ..terms import Term, design_matrix, parse_terms, term_variables
+from . import stats as mstats
 
 
 @dataclass
@@ -67,23 +68,79 @@ class Model:
         """Model values at every row of ``data``."""
         return self.design_matrix(data) @ self.coefficients
 
+    @property
+    def std_errors_coloured(self) -> np.ndarray | None:
+        """Standard errors corrected for coloured residuals (Eq. 25), None if not computed."""
+        se = self.info.get("std_errors_coloured")
+        return None if se is None else np.asarray(se, dtype=float)
+
+    def _covariance(self, coloured: bool) -> np.ndarray:
+        if not coloured:
+            return self.covariance
+        cov = self.info.get("covariance_coloured")
+        if cov is None:
+            raise BadInput("this model carries no coloured-residual covariance")
+        return np.asarray(cov, dtype=float)
+
     def interval(
-        self, data: Any, level: float = 0.95, kind: str = "prediction"
+        self, data: Any, level: float = 0.95, kind: str = "prediction", *, coloured: bool = False
     ) -> tuple[np.ndarray, np.ndarray]:
         """Lower and upper bounds: confidence (of the mean) or prediction (of a new point).
 
-        half width = t_{dof} * sqrt(x' Cov x (+ s^2 for prediction)).
+        half width = t_{dof} * sqrt(x' Cov x (+ s^2 for prediction)); ``coloured`` uses the
+        Eq. 25 covariance.
         """
         if kind not in ("prediction", "confidence"):
             raise BadInput(f"interval kind {kind!r}: expected prediction or confidence")
+        if not 0 < level < 1:
+            raise BadInput(f"interval level {level}: must be between 0 and 1")
         X = self.design_matrix(data)
-        var = np.einsum("ij,jk,ik->i", X, self.covariance, X)
+        cov = self._covariance(coloured)
+        var = np.einsum("ij,jk,ik->i", X, cov, X)
         if kind == "prediction":
             var = var + self.sigma**2
         t = stats.t.ppf(0.5 + level / 2, max(self.dof, 1))
         y = X @ self.coefficients
-        half = t * np.sqrt(var)
+        half = t * np.sqrt(np.clip(var, 0.0, None))
         return y - half, y + half
+
+    def diagnostics(self, data: Any) -> Any:
+        """Per-point residual diagnostics on ``data`` (a pandas DataFrame, one row per point).
+
+        Columns: ``fitted``, ``residual``, ``leverage`` h = x'(X'X)^-1 x (the hat-matrix
+        diagonal on the fitting data), ``studentised`` e/(s sqrt(1-h)), ``studentised_external``
+        (s with the point deleted), ``cooks``, ``outlier`` (|external| > 3).
+        """
+        import pandas as pd
+
+        frame = tsdata.to_frame(_table(data))
+        if self.response not in frame.columns:
+            raise BadInput(f"data has no column {self.response!r}")
+        X = design_matrix(self.terms, frame)
+        y = frame[self.response].to_numpy(dtype=float)
+        fitted = X @ self.coefficients
+        e = y - fitted
+        s2 = self.sigma**2
+        xtx_inv = self.covariance / s2 if s2 > 0 else np.zeros_like(self.covariance)
+        h = np.einsum("ij,jk,ik->i", X, xtx_inv, X)
+        one_h = np.clip(1.0 - h, 1e-300, None)
+        dof = self.dof
+        with np.errstate(divide="ignore", invalid="ignore"):
+            r = e / np.sqrt(s2 * one_h)
+            s2_del = np.clip((dof * s2 - e**2 / one_h) / max(dof - 1, 1), 0.0, None)
+            t = e / np.sqrt(s2_del * one_h)
+            cooks = r**2 * h / (len(self.terms) * one_h)
+        return pd.DataFrame(
+            {
+                "fitted": fitted,
+                "residual": e,
+                "leverage": h,
+                "studentised": r,
+                "studentised_external": t,
+                "cooks": cooks,
+                "outlier": np.abs(np.nan_to_num(t)) > mstats.OUTLIER_SIGMA,
+            }
+        )
 
     # -- serialisation ------------------------------------------------------------------
     def to_json(self) -> dict[str, Any]:
@@ -167,21 +224,62 @@ class Model:
 
     def summary(self) -> str:
         """A statsmodels-style table of terms, coefficients and fit statistics."""
+        info = self.info
         lines = [
             f"Model for {self.response}: {len(self.terms)} terms, {self.n_points} points"
-            f" ({self.info.get('method', 'least squares')})",
+            f" ({info.get('method', 'least squares')})",
             f"  rms fit {self.rms_fit:.4g}   PSE {self.pse:.4g}   R^2 {self.r2:.5f}"
             f"   adj R^2 {self.r2_adj:.5f}",
             "  noise sigma from replicates: "
             + ("none (no replicates)" if self.noise_sigma is None else f"{self.noise_sigma:.4g}"),
         ]
+        if info.get("press_rms") is not None:
+            lines.append(f"  PRESS rms (leave-one-out) {info['press_rms']:.4g}")
+        sel = info.get("selection")
+        if sel:
+            nb = sel["noise_bound"]
+            lines.append(
+                f"  PSE bound sigma_max^2 {nb['sigma_max2']:.4g} ({nb['rule']}, noise from"
+                f" {nb['source']}); {sel['n_orthogonal_functions']} orthogonal functions"
+                + (f", pruned {', '.join(sel['pruned_terms'])}" if sel["pruned_terms"] else "")
+            )
         if self.lack_of_fit:
             lof = self.lack_of_fit
             lines.append(f"  lack of fit: F = {lof['F']:.3g}, p = {lof['p']:.3g}")
-        lines.append(f"  {'term':<28}{'coefficient':>14}{'std error':>12}{'t':>9}")
-        for t, c, s in zip(self.terms, self.coefficients, self.std_errors, strict=True):
+        rc = info.get("residual_correlation")
+        if rc:
+            lines.append(
+                f"  residual lag-1 correlation {rc['rho1']:.3f} ({rc['order']} order,"
+                f" {rc['lags']} lags in the coloured standard errors)"
+            )
+        col = info.get("collinearity")
+        if col and col.get("max_vif") is not None:
+            lines.append(
+                f"  max VIF {col['max_vif']:.3g}   condition number {col['condition_number']:.3g}"
+            )
+            for dep in col.get("dependencies", []):
+                lines.append(
+                    f"  near-dependency (index {dep['condition_index']:.0f}): "
+                    + ", ".join(dep["terms"])
+                )
+        if info.get("n_outliers"):
+            shown = ", ".join(
+                f"#{o['index']} ({o['t']:+.1f})" for o in info.get("outliers", [])[:8]
+            )
+            lines.append(f"  {info['n_outliers']} points over 3 sigma: {shown}")
+        se_c = self.std_errors_coloured
+        vif = (col or {}).get("vif", {})
+        lines.append(
+            f"  {'term':<28}{'coefficient':>14}{'std error':>12}{'coloured':>11}{'t':>9}{'VIF':>8}"
+        )
+        for j, (t, c, s) in enumerate(
+            zip(self.terms, self.coefficients, self.std_errors, strict=True)
+        ):
             tval = c / s if s > 0 else np.inf
-            lines.append(f"  {str(t):<28}{c:>14.6g}{s:>12.3g}{tval:>9.1f}")
+            sc = f"{se_c[j]:>11.3g}" if se_c is not None and j < len(se_c) else f"{'-':>11}"
+            v = vif.get(str(t))
+            vs = f"{v:>8.3g}" if v is not None else f"{'':>8}"
+            lines.append(f"  {str(t):<28}{c:>14.6g}{s:>12.3g}{sc}{tval:>9.1f}{vs}")
         return "\n".join(lines)
 
     def __str__(self) -> str:
@@ -240,16 +338,18 @@ def predicted_squared_error(rss: float, n: int, p: int, sigma_max2: float) -> fl
     return rss / n + 2.0 * sigma_max2 * p / n
 
 
-def fit_terms(
+def prepare(
     data: Any,
     response: str,
     terms: Sequence[str | Term] | str,
     *,
     exclude_nonfinite: bool = False,
-    sigma_max2: float | None = None,
-    method: str = "least squares",
-) -> Model:
-    """Ordinary least squares on explicit terms, with the statistics every fit carries."""
+) -> tuple[Any, np.ndarray, list[Term], np.ndarray, np.ndarray]:
+    """Validated inputs of a least-squares fit: (frame, row mask, terms, X, y).
+
+    Raises :class:`BadInput` for a missing column, NaN/inf rows (unless excluded), a term that
+    is zero or constant over the data, and fewer points than terms.
+    """
     table = _table(data)
     terms = parse_terms(terms)
     if not terms:
@@ -262,16 +362,17 @@ def fit_terms(
     n, p = X.shape
     if n < p:
         raise BadInput(f"{n} points cannot fit {p} terms (need at least as many points as terms)")
+    has_const = any(u.is_constant for u in terms)
     for j, t in enumerate(terms):
-        if (
-            not t.is_constant
-            and np.ptp(X[:, j]) == 0
-            and np.any(X[:, j] != 0)
-            and any(u.is_constant for u in terms)
-        ):
-            raise BadInput(f"term {str(t)!r} is constant over the data (collinear with '1')")
         if not np.any(X[:, j]):
             raise BadInput(f"term {str(t)!r} is zero at every point")
+        if not t.is_constant and np.ptp(X[:, j]) == 0 and has_const:
+            raise BadInput(f"term {str(t)!r} is constant over the data (collinear with '1')")
+    return frame, mask, terms, X, y
+
+
+def _qr_checked(X: np.ndarray, terms: Sequence[Term]) -> tuple[np.ndarray, np.ndarray]:
+    """Thin QR of X; a column that is a combination of the others is a BadInput."""
     Q, R = np.linalg.qr(X)
     diag = np.abs(np.diag(R))
     col_norm = np.linalg.norm(X, axis=0)
@@ -281,23 +382,71 @@ def fit_terms(
         raise BadInput(
             f"term {str(terms[j])!r} is a linear combination of the others over this data"
         )
-    theta = np.linalg.solve(R, Q.T @ y)
+    return Q, R
+
+
+def fit_terms(
+    data: Any,
+    response: str,
+    terms: Sequence[str | Term] | str,
+    *,
+    exclude_nonfinite: bool = False,
+    sigma_max2: float | None = None,
+    method: str = "least squares",
+) -> Model:
+    """Ordinary least squares on explicit terms, with the statistics every fit carries.
+
+    theta = R^-1 Q'y from the QR of X; covariance s^2 (X'X)^-1 (Eq. 23). ``model.info`` holds
+    the coloured-residual standard errors (Eq. 25), collinearity diagnostics, outliers and
+    leverage summary (see :mod:`tunnelsid.model.stats`).
+    """
+    frame, mask, terms, X, y = prepare(data, response, terms, exclude_nonfinite=exclude_nonfinite)
+    Q, R = _qr_checked(X, terms)
+    theta = linalg.solve_triangular(R, Q.T @ y)
+    p = X.shape[1]
+    Rinv = linalg.solve_triangular(R, np.eye(p))
+    xtx_inv = Rinv @ Rinv.T
+    return assemble(
+        frame, mask, response, terms, X, y, theta, xtx_inv, Q, sigma_max2=sigma_max2, method=method
+    )
+
+
+def assemble(
+    frame: Any,
+    mask: np.ndarray,
+    response: str,
+    terms: list[Term],
+    X: np.ndarray,
+    y: np.ndarray,
+    theta: np.ndarray,
+    xtx_inv: np.ndarray,
+    Q: np.ndarray | None = None,
+    *,
+    sigma_max2: float | None = None,
+    method: str = "least squares",
+    covariance: np.ndarray | None = None,
+) -> Model:
+    """The :class:`Model` of coefficients ``theta`` on ``X``, with every statistic.
+
+    The one place statistics are computed: rms, PSE, R^2, adjusted R^2, PRESS, pure error and
+    lack of fit, coloured standard errors, collinearity, studentised residuals. ``covariance``
+    replaces s^2 (X'X)^-1 (mixed estimation); ``Q`` (thin Q of X) gives the hat matrix.
+    """
+    n, p = X.shape
+    variables = term_variables(terms)
     resid = y - X @ theta
     rss = float(resid @ resid)
     dof = n - p
     s2 = rss / dof if dof > 0 else np.nan
-    Rinv = np.linalg.solve(R, np.eye(p))
-    xtx_inv = Rinv @ Rinv.T
-    cov = (s2 if np.isfinite(s2) else 0.0) * xtx_inv
+    cov = (s2 if np.isfinite(s2) else 0.0) * xtx_inv if covariance is None else covariance
     has_const = any(t.is_constant for t in terms)
     tss = float(np.sum((y - y.mean()) ** 2)) if has_const else float(y @ y)
     r2 = 1.0 - rss / tss if tss > 0 else 1.0
     r2_adj = 1.0 - (1.0 - r2) * (n - int(has_const)) / dof if dof > 0 else np.nan
-    leverage = np.einsum("ij,ij->i", Q, Q)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        press = (
-            float(np.sum((resid / (1.0 - leverage)) ** 2)) if np.all(leverage < 1 - 1e-12) else None
-        )
+    if Q is None:
+        Q, _ = np.linalg.qr(X)
+    infl = mstats.influence(Q, resid, dof)
+    press = mstats.press(resid, infl["leverage"])
 
     # noise from replicates; terms in non-grouping covariates are removed from y first, so
     # a drift term does not inflate the pure error.
@@ -330,6 +479,29 @@ def fit_terms(
         bound = "given"
     pse = predicted_squared_error(rss, n, p, float(sigma_max2) if np.isfinite(sigma_max2) else 0.0)
     ranges = {v: [float(frame[v].min()), float(frame[v].max())] for v in variables}
+
+    order, order_by = mstats.acquisition_order(frame)
+    info: dict[str, Any] = {
+        "method": method,
+        "sigma_max2": float(sigma_max2) if np.isfinite(sigma_max2) else None,
+        "sigma_max2_source": bound,
+        "n_excluded": int((~mask).sum()),
+        "replicate_factors": group_vars,
+        "press_rms": None if press is None else float(np.sqrt(press / n)),
+        "max_leverage": float(np.max(infl["leverage"])) if n else None,
+        **mstats.outliers(infl["external"]),
+    }
+    if dof > 0:
+        cov_c, cinfo = mstats.coloured_covariance(X[order], resid[order], xtx_inv)
+        if covariance is not None:  # keep the prior's information: scale by the ratio
+            ratio = np.sqrt(
+                np.clip(np.diag(cov_c), 0, None) / np.clip(np.diag(s2 * xtx_inv), 1e-300, None)
+            )
+            cov_c = covariance * np.outer(ratio, ratio)
+        info["std_errors_coloured"] = [float(x) for x in np.sqrt(np.clip(np.diag(cov_c), 0, None))]
+        info["covariance_coloured"] = cov_c
+        info["residual_correlation"] = {**cinfo, "order": order_by}
+    info["collinearity"] = mstats.collinearity(X, terms)
     return Model(
         response=response,
         terms=list(terms),
@@ -345,11 +517,5 @@ def fit_terms(
         press=press,
         lack_of_fit=lof,
         ranges=ranges,
-        info={
-            "method": method,
-            "sigma_max2": float(sigma_max2) if np.isfinite(sigma_max2) else None,
-            "sigma_max2_source": bound,
-            "n_excluded": int((~mask).sum()),
-            "replicate_factors": group_vars,
-        },
+        info=info,
     )
