@@ -1,0 +1,155 @@
+"""The in-process simulated tunnel through the Rig protocol (transport "simulated")."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tunnelsid.errors import BadInput, RigFault, SafetyAbort
+from tunnelsid.rig import load_rig_file, open_rig
+from tunnelsid.rig.config import COMPONENTS
+from tunnelsid.rig.protocol import Rig
+
+REPO = Path(__file__).resolve().parents[1]
+
+SIM = REPO / "rigs" / "sim.toml"
+
+
+def linear_truth(state):
+    """A small analytic truth: body-axis coefficients linear in alpha, beta, de."""
+    a = np.asarray(state["alpha"], dtype=float)
+    b = np.asarray(state["beta"], dtype=float)
+    de = np.asarray(state["de"], dtype=float)
+    return {
+        "CX": -0.03 + 0.004 * a,
+        "CY": -0.015 * b,
+        "CZ": -0.08 * a - 0.01 * de,
+        "Cl": -0.002 * b,
+        "Cm": -0.01 * a - 0.012 * de,
+        "Cn": 0.003 * b,
+    }
+
+
+@pytest.fixture
+def rig():
+    r = open_rig(SIM, truth=linear_truth, speed=0, seed=3)
+    yield r
+    r.close()
+
+
+def expected_loads(cfg, alpha, beta, de, qbar):
+    """Balance loads NF..YM for the linear truth, computed independently of the simulator."""
+    C = {k: float(v) for k, v in linear_truth({"alpha": alpha, "beta": beta, "de": de}).items()}
+    m = cfg.model
+    qS = qbar * m["S"]
+    F = qS * np.array([C["CX"], C["CY"], C["CZ"]])
+    M = qS * np.array([m["b"] * C["Cl"], m["c"] * C["Cm"], m["b"] * C["Cn"]])
+    M = M + np.cross(m["mrc"], F)  # moment at the balance centre
+    a = np.radians(alpha)
+    Fg = cfg.weight["W"] * np.array([-np.sin(a), 0.0, np.cos(a)])
+    F, M = F + Fg, M + np.cross(cfg.weight["cg"], Fg)
+    return np.array([-F[2], -F[0], F[1], *M])
+
+
+def test_sim_rig_file_loads_and_is_a_rig(rig):
+    cfg = load_rig_file(SIM)
+    assert cfg.kind == "simulated"
+    assert cfg.truth["kind"] == "f16"
+    assert len(cfg.balance["C1"]) == 6 and len(cfg.balance["C2"][0]) == 21
+    assert isinstance(rig, Rig)
+    d = rig.describe()
+    assert d["alpha"].kind == "setpoint" and d["alpha"].limits == (-10.0, 30.0)
+    assert d["bridge_NF"].units == "mV/V"
+
+
+def test_set_wait_acquire_gives_loads_of_the_truth_through_the_balance(rig):
+    rig.set({"alpha": 6.0, "beta": 2.0, "de": -5.0, "qbar": 1000.0}).wait()
+    ds = rig.acquire(0.5, 1000.0)
+    assert ds.sizes["sample"] == 500
+    assert np.allclose(np.diff(ds["time"].values), 1e-3)
+    for name in ["alpha", "beta", "de", "da", "dr", "qbar", "T_balance", "T0", "p0", "sweep"]:
+        assert name in ds
+    for c in COMPONENTS:
+        assert ds[f"bridge_{c}"].attrs["units"] == "mV/V"
+    assert abs(float(ds["alpha"].mean()) - 6.0) < 0.02
+    q = float(ds["qbar"].mean())
+    assert abs(q - 1000.0) < 15.0
+    loads = rig.safety.loads({k: ds[k].values for k in ds.data_vars}).mean(axis=0)
+    want = expected_loads(rig.config, 6.0, 2.0, -5.0, q)
+    # tolerance: turbulence (0.3 % rms, correlated over 50 ms) and bridge noise
+    cap = np.asarray(rig.config.balance["capacity"])
+    assert np.all(np.abs(loads - want) < 0.01 * np.abs(want) + 0.002 * cap), (loads, want)
+    assert ds.attrs["alpha_set"] == 6.0
+
+
+def test_alpha_step_overshoots_and_then_settles(rig):
+    rig.set({"alpha": 10.0})
+    ds = rig.acquire(4.0, 200.0)
+    a = ds["alpha"].values
+    assert a.max() > 10.1  # zeta 0.55 under a rate limit: overshoot, far above the noise
+    assert abs(a[-50:].mean() - 10.0) < 0.01
+    rate = np.abs(a[10:] - a[:-10]) * 20.0  # over 50 ms: readback noise 0.003 deg -> 0.09 deg/s
+    assert rate.max() < 8.0 + 0.4  # rate limit 8 deg/s
+    assert float(ds["sweep"][-1]) == 1.0
+    rig.set({"alpha": 5.0}).wait()
+    assert rig.read()["sweep"] == -1.0
+
+
+def test_setpoint_outside_envelope_is_refused_before_the_tunnel_moves(rig):
+    with pytest.raises(SafetyAbort, match="alpha = 40"):
+        rig.set({"alpha": 40.0})
+    with pytest.raises(SafetyAbort, match="alpha\\+beta"):
+        rig.set({"alpha": 25.0, "beta": 12.0})
+    assert rig.tunnel.commands["alpha"] == 0.0
+    with pytest.raises(BadInput, match="not a setpoint"):
+        rig.set({"gamma": 1.0})
+    with pytest.raises(BadInput, match="not finite"):
+        rig.set({"alpha": float("nan")})
+
+
+def test_stuck_actuator_never_settles_and_is_named(rig):
+    rig.inject("stuck_actuator", axis="alpha")
+    with pytest.raises(RigFault, match="alpha.*stuck actuator"):
+        rig.set({"alpha": 5.0}).wait(timeout=5.0)
+    assert rig.events[-1]["kind"] == "fault"
+
+
+def test_loss_of_dynamic_pressure_is_a_rig_fault(rig):
+    rig.set({"qbar": 800.0}).wait()
+    rig.inject("loss_of_qbar")
+    with pytest.raises(RigFault, match="loss of dynamic pressure"):
+        rig.acquire(1.0, 100.0)
+
+
+def test_balance_overload_trips_runs_the_safe_sequence_and_is_recorded(rig):
+    seen = []
+    rig.on_event(seen.append)
+    rig.set({"alpha": 4.0, "qbar": 600.0}).wait()
+    rig.inject("balance_overload", component="PM", pct=130.0)
+    with pytest.raises(SafetyAbort, match="PM at 1[23]\\d% of capacity"):
+        rig.acquire(0.2, 500.0)
+    kinds = [e["kind"] for e in seen]
+    assert "trip" in kinds and "safe" in kinds
+    v = rig.read()
+    assert abs(v["alpha"]) < 0.05 and v["qbar"] < 6.0
+
+
+def test_rig_file_errors_name_the_field(tmp_path):
+    text = SIM.read_text()
+    bad = tmp_path / "bad.toml"
+    bad.write_text(text.replace('kind = "simulated"', 'kind = "carrier-pigeon"'))
+    with pytest.raises(BadInput, match="transport.kind"):
+        load_rig_file(bad)
+    bad.write_text(text.replace("capacity = [", "capacity = [1, "))
+    with pytest.raises(BadInput, match="balance.capacity"):
+        load_rig_file(bad)
+    bad.write_text(text + "\n[wind]\nspeed = 3\n")
+    with pytest.raises(BadInput, match=r"unknown section \[wind\]"):
+        load_rig_file(bad)
+    bad.write_text(text.replace("rate = 8.0", "rate = -8.0"))
+    with pytest.raises(BadInput, match="axes.alpha.rate"):
+        load_rig_file(bad)
+    with pytest.raises(BadInput, match="not found"):
+        load_rig_file(tmp_path / "missing.toml")

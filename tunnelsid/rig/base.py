@@ -1,0 +1,295 @@
+"""What every rig driver shares: the safety layer around set/acquire, settling, the safe
+sequence, the event record. A driver supplies the link: ``_send``, ``_read``, ``_now``,
+``_sleep``, ``_record`` (raw samples), ``_plc_status`` and ``connect``/``close``.
+"""
+
+from __future__ import annotations
+
+import time as _time
+from collections.abc import Callable, Mapping
+from datetime import UTC, datetime
+from typing import Any
+
+import numpy as np
+import xarray as xr
+
+from ..errors import BadInput, RigFault, SafetyAbort
+from .config import AXES, COMPONENTS, RigConfig
+from .protocol import ChannelInfo, Health
+from .safety import SETPOINTS, Safety
+from .sim import DYNAMIC_EXTRA_UNITS, SAMPLE_UNITS
+
+
+def samples_to_dataset(data: Mapping[str, np.ndarray], attrs: Mapping[str, Any]) -> xr.Dataset:
+    """Raw samples as a Dataset: dimension ``sample``, coordinate ``time`` (s, rig clock)."""
+    units = {**SAMPLE_UNITS, **DYNAMIC_EXTRA_UNITS}
+    t = np.asarray(data["time"], dtype=float)
+    ds = xr.Dataset(coords={"time": ("sample", t, {"units": "s", "long_name": "rig clock"})})
+    for name, values in data.items():
+        if name == "time":
+            continue
+        ds[name] = ("sample", np.asarray(values, dtype=float), {"units": units.get(name, "")})
+    ds.attrs.update({k: v for k, v in attrs.items() if v is not None})
+    return ds
+
+
+class DoneStatus:
+    """A status that is already complete."""
+
+    done = True
+
+    def wait(self, timeout: float | None = None) -> None:
+        return None
+
+
+class SettleStatus:
+    """Done when every target's readback has stayed within tolerance for ``[support] hold``
+    seconds of rig time. ``wait(timeout)``: timeout in rig-clock seconds (default
+    ``[support] settle_timeout``); raises RigFault naming what did not settle."""
+
+    def __init__(self, rig: BaseRig, targets: Mapping[str, float]) -> None:
+        self.rig = rig
+        self.targets = dict(targets)
+        self.done = False
+
+    def tolerance(self, name: str) -> float:
+        cfg = self.rig.config
+        if name == "qbar":
+            return max(cfg.flow["tolerance"] * abs(self.targets[name]), 5.0)
+        return cfg.axes[name].tolerance
+
+    def wait(self, timeout: float | None = None) -> None:
+        if self.done:
+            return
+        rig = self.rig
+        cfg = rig.config
+        timeout = cfg.support["settle_timeout"] if timeout is None else float(timeout)
+        hold = cfg.support["hold"]
+        t0 = rig._now()
+        since: float | None = None
+        first = None
+        values: dict[str, float] = {}
+        while True:
+            values = rig._read()
+            now = values.get("time", rig._now())
+            if first is None:
+                first = dict(values)
+            plc = rig._plc_status()
+            if plc.get("flow_fault") and self.targets.get("qbar", 0) > 0:
+                rig._fault(
+                    "loss of dynamic pressure: the tunnel reports a fan trip; qbar "
+                    f"{values.get('qbar', float('nan')):.1f} Pa, "
+                    f"commanded {self.targets['qbar']:g} Pa"
+                )
+            ok = all(abs(values[k] - v) <= self.tolerance(k) for k, v in self.targets.items())
+            if ok:
+                since = now if since is None else since
+                if now - since >= hold:
+                    self.done = True
+                    return
+            else:
+                since = None
+            if now - t0 > timeout:
+                break
+            rig._sleep(rig.poll_interval)
+        bad = []
+        for k, v in self.targets.items():
+            if abs(values[k] - v) > self.tolerance(k):
+                moved = abs(values[k] - first[k]) if first else 0.0
+                hint = ""
+                if k != "qbar" and moved < self.tolerance(k):
+                    hint = ", not moving (stuck actuator?)"
+                if k == "qbar":
+                    hint = " (loss of dynamic pressure?)" if values[k] < 0.5 * v else ""
+                unit = "Pa" if k == "qbar" else "deg"
+                bad.append(f"{k} at {values[k]:.3f} {unit}, commanded {v:g} {unit}{hint}")
+        rig._fault(f"did not settle within {timeout:g} s (rig clock): " + "; ".join(bad))
+
+
+class BaseRig:
+    """The common half of every driver (the Rig protocol of ``tunnelsid.rig.protocol``).
+
+    ``events``: what happened (warnings, trips, faults, safe sequences), each a dict with
+    ``time`` (rig clock), ``utc``, ``kind``, ``message`` and data; ``on_event(callback)`` adds a
+    listener called with each new event.
+    """
+
+    #: rig-clock seconds between readback polls while settling
+    poll_interval = 0.01
+
+    def __init__(self, config: RigConfig) -> None:
+        self.config = config
+        self.safety = Safety(config)
+        self.events: list[dict[str, Any]] = []
+        self._listeners: list[Callable[[dict[str, Any]], None]] = []
+        self.commanded: dict[str, float] = {}
+
+    # ------------------------------------------------------------ driver interface
+    def connect(self) -> None:  # pragma: no cover - overridden
+        raise NotImplementedError
+
+    def close(self) -> None:  # pragma: no cover - overridden
+        raise NotImplementedError
+
+    def _send(self, setpoints: Mapping[str, float]) -> None:
+        raise NotImplementedError
+
+    def _read(self) -> dict[str, float]:
+        raise NotImplementedError
+
+    def _now(self) -> float:
+        raise NotImplementedError
+
+    def _sleep(self, dt: float) -> None:
+        raise NotImplementedError
+
+    def _record(self, duration: float, rate: float) -> dict[str, np.ndarray]:
+        raise NotImplementedError
+
+    def _plc_status(self) -> dict[str, Any]:
+        return {}
+
+    def _current_commands(self) -> dict[str, float]:
+        return dict(self.commanded)
+
+    # ------------------------------------------------------------ protocol
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def describe(self) -> dict[str, ChannelInfo]:
+        cfg = self.config
+        out: dict[str, ChannelInfo] = {}
+        for name in AXES:
+            ax = cfg.axes[name]
+            out[name] = ChannelInfo(name, "deg", "setpoint", ax.limits, ax.rate)
+        out["qbar"] = ChannelInfo(
+            "qbar", "Pa", "setpoint", tuple(cfg.flow["limits"]), cfg.flow["rate"]
+        )
+        for i, c in enumerate(COMPONENTS):
+            cap = cfg.balance["capacity"][i]
+            out[f"bridge_{c}"] = ChannelInfo(f"bridge_{c}", "mV/V", "measurement", (-cap, cap))
+        out["T_balance"] = ChannelInfo("T_balance", "K", "measurement")
+        out["T0"] = ChannelInfo("T0", "K", "measurement")
+        out["p0"] = ChannelInfo("p0", "Pa", "measurement")
+        out["sweep"] = ChannelInfo("sweep", "1", "status")
+        return out
+
+    def check(self, setpoints: Mapping[str, float]) -> None:
+        """Envelope check of a setpoint without sending it (SafetyAbort when outside)."""
+        sp = self.safety.validate(setpoints)
+        self.safety.check(sp, self._current_commands())
+
+    def set(self, setpoints: Mapping[str, float]):
+        sp = self.safety.validate(setpoints)
+        self.safety.check(sp, self._current_commands())
+        self._send(sp)
+        self.commanded.update(sp)
+        return SettleStatus(self, sp)
+
+    def read(self) -> dict[str, float]:
+        return self._read()
+
+    def acquire(self, duration: float, rate: float) -> xr.Dataset:
+        if not (isinstance(duration, int | float) and np.isfinite(duration) and duration > 0):
+            raise BadInput(f"acquire: duration {duration!r} must be a positive number of seconds")
+        if not (isinstance(rate, int | float) and np.isfinite(rate) and rate > 0):
+            raise BadInput(f"acquire: rate {rate!r} must be a positive number of Hz")
+        data = self._record(float(duration), float(rate))
+        self._watch_samples(data)
+        attrs = {
+            "rate": float(rate),
+            "duration": float(duration),
+            "rig": self.config.source,
+            "dropped": int(data.pop("_dropped", 0)) if "_dropped" in data else 0,
+            **{f"{k}_set": v for k, v in self.commanded.items()},
+        }
+        return samples_to_dataset(data, attrs)
+
+    def _watch_samples(self, data: Mapping[str, np.ndarray]) -> None:
+        level, message, info = self.safety.assess(data)
+        if level == "warn":
+            self._event("warn", message, loads_pct=info)
+        elif level == "abort":
+            self.trip(message, loads_pct=info)
+        q_cmd = self.commanded.get("qbar", 0.0)
+        if q_cmd > 0 and len(data.get("qbar", ())) and self._plc_status().get("flow_fault"):
+            self._fault(
+                f"loss of dynamic pressure during acquisition: the tunnel reports a fan trip; "
+                f"qbar {float(np.mean(data['qbar'])):.1f} Pa, commanded {q_cmd:g} Pa"
+            )
+        if q_cmd > 0 and len(data.get("qbar", ())):
+            low = float(np.min(data["qbar"]))
+            if low < self.config.flow["loss_threshold"] * q_cmd:
+                self._fault(
+                    f"loss of dynamic pressure during acquisition: qbar fell to {low:.1f} Pa, "
+                    f"commanded {q_cmd:g} Pa"
+                )
+
+    def safe(self):
+        """The safe sequence: stop motion, drive to the safe attitude, ramp qbar down."""
+        cfg = self.config
+        self._event("safe", "safe sequence: stop, safe attitude, qbar down")
+        try:
+            self._stop()
+            attitude = {a: cfg.axes[a].safe for a in AXES}
+            self._send(attitude)
+            self.commanded.update(attitude)
+            self._send({"qbar": 0.0})
+            self.commanded["qbar"] = 0.0
+        except RigFault as exc:
+            self._event("fault", f"safe sequence incomplete: {exc}")
+            raise
+        return SettleStatus(self, {**attitude, "qbar": 0.0})
+
+    def _stop(self) -> None:
+        values = self._read()
+        self._send({a: values[a] for a in AXES})
+
+    def trip(self, message: str, **data: Any) -> None:
+        """A safety trip: record it, run the safe sequence, raise SafetyAbort."""
+        self._event("trip", message, **data)
+        try:
+            self.safe().wait()
+        except RigFault as exc:
+            raise SafetyAbort(f"{message}; safe sequence failed: {exc}") from None
+        raise SafetyAbort(f"{message}; safe sequence run")
+
+    def health(self) -> Health:
+        plc = self._plc_status()
+        faults = [f"{k}: {v}" for k, v in plc.get("fault_text", {}).items()]
+        state = "moving" if plc.get("moving") else "idle"
+        return Health(ok=not faults, state=state, faults=faults)
+
+    def on_event(self, callback: Callable[[dict[str, Any]], None]) -> None:
+        self._listeners.append(callback)
+
+    def _event(self, kind: str, message: str, **data: Any) -> dict[str, Any]:
+        try:
+            now = self._now()
+        except Exception:  # noqa: BLE001 - an event must be recorded even with a dead link
+            now = float("nan")
+        ev = {
+            "time": now,
+            "utc": datetime.now(UTC).isoformat(timespec="milliseconds"),
+            "kind": kind,
+            "message": message,
+            **data,
+        }
+        self.events.append(ev)
+        for cb in list(self._listeners):
+            cb(ev)
+        return ev
+
+    def _fault(self, message: str) -> None:
+        self._event("fault", message)
+        raise RigFault(message)
+
+
+def wall_sleep(dt: float) -> None:
+    _time.sleep(dt)
+
+
+__all__ = ["BaseRig", "DoneStatus", "SettleStatus", "SETPOINTS", "samples_to_dataset"]

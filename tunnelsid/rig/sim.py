@@ -1,0 +1,624 @@
+"""The simulated wind tunnel: model support, flow, 6-component balance, pluggable truth.
+
+One ``SimTunnel`` holds the physical state and integrates it on its own clock (sim seconds,
+``[sim] speed`` times wall time, or a virtual clock that only moves when someone waits when
+speed is 0). Everything that reads it (the in-process rig, the Modbus and serial servers)
+goes through the same methods, so a campaign over Modbus sees the same tunnel as one
+in-process.
+
+Physics, all in the units of CONVENTIONS:
+
+- support and control actuators (alpha, beta, de, da, dr): second-order servos
+  ``x'' = wn^2 (u - x) + 2 zeta wn (u' - x')`` with the velocity clamped to the rate limit, so
+  steps overshoot (zeta < 1) and settle; the commanded u may follow a trajectory (dynamic
+  mode) with its rate as feed-forward. ``sweep`` tracks the direction alpha was last moved.
+- qbar: first-order fan lag with a rate limit, plus a turbulence fluctuation (an
+  Ornstein-Uhlenbeck process of relative rms ``turbulence``).
+- T0 warms with qbar and cools towards ambient; T_balance lags T0.
+- balance: coefficients from the truth (plus ``[[effects]]`` and the ``[[unsteady]]`` lag
+  states) -> body forces and moments at the MRC -> moment transfer to the balance moment centre
+  (``M_bmc = M_mrc + mrc x F``) -> plus the weight of the metric part at the attitude -> balance
+  components (NF = -Z, AF = -X, SF = Y, RM, PM, YM) -> bridges
+  ``R = zero + drift (T_balance - T_ref) + C1 F + C2 h(F)`` + noise (mV/V).
+
+Faults (``inject``/``clear``; the physical ones act here, the link ones are read by the
+servers): see ``FAULTS``.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time as _time
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import numpy as np
+
+from ..errors import BadInput
+from ..terms import parse_terms
+from .config import AXES, COEFFICIENTS, COMPONENTS, FAULT_NAMES, RigConfig, load_rig_file
+
+#: Fault names and what they do.
+FAULTS = {
+    "silent_peer": "the server reads requests and never answers",
+    "drop_connection": "the server closes every connection (and refuses new ones while active)",
+    "modbus_exception": "every request gets a Modbus exception reply (code, default 4)",
+    "corrupt_frames": "the serial stream corrupts every Nth frame (every, default 5)",
+    "stuck_actuator": "an axis (axis, default alpha) stops moving and never settles",
+    "balance_overload": "a load on a component (component, pct of capacity, default NF 150)",
+    "loss_of_qbar": "the fan trips: qbar decays to zero whatever is commanded",
+}
+assert set(FAULTS) == set(FAULT_NAMES)
+
+R_AIR = 287.05
+GAMMA = 1.4
+
+#: Channels of one sample (the acquire Dataset variables), with units.
+SAMPLE_UNITS = {
+    "alpha": "deg",
+    "beta": "deg",
+    "de": "deg",
+    "da": "deg",
+    "dr": "deg",
+    "qbar": "Pa",
+    **{f"bridge_{c}": "mV/V" for c in COMPONENTS},
+    "T_balance": "K",
+    "T0": "K",
+    "p0": "Pa",
+    "sweep": "1",
+}
+DYNAMIC_EXTRA_UNITS = {"alpha_dot": "deg/s", "q": "deg/s"}
+
+
+class Clock:
+    """Sim time: ``speed`` sim seconds per wall second; speed 0 is a virtual clock that only
+    advances in ``sleep`` (as fast as the computer goes, deterministic)."""
+
+    def __init__(self, speed: float) -> None:
+        self.speed = float(speed)
+        self._w0 = _time.monotonic()
+        self._offset = 0.0
+
+    @property
+    def virtual(self) -> bool:
+        return self.speed <= 0
+
+    def now(self) -> float:
+        if self.virtual:
+            return self._offset
+        return (_time.monotonic() - self._w0) * self.speed + self._offset
+
+    def sleep(self, dt: float) -> None:
+        if dt <= 0:
+            return
+        if self.virtual:
+            self._offset += dt
+        else:
+            _time.sleep(dt / self.speed)
+
+
+class _Poly:
+    """sum c_i term_i over a mapping of floats or arrays (terms in CONVENTIONS syntax)."""
+
+    def __init__(self, block: Mapping[str, Any]) -> None:
+        self.terms = parse_terms(list(block["terms"]))
+        self.coefficients = [float(c) for c in block["coefficients"]]
+        self.variables = sorted({v for t in self.terms for v in t.variables})
+
+    def scalar(self, env: Mapping[str, float]) -> float:
+        total = 0.0
+        for term, c in zip(self.terms, self.coefficients, strict=True):
+            v = c
+            for f in term.factors:
+                x = env[f.var]
+                if f.knot is not None:
+                    x = max(x - f.knot, 0.0) if f.direction > 0 else max(f.knot - x, 0.0)
+                v *= x**f.power
+            total += v
+        return total
+
+    def array(self, env: Mapping[str, np.ndarray], n: int) -> np.ndarray:
+        out = np.zeros(n)
+        for term, c in zip(self.terms, self.coefficients, strict=True):
+            out += c * term.evaluate(env, n)
+        return out
+
+
+class _Lag:
+    """x_dot = -b(alpha) x + a(alpha) alpha_dot; the coefficient increment is -x (+ cq term)."""
+
+    def __init__(self, spec: Mapping[str, Any]) -> None:
+        self.name = spec["name"]
+        self.coefficient = spec["coefficient"]
+        self.a = _Poly(spec["a"])
+        self.b = _Poly(spec["b"])
+        self.cq = _Poly(spec["cq"]) if "cq" in spec else None
+
+
+class _Relay:
+    def __init__(self, spec: Mapping[str, Any]) -> None:
+        self.name = spec["name"]
+        self.coefficient = spec["coefficient"]
+        self.variable = spec["variable"]
+        self.on = spec["on"]
+        self.off = spec["off"]
+        self.poly = _Poly(spec)
+
+
+def resolve_truth(spec: Any) -> Callable[[Mapping[str, np.ndarray]], Mapping[str, np.ndarray]]:
+    """A truth callable from a callable (returned as is) or a ``[truth]`` table."""
+    if callable(spec):
+        return spec
+    if not isinstance(spec, Mapping):
+        raise BadInput(f"truth: expected a table with a kind or a callable, got {spec!r}")
+    try:
+        from .truth import load_truth
+    except ImportError as exc:  # the truths stage not installed yet
+        raise BadInput(
+            f"truth kind {spec.get('kind')!r}: tunnelsid.rig.truth is not available ({exc}); "
+            "pass truth=<callable> to open_rig"
+        ) from None
+    return load_truth(dict(spec))
+
+
+class SimTunnel:
+    """The simulated tunnel. Thread-safe: every public method takes the tunnel's lock."""
+
+    def __init__(
+        self,
+        config: RigConfig | Mapping[str, Any] | str,
+        *,
+        truth: Any = None,
+        seed: int | None = None,
+        speed: float | None = None,
+    ) -> None:
+        self.config = cfg = load_rig_file(config)
+        self.lock = threading.RLock()
+        self.truth = resolve_truth(truth if truth is not None else cfg.truth)
+        self.rng = np.random.default_rng(cfg.sim["seed"] if seed is None else seed)
+        self.clock = Clock(cfg.sim["speed"] if speed is None else speed)
+        self.dt = float(cfg.sim["dt"])
+        self.t = self.clock.now()
+        self.t_start = self.t
+        self._axes = [cfg.axes[a] for a in AXES]
+        self.pos = [min(max(0.0, a.limits[0]), a.limits[1]) for a in self._axes]
+        self.vel = [0.0] * len(AXES)
+        self.cmd = list(self.pos)
+        self.sweep = 0.0
+        self.trajectory: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self.q = 0.0
+        self.q_cmd = 0.0
+        self.turb = 0.0
+        self._turb_t = self.t - 1e3  # first sample: drawn from the stationary distribution
+        fl = cfg.flow
+        self.T0 = fl["T_amb"]
+        self.Tb = fl["T_amb"]
+        self.p0 = fl["p0"]
+        # balance
+        b = cfg.balance
+        self.C1 = np.asarray(b["C1"], dtype=float)
+        self.C2 = np.asarray(b["C2"], dtype=float)
+        self.capacity = np.asarray(b["capacity"], dtype=float)
+        self.zero = np.asarray(b["zero"], dtype=float)
+        self.zero_drift = np.asarray(b["zero_drift"], dtype=float)
+        self.bridge_noise = np.asarray(b["noise"], dtype=float)
+        self.iu = np.triu_indices(6)
+        # effects
+        self.term_effects = [
+            (e["coefficient"], _Poly(e)) for e in cfg.effects if e["kind"] == "terms"
+        ]
+        self.lags = [
+            _Lag(e) for e in (*cfg.unsteady, *(e for e in cfg.effects if e["kind"] == "lag"))
+        ]
+        self.relays = [_Relay(e) for e in cfg.effects if e["kind"] == "hysteresis"]
+        self.lag_x = [0.0] * len(self.lags)
+        self.relay_on = [0.0] * len(self.relays)
+        # faults
+        self.faults: dict[str, dict[str, Any]] = {}
+        for name, params in cfg.faults.items():
+            self.inject(name, **params)
+        # recorder: samples at fixed times, drained by readers
+        self._rec_rate = 0.0
+        self._rec_next = 0.0
+        self._rec_left = 0  # -1: continuous
+        self._rec_rows: list[tuple] = []
+        self.samples_taken = 0
+
+    # ------------------------------------------------------------------ faults
+    def inject(self, name: str, **params: Any) -> None:
+        """Switch a fault on (see ``FAULTS``); parameters as in the rig file's ``[faults]``."""
+        if name not in FAULTS:
+            raise BadInput(f"fault {name!r}: unknown (expected one of {sorted(FAULTS)})")
+        with self.lock:
+            self.sync()
+            if name == "stuck_actuator":
+                axis = params.setdefault("axis", "alpha")
+                if axis not in AXES:
+                    raise BadInput(f"fault stuck_actuator: axis {axis!r} is not one of {AXES}")
+            if name == "balance_overload":
+                comp = params.setdefault("component", "NF")
+                if comp not in COMPONENTS:
+                    raise BadInput(
+                        f"fault balance_overload: component {comp!r} not in {COMPONENTS}"
+                    )
+                params.setdefault("pct", 150.0)
+            if name == "modbus_exception":
+                params.setdefault("code", 4)
+            if name == "corrupt_frames":
+                params.setdefault("every", 5)
+            self.faults[name] = dict(params)
+
+    def clear(self, name: str | None = None) -> None:
+        """Clear one fault, or all of them."""
+        with self.lock:
+            self.sync()
+            if name is None:
+                self.faults.clear()
+            else:
+                self.faults.pop(name, None)
+
+    # ------------------------------------------------------------------ commands
+    def command(self, setpoints: Mapping[str, float]) -> None:
+        """Set new targets (no envelope check here: that is the rig's safety layer)."""
+        with self.lock:
+            self.sync()
+            for name, value in setpoints.items():
+                value = float(value)
+                if name == "qbar":
+                    self.q_cmd = value
+                    continue
+                i = AXES.index(name)
+                if name == "alpha" and value != self.cmd[i]:
+                    self.sweep = 1.0 if value > self.cmd[i] else -1.0
+                self.cmd[i] = value
+            self.trajectory = None
+
+    def command_trajectory(self, times: np.ndarray, alpha: np.ndarray) -> float:
+        """Make alpha follow ``alpha(t)`` (sim times relative to now); returns the start time."""
+        with self.lock:
+            self.sync()
+            t = np.asarray(times, dtype=float) + self.t
+            a = np.asarray(alpha, dtype=float)
+            rate = np.gradient(a, t) if len(t) > 1 else np.zeros_like(a)
+            self.trajectory = (t, a, rate)
+            return float(t[0])
+
+    def stop(self) -> None:
+        """Stop every motion where it is."""
+        with self.lock:
+            self.sync()
+            self.trajectory = None
+            for i in range(len(AXES)):
+                self.cmd[i] = self.pos[i]
+
+    @property
+    def commands(self) -> dict[str, float]:
+        with self.lock:
+            return {**dict(zip(AXES, self.cmd, strict=True)), "qbar": self.q_cmd}
+
+    # ------------------------------------------------------------------ time
+    def now(self) -> float:
+        return self.clock.now()
+
+    def sync(self) -> None:
+        """Bring the state up to the clock."""
+        with self.lock:
+            self._advance(self.clock.now())
+
+    def sleep(self, dt: float) -> None:
+        """Let ``dt`` sim seconds pass (sleeps wall time, or moves a virtual clock)."""
+        self.clock.sleep(dt)
+        self.sync()
+
+    def _at_rest(self) -> bool:
+        if self.trajectory is not None or any(self.lag_x):
+            return False
+        for i in range(len(AXES)):
+            if self.vel[i] != 0.0 or self.pos[i] != self.cmd[i]:
+                return False
+        target = 0.0 if "loss_of_qbar" in self.faults else self.q_cmd
+        return self.q == target
+
+    def _advance(self, t_end: float) -> None:
+        if t_end <= self.t:
+            return
+        while self.t < t_end:
+            if self._rec_left != 0:
+                t_next = min(t_end, self._rec_next)
+            else:
+                t_next = t_end
+            if t_next > self.t:
+                self._integrate(t_next)
+            if self._rec_left != 0 and self.t >= self._rec_next - 1e-12:
+                self._record()
+                self._rec_next += 1.0 / self._rec_rate
+                if self._rec_left > 0:
+                    self._rec_left -= 1
+
+    def _integrate(self, t_end: float) -> None:
+        """Integrate the state from self.t to t_end with steps of at most dt."""
+        total = t_end - self.t
+        if self._at_rest():
+            self._thermal(total)
+            self.t = t_end
+            return
+        n = max(1, math.ceil(total / self.dt - 1e-9))
+        h = total / n
+        for _ in range(n):
+            self._step(h)
+            if self._at_rest():
+                rest = t_end - self.t
+                if rest > 0:
+                    self._thermal(rest)
+                break
+        self.t = t_end
+
+    def _thermal(self, h: float) -> None:
+        fl = self.config.flow
+        q_eff = self.q
+        T_inf = fl["T_amb"] + fl["heating"] * fl["cooling_tau"] * q_eff / fl["q_ref"]
+        self.T0 = T_inf + (self.T0 - T_inf) * math.exp(-h / fl["cooling_tau"])
+        self.Tb += (self.T0 - self.Tb) * (1.0 - math.exp(-h / fl["balance_tau"]))
+
+    def _step(self, h: float) -> None:
+        t_new = self.t + h
+        stuck = self.faults.get("stuck_actuator", {}).get("axis")
+        traj = self.trajectory
+        alpha_prev = self.pos[0]
+        for i, ax in enumerate(self._axes):
+            if AXES[i] == stuck:
+                self.vel[i] = 0.0
+                continue
+            u, ud = self.cmd[i], 0.0
+            rate = ax.rate
+            if i == 0 and traj is not None:
+                tt, aa, rr = traj
+                u = float(np.interp(t_new, tt, aa))
+                ud = float(np.interp(t_new, tt, rr)) if t_new <= tt[-1] else 0.0
+                rate = max(rate, self.config.dynamic["max_rate"])
+                self.cmd[0] = u
+            x, v = self.pos[i], self.vel[i]
+            acc = ax.wn * ax.wn * (u - x) + 2.0 * ax.zeta * ax.wn * (ud - v)
+            v += acc * h
+            if v > rate:
+                v = rate
+            elif v < -rate:
+                v = -rate
+            x += v * h
+            if traj is None or i != 0:
+                if abs(x - u) < 1e-7 and abs(v) < 1e-6:
+                    x, v = u, 0.0
+            self.pos[i], self.vel[i] = x, v
+        if traj is not None:
+            if self.vel[0] > 1e-6:
+                self.sweep = 1.0
+            elif self.vel[0] < -1e-6:
+                self.sweep = -1.0
+            if t_new > traj[0][-1]:
+                self.trajectory = None
+        # flow
+        fl = self.config.flow
+        if "loss_of_qbar" in self.faults:
+            self.q += (0.0 - self.q) * (1.0 - math.exp(-h / 0.3))
+            if self.q < 1e-6:
+                self.q = 0.0
+        else:
+            dq = (self.q_cmd - self.q) * (1.0 - math.exp(-h / fl["tau"]))
+            lim = fl["rate"] * h
+            self.q += max(-lim, min(lim, dq))
+            if abs(self.q - self.q_cmd) < 1e-6:
+                self.q = self.q_cmd
+        self._thermal(h)
+        # lag states and relays
+        if self.lags:
+            alpha = self.pos[0]
+            alpha_dot = (alpha - alpha_prev) / h
+            env = {"alpha": alpha}
+            for k, lag in enumerate(self.lags):
+                b = lag.b.scalar(env)
+                a = lag.a.scalar(env)
+                x = self.lag_x[k]
+                decay = math.exp(-b * h)
+                gain = (1.0 - decay) / b if b > 1e-12 else h
+                x = x * decay + a * alpha_dot * gain
+                self.lag_x[k] = 0.0 if abs(x) < 1e-14 and alpha_dot == 0.0 else x
+        self.t = t_new
+        if self.relays:
+            env = self._env_scalar()
+            for k, r in enumerate(self.relays):
+                v = env[r.variable]
+                if v > r.on:
+                    self.relay_on[k] = 1.0
+                elif v < r.off:
+                    self.relay_on[k] = 0.0
+
+    def _env_scalar(self) -> dict[str, float]:
+        env = dict(zip(AXES, self.pos, strict=True))
+        env.update(
+            qbar=self.q,
+            time=self.t - self.t_start,
+            T_balance=self.Tb,
+            T0=self.T0,
+            p0=self.p0,
+            sweep=self.sweep,
+            alpha_dot=self.vel[0],
+            q=self.vel[0],
+        )
+        return env
+
+    # ------------------------------------------------------------------ sampling
+    def _snapshot(self) -> tuple:
+        fl = self.config.flow
+        # turbulence: exact OU update from its last update time
+        dt = max(self.t - self._turb_t, 0.0)
+        self._turb_t = self.t
+        rho = math.exp(-dt / fl["turbulence_tau"])
+        self.turb = (
+            self.turb * rho
+            + fl["turbulence"] * math.sqrt(1 - rho * rho) * self.rng.standard_normal()
+        )
+        return (
+            self.t,
+            *self.pos,
+            self.vel[0],
+            self.q * (1.0 + self.turb),
+            self.T0,
+            self.Tb,
+            self.p0,
+            self.sweep,
+            *self.lag_x,
+            *self.relay_on,
+        )
+
+    def _record(self) -> None:
+        self._rec_rows.append(self._snapshot())
+
+    def start_recording(self, rate: float, count: int = -1) -> float:
+        """Record ``count`` samples (-1: until stopped) at ``rate`` Hz from now; returns the
+        time of the first sample. Pending samples are discarded."""
+        if not rate > 0:
+            raise BadInput(f"acquisition rate {rate!r}: must be > 0 Hz")
+        with self.lock:
+            self.sync()
+            self._rec_rows = []
+            self._rec_rate = float(rate)
+            self._rec_next = self.t
+            self._rec_left = int(count)
+            if count != 0 and self.t >= self._rec_next:
+                self._record()
+                self._rec_next += 1.0 / self._rec_rate
+                if self._rec_left > 0:
+                    self._rec_left -= 1
+            return self._rec_next - 1.0 / self._rec_rate
+
+    def stop_recording(self) -> None:
+        with self.lock:
+            self._rec_left = 0
+
+    @property
+    def recording(self) -> bool:
+        return self._rec_left != 0
+
+    def take_samples(self, dynamic: bool = False) -> dict[str, np.ndarray]:
+        """Drain the recorded samples: a dict channel -> array (with ``time``)."""
+        with self.lock:
+            self.sync()
+            rows, self._rec_rows = self._rec_rows, []
+        return self.measure(rows, dynamic=dynamic)
+
+    def read_now(self, dynamic: bool = False) -> dict[str, float]:
+        """One sample of every channel at the current time."""
+        with self.lock:
+            self.sync()
+            row = self._snapshot()
+        out = self.measure([row], dynamic=dynamic)
+        return {k: float(v[0]) for k, v in out.items()}
+
+    def measure(self, rows: list[tuple], dynamic: bool = False) -> dict[str, np.ndarray]:
+        """Turn state snapshots into measured channels (vectorised over the rows)."""
+        cfg = self.config
+        n = len(rows)
+        if n == 0:
+            keys = ["time", *SAMPLE_UNITS, *(DYNAMIC_EXTRA_UNITS if dynamic else ())]
+            return {k: np.zeros(0) for k in keys}
+        arr = np.asarray(rows, dtype=float)
+        t = arr[:, 0]
+        pos = {a: arr[:, 1 + i] for i, a in enumerate(AXES)}
+        k0 = 1 + len(AXES)
+        alpha_dot = arr[:, k0]
+        qbar = np.maximum(arr[:, k0 + 1], 0.0)
+        T0, Tb, p0, sweep = arr[:, k0 + 2], arr[:, k0 + 3], arr[:, k0 + 4], arr[:, k0 + 5]
+        lag_x = arr[:, k0 + 6 : k0 + 6 + len(self.lags)]
+        relay = arr[:, k0 + 6 + len(self.lags) :]
+        rho_air = p0 / (R_AIR * T0)
+        V = np.sqrt(2.0 * qbar / rho_air)
+        mach = V / np.sqrt(GAMMA * R_AIR * T0)
+        model = cfg.model
+        with np.errstate(divide="ignore", invalid="ignore"):
+            q_hat = np.where(
+                V > 0.1, np.radians(alpha_dot) * model["c"] / (2.0 * np.maximum(V, 0.1)), 0.0
+            )
+        state = {
+            **pos,
+            "qbar": qbar,
+            "mach": mach,
+            "V": V,
+            "alpha_dot": alpha_dot,
+            "q": alpha_dot,
+            "p_hat": np.zeros(n),
+            "q_hat": q_hat,
+            "r_hat": np.zeros(n),
+            "time": t - self.t_start,
+            "T_balance": Tb,
+            "T0": T0,
+            "p0": p0,
+            "sweep": sweep,
+        }
+        coeffs = self.truth(state)
+        C = {}
+        for name in COEFFICIENTS:
+            v = np.asarray(coeffs.get(name, 0.0), dtype=float)
+            C[name] = np.broadcast_to(v, (n,)).astype(float).copy()
+        for name, poly in self.term_effects:
+            C[name] += poly.array(state, n)
+        for k, lag in enumerate(self.lags):
+            C[lag.coefficient] -= lag_x[:, k]
+            if lag.cq is not None:
+                l_ = cfg.dynamic["l"]
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    lv = np.where(V > 0.1, l_ / np.maximum(V, 0.1), 0.0)
+                C[lag.coefficient] += lv * lag.cq.array(state, n) * alpha_dot
+        for k, r in enumerate(self.relays):
+            C[r.coefficient] += relay[:, k] * r.poly.array(state, n)
+        qS = qbar * model["S"]
+        F = np.stack([qS * C["CX"], qS * C["CY"], qS * C["CZ"]], axis=1)
+        M = np.stack(
+            [qS * model["b"] * C["Cl"], qS * model["c"] * C["Cm"], qS * model["b"] * C["Cn"]],
+            axis=1,
+        )
+        M = M + np.cross(np.asarray(model["mrc"]), F)
+        a = np.radians(pos["alpha"])
+        W = cfg.weight["W"]
+        Fg = W * np.stack([-np.sin(a), np.zeros(n), np.cos(a)], axis=1)
+        F = F + Fg
+        M = M + np.cross(np.asarray(cfg.weight["cg"]), Fg)
+        loads = np.stack([-F[:, 2], -F[:, 0], F[:, 1], M[:, 0], M[:, 1], M[:, 2]], axis=1)
+        ov = self.faults.get("balance_overload")
+        if ov:
+            j = COMPONENTS.index(ov["component"])
+            loads[:, j] += float(ov["pct"]) / 100.0 * self.capacity[j]
+        h = (loads[:, :, None] * loads[:, None, :])[:, self.iu[0], self.iu[1]]
+        R = loads @ self.C1.T + h @ self.C2.T
+        R += self.zero + self.zero_drift * (Tb - cfg.balance["T_ref"])[:, None]
+        R += self.rng.standard_normal((n, 6)) * self.bridge_noise
+        out: dict[str, np.ndarray] = {"time": t}
+        for ax in self._axes:
+            out[ax.name] = pos[ax.name] + self.rng.standard_normal(n) * ax.noise
+        out["qbar"] = qbar + self.rng.standard_normal(n) * 0.2
+        for j, c in enumerate(COMPONENTS):
+            out[f"bridge_{c}"] = R[:, j]
+        fl = cfg.flow
+        out["T_balance"] = Tb + self.rng.standard_normal(n) * fl["noise_T"]
+        out["T0"] = T0 + self.rng.standard_normal(n) * fl["noise_T"]
+        out["p0"] = p0 + self.rng.standard_normal(n) * fl["noise_p0"]
+        out["sweep"] = sweep
+        if dynamic:
+            out["alpha_dot"] = alpha_dot
+            out["q"] = alpha_dot
+        return out
+
+    # ------------------------------------------------------------------ status
+    def status(self) -> dict[str, Any]:
+        """What a PLC would report: positions, commands, motion and fault flags."""
+        with self.lock:
+            self.sync()
+            moving = not self._at_rest()
+            return {
+                "time": self.t,
+                "moving": moving,
+                "commands": self.commands,
+                "faults": {k: dict(v) for k, v in self.faults.items()},
+                "flow_fault": "loss_of_qbar" in self.faults,
+                "actuator_fault": "stuck_actuator" in self.faults,
+            }
