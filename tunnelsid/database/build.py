@@ -1,0 +1,722 @@
+"""Evaluate models on a breakpoint grid into an aerodynamic database (an xarray Dataset).
+
+For each response R the database holds, on the grid's dimensions:
+
+- ``R``: the sum of the models of R (a static model plus increments such as a partitioned
+  model's pieces or a dynamic part), evaluated at every cell;
+- ``R_lower`` / ``R_upper``: the prediction-interval bounds at ``level``. One linear model
+  gives ``y +- t_{dof} sqrt(x' Cov x + s^2)``; for a sum of independent parts the half width
+  is ``sqrt(sum_i t_i^2 x_i' Cov_i x_i + t_1^2 s_1^2)``: the noise of a new point enters
+  once, from the first model given for R;
+- ``R_<rate>`` for every rate input (``p_hat``, ``q_hat``, ``r_hat``) a model uses that is
+  neither a breakpoint nor fixed: the damping derivative ``dR/d<rate>`` (terms linear in the
+  rate, with the rate factor removed) and its confidence bounds ``R_<rate>_lower/_upper``;
+  ``R`` itself is then the value at zero rate;
+- ``extrapolated`` (int8, 1 = outside the data's support): outside the box of every model's
+  fitted ``ranges`` or, when the tunnel points are given as ``support``, outside their
+  convex hull in the model inputs (the attr ``extrapolation`` says which test was used).
+
+Model terms (and the whole model JSON) go in each variable's attrs; provenance (campaign,
+tunnelsid version, creation time, grid) in the global attrs. Cells are evaluated block by
+block (``Grid.blocks``) so that :func:`write_database` can stream grids far larger than
+memory into netCDF or zarr.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import math
+import os
+import shutil
+import tempfile
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import xarray as xr
+from scipy import stats
+
+from .. import __version__
+from .. import data as tsdata
+from ..errors import BadInput
+from ..terms import Term, design_matrix, term_variables
+from .grid import Grid, load_grid
+
+#: Non-dimensional rates tabulated as derivatives when they are not breakpoints.
+RATES = ("p_hat", "q_hat", "r_hat")
+
+
+# --------------------------------------------------------------------------------------
+# models
+# --------------------------------------------------------------------------------------
+def load_model(source: Any) -> Any:
+    """A model object from a Model-like object, a JSON dict, JSON text or a MODEL.json path.
+
+    Plain least-squares models become :class:`tunnelsid.model.Model`; JSON with a ``kind``
+    of ``partitioned`` / ``increment`` goes to the matching class when it is available.
+    """
+    if hasattr(source, "predict"):
+        return source
+    from ..model import Model
+
+    obj = source
+    if isinstance(source, (str, os.PathLike)) and not str(source).lstrip().startswith("{"):
+        path = Path(source)
+        if not path.exists():
+            raise BadInput(f"model {path}: no such file")
+        try:
+            obj = json.loads(path.read_text(encoding="utf-8"))
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise BadInput(f"model {path}: not valid JSON ({exc})") from None
+    elif isinstance(source, str):
+        try:
+            obj = json.loads(source)
+        except json.JSONDecodeError as exc:
+            raise BadInput(f"model: not valid JSON ({exc})") from None
+    if not isinstance(obj, dict):
+        raise BadInput(f"model {source!r}: expected a JSON object")
+    kind = obj.get("kind")
+    if kind == "increment":
+        from .prior import IncrementModel
+
+        return IncrementModel.from_json(obj)
+    if kind == "partitioned" or "partitions" in obj:
+        try:
+            from ..model import PartitionedModel  # type: ignore[attr-defined]
+        except ImportError:
+            raise BadInput(
+                "model: a partitioned model needs tunnelsid.model.PartitionedModel"
+            ) from None
+        return PartitionedModel.from_json(obj)
+    if {"a", "b", "static"} <= set(obj):
+        try:
+            from ..model.indicial import IndicialModel  # type: ignore[import-not-found]
+        except ImportError:
+            raise BadInput("model: an indicial model needs tunnelsid.model.indicial") from None
+        return IndicialModel.from_json(obj)
+    return Model.from_json(obj)
+
+
+def _is_linear(model: Any) -> bool:
+    return all(hasattr(model, a) for a in ("terms", "coefficients", "covariance", "sigma"))
+
+
+def _model_variables(model: Any) -> list[str]:
+    """The inputs a model reads: ``.variables`` if it has them, else its terms' variables."""
+    if hasattr(model, "variables"):
+        return list(model.variables)
+    if hasattr(model, "terms"):
+        return term_variables(model.terms)
+    return list(getattr(model, "ranges", {}) or {})
+
+
+def _t_quantile(model: Any, level: float) -> float:
+    dof = int(getattr(model, "dof", getattr(model, "n_points", 0) - len(model.terms)))
+    return float(stats.t.ppf(0.5 + level / 2.0, max(dof, 1)))
+
+
+def _cov_factor(cov: np.ndarray) -> np.ndarray:
+    """A with A A' = Cov (symmetric eigen-factor, robust to a singular Cov)."""
+    cov = 0.5 * (np.asarray(cov, dtype=float) + np.asarray(cov, dtype=float).T)
+    w, v = np.linalg.eigh(cov)
+    keep = w > max(float(w.max(initial=0.0)), 0.0) * 1e-14
+    return v[:, keep] * np.sqrt(w[keep])
+
+
+def _strip(term: Term, rate: str) -> Term:
+    """``term`` with one plain factor ``rate`` removed (term = rate * result)."""
+    return Term(tuple(f for f in term.factors if not (f.var == rate and f.knot is None)))
+
+
+@dataclass
+class _LinearPart:
+    """sum_j c_j term_j with covariance; ``noise`` adds s^2 (prediction) or not (confidence)."""
+
+    terms: list[Term]
+    coefficients: np.ndarray
+    factor: np.ndarray  # A, A A' = Cov of these coefficients
+    sigma: float
+    t: float
+    noise: bool
+
+    def evaluate(self, cells: Mapping[str, np.ndarray], n: int, bounds: bool):
+        X = design_matrix(self.terms, cells) if self.terms else np.zeros((n, 0))
+        y = X @ self.coefficients
+        if not bounds:
+            return y, None
+        XA = X @ self.factor
+        var = np.einsum("ij,ij->i", XA, XA)
+        if self.noise:
+            var += self.sigma**2
+        return y, self.t * np.sqrt(var)
+
+
+@dataclass
+class _OpaquePart:
+    """A model known only by predict/interval (partitioned models, increment models)."""
+
+    model: Any
+    level: float
+    zero: tuple[str, ...]
+
+    def evaluate(self, cells: Mapping[str, np.ndarray], n: int, bounds: bool):
+        cells = dict(cells)
+        for r in self.zero:
+            cells[r] = np.zeros(n)
+        y = np.asarray(self.model.predict(cells), dtype=float).reshape(-1)
+        if not bounds:
+            return y, None
+        if not hasattr(self.model, "interval"):
+            return y, np.full(n, np.nan)
+        lo, hi = self.model.interval(cells, self.level, "prediction")
+        return y, 0.5 * (np.asarray(hi, dtype=float) - np.asarray(lo, dtype=float)).reshape(-1)
+
+
+@dataclass
+class _Variable:
+    """One database variable: the parts that sum into it and its metadata."""
+
+    name: str
+    response: str
+    kind: str  # "value" | "derivative"
+    rate: str | None
+    parts: list[Any] = field(default_factory=list)
+    models: list[Any] = field(default_factory=list)
+
+
+@dataclass
+class _Support:
+    """The data's support: the box of the models' ranges and, optionally, a convex hull."""
+
+    boxes: list[dict[str, tuple[float, float]]]
+    hull: _Hull | None
+    description: str
+
+    def extrapolated(self, cells: Mapping[str, np.ndarray], n: int) -> np.ndarray:
+        out = np.zeros(n, dtype=bool)
+        for box in self.boxes:
+            for v, (lo, hi) in box.items():
+                if v in cells:
+                    x = cells[v]
+                    tol = 1e-9 * max(1.0, abs(lo), abs(hi))
+                    out |= (x < lo - tol) | (x > hi + tol)
+        if self.hull is not None:
+            out |= ~self.hull.contains(cells, n)
+        return out
+
+
+class _Hull:
+    """Convex hull of the tunnel points in the model inputs, in range-scaled coordinates.
+
+    Inputs constant over the data must match that value; rank-deficient data (e.g. points on
+    a line) are projected on their affine span first. Inside means every facet inequality
+    ``a.x + b <= tol`` holds (Qhull's ``equations``), tol = 1e-9 of the scaled range.
+    """
+
+    def __init__(self, points: np.ndarray, names: Sequence[str]):
+        from scipy.spatial import ConvexHull
+
+        self.names = list(names)
+        self.lo = points.min(axis=0)
+        span = points.max(axis=0) - self.lo
+        self.scale = np.where(span > 0, span, 1.0)
+        q = (points - self.lo) / self.scale
+        self.center = q.mean(axis=0)
+        u, s, vt = np.linalg.svd(q - self.center, full_matrices=False)
+        rank = int(np.sum(s > 1e-9 * max(float(s.max(initial=0.0)), 1e-300)))
+        self.basis = vt[:rank].T  # (d, rank)
+        z = (q - self.center) @ self.basis
+        self.interval = None
+        self.equations = None
+        if rank == 1:
+            self.interval = (float(z.min()), float(z.max()))
+        elif rank >= 2:
+            self.equations = ConvexHull(z).equations
+
+    def contains(self, cells: Mapping[str, np.ndarray], n: int) -> np.ndarray:
+        tol = 1e-9
+        q = np.column_stack(
+            [(cells[v] - lo) / s for v, lo, s in zip(self.names, self.lo, self.scale, strict=True)]
+        )
+        d = q - self.center
+        z = d @ self.basis
+        off = d - z @ self.basis.T
+        inside = np.einsum("ij,ij->i", off, off) <= tol**2 * max(1, len(self.names))
+        if self.interval is not None:
+            inside &= (z[:, 0] >= self.interval[0] - tol) & (z[:, 0] <= self.interval[1] + tol)
+        elif self.equations is not None:
+            inside &= np.all(z @ self.equations[:, :-1].T + self.equations[:, -1] <= tol, axis=1)
+        return inside
+
+
+# --------------------------------------------------------------------------------------
+# the plan: what every cell of the database is computed from
+# --------------------------------------------------------------------------------------
+@dataclass
+class DatabasePlan:
+    """Everything needed to evaluate any block of the grid; built by :func:`plan_database`."""
+
+    grid: Grid
+    variables: list[_Variable]
+    support: _Support
+    level: float | None
+    attrs: dict[str, Any]
+
+    @property
+    def names(self) -> list[str]:
+        """Data variable names in output order."""
+        out = []
+        for v in self.variables:
+            out.append(v.name)
+            if self.level is not None:
+                out += [f"{v.name}_lower", f"{v.name}_upper"]
+        return out + ["extrapolated"]
+
+    def evaluate_block(self, block: tuple[slice, ...]) -> dict[str, np.ndarray]:
+        """Every data variable on ``block``, each shaped like the block."""
+        cells = self.grid.cells(block)
+        shape = tuple(s.stop - s.start for s in block)
+        n = int(math.prod(shape))
+        out: dict[str, np.ndarray] = {}
+        bounds = self.level is not None
+        for var in self.variables:
+            y = np.zeros(n)
+            hw2 = np.zeros(n) if bounds else None
+            for part in var.parts:
+                yi, hi = part.evaluate(cells, n, bounds)
+                y += yi
+                if bounds:
+                    hw2 += hi**2
+            out[var.name] = y.reshape(shape)
+            if bounds:
+                hw = np.sqrt(hw2)
+                out[f"{var.name}_lower"] = (y - hw).reshape(shape)
+                out[f"{var.name}_upper"] = (y + hw).reshape(shape)
+        out["extrapolated"] = self.support.extrapolated(cells, n).astype(np.int8).reshape(shape)
+        return out
+
+    def variable_attrs(self) -> dict[str, dict[str, Any]]:
+        """units, long_name and model attrs of every data variable."""
+        out: dict[str, dict[str, Any]] = {}
+        pct = None if self.level is None else f"{100 * self.level:g} %"
+        for var in self.variables:
+            base = tsdata.VARIABLES.get(var.response, ("1", var.response))[1]
+            terms = "; ".join(
+                ", ".join(str(t) for t in getattr(m, "terms", [])) or type(m).__name__
+                for m in var.models
+            )
+            model_json = json.dumps(
+                [m.to_json() if hasattr(m, "to_json") else repr(m) for m in var.models],
+                allow_nan=False,
+                default=_json_default,
+            )
+            if var.kind == "value":
+                long_name = base
+                interval = "prediction"
+            else:
+                long_name = f"d {var.response} / d {var.rate} (damping derivative of {base})"
+                interval = "confidence"
+            out[var.name] = {
+                "units": "1",
+                "long_name": long_name,
+                "response": var.response,
+                "model_terms": terms,
+                "model_json": model_json,
+            }
+            if var.kind == "derivative":
+                out[var.name]["rate"] = str(var.rate)
+            if pct is not None:
+                for side in ("lower", "upper"):
+                    out[f"{var.name}_{side}"] = {
+                        "units": "1",
+                        "long_name": f"{side} bound of the {pct} {interval} interval of {var.name}",
+                        "interval": interval,
+                        "level": float(self.level),
+                    }
+        out["extrapolated"] = {
+            "units": "1",
+            "long_name": "cell outside the data's support (extrapolation)",
+            "flag_values": np.array([0, 1], dtype=np.int8),
+            "flag_meanings": "inside_support extrapolated",
+            "extrapolation": self.support.description,
+        }
+        return out
+
+    def coords(self) -> dict[str, tuple[str, np.ndarray, dict[str, str]]]:
+        out = {}
+        for d in self.grid.dims:
+            long_name = tsdata.VARIABLES.get(d.name, ("", d.name))[1]
+            out[d.name] = (d.name, d.values, {"units": d.units, "long_name": long_name})
+        return out
+
+
+def plan_database(
+    models: Sequence[Any] | Any,
+    grid: Any,
+    *,
+    level: float | None = 0.95,
+    provenance: Mapping[str, Any] | None = None,
+    support: Any = None,
+) -> DatabasePlan:
+    """Check the models against the grid and decide every database variable.
+
+    ``models``: Model objects (or anything :func:`load_model` reads), several per response to
+    sum. ``support``: the tunnel points (DataFrame, Dataset or path) whose convex hull marks
+    the interpolation region; without it the box of the models' ``ranges`` is used.
+    """
+    grid = load_grid(grid)
+    if not isinstance(models, (list, tuple)):
+        models = [models]
+    if not models:
+        raise BadInput("database: give at least one model")
+    if level is not None and not (0.0 < float(level) < 1.0):
+        raise BadInput(f"database: level {level!r} must be between 0 and 1")
+    inputs = grid.inputs()
+    variables: dict[str, _Variable] = {}
+    loaded = []
+    for source in models:
+        loaded.extend(_expand(load_model(source)))
+    for model in loaded:
+        response = str(getattr(model, "response", ""))
+        if not response:
+            raise BadInput(f"database: model {model!r} has no response name")
+        needed = _model_variables(model)
+        rates = [v for v in needed if v in RATES and v not in inputs]
+        missing = [v for v in needed if v not in inputs and v not in RATES]
+        if missing:
+            raise BadInput(
+                f"database: model of {response} needs {missing[0]!r}, which is neither a"
+                f" [grid.{missing[0]}] dimension nor a [fixed] value in {grid.source}"
+            )
+        value = variables.setdefault(response, _Variable(response, response, "value", None))
+        value.models.append(model)
+        if _is_linear(model):
+            _add_linear(model, value, rates, variables, level)
+        else:
+            value.parts.append(_OpaquePart(model, level or 0.95, tuple(rates)))
+    support_obj = _make_support(loaded, inputs, support)
+    attrs = _provenance(loaded, grid, provenance, level)
+    return DatabasePlan(grid, list(variables.values()), support_obj, level, attrs)
+
+
+def _expand(model: Any) -> list[Any]:
+    """An indicial model contributes its static part as a model of its response."""
+    static = getattr(model, "static", None)
+    if hasattr(model, "to_xarray") and static is not None and hasattr(static, "predict"):
+        return [static]
+    return [model]
+
+
+def _add_linear(model, value: _Variable, rates, variables, level) -> None:
+    terms = list(model.terms)
+    coef = np.asarray(model.coefficients, dtype=float)
+    cov = np.asarray(model.covariance, dtype=float)
+    t = _t_quantile(model, level) if level is not None else 0.0
+    rate_set = set(rates)
+    static_idx = [j for j, term in enumerate(terms) if not rate_set & set(term.variables)]
+    first = not value.parts  # the noise of a new point enters once, from the first model
+    if static_idx or first:
+        value.parts.append(
+            _LinearPart(
+                [terms[j] for j in static_idx],
+                coef[static_idx],
+                _cov_factor(cov[np.ix_(static_idx, static_idx)]),
+                float(model.sigma),
+                t,
+                first,
+            )
+        )
+    for rate in rates:
+        idx = [j for j, term in enumerate(terms) if rate in term.variables]
+        for j in idx:
+            term = terms[j]
+            other = rate_set & set(term.variables) - {rate}
+            if (
+                term.power_of(rate) != 1
+                or other
+                or any(f.var == rate and f.knot is not None for f in term.factors)
+            ):
+                raise BadInput(
+                    f"database: term {str(term)!r} of {model.response} is not linear in {rate};"
+                    f" put {rate} on the grid ([grid.{rate}]) to tabulate it"
+                )
+        name = f"{model.response}_{rate}"
+        var = variables.setdefault(name, _Variable(name, model.response, "derivative", rate))
+        var.models.append(model)
+        var.parts.append(
+            _LinearPart(
+                [_strip(terms[j], rate) for j in idx],
+                coef[idx],
+                _cov_factor(cov[np.ix_(idx, idx)]),
+                0.0,
+                t,
+                False,
+            )
+        )
+
+
+def _make_support(models, inputs: set[str], support: Any) -> _Support:
+    boxes = []
+    for m in models:
+        ranges = getattr(m, "ranges", None) or {}
+        box = {v: (float(lo), float(hi)) for v, (lo, hi) in ranges.items() if v in inputs}
+        if box:
+            boxes.append(box)
+    if support is None:
+        return _Support(boxes, None, "outside the box of the models' fitted ranges")
+    frame = tsdata.to_frame(support)
+    names = [v for v in dict.fromkeys(n for m in models for n in _model_variables(m))]
+    names = [v for v in names if v in inputs and v in frame.columns]
+    if not names:
+        raise BadInput("database: the support data has none of the models' input columns")
+    pts = frame[names].to_numpy(dtype=float)
+    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    if len(pts) == 0:
+        raise BadInput("database: the support data has no finite rows")
+    hull = _Hull(np.unique(pts, axis=0), names)
+    return _Support(
+        boxes,
+        hull,
+        f"outside the convex hull of the {len(pts)} tunnel points in ({', '.join(names)})"
+        " or outside the box of the models' fitted ranges",
+    )
+
+
+def _provenance(models, grid: Grid, provenance, level) -> dict[str, Any]:
+    prov = dict(provenance or {})
+    attrs: dict[str, Any] = {
+        "title": "tunnelsid aerodynamic database",
+        "Conventions": "CF-1.8",
+        "tunnelsid_version": __version__,
+        "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
+        "campaign": str(prov.pop("campaign", "")),
+        "responses": ", ".join(dict.fromkeys(str(m.response) for m in models)),
+        "grid": json.dumps(grid.to_dict()),
+        "interval_level": float(level) if level is not None else "none",
+    }
+    for k, v in grid.reference.items():
+        attrs[{"S": "reference_area_m2", "b": "reference_span_m", "c": "reference_chord_m"}[k]] = v
+    for k, v in grid.fixed.items():
+        attrs[f"fixed_{k}"] = float(v)
+    for k, v in prov.items():
+        attrs[str(k)] = v if isinstance(v, (str, int, float)) else json.dumps(v, default=str)
+    return attrs
+
+
+def _json_default(obj: Any) -> Any:
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    return str(obj)
+
+
+# --------------------------------------------------------------------------------------
+# building in memory and streaming to disk
+# --------------------------------------------------------------------------------------
+def build_database(
+    models: Sequence[Any] | Any,
+    grid: Any,
+    *,
+    level: float | None = 0.95,
+    provenance: Mapping[str, Any] | None = None,
+    support: Any = None,
+    extras: Iterable[Any] = (),
+) -> xr.Dataset:
+    """Evaluate ``models`` on ``grid`` into an in-memory database (see the module docstring).
+
+    ``level=None`` skips the interval bounds. ``extras``: indicial models whose
+    ``to_xarray(alpha_grid)`` tables (a, b, C_q over alpha) are merged, broadcast on the grid.
+    For grids larger than memory use :func:`write_database`.
+    """
+    plan = plan_database(models, grid, level=level, provenance=provenance, support=support)
+    shape = plan.grid.shape
+    arrays = {
+        n: np.empty(shape, dtype=np.int8 if n == "extrapolated" else float) for n in plan.names
+    }
+    for block in plan.grid.blocks():
+        for n, v in plan.evaluate_block(block).items():
+            arrays[n][block] = v
+    ds = _assemble(plan, arrays)
+    for extra in list(extras) + [m for m in _indicial_models(models)]:
+        ds = _merge_indicial(ds, extra)
+    return ds
+
+
+def _indicial_models(models) -> list[Any]:
+    if not isinstance(models, (list, tuple)):
+        models = [models]
+    return [m for m in models if hasattr(m, "to_xarray") and hasattr(m, "predict")]
+
+
+def _merge_indicial(ds: xr.Dataset, model: Any) -> xr.Dataset:
+    if "alpha" not in ds.dims:
+        raise BadInput("database: an indicial model's tables need an alpha grid dimension")
+    tab = model.to_xarray(ds["alpha"].values)
+    prefix = f"{model.response}_"
+    renamed = {k: k if str(k).startswith(prefix) else f"{prefix}{k}" for k in tab.data_vars}
+    tab = tab.rename(renamed)
+    out = ds.copy()
+    for k, v in tab.data_vars.items():
+        out[k] = v.broadcast_like(ds["extrapolated"]).transpose(*ds["extrapolated"].dims)
+        out[k].attrs = dict(v.attrs)
+    return out
+
+
+def _assemble(plan: DatabasePlan, arrays: Mapping[str, np.ndarray]) -> xr.Dataset:
+    dims = plan.grid.names
+    vattrs = plan.variable_attrs()
+    data_vars = {n: (dims, arrays[n], vattrs[n]) for n in plan.names}
+    coords = {k: (d, v, a) for k, (d, v, a) in plan.coords().items()}
+    return xr.Dataset(data_vars, coords=coords, attrs=dict(plan.attrs))
+
+
+def write_database(
+    models: Sequence[Any] | Any,
+    grid: Any,
+    path: str | os.PathLike,
+    *,
+    format: str | None = None,
+    level: float | None = 0.95,
+    provenance: Mapping[str, Any] | None = None,
+    support: Any = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> Path:
+    """Evaluate ``models`` on ``grid`` block by block straight into a netCDF or zarr store.
+
+    Memory stays at one block (``[evaluation] chunk_cells`` cells) whatever the grid size.
+    The store appears complete or not at all (written beside, then renamed). ``progress``
+    is called with (cells done, cells total) after each block.
+    """
+    plan = plan_database(models, grid, level=level, provenance=provenance, support=support)
+    path = Path(path)
+    fmt = format or ("zarr" if path.suffix.lower() == ".zarr" else "netcdf")
+    if fmt == "netcdf":
+        _stream_netcdf(plan, path, progress)
+    elif fmt == "zarr":
+        _stream_zarr(plan, path, progress)
+    else:
+        raise BadInput(f"database output {path}: format {fmt!r}, expected netcdf or zarr")
+    return path
+
+
+def _nc_attr(value: Any) -> Any:
+    if isinstance(value, (str, int, float, np.ndarray, np.generic)):
+        return value
+    return json.dumps(value, default=_json_default)
+
+
+def _stream_netcdf(plan: DatabasePlan, path: Path, progress) -> None:
+    import netCDF4
+
+    grid = plan.grid
+    vattrs = plan.variable_attrs()
+    chunks = grid.storage_chunks()
+    total, done = grid.n_cells, 0
+    with tsdata.atomic_path(path) as tmp:
+        with netCDF4.Dataset(tmp, "w", format="NETCDF4") as nc:
+            for d in grid.dims:
+                nc.createDimension(d.name, d.size)
+            for name, (dim, values, attrs) in plan.coords().items():
+                v = nc.createVariable(name, "f8", (dim,))
+                v[:] = values
+                v.setncatts(attrs)
+            for name in plan.names:
+                dtype = "i1" if name == "extrapolated" else "f8"
+                v = nc.createVariable(name, dtype, grid.names, chunksizes=chunks)
+                v.setncatts({k: _nc_attr(a) for k, a in vattrs[name].items()})
+            nc.setncatts({k: _nc_attr(a) for k, a in plan.attrs.items()})
+            for block in grid.blocks():
+                values = plan.evaluate_block(block)
+                for name, arr in values.items():
+                    nc.variables[name][block] = arr
+                done += arr.size
+                if progress is not None:
+                    progress(done, total)
+        share_permissions(tmp)
+
+
+def _stream_zarr(plan: DatabasePlan, path: Path, progress) -> None:
+    import dask.array as da
+
+    grid = plan.grid
+    blocks = grid.blocks()
+    # zarr chunks must tile the blocks: take the first block's shape as the chunk shape
+    chunk = tuple(s.stop - s.start for s in blocks[0])
+    vattrs = plan.variable_attrs()
+    template = {
+        n: (
+            grid.names,
+            da.zeros(grid.shape, chunks=chunk, dtype=np.int8 if n == "extrapolated" else float),
+            vattrs[n],
+        )
+        for n in plan.names
+    }
+    coords = {k: (d, v, a) for k, (d, v, a) in plan.coords().items()}
+    ds = xr.Dataset(template, coords=coords, attrs=dict(plan.attrs))
+    total, done = grid.n_cells, 0
+    with atomic_dir(path) as tmp:
+        ds.to_zarr(tmp, compute=False, mode="w", zarr_format=2, consolidated=True)
+        for block in blocks:
+            values = plan.evaluate_block(block)
+            region = {d: s for d, s in zip(grid.names, block, strict=True)}
+            part = xr.Dataset({n: (grid.names, v) for n, v in values.items()})
+            part.to_zarr(tmp, region=region, zarr_format=2, consolidated=True)
+            done += next(iter(values.values())).size
+            if progress is not None:
+                progress(done, total)
+
+
+def share_permissions(path: Path) -> None:
+    """Give a temporary file or folder the umask's usual permissions (mkstemp/mkdtemp make
+    them owner-only)."""
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(path, (0o777 if Path(path).is_dir() else 0o666) & ~umask)
+
+
+class atomic_dir:
+    """Context manager: a temporary folder beside ``path``, swapped onto it on success.
+
+    An existing ``path`` is moved aside, replaced, then deleted; on error it is untouched.
+    """
+
+    def __init__(self, path: str | os.PathLike):
+        self.path = Path(path)
+
+    def __enter__(self) -> Path:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.tmp = Path(tempfile.mkdtemp(prefix=f".{self.path.name}.", dir=self.path.parent))
+        return self.tmp
+
+    def __exit__(self, exc_type, exc, tb) -> bool:
+        if exc_type is not None:
+            shutil.rmtree(self.tmp, ignore_errors=True)
+            return False
+        share_permissions(self.tmp)
+        old = None
+        if self.path.exists():
+            old = self.path.with_name(f".{self.path.name}.old-{os.getpid()}")
+            os.replace(self.path, old)
+        os.replace(self.tmp, self.path)
+        if old is not None:
+            if old.is_dir():
+                shutil.rmtree(old, ignore_errors=True)
+            else:
+                old.unlink(missing_ok=True)
+        return False
+
+
+__all__ = [
+    "RATES",
+    "DatabasePlan",
+    "atomic_dir",
+    "share_permissions",
+    "build_database",
+    "load_model",
+    "plan_database",
+    "write_database",
+]

@@ -1,0 +1,153 @@
+"""``tunnelsid database``, ``tunnelsid export`` and ``tunnelsid regenerate``."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Any
+
+from ..cli import add_json_flag, emit
+
+
+def register(sub: Any) -> None:
+    p = sub.add_parser(
+        "database",
+        help="evaluate models on a breakpoint grid into an xarray database",
+        description="Evaluate MODEL.json files on the breakpoints of GRID.toml into a netCDF"
+        " (.nc) or zarr (.zarr) database, block by block (grids larger than memory are fine).",
+    )
+    p.add_argument(
+        "models", nargs="+", metavar="MODEL.json", help="models (several per response add)"
+    )
+    p.add_argument("--grid", required=True, metavar="GRID.toml", help="breakpoint grid")
+    p.add_argument("-o", "--out", required=True, metavar="DB.nc", help="output .nc or .zarr")
+    p.add_argument("--level", type=float, default=0.95, help="prediction-interval level (0.95)")
+    p.add_argument(
+        "--support", metavar="DATA", help="tunnel points: flag cells outside their convex hull"
+    )
+    p.add_argument("--campaign", default="", help="campaign name or folder for the provenance")
+    add_json_flag(p)
+    p.set_defaults(func=run_database)
+
+    p = sub.add_parser(
+        "export",
+        help="export a database: netcdf, zarr, csv, daveml, jsbsim",
+        description="Export a tunnelsid database for simulators and other tools.",
+    )
+    p.add_argument("database", metavar="DB.nc", help="database (.nc or .zarr)")
+    p.add_argument("--format", choices=("netcdf", "zarr", "csv", "daveml", "jsbsim"))
+    p.add_argument("-o", "--out", required=True, metavar="PATH")
+    p.add_argument(
+        "--check-points", metavar="DATA", help="tunnel points for DAVE-ML checkData static shots"
+    )
+    p.add_argument(
+        "--property",
+        action="append",
+        default=[],
+        metavar="NAME=PROP",
+        help="JSBSim property a dimension is looked up on, e.g. da=fcs/aileron-pos-deg",
+    )
+    add_json_flag(p)
+    p.set_defaults(func=run_export)
+
+    p = sub.add_parser(
+        "regenerate",
+        help="re-reduce, re-model and rebuild the databases of a folder of campaigns on dask",
+        description="Regenerate the databases of campaign folders (re-reduction when the"
+        " campaign stage provides it, else the folders' points.nc), on a dask cluster.",
+    )
+    p.add_argument(
+        "campaigns", nargs="+", metavar="DIR", help="campaign folders or a folder of them"
+    )
+    p.add_argument("--spec", required=True, metavar="REGEN.toml", help="models and grid")
+    p.add_argument("--out", required=True, metavar="OUT", help="output folder")
+    p.add_argument("--scheduler", help="dask.distributed scheduler address (default: local)")
+    p.add_argument("--workers", type=int, default=1, help="local workers without --scheduler")
+    add_json_flag(p)
+    p.set_defaults(func=run_regenerate)
+
+
+def _progress_bar(args: argparse.Namespace, total: int, unit: str):
+    from tqdm import tqdm
+
+    return tqdm(total=total, unit=unit, file=sys.stderr, disable=bool(args.json), leave=False)
+
+
+def run_database(args: argparse.Namespace) -> int:
+    from .build import write_database
+    from .export import open_database
+    from .grid import load_grid
+
+    grid = load_grid(args.grid)
+    bar = _progress_bar(args, grid.n_cells, "cell")
+
+    def progress(done: int, total: int) -> None:
+        bar.update(done - bar.n)
+
+    provenance = {"campaign": args.campaign, "models": ", ".join(args.models)}
+    path = write_database(
+        args.models,
+        grid,
+        args.out,
+        level=args.level,
+        provenance=provenance,
+        support=args.support,
+        progress=progress,
+    )
+    bar.close()
+    db = open_database(path)
+    frac = float(db["extrapolated"].mean().values)
+    variables = [str(v) for v in db.data_vars]
+    db.close()
+    payload = {
+        "path": str(path),
+        "dims": dict(zip(grid.names, grid.shape, strict=True)),
+        "n_cells": grid.n_cells,
+        "variables": variables,
+        "extrapolated_fraction": frac,
+    }
+    text = (
+        f"wrote {path}: {grid.n_cells} cells on {' x '.join(grid.names)};"
+        f" variables {', '.join(variables)}; {100 * frac:.1f} % of cells extrapolated"
+    )
+    emit(args, payload, text)
+    return 0
+
+
+def run_export(args: argparse.Namespace) -> int:
+    from ..errors import BadInput
+    from .export import export, format_of
+
+    props = {}
+    for item in args.property:
+        if "=" not in item:
+            raise BadInput(f"--property {item!r}: expected NAME=PROPERTY")
+        k, v = item.split("=", 1)
+        props[k.strip()] = v.strip()
+    fmt = format_of(args.out, args.format)
+    path = export(
+        args.database, fmt, args.out, check_points=args.check_points, properties=props or None
+    )
+    emit(args, {"path": str(path), "format": fmt}, f"wrote {path} ({fmt})")
+    return 0
+
+
+def run_regenerate(args: argparse.Namespace) -> int:
+    from .regenerate import load_spec, regenerate
+
+    spec = load_spec(args.spec)
+    result = regenerate(
+        args.campaigns,
+        args.out,
+        scheduler=args.scheduler,
+        n_workers=args.workers,
+        models=spec["models"],
+        grid=spec["grid"],
+        level=spec.get("level", 0.95),
+        progress=not args.json,
+    )
+    lines = [f"regenerated {len(result['campaigns'])} campaign(s) into {result['out']}"]
+    for c in result["campaigns"]:
+        lines.append(f"  {c['name']}: {c['database']} ({c['source']})")
+    emit(args, result, "\n".join(lines))
+    return 0

@@ -1,0 +1,174 @@
+"""Export a database for the tools people already use (CONVENTIONS ``tunnelsid export``).
+
+Formats: ``netcdf`` (CF attrs), ``zarr`` (v2 store, consolidated), ``csv`` (tidy: one row per
+cell, the breakpoint columns first, then every variable on the grid), ``daveml``
+(ANSI/AIAA S-119 through :func:`tunnelsid.database.daveml.write_database_daveml`, with
+checkData static shots at the given tunnel points) and ``jsbsim`` (an ``<aerodynamics>`` file
+of dimensional forces and moments, :mod:`tunnelsid.database.jsbsim`). Every write is atomic.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import xarray as xr
+
+from .. import data as tsdata
+from ..errors import BadInput
+from .build import atomic_dir, share_permissions
+
+FORMATS = ("netcdf", "zarr", "csv", "daveml", "jsbsim")
+SUFFIXES = {".nc": "netcdf", ".zarr": "zarr", ".csv": "csv", ".dml": "daveml", ".xml": "jsbsim"}
+
+
+def open_database(source: Any) -> xr.Dataset:
+    """A database from a Dataset, a ``.nc`` file or a ``.zarr`` store (loaded lazily)."""
+    if isinstance(source, xr.Dataset):
+        return source
+    path = Path(source)
+    if not path.exists():
+        raise BadInput(f"database {path}: no such file")
+    try:
+        if path.is_dir() or path.suffix.lower() == ".zarr":
+            return xr.open_zarr(path, consolidated=None)
+        return xr.open_dataset(path, engine="netcdf4")
+    except (OSError, ValueError, KeyError) as exc:
+        raise BadInput(f"database {path}: not a readable netCDF/zarr database ({exc})") from None
+
+
+def format_of(path: str | os.PathLike, format: str | None = None) -> str:
+    """The export format: given, or from the suffix (.nc .zarr .csv .dml .xml)."""
+    if format is None:
+        fmt = SUFFIXES.get(Path(path).suffix.lower())
+        if fmt is None:
+            raise BadInput(f"export {path}: give --format ({'|'.join(FORMATS)})")
+        return fmt
+    if format not in FORMATS:
+        raise BadInput(f"export: format {format!r}, expected one of {', '.join(FORMATS)}")
+    return format
+
+
+def export(
+    db: xr.Dataset | str | os.PathLike,
+    format: str | None,
+    path: str | os.PathLike,
+    *,
+    check_points: Any = None,
+    properties: Mapping[str, str] | None = None,
+) -> Path:
+    """Write the database ``db`` as ``format`` to ``path`` atomically; returns the path.
+
+    ``check_points``: tunnel points (DataFrame, Dataset or path) that become DAVE-ML
+    checkData static shots. ``properties``: JSBSim property for a dimension, overriding
+    :data:`tunnelsid.database.jsbsim.PROPERTIES`.
+    """
+    ds = open_database(db)
+    fmt = format_of(path, format)
+    path = Path(path)
+    if fmt == "netcdf":
+        out = _encodable(ds)
+        with tsdata.atomic_path(path) as tmp:
+            out.to_netcdf(tmp, engine="netcdf4")
+            share_permissions(tmp)
+    elif fmt == "zarr":
+        out = _encodable(ds)
+        for v in out.variables.values():
+            v.encoding.pop("chunks", None)
+            v.encoding.pop("preferred_chunks", None)
+        with atomic_dir(path) as tmp:
+            out.to_zarr(tmp, mode="w", zarr_format=2, consolidated=True)
+    elif fmt == "csv":
+        frame = tidy_frame(ds)
+        with tsdata.atomic_path(path) as tmp:
+            frame.to_csv(tmp, index=False)
+            share_permissions(tmp)
+    elif fmt == "daveml":
+        try:
+            from .daveml import write_database_daveml
+        except ImportError:
+            raise BadInput(
+                "export daveml: tunnelsid.database.daveml.write_database_daveml is not available"
+            ) from None
+        frame = None if check_points is None else tsdata.to_frame(check_points)
+        write_database_daveml(ds.load(), path, check_points=frame)
+    else:
+        from .jsbsim import write_jsbsim_aero
+
+        write_jsbsim_aero(ds.load(), path, properties=properties)
+    return path
+
+
+def _encodable(ds: xr.Dataset) -> xr.Dataset:
+    """attrs netCDF can store: lists and dicts as JSON text, bools as ints."""
+    out = ds.copy()
+
+    def fix(attrs: dict) -> dict:
+        clean = {}
+        for k, v in attrs.items():
+            if isinstance(v, bool):
+                clean[k] = int(v)
+            elif isinstance(v, (dict, list, tuple)) and not _numeric_list(v):
+                clean[k] = json.dumps(v, default=str)
+            elif v is None:
+                clean[k] = "none"
+            else:
+                clean[k] = v
+        return clean
+
+    out.attrs = fix(dict(out.attrs))
+    for name in out.variables:
+        out[name].attrs = fix(dict(out[name].attrs))
+    return out
+
+
+def _numeric_list(v: Any) -> bool:
+    return isinstance(v, (list, tuple)) and all(
+        isinstance(x, (int, float)) and not isinstance(x, bool) for x in v
+    )
+
+
+def tidy_frame(ds: xr.Dataset):
+    """One row per grid cell: breakpoint columns, then every variable on all the grid dims."""
+    dims = list(ds["extrapolated"].dims) if "extrapolated" in ds else list(ds.dims)
+    names = [str(n) for n, v in ds.data_vars.items() if set(v.dims) == set(dims)]
+    if not names:
+        raise BadInput("export csv: the database has no variable on its grid")
+    frame = ds[names].transpose(*dims).to_dataframe().reset_index()
+    return frame[dims + names]
+
+
+def interpolate(
+    db: xr.Dataset, state: Mapping[str, Any], names: list[str] | None = None
+) -> dict[str, np.ndarray]:
+    """Database values at ``state`` by multilinear interpolation, clamped at the ends.
+
+    The same rule as JSBSim tables and DAVE-ML ``interpolate="linear"`` functions without
+    extrapolation: a state outside the breakpoints takes the edge value.
+    """
+    from scipy.interpolate import RegularGridInterpolator
+
+    names = names or [
+        str(n) for n, v in db.data_vars.items() if v.dims and np.issubdtype(v.dtype, np.floating)
+    ]
+    out = {}
+    for name in names:
+        da = db[name].squeeze(drop=True)
+        dims = [str(d) for d in da.dims]
+        missing = [d for d in dims if d not in state]
+        if missing:
+            raise BadInput(f"interpolate: state has no {missing[0]!r} (a breakpoint of {name})")
+        if not dims:
+            out[name] = np.asarray(float(da.values))
+            continue
+        pts = np.broadcast_arrays(*[np.asarray(state[d], dtype=float) for d in dims])
+        axes = [np.asarray(da[d].values, dtype=float) for d in dims]
+        clipped = [np.clip(p, a[0], a[-1]) for p, a in zip(pts, axes, strict=True)]
+        f = RegularGridInterpolator(axes, np.asarray(da.values, dtype=float), method="linear")
+        xi = np.stack([c.reshape(-1) for c in clipped], axis=-1)
+        out[name] = f(xi).reshape(pts[0].shape)
+    return out

@@ -1,0 +1,268 @@
+"""Offline regeneration: re-reduce, re-model and rebuild the databases of many campaigns on dask.
+
+One dask task per campaign folder: reduce (``reducer(folder) -> point table``; by default the
+campaign stage's re-reduction from the raw samples when it provides one, else the folder's
+``points.nc``), fit every response's model, and stream the database to
+``OUT/<campaign>/database.nc`` block by block, so that grids of 10^7 cells and more never sit
+in memory. Works on a :class:`distributed.LocalCluster` (default) or on any
+``dask.distributed`` scheduler address; progress goes to stderr.
+
+The regeneration spec (REGEN.toml) holds the models and the grid::
+
+    level = 0.95                         # prediction-interval level (optional)
+    [models.CL]
+    terms = ["1", "alpha", "alpha^2", "de"]     # least squares on these terms, or
+    [models.Cm]
+    factors = ["alpha", "de"]            # MOF term selection (tunnelsid.model.fit)
+    max_order = 3
+    grid = "GRID.toml"                   # a GRID.toml path (relative to the spec) ...
+    # ... or inline [grid.alpha] / [fixed] / [reference] / [evaluation] tables as in GRID.toml
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+import tomllib
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from .. import data as tsdata
+from ..errors import BadInput
+from .grid import Grid, load_grid
+
+
+def load_spec(path: str | os.PathLike) -> dict[str, Any]:
+    """Read a REGEN.toml: ``{"models": {...}, "grid": Grid, "level": float}``."""
+    path = Path(path)
+    if not path.exists():
+        raise BadInput(f"regeneration spec {path}: no such file")
+    try:
+        raw = tomllib.loads(path.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as exc:
+        raise BadInput(f"regeneration spec {path}: not valid TOML ({exc})") from None
+    models = raw.get("models")
+    if not isinstance(models, Mapping) or not models:
+        raise BadInput(f"regeneration spec {path}: needs [models.<response>] tables")
+    for response, m in models.items():
+        _check_model_spec(response, m, str(path))
+    if isinstance(raw.get("grid"), str):
+        grid = load_grid(path.parent / raw["grid"])
+    else:
+        grid_tables = {k: raw[k] for k in ("grid", "fixed", "reference", "evaluation") if k in raw}
+        grid = load_grid(grid_tables) if grid_tables else None
+    if grid is None:
+        raise BadInput(f"regeneration spec {path}: needs grid = 'GRID.toml' or [grid.*] tables")
+    level = raw.get("level", 0.95)
+    if isinstance(level, bool) or not isinstance(level, (int, float)) or not 0 < level < 1:
+        raise BadInput(f"regeneration spec {path}: level must be a number in (0, 1)")
+    return {"models": dict(models), "grid": grid, "level": float(level)}
+
+
+def _check_model_spec(response: str, m: Any, where: str) -> None:
+    if isinstance(m, (list, str)):
+        return
+    if not isinstance(m, Mapping):
+        raise BadInput(f"{where}: [models.{response}] must be a table or a list of terms")
+    if ("terms" in m) == ("factors" in m):
+        raise BadInput(f"{where}: [models.{response}] needs exactly one of terms or factors")
+    unknown = set(m) - {"terms", "factors", "max_order"}
+    if unknown:
+        raise BadInput(f"{where}: [models.{response}] has unknown key(s) {sorted(unknown)}")
+
+
+def campaign_folders(sources: Sequence[str | os.PathLike] | str | os.PathLike) -> list[Path]:
+    """Campaign folders (holding points.nc or points.csv) named directly or one level down."""
+    if isinstance(sources, (str, os.PathLike)):
+        sources = [sources]
+    out: list[Path] = []
+    for s in sources:
+        p = Path(s)
+        if not p.is_dir():
+            raise BadInput(f"regenerate: {p} is not a folder")
+        if _is_campaign(p):
+            out.append(p)
+            continue
+        found = sorted(c for c in p.iterdir() if c.is_dir() and _is_campaign(c))
+        if not found:
+            raise BadInput(f"regenerate: {p} holds no campaign folder (no points.nc)")
+        out.extend(found)
+    names = [p.name for p in out]
+    dup = {n for n in names if names.count(n) > 1}
+    if dup:
+        raise BadInput(f"regenerate: two campaign folders are named {sorted(dup)[0]!r}")
+    return out
+
+
+def _is_campaign(p: Path) -> bool:
+    return (p / "points.nc").exists() or (p / "points.csv").exists()
+
+
+def default_reducer(folder: str | os.PathLike) -> tuple[Any, str]:
+    """Re-reduce ``folder`` with the campaign stage when it offers it, else read points.nc.
+
+    Returns (point table, description of the source).
+    """
+    try:
+        from ..campaign import reduce_campaign  # type: ignore[attr-defined]
+    except ImportError:
+        reduce_campaign = None
+    if reduce_campaign is not None:
+        return reduce_campaign(folder), "re-reduced from the raw samples"
+    return tsdata.load(folder), "points.nc as recorded"
+
+
+def fit_models(data: Any, models: Mapping[str, Any]) -> list[Any]:
+    """Fit each response's model spec (terms -> least squares; factors -> MOF selection)."""
+    from ..model import fit, fit_terms
+
+    out = []
+    for response, spec in models.items():
+        if isinstance(spec, (list, str)):
+            out.append(fit_terms(data, response, spec))
+        elif "terms" in spec:
+            out.append(fit_terms(data, response, spec["terms"]))
+        else:
+            out.append(
+                fit(
+                    data,
+                    response,
+                    factors=list(spec["factors"]),
+                    max_order=int(spec.get("max_order", 3)),
+                )
+            )
+    return out
+
+
+def regenerate_campaign(
+    folder: str | os.PathLike,
+    out_dir: str | os.PathLike,
+    models: Mapping[str, Any],
+    grid: Mapping[str, Any] | Grid,
+    level: float = 0.95,
+    reducer: Callable[[Any], Any] | None = None,
+) -> dict[str, Any]:
+    """Reduce, model and rebuild one campaign; the dask task (plain, picklable arguments)."""
+    from .build import write_database
+
+    folder = Path(folder)
+    t0 = time.perf_counter()
+    result = (reducer or default_reducer)(folder)
+    data, source = result if isinstance(result, tuple) else (result, "reducer")
+    fitted = fit_models(data, models)
+    out = Path(out_dir) / folder.name
+    model_paths = []
+    for m in fitted:
+        model_paths.append(str(m.save(out / f"model_{m.response}.json")))
+    db_path = write_database(
+        fitted,
+        grid,
+        out / "database.nc",
+        level=level,
+        support=data,
+        provenance={"campaign": folder.name, "campaign_path": str(folder), "data": source},
+    )
+    return {
+        "name": folder.name,
+        "source": source,
+        "database": str(db_path),
+        "models": model_paths,
+        "n_points": int(tsdata.to_frame(data).shape[0]),
+        "rms_fit": {m.response: float(m.rms_fit) for m in fitted},
+        "seconds": time.perf_counter() - t0,
+    }
+
+
+def regenerate(
+    campaign_dirs: Sequence[str | os.PathLike] | str | os.PathLike,
+    out_dir: str | os.PathLike,
+    *,
+    scheduler: Any = None,
+    models: Mapping[str, Any],
+    grid: Any,
+    level: float = 0.95,
+    reducer: Callable[[Any], Any] | None = None,
+    n_workers: int = 1,
+    processes: bool = True,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Regenerate every campaign's models and database on dask; returns a JSON-able summary.
+
+    ``scheduler``: None (a LocalCluster of ``n_workers`` single-threaded workers, in
+    processes unless ``processes=False``), a scheduler address (``tcp://host:8786``) or a
+    ``distributed.Client``. Writes ``OUT/<campaign>/{database.nc, model_<R>.json}`` and
+    ``OUT/regeneration.json``.
+    """
+    from distributed import Client, LocalCluster, as_completed
+
+    folders = campaign_folders(campaign_dirs)
+    grid_obj = load_grid(grid)
+    grid_spec = grid_obj.to_dict()
+    for response, m in models.items():
+        _check_model_spec(response, m, "regenerate models")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    cluster = None
+    own_client = False
+    if isinstance(scheduler, Client):
+        client = scheduler
+    else:
+        if scheduler is None:
+            if n_workers < 1:
+                raise BadInput(f"regenerate: n_workers {n_workers} must be at least 1")
+            cluster = LocalCluster(
+                n_workers=n_workers,
+                threads_per_worker=1,
+                processes=processes,
+                host="127.0.0.1",
+                dashboard_address=None,
+            )
+            client = Client(cluster)
+        else:
+            client = Client(str(scheduler))
+        own_client = True
+    try:
+        futures = [
+            client.submit(
+                regenerate_campaign,
+                str(f),
+                str(out),
+                dict(models),
+                grid_spec,
+                level,
+                reducer,
+                key=f"regenerate-{f.name}-{time.time_ns()}",
+                pure=False,
+            )
+            for f in folders
+        ]
+        results = []
+        bar = _bar(len(futures), progress)
+        for fut in as_completed(futures):
+            results.append(fut.result())
+            bar.update(1)
+            bar.set_postfix_str(results[-1]["name"])
+        bar.close()
+    finally:
+        if own_client:
+            client.close()
+        if cluster is not None:
+            cluster.close()
+    results.sort(key=lambda r: r["name"])
+    summary = {
+        "out": str(out),
+        "campaigns": results,
+        "n_cells": grid_obj.n_cells,
+        "workers": n_workers if scheduler is None else None,
+    }
+    tsdata.write_text(out / "regeneration.json", json.dumps(summary, indent=2) + "\n")
+    return summary
+
+
+def _bar(total: int, progress: bool):
+    from tqdm import tqdm
+
+    return tqdm(total=total, unit="campaign", file=sys.stderr, disable=not progress, leave=False)
