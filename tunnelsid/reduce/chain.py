@@ -130,7 +130,10 @@ def stack_samples(raw: xr.Dataset | Sequence[xr.Dataset]) -> xr.Dataset:
         if "time" in ds.coords and "sample" in ds.dims:
             ds = ds.reset_coords("time") if "time" in ds.coords else ds
         cleaned.append(ds.drop_vars([v for v in ds.coords if v == "sample"], errors="ignore"))
-    return xr.concat(cleaned, dim="point", join="outer", coords="minimal", compat="override")
+    with warnings.catch_warnings():
+        # a scalar label named "point" (the design point id) becomes a plain variable
+        warnings.simplefilter("ignore", UserWarning)
+        return xr.concat(cleaned, dim="point", join="outer", coords="minimal", compat="override")
 
 
 def _samples(ds: xr.Dataset, name: str, default: float | np.ndarray | None = None) -> np.ndarray:

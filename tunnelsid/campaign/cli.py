@@ -1,0 +1,85 @@
+"""``tunnelsid run CAMPAIGN.toml --out DIR [--resume]`` and ``tunnelsid reduce DIR``."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from ..cli import add_json_flag, emit
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "run",
+        help="run a campaign on a rig; the campaign folder is durable and resumable",
+        description="Run a campaign (design, rig, acquisition, reduction, stop rules) into DIR."
+        " A killed or faulted run continues with --resume; exit 3 on a rig fault.",
+    )
+    p.add_argument("campaign", metavar="CAMPAIGN.toml", help="the campaign file")
+    p.add_argument("--out", required=True, metavar="DIR", help="the campaign folder")
+    p.add_argument("--resume", action="store_true", help="continue the campaign in DIR")
+    p.add_argument("--rig", metavar="RIG.toml", help="use this rig file instead of the campaign's")
+    p.add_argument("--host", help="override the rig's network host")
+    p.add_argument("--port", type=int, help="override the rig's network port")
+    add_json_flag(p)
+    p.set_defaults(func=run_run)
+
+    r = sub.add_parser(
+        "reduce",
+        help="re-reduce a campaign folder from its raw samples",
+        description="Re-run the reduction chain on the raw samples of a campaign folder"
+        " (no tunnel). Without -o it compares with DIR/points.nc.",
+    )
+    r.add_argument("dir", metavar="DIR", help="a campaign folder written by tunnelsid run")
+    r.add_argument("-o", "--output", metavar="OUT.nc|OUT.csv", help="write the point table here")
+    add_json_flag(r)
+    r.set_defaults(func=run_reduce)
+
+
+def run_run(args: argparse.Namespace) -> int:
+    from .runner import run_campaign
+
+    overrides = {k: v for k, v in (("host", args.host), ("port", args.port)) if v is not None}
+    result = run_campaign(
+        args.campaign,
+        args.out,
+        resume=args.resume,
+        rig=args.rig,
+        progress=not args.json,
+        rig_overrides=overrides,
+    )
+    payload = result.to_json()
+    text = (
+        f"campaign {result.status}: {result.n_data} points of {result.n_planned} planned"
+        f" ({result.taken} steps taken in this run) -> {Path(args.out) / 'points.nc'}"
+    )
+    emit(args, payload, text)
+    return 0
+
+
+def run_reduce(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from .. import data as tsdata
+    from .runner import reduce_campaign
+
+    ds = reduce_campaign(args.dir)
+    payload: dict = {"dir": args.dir, "n_points": int(ds.sizes.get("point", 0))}
+    if args.output:
+        tsdata.write_table(ds, args.output)
+        payload["output"] = args.output
+        text = f"{payload['n_points']} points re-reduced -> {args.output}"
+    else:
+        stored = tsdata.load(args.dir)
+        diffs = {}
+        for name in ("CL", "CD", "CY", "CX", "CZ", "Cl", "Cm", "Cn"):
+            if name in ds and name in stored and ds.sizes == stored.sizes:
+                diffs[name] = float(np.nanmax(np.abs(ds[name].values - stored[name].values)))
+        payload["max_abs_difference"] = diffs
+        worst = max(diffs.values()) if diffs else float("nan")
+        text = (
+            f"{payload['n_points']} points re-reduced from raw samples; largest difference"
+            f" from {args.dir}/points.nc: {worst:.3g}"
+        )
+    emit(args, payload, text)
+    return 0

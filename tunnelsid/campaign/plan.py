@@ -1,0 +1,141 @@
+"""The campaign plan: the test matrix in run order with wind-off zeros and tare polars between.
+
+Pure functions: the matrix comes in, a list of step dicts goes out (the journal stores it).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from ..errors import BadInput
+from .config import CampaignConfig
+
+#: Matrix columns that label a run rather than set the tunnel.
+MATRIX_LABELS = ("run_order", "block", "replicate", "point", "check_standard", "run")
+
+
+def design_matrix(config: CampaignConfig) -> tuple[pd.DataFrame, list[str], Any]:
+    """The test matrix in run order, its factor names, and the Design (None for a CSV).
+
+    Guarantees columns run_order, block, replicate, point and check_standard.
+    """
+    d = config.design
+    design_obj = None
+    if "matrix" in d:
+        path = Path(d["matrix"])
+        try:
+            matrix = pd.read_csv(path)
+        except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
+            raise BadInput(f"design.matrix {path}: not a readable CSV ({exc})") from None
+        where = f"design.matrix {path}"
+    else:
+        from ..design import design
+
+        design_obj = design(d["spec"])
+        matrix = design_obj.matrix.copy()
+        where = f"design {d.get('spec_source', '')}".strip()
+    if matrix.empty:
+        raise BadInput(f"{where}: the matrix has no runs")
+    factors = [str(c) for c in matrix.columns if c not in MATRIX_LABELS]
+    if not factors:
+        raise BadInput(f"{where}: no factor columns")
+    for f in factors:
+        col = pd.to_numeric(matrix[f], errors="coerce")
+        if col.isna().any():
+            row = int(np.flatnonzero(col.isna().to_numpy())[0])
+            raise BadInput(f"{where}: factor {f!r} row {row + 1} is not a number")
+        matrix[f] = col.astype(float)
+    n = len(matrix)
+    defaults = {
+        "run_order": np.arange(1, n + 1),
+        "block": np.ones(n, dtype=int),
+        "replicate": np.zeros(n, dtype=int),
+        "check_standard": np.zeros(n, dtype=int),
+    }
+    for k, v in defaults.items():
+        if k not in matrix.columns:
+            matrix[k] = v
+    if "point" not in matrix.columns:
+        keys = matrix[factors].round(9).astype(str).agg("|".join, axis=1)
+        matrix["point"] = pd.factorize(keys)[0]
+    for k in ("run_order", "block", "replicate", "point", "check_standard"):
+        col = pd.to_numeric(matrix[k], errors="coerce")
+        if col.isna().any():
+            raise BadInput(f"{where}: column {k!r} must hold integers")
+        matrix[k] = col.astype(int)
+    matrix = matrix.sort_values("run_order", kind="stable").reset_index(drop=True)
+    return matrix, factors, design_obj
+
+
+def wind_off_steps(config: CampaignConfig, tare_group: int | None, origin: str) -> list[dict]:
+    """A wind-off zero, then (when tares are on and ``tare_group`` given) the tare polar."""
+    zero_sp = {**config.zeros.attitude, "qbar": 0.0}
+    out = [{"kind": "zero", "origin": origin, "setpoints": zero_sp}]
+    if tare_group is not None and config.tares.mode != "off":
+        for a in config.tares.alpha:
+            out.append(
+                {
+                    "kind": "tare",
+                    "origin": origin,
+                    "tare_group": tare_group,
+                    "setpoints": {**config.zeros.attitude, "alpha": float(a), "qbar": 0.0},
+                }
+            )
+        # the polar ends back at the zero attitude, so the next zero is not disturbed
+    return out
+
+
+def data_step(
+    row: Mapping[str, Any], factors: Sequence[str], conditions: Mapping[str, float], origin: str
+) -> dict:
+    setpoints = {**conditions, **{f: float(row[f]) for f in factors}}
+    return {
+        "kind": "data",
+        "origin": origin,
+        "point": int(row["point"]),
+        "run_order": int(row["run_order"]),
+        "block": int(row["block"]),
+        "replicate": int(row["replicate"]),
+        "check_standard": int(row["check_standard"]),
+        "setpoints": setpoints,
+    }
+
+
+def plan_steps(
+    config: CampaignConfig,
+    matrix: pd.DataFrame,
+    factors: Sequence[str],
+    *,
+    origin: str = "design",
+    tare_group_start: int = 0,
+    data_done: int = 0,
+    initial: bool = True,
+) -> list[dict]:
+    """Zeros and a tare polar at the start, data points in run order with zeros every
+    ``zeros.every`` and tare polars every ``tares.every`` data points, a zero at the end.
+
+    ``data_done`` counts data points already planned (so intervals run on across an
+    augmentation); ``initial`` False omits the opening wind-off steps.
+    """
+    steps: list[dict] = []
+    group = tare_group_start
+    if initial:
+        steps += wind_off_steps(config, group, origin)
+        group += 1
+    every_z, every_t = config.zeros.every, config.tares.every
+    for i, (_, row) in enumerate(matrix.iterrows()):
+        k = data_done + i
+        if k > 0 and (i > 0 or not initial):
+            tare_due = every_t > 0 and k % every_t == 0
+            zero_due = every_z > 0 and k % every_z == 0
+            if tare_due or zero_due:
+                steps += wind_off_steps(config, group if tare_due else None, origin)
+                group += int(tare_due)
+        steps.append(data_step(row, factors, config.conditions, origin))
+    steps += wind_off_steps(config, None, origin)
+    return steps

@@ -1,0 +1,244 @@
+"""Reduction of campaign steps: the causal context (preceding zero, latest tare polar) of
+each step, the same for the live run and for ``tunnelsid reduce DIR`` (re-reduction).
+
+A data step is reduced with the bridge zeros of the last wind-off zero before it and the
+weight tare fitted to the last complete tare polar before it; nothing taken later changes a
+point already reduced, so the live reduction and the re-reduction agree exactly.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import xarray as xr
+
+from .. import __version__
+from .. import data as tsdata
+from ..errors import BadInput
+from ..reduce import (
+    BRIDGES,
+    COMPONENTS,
+    Calibration,
+    ReductionConfig,
+    TarePolar,
+    fit_weight_tare,
+    reduce_points,
+)
+from ..reduce.chain import reduction_attrs
+from .journal import Step
+
+#: Per-step labels copied into every reduced row.
+STEP_LABELS = ("point", "run_order", "block", "replicate", "check_standard", "sweep")
+
+
+def reduction_config(
+    settings: Mapping[str, Any], rig_config: Any, tares_mode: str
+) -> ReductionConfig:
+    """The chain's config from the campaign's ``[reduction]`` and the rig file."""
+    model = dict(getattr(rig_config, "model", {}) or {})
+    cal = settings.get("calibration", "rig")
+    if cal == "rig":
+        balance = getattr(rig_config, "balance", None)
+        if not balance:
+            raise BadInput('reduction.calibration = "rig" but the rig file has no [balance]')
+        calibration = Calibration.from_mapping(balance, "rig file balance")
+    else:
+        calibration = Calibration.from_mapping(cal, "reduction.calibration")
+    try:
+        mrc = tuple(float(x) for x in settings.get("mrc", model.get("mrc", (0.0, 0.0, 0.0))))
+    except (TypeError, ValueError):
+        raise BadInput("reduction.mrc: expected three numbers (m)") from None
+    if len(mrc) != 3:
+        raise BadInput("reduction.mrc: expected three numbers (m)")
+    geometry = {}
+    for key in ("S", "c", "b"):
+        if key in settings:
+            geometry[key] = float(settings[key])
+        elif key in model:
+            geometry[key] = float(model[key])
+        else:
+            raise BadInput(f"reduction.{key}: not given and not in the rig file's [model]")
+    return ReductionConfig(
+        calibration=calibration,
+        mrc=mrc,  # type: ignore[arg-type]
+        tares=tares_mode,
+        moment_transfer=bool(settings.get("moment_transfer", True)),
+        blockage=bool(settings.get("blockage", False)),
+        eps_solid=float(settings.get("eps_solid", 0.0)),
+        wake_blockage=bool(settings.get("wake_blockage", False)),
+        lift_interference=bool(settings.get("lift_interference", False)),
+        delta=float(settings.get("delta", 0.0)),
+        tunnel_area=None if "tunnel_area" not in settings else float(settings["tunnel_area"]),
+        q_min=float(settings.get("q_min", 1.0)),
+        **geometry,
+    )
+
+
+def step_raw(samples: xr.Dataset, step: Step, time_offset: float) -> xr.Dataset:
+    """The raw record of one step as stored on disk: the rig samples with campaign time
+    (s since the campaign started), the commanded ``<name>_set`` and the step's labels."""
+    ds = samples.copy()
+    if "time" in ds.coords:
+        ds = ds.assign_coords(time=("sample", np.asarray(ds["time"].values, float) + time_offset))
+        ds["time"].attrs.update(units="s", long_name="seconds since the campaign started")
+    for name, value in step.setpoints.items():
+        ds[f"{name}_set"] = ((), float(value))
+    ds["step"] = ((), int(step.id))
+    for name in STEP_LABELS:
+        value = getattr(step, name)
+        if value is not None and name not in ds:  # a rig that tracks sweep itself wins
+            ds[name] = ((), int(value))
+    ds.attrs.update(kind=step.kind, origin=step.origin, step=int(step.id))
+    return ds
+
+
+class ReductionContext:
+    """Zeros and tares seen so far, in step order; ``reduce(step, raw)`` gives a row."""
+
+    def __init__(self, config: ReductionConfig) -> None:
+        self.config = config
+        self.zero: np.ndarray | None = None
+        self.zero_step: int | None = None
+        self.att0 = (0.0, 0.0)  # attitude of the last zero (alpha, beta), deg
+        self._tare_key: tuple[int, int] | None = None
+        self.tare_points: dict[int, list[dict[str, float]]] = {}
+        self.tare: Any = None
+        self.tare_info: dict[str, Any] = {"mode": config.tares}
+        self.tare_fits: list[dict[str, Any]] = []
+
+    def observe(self, step: Step, row: Mapping[str, Any]) -> None:
+        """Take in a reduced zero or tare row (from the journal, or freshly reduced)."""
+        if step.kind == "zero":
+            self.zero = np.array([row[b] for b in BRIDGES], dtype=float)
+            self.zero_step = step.id
+            self.att0 = (float(row.get("alpha", 0.0)), float(row.get("beta", 0.0)))
+        elif step.kind == "tare" and step.tare_group is not None:
+            self.tare_points.setdefault(step.tare_group, []).append(dict(row))
+
+    def _tare_model(self) -> Any:
+        """The tare from the latest tare group (refitted when a group has grown)."""
+        if self.config.tares == "off":
+            return None
+        if not self.tare_points:
+            raise BadInput("reduce: tares are on but no wind-off tare polar precedes this point")
+        group = max(self.tare_points)
+        pts = self.tare_points[group]
+        key = (group, len(pts))
+        if self._tare_key != key:
+            alpha = np.array([p["alpha"] for p in pts])
+            loads = np.array([[p[c] for c in COMPONENTS] for p in pts])
+            if self.config.tares == "fit":
+                self.tare = fit_weight_tare(
+                    loads,
+                    alpha,
+                    alpha0=float(pts[0].get("alpha0", 0.0)),
+                    beta0=float(pts[0].get("beta0", 0.0)),
+                )
+            else:
+                self.tare = TarePolar(alpha=alpha, loads_table=loads)
+            self._tare_key = key
+            info = {"tare_group": group, **self.tare.describe()}
+            self.tare_fits.append(info)
+            self.tare_info = info
+        return self.tare
+
+    def reduce(self, step: Step, raw: xr.Dataset) -> dict[str, Any]:
+        """One step's reduced row (plain floats and ints, for the journal)."""
+        cfg = self.config
+        if step.kind == "zero":
+            return _means(raw) | {"step": step.id}
+        if self.zero is None and cfg.zeros:
+            raise BadInput(f"reduce: step {step.id} has no wind-off zero before it")
+        if step.kind == "tare":
+            tare_cfg = _replace(cfg, tares="off")
+            out = reduce_points([raw], tare_cfg, zeros=self.zero)
+            row = _row(out)
+            row["alpha0"], row["beta0"] = self.att0
+            return row
+        tare = self._tare_model()
+        out = reduce_points([raw], cfg, zeros=self.zero, tare=tare)
+        row = _row(out)
+        row["zero_step"] = self.zero_step
+        return row
+
+    def attrs(self) -> dict[str, Any]:
+        out = reduction_attrs(self.config, self.tare_info)
+        out["tare_fits"] = json.dumps(self.tare_fits)
+        return out
+
+
+def _replace(cfg: ReductionConfig, **changes: Any) -> ReductionConfig:
+    from dataclasses import replace
+
+    return replace(cfg, **changes)
+
+
+def _means(raw: xr.Dataset) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for name, v in raw.data_vars.items():
+        if "sample" in v.dims and np.issubdtype(v.dtype, np.number):
+            out[str(name)] = float(np.nanmean(v.values))
+            out[f"{name}_std"] = float(np.nanstd(v.values, ddof=1)) if v.size > 1 else 0.0
+        elif v.dims == () and np.issubdtype(v.dtype, np.number):
+            out[str(name)] = v.values.item()
+    if "time" in raw.coords:
+        out["time"] = float(np.nanmean(raw["time"].values))
+    return out
+
+
+def _row(ds: xr.Dataset) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for name, v in ds.data_vars.items():
+        if v.dims == ("point",):
+            value = v.values[0]
+            out[str(name)] = value.item() if hasattr(value, "item") else value
+    return out
+
+
+def run_step_reduction(ctx: ReductionContext, step: Step, raw: xr.Dataset) -> dict[str, Any]:
+    """Reduce a step and let the context observe it (zero and tare rows feed later steps)."""
+    row = ctx.reduce(step, raw)
+    ctx.observe(step, row)
+    return row
+
+
+def replay(ctx: ReductionContext, steps: Sequence[Step]) -> None:
+    """Feed the context with the zero and tare rows already reduced in the journal."""
+    for s in steps:
+        if s.state == "reduced" and s.reduced is not None and s.kind in ("zero", "tare"):
+            ctx.observe(s, s.reduced)
+
+
+def points_dataset(
+    rows: Sequence[Mapping[str, Any]],
+    factors: Sequence[str],
+    units: Mapping[str, str],
+    attrs: Mapping[str, Any],
+) -> xr.Dataset:
+    """The campaign dataset (dimension point) from reduced data rows, with units."""
+    if rows:
+        df = pd.DataFrame(list(rows))
+    else:
+        df = pd.DataFrame({f: pd.Series(dtype=float) for f in factors})
+    ds = tsdata.from_frame(df)
+    for name in list(ds.data_vars):
+        n = str(name)
+        base = n[:-4] if n.endswith("_std") or n.endswith("_set") else n
+        if "units" not in ds[n].attrs:
+            u = units.get(base) or tsdata.units_of(base)
+            if u:
+                ds[n].attrs["units"] = u
+        if n.endswith("_std") and "long_name" not in ds[n].attrs:
+            ds[n].attrs["long_name"] = f"standard deviation over the samples of {base}"
+        if n.endswith("_set"):
+            ds[n].attrs["long_name"] = f"commanded {base}"
+            if base in units:
+                ds[n].attrs["units"] = units[base]
+    ds.attrs.update({k: v for k, v in attrs.items() if v is not None})
+    ds.attrs.setdefault("software", f"tunnelsid {__version__}")
+    ds.attrs["factors"] = ",".join(factors)
+    return ds

@@ -1,0 +1,696 @@
+"""The campaign runner: envelope check, set, settle, acquire, reduce, record, per step.
+
+``run_campaign(campaign, out_dir, resume=False, rig=None, progress=True)`` owns ``out_dir``:
+
+    campaign.toml   the campaign file as run          rig.toml     the rig file as run
+    matrix.csv      the test matrix in run order       journal.sqlite   the journal (WAL)
+    raw/step_NNNNN.nc   raw samples of every step, written atomically before the journal
+                        records them
+    points.nc, points.csv   the campaign dataset, regenerated atomically from the journal
+    events.log      one JSON line per event (faults, trips, stops, sessions)
+
+A SIGKILL at any instant leaves the journal at its last transaction: resuming reduces a step
+found acquired from its raw file, takes again the one step that was interrupted before its
+samples were recorded, and never touches a reduced step. A rig fault or safety trip runs the
+rig's safe sequence, is recorded as an event, and raises :class:`RigFault` (exit 3).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import xarray as xr
+
+from .. import __version__
+from .. import data as tsdata
+from ..errors import BadInput, RigFault
+from .config import CampaignConfig, load_campaign
+from .journal import Journal, Step
+from .live import live_fit, live_terms, targets_met
+from .plan import design_matrix, plan_steps
+from .reduction import (
+    ReductionContext,
+    points_dataset,
+    reduction_config,
+    replay,
+    run_step_reduction,
+    step_raw,
+)
+
+#: Default settle tolerances when neither the campaign nor the rig gives one (units of the
+#: channel); qbar: this fraction of the setpoint plus 2 Pa.
+DEFAULT_TOLERANCE = {"alpha": 0.05, "beta": 0.05, "de": 0.1, "da": 0.1, "dr": 0.1}
+QBAR_REL_TOLERANCE = 0.03
+SETTLE_RATE = 50.0  # Hz of the settle windows
+
+
+@dataclass
+class CampaignResult:
+    """What a campaign run leaves: the folder, its dataset and how it ended."""
+
+    out_dir: Path
+    dataset: xr.Dataset
+    status: str
+    n_data: int
+    n_planned: int
+    taken: int
+    live: list[dict[str, Any]] = field(default_factory=list)
+    events: list[dict[str, Any]] = field(default_factory=list)
+
+    def to_json(self) -> dict[str, Any]:
+        last = self.live[-1] if self.live else None
+        return {
+            "out_dir": str(self.out_dir),
+            "status": self.status,
+            "n_points": self.n_data,
+            "n_planned": self.n_planned,
+            "taken_this_run": self.taken,
+            "points": str(self.out_dir / "points.nc"),
+            "live_model": last,
+            "events": [e for e in self.events if e["kind"] != "session"],
+        }
+
+
+def run_campaign(
+    campaign: str | os.PathLike | CampaignConfig,
+    out_dir: str | os.PathLike,
+    *,
+    resume: bool = False,
+    rig: Any = None,
+    progress: bool = True,
+    rig_overrides: dict[str, Any] | None = None,
+) -> CampaignResult:
+    """Run (or resume) a campaign into ``out_dir``; returns a :class:`CampaignResult`.
+
+    ``rig``: None (open the campaign's rig file), a rig file path, or an object that
+    implements :class:`tunnelsid.rig.protocol.Rig` (e.g. a Modbus rig on a served port).
+    ``rig_overrides`` go to ``open_rig`` (e.g. ``port=``), over the campaign's own.
+    Raises BadInput for a bad campaign or an out-of-envelope matrix (before the tunnel
+    moves) and RigFault for a fault or a trip (the folder stays resumable).
+    """
+    cfg = campaign if isinstance(campaign, CampaignConfig) else load_campaign(campaign)
+    out = Path(out_dir)
+    runner = _Runner(cfg, out, resume=resume, rig=rig, progress=progress, overrides=rig_overrides)
+    return runner.run()
+
+
+class _Runner:
+    def __init__(self, cfg, out: Path, *, resume, rig, progress, overrides) -> None:
+        from ..rig import load_rig_file
+
+        self.cfg = cfg
+        self.out = out
+        self.progress = progress
+        self.taken = 0
+        self.live_reports: list[dict[str, Any]] = []
+        self.journal = self._open_folder(resume)
+        meta = self.journal.meta()
+        self.factors: list[str] = meta["factors"]
+        self.rig_config = load_rig_file(out / "rig.toml")
+        self.reduction = reduction_config(cfg.reduction, self.rig_config, cfg.tares.mode)
+        self.ranges = {k: tuple(v) for k, v in meta["ranges"].items()}
+        self._rig_arg = rig
+        self._overrides = {**cfg.rig_overrides, **(overrides or {})}
+        self.rig: Any = None
+        self._owns_rig = False
+
+    # -- the folder ---------------------------------------------------------------------
+    def _open_folder(self, resume: bool) -> Journal:
+        out, cfg = self.out, self.cfg
+        jpath = out / Journal.FILE
+        if resume:
+            if not jpath.exists():
+                raise BadInput(f"--resume: {out} holds no campaign journal")
+            journal = Journal(jpath)
+            meta = journal.meta()
+            if not meta.get("planned"):
+                journal.close()
+                return self._create(out, fresh=False)
+            if meta.get("campaign_sha256") != cfg.sha256:
+                journal.close()
+                raise BadInput(
+                    f"--resume: {cfg.source} differs from the campaign file this folder was"
+                    f" started with ({out / 'campaign.toml'}); resume with that one"
+                )
+            return journal
+        if jpath.exists():
+            raise BadInput(f"--out {out}: already holds a campaign (use --resume to continue it)")
+        if out.exists() and any(out.iterdir()):
+            raise BadInput(f"--out {out}: exists and is not empty")
+        return self._create(out, fresh=True)
+
+    def _create(self, out: Path, fresh: bool) -> Journal:
+        cfg = self.cfg
+        matrix, factors, design_obj = design_matrix(cfg)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "raw").mkdir(exist_ok=True)
+        tsdata.write_text(out / "campaign.toml", cfg.text or cfg.source.read_text("utf-8"))
+        tsdata.write_text(out / "rig.toml", Path(cfg.rig).read_text(encoding="utf-8"))
+        tsdata.write_table(matrix, out / "matrix.csv")
+        steps = plan_steps(cfg, matrix, factors)
+        ranges = _ranges(design_obj, matrix, factors)
+        journal = Journal(out / Journal.FILE, create=True)
+        # the plan and its meta land in one transaction: the commit point of creation
+        journal.add_steps(
+            steps,
+            meta={
+                "planned": True,
+                "campaign": cfg.name,
+                "campaign_sha256": cfg.sha256,
+                "campaign_source": str(cfg.source),
+                "rig_source": str(cfg.rig),
+                "design_source": str(cfg.design.get("matrix") or cfg.design.get("spec_source")),
+                "factors": factors,
+                "ranges": ranges,
+                "terms": [str(t) for t in live_terms(cfg.live.model, factors, design_obj)],
+                "n_design": int(len(matrix)),
+                "augment_rounds": 0,
+                "tare_groups": _groups(steps),
+                "created": time.time(),
+                "software": f"tunnelsid {__version__}",
+                "time_offset": 0.0,
+            },
+        )
+        return journal
+
+    # -- the run ------------------------------------------------------------------------
+    def run(self) -> CampaignResult:
+        try:
+            steps = self.journal.steps()
+            self._check_envelope(steps)
+            self.rig = self._open_rig()
+            self._event("session", "campaign session started", detail={"resume": self.taken})
+            self.units = self.journal.meta().get("units") or self._channel_units()
+            self.journal.set_meta({"units": self.units})
+            self.ctx = ReductionContext(self.reduction)
+            replay(self.ctx, steps)
+            self.t_offset = self._time_offset(steps)
+            status = self._loop()
+            ds = self.write_points()
+            self._event("session", f"campaign session ended: {status}")
+            return CampaignResult(
+                out_dir=self.out,
+                dataset=ds,
+                status=status,
+                n_data=int(ds.sizes.get("point", 0)),
+                n_planned=sum(1 for s in self.journal.steps() if s.kind == "data"),
+                taken=self.taken,
+                live=self.live_reports,
+                events=self.journal.events(),
+            )
+        finally:
+            if self.rig is not None and self._owns_rig:
+                _quiet_close(self.rig)
+            self.journal.close()
+
+    def _open_rig(self) -> Any:
+        from ..rig import open_rig
+
+        self._owns_rig = self._rig_arg is None or isinstance(self._rig_arg, (str, os.PathLike))
+        if not self._owns_rig:
+            rig = self._rig_arg
+        else:
+            source = self._rig_arg if self._rig_arg is not None else self.out / "rig.toml"
+            rig = open_rig(source, **self._overrides)
+        rig.connect()
+        return rig
+
+    def _channel_units(self) -> dict[str, str]:
+        try:
+            return {name: info.units for name, info in self.rig.describe().items()}
+        except RigFault:
+            raise
+        except Exception:  # noqa: BLE001 - units are decoration; a driver may not know them
+            return {}
+
+    def _time_offset(self, steps: list[Step]) -> float:
+        """Campaign time continues across sessions from the last time recorded."""
+        last = [s.reduced.get("time") for s in steps if s.reduced and "time" in s.reduced]
+        finite = [t for t in last if t is not None and math.isfinite(t)]
+        self._session_t0: float | None = None
+        return max(finite) + 1.0 if finite else 0.0
+
+    def _loop(self) -> str:
+        bar = self._bar()
+        status = "complete"
+        try:
+            while True:
+                step = self.journal.next_step()
+                if step is None:
+                    added = self._maybe_augment()
+                    if added:
+                        bar.total = self._n_data_planned()
+                        bar.refresh()
+                        continue
+                    break
+                self._do_step(step)
+                if step.kind == "data":
+                    bar.update(1)
+                    stop = self._after_data_point(bar)
+                    if stop:
+                        status = stop
+                        self._skip_rest(stop)
+        finally:
+            bar.close()
+        return status
+
+    def _bar(self):
+        from tqdm import tqdm
+
+        steps = self.journal.steps()
+        done = sum(1 for s in steps if s.kind == "data" and s.done)
+        return tqdm(
+            total=self._n_data_planned(),
+            initial=done,
+            desc=f"campaign {self.cfg.name}",
+            unit="pt",
+            file=sys.stderr,
+            disable=not self.progress,
+            dynamic_ncols=True,
+        )
+
+    def _n_data_planned(self) -> int:
+        return sum(1 for s in self.journal.steps() if s.kind == "data" and s.state != "skipped")
+
+    # -- one step -----------------------------------------------------------------------
+    def _do_step(self, step: Step) -> None:
+        if step.state != "acquired":
+            try:
+                self._take(step)
+            except RigFault as exc:
+                self._fault(step, exc)
+            except KeyboardInterrupt:
+                self._safe(step, "interrupted by the operator")
+                raise
+            step = self.journal.step(step.id)
+        raw = self._load_raw(step)
+        row = run_step_reduction(self.ctx, step, raw)
+        self.journal.reduced(step.id, row)
+
+    def _take(self, step: Step) -> None:
+        rig, acq = self.rig, self.cfg.acquisition
+        health = rig.health()
+        if not health.ok:
+            raise RigFault(f"rig not healthy before step {step.id}: {'; '.join(health.faults)}")
+        setpoints = step.setpoints
+        sweep = self._sweep(step)
+        self.journal.commanded(step.id, sweep)
+        step = self.journal.step(step.id)
+        status = rig.set(setpoints)
+        status.wait(timeout=acq.settle_timeout)
+        self._settle(step)
+        self.journal.settled(step.id)
+        samples = step.kind == "zero" and self.cfg.zeros.samples or acq.samples
+        data = rig.acquire(samples / acq.rate, acq.rate)
+        raw = step_raw(data, step, self._campaign_time_offset(data))
+        name = f"raw/step_{step.id:05d}.nc"
+        _write_raw(raw, self.out / name)
+        self.journal.acquired(step.id, name)
+        self.taken += 1
+
+    def _campaign_time_offset(self, samples: xr.Dataset) -> float:
+        """Offset turning rig-clock sample times into seconds since the campaign started."""
+        t = np.asarray(samples["time"].values, dtype=float) if "time" in samples.coords else None
+        if t is None or t.size == 0:
+            return 0.0
+        if self._session_t0 is None:
+            self._session_t0 = float(t[0])
+        return self.t_offset - self._session_t0
+
+    def _sweep(self, step: Step) -> int:
+        """Direction alpha was last moved before this step: +1 up, -1 down, 0 never moved."""
+        a = step.setpoints.get("alpha")
+        if a is None:
+            return 0
+        for prev in self.journal.steps("WHERE id < ?", (step.id,), last=True):
+            b = prev.setpoints.get("alpha")
+            if b is not None and b != a:
+                return int(np.sign(a - b))
+        return 0
+
+    def _tolerance(self, name: str, value: float) -> float:
+        acq = self.cfg.acquisition
+        if name in acq.tolerance:
+            return acq.tolerance[name]
+        if name == "qbar":
+            return QBAR_REL_TOLERANCE * abs(value) + 2.0
+        axes = getattr(self.rig_config, "axes", {})
+        if name in axes:
+            return max(float(axes[name].tolerance) * 2.5, 1e-6)
+        return DEFAULT_TOLERANCE.get(name, 0.05 * max(abs(value), 1.0))
+
+    def _settle(self, step: Step) -> None:
+        """Wait until every readback stays within tolerance (and the bridges are stable)
+        over a hold window, judged on rig-clock samples; RigFault after settle_timeout."""
+        acq = self.cfg.acquisition
+        if acq.hold <= 0:
+            return
+        rate = max(SETTLE_RATE, 4.0 / acq.hold)
+        waited, previous = 0.0, None
+        bridges = [f"bridge_{c}" for c in ("NF", "AF", "SF", "RM", "PM", "YM")]
+        while True:
+            window = self.rig.acquire(acq.hold, rate)
+            waited += acq.hold
+            bad = None
+            for name, target in step.setpoints.items():
+                if name not in window:
+                    continue
+                tol = self._tolerance(name, target)
+                dev = np.nanmax(np.abs(np.asarray(window[name].values, float) - target))
+                if not dev <= tol:
+                    bad = f"{name} off by {dev:.4g} (tolerance {tol:.4g})"
+                    break
+            if bad is None and acq.balance_stability > 0:
+                means = np.array([float(window[b].mean()) for b in bridges if b in window])
+                if previous is None:
+                    bad = "balance stability needs a second window"
+                elif np.max(np.abs(means - previous)) > acq.balance_stability:
+                    bad = (
+                        f"bridges drift by {np.max(np.abs(means - previous)):.3g} mV/V"
+                        f" (stability {acq.balance_stability:g})"
+                    )
+                previous = means
+            if bad is None:
+                return
+            if waited >= acq.settle_timeout:
+                raise RigFault(
+                    f"step {step.id} ({step.kind}) did not settle within"
+                    f" {acq.settle_timeout:g} s: {bad}"
+                )
+
+    def _load_raw(self, step: Step) -> xr.Dataset:
+        if not step.raw:
+            raise BadInput(f"step {step.id}: journal says acquired but names no raw file")
+        return load_raw(self.out / step.raw)
+
+    # -- faults -------------------------------------------------------------------------
+    def _safe(self, step: Step | None, why: str) -> dict[str, Any]:
+        detail: dict[str, Any] = {"why": why}
+        try:
+            self.rig.safe().wait(timeout=self.cfg.acquisition.settle_timeout)
+            detail["safe_sequence"] = "done"
+        except Exception as exc:  # noqa: BLE001 - the trip is recorded whatever happens
+            detail["safe_sequence"] = f"failed: {type(exc).__name__}: {exc}"
+        try:
+            h = self.rig.health()
+            detail["health"] = {"ok": h.ok, "state": h.state, "faults": list(h.faults)}
+        except Exception as exc:  # noqa: BLE001
+            detail["health"] = f"unreadable: {exc}"
+        return detail
+
+    def _fault(self, step: Step, exc: RigFault) -> None:
+        detail = self._safe(step, str(exc))
+        detail["exception"] = type(exc).__name__
+        self._event("fault", f"step {step.id} ({step.kind}): {exc}", step.id, detail)
+        try:
+            self.write_points()
+        except Exception:  # noqa: BLE001 - the journal already holds everything
+            pass
+        raise type(exc)(
+            f"{exc} - safe sequence {detail['safe_sequence']}; the campaign folder {self.out}"
+            " is consistent: clear the fault, then resume with --resume"
+        ) from exc
+
+    def _event(self, kind: str, message: str, step: int | None = None, detail: Any = None):
+        ev = self.journal.event(kind, message, step, detail)
+        line = json.dumps(ev, default=str)
+        with open(self.out / "events.log", "a", encoding="utf-8") as fh:
+            fh.write(line + "\n")
+            fh.flush()
+            os.fsync(fh.fileno())
+        if self.progress and kind != "session":
+            sys.stderr.write(f"tunnelsid run: {kind}: {message}\n")
+        return ev
+
+    # -- live model and stop rules ------------------------------------------------------
+    def _data_rows(self) -> list[dict[str, Any]]:
+        return [s.reduced for s in self.journal.steps("WHERE kind='data' AND state='reduced'")]
+
+    def _after_data_point(self, bar) -> str | None:
+        live, stop = self.cfg.live, self.cfg.stop
+        rows = self._data_rows()
+        n = len(rows)
+        if stop.max_points is not None and n >= stop.max_points:
+            return f"stopped: max_points {stop.max_points} reached"
+        if live.every <= 0 or n % live.every:
+            return None
+        report = self.live_fit(rows)
+        self.write_points()
+        bar.set_postfix_str(_postfix(report), refresh=True)
+        if stop.pse_target and n >= stop.min_points and targets_met(report, stop.pse_target):
+            self._event("stop", f"PSE targets met after {n} points", detail=report)
+            return "stopped: PSE target met"
+        return None
+
+    def live_fit(self, rows: list[dict[str, Any]]) -> dict[str, Any]:
+        import pandas as pd
+
+        meta = self.journal.meta()
+        report = live_fit(pd.DataFrame(rows), self.cfg.live.responses, _terms(meta), self.ranges)
+        report["time"] = time.time()
+        self.live_reports.append(report)
+        return report
+
+    def _maybe_augment(self) -> int:
+        """Design exhausted: if a PSE target is unmet, add points where variance is highest."""
+        stop = self.cfg.stop
+        meta = self.journal.meta()
+        rounds = int(meta.get("augment_rounds", 0))
+        if not stop.augment or rounds >= stop.augment_rounds or not stop.pse_target:
+            return 0
+        rows = self._data_rows()
+        report = self.live_fit(rows)
+        if targets_met(report, stop.pse_target):
+            return 0
+        import pandas as pd
+
+        from ..design import augment
+
+        existing = pd.DataFrame(rows)[self.factors]
+        new = augment(existing, self.cfg.design["spec"], stop.augment, stop.criterion)
+        first = 1 + max(s.point for s in self.journal.steps("WHERE kind='data'"))
+        new = _augment_rows(new, self.factors, first, existing)
+        origin = f"augment-{rounds + 1}"
+        groups = int(meta.get("tare_groups") or 0)
+        steps = plan_steps(
+            self.cfg,
+            new,
+            self.factors,
+            origin=origin,
+            tare_group_start=groups,
+            data_done=len(rows),
+            initial=False,
+        )
+        self._check_envelope_dicts(steps)
+        self.journal.add_steps(steps, meta={"augment_rounds": rounds + 1})
+        self._event(
+            "augment",
+            f"{len(new)} points added where the prediction variance is highest",
+            detail={"points": new[self.factors].to_dict("records"), "report": report},
+        )
+        return len(new)
+
+    def _skip_rest(self, reason: str) -> None:
+        pending = [s.id for s in self.journal.steps() if s.kind == "data" and not s.done]
+        if pending:
+            self.journal.skip(pending, reason)
+        self._event("stop", reason)
+
+    # -- envelope -----------------------------------------------------------------------
+    def _check_envelope(self, steps: list[Step]) -> None:
+        self._check_envelope_dicts(
+            [
+                {"setpoints": s.setpoints, "id": s.id, "kind": s.kind, "point": s.point}
+                for s in steps
+                if not s.done
+            ]
+        )
+
+    def _check_envelope_dicts(self, steps: list[dict]) -> None:
+        """Every planned state against the rig envelope (per-axis and combined limits),
+        before the tunnel moves: a bad matrix is refused as a whole."""
+        from ..rig.safety import Safety
+
+        safety = Safety(self.rig_config)
+        state: dict[str, float] = {}
+        for i, s in enumerate(steps):
+            try:
+                safety.validate(s["setpoints"])
+            except BadInput as exc:
+                raise BadInput(
+                    f"campaign {self.cfg.source}: step {s.get('id', i)}: {exc}"
+                ) from None
+            state.update(s["setpoints"])
+            bad = safety.violations(state)
+            if bad:
+                what = "design point" if s["kind"] == "data" else f"{s['kind']} point"
+                raise BadInput(
+                    f"campaign {self.cfg.source}: {what} {s.get('point', '')} (step"
+                    f" {s.get('id', i)}, setpoints {s['setpoints']}) is outside the rig envelope:"
+                    f" {'; '.join(bad)}; refused before the tunnel moves"
+                )
+
+    # -- outputs ------------------------------------------------------------------------
+    def write_points(self) -> xr.Dataset:
+        return write_points(
+            self.out, self.journal, self.ctx, self.units, self.cfg, self.live_reports
+        )
+
+
+def write_points(out: Path, journal: Journal, ctx, units, cfg=None, live=None) -> xr.Dataset:
+    """points.nc and points.csv from the journal's reduced data rows (atomic writes)."""
+    meta = journal.meta()
+    rows = [s.reduced for s in journal.steps("WHERE kind='data' AND state='reduced'")]
+    attrs = _provenance(meta, ctx)
+    if live:
+        attrs["live_model"] = json.dumps(live[-1], default=str)
+    ds = points_dataset(rows, meta["factors"], units, attrs)
+    tsdata.write_table(ds, out / "points.nc")
+    tsdata.write_table(ds, out / "points.csv")
+    return ds
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def _provenance(meta: dict[str, Any], ctx: ReductionContext) -> dict[str, Any]:
+    """Dataset attrs: where the points come from and how they were reduced."""
+    return {
+        "campaign": meta.get("campaign"),
+        "campaign_sha256": meta.get("campaign_sha256"),
+        "campaign_source": meta.get("campaign_source"),
+        "rig_source": meta.get("rig_source"),
+        "design_source": meta.get("design_source"),
+        "terms": ",".join(meta.get("terms", [])),
+        "software": f"tunnelsid {__version__}",
+        **ctx.attrs(),
+    }
+
+
+def _write_raw(ds: xr.Dataset, path: Path) -> None:
+    with tsdata.atomic_path(path) as tmp:
+        ds.to_netcdf(tmp, engine="netcdf4")
+
+
+def load_raw(path: Path) -> xr.Dataset:
+    """One step's raw samples (dimension sample)."""
+    try:
+        with xr.open_dataset(path, engine="netcdf4") as ds:
+            return ds.load()
+    except (OSError, ValueError) as exc:
+        raise BadInput(f"raw samples {path}: unreadable ({exc})") from None
+
+
+def _ranges(design_obj: Any, matrix, factors: list[str]) -> dict[str, list[float]]:
+    space = getattr(design_obj, "factors", None)
+    out = {}
+    for f in factors:
+        rng = None
+        try:
+            rng = space[f].range if space is not None else None  # type: ignore[index]
+        except (KeyError, TypeError, AttributeError):
+            rng = None
+        if rng is None:
+            rng = (float(matrix[f].min()), float(matrix[f].max()))
+        out[f] = [float(rng[0]), float(rng[1])]
+    return out
+
+
+def _groups(steps: list[dict]) -> int:
+    return len({s["tare_group"] for s in steps if s["kind"] == "tare"})
+
+
+def _terms(meta: dict[str, Any]):
+    from ..terms import parse_terms
+
+    return parse_terms(meta["terms"])
+
+
+def _augment_rows(new, factors: list[str], first_point: int, existing):
+    """Augmented runs as matrix rows (new point ids from ``first_point``, in given order).
+
+    Accepts either only the new runs or the existing runs followed by the new ones.
+    """
+    import pandas as pd
+
+    df = pd.DataFrame(new)
+    if not set(factors) <= set(df.columns):
+        raise BadInput(f"design.augment returned columns {list(df.columns)}, not the factors")
+    df = df[factors]
+    n_old = len(existing)
+    if len(df) > n_old and np.allclose(
+        df.head(n_old).to_numpy(dtype=float), existing[factors].to_numpy(dtype=float)
+    ):
+        df = df.iloc[n_old:]
+    df = df.reset_index(drop=True)
+    ids = np.arange(len(df)) + first_point
+    df["point"] = ids
+    df["run_order"] = ids
+    df["block"] = 0
+    df["replicate"] = 0
+    df["check_standard"] = 0
+    return df
+
+
+def _postfix(report: dict[str, Any]) -> str:
+    parts = []
+    for r, m in report.get("models", {}).items():
+        if "pse" in m:
+            parts.append(f"{r} PSE {m['pse']:.2g}")
+    mv = report.get("max_variance")
+    if mv:
+        where = ",".join(f"{k}={v:.3g}" for k, v in mv["where"].items())
+        parts.append(f"max var at {where}")
+    return "; ".join(parts) or "live model: too few points yet"
+
+
+def _quiet_close(rig: Any) -> None:
+    try:
+        rig.close()
+    except Exception:  # noqa: BLE001 - closing a dead link must not hide the real error
+        pass
+
+
+def reduce_campaign(
+    campaign_dir: str | os.PathLike, *, reduction: dict[str, Any] | None = None
+) -> xr.Dataset:
+    """Re-reduce a campaign folder from its raw samples, without the tunnel.
+
+    Runs every recorded step through the same causal chain as the live run (zeros, tare
+    polars, data points in step order). With the folder's own settings the result equals
+    its points.nc; ``reduction`` (a ``[reduction]`` table, optionally with ``tares_mode``)
+    re-reduces with other settings, e.g. the wall corrections switched on.
+    """
+    import tomllib
+
+    from ..rig import load_rig_file
+
+    folder = Path(campaign_dir)
+    if not (folder / Journal.FILE).exists():
+        raise BadInput(f"{folder}: not a campaign folder (no {Journal.FILE})")
+    raw_cfg = tomllib.loads((folder / "campaign.toml").read_text(encoding="utf-8"))
+    settings = dict(raw_cfg.get("reduction", {}))
+    tares_mode = raw_cfg.get("tares", {}).get("mode", "fit")
+    if reduction:
+        reduction = dict(reduction)
+        tares_mode = reduction.pop("tares_mode", tares_mode)
+        settings.update(reduction)
+    cfg = reduction_config(settings, load_rig_file(folder / "rig.toml"), tares_mode)
+    ctx = ReductionContext(cfg)
+    rows = []
+    with Journal(folder / Journal.FILE) as journal:
+        meta = journal.meta()
+        for step in journal.steps("WHERE state IN ('acquired', 'reduced') AND raw IS NOT NULL"):
+            row = run_step_reduction(ctx, step, load_raw(folder / step.raw))
+            if step.kind == "data":
+                rows.append(row)
+    attrs = {**_provenance(meta, ctx), "rereduced_from": str(folder)}
+    return points_dataset(rows, meta["factors"], meta.get("units") or {}, attrs)
