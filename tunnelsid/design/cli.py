@@ -1,0 +1,45 @@
+"""``tunnelsid design SPEC.toml [-o MATRIX.csv|.nc] [--json]``: a test matrix and its figures."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(subparsers) -> None:
+    from ..cli import add_json_flag
+
+    p = subparsers.add_parser(
+        "design",
+        help="build a test matrix and its figures of merit from a design spec",
+        description="Build a test matrix (one row per run, in run order) from a design spec "
+        "(CONVENTIONS 'Design spec') and report D- and G-efficiency, the I criterion, VIFs, "
+        "degrees of freedom and, when asked, power.",
+    )
+    p.add_argument("spec", metavar="SPEC.toml", help="the design spec (TOML)")
+    p.add_argument("-o", "--output", metavar="MATRIX", help="write the matrix (.csv or .nc)")
+    add_json_flag(p)
+    p.set_defaults(func=run_design)
+
+
+def run_design(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from ..cli import emit
+    from ..errors import BadInput
+    from . import design
+
+    if args.output and Path(args.output).suffix.lower() not in (".csv", ".nc"):
+        raise BadInput(f"-o {args.output}: expected a .csv or .nc file name")
+    spec = Path(args.spec)
+    if not spec.exists():
+        raise BadInput(f"SPEC: no such file {spec}")
+    d = design(spec)
+    if args.output:
+        d.save(args.output)
+    text = d.summary()
+    if args.output:
+        text += f"\n  matrix written to {args.output}"
+    else:
+        text += "\n" + d.matrix.to_string(index=False)
+    emit(args, d.to_json(), text)
+    return 0

@@ -1,0 +1,404 @@
+"""Figures of merit of a test matrix, computed before a single point is run.
+
+All in coded units (u in [-1, 1]) for the model's terms f(u), with X the N x p regressor
+matrix of the runs and M = X'X / N:
+
+- D-efficiency  ``(det M / det M*)^(1/p)``, M* the continuous D-optimal design on the region
+  (found by the multiplicative algorithm, w_i <- w_i d(u_i)/p, on a candidate set that holds
+  the known support points, certified by the equivalence theorem: max d <= p (1 + gap)).
+- G-efficiency  ``p / max_u N f(u)'(X'X)^-1 f(u)`` over the region.
+- I criterion   ``trace((X'X)^-1 M_R)``: the prediction variance averaged over the region in
+  units of sigma^2, M_R = mean of f f' over the region (exact moments on the box; a Sobol
+  estimate when constraints cut it).
+- A criterion   ``trace((X'X)^-1)`` (sum of coefficient variances / sigma^2).
+- VIF           diagonal of the inverse correlation matrix of the non-constant regressors.
+- condition number of X with unit-length columns (Belsley scaling).
+- degrees of freedom: pure error N - n_distinct, lack of fit n_distinct - p.
+- power of the t test of each coefficient for an effect of given size and noise.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from scipy import optimize, stats
+from scipy.stats import qmc
+
+from ..errors import BadInput
+from .coded import CodedModel
+from .space import FactorSpace
+
+#: Sobol points used to estimate region moments where constraints cut the box.
+MOMENT_SAMPLES = 1 << 14
+
+
+@dataclass(frozen=True)
+class Region:
+    """What the figures need to know about the region: moments and search points."""
+
+    moments: np.ndarray  # M_R, p x p
+    moments_method: str  # "exact" | "quasi-random (n=...)"
+    search: np.ndarray  # coded points for the max-variance search (feasible)
+    continuous: tuple[int, ...]  # factor indices that are continuous
+
+
+def lobatto(degree: int) -> np.ndarray:
+    """Gauss-Lobatto points on [-1, 1]: the 1-D D-optimal support for a degree-d polynomial.
+
+    They are +-1 and the roots of P_d'(u) (P_d the Legendre polynomial).
+    """
+    if degree <= 0:
+        return np.array([0.0])
+    if degree == 1:
+        return np.array([-1.0, 1.0])
+    inner = np.polynomial.legendre.Legendre.basis(degree).deriv().roots().real
+    return np.unique(np.round(np.concatenate([[-1.0, 1.0], inner]), 14))
+
+
+def factor_points(model: CodedModel, space: FactorSpace, j: int, dense: bool) -> np.ndarray:
+    """Candidate coded values of factor j: its levels, or Lobatto points (+ knots, + a grid)."""
+    f = space.factors[j]
+    if f.is_discrete:
+        return f.coded_levels
+    deg = max(model.degree(j), 1)
+    pts = [lobatto(deg), [k for k in model.knots(j) if -1 < k < 1]]
+    if dense:
+        pts.append(np.linspace(-1, 1, 2 * deg + 3))
+    return np.unique(np.round(np.concatenate([np.asarray(p, float) for p in pts]), 12))
+
+
+def region(model: CodedModel, space: FactorSpace, seed: int = 0) -> Region:
+    """Region moments M_R and the point set searched for the largest prediction variance."""
+    rng = np.random.default_rng(seed)
+    cont = tuple(j for j, f in enumerate(space.factors) if not f.is_discrete)
+    if not space.constraints:
+        M_R = _box_moments(model, space)
+        method = "exact"
+    else:
+        U = space.sample(MOMENT_SAMPLES, rng)
+        F = model(U)
+        M_R = F.T @ F / len(U)
+        method = f"quasi-random (n={len(U)})"
+    per = [factor_points(model, space, j, dense=True) for j in range(space.k)]
+    while np.prod([len(p) for p in per], dtype=float) > 20000:
+        per = [
+            p if len(p) <= 3 else p[::2] if len(p) % 2 else np.unique(np.r_[p[::2], p[-1]])
+            for p in per
+        ]
+        if all(len(p) <= 3 for p in per):
+            break
+    pts = [space.grid(per), space.vertices()]
+    pts.append(space.sample(2048, rng))
+    search = np.unique(np.round(np.concatenate(pts), 12), axis=0)
+    return Region(M_R, method, search, cont)
+
+
+def _box_moments(model: CodedModel, space: FactorSpace) -> np.ndarray:
+    """Exact mean of f f' over the box (levels averaged for discrete factors).
+
+    Every term is a product of one-factor functions, so each moment is a product over the
+    factors of 1-D integrals of piecewise polynomials; Gauss-Legendre on each piece between
+    hinge knots integrates them exactly.
+    """
+    p = model.p
+    M = np.ones((p, p))
+    for j, f in enumerate(space.factors):
+        if f.is_discrete:
+            u = f.coded_levels
+            w = np.full(len(u), 1.0 / len(u))
+        else:
+            edges = np.unique(np.r_[-1.0, [k for k in model.knots(j) if -1 < k < 1], 1.0])
+            deg = 2 * model.degree(j)
+            x, wx = np.polynomial.legendre.leggauss(max(deg // 2 + 1, 2))
+            us, ws = [], []
+            for a, b in itertools.pairwise(edges):
+                us.append(0.5 * (b - a) * x + 0.5 * (a + b))
+                ws.append(0.5 * (b - a) * wx / 2.0)  # /2: mean over [-1, 1]
+            u, w = np.concatenate(us), np.concatenate(ws)
+        G = model.univariate(j, u)
+        M *= (G * w[:, None]).T @ G
+    return M
+
+
+# -- continuous D-optimum ------------------------------------------------------------------
+@dataclass(frozen=True)
+class ContinuousOptimum:
+    """The continuous D-optimal design on a candidate set: support, weights, log det M*."""
+
+    support: np.ndarray
+    weights: np.ndarray
+    logdet: float
+    gap: float  # equivalence-theorem bound: (det M_true* / det M*)^(1/p) <= 1 + gap
+
+
+def continuous_d_optimum(
+    F: np.ndarray, points: np.ndarray, *, tol: float = 1e-4, max_iter: int = 20000
+) -> ContinuousOptimum:
+    """Multiplicative algorithm w <- w d(u)/p with Harman-Pronzato elimination of points.
+
+    Stops when max d(u) / p - 1 < tol; then ln det M* - ln det M <= max d - p bounds the gap.
+    """
+    n, p = F.shape
+    keep = np.arange(n)
+    w = np.full(n, 1.0 / n)
+    d = np.zeros(n)
+    eps = np.inf
+    for it in range(max_iter):
+        Fk = F[keep]
+        M = (Fk * w[:, None]).T @ Fk
+        try:
+            L = np.linalg.cholesky(M)
+        except np.linalg.LinAlgError:
+            raise BadInput(
+                "the region cannot support the model: the information matrix is singular "
+                "(too few distinct levels for the model's powers?)"
+            ) from None
+        Z = np.linalg.solve(L, Fk.T)
+        d = np.sum(Z * Z, axis=0)
+        eps = d.max() / p - 1.0
+        if eps < tol:
+            break
+        w = w * d / p
+        if it % 10 == 9 and len(keep) > p:
+            # Harman & Pronzato (2007): u cannot carry weight in the optimum if d(u) < h p
+            h = 1 + eps / 2 - np.sqrt(eps * (4 + eps - 4 / p)) / 2
+            alive = d >= h * p
+            if alive.sum() >= p and not alive.all():
+                keep, w = keep[alive], w[alive]
+        w /= w.sum()
+    logdet = 2.0 * float(np.sum(np.log(np.diag(L))))
+    return ContinuousOptimum(points[keep], w, logdet, float(np.exp(max(eps, 0.0)) - 1.0))
+
+
+def d_optimum(
+    model: CodedModel, space: FactorSpace, extra: np.ndarray | None = None, seed: int = 0
+) -> ContinuousOptimum:
+    """The continuous D-optimum for ``model`` over the region of ``space``.
+
+    Candidates: the product of Lobatto points (levels for discrete factors), the vertices of
+    the constrained box, Sobol points where constraints cut the box, and ``extra`` points
+    (the exact design itself, so that its efficiency can never exceed 1).
+    """
+    per = [factor_points(model, space, j, dense=False) for j in range(space.k)]
+    pts = [space.grid(per)]
+    if space.constraints:
+        pts.append(space.vertices())
+        pts.append(space.sample(1024, np.random.default_rng(seed)))
+    if extra is not None and len(extra):
+        pts.append(np.atleast_2d(extra))
+    U = np.unique(np.round(np.concatenate(pts), 12), axis=0)
+    return continuous_d_optimum(model(U), U)
+
+
+# -- exact-design figures ------------------------------------------------------------------
+def information(F: np.ndarray) -> np.ndarray:
+    return F.T @ F
+
+
+def logdet_normalised(F: np.ndarray) -> float:
+    """ln det(X'X / N); -inf when singular."""
+    sign, ld = np.linalg.slogdet(F.T @ F / len(F))
+    return float(ld) if sign > 0 else -np.inf
+
+
+def max_prediction_variance(
+    model: CodedModel, space: FactorSpace, XtX_inv: np.ndarray, search: np.ndarray
+) -> tuple[float, np.ndarray]:
+    """max over the region of f(u)'(X'X)^-1 f(u), searched on ``search`` then polished.
+
+    The best few search points are refined by a bounded quasi-Newton search over the
+    continuous factors (discrete ones held at their level); a refined point counts only if it
+    is inside every constraint.
+    """
+    F = model(search)
+    v = np.einsum("ij,jk,ik->i", F, XtX_inv, F)
+    order = np.argsort(v)[::-1]
+    best, where = float(v[order[0]]), search[order[0]]
+    cont = [j for j, f in enumerate(space.factors) if not f.is_discrete]
+    if not cont:
+        return best, where
+    for i in order[:8]:
+        u0 = search[i].copy()
+
+        def neg(x, u0=u0):
+            u = u0.copy()
+            u[cont] = x
+            f = model(u[None, :])[0]
+            return -float(f @ XtX_inv @ f)
+
+        res = optimize.minimize(neg, u0[cont], method="L-BFGS-B", bounds=[(-1, 1)] * len(cont))
+        u = u0.copy()
+        u[cont] = res.x
+        if -res.fun > best and space.feasible(u[None, :])[0]:
+            best, where = float(-res.fun), u
+    return best, where
+
+
+def vifs(F: np.ndarray, model: CodedModel) -> dict[str, float]:
+    """Variance inflation factors of the non-constant terms.
+
+    With a constant in the model: VIF_j = [R^-1]_jj, R the correlation matrix of the centred
+    regressors (= 1 / (1 - R_j^2) of regressing term j on the others). Without one: the
+    uncentred form [(X'X)^-1]_jj x_j'x_j.
+    """
+    names = [str(t) for t in model.terms]
+    idx = [i for i, t in enumerate(model.terms) if not t.is_constant]
+    if not idx:
+        return {}
+    X = F[:, idx]
+    if model.has_constant:
+        Xc = X - X.mean(axis=0)
+        norm = np.sqrt(np.sum(Xc**2, axis=0))
+        if np.any(norm < 1e-12):
+            return {names[i]: float("inf") for i in idx}
+        R = (Xc / norm).T @ (Xc / norm)
+    else:
+        norm = np.sqrt(np.sum(X**2, axis=0))
+        R = (X / norm).T @ (X / norm)
+    try:
+        Rinv = np.linalg.inv(R)
+    except np.linalg.LinAlgError:
+        return {names[i]: float("inf") for i in idx}
+    return {names[i]: float(Rinv[n, n]) for n, i in enumerate(idx)}
+
+
+def condition_number(F: np.ndarray) -> float:
+    """cond(X S), S scaling each column to unit length (Belsley, Kuh & Welsch)."""
+    norm = np.sqrt(np.sum(F**2, axis=0))
+    norm[norm == 0] = 1.0
+    s = np.linalg.svd(F / norm, compute_uv=False)
+    return float(s[0] / s[-1]) if s[-1] > 0 else float("inf")
+
+
+def distinct_points(U: np.ndarray) -> int:
+    return int(len(np.unique(np.round(U, 9), axis=0)))
+
+
+def term_spans(model: CodedModel, search: np.ndarray) -> np.ndarray:
+    """max - min of each term over the region (the change a unit coefficient produces)."""
+    F = model(search)
+    return F.max(axis=0) - F.min(axis=0)
+
+
+def power_table(
+    XtX_inv: np.ndarray,
+    n_runs: int,
+    spans: np.ndarray,
+    terms: list[str],
+    effect: float,
+    sigma: float,
+    alpha: float = 0.05,
+    target: float = 0.8,
+) -> dict[str, Any]:
+    """Power of the two-sided t test of each coefficient for a given effect.
+
+    ``effect`` is the change in the response, across the region, that a term must be found
+    to make: coefficient beta = effect / span(term). With c = [(X'X)^-1]_jj the noncentrality
+    is delta = beta / (sigma sqrt(c)) and the power P(|T| > t_{1-alpha/2, nu}) for T ~
+    noncentral t(nu = N - p, delta) (a z test with sigma known when nu = 0).
+    ``runs_needed`` is the smallest N', replicating this design's proportions (c scales as
+    N / N'), at which every term reaches ``target``.
+    """
+    p = len(terms)
+    c = np.diag(XtX_inv)
+
+    def powers(n: int) -> np.ndarray:
+        scale = n_runs / n
+        out = np.zeros(p)
+        nu = n - p
+        for j in range(p):
+            if spans[j] <= 0:
+                out[j] = np.nan
+                continue
+            delta = effect / spans[j] / (sigma * np.sqrt(c[j] * scale))
+            if nu > 0:
+                tc = stats.t.ppf(1 - alpha / 2, nu)
+                out[j] = stats.nct.sf(tc, nu, delta) + stats.nct.cdf(-tc, nu, delta)
+            else:
+                zc = stats.norm.ppf(1 - alpha / 2)
+                out[j] = stats.norm.sf(zc - delta) + stats.norm.cdf(-zc - delta)
+        return out
+
+    pw = powers(n_runs)
+    finite = pw[np.isfinite(pw)]
+    needed = None
+    for n in range(p + 1, 100 * max(n_runs, p) + 1):
+        q = powers(n)
+        if np.all(q[np.isfinite(q)] >= target):
+            needed = n
+            break
+    return {
+        "effect": effect,
+        "sigma": sigma,
+        "alpha": alpha,
+        "target": target,
+        "df": n_runs - p,
+        "by_term": {
+            t: (None if not np.isfinite(v) else float(v)) for t, v in zip(terms, pw, strict=True)
+        },
+        "min": float(finite.min()) if finite.size else None,
+        "runs_needed": needed,
+    }
+
+
+def figures(
+    model: CodedModel,
+    space: FactorSpace,
+    U: np.ndarray,
+    *,
+    reg: Region | None = None,
+    power: dict[str, float] | None = None,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """Every figure of merit of the coded runs ``U`` (n, k) for ``model``."""
+    n, p = len(U), model.p
+    if n < p:
+        raise BadInput(f"design: {n} runs are fewer than the {p} model parameters")
+    F = model(U)
+    XtX = F.T @ F
+    rank = np.linalg.matrix_rank(F)
+    if rank < p:
+        raise BadInput(
+            f"design: the matrix cannot estimate the model (rank {rank} of {p} terms); "
+            "add runs, levels or centre points"
+        )
+    XtX_inv = np.linalg.inv(XtX)
+    reg = reg or region(model, space, seed)
+    opt = d_optimum(model, space, extra=U, seed=seed)
+    ld = logdet_normalised(F)
+    d_eff = float(np.exp((ld - opt.logdet) / p))
+    vmax, where = max_prediction_variance(model, space, XtX_inv, np.vstack([reg.search, U]))
+    v = vifs(F, model)
+    n_distinct = distinct_points(U)
+    out: dict[str, Any] = {
+        "n_runs": n,
+        "n_parameters": p,
+        "d_efficiency": d_eff,
+        "d_criterion": float(np.exp(ld / p)),
+        "d_optimum": float(np.exp(opt.logdet / p)),
+        "d_optimum_gap": opt.gap,
+        "g_efficiency": float(p / (n * vmax)),
+        "max_prediction_variance": float(vmax),
+        "max_variance_at": [float(x) for x in where],
+        "i_criterion": float(np.trace(XtX_inv @ reg.moments)),
+        "i_moments": reg.moments_method,
+        "a_criterion": float(np.trace(XtX_inv)),
+        "max_vif": float(max(v.values())) if v else 1.0,
+        "vif": v,
+        "condition_number": condition_number(F),
+        "df_pure_error": n - n_distinct,
+        "df_lack_of_fit": n_distinct - p,
+        "df_residual": n - p,
+    }
+    if power:
+        out["power"] = power_table(
+            XtX_inv, n, term_spans(model, reg.search), [str(t) for t in model.terms], **power
+        )
+    return out
+
+
+def sobol_unit(n: int, k: int, rng: np.random.Generator) -> np.ndarray:
+    return qmc.Sobol(k, scramble=True, seed=rng).random(n)
