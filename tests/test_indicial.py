@@ -44,7 +44,7 @@ def test_simulate_matches_an_adaptive_ode_solution_of_the_state():
         return [-(9 - 0.2 * a_) * x[0] + (0.012 + 0.0006 * a_) * 5 * om * np.cos(om * tt)]
 
     x = solve_ivp(rhs, (0, t[-1]), [0.0], t_eval=t, rtol=1e-11, atol=1e-13).y[0]
-    static = 0.1 + 0.09 * al - 0.002 * al**2 + LV * 5.0 * np.deg2rad(ad)
+    static = 0.1 + 0.09 * al - 0.002 * al**2 + LV * 0.09 * ad
     C = simulate(m, al, ad, ad, t)
     amplitude = np.max(np.abs(x))
     assert np.max(np.abs(C - (static - x))) < 1e-3 * amplitude

@@ -2,7 +2,7 @@
 the analytic input), for the indicial tests. No tests here.
 
 Truth (units as in CONVENTIONS): C_static = 0.1 + 0.09 alpha - 0.002 alpha^2 (alpha deg),
-C_q = 5 /rad, a(alpha) = 0.012 + 0.0006 alpha (1/deg), b(alpha) = 9 - 0.2 alpha (1/s),
+C_q = 0.09 /deg (q in deg/s), a(alpha) = 0.012 + 0.0006 alpha (1/deg), b(alpha) = 9 - 0.2 alpha (1/s),
 l = 0.25 m, V = 10 m/s (l/V = 0.025 s, so k = 0.025 omega).
 """
 
@@ -19,7 +19,7 @@ LV = L_REF / V_REF
 RATE = 200.0  # Hz
 TRUTH = {
     "static": {"terms": ["1", "alpha", "alpha^2"], "coefficients": [0.1, 0.09, -0.002]},
-    "q": {"terms": ["1"], "coefficients": [5.0]},
+    "q": {"terms": ["1"], "coefficients": [0.09]},
     "a": {"terms": ["1", "alpha"], "coefficients": [0.012, 0.0006]},
     "b": {"terms": ["1", "alpha"], "coefficients": [9.0, -0.2]},
 }
@@ -88,7 +88,7 @@ def _clean(spec):
 
     sol = solve_ivp(rhs, (0.0, t[-1]), [0.0], t_eval=t, rtol=1e-10, atol=1e-12, max_step=0.01)
     al, ad = alpha_fn(t)
-    C = _poly("static", al) + LV * _poly("q", al) * np.deg2rad(ad) - sol.y[0]
+    C = _poly("static", al) + LV * _poly("q", al) * ad - sol.y[0]
     return t, al, ad, C, attrs
 
 

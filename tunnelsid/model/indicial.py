@@ -2,14 +2,14 @@
 
 The model (seed Eq. 4, 5, 31-33; CONVENTIONS "Indicial model JSON")::
 
-    C(t)  = C_static(alpha) + (l/V) C_q(alpha) q_rad(t) - x(t)
+    C(t)  = C_static(alpha) + (l/V) C_q(alpha) q(t) - x(t)
     x_dot = -b(alpha) x + a(alpha) alpha_dot,        x = 0 at the start of each run
 
 which is the convolution ``- int a(alpha) exp(-b(alpha)(t - tau)) alpha_dot(tau) dtau`` in
 state form. Units inside the equations: alpha in deg, alpha_dot in deg/s, so ``a`` is in
-1/deg and ``b`` in 1/s; the pitch rate enters the damping term in **rad/s**
-(``q_rad = q * pi/180``, q given in deg/s as in every data file), so ``C_q`` is per radian
-of ``q l / V`` (with l = c/2 that is the usual C_q per q_hat). A positive ``a`` is a
+1/deg and ``b`` in 1/s; the pitch rate q enters in deg/s too, as in every data file and in
+the simulated tunnel's truth, so ``(l/V) q`` is in deg and ``C_q`` is **per deg** of
+``q l / V`` (multiply by 180/pi for the textbook per-radian C_q). A positive ``a`` is a
 deficiency: the response lags and falls short of the static value while alpha rises.
 
 Every polynomial (C_static, C_q, a, b) is a list of tunnelsid terms, normally in alpha.
@@ -54,10 +54,10 @@ PARTS = ("static", "q", "a", "b")
 UNITS = {
     "alpha": "deg",
     "alpha_dot": "deg/s",
-    "q": "deg/s in data; rad/s inside (l/V) C_q q",
+    "q": "deg/s",
     "a": "1/deg",
     "b": "1/s",
-    "C_q": "1/rad (per q l/V)",
+    "C_q": "1/deg (per deg of q l/V)",
     "l": "m",
     "V": "m/s",
 }
@@ -365,7 +365,7 @@ class IndicialModel:
     def to_xarray(self, alpha_grid: Sequence[float] | np.ndarray, **fixed: float) -> xr.Dataset:
         """a, b, C_q and C_static on an alpha grid with standard errors, for the database.
 
-        Variables ``<R>_a`` (1/deg), ``<R>_b`` (1/s), ``<R>_q`` (1/rad), ``<R>_static`` and their
+        Variables ``<R>_a`` (1/deg), ``<R>_b`` (1/s), ``<R>_q`` (1/deg), ``<R>_static`` and their
         ``_std`` (from the coloured covariance, x' Cov x per grid point; 0 for a part that was
         not identified). Other term variables take the values in ``fixed``.
         """
@@ -378,7 +378,7 @@ class IndicialModel:
             raise BadInput(f"to_xarray: give a value for {missing[0]!r} (a model term needs it)")
         R = self.response
         names = {"a": "a", "b": "b", "q": "q", "static": "static"}
-        units = {"a": "1/deg", "b": "1/s", "q": "1/rad", "static": "1"}
+        units = {"a": "1/deg", "b": "1/s", "q": "1/deg", "static": "1"}
         long = {
             "a": "indicial amplitude a(alpha)",
             "b": "indicial decay rate b(alpha)",
@@ -413,7 +413,7 @@ class IndicialModel:
                 "kind": "indicial",
                 "l": self.l,
                 "V": self.V,
-                "model": "C = C_static(alpha) + (l/V) C_q(alpha) q_rad - x;"
+                "model": "C = C_static(alpha) + (l/V) C_q(alpha) q - x;"
                 " x_dot = -b(alpha) x + a(alpha) alpha_dot",
                 "indicial_json": json.dumps(self.to_json(), allow_nan=False),
             }
@@ -504,7 +504,7 @@ class IndicialModel:
         lines = [
             f"Indicial model for {self.response}: {self.n_runs} runs, {self.n_samples} samples"
             f" (l = {self.l:g} m, V = {self.V:g} m/s)",
-            "  C = C_static(alpha) + (l/V) C_q(alpha) q[rad/s] - x,"
+            "  C = C_static(alpha) + (l/V) C_q(alpha) q[deg/s] - x,"
             "  x_dot = -b(alpha) x + a(alpha) alpha_dot[deg/s]",
             f"  rms fit {self.rms_fit:.4g}"
             + (
@@ -532,7 +532,7 @@ class IndicialModel:
                 )
             if not p.terms:
                 lines.append(f"  {label[part]:<10}{'(none)':<16}")
-        lines.append("  units: a 1/deg, b 1/s, C_q 1/rad; std errors from coloured residuals")
+        lines.append("  units: a 1/deg, b 1/s, C_q 1/deg; std errors from coloured residuals")
         return "\n".join(lines)
 
     def __str__(self) -> str:
@@ -618,7 +618,7 @@ def simulate(
     if n >= 2 and np.any(np.diff(t) <= 0):
         raise BadInput("simulate: t must be strictly increasing")
     lv = model.l / model.V if l_over_V is None else float(l_over_V)
-    y = model.static.evaluate(cols, n) + lv * DEG * cols["q"] * model.q.evaluate(cols, n)
+    y = model.static.evaluate(cols, n) + lv * cols["q"] * model.q.evaluate(cols, n)
     if model.a.terms and n >= 2:
         mid = {k: 0.5 * (v[:-1] + v[1:]) for k, v in cols.items()}
         b = model.b.evaluate(mid, n - 1)
@@ -633,7 +633,7 @@ def simulate(
 
 @dataclass
 class _RunTerms:
-    """Per-run regressors: static X_s (n, ps), damping Q (n, pq) = (l/V) q_rad X_q,
+    """Per-run regressors: static X_s (n, ps), damping Q (n, pq) = (l/V) q X_q,
     lag inputs U (pa, n) = X_a alpha_dot, b terms at mid-interval Xb (n-1, pb), h."""
 
     y: np.ndarray
@@ -659,7 +659,7 @@ def _run_terms(
         y=cols[response],
         static=fixed_static(run) if fixed_static else np.zeros(n),
         Xs=X(s_terms, cols, n),
-        Q=X(q_terms, cols, n) * (run.l_over_V * DEG * cols["q"])[:, None],
+        Q=X(q_terms, cols, n) * (run.l_over_V * cols["q"])[:, None],
         U=(X(a_terms, cols, n) * cols["alpha_dot"][:, None]).T,
         Xb=X(b_terms, mid, n - 1),
         h=np.diff(run.time),
@@ -1050,7 +1050,9 @@ def _output_error(rts, theta, sizes, max_iterations, tolerance):
 def quasi_steady(data: Any, response: str, **options: Any) -> IndicialModel:
     """The quasi-steady model ``C_static(alpha) + (l/V) C_q(alpha) q`` (no lag state)."""
     options = {**options, "a_terms": [], "b_terms": None}
-    return identify(data, response, **options)
+    model = identify(data, response, **options)
+    model.info["method"] = "quasi-steady: stepwise least squares, no lag state"
+    return model
 
 
 def as_frame(runs: Sequence[DynamicRun]) -> pd.DataFrame:
