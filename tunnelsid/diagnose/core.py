@@ -26,6 +26,7 @@ from .. import data as tsdata
 from ..errors import BadInput
 from ..model.linear import Model, fit_terms
 from ..terms import Term, format_number, parse_terms, term_variables
+from .derived import derive_columns
 from .search import Searcher, build_families, column_roles, describe, nice_step
 
 
@@ -252,7 +253,7 @@ def diagnose(
     model = as_model(model)
     if not 0 < level < 1:
         raise BadInput(f"level {level!r}: expected a probability between 0 and 1")
-    frame = as_frame(data)
+    frame, lags = derive_columns(as_frame(data), model.variables, names=model.variables)
     resp = model.response
     if resp not in frame.columns:
         raise BadInput(f"data has no column {resp!r} (the model's response)")
@@ -277,13 +278,14 @@ def diagnose(
     resid_var = searcher.rss0 / (n - p0) if n > p0 else float(np.var(y))
     sigma_max2 = noise2 if noise2 is not None else resid_var
 
-    families = build_families(frame, resp, model.terms, exclude=exclude, knots=knots)
+    families = build_families(frame, resp, model.terms, exclude=exclude, knots=knots, lags=lags)
     m = max(sum(len(f.groups) for f in families), 1)
     results = [r for r in (searcher.search(f, sigma_max2) for f in families) if r is not None]
     suggestions = _rank(frame, model, searcher, results, m, level, sigma_max2)[:max_suggestions]
 
     factors = list(model.variables)
-    roles = column_roles(frame, resp, factors, exclude)
+    lag_cols = [c for cols in lags.values() for c in cols]
+    roles = column_roles(frame, resp, factors, list(exclude) + lag_cols)
     covariates = list(dict.fromkeys(roles["numeric"] + roles["sweep"] + roles["category"]))
     worst = worst_regions(
         frame, residuals, factors, noise if noise is not None else math.sqrt(resid_var), level
@@ -572,6 +574,15 @@ def expand_additions(
             if diagnosis is None:
                 diagnosis = diagnose(data, model)
             terms = diagnosis.suggestion(item).terms
+            frame = frame if frame is not None else as_frame(data)
+            derived = [v for v in term_variables(terms) if v not in frame.columns]
+            if derived:
+                raise BadInput(
+                    f"--add {item!r}: its terms use {', '.join(derived)}, derived from the time"
+                    " histories and not in the data; add the columns with"
+                    " tunnelsid.diagnose.derive_columns(data, names=[...]) or use"
+                    " Diagnosis.add"
+                )
         for t in terms:
             if t not in model.terms and t not in out:
                 out.append(t)

@@ -217,3 +217,15 @@ def with_interactions(explanation: str, modifier: str, factors: Sequence[str]) -
     if not others:
         return explanation
     return explanation + f"; it also changes the {', '.join(others)} effect with {modifier}"
+
+
+def lag(rate_var: str, lags_ms: Sequence[int]) -> tuple[str, str]:
+    """An unsteady lag found through lag states of a rate (``alpha_dot_lag125ms``)."""
+    if not lags_ms:
+        return covariate(rate_var)
+    ms = lags_ms[0]
+    return (
+        f"unsteady lag: {rate_var} history",
+        f"the flow lags the motion: the response follows {rate_var} through a first-order lag"
+        f" of about {ms} ms (indicial decay b = {1000.0 / ms:.3g} 1/s)",
+    )

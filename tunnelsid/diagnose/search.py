@@ -26,6 +26,7 @@ own data with no added columns.
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -169,8 +170,13 @@ def build_families(
     *,
     exclude: Sequence[str] = (),
     knots: int = 40,
+    lags: dict[str, list[str]] | None = None,
 ) -> list[Family]:
-    """Every candidate family for the data and the model (see the module doc)."""
+    """Every candidate family for the data and the model (see the module doc).
+
+    ``lags`` maps a rate column (``alpha_dot``) to its lag-state columns
+    (tunnelsid.diagnose.derived); each becomes an "unsteady lag" family.
+    """
     base = list(base_terms)
     have = set(base)
     model_vars = term_variables(base)
@@ -216,7 +222,9 @@ def build_families(
         if scan:
             fams.append(Family("break", (x,), scan, max_groups=2))
 
-    roles = column_roles(frame, response, model_vars, exclude)
+    lags = lags or {}
+    lag_cols = [c for cols in lags.values() for c in cols]
+    roles = column_roles(frame, response, model_vars, list(exclude) + lag_cols)
     for v in roles["numeric"]:
         vt = parse_term(v)
         groups = [(vt,)]
@@ -243,6 +251,12 @@ def build_families(
         basis = level_basis(v, levels)
         groups = [basis] + [tuple(b * t for b in basis) for t in nonconst]
         fams.append(Family("category", (v,), groups, max_groups=2))
+    plain = [parse_term(x) for x in model_vars]
+    for xd, cols in lags.items():
+        zs = [parse_term(c) for c in cols if c not in exclude]
+        groups = [(z,) for z in zs] + [(z * x,) for z in zs for x in plain]
+        if groups:
+            fams.append(Family("lag", (xd,), groups, max_groups=3))
     return fams
 
 
@@ -336,13 +350,20 @@ class Searcher:
 
     # greedy family search ----------------------------------------------------------------
     def search(self, family: Family, sigma_max2: float) -> Result | None:
-        """Greedy forward selection of the family's groups with PSE stopping."""
+        """Greedy forward selection of the family's groups with PSE stopping.
+
+        Step 1 uses ``sigma_max2`` (the same for every family); later steps re-estimate the
+        noise variance with the chosen terms in (pure error adjusted for them, else the
+        residual mean square), since a covariate effect inflates the first estimate.
+        """
         n = self.n
         Q, r = self.Q0, self.r0
         rss, p = self.rss0, self.p0
-        pse = rss / n + 2.0 * sigma_max2 * p / n
         chosen: list[tuple[Term, ...]] = []
         for _step in range(family.max_groups):
+            extra = [t for g in chosen for t in g]
+            s2 = sigma_max2 if not chosen else self.noise_var(extra, rss, p)
+            pse = rss / n + 2.0 * s2 * p / n
             best = None
             for g in family.groups:
                 if g in chosen:
@@ -351,28 +372,101 @@ class Searcher:
                 if Zq is None:
                     continue
                 q = Zq.shape[1]
-                new_pse = (rss - red) / n + 2.0 * sigma_max2 * (p + q) / n
+                new_pse = (rss - red) / n + 2.0 * s2 * (p + q) / n
                 if best is None or new_pse < best[0]:
                     best = (new_pse, red, g, Zq)
             if best is None:
                 break
             new_pse, red, g, Zq = best
             if family.kind in ("break", "sweep") and len(g) == 1:
-                g, red, Zq, new_pse = self._refine_knot(
-                    Q, r, g, red, Zq, new_pse, rss, p, sigma_max2
-                )
+                g, red, Zq, new_pse = self._refine_knot(Q, r, g, red, Zq, new_pse, rss, p, s2)
             q = Zq.shape[1]
-            den = self.s2_pe0 if self.s2_pe0 is not None else (rss - red) / max(n - p - q, 1)
+            den = self.noise_var(extra + list(g), rss - red, p + q)
             if new_pse >= pse or den <= 0 or (red / q) / den < self.f_enter:
                 break
             chosen.append(g)
             Q = np.column_stack([Q, Zq])
             r = r - Zq @ (Zq.T @ r)
-            rss, p, pse = float(r @ r), p + q, new_pse
+            rss, p = float(r @ r), p + q
         if not chosen:
             return None
+        if family.kind in ("break", "sweep"):
+            chosen = self._polish(chosen)
         terms = list(dict.fromkeys(t for g in chosen for t in g))
-        return self.test(family, terms, rss, p - self.p0)
+        rss = self._rss(terms)
+        return self.test(family, terms, rss, len(terms))
+
+    def _rss(self, extra: Sequence[Term]) -> float:
+        Qb, _ = _orth(self.columns(list(self.base) + list(extra)))
+        r = self.y - Qb @ (Qb.T @ self.y)
+        return float(r @ r)
+
+    def _polish(self, chosen: list[tuple[Term, ...]]) -> list[tuple[Term, ...]]:
+        """Move each hinge knot to its best place given the other chosen groups
+        (coordinate descent over the knot grid, then a fine local grid), then drop the
+        groups whose F-to-remove falls below ``f_enter``."""
+        chosen = list(chosen)
+        for _pass in range(3):
+            changed = False
+            for i, g in enumerate(chosen):
+                if len(g) != 1 or _single_hinge(g[0]) is None:
+                    continue
+                others = [t for j, h in enumerate(chosen) if j != i for t in h]
+                Qb, _ = _orth(self.columns(list(self.base) + others))
+                rb = self.y - Qb @ (Qb.T @ self.y)
+                best_red, _ = self._reduction(Qb, rb, g)
+                best = g
+                h = _single_hinge(g[0])
+                xv = self.frame[h.var].to_numpy(dtype=float)
+                coarse = knot_grid(xv)
+                for knots in (coarse, None):
+                    if knots is None:  # fine grid around the best coarse knot
+                        hb = _single_hinge(best[0])
+                        step = nice_step(float(np.ptp(xv)), 40)
+                        fine = nice_step(float(np.ptp(xv)), 200)
+                        knots = (
+                            np.round(
+                                np.arange(hb.knot - step, hb.knot + step + fine / 2, fine) / fine
+                            )
+                            * fine
+                        )
+                    for c in knots:
+                        if np.sum(xv < c) < 3 or np.sum(xv > c) < 3:
+                            continue
+                        cand = (_with_knot(g[0], float(c)),)
+                        if cand in chosen:
+                            continue
+                        red, Zq = self._reduction(Qb, rb, cand)
+                        if Zq is not None and red > best_red * (1 + 1e-9) + 1e-300:
+                            best_red, best = red, cand
+                if best != g:
+                    chosen[i] = best
+                    changed = True
+            if not changed:
+                break
+        chosen = list(dict.fromkeys(chosen))
+        while len(chosen) > 1:
+            terms = [t for g in chosen for t in g]
+            rss = self._rss(terms)
+            s2 = self.noise_var(terms, rss, self.p0 + len(terms))
+            weakest = min(
+                range(len(chosen)),
+                key=lambda i: self._rss([t for j, g in enumerate(chosen) if j != i for t in g]),
+            )
+            rest = [t for j, g in enumerate(chosen) if j != weakest for t in g]
+            F = (self._rss(rest) - rss) / len(chosen[weakest]) / s2 if s2 > 0 else np.inf
+            if F >= self.f_enter:
+                break
+            chosen.pop(weakest)
+        return chosen
+
+    def noise_var(self, extra: Sequence[Term], rss: float, p: int) -> float:
+        """Noise variance with ``extra`` terms in the model: pure error adjusted for the
+        covariate terms where replicates allow, else the residual mean square RSS/(N-p)."""
+        ss, df = self.pure_error(self.base, extra)
+        if df >= self.min_df_pe and ss > 0:
+            return ss / df
+        return rss / max(self.n - p, 1)
 
     def _reduction(
         self, Q: np.ndarray, r: np.ndarray, group: Sequence[Term]
@@ -465,6 +559,18 @@ class Searcher:
         )
 
 
+def _single_hinge(term: Term) -> Factor | None:
+    hinges = [f for f in term.factors if f.is_hinge]
+    return hinges[0] if len(hinges) == 1 else None
+
+
+def _with_knot(term: Term, knot: float) -> Term:
+    """The same term with its one hinge moved to ``knot``."""
+    h = _single_hinge(term)
+    others = Term(tuple(f for f in term.factors if f is not h))
+    return others * Term((Factor(h.var, h.power, round(knot, 12), h.direction),))
+
+
 def _orth(Z: np.ndarray, reference: np.ndarray | None = None) -> tuple[np.ndarray, int]:
     """Orthonormal basis of the columns of Z that are not (numerically) zero.
 
@@ -496,6 +602,9 @@ def describe(result: Result) -> tuple[str, str]:
         return effects.interaction(*fam.variables)
     if fam.kind == "break":
         return effects.break_in(fam.variables[0], result.knot if result.knot is not None else 0)
+    if fam.kind == "lag":
+        lag_ms = [int(m.group(1)) for v in tvars if (m := re.search(r"_lag(\d+)ms$", v))]
+        return effects.lag(fam.variables[0], lag_ms)
     v = fam.variables[0]
     if fam.kind == "sweep":
         name, why = effects.sweep(result.knot_var, result.knot)

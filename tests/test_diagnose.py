@@ -1,0 +1,253 @@
+"""Diagnosis acceptance: each kind of missing effect is found, named and fixed; noise is not.
+
+Every case simulates a tunnel test (seeded): a designed matrix with replicates and
+randomised run order (or up/down sweeps, or dynamic oscillation runs), a truth holding one
+effect that the starting model lacks, and Gaussian noise of known sigma. The acceptance rule
+of issue 7: the starting model's rms is more than 2 sigma, the top suggestion involves the
+right variables, and after adding it the rms residual is within 20 % of sigma.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from tunnelsid.diagnose import diagnose
+from tunnelsid.model import fit_terms
+
+ALPHA = np.arange(-4.0, 20.1, 2.0)
+BETA = np.array([-10.0, -5.0, 0.0, 5.0, 10.0])
+
+
+def static_matrix(seed: int, reps: int = 2) -> tuple[pd.DataFrame, np.random.Generator]:
+    """alpha x beta grid, a third of the points replicated ``reps`` more times, shuffled.
+
+    Recorded alongside: run order, time (30 s per point), a measured qbar and a balance
+    temperature (covariates that play no part unless a case says so), four blocks in time.
+    """
+    rng = np.random.default_rng(seed)
+    A, B = np.meshgrid(ALPHA, BETA, indexing="ij")
+    grid = pd.DataFrame({"alpha": A.ravel(), "beta": B.ravel()})
+    rep = grid.sample(n=len(grid) // 3, random_state=seed)
+    df = pd.concat([grid] + [rep] * reps, ignore_index=True)
+    df = df.sample(frac=1.0, random_state=seed + 1).reset_index(drop=True)
+    n = len(df)
+    df["run_order"] = np.arange(n)
+    df["time"] = 30.0 * df["run_order"]
+    df["block"] = 1 + (df["run_order"] * 4) // n
+    df["qbar"] = 2000.0 + rng.normal(0.0, 15.0, n)
+    df["T_balance"] = 20.0 + rng.normal(0.0, 0.5, n)
+    return df, rng
+
+
+def check_found_and_fixed(df, response, start_terms, sigma, expected_vars, **kw):
+    """The acceptance rule; returns the diagnosis and the improved model for more checks.
+
+    A variable matches an expected one by name, or as a state derived from it
+    (``alpha_dot_lag125ms`` is derived from ``alpha_dot``).
+    """
+    start = fit_terms(df, response, start_terms)
+    assert start.rms_fit > 2.0 * sigma, "the case must start more than 2x above the noise"
+    d = diagnose(df, start, **kw)
+    top = d.suggestions[0]
+    assert top.significant, d.summary()
+
+    def matches(v, e):
+        return v == e or v.startswith(e + "_lag")
+
+    for e in expected_vars:
+        assert any(matches(v, e) for v in top.variables), d.summary()
+    for v in top.variables:
+        assert v in start.variables or any(matches(v, e) for e in expected_vars), d.summary()
+    better = d.add(top.id)
+    # rms_fit of the right model is sigma * sqrt((N - p) / N) < sigma; 20 % is the rule
+    assert better.rms_fit < 1.2 * sigma, d.summary()
+    assert top.rms_after == pytest.approx(better.rms_fit, rel=1e-9)
+    return d, better
+
+
+def test_interaction_sideslip_alpha_coupling_is_found_and_named():
+    df, rng = static_matrix(11)
+    sigma = 2e-4
+    a, b = df["alpha"], df["beta"]
+    df["Cl"] = 5e-4 - 1.2e-3 * b - 5e-5 * a * b + rng.normal(0, sigma, len(df))
+    d, better = check_found_and_fixed(df, "Cl", ["1", "alpha", "beta"], sigma, {"alpha", "beta"})
+    top = d.suggestions[0]
+    assert top.effect == "sideslip/alpha coupling"
+    assert "alpha*beta" in [str(t) for t in top.terms]
+    # replicates give the noise: SS_pe / sigma^2 ~ chi2(df_pe); 4 sd of chi2 is about
+    # 4 * sqrt(2 / df_pe) in relative variance, halved for sigma
+    df_pe = d.lack_of_fit["df_pe"]
+    assert d.noise_sigma == pytest.approx(sigma, rel=2.0 * np.sqrt(2.0 / df_pe))
+    assert d.lack_of_fit["p"] < 1e-6
+    # the worst regions sit at the corners where alpha*beta is largest
+    assert d.worst and {"alpha", "beta"} & set(d.worst[0]["where"])
+
+
+def test_stall_break_is_found_near_its_angle():
+    df, rng = static_matrix(12)
+    sigma = 2e-3
+    a = df["alpha"]
+    df["CL"] = (
+        0.2
+        + 0.085 * a
+        - 4e-4 * a**2
+        - 0.02 * np.maximum(a - 14.0, 0) ** 2
+        + rng.normal(0, sigma, len(df))
+    )
+    d, better = check_found_and_fixed(df, "CL", ["1", "alpha", "alpha^2"], sigma, {"alpha"})
+    top = d.suggestions[0]
+    assert top.kind == "break"
+    assert top.effect.startswith("stall break near alpha =")
+    # data every 2 deg: the knot is located to better than one spacing
+    assert abs(top.knot - 14.0) < 2.0
+    assert "break" in d.statement or "stall" in d.statement
+
+
+def test_omitted_dynamic_pressure_is_found():
+    df, rng = static_matrix(13)
+    sigma = 2e-3
+    n = len(df)
+    df["qbar"] = np.where(rng.random(n) < 0.5, 1200.0, 2800.0) + rng.normal(0, 10.0, n)
+    a = df["alpha"]
+    base = 0.2 + 0.085 * a - 1.5e-3 * a**2
+    df["CL"] = base * (1.0 + 1.2e-4 * (df["qbar"] - 2000.0)) + rng.normal(0, sigma, n)
+    d, _ = check_found_and_fixed(df, "CL", ["1", "alpha", "alpha^2"], sigma, {"qbar"})
+    assert d.suggestions[0].effect == "dynamic-pressure dependence"
+
+
+def test_omitted_balance_temperature_is_found():
+    df, rng = static_matrix(14)
+    sigma = 5e-4
+    n = len(df)
+    df["T_balance"] = 15.0 + 10.0 * rng.random(n)
+    a = df["alpha"]
+    df["Cm"] = 0.02 - 0.01 * a + 4e-4 * (df["T_balance"] - 20.0) + rng.normal(0, sigma, n)
+    d, _ = check_found_and_fixed(df, "Cm", ["1", "alpha"], sigma, {"T_balance"})
+    assert d.suggestions[0].effect == "temperature dependence"
+
+
+def test_drift_with_time_under_randomised_order_is_found():
+    df, rng = static_matrix(15)
+    sigma = 1e-3
+    a, b = df["alpha"], df["beta"]
+    df["Cm"] = (
+        0.02 - 0.01 * a - 2e-4 * a**2 + 1e-4 * b + 3e-6 * df["time"] + rng.normal(0, sigma, len(df))
+    )
+    terms = ["1", "alpha", "alpha^2", "beta"]
+    d, better = check_found_and_fixed(df, "Cm", terms, sigma, {"time"}, exclude=["T_balance"])
+    assert d.suggestions[0].effect == "drift with time"
+    # with the drift in the model, the noise from replicates drops to the true sigma
+    assert better.noise_sigma < 1.3 * sigma
+    assert d.noise_sigma > better.noise_sigma
+
+
+def sweep_runs(seed: int, cycles: int = 2) -> tuple[pd.DataFrame, np.random.Generator]:
+    """Alpha swept up then down in 1-deg steps, ``cycles`` times, beta 0."""
+    rng = np.random.default_rng(seed)
+    up = np.arange(-4.0, 20.1, 1.0)
+    rows = []
+    for c in range(cycles):
+        for direction, values in ((1, up), (-1, up[::-1])):
+            for v in values:
+                rows.append({"alpha": v, "sweep": direction, "run": 2 * c + (direction < 0) + 1})
+    df = pd.DataFrame(rows)
+    df["time"] = 20.0 * np.arange(len(df))
+    return df, rng
+
+
+def test_sweep_direction_hysteresis_is_found():
+    df, rng = sweep_runs(16)
+    sigma = 2e-3
+    a, s = df["alpha"], df["sweep"]
+    loop = np.clip(a - 12.0, 0.0, 3.0)  # the loop opens at 12 deg and is full above 15 deg
+    df["CL"] = 0.2 + 0.085 * a - 2.5e-3 * a**2 + 0.012 * s * loop + rng.normal(0, sigma, len(df))
+    d, _ = check_found_and_fixed(df, "CL", ["1", "alpha", "alpha^2"], sigma, {"sweep"})
+    assert d.suggestions[0].effect == "sweep-direction hysteresis"
+
+
+def test_block_offset_is_found():
+    df, rng = static_matrix(17)
+    sigma = 1e-3
+    a = df["alpha"]
+    offsets = {1: 0.0, 2: 4e-3, 3: -3e-3, 4: 5e-3}
+    df["Cm"] = (
+        0.02 - 0.01 * a - 2e-4 * a**2 + df["block"].map(offsets) + rng.normal(0, sigma, len(df))
+    )
+    d, better = check_found_and_fixed(df, "Cm", ["1", "alpha", "alpha^2"], sigma, {"block"})
+    top = d.suggestions[0]
+    assert top.effect.startswith("block offset")
+    assert len(top.terms) == 3  # four levels: three offsets relative to the constant
+    # the fitted offsets at the block levels recover the truth within a few sigma/sqrt(n_b)
+    levels = pd.DataFrame({"alpha": 0.0, "block": [1.0, 2.0, 3.0, 4.0]})
+    shift = better.predict(levels) - better.predict(levels.iloc[[0] * 4])
+    n_b = len(df) / 4
+    assert shift == pytest.approx([0, 4e-3, -3e-3, 5e-3], abs=5 * sigma * np.sqrt(2 / n_b))
+
+
+def oscillation_runs(seed: int, sigma: float) -> tuple[pd.DataFrame, float]:
+    """Forced pitch oscillations with a first-order unsteady lag (exact discretisation).
+
+    C = C_static(alpha) - x,  x_dot = -b x + a alpha_dot  (a in 1/deg, alpha_dot deg/s);
+    alpha = alpha0 - A cos(omega t) so alpha_dot(0) = 0 and the start transient is small.
+    """
+    rng = np.random.default_rng(seed)
+    b, a_lag, dt = 8.0, 0.012, 0.02
+    frames = []
+    run = 0
+    for alpha0 in (4.0, 10.0):
+        for omega in (1.0, 2.0, 3.0):
+            run += 1
+            t = np.arange(0.0, 6.0, dt)
+            amp = 5.0
+            alpha = alpha0 - amp * np.cos(omega * t)
+            alpha_dot = amp * omega * np.sin(omega * t)
+            x = np.zeros_like(t)
+            phi = np.exp(-b * dt)
+            for k in range(1, t.size):  # alpha_dot held over each step (zero-order hold)
+                x[k] = phi * x[k - 1] + a_lag * (1 - phi) / b * alpha_dot[k - 1]
+            cl = 0.2 + 0.085 * alpha - 1e-3 * alpha**2 - x
+            frames.append(
+                pd.DataFrame(
+                    {
+                        "run": run,
+                        "time": t,
+                        "alpha": alpha + rng.normal(0, 0.01, t.size),
+                        "alpha_dot": alpha_dot + rng.normal(0, 0.05, t.size),
+                        "CL": cl + rng.normal(0, sigma, t.size),
+                    }
+                )
+            )
+    return pd.concat(frames, ignore_index=True), a_lag / b
+
+
+def test_unsteady_lag_on_dynamic_runs_is_found():
+    sigma = 2e-3
+    df, gain = oscillation_runs(18, sigma)
+    d, better = check_found_and_fixed(df, "CL", ["1", "alpha", "alpha^2"], sigma, {"alpha_dot"})
+    top = d.suggestions[0]
+    assert top.effect.startswith("unsteady lag")
+    # the lag state z = alpha_dot / (1 + tau s) with tau = 1/b = 125 ms gives C = -(a/b) z
+    # exactly; the scan of tau is log-spaced in steps of about 16 %
+    (lag,) = [v for v in top.variables if v.startswith("alpha_dot_lag")]
+    tau_ms = int(lag.removeprefix("alpha_dot_lag").removesuffix("ms"))
+    assert tau_ms == pytest.approx(125, rel=0.16)
+    j = [str(t) for t in better.terms].index(lag)
+    assert better.coefficients[j] == pytest.approx(-gain, rel=0.15)
+
+
+@pytest.mark.parametrize("seed", [21, 22, 23, 24, 25, 26])
+def test_noise_only_flags_nothing(seed):
+    df, rng = static_matrix(seed)
+    df["sweep"] = np.where(df["run_order"] % 2 == 0, 1, -1)
+    sigma = 1e-3
+    a, b = df["alpha"], df["beta"]
+    df["CL"] = 0.2 + 0.085 * a - 1.5e-3 * a**2 + 2e-4 * b**2 + rng.normal(0, sigma, len(df))
+    model = fit_terms(df, "CL", ["1", "alpha", "alpha^2", "beta^2"])
+    d = diagnose(df, model)
+    assert d.n_candidates > 100  # every family was searched
+    assert not any(s.significant for s in d.suggestions), d.summary()
+    assert d.at_noise_floor and "noise floor" in d.statement
+    assert d.worst == []
+    assert d.to_json()["suggestions"] == [] or not d.to_json()["suggestions"][0]["significant"]
