@@ -19,10 +19,10 @@ _API = {
     "plan_database": "build",
     "write_database": "build",
     "load_model": "build",
-    "export": "export",
-    "open_database": "export",
-    "interpolate": "export",
-    "tidy_frame": "export",
+    "export": "exports",
+    "open_database": "exports",
+    "interpolate": "exports",
+    "tidy_frame": "exports",
     "jsbsim_aerodynamics_xml": "jsbsim",
     "write_jsbsim_aero": "jsbsim",
     "write_jsbsim_aircraft": "jsbsim",
@@ -32,9 +32,9 @@ _API = {
     "IncrementModel": "prior",
     "load_prior": "prior",
     "fit_increment": "prior",
-    "regenerate": "regenerate",
-    "regenerate_campaign": "regenerate",
-    "load_spec": "regenerate",
+    "regenerate": "regeneration",
+    "regenerate_campaign": "regeneration",
+    "load_spec": "regeneration",
 }
 
 __all__ = sorted(_API)

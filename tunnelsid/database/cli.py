@@ -75,7 +75,7 @@ def _progress_bar(args: argparse.Namespace, total: int, unit: str):
 
 def run_database(args: argparse.Namespace) -> int:
     from .build import write_database
-    from .export import open_database
+    from .exports import open_database
     from .grid import load_grid
 
     grid = load_grid(args.grid)
@@ -116,7 +116,7 @@ def run_database(args: argparse.Namespace) -> int:
 
 def run_export(args: argparse.Namespace) -> int:
     from ..errors import BadInput
-    from .export import export, format_of
+    from .exports import export, format_of
 
     props = {}
     for item in args.property:
@@ -133,7 +133,7 @@ def run_export(args: argparse.Namespace) -> int:
 
 
 def run_regenerate(args: argparse.Namespace) -> int:
-    from .regenerate import load_spec, regenerate
+    from .regeneration import load_spec, regenerate
 
     spec = load_spec(args.spec)
     result = regenerate(

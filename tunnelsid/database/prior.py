@@ -58,7 +58,7 @@ class TablePrior:
 
 class _NetcdfTables:
     def __init__(self, path: str):
-        from .export import open_database
+        from .exports import open_database
 
         self.db = open_database(path).load()
         from .jsbsim import MOMENT_AXES
@@ -76,7 +76,7 @@ class _NetcdfTables:
         )
 
     def __call__(self, state: Any) -> dict[str, np.ndarray]:
-        from .export import interpolate
+        from .exports import interpolate
 
         get = column_getter(state)
         dims = {d: get(d) for d in self.inputs}

@@ -1,0 +1,331 @@
+"""Exports checked by real clients: JSBSim flies the exported aerodynamics, DAVE-ML passes its
+own checkData, netCDF/zarr/CSV read back with the same numbers."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import xarray as xr
+
+from tunnelsid.cli import main
+from tunnelsid.database import (
+    build_database,
+    export,
+    interpolate,
+    read_jsbsim_aero,
+    write_jsbsim_aircraft,
+)
+from tunnelsid.database.jsbsim import FT2_PER_M2, FT_PER_M
+from tunnelsid.errors import BadInput
+from tunnelsid.model import fit_terms
+
+jsbsim = pytest.importorskip("jsbsim")
+
+# JSBSim prints with %.17g? No: it reads our repr() numbers exactly, and its lookups are
+# exact at nodes, so the only differences are float rounding of the product chain
+# (~1e-15 relative); 1e-6 is the acceptance bound of the issue.
+REL = 1e-6
+
+
+def tunnel_points(n: int = 300, seed: int = 11) -> pd.DataFrame:
+    rng = np.random.default_rng(seed)
+    df = pd.DataFrame(
+        {
+            "alpha": rng.uniform(-4, 20, n),
+            "beta": rng.uniform(-10, 10, n),
+            "de": rng.uniform(-10, 10, n),
+            "p_hat": rng.uniform(-0.05, 0.05, n),
+            "q_hat": rng.uniform(-0.02, 0.02, n),
+            "r_hat": rng.uniform(-0.05, 0.05, n),
+        }
+    )
+    a, b, de, p, q, r = (df[c] for c in ("alpha", "beta", "de", "p_hat", "q_hat", "r_hat"))
+    e = lambda s: rng.normal(0, s, n)  # noqa: E731
+    df["CL"] = 0.1 + 0.08 * a - 0.0012 * a**2 + 0.01 * de + 5 * q + e(2e-3)
+    df["CD"] = 0.03 + 0.0008 * a**2 + 0.0002 * de**2 + e(5e-4)
+    df["CY"] = -0.012 * b + 0.2 * r + e(5e-4)
+    df["Cl"] = -0.0015 * b - 0.4 * p + 0.00005 * a * b + e(2e-4)
+    df["Cm"] = 0.02 - 0.006 * a - 0.02 * de - 12 * q - 0.3 * a * q + e(5e-4)
+    df["Cn"] = 0.002 * b - 0.15 * r + e(2e-4)
+    ca, sa = np.cos(np.radians(a)), np.sin(np.radians(a))
+    df["CX"] = df.CL * sa - df.CD * ca
+    df["CZ"] = -df.CL * ca - df.CD * sa
+    return df
+
+
+TERMS = {
+    "CL": ["1", "alpha", "alpha^2", "de", "q_hat"],
+    "CD": ["1", "alpha^2", "de^2"],
+    "CY": ["beta", "r_hat"],
+    "Cl": ["beta", "p_hat", "alpha*beta"],
+    "Cm": ["1", "alpha", "de", "q_hat", "alpha*q_hat"],
+    "Cn": ["beta", "r_hat"],
+    "CX": ["1", "alpha", "alpha^2", "alpha^3", "de^2"],
+    "CZ": ["1", "alpha", "alpha^2", "de", "q_hat"],
+}
+GRID = {
+    "grid": {
+        "alpha": {"start": -4.0, "stop": 20.0, "step": 4.0},
+        "beta": {"values": [-10.0, -5.0, 0.0, 5.0, 10.0]},
+        "de": {"values": [-10.0, 0.0, 10.0]},
+    },
+    "reference": {"S": 0.5, "b": 1.5, "c": 0.35},
+}
+REF = GRID["reference"]
+
+
+@pytest.fixture(scope="module")
+def points():
+    return tunnel_points()
+
+
+@pytest.fixture(scope="module")
+def wind_models(points):
+    return {r: fit_terms(points, r, TERMS[r]) for r in ("CL", "CD", "CY", "Cl", "Cm", "Cn")}
+
+
+@pytest.fixture(scope="module")
+def body_models(points):
+    return {r: fit_terms(points, r, TERMS[r]) for r in ("CX", "CY", "CZ", "Cl", "Cm", "Cn")}
+
+
+@pytest.fixture(scope="module")
+def wind_db(wind_models):
+    return build_database(list(wind_models.values()), GRID)
+
+
+def _fly(root: Path, state: dict) -> jsbsim.FGFDMExec:
+    """Load the exported aircraft in JSBSim and put it at ``state`` (deg, rad/s, ft/s)."""
+    fdm = jsbsim.FGFDMExec(str(root))
+    fdm.set_debug_level(0)
+    assert fdm.load_model("tunnelsid_model")
+    fdm["ic/h-sl-ft"] = 2000.0
+    fdm["ic/vt-fps"] = state.get("vt", 150.0)
+    fdm["ic/alpha-deg"] = state["alpha"]
+    fdm["ic/beta-deg"] = state["beta"]
+    for axis in "pqr":
+        fdm[f"ic/{axis}-rad_sec"] = state.get(axis, 0.0)
+    fdm["fcs/elevator-pos-deg"] = state["de"]
+    assert fdm.run_ic()
+    return fdm
+
+
+def _jsbsim_state(fdm) -> dict:
+    """tunnelsid inputs at the state JSBSim actually computed (angles deg, rates l/2V)."""
+    return {
+        "alpha": np.array([fdm["aero/alpha-deg"]]),
+        "beta": np.array([fdm["aero/beta-deg"]]),
+        "de": np.array([fdm["fcs/elevator-pos-deg"]]),
+        "p_hat": np.array([fdm["aero/bi2vel"] * fdm["velocities/p-aero-rad_sec"]]),
+        "q_hat": np.array([fdm["aero/ci2vel"] * fdm["velocities/q-aero-rad_sec"]]),
+        "r_hat": np.array([fdm["aero/bi2vel"] * fdm["velocities/r-aero-rad_sec"]]),
+    }
+
+
+def _rel(a: float, b: float) -> float:
+    return abs(a - b) / max(abs(b), 1e-300)
+
+
+NODES = [
+    {"alpha": 8.0, "beta": 5.0, "de": 0.0, "p": 0.3, "q": 0.2, "r": -0.25},
+    {"alpha": -4.0, "beta": -10.0, "de": -10.0, "p": -0.2, "q": -0.3, "r": 0.1},
+    {"alpha": 16.0, "beta": 0.0, "de": 10.0, "p": 0.0, "q": 0.5, "r": 0.0, "vt": 90.0},
+]
+
+
+def test_jsbsim_flies_the_exported_wind_axis_database_with_tunnelsid_forces_at_grid_nodes(
+    tmp_path, wind_models, wind_db
+):
+    root = write_jsbsim_aircraft(wind_db, tmp_path)
+    S = REF["S"] * FT2_PER_M2
+    lengths = {"Cl": REF["b"] * FT_PER_M, "Cm": REF["c"] * FT_PER_M, "Cn": REF["b"] * FT_PER_M}
+    for node in NODES:
+        fdm = _fly(root, node)
+        state = _jsbsim_state(fdm)
+        qS = fdm["aero/qbar-psf"] * S
+        assert fdm["metrics/Sw-sqft"] == pytest.approx(S, rel=1e-12)
+        assert qS > 0
+        # tunnelsid: the fitted models at this state, in lbf and lbf ft
+        want = {r: m.predict(state)[0] * qS * lengths.get(r, 1.0) for r, m in wind_models.items()}
+        got = {
+            "CD": fdm["forces/fwx-aero-lbs"],  # JSBSim reports wind-axis D, Y, L magnitudes
+            "CY": fdm["forces/fwy-aero-lbs"],
+            "CL": fdm["forces/fwz-aero-lbs"],
+            "Cl": fdm["moments/l-aero-lbsft"],  # AERORP = CG: moments about the MRC
+            "Cm": fdm["moments/m-aero-lbsft"],
+            "Cn": fdm["moments/n-aero-lbsft"],
+        }
+        for r in want:
+            assert _rel(got[r], want[r]) < REL, (node, r, got[r], want[r])
+        # every rate contribution is there by its own function
+        q_part = fdm["aero/coefficient/Cm_q_hat"]
+        m = wind_models["Cm"]
+        c = dict(zip(map(str, m.terms), m.coefficients, strict=True))
+        expect_q = (c["q_hat"] + c["alpha*q_hat"] * state["alpha"][0]) * state["q_hat"][0]
+        assert _rel(q_part, expect_q * qS * lengths["Cm"]) < REL
+
+
+def test_jsbsim_flies_a_body_axis_database_on_x_y_z(tmp_path, body_models):
+    db = build_database(list(body_models.values()), GRID)
+    root = write_jsbsim_aircraft(db, tmp_path)
+    text = (root / "aircraft/tunnelsid_model/tunnelsid_model_aero.xml").read_text()
+    assert '<axis name="X">' in text and '<axis name="LIFT">' not in text
+    S = REF["S"] * FT2_PER_M2
+    for node in NODES[:2]:
+        fdm = _fly(root, node)
+        state = _jsbsim_state(fdm)
+        qS = fdm["aero/qbar-psf"] * S
+        for r, prop in (("CX", "fbx"), ("CY", "fby"), ("CZ", "fbz")):
+            want = body_models[r].predict(state)[0] * qS
+            assert _rel(fdm[f"forces/{prop}-aero-lbs"], want) < REL, (node, r)
+
+
+def test_jsbsim_between_nodes_and_beyond_the_grid_interpolates_like_tunnelsid(tmp_path, wind_db):
+    root = write_jsbsim_aircraft(wind_db, tmp_path)
+    S = REF["S"] * FT2_PER_M2
+    # off-node states, one beyond the grid in alpha and de (tables clamp at the ends)
+    for node in ({"alpha": 5.3, "beta": 2.2, "de": -3.7}, {"alpha": 23.0, "beta": -7.5, "de": 14}):
+        fdm = _fly(root, node)
+        state = _jsbsim_state(fdm)
+        table = interpolate(wind_db, state, ["CL", "CD", "Cm"])
+        qS = fdm["aero/qbar-psf"] * S
+        assert _rel(fdm["forces/fwz-aero-lbs"], float(table["CL"][0]) * qS) < REL
+        assert _rel(fdm["forces/fwx-aero-lbs"], float(table["CD"][0]) * qS) < REL
+        assert (
+            _rel(fdm["moments/m-aero-lbsft"], float(table["Cm"][0]) * qS * REF["c"] * FT_PER_M)
+            < REL
+        )
+
+
+def test_reader_reads_the_exported_aerodynamics_back_as_the_database_coefficients(
+    tmp_path, wind_db
+):
+    path = export(wind_db, "jsbsim", tmp_path / "aero.xml")
+    aero = read_jsbsim_aero(path)
+    state = {
+        "alpha": np.array([-4.0, 3.0, 12.0, 25.0]),
+        "beta": np.array([0.0, 4.0, -10, 2]),
+        "de": np.array([0.0, -2.5, 10, 0]),
+        "q_hat": np.array([0.0, 0.01, -0.01, 0.0]),
+    }
+    got = aero.coefficients(state)
+    table = interpolate(wind_db, state)
+    for r in ("CL", "CD", "CY", "Cl", "Cn"):
+        np.testing.assert_allclose(
+            got[r], table[r] + (table.get(f"{r}_q_hat", 0) * state["q_hat"]), rtol=1e-12, atol=1e-15
+        )
+    np.testing.assert_allclose(
+        got["Cm"], table["Cm"] + table["Cm_q_hat"] * state["q_hat"], rtol=1e-12
+    )
+
+
+@pytest.mark.parametrize("aircraft", ["c172p", "f16", "737"])
+def test_reader_evaluates_shipped_jsbsim_aircraft_as_jsbsim_does(aircraft):
+    root = Path(jsbsim.get_default_root_dir())
+    fdm = jsbsim.FGFDMExec(str(root))
+    fdm.set_debug_level(0)
+    assert fdm.load_model(aircraft)
+    for k, v in {
+        "ic/h-sl-ft": 5000,
+        "ic/vt-fps": 300,
+        "ic/alpha-deg": 7.0,
+        "ic/beta-deg": 3.0,
+        "ic/p-rad_sec": 0.1,
+        "ic/q-rad_sec": 0.05,
+        "ic/r-rad_sec": -0.05,
+    }.items():
+        fdm[k] = v
+    fdm["fcs/elevator-cmd-norm"] = 0.3
+    fdm["fcs/aileron-cmd-norm"] = -0.2
+    fdm["fcs/rudder-cmd-norm"] = 0.1
+    fdm.run_ic()
+    fdm.run()
+    aero = read_jsbsim_aero(root / "aircraft" / aircraft / f"{aircraft}.xml")
+    values = aero.evaluate({p: fdm[p] for p in aero.inputs})
+    compared = 0
+    for name in aero.functions:
+        want = fdm[name]
+        assert float(values[name]) == pytest.approx(want, rel=1e-9, abs=1e-9), name
+        compared += 1
+    assert compared >= 10
+    nonzero = [n for n in aero.functions if abs(fdm[n]) > 1e-6]
+    assert len(nonzero) >= 8  # the state exercises most of the build-up
+
+
+def test_jsbsim_export_refuses_four_dimensional_tables(tmp_path, wind_models):
+    grid = {
+        "grid": {
+            "alpha": {"values": [0.0, 4]},
+            "beta": {"values": [0.0, 4]},
+            "de": {"values": [0.0, 4]},
+            "mach": {"values": [0.1, 0.2]},
+        }
+    }
+    db = build_database([wind_models["CL"]], grid)
+    with pytest.raises(BadInput, match="at most 3"):
+        export(db, "jsbsim", tmp_path / "aero.xml")
+    assert not (tmp_path / "aero.xml").exists()
+
+
+# -- netCDF, zarr, CSV, DAVE-ML ------------------------------------------------------------
+@pytest.mark.parametrize("fmt, name", [("netcdf", "db.nc"), ("zarr", "db.zarr")])
+def test_netcdf_and_zarr_exports_read_back_identical(tmp_path, wind_db, fmt, name):
+    path = export(wind_db, fmt, tmp_path / name)
+    back = xr.open_zarr(path) if fmt == "zarr" else xr.open_dataset(path)
+    xr.testing.assert_identical(back.load(), wind_db)
+    back.close()
+    export(wind_db.isel(alpha=slice(0, 2)), fmt, tmp_path / name)  # overwrite in place
+    again = xr.open_zarr(path) if fmt == "zarr" else xr.open_dataset(path)
+    assert again.sizes["alpha"] == 2
+    again.close()
+
+
+def test_csv_export_is_tidy_one_row_per_cell(tmp_path, wind_db):
+    path = export(wind_db, None, tmp_path / "db.csv")
+    df = pd.read_csv(path)
+    assert len(df) == wind_db.extrapolated.size == 7 * 5 * 3
+    assert list(df.columns[:3]) == ["alpha", "beta", "de"]
+    row = df[(df.alpha == 8) & (df.beta == -5) & (df.de == 10)].iloc[0]
+    cell = wind_db.sel(alpha=8.0, beta=-5.0, de=10.0)
+    for v in ("CL", "CL_lower", "Cm_q_hat", "extrapolated"):
+        assert row[v] == pytest.approx(float(cell[v]), rel=1e-15)
+
+
+def test_daveml_export_read_back_passes_its_own_checkdata_at_tunnel_points(
+    tmp_path, wind_db, points
+):
+    daveml = pytest.importorskip("tunnelsid.database.daveml")
+    check = points.iloc[:6][["alpha", "beta", "de", "CL", "Cm"]]
+    path = export(wind_db, "daveml", tmp_path / "db.dml", check_points=check)
+    model = daveml.read_daveml(path)
+    results = model.check()
+    assert len(results) >= 6 * 6  # six shots, each with every coefficient
+    assert all(r.ok for r in results), [r for r in results if not r.ok][:3]
+    got = model.evaluate(
+        {"alpha": check.alpha.values, "beta": check.beta.values, "de": check.de.values}
+    )
+    table = interpolate(wind_db, {c: check[c].values for c in ("alpha", "beta", "de")})
+    np.testing.assert_allclose(got[model.resolve("CL")], table["CL"], rtol=1e-12)
+
+
+def test_cli_export_formats_and_bad_format_exit_2(tmp_path, wind_db, capsys):
+    db = export(wind_db, "netcdf", tmp_path / "db.nc")
+    assert (
+        main(["export", str(db), "--format", "jsbsim", "-o", str(tmp_path / "a.xml"), "--json"])
+        == 0
+    )
+    assert json.loads(capsys.readouterr().out) == {
+        "path": str(tmp_path / "a.xml"),
+        "format": "jsbsim",
+    }
+    assert "aero/alpha-deg" in (tmp_path / "a.xml").read_text()
+    assert main(["export", str(db), "-o", str(tmp_path / "a.csv")]) == 0
+    assert len(pd.read_csv(tmp_path / "a.csv")) == 105
+    capsys.readouterr()
+    assert main(["export", str(db), "-o", str(tmp_path / "a.bin")]) == 2
+    assert "--format" in capsys.readouterr().err
+    assert main(["export", str(tmp_path / "missing.nc"), "-o", str(tmp_path / "b.csv")]) == 2
