@@ -72,24 +72,30 @@ def coloured_covariance(
 ) -> tuple[np.ndarray, dict[str, Any]]:
     """Eq. 25: Cov = (X'X)^-1 X' R_vv X (X'X)^-1, rows of X and resid in acquisition order.
 
-    R_vv[i, j] = r_|i-j|, the residual autocovariance, kept up to the lag where the
-    autocorrelation becomes indistinguishable from white (see :func:`correlation_lags`) and
-    tapered by Bartlett weights 1 - k/(L+1) so that the estimate stays positive semi-definite.
-    The autocovariance is scaled by N/(N-p) (degrees of freedom), so that with L = 0 this is
-    exactly the white-residual covariance s^2 (X'X)^-1 of Eq. 23.
+    R_vv[i, j] = r_|i-j|, the residual autocovariance, kept (untapered, as in Eq. 25) up to the
+    lag where the autocorrelation becomes indistinguishable from white (see
+    :func:`correlation_lags`); summing all N lags would cancel, since X'v = 0 for least-squares
+    residuals. If the truncated matrix is not positive semi-definite the Bartlett taper
+    1 - k/(L+1) is applied instead. The autocovariance is scaled by N/(N-p), so that with
+    L = 0 this is exactly the white-residual covariance s^2 (X'X)^-1 of Eq. 23.
     """
     n, p = X.shape
     L = correlation_lags(resid, max_lag)
     r = autocovariance(resid, L) * (n / max(n - p, 1))
-    middle = r[0] * (X.T @ X)
-    for k in range(1, L + 1):
-        w = 1.0 - k / (L + 1.0)
-        C = X[: n - k].T @ X[k:]
-        middle += w * r[k] * (C + C.T)
+    base = r[0] * (X.T @ X)
+    lagged = [X[: n - k].T @ X[k:] for k in range(1, L + 1)]
+    taper = "none"
+    middle = base + sum((r[k] * (C + C.T) for k, C in enumerate(lagged, 1)), np.zeros((p, p)))
+    if L and np.linalg.eigvalsh(0.5 * (middle + middle.T))[0] < 0:
+        taper = "bartlett"
+        middle = base + sum(
+            ((1.0 - k / (L + 1.0)) * r[k] * (C + C.T) for k, C in enumerate(lagged, 1)),
+            np.zeros((p, p)),
+        )
     cov = xtx_inv @ middle @ xtx_inv
     cov = 0.5 * (cov + cov.T)
-    rho1 = float(r[1] / r[0]) if L >= 1 and r[0] > 0 else (_lag1(resid))
-    return cov, {"lags": int(L), "rho1": rho1}
+    rho1 = float(r[1] / r[0]) if L >= 1 and r[0] > 0 else _lag1(resid)
+    return cov, {"lags": int(L), "rho1": rho1, "taper": taper}
 
 
 def _lag1(v: np.ndarray) -> float:

@@ -1,0 +1,162 @@
+"""Statistics every fit reports, checked against brute force and Monte Carlo."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from tunnelsid.errors import BadInput
+from tunnelsid.model import Model, fit_terms
+
+TERMS = ["1", "alpha", "alpha^2", "alpha*beta"]
+
+
+def _table(seed: int, n: int = 40, sigma: float = 0.01) -> pd.DataFrame:
+    rng = np.random.default_rng(seed)
+    a = rng.uniform(-4, 20, n)
+    b = rng.uniform(-10, 10, n)
+    y = 0.1 + 0.08 * a - 0.001 * a**2 + 0.002 * a * b + rng.normal(0, sigma, n)
+    return pd.DataFrame({"alpha": a, "beta": b, "CL": y})
+
+
+def _X(df: pd.DataFrame) -> np.ndarray:
+    a, b = df.alpha.to_numpy(), df.beta.to_numpy()
+    return np.column_stack([np.ones(len(df)), a, a**2, a * b])
+
+
+def test_press_and_deleted_residuals_equal_brute_force_leave_one_out():
+    df = _table(1)
+    df.loc[7, "CL"] += 0.08  # one wild point, 8 sigma
+    m = fit_terms(df, "CL", TERMS)
+    X, y = _X(df), df.CL.to_numpy()
+    loo, t_ext = [], []
+    for i in range(len(df)):
+        keep = np.arange(len(df)) != i
+        th, *_ = np.linalg.lstsq(X[keep], y[keep], rcond=None)
+        e = y[keep] - X[keep] @ th
+        s_del = np.sqrt(e @ e / (keep.sum() - X.shape[1]))
+        xtx_inv = np.linalg.inv(X[keep].T @ X[keep])
+        pred = y[i] - X[i] @ th
+        loo.append(pred)
+        # deleted residual over its standard error = externally studentised residual
+        t_ext.append(pred / (s_del * np.sqrt(1 + X[i] @ xtx_inv @ X[i])))
+    assert m.press == pytest.approx(np.sum(np.square(loo)), rel=1e-9)
+    d = m.diagnostics(df)
+    np.testing.assert_allclose(d["studentised_external"], t_ext, rtol=1e-8)
+    assert m.info["n_outliers"] >= 1 and m.info["outliers"][0]["index"] == 7
+    assert bool(d["outlier"].iloc[7])
+
+
+def test_vif_includes_the_constant_and_matches_regression_on_the_others():
+    df = _table(2)
+    m = fit_terms(df, "CL", TERMS)
+    X = _X(df)
+    vif = m.info["collinearity"]["vif"]
+    assert "1" not in vif  # the constant has no VIF
+    for j, name in enumerate(TERMS[1:], start=1):
+        others = np.delete(X, j, axis=1)  # keeps the constant column
+        th, *_ = np.linalg.lstsq(others, X[:, j], rcond=None)
+        e = X[:, j] - others @ th
+        r2 = 1 - e @ e / np.sum((X[:, j] - X[:, j].mean()) ** 2)
+        assert vif[name] == pytest.approx(1 / (1 - r2), rel=1e-8)
+    # alpha and alpha^2 over [-4, 20] are strongly correlated; alpha*beta is not
+    assert vif["alpha^2"] > 5 and vif["alpha*beta"] < 2
+
+
+def test_condition_indices_name_a_near_dependency():
+    rng = np.random.default_rng(3)
+    n = 60
+    a = rng.uniform(0, 10, n)
+    de = a + rng.normal(0, 0.01, n)  # elevator scheduled with alpha: near-collinear
+    df = pd.DataFrame({"alpha": a, "de": de, "Cm": 0.1 * a - 0.05 * de + rng.normal(0, 1e-3, n)})
+    m = fit_terms(df, "Cm", ["1", "alpha", "de"])
+    col = m.info["collinearity"]
+    assert col["condition_number"] > 100
+    assert any(set(d["terms"]) >= {"alpha", "de"} for d in col["dependencies"])
+    vdp = np.array(col["variance_proportions"])
+    np.testing.assert_allclose(vdp.sum(axis=1), 1.0)  # proportions per term sum to one
+
+
+def test_r2_and_adjusted_r2_follow_their_definitions():
+    df = _table(4)
+    m = fit_terms(df, "CL", TERMS)
+    e = df.CL - m.predict(df)
+    tss = np.sum((df.CL - df.CL.mean()) ** 2)
+    r2 = 1 - np.sum(e**2) / tss
+    assert m.r2 == pytest.approx(r2, rel=1e-12)
+    assert m.r2_adj == pytest.approx(1 - (1 - r2) * (len(df) - 1) / (len(df) - 4), rel=1e-12)
+
+
+def test_prediction_intervals_cover_new_points_at_their_level():
+    df = _table(5, n=60)
+    m = fit_terms(df, "CL", TERMS)
+    new = _table(6, n=4000)
+    lo, hi = m.interval(new, 0.95, "prediction")
+    cover = np.mean((new.CL >= lo) & (new.CL <= hi))
+    # for one fitted model coverage is conditional on its estimates; +-2.5 % is ~5 binomial
+    # standard errors of 4000 draws plus the spread from the 60-point fit
+    assert 0.925 <= cover <= 0.975
+    clo, chi = m.interval(new, 0.95, "confidence")
+    assert np.all(chi - clo < hi - lo)
+
+
+def test_coloured_standard_errors_track_the_true_spread_under_correlated_noise():
+    # a slow alpha sweep with AR(1) noise (rho 0.9): white standard errors understate the
+    # scatter of the estimates several times; Eq. 25 must come close to the Monte Carlo value.
+    n, reps, rho, sd = 300, 300, 0.9, 0.01
+    t = np.arange(n)
+    alpha = 8 + 12 * np.sin(2 * np.pi * t / n)
+    X = np.column_stack([np.ones(n), alpha])
+    rng = np.random.default_rng(8)
+    slopes, white, coloured = [], [], []
+    for r in range(reps):
+        w = rng.normal(0, sd, n)
+        v = np.empty(n)
+        v[0] = w[0] / np.sqrt(1 - rho**2)
+        for i in range(1, n):
+            v[i] = rho * v[i - 1] + w[i]
+        y = 0.1 + 0.08 * alpha + v
+        if r < 40:  # statistics from the package on a subset (the fit is the slow part)
+            m = fit_terms(pd.DataFrame({"alpha": alpha, "CL": y, "time": t}), "CL", ["1", "alpha"])
+            white.append(m.std_errors[1])
+            coloured.append(m.std_errors_coloured[1])
+        slopes.append(np.linalg.lstsq(X, y, rcond=None)[0][1])
+    true_sd = np.std(slopes)
+    assert np.mean(white) < 0.5 * true_sd
+    # the residual autocorrelation of a 300-point fit is biased low at rho 0.9, so Eq. 25
+    # recovers ~80 % of the true spread (Monte Carlo); white gives ~22 %
+    assert 0.7 * true_sd < np.mean(coloured) < 1.3 * true_sd
+
+
+def test_lack_of_fit_against_pure_error_detects_a_missing_term():
+    rng = np.random.default_rng(9)
+    base = pd.DataFrame({"alpha": np.repeat(np.linspace(-4, 20, 9), 3)})
+    base["CL"] = 0.1 + 0.08 * base.alpha - 0.002 * base.alpha**2
+    base["CL"] += rng.normal(0, 0.005, len(base))
+    wrong = fit_terms(base, "CL", ["1", "alpha"])
+    right = fit_terms(base, "CL", ["1", "alpha", "alpha^2"])
+    assert wrong.lack_of_fit["p"] < 1e-6
+    assert right.lack_of_fit["p"] > 0.01
+    assert right.lack_of_fit["df_pe"] == 18 and right.noise_sigma == pytest.approx(0.005, rel=0.4)
+
+
+def test_json_round_trip_keeps_statistics():
+    df = _table(10)
+    m = fit_terms(df, "CL", TERMS)
+    again = Model.from_json(m.to_json())
+    np.testing.assert_allclose(again.std_errors_coloured, m.std_errors_coloured)
+    np.testing.assert_allclose(again.predict(df), m.predict(df))
+    a, b = again.interval(df, coloured=True)
+    assert np.all(b > a)
+    assert "coloured" in m.summary() and "VIF" in m.summary()
+
+
+def test_collinear_and_constant_columns_are_bad_input():
+    df = _table(11)
+    df["two_alpha"] = 2 * df.alpha
+    df["flat"] = 3.0
+    with pytest.raises(BadInput, match="linear combination"):
+        fit_terms(df, "CL", ["1", "alpha", "two_alpha"])
+    with pytest.raises(BadInput, match="constant over the data"):
+        fit_terms(df, "CL", ["1", "alpha", "flat"])
