@@ -1,0 +1,220 @@
+"""``tunnelsid demo``: the whole main job on the built-in simulated tunnel.
+
+Design the matrix, serve the simulated tunnel over Modbus TCP on 127.0.0.1 (a free port),
+run the campaign through the real Modbus driver, reduce, fit models by MOF, diagnose them
+and add the significant missing effects, build the database, export it and write the report.
+Every stage is the package's own public API; nothing here computes anything itself.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .cli import add_json_flag, emit
+from .errors import BadInput
+
+#: Responses the demo models, in the order they are reported.
+RESPONSES = ("CL", "CD", "Cm", "CY", "Cl", "Cn")
+#: Breakpoint spacing of the demo database per factor (deg).
+GRID_STEP = {"alpha": 1.0, "beta": 2.0, "de": 5.0, "da": 5.0, "dr": 5.0}
+#: At most this many missing effects are added per model (each one a diagnosis round).
+MAX_ADDITIONS = 4
+
+
+@dataclass
+class DemoResult:
+    """What the demo produced: the paths of every output and the numbers of its summary."""
+
+    out_dir: Path
+    campaign_dir: Path
+    n_points: int
+    factors: list[str]
+    design_figures: dict[str, Any]
+    models: dict[str, Any] = field(default_factory=dict)
+    diagnoses: dict[str, Any] = field(default_factory=dict)
+    database: Path | None = None
+    exports: dict[str, Path] = field(default_factory=dict)
+    report: Path | None = None
+    seconds: float = 0.0
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "out_dir": str(self.out_dir),
+            "campaign": str(self.campaign_dir),
+            "n_points": self.n_points,
+            "factors": self.factors,
+            "design": self.design_figures,
+            "models": {
+                r: {
+                    "path": str(self.out_dir / "models" / f"{r}.json"),
+                    "terms": [str(t) for t in m.terms],
+                    "rms_fit": m.rms_fit,
+                    "noise_sigma": m.noise_sigma,
+                    "versions": len(m.history) + 1,
+                    "at_noise_floor": self.diagnoses[r].at_noise_floor,
+                }
+                for r, m in self.models.items()
+            },
+            "database": str(self.database) if self.database else None,
+            "exports": {k: str(v) for k, v in self.exports.items()},
+            "report": str(self.report) if self.report else None,
+            "seconds": round(self.seconds, 2),
+        }
+
+    def summary(self) -> str:
+        lines = [
+            f"tunnelsid demo: {self.n_points} points run on the simulated tunnel over Modbus TCP"
+            f" in {self.seconds:.0f} s (factors {', '.join(self.factors)})",
+            f"  design: D-efficiency {self.design_figures.get('d_efficiency', float('nan')):.3f},"
+            f" {self.design_figures.get('n_runs', '?')} runs",
+            "  models (rms fit against noise sigma from replicates):",
+        ]
+        for r, m in self.models.items():
+            noise = "n/a" if m.noise_sigma is None else f"{m.noise_sigma:.2e}"
+            status = "at the noise floor" if self.diagnoses[r].at_noise_floor else "effects remain"
+            lines.append(
+                f"    {r:<3} {len(m.terms):>2} terms, {len(m.history) + 1} versions, rms fit"
+                f" {m.rms_fit:.2e} vs noise {noise} ({status})"
+            )
+        lines.append(f"  campaign folder: {self.campaign_dir}")
+        lines.append(f"  models:          {self.out_dir / 'models'}")
+        if self.database:
+            lines.append(f"  database:        {self.database}")
+        for kind, path in self.exports.items():
+            lines.append(f"  export {kind:<9} {path}")
+        if self.report:
+            lines.append(f"  report:          {self.report}")
+        return "\n".join(lines)
+
+
+def _log(progress: bool, text: str) -> None:
+    if progress:
+        sys.stderr.write(f"demo: {text}\n")
+        sys.stderr.flush()
+
+
+def demo_grid(factors: list[str], ranges: dict[str, tuple[float, float]]) -> dict[str, Any]:
+    """The demo's breakpoint grid: each factor's tested range at the GRID_STEP spacing."""
+    grid: dict[str, Any] = {}
+    for f in factors:
+        lo, hi = ranges[f]
+        step = GRID_STEP.get(f, (hi - lo) / 10.0)
+        values = np.arange(np.ceil(lo / step) * step, hi + 1e-9, step)
+        grid[f] = {"values": [float(v) for v in values]}
+    return {"grid": grid}
+
+
+def run_demo(out_dir: str | Path = "tunnelsid-demo", *, progress: bool = True) -> DemoResult:
+    """Run the whole main job into ``out_dir`` (replaced if it holds an earlier demo)."""
+    from . import data as tsdata
+    from .campaign import load_campaign, run_campaign
+    from .campaign.plan import design_matrix
+    from .database import build_database, export
+    from .diagnose import diagnose
+    from .model import fit
+    from .rig import load_rig_file, serve_in_background
+
+    start = time.monotonic()
+    out = Path(out_dir)
+    if out.exists():
+        if not (out / "demo.json").exists() and any(out.iterdir()):
+            raise BadInput(f"--out {out}: folder exists and is not an earlier demo's; pick another")
+        shutil.rmtree(out)
+    out.mkdir(parents=True)
+
+    campaign_file = tsdata.bundled_file("designs", "demo.toml")
+    campaign = load_campaign(campaign_file)
+    _, factors, design_obj = design_matrix(campaign)
+    figures = dict(design_obj.figures) if design_obj is not None else {}
+    sim_file = tsdata.bundled_file("rigs", "sim.toml")
+
+    _log(progress, "serving the simulated tunnel over Modbus TCP on 127.0.0.1")
+    server = serve_in_background(sim_file, port=0)
+    try:
+        _log(progress, f"rig on 127.0.0.1:{server.port}; running the campaign")
+        result = run_campaign(
+            campaign, out / "campaign", progress=progress, rig_overrides={"port": server.port}
+        )
+    finally:
+        server.stop()
+    ds = result.dataset
+
+    responses = [r for r in RESPONSES if r in ds.data_vars]
+    models: dict[str, Any] = {}
+    diagnoses: dict[str, Any] = {}
+    for r in responses:
+        _log(progress, f"modelling {r}")
+        model = fit(ds, response=r, factors=factors, max_order=3)
+        d = diagnose(ds, model)
+        for _ in range(MAX_ADDITIONS):
+            if d.at_noise_floor or not d.suggestions:
+                break
+            model = d.add(d.suggestions[0].id)
+            d = diagnose(ds, model)
+        model.save(out / "models" / f"{r}.json")
+        models[r], diagnoses[r] = model, d
+
+    _log(progress, "building the database")
+    ranges = {f: (float(ds[f].min()), float(ds[f].max())) for f in factors}
+    grid = demo_grid(factors, ranges)
+    geometry = load_rig_file(sim_file).model
+    grid["reference"] = {k: float(geometry[k]) for k in ("S", "b", "c") if k in geometry}
+    provenance = {"campaign": str(out / "campaign"), "campaign_file": str(campaign_file)}
+    db = build_database(list(models.values()), grid, provenance=provenance)
+    db_path = export(db, "netcdf", out / "database.nc")
+
+    exports: dict[str, Path] = {}
+    for kind, name in (("csv", "database.csv"), ("daveml", "aero.dml"), ("jsbsim", "aero.xml")):
+        _log(progress, f"exporting {kind}")
+        exports[kind] = Path(export(db, kind, out / "exports" / name))
+
+    demo = DemoResult(
+        out_dir=out,
+        campaign_dir=out / "campaign",
+        n_points=int(ds.sizes["point"]),
+        factors=factors,
+        design_figures=figures,
+        models=models,
+        diagnoses=diagnoses,
+        database=Path(db_path),
+        exports=exports,
+    )
+    _log(progress, "writing the report")
+    demo.report = _write_report(demo, ds)
+    demo.seconds = time.monotonic() - start
+    import json
+
+    tsdata.write_text(out / "demo.json", json.dumps(demo.to_json(), indent=2) + "\n")
+    return demo
+
+
+def _write_report(demo: DemoResult, ds: Any) -> Path:
+    from .report import write_report
+
+    return write_report(demo.out_dir / "report.html", demo=demo, data=ds)
+
+
+def _run(args: argparse.Namespace) -> int:
+    result = run_demo(args.out, progress=not args.json)
+    emit(args, result.to_json(), result.summary())
+    return 0
+
+
+def register(sub: Any) -> None:
+    p = sub.add_parser(
+        "demo",
+        help="the whole main job on the built-in simulated tunnel",
+        description="Design, run over Modbus TCP on the simulated tunnel, reduce, model, "
+        "diagnose, build and export the database, and write the HTML report.",
+    )
+    p.add_argument("--out", default="tunnelsid-demo", help="output folder (default %(default)s)")
+    add_json_flag(p)
+    p.set_defaults(func=_run)
