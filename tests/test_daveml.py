@@ -464,3 +464,15 @@ def test_database_export_without_points_writes_grid_check_cases(tmp_path):
 def test_database_export_rejects_a_database_without_coefficients(tmp_path):
     with pytest.raises(BadInput, match="no coefficient"):
         write_database_daveml(xr.Dataset({"x": ("point", [1.0])}), tmp_path / "x.dml")
+
+
+def test_interpolate_gridded_carries_trailing_component_axes():
+    rng = np.random.default_rng(9)
+    data = rng.normal(size=(ALPHA.size, DE.size, 3))
+    x = (np.array([[1.0, 9.5]]), np.array([[-7.0, 2.0]]))
+    got = interpolate_gridded([ALPHA, DE], data, x)
+    assert got.shape == (1, 2, 3)
+    for k in range(3):
+        np.testing.assert_array_equal(
+            got[..., k], interpolate_gridded([ALPHA, DE], data[..., k], x)
+        )

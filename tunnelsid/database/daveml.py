@@ -231,7 +231,8 @@ def interpolate_gridded(
 ) -> np.ndarray:
     """Multilinear interpolation of ``data`` (one axis per breakpoint vector) at ``xs``.
 
-    ``xs`` broadcast together; the result has their broadcast shape. Beyond the end
+    ``xs`` broadcast together; the result has their broadcast shape (followed by any axes
+    of ``data`` beyond the ``len(breakpoints)`` grid axes: components). Beyond the end
     breakpoints a dimension holds its end value unless its ``extrapolate`` ('neither', 'min',
     'max', 'both') says to extrapolate linearly; ``limits`` clip the inputs first.
     """
@@ -253,9 +254,12 @@ def interpolate_gridded(
         )
         idx.append(i)
         frac.append(t)
-    out = np.zeros(int(np.prod(shape, dtype=np.int64)))
+    data = np.asarray(data, dtype=float)
+    extra = data.shape[d:]
+    n = int(np.prod(shape, dtype=np.int64))
+    out = np.zeros((n,) + extra)
     for corner in itertools.product((0, 1), repeat=d):
-        w = np.ones_like(out)
+        w = np.ones(n)
         index = []
         for k, c in enumerate(corner):
             if breakpoints[k].size == 1:
@@ -267,8 +271,8 @@ def interpolate_gridded(
             index.append(idx[k] + c)
         if d and not np.any(w):
             continue
-        out = out + w * data[tuple(index)]
-    return out.reshape(shape)
+        out += w.reshape((n,) + (1,) * len(extra)) * data[tuple(index)]
+    return out.reshape(shape + extra)
 
 
 def _interpolate_ungridded(table: UngriddedTable, xs: Sequence[np.ndarray]) -> np.ndarray:
