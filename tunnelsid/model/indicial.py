@@ -41,6 +41,7 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
+import scipy.linalg
 import xarray as xr
 
 from .. import data as tsdata
@@ -110,8 +111,8 @@ def dynamic_runs(
 
     ``alpha_dot`` is derived from alpha by central differences when absent; ``q`` defaults
     to alpha_dot (pure pitch) when absent. NaN padding at the end of a (run, time) row is
-    dropped; a NaN inside a run is bad input. ``l`` and ``V`` come from the arguments, the
-    Dataset attrs, or ``l``/``V`` columns (mean over each run).
+    dropped; a NaN inside a run is bad input. ``l`` and ``V`` come from the arguments, else
+    ``l``/``V`` variables (mean over each run), else the Dataset attrs.
     """
     if isinstance(data, Sequence) and data and isinstance(data[0], DynamicRun):
         return list(data)
@@ -212,10 +213,10 @@ def _runs_from_rows(ds: xr.Dataset, what: str):
 
 def _scalar(arg: float | None, attr: Any, column: np.ndarray | None, name: str, what: str) -> float:
     value = arg
-    if value is None and attr is not None:
-        value = attr
     if value is None and column is not None and np.isfinite(column).any():
         value = float(np.nanmean(column))
+    if value is None and attr is not None:
+        value = attr
     if value is None:
         raise BadInput(f"{what}: no {name}: give the dataset attr, a column or the option")
     try:
@@ -771,7 +772,7 @@ def identify(
     b0 = _stage1_b(rts, runs, b_range) if cands["a"] else float("nan")
     info["stage1_b"] = _num(b0)
     A, yv = _stack_ee(rts, b0)
-    theta_full, *_ = np.linalg.lstsq(A, yv, rcond=None)
+    theta_full = _lsq(A, yv)
     r_vv, _ = eng.residual_autocovariance(_split_rows(yv - A @ theta_full, runs))
     labels = [(p, t) for p in lin for t in cands[p]]
     sw = eng.stepwise(
@@ -792,14 +793,16 @@ def identify(
 
     # -- stage 2: output error, alternating with stepwise on its linearisation
     rounds = []
+    visited = []
     for _ in range(max(1, max_rounds)):
         theta, oe = _output_error_on(coef, runs, response, fixed_static, max_iterations, tolerance)
         coef = theta
+        visited.append(frozenset(coef))
         rounds.append({**_structure_text(coef), "iterations": oe["iterations"]})
         if all(given[p] is not None for p in PARTS):
             break
         new = _reselect(coef, cands, given, runs, response, fixed_static, b0, f_enter, f_remove)
-        if set(new) == set(coef):
+        if frozenset(new) in visited:  # unchanged, or back to an earlier one: stop here
             break
         coef = new
     else:
@@ -893,7 +896,7 @@ def _stage1_b(rts: Sequence[_RunTerms], runs: Sequence[DynamicRun], b_range) -> 
 
     def rss(b0: float) -> float:
         A, yv = _stack_ee(rts, b0)
-        theta, *_ = np.linalg.lstsq(A, yv, rcond=None)
+        theta = _lsq(A, yv)
         v = yv - A @ theta
         return float(v @ v)
 
@@ -992,6 +995,23 @@ def _stack_ee(rts: Sequence[_RunTerms], b0: float) -> tuple[np.ndarray, np.ndarr
     return A, y
 
 
+def _lsq(A: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Least squares by the normal equations on unit-norm columns (Cholesky), falling back
+    to the SVD solution when they are ill-conditioned. Tall, thin systems only."""
+    if A.shape[1] == 0:
+        return np.zeros(0)
+    norm = np.linalg.norm(A, axis=0)
+    norm = np.where(norm > 0, norm, 1.0)
+    As = A / norm
+    G = As.T @ As
+    try:
+        if np.linalg.cond(G) < 1e10:
+            return scipy.linalg.cho_solve(scipy.linalg.cho_factor(G), As.T @ y) / norm
+    except np.linalg.LinAlgError:
+        pass
+    return np.linalg.lstsq(A, y, rcond=None)[0]
+
+
 def _split_rows(M: np.ndarray, runs: Sequence[DynamicRun]) -> list[np.ndarray]:
     return np.split(M, np.cumsum([r.n for r in runs])[:-1], axis=0)
 
@@ -999,7 +1019,7 @@ def _split_rows(M: np.ndarray, runs: Sequence[DynamicRun]) -> list[np.ndarray]:
 def _initial_b(b_terms: Sequence[Term], runs: Sequence[DynamicRun], b0: float) -> np.ndarray:
     """Coefficients of b(alpha) closest (least squares over the data) to the constant b0."""
     X = np.vstack([design_matrix(list(b_terms), r.columns) for r in runs])
-    coef, *_ = np.linalg.lstsq(X, np.full(X.shape[0], b0), rcond=None)
+    coef = _lsq(X, np.full(X.shape[0], b0))
     return coef
 
 
@@ -1026,7 +1046,7 @@ def _output_error(rts, theta, sizes, max_iterations, tolerance):
         ys, Ss = zip(*(_response_and_sensitivities(rt, theta, sizes) for rt in rts), strict=True)
         v = np.concatenate([rt.y - yh for rt, yh in zip(rts, ys, strict=True)])
         S = np.vstack(Ss)
-        step, *_ = np.linalg.lstsq(S, v, rcond=None)
+        step = _lsq(S, v)
         lam = 1.0
         while lam > 1e-6:
             trial = theta + lam * step

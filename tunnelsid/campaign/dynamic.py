@@ -1,0 +1,182 @@
+"""Dynamic runs on a rig: forced oscillations, ramps, sweeps; stored as a (run, time) Dataset.
+
+``run_dynamic(rig, schedule, qbar=..., out=DIR)`` takes the wind-off zeros and a wind-off tare
+polar over the schedule's alpha range, brings the tunnel to ``qbar``, then for every
+trajectory (an xarray Dataset with dimension ``time`` and variable ``alpha`` in deg, such as
+``tunnelsid.design.dynamic`` makes) calls the rig's dynamic mode ``rig.move(trajectory)``
+and reduces every sample through the same reduction chain as static points
+(``tunnelsid.reduce.reduce_points``, one sample per row), so the coefficients of a dynamic
+run are computed exactly as a static point's. The result has dimensions (run, time), time in
+s from each run's start, variables alpha, alpha_dot, q, qbar, V and the coefficients, the
+trajectory's numeric attrs as (run,) variables, and attrs ``l`` (m) and ``V`` (m/s), ready
+for ``tunnelsid indicial``. With ``out`` it is written to ``DIR/dynamic.nc`` atomically after
+every run, so a fault loses at most the run in progress.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import xarray as xr
+
+from .. import data as tsdata
+from ..errors import BadInput, RigFault
+from ..reduce import BRIDGES, fit_weight_tare, reduce_points
+from ..reduce.chain import bridge_loads
+from .reduction import reduction_config
+
+R_AIR = 287.05  # J/(kg K)
+#: Per-sample channels kept in the dynamic dataset besides the coefficients.
+KEEP = ("alpha", "alpha_dot", "q", "qbar", "V", "beta", "de", "da", "dr", "T0", "p0", "T_balance")
+COEFFICIENTS = ("CL", "CD", "CY", "CX", "CZ", "Cl", "Cm", "Cn")
+
+
+def run_dynamic(
+    rig: Any,
+    schedule: Sequence[xr.Dataset],
+    *,
+    qbar: float,
+    out: str | os.PathLike | None = None,
+    rate: float | None = None,
+    reduction: Mapping[str, Any] | None = None,
+    tare_alphas: Sequence[float] | None = None,
+    zero_duration: float = 1.0,
+    tare_duration: float = 0.5,
+    sample_rate_static: float = 200.0,
+) -> xr.Dataset:
+    """Run ``schedule`` (trajectories) on ``rig`` at dynamic pressure ``qbar`` (Pa).
+
+    ``reduction``: the campaign's ``[reduction]`` settings (geometry defaults to the rig
+    file's ``[model]``, calibration to its ``[balance]``); ``tare_alphas``: wind-off tare
+    attitudes (default 5 over the schedule's alpha range); ``rate``: sample rate of the
+    dynamic mode (Hz, default the rig's). Returns the (run, time) Dataset.
+    """
+    if not hasattr(rig, "move"):
+        raise BadInput("dynamic runs: this rig has no dynamic mode (no move(trajectory) method)")
+    trajectories = list(schedule)
+    if not trajectories:
+        raise BadInput("dynamic runs: the schedule is empty")
+    for i, traj in enumerate(trajectories):
+        if not isinstance(traj, xr.Dataset) or "alpha" not in traj or "time" not in traj.coords:
+            raise BadInput(f"dynamic schedule run {i}: expected a Dataset with time and alpha")
+    if not (np.isfinite(qbar) and qbar > 0):
+        raise BadInput(f"dynamic runs: qbar {qbar!r} must be a positive number of Pa")
+    config = reduction_config(dict(reduction or {}), rig.config, "fit")
+    lo = min(float(t["alpha"].min()) for t in trajectories)
+    hi = max(float(t["alpha"].max()) for t in trajectories)
+    alphas = list(tare_alphas) if tare_alphas is not None else list(np.linspace(lo, hi, 5))
+    out_path = None if out is None else Path(out) / "dynamic.nc"
+
+    # wind-off zeros at alpha 0, then the wind-off tare polar (gravity on the metric part)
+    rig.set({"alpha": 0.0, "qbar": 0.0}).wait()
+    zero = rig.acquire(zero_duration, sample_rate_static)
+    zeros = np.array([float(zero[b].mean()) for b in BRIDGES])
+    tare_loads, tare_att = [], []
+    for a in alphas:
+        rig.set({"alpha": float(a)}).wait()
+        raw = rig.acquire(tare_duration, sample_rate_static)
+        loads = bridge_loads(_as_points(raw, per_sample=False), config, zeros)
+        tare_loads.append(np.nanmean(loads[0], axis=0))
+        tare_att.append(float(raw["alpha"].mean()))
+    tare = fit_weight_tare(np.array(tare_loads), np.array(tare_att), alpha0=0.0)
+
+    rig.set({"alpha": float(trajectories[0]["alpha"].values[0]), "qbar": float(qbar)}).wait()
+    runs: list[xr.Dataset] = []
+    result = None
+    try:
+        for i, traj in enumerate(trajectories):
+            samples = rig.move(traj, rate) if rate else rig.move(traj)
+            runs.append(reduce_run(samples, config, zeros, tare, run=i, trajectory=traj))
+            result = stack_runs(runs, l=float(samples.attrs.get("l", np.nan)))
+            if out_path is not None:
+                write_dynamic(result, out_path)
+    finally:
+        try:
+            rig.set({"qbar": 0.0})
+        except RigFault:
+            pass
+    assert result is not None
+    return result
+
+
+def _as_points(samples: xr.Dataset, per_sample: bool) -> xr.Dataset:
+    """Rig samples as raw (point, sample): one point per sample, or one point of them all."""
+    data = {}
+    for name, v in samples.data_vars.items():
+        if v.dims != ("sample",):
+            continue
+        arr = np.asarray(v.values, dtype=float)
+        data[str(name)] = (("point", "sample"), arr[:, None] if per_sample else arr[None, :])
+    t = np.asarray(samples["time"].values, dtype=float)
+    coords = {"time": (("point", "sample"), t[:, None] if per_sample else t[None, :])}
+    return xr.Dataset(data, coords=coords)
+
+
+def reduce_run(
+    samples: xr.Dataset,
+    config: Any,
+    zeros: np.ndarray,
+    tare: Any,
+    *,
+    run: int,
+    trajectory: xr.Dataset | None = None,
+) -> xr.Dataset:
+    """One dynamic run: every sample reduced to coefficients (dimension time, s from the
+    run's start), V from qbar and the air density ``p0 / (R T0)``."""
+    reduced = reduce_points(_as_points(samples, per_sample=True), config, zeros=zeros, tare=tare)
+    t = np.asarray(samples["time"].values, dtype=float)
+    cols: dict[str, Any] = {}
+    for name in (*KEEP, *COEFFICIENTS):
+        if name in reduced:
+            cols[name] = ("time", np.asarray(reduced[name].values, dtype=float))
+    if "qbar" in cols and "T0" in cols and "p0" in cols:
+        rho = cols["p0"][1] / (R_AIR * cols["T0"][1])
+        cols["V"] = ("time", np.sqrt(2.0 * np.clip(cols["qbar"][1], 0.0, None) / rho))
+    ds = xr.Dataset(cols, coords={"time": t - t[0]})
+    ds.attrs.update({"run": int(run), "start_time": float(t[0])})
+    for source in (trajectory.attrs if trajectory is not None else {}, samples.attrs):
+        for k, v in source.items():
+            if isinstance(v, (int, float, str, np.number)) and k not in ds.attrs:
+                ds.attrs[k] = v
+    return ds
+
+
+def stack_runs(runs: Sequence[xr.Dataset], *, l: float) -> xr.Dataset:
+    """Runs (dimension time each) as one (run, time) Dataset padded with NaN; the runs'
+    scalar attrs become (run,) variables; attrs l (m) and V (mean airspeed, m/s)."""
+    n = max(r.sizes["time"] for r in runs)
+    longest = max(runs, key=lambda r: r.sizes["time"])
+    names = list(dict.fromkeys(str(k) for r in runs for k in r.data_vars))
+    data = {}
+    for name in names:
+        arr = np.full((len(runs), n), np.nan)
+        for i, r in enumerate(runs):
+            if name in r:
+                arr[i, : r.sizes["time"]] = r[name].values
+        data[name] = (("run", "time"), arr)
+    ds = xr.Dataset(
+        data, coords={"run": [int(r.attrs["run"]) for r in runs], "time": longest["time"].values}
+    )
+    keys = list(dict.fromkeys(k for r in runs for k in r.attrs if k not in ("run", "rig", "mode")))
+    for k in keys:
+        values = [r.attrs.get(k) for r in runs]
+        if all(isinstance(v, (int, float, np.number)) for v in values):
+            ds[k] = ("run", np.asarray(values, dtype=float))
+        else:
+            ds[k] = ("run", np.asarray(["" if v is None else str(v) for v in values]))
+    ds.attrs.update(
+        {"l": float(l), "V": float(np.nanmean(ds["V"].values)) if "V" in ds else float("nan")}
+    )
+    ds["time"].attrs.update(units="s", long_name="seconds from the start of the run")
+    return tsdata.annotate(ds)
+
+
+def write_dynamic(ds: xr.Dataset, path: str | os.PathLike) -> Path:
+    """Write the (run, time) Dataset as netCDF, atomically."""
+    with tsdata.atomic_path(path) as tmp:
+        ds.to_netcdf(tmp, engine="netcdf4")
+    return Path(path)
