@@ -34,8 +34,9 @@ from .search import Searcher, build_families, column_roles, describe, nice_step
 class Suggestion:
     """One missing effect: its terms, the refit's error and the significance test.
 
-    ``p_single`` is the partial-F p of the terms added to the model's terms and to the terms
-    of the better-ranked significant suggestions (for s1: to the model's terms alone);
+    ``p_single`` is the partial-F p of the effect's first-chosen group (its best single
+    group) added to the model's terms and to the terms of the better-ranked significant
+    suggestions (for s1: to the model's terms alone);
     ``p_value = min(1, m * p_single)`` is Bonferroni-corrected over the m candidate groups
     searched; ``significant`` is ``p_value < level``. ``F`` and ``df`` are the test of the
     terms added to the model alone.
@@ -288,7 +289,12 @@ def diagnose(
     roles = column_roles(frame, resp, factors, list(exclude) + lag_cols)
     covariates = list(dict.fromkeys(roles["numeric"] + roles["sweep"] + roles["category"]))
     worst = worst_regions(
-        frame, residuals, factors, noise if noise is not None else math.sqrt(resid_var), level
+        frame,
+        residuals,
+        factors,
+        noise if noise is not None else math.sqrt(resid_var),
+        level,
+        sigma_df=searcher.df_pe0 if noise is not None else n - p0,
     )
     return Diagnosis(
         response=resp,
@@ -345,7 +351,9 @@ def _rank(frame, model, searcher, results, m, level, sigma_max2) -> list[Suggest
     accepted: list[Term] = []
     tested = []
     for pse, r in rows:
-        p_single = r.p_single if not accepted else searcher.conditional_p(accepted, r.terms)
+        first = r.first_terms or r.terms
+        p_first = r.p_first if r.p_first is not None else r.p_single
+        p_single = p_first if not accepted else searcher.conditional_p(accepted, first)
         p_adj = min(1.0, p_single * m)
         significant = p_adj < level
         if significant:
@@ -408,12 +416,15 @@ def worst_regions(
     sigma: float,
     level: float = 0.01,
     max_regions: int = 6,
+    sigma_df: int | None = None,
 ) -> list[dict[str, Any]]:
     """Boxes of the factor space whose rms residual exceeds the noise.
 
     Each factor's range is cut into 1-2-5 bins (and each pair of factors into a grid); a
     box with n_b >= 3 points is flagged when sum(e^2)/sigma^2 > chi2_{n_b} at ``level``
-    Bonferroni-corrected over all boxes. Returns the flagged boxes, worst rms first:
+    Bonferroni-corrected over all boxes (with an estimated sigma of ``sigma_df`` degrees of
+    freedom, (sum(e^2)/n_b)/sigma^2 > F_{n_b, sigma_df} instead). Returns the flagged
+    boxes, worst rms first:
     ``[{"where": {"alpha": [12, 16]}, "rms": ..., "ratio": rms/sigma, "n_points": ...}]``.
     """
     if not sigma or sigma <= 0 or not factors:
@@ -446,7 +457,10 @@ def worst_regions(
     for where, m in boxes:
         nb = int(m.sum())
         ss = float(np.sum(e[m] ** 2))
-        p = float(stats.chi2.sf(ss / sigma**2, nb)) * len(boxes)
+        if sigma_df:
+            p = float(stats.f.sf(ss / nb / sigma**2, nb, sigma_df)) * len(boxes)
+        else:
+            p = float(stats.chi2.sf(ss / sigma**2, nb)) * len(boxes)
         if p < level:
             r = math.sqrt(ss / nb)
             out.append(

@@ -14,7 +14,10 @@ partial F
 with s^2 the pure-error variance from replicates (adjusted for the covariate terms of the
 augmented model) where the data has replicates, else the residual mean square of the
 augmented model; the p-value is Bonferroni-corrected over the number of candidate groups
-searched in all families (``p_value = min(1, m p)``).
+searched in all families (``p_value = min(1, m p)``). The p that decides is that of the
+family's *first* chosen group (the best single group of the family, the selection the
+Bonferroni count covers): the later greedy steps and the knot polishing select further and
+would make the group's own p optimistic on pure noise.
 
 Categorical labels with k levels l_1 < ... < l_k (block, run, ...) are represented exactly on
 their levels by the terms ``v, max(v-l_2,0), ..., max(v-l_{k-1},0)``: together with the
@@ -72,6 +75,8 @@ class Result:
     noise_sigma: float | None
     knot: float | None = None
     knot_var: str | None = None
+    first_terms: list[Term] | None = None  # the group chosen first (what Bonferroni covers)
+    p_first: float | None = None  # partial-F p of the first group added to the model alone
 
 
 # --------------------------------------------------------------------------------------
@@ -390,11 +395,15 @@ class Searcher:
             rss, p = float(r @ r), p + q
         if not chosen:
             return None
+        first = list(chosen[0])
         if family.kind in ("break", "sweep"):
             chosen = self._polish(chosen)
         terms = list(dict.fromkeys(t for g in chosen for t in g))
         rss = self._rss(terms)
-        return self.test(family, terms, rss, len(terms))
+        result = self.test(family, terms, rss, len(terms))
+        result.first_terms = first
+        result.p_first = self.conditional_p([], first)
+        return result
 
     def _rss(self, extra: Sequence[Term]) -> float:
         Qb, _ = _orth(self.columns(list(self.base) + list(extra)))
