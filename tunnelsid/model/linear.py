@@ -407,7 +407,18 @@ def fit_terms(
     Rinv = linalg.solve_triangular(R, np.eye(p))
     xtx_inv = Rinv @ Rinv.T
     return assemble(
-        frame, mask, response, terms, X, y, theta, xtx_inv, Q, sigma_max2=sigma_max2, method=method
+        frame,
+        mask,
+        response,
+        terms,
+        X,
+        y,
+        theta,
+        xtx_inv,
+        Q,
+        sigma_max2=sigma_max2,
+        method=method,
+        R=R,
     )
 
 
@@ -425,6 +436,7 @@ def assemble(
     sigma_max2: float | None = None,
     method: str = "least squares",
     covariance: np.ndarray | None = None,
+    R: np.ndarray | None = None,
 ) -> Model:
     """The :class:`Model` of coefficients ``theta`` on ``X``, with every statistic.
 
@@ -444,7 +456,7 @@ def assemble(
     r2 = 1.0 - rss / tss if tss > 0 else 1.0
     r2_adj = 1.0 - (1.0 - r2) * (n - int(has_const)) / dof if dof > 0 else np.nan
     if Q is None:
-        Q, _ = np.linalg.qr(X)
+        Q, R = np.linalg.qr(X)
     infl = mstats.influence(Q, resid, dof)
     press = mstats.press(resid, infl["leverage"])
 
@@ -501,7 +513,7 @@ def assemble(
         info["std_errors_coloured"] = [float(x) for x in np.sqrt(np.clip(np.diag(cov_c), 0, None))]
         info["covariance_coloured"] = cov_c
         info["residual_correlation"] = {**cinfo, "order": order_by}
-    info["collinearity"] = mstats.collinearity(X, terms)
+    info["collinearity"] = mstats.collinearity(X, terms, R)
     return Model(
         response=response,
         terms=list(terms),

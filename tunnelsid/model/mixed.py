@@ -109,7 +109,7 @@ def fit_mixed(
     Rsi = linalg.solve_triangular(Rs, np.eye(p))
     cov = Rsi @ Rsi.T
     model = assemble(
-        frame, mask, response, terms, X, y, theta, xtx_inv, Q, method="mixed", covariance=cov
+        frame, mask, response, terms, X, y, theta, xtx_inv, Q, method="mixed", covariance=cov, R=R
     )
     var_ols = sigma2 * np.diag(xtx_inv)
     model.info["mixed"] = {

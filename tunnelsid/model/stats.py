@@ -40,9 +40,14 @@ def acquisition_order(frame: Any) -> tuple[np.ndarray, str]:
 
 
 def autocovariance(v: np.ndarray, max_lag: int) -> np.ndarray:
-    """Sample autocovariance r_k = (1/N) sum_i v_i v_{i+k}, k = 0..max_lag."""
+    """Sample autocovariance r_k = (1/N) sum_i v_i v_{i+k}, k = 0..max_lag (by FFT)."""
     n = v.size
-    return np.array([float(v[: n - k] @ v[k:]) / n for k in range(max_lag + 1)])
+    max_lag = int(min(max_lag, n - 1))
+    if max_lag < 64:
+        return np.array([float(v[: n - k] @ v[k:]) / n for k in range(max_lag + 1)])
+    size = 1 << int(np.ceil(np.log2(2 * n)))
+    f = np.fft.rfft(v, size)
+    return np.fft.irfft(f * np.conj(f), size)[: max_lag + 1] / n
 
 
 def correlation_lags(v: np.ndarray, max_lag: int | None = None) -> int:
@@ -54,13 +59,15 @@ def correlation_lags(v: np.ndarray, max_lag: int | None = None) -> int:
     max_lag = max(0, min(max_lag, n - 1))
     if max_lag == 0:
         return 0
-    r = autocovariance(v, max_lag)
+    r = autocovariance(v, min(max_lag, 8))  # usually enough; the FFT only when it is not
+    if r.size - 1 < max_lag and np.all(np.abs(r[1:] / r[0]) >= 2.0 / np.sqrt(n)):
+        r = autocovariance(v, max_lag)
     if r[0] <= 0:
         return 0
     rho = r / r[0]
     band = 2.0 / np.sqrt(n)
     inside = np.flatnonzero(np.abs(rho[1:]) < band)
-    return int(inside[0]) if inside.size else max_lag
+    return int(inside[0]) if inside.size else int(r.size - 1)
 
 
 def coloured_covariance(
@@ -105,7 +112,9 @@ def _lag1(v: np.ndarray) -> float:
     return float(v[:-1] @ v[1:]) / r0 if r0 > 0 else 0.0
 
 
-def collinearity(X: np.ndarray, terms: Sequence[Any]) -> dict[str, Any]:
+def collinearity(
+    X: np.ndarray, terms: Sequence[Any], R: np.ndarray | None = None
+) -> dict[str, Any]:
     """VIF, condition indices and variance-decomposition proportions of the regressors.
 
     VIF_j = 1 / (1 - R_j^2) from regressing column j on the others *with* the constant:
@@ -113,36 +122,32 @@ def collinearity(X: np.ndarray, terms: Sequence[Any]) -> dict[str, Any]:
     no VIF). Without a constant in the model the columns are scaled but not centred.
     Condition indices eta_k = mu_max / mu_k from the SVD of X with unit-length columns;
     proportion pi_jk = (v_jk / mu_k)^2 / sum_k (v_jk / mu_k)^2 (Belsley, Kuh & Welsch).
+    Everything follows from R of X = QR (p x p): pass it to skip the QR of X.
     """
-    n, p = X.shape
+    p = X.shape[1] if R is None else R.shape[1]
     names = [str(t) for t in terms]
+    if R is None:
+        R = np.linalg.qr(X, mode="r")
     const = [j for j, t in enumerate(terms) if getattr(t, "is_constant", False)]
     others = [j for j in range(p) if j not in const]
     vif: list[float | None] = [None] * p
     if others:
-        Z = X[:, others]
-        if const:
-            Z = Z - Z.mean(axis=0)
-        norm = np.linalg.norm(Z, axis=0)
-        norm = np.where(norm > 0, norm, 1.0)
-        Z = Z / norm
-        if len(others) == 1 and const:
-            vif[others[0]] = 1.0
+        # R of [1, others]: its trailing block is R of the others with the mean removed
+        Rp = np.linalg.qr(R[:, const[:1] + others], mode="r")
+        R22 = Rp[len(const[:1]) :, len(const[:1]) :]
+        norm = np.linalg.norm(R22, axis=0)
+        d = np.abs(np.diag(R22))
+        if np.all(d > 1e-12 * np.where(norm > 0, norm, 1.0)):
+            Rinv = linalg.solve_triangular(R22, np.eye(R22.shape[0]))
+            diag = np.einsum("ij,ij->i", Rinv, Rinv) * norm**2
+            for j, v in zip(others, diag, strict=True):
+                vif[j] = float(v)
         else:
-            _, R = np.linalg.qr(Z)
-            d = np.abs(np.diag(R))
-            if np.all(d > 1e-14):
-                Rinv = linalg.solve_triangular(R, np.eye(R.shape[0]))
-                diag = np.einsum("ij,ij->i", Rinv, Rinv)
-                for j, v in zip(others, diag, strict=True):
-                    vif[j] = float(v)
-            else:
-                for j in others:
-                    vif[j] = float("inf")
-    norm = np.linalg.norm(X, axis=0)
+            for j in others:
+                vif[j] = float("inf")
+    norm = np.linalg.norm(R, axis=0)
     norm = np.where(norm > 0, norm, 1.0)
-    _, R = np.linalg.qr(X / norm)
-    _, mu, Vt = np.linalg.svd(R)
+    _, mu, Vt = np.linalg.svd(R / norm)
     mu_safe = np.where(mu > 0, mu, np.finfo(float).tiny)
     ci = mu[0] / mu_safe
     phi = (Vt.T / mu_safe[None, :]) ** 2  # (p terms, p components)

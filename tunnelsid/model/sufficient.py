@@ -458,9 +458,8 @@ class SufficientStatistics:
         z = cols[self.response]
         if self.z_shift is None:
             self.z_shift = float(np.mean(z))
-        X = self.basis.evaluate(cols)
-        A = np.empty((n, X.shape[1] + 1))
-        A[:, :-1] = X
+        A = np.empty((n, self.n_candidates + 1), order="F")  # columns contiguous
+        self.basis.evaluate(cols, out=A[:, :-1])
         A[:, -1] = z - self.z_shift
         self._add_rows(A)
         for i, f in enumerate(self.basis.factors):
