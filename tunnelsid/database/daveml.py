@@ -1405,7 +1405,12 @@ def write_database_daveml(
                 or db.attrs.get("interval_level")
                 or (db.attrs.get("level", 0.95))
             )
-            lev = float(lev)
+            try:
+                lev = float(lev)
+            except (TypeError, ValueError):
+                raise BadInput(
+                    f"database: interval level {lev!r} of {n!r} is not a number"
+                ) from None
             if not 0.0 < lev < 1.0:
                 raise BadInput(f"database: interval level {lev} of {n!r} is not in (0, 1)")
             uncertainty[n] = {
