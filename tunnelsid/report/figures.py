@@ -1,0 +1,343 @@
+"""Plotly figures of models, residuals and model histories (SVG traces only, no WebGL).
+
+Pure functions: arrays and tables in, ``plotly.graph_objects.Figure`` out. Text placed in a
+figure is HTML-escaped (plotly reads a subset of HTML in labels).
+"""
+
+from __future__ import annotations
+
+import html
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import plotly.graph_objects as go
+from plotly.subplots import make_subplots
+
+from ..data import units_of
+
+_TEMPLATE = "plotly_white"
+_RESID_SCALE = "RdBu_r"
+
+
+def _t(text: Any) -> str:
+    return html.escape(str(text), quote=False)
+
+
+def _label(var: str) -> str:
+    u = units_of(var)
+    return _t(f"{var} ({u})" if u and u not in ("1",) else var)
+
+
+def measured_vs_predicted(
+    measured: np.ndarray, predicted: np.ndarray, response: str, sigma: float | None = None
+) -> go.Figure:
+    """Measured against predicted with the 1:1 line (and +-2 sigma lines when known)."""
+    y = np.asarray(measured, dtype=float)
+    yh = np.asarray(predicted, dtype=float)
+    lo, hi = float(min(y.min(), yh.min())), float(max(y.max(), yh.max()))
+    fig = go.Figure()
+    fig.add_trace(
+        go.Scatter(x=yh, y=y, mode="markers", name="points", marker={"size": 6, "opacity": 0.7})
+    )
+    fig.add_trace(go.Scatter(x=[lo, hi], y=[lo, hi], mode="lines", name="1:1"))
+    if sigma:
+        for s, name in ((2 * sigma, "+2 sigma"), (-2 * sigma, "-2 sigma")):
+            fig.add_trace(
+                go.Scatter(
+                    x=[lo, hi],
+                    y=[lo + s, hi + s],
+                    mode="lines",
+                    name=name,
+                    line={"dash": "dot", "color": "gray"},
+                )
+            )
+    fig.update_layout(
+        template=_TEMPLATE,
+        title=_t(f"{response}: measured vs model"),
+        xaxis_title=_t(f"model {response}"),
+        yaxis_title=_t(f"measured {response}"),
+        height=460,
+    )
+    return fig
+
+
+def residuals_vs(
+    frame: pd.DataFrame,
+    residuals: np.ndarray,
+    variables: Sequence[str],
+    sigma: float | None = None,
+    *,
+    response: str = "",
+    color: str | None = None,
+) -> go.Figure:
+    """Residuals against each variable, one panel each, with +-2 sigma lines."""
+    variables = [v for v in variables if v in frame.columns][:12]
+    if not variables:
+        variables = ["_index"]
+        frame = frame.assign(_index=np.arange(len(frame)))
+    cols = min(3, len(variables))
+    rows = int(np.ceil(len(variables) / cols))
+    fig = make_subplots(rows=rows, cols=cols, subplot_titles=[_t(v) for v in variables])
+    e = np.asarray(residuals, dtype=float)
+    marker: dict[str, Any] = {"size": 5, "opacity": 0.75}
+    if color and color in frame.columns:
+        marker.update(color=frame[color].to_numpy(dtype=float), colorscale="Viridis")
+    for k, v in enumerate(variables):
+        r, c = k // cols + 1, k % cols + 1
+        x = frame[v].to_numpy(dtype=float)
+        fig.add_trace(
+            go.Scatter(x=x, y=e, mode="markers", marker=marker, showlegend=False, name=_t(v)),
+            row=r,
+            col=c,
+        )
+        if sigma:
+            xs = [float(np.min(x)), float(np.max(x))]
+            for s in (2 * sigma, -2 * sigma):
+                fig.add_trace(
+                    go.Scatter(
+                        x=xs,
+                        y=[s, s],
+                        mode="lines",
+                        line={"dash": "dot", "color": "gray"},
+                        showlegend=False,
+                        hoverinfo="skip",
+                    ),
+                    row=r,
+                    col=c,
+                )
+        fig.update_xaxes(title_text=_label(v), row=r, col=c)
+    fig.update_layout(
+        template=_TEMPLATE,
+        title=_t(f"{response} residuals (measured - model) against each variable"),
+        height=max(320, 280 * rows),
+    )
+    return fig
+
+
+def residual_map(
+    frame: pd.DataFrame,
+    residuals: np.ndarray,
+    x: str,
+    z: str,
+    worst: Sequence[Mapping[str, Any]] = (),
+    *,
+    response: str = "",
+) -> go.Figure:
+    """Residuals over the (x, z) plane as colour, worst regions drawn as boxes."""
+    e = np.asarray(residuals, dtype=float)
+    lim = float(np.max(np.abs(e))) or 1.0
+    fig = go.Figure(
+        go.Scatter(
+            x=frame[x].to_numpy(dtype=float),
+            y=frame[z].to_numpy(dtype=float),
+            mode="markers",
+            marker={
+                "size": 9,
+                "color": e,
+                "colorscale": _RESID_SCALE,
+                "cmin": -lim,
+                "cmax": lim,
+                "colorbar": {"title": {"text": "residual"}},
+                "line": {"width": 0.5, "color": "#444"},
+            },
+            text=[f"residual {v:.3g}" for v in e],
+            name="residual",
+        )
+    )
+    xr_ = [float(frame[x].min()), float(frame[x].max())]
+    zr_ = [float(frame[z].min()), float(frame[z].max())]
+    for w in worst:
+        where = w["where"]
+        if not set(where) & {x, z} or not set(where) <= {x, z}:
+            continue
+        x0, x1 = where.get(x, xr_)
+        z0, z1 = where.get(z, zr_)
+        fig.add_shape(
+            type="rect",
+            x0=x0,
+            x1=x1,
+            y0=z0,
+            y1=z1,
+            line={"color": "#d62728", "width": 2},
+            fillcolor="rgba(214,39,40,0.08)",
+        )
+    fig.update_layout(
+        template=_TEMPLATE,
+        title=_t(f"{response} residual map over {x} and {z} (red boxes: error above noise)"),
+        xaxis_title=_label(x),
+        yaxis_title=_label(z),
+        height=460,
+    )
+    return fig
+
+
+def model_slice(
+    model: Any,
+    frame: pd.DataFrame,
+    x: str,
+    z: str | None = None,
+    fixed: Mapping[str, float] | None = None,
+    *,
+    n: int = 60,
+) -> go.Figure:
+    """The model over a slice: a curve in ``x`` (z None) or a contour over (x, z), with the
+    data points near the slice (other variables within 10 % of their range of the fixed
+    values, which default to the medians)."""
+    variables = list(model.variables)
+    fixed = dict(fixed or {})
+    for v in variables:
+        if v not in fixed and v not in (x, z):
+            fixed[v] = float(np.median(frame[v].to_numpy(dtype=float)))
+    near = np.ones(len(frame), dtype=bool)
+    for v, val in fixed.items():
+        if v in frame.columns:
+            col = frame[v].to_numpy(dtype=float)
+            span = float(np.ptp(col)) or 1.0
+            near &= np.abs(col - val) <= 0.1 * span + 1e-12
+    pts = frame.loc[near]
+    xs = np.linspace(float(frame[x].min()), float(frame[x].max()), n)
+    fixed_text = ", ".join(f"{k} = {v:.3g}" for k, v in fixed.items())
+    title = f"{model.response} model" + (f" at {fixed_text}" if fixed_text else "")
+    if z is None:
+        grid = pd.DataFrame({x: xs, **{k: np.full(n, v) for k, v in fixed.items()}})
+        lo, hi = model.interval(grid, 0.95, "prediction")
+        fig = go.Figure()
+        fig.add_trace(
+            go.Scatter(
+                x=np.concatenate([xs, xs[::-1]]),
+                y=np.concatenate([hi, lo[::-1]]),
+                fill="toself",
+                line={"width": 0},
+                fillcolor="rgba(31,119,180,0.15)",
+                name="95 % prediction band",
+                hoverinfo="skip",
+            )
+        )
+        fig.add_trace(go.Scatter(x=xs, y=model.predict(grid), mode="lines", name="model"))
+        if model.response in pts.columns:
+            fig.add_trace(
+                go.Scatter(
+                    x=pts[x],
+                    y=pts[model.response],
+                    mode="markers",
+                    name="measured",
+                    marker={"size": 6, "color": "#d62728"},
+                )
+            )
+        fig.update_layout(
+            template=_TEMPLATE,
+            title=_t(title),
+            xaxis_title=_label(x),
+            yaxis_title=_t(model.response),
+            height=460,
+        )
+        return fig
+    zs = np.linspace(float(frame[z].min()), float(frame[z].max()), n)
+    X, Z = np.meshgrid(xs, zs)
+    grid = pd.DataFrame({x: X.ravel(), z: Z.ravel(), **{k: v for k, v in fixed.items()}})
+    surf = model.predict(grid).reshape(X.shape)
+    vals = [surf.min(), surf.max()]
+    if model.response in pts.columns and len(pts):
+        vals += [float(pts[model.response].min()), float(pts[model.response].max())]
+    fig = go.Figure(
+        go.Contour(
+            x=xs,
+            y=zs,
+            z=surf,
+            colorscale="Viridis",
+            zmin=min(vals),
+            zmax=max(vals),
+            contours={"coloring": "heatmap", "showlabels": True},
+            colorbar={"title": {"text": _t(model.response)}},
+            name="model",
+        )
+    )
+    if model.response in pts.columns and len(pts):
+        fig.add_trace(
+            go.Scatter(
+                x=pts[x],
+                y=pts[z],
+                mode="markers",
+                name="measured (colour = value)",
+                marker={
+                    "size": 10,
+                    "color": pts[model.response],
+                    "colorscale": "Viridis",
+                    "cmin": min(vals),
+                    "cmax": max(vals),
+                    "line": {"width": 1.5, "color": "white"},
+                },
+                text=[f"{model.response} {v:.4g}" for v in pts[model.response]],
+            )
+        )
+    fig.update_layout(
+        template=_TEMPLATE,
+        title=_t(title),
+        xaxis_title=_label(x),
+        yaxis_title=_label(z),
+        height=500,
+    )
+    return fig
+
+
+def history_figure(
+    history: Sequence[Mapping[str, Any]], noise_sigma: float | None = None
+) -> go.Figure:
+    """rms fit, validation (PRESS) rms and sqrt(PSE) over the model versions, the noise floor,
+    and the lack-of-fit p (right axis, log)."""
+    labels = [_t(h.get("label", f"v{i + 1}")) for i, h in enumerate(history)]
+
+    def col(key: str, f=lambda v: v) -> list[float | None]:
+        out = []
+        for h in history:
+            v = h.get(key)
+            out.append(None if v is None else f(float(v)))
+        return out
+
+    fig = make_subplots(specs=[[{"secondary_y": True}]])
+    fig.add_trace(
+        go.Scatter(x=labels, y=col("rms_fit"), mode="lines+markers", name="rms fit"),
+        secondary_y=False,
+    )
+    fig.add_trace(
+        go.Scatter(
+            x=labels, y=col("press_rms"), mode="lines+markers", name="validation rms (PRESS)"
+        ),
+        secondary_y=False,
+    )
+    fig.add_trace(
+        go.Scatter(
+            x=labels,
+            y=col("pse", lambda v: float(np.sqrt(max(v, 0.0)))),
+            mode="lines+markers",
+            name="sqrt(PSE)",
+        ),
+        secondary_y=False,
+    )
+    if noise_sigma:
+        fig.add_trace(
+            go.Scatter(
+                x=[labels[0], labels[-1]],
+                y=[noise_sigma, noise_sigma],
+                mode="lines",
+                name="noise floor (replicates)",
+                line={"dash": "dash", "color": "black"},
+            ),
+            secondary_y=False,
+        )
+    p = col("lack_of_fit_p", lambda v: max(v, 1e-300))
+    if any(v is not None for v in p):
+        fig.add_trace(
+            go.Scatter(
+                x=labels, y=p, mode="lines+markers", name="lack-of-fit p", line={"dash": "dot"}
+            ),
+            secondary_y=True,
+        )
+        fig.update_yaxes(type="log", title_text="lack-of-fit p", secondary_y=True)
+    fig.update_yaxes(title_text="error (response units)", rangemode="tozero", secondary_y=False)
+    fig.update_layout(
+        template=_TEMPLATE, title="Model versions: the error falls to the noise floor", height=440
+    )
+    return fig
