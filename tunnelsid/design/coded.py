@@ -35,8 +35,18 @@ class CodedModel:
 
     def __call__(self, U: np.ndarray) -> np.ndarray:
         """Regressor rows F[i, t] = f_t(U[i]) for coded points U (n, k)."""
-        U = np.atleast_2d(U)
-        F = np.prod(U[:, None, :] ** self.exponents[None, :, :], axis=2)
+        U = np.atleast_2d(np.asarray(U, dtype=float))
+        E = self.exponents.astype(int)
+        F = np.ones((len(U), self.p))
+        for j in range(U.shape[1]):
+            col = E[:, j]
+            top = int(col.max()) if col.size else 0
+            if top == 0:
+                continue
+            P = np.ones((len(U), top + 1))
+            for e in range(1, top + 1):
+                P[:, e] = P[:, e - 1] * U[:, j]
+            F *= P[:, col]
         for t, j, power, knot, direction in self.hinges:
             base = np.maximum(direction * (U[:, j] - knot), 0.0)
             F[:, t] *= base**power

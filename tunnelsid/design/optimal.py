@@ -59,9 +59,11 @@ def _candidates(space: FactorSpace, u: np.ndarray, j: int, n_grid: int) -> np.nd
     lo, hi = space.interval(u, j)
     if hi < lo:
         return np.array([u[j]])
+    if lo == -1.0 and hi == 1.0 and n_grid % 2:
+        return np.linspace(-1.0, 1.0, n_grid)  # holds -1, 0 and 1 already
     base = np.linspace(lo, hi, n_grid)
     fixed = np.array([-1.0, 0.0, 1.0])
-    return np.unique(np.r_[base, fixed[(fixed >= lo) & (fixed <= hi)], u[j]])
+    return np.unique(np.r_[base, fixed[(fixed >= lo) & (fixed <= hi)]])
 
 
 class _Exchanger:
@@ -81,9 +83,10 @@ class _Exchanger:
         p = self.model.p
         self.M = self.F.T @ self.F + self.fixed_M + _RIDGE * np.eye(p)
         self.A = np.linalg.inv(self.M)
+        self._value = criterion_value(self.M, self.criterion, self.W)
 
     def value(self) -> float:
-        return criterion_value(self.M, self.criterion, self.W)
+        return self._value
 
     def gains(self, f_o: np.ndarray, Fn: np.ndarray) -> np.ndarray:
         """Improvement of the criterion (larger is better) for replacing f_o by each row of Fn."""
@@ -111,13 +114,14 @@ class _Exchanger:
         g[bad] = -np.inf
         return g
 
-    def accept(self, i: int, u_new: np.ndarray) -> None:
+    def accept(self, i: int, u_new: np.ndarray, gain: float) -> None:
         f_new = self.model(u_new[None, :])[0]
         f_old = self.F[i].copy()
         self.U[i] = u_new
         self.F[i] = f_new
         self.M += np.outer(f_new, f_new) - np.outer(f_old, f_old)
         self.A = np.linalg.inv(self.M)
+        self._value -= gain
 
     def row_pass(self, i: int, width: float | None) -> bool:
         """Best single-coordinate move of run i (grid, or local grid of half-width ``width``)."""
@@ -148,7 +152,16 @@ class _Exchanger:
         g = self.gains(self.F[i], self.model(Un))
         b = int(np.argmax(g))
         if g[b] > 1e-10 * max(1.0, abs(self.value())):
-            self.accept(i, Un[b].copy())
+            self.accept(i, Un[b].copy(), float(g[b]))
+            return True
+        return False
+
+    def point_pass(self, i: int, C: np.ndarray, FC: np.ndarray) -> bool:
+        """Fedorov exchange: replace run i by the best point of the candidate list C."""
+        g = self.gains(self.F[i], FC)
+        b = int(np.argmax(g))
+        if g[b] > 1e-10 * max(1.0, abs(self.value())):
+            self.accept(i, C[b].copy(), float(g[b]))
             return True
         return False
 
@@ -226,6 +239,7 @@ def coordinate_exchange(
     whole_plot: np.ndarray | None = None,
     n_grid: int = 21,
     max_passes: int = 30,
+    candidates: np.ndarray | None = None,
 ) -> ExchangeResult:
     """An exact ``n``-run design optimal for ``criterion`` (d, i or a) by coordinate exchange.
 
@@ -245,18 +259,32 @@ def coordinate_exchange(
         raise BadInput(f"design: {n + n_fixed} runs are fewer than the {p} model parameters")
     if whole_plot is not None and not space.hard_to_change:
         whole_plot = None
+    if candidates is None:
+        candidates = default_candidates(model, space)
+    seeds: list[np.ndarray] = []
+    C = candidates if len(candidates) and whole_plot is None else None
+    if C is not None:
+        # phase 1: many cheap point-exchange (Fedorov) searches over the candidate list,
+        # from random subsets of it; the best few seed the coordinate exchange
+        FC = model(C)
+        found = []
+        for _ in range(4 * max(1, starts)):
+            pick = rng.choice(len(C), n, replace=len(C) < n)
+            ex = _Exchanger(model, space, C[pick].copy(), criterion, W, fixed_M, None, n_grid)
+            for _ in range(max_passes):
+                moved = False
+                for i in rng.permutation(n):
+                    moved |= ex.point_pass(int(i), C, FC)
+                ex.refresh()
+                if not moved:
+                    break
+            found.append((ex.value(), ex.U.copy()))
+        found.sort(key=lambda t: t[0])
+        seeds = [u for _, u in found[: max(1, starts // 2)]]
     best: ExchangeResult | None = None
     for s in range(max(1, starts)):
-        ex = _Exchanger(
-            model,
-            space,
-            _start(space, n, rng, whole_plot),
-            criterion,
-            W,
-            fixed_M,
-            whole_plot,
-            n_grid,
-        )
+        U0 = seeds[s] if s < len(seeds) else _start(space, n, rng, whole_plot)
+        ex = _Exchanger(model, space, U0, criterion, W, fixed_M, whole_plot, n_grid)
         passes = 0
         while passes < max_passes:
             passes += 1
@@ -298,3 +326,24 @@ def _tidy(U: np.ndarray) -> np.ndarray:
     for v in (-1.0, 0.0, 1.0):
         U[np.abs(U - v) < 1e-9] = v
     return U
+
+
+def default_candidates(model: CodedModel, space: FactorSpace, limit: int = 5000) -> np.ndarray:
+    """Candidate list for point exchange: the product of Lobatto points and 0 (levels for
+    discrete factors) inside the constraints, plus the vertices of the cut box."""
+    from .figures import factor_points
+
+    per = [
+        p if f.is_discrete else np.unique(np.r_[p, 0.0])
+        for p, f in zip(
+            (factor_points(model, space, j, dense=False) for j in range(space.k)),
+            space.factors,
+            strict=True,
+        )
+    ]
+    if float(np.prod([len(p) for p in per])) > limit:
+        return np.empty((0, space.k))
+    pts = [space.grid(per)]
+    if space.constraints:
+        pts.append(space.vertices())
+    return np.unique(np.round(np.concatenate(pts), 12), axis=0)

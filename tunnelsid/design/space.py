@@ -318,6 +318,8 @@ class FactorSpace:
         :meth:`feasible` on the candidate values.
         """
         lo, hi = -1.0, 1.0
+        if not self.constraints:
+            return lo, hi
         for c in self.constraints:
             if c.is_conditional:
                 continue
