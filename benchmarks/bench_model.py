@@ -12,7 +12,8 @@ one run and prints:
   size; target <= 3x;
 - scikit-learn's OrthogonalMatchingPursuit on the same candidate matrix (default stop and the
   oracle stop at the true number of terms): time and true terms recovered;
-- SysIdentPy's FROLS (NFIR, polynomial degree 4, information-criterion stop) when importable
+- SysIdentPy's FROLS (NFIR, polynomial degree 4, AIC stop) on a subsample (``--frols-n``;
+  it re-runs selection per model size and would take hours at 1,000,000) when importable
   (its numpy pin conflicts with this venv: install it with ``pip install --no-deps --target
   DIR sysidentpy matplotlib ...`` and put DIR on PYTHONPATH).
 
@@ -82,6 +83,13 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=1_000_000)
     ap.add_argument("--skip-peers", action="store_true")
+    ap.add_argument(
+        "--frols-n",
+        type=int,
+        default=20_000,
+        help="points for SysIdentPy FROLS (and MOF beside it): at 20,000 it already takes"
+        " ~100x MOF's time, at 1,000,000 it would run for hours",
+    )
     ap.add_argument(
         "--threads",
         type=int,
@@ -159,9 +167,14 @@ def run(args: argparse.Namespace) -> None:
     except ImportError as exc:
         print(f"SysIdentPy FROLS: not run ({exc.__class__.__name__}: {exc})")
         return
-    xs = np.column_stack([df[f].to_numpy() / RANGES[f][1] for f in factors])
+    sub = df.iloc[: min(args.frols_n, len(df))]
+    t0 = time.perf_counter()
+    fit_mof(sub, "CZ", factors, max_order=4)
+    t_sub = time.perf_counter() - t0
+    xs = np.column_stack([sub[f].to_numpy() / RANGES[f][1] for f in factors])
     # FROLS regresses y(k) on x(k-1): shift the response one sample so the map is static
-    yk = np.concatenate([[0.0], y[:-1]])[:, None]
+    ys = sub["CZ"].to_numpy()
+    yk = np.concatenate([[0.0], ys[:-1]])[:, None]
     frols = FROLS(
         order_selection=True,
         n_info_values=30,
@@ -187,7 +200,10 @@ def run(args: argparse.Namespace) -> None:
             if f is not None:
                 powers[f] = powers.get(f, 0) + 1
         got.add("*".join(f if p == 1 else f"{f}^{p}" for f, p in powers.items()) if powers else "1")
-    print(f"SysIdentPy FROLS: {t_fr:.2f} s = {t_fr / t_fit:.2f} x MOF, {recovered(got)}")
+    print(
+        f"SysIdentPy FROLS on the first {len(sub):,} points: {t_fr:.2f} s ="
+        f" {t_fr / t_sub:.1f} x MOF on the same points ({t_sub:.2f} s), {recovered(got)}"
+    )
 
 
 if __name__ == "__main__":
