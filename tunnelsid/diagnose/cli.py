@@ -1,0 +1,66 @@
+"""``tunnelsid diagnose DATA --model MODEL.json [--html REPORT.html] [--json]``.
+
+Compares the model with the measurements, shows where it fails and ranks the missing
+effects (CONVENTIONS, "Diagnosis"). Exit 0 whether or not effects are missing; 2 on bad input.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    from ..cli import add_json_flag
+
+    p = subparsers.add_parser(
+        "diagnose",
+        help="compare a model with measurements and rank the missing effects",
+        description=(
+            "Residuals, noise from replicates, lack of fit against pure error, the regions "
+            "where the error exceeds the noise, and the ranked missing physical effects "
+            "(interactions, higher orders, breaks, recorded covariates, sweep direction, "
+            "blocks, unsteady lags). Add one with: tunnelsid fit DATA ... --add s1"
+        ),
+    )
+    p.add_argument("data", metavar="DATA", help="point table (.csv, .nc) or campaign folder")
+    p.add_argument("--model", "-m", required=True, metavar="MODEL.json", help="fitted model")
+    p.add_argument("--html", metavar="REPORT.html", help="write the HTML report here")
+    p.add_argument(
+        "--level",
+        type=float,
+        default=0.01,
+        help="family-wise significance level of the suggestions (default 0.01)",
+    )
+    p.add_argument(
+        "--exclude", default="", help="comma-separated columns to leave out of the search"
+    )
+    p.add_argument(
+        "--drop-nonfinite",
+        action="store_true",
+        help="exclude rows with NaN or inf in the model's columns instead of failing",
+    )
+    add_json_flag(p)
+    p.set_defaults(func=run_diagnose)
+
+
+def run_diagnose(args: argparse.Namespace) -> int:
+    from ..cli import emit
+    from . import as_model, diagnose
+
+    model = as_model(args.model)
+    exclude = [c.strip() for c in args.exclude.split(",") if c.strip()]
+    d = diagnose(
+        args.data,
+        model,
+        level=args.level,
+        exclude=exclude,
+        exclude_nonfinite=args.drop_nonfinite,
+    )
+    text = d.summary()
+    payload = d.to_json()
+    if args.html:
+        path = d.write_html(args.html)
+        payload["html"] = str(path)
+        text += f"\nreport written to {path}"
+    emit(args, payload, text)
+    return 0
