@@ -43,6 +43,7 @@ import numpy as np
 import pandas as pd
 import scipy.linalg
 import xarray as xr
+from scipy import signal
 
 from .. import data as tsdata
 from ..errors import BadInput
@@ -667,10 +668,18 @@ def _run_terms(
     )
 
 
-def _lag_regressors(rt: _RunTerms, b: np.ndarray | float) -> np.ndarray:
-    """States xi_j (n, pa) of x_dot = -b x + U_j, so that x = xi @ a."""
+def _lag_regressors(rt: _RunTerms, b: float) -> np.ndarray:
+    """States xi_j (n, pa) of x_dot = -b x + U_j for a constant b, so that x = xi @ a.
+
+    With uniform sampling the recursion has constant coefficients: an IIR filter."""
     if rt.U.shape[0] == 0:
         return np.zeros((rt.y.size, 0))
+    if np.ptp(rt.h) <= 1e-9 * rt.h[0]:
+        d = eng.discretise(rt.h[:1], b)
+        w = eng.forcing(d, rt.U)
+        x = np.zeros((rt.U.shape[0], rt.y.size))
+        x[:, 1:] = signal.lfilter([1.0], [1.0, -float(d.phi[0])], w, axis=1)
+        return x.T
     d = eng.discretise(rt.h, b)
     return eng.state_scan(d.z, eng.forcing(d, rt.U)).T
 
@@ -894,18 +903,25 @@ def _stage1_b(rts: Sequence[_RunTerms], runs: Sequence[DynamicRun], b_range) -> 
     """Constant b (1/s) minimising the equation-error rss: a log grid, then a bounded search."""
     from scipy.optimize import minimize_scalar
 
+    # the b-independent columns' cross products once; per b only the lag columns are new
+    F = np.vstack([np.hstack([rt.Xs, rt.Q]) for rt in rts])
+    y = np.concatenate([rt.y - rt.static for rt in rts])
+    FtF, Fty, yty = F.T @ F, F.T @ y, float(y @ y)
+
     def rss(b0: float) -> float:
-        A, yv = _stack_ee(rts, b0)
-        theta = _lsq(A, yv)
-        v = yv - A @ theta
-        return float(v @ v)
+        Xi = -np.vstack([_lag_regressors(rt, b0) for rt in rts])
+        G = np.block([[FtF, F.T @ Xi], [Xi.T @ F, Xi.T @ Xi]])
+        g = np.concatenate([Fty, Xi.T @ y])
+        scale = np.sqrt(np.clip(np.diag(G), 1e-300, None))
+        theta = np.linalg.lstsq(G / np.outer(scale, scale), g / scale, rcond=1e-12)[0] / scale
+        return yty - float(theta @ g)
 
     h_min = min(float(np.min(r.h)) for r in rts)
     t_max = max(float(r.time[-1]) for r in runs)
     lo, hi = b_range or (0.5 / t_max, 0.5 / h_min)
     if not (0 < lo < hi):
         raise BadInput(f"b_range {b_range!r}: expected 0 < low < high (1/s)")
-    grid = np.geomspace(lo, hi, 40)
+    grid = np.geomspace(lo, hi, 20)
     values = np.array([rss(b) for b in grid])
     i = int(np.argmin(values))
     bounds = (np.log(grid[max(i - 1, 0)]), np.log(grid[min(i + 1, grid.size - 1)]))
@@ -1027,30 +1043,27 @@ def _output_error(rts, theta, sizes, max_iterations, tolerance):
     """Gauss-Newton on J = 1/2 sum v^2/R + N/2 ln R, R = v'v/N re-estimated each iteration.
 
     The Gauss-Newton step (S'S/R)^-1 S'v/R does not depend on R; the cost compared between
-    iterations is N/2 ln(v'v/N) + N/2, its concentrated form.
+    iterations is N/2 ln(v'v/N), its concentrated form. A step that raises J is halved.
+    Returns the estimate, the record, and the residuals and sensitivities at the estimate.
     """
     N = sum(rt.y.size for rt in rts)
 
-    def cost(th):
-        v = np.concatenate(
-            [rt.y - _response_and_sensitivities(rt, th, sizes, want=False)[0] for rt in rts]
-        )
-        return 0.5 * N * np.log(max(float(v @ v) / N, 1e-300)), v
+    def evaluate(th):
+        ys, Ss = zip(*(_response_and_sensitivities(rt, th, sizes) for rt in rts), strict=True)
+        v = np.concatenate([rt.y - yh for rt, yh in zip(rts, ys, strict=True)])
+        return 0.5 * N * np.log(max(float(v @ v) / N, 1e-300)), v, np.vstack(Ss)
 
-    J, _ = cost(theta)
+    J, v, S = evaluate(theta)
     history = [float(J)]
     converged = False
     it = 0
     while it < max_iterations:
         it += 1
-        ys, Ss = zip(*(_response_and_sensitivities(rt, theta, sizes) for rt in rts), strict=True)
-        v = np.concatenate([rt.y - yh for rt, yh in zip(rts, ys, strict=True)])
-        S = np.vstack(Ss)
         step = _lsq(S, v)
         lam = 1.0
         while lam > 1e-6:
             trial = theta + lam * step
-            J_trial, _ = cost(trial)
+            J_trial, v_trial, S_trial = evaluate(trial)
             if np.isfinite(J_trial) and J_trial <= J:
                 break
             lam *= 0.5
@@ -1058,7 +1071,7 @@ def _output_error(rts, theta, sizes, max_iterations, tolerance):
             converged = True  # no descent along the Gauss-Newton direction: at the minimum
             break
         dJ = J - J_trial
-        theta, J = trial, J_trial
+        theta, J, v, S = trial, J_trial, v_trial, S_trial
         history.append(float(J))
         scale = np.maximum(np.abs(theta), 1e-12)
         if dJ < tolerance * max(abs(J), 1.0) or np.max(np.abs(lam * step) / scale) < 1e-8:

@@ -51,19 +51,23 @@ def discretise(h: np.ndarray, b: np.ndarray | float) -> Discretisation:
     b = np.broadcast_to(np.asarray(b, dtype=float), h.shape)
     z = np.clip(b * h, -_Z_CLIP, _Z_CLIP)
     small = np.abs(z) < _Z_SERIES
-    zs = np.where(small, 1.0, z)  # safe divisor where the series is used
-    em1 = np.expm1(-zs)  # e^-z - 1
+    zs = np.where(small, 1.0, z) if small.any() else z  # safe divisor where the series is used
     ez = np.exp(-zs)
-    e1 = np.where(small, 1 - z / 2 + z**2 / 6 - z**3 / 24 + z**4 / 120, -em1 / zs)
-    e2 = np.where(small, 0.5 - z / 6 + z**2 / 24 - z**3 / 120 + z**4 / 720, (zs + em1) / zs**2)
-    de1 = np.where(small, -0.5 + z / 3 - z**2 / 8 + z**3 / 30 - z**4 / 144, (zs * ez + em1) / zs**2)
-    de2 = np.where(
-        small,
-        -1 / 6 + z / 12 - z**2 / 40 + z**3 / 180 - z**4 / 1008,
-        -em1 / zs**2 - 2 * (zs + em1) / zs**3,
-    )
-    phi = np.exp(-z)
+    em1 = np.expm1(-zs)  # e^-z - 1 without cancellation
+    z2 = zs * zs
+    e1 = -em1 / zs
+    e2 = (zs + em1) / z2
+    de1 = (zs * ez + em1) / z2
+    de2 = -em1 / z2 - 2.0 * (zs + em1) / (z2 * zs)
+    if small.any():
+        zz = z[small]
+        e1[small] = 1 - zz / 2 + zz**2 / 6 - zz**3 / 24 + zz**4 / 120
+        e2[small] = 0.5 - zz / 6 + zz**2 / 24 - zz**3 / 120 + zz**4 / 720
+        de1[small] = -0.5 + zz / 3 - zz**2 / 8 + zz**3 / 30 - zz**4 / 144
+        de2[small] = -1 / 6 + zz / 12 - zz**2 / 40 + zz**3 / 180 - zz**4 / 1008
+    phi = ez if not small.any() else np.exp(-z)
     g0, g1 = h * e1, h * e2
+    h2 = h * h
     return Discretisation(
         h=h,
         z=z,
@@ -71,8 +75,8 @@ def discretise(h: np.ndarray, b: np.ndarray | float) -> Discretisation:
         g_now=g0 - g1,
         g_next=g1,
         dphi_db=-h * phi,
-        dg_now_db=h**2 * (de1 - de2),
-        dg_next_db=h**2 * de2,
+        dg_now_db=h2 * (de1 - de2),
+        dg_next_db=h2 * de2,
     )
 
 
@@ -148,11 +152,21 @@ def toeplitz_product(r: np.ndarray, X: np.ndarray) -> np.ndarray:
 
 
 def coloured_middle(r: np.ndarray, blocks: Sequence[np.ndarray]) -> np.ndarray:
-    """``sum_runs S_run' R_vv S_run`` for the per-run sensitivity/regressor blocks."""
+    """``sum_runs S_run' R_vv S_run`` for the per-run sensitivity/regressor blocks.
+
+    Short lag windows use the lagged products ``r_0 S'S + sum_k r_k (S_k' S + S' S_k)``
+    directly; long ones the FFT convolution."""
     p = blocks[0].shape[1]
     G = np.zeros((p, p))
+    K = r.size - 1
     for S in blocks:
-        G += S.T @ toeplitz_product(r, S)
+        if K <= 32:
+            G += r[0] * (S.T @ S)
+            for k in range(1, min(K, S.shape[0] - 1) + 1):
+                C = S[k:].T @ S[:-k]
+                G += r[k] * (C + C.T)
+        else:
+            G += S.T @ toeplitz_product(r, S)
     return 0.5 * (G + G.T)
 
 
