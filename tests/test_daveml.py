@@ -53,6 +53,7 @@ def test_f16_inputs_and_outputs_are_the_flagged_ones(f16_dml):
     assert set(F16_OUTPUTS) <= set(model.outputs)
     assert model.input_ranges()["alpha"] == (-10.0, 45.0)
     assert model.resolve("angleOfAttack") == "alpha"
+    assert model.constants("cy0") == [-0.02, 0.021, 0.086]  # the CY build-up's numbers
 
 
 def test_f16_evaluation_is_vectorised_over_the_shots(f16_dml):

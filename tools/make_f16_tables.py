@@ -20,7 +20,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from tunnelsid.database.daveml import _local, read_daveml  # noqa: E402
+from tunnelsid.database.daveml import read_daveml  # noqa: E402
 
 DEFAULT_DML = REPO.parent / "shared" / "data" / "F16_aero.dml"
 OUT = REPO / "tunnelsid" / "resources" / "f16_aero.json"
@@ -50,12 +50,6 @@ TABLES = {
 }
 
 
-def _numbers_in(model, var_id: str) -> list[float]:
-    """The ``cn`` constants of a variable's calculation, in document order."""
-    calc = model.variables[var_id].calculation
-    return [float("".join(c.itertext())) for c in calc.iter() if _local(c.tag) == "cn"]
-
-
 def build(dml: Path) -> dict:
     model = read_daveml(dml)
     tables = {}
@@ -71,13 +65,13 @@ def build(dml: Path) -> dict:
         }
     if set(tables) != set(TABLES.values()):
         raise SystemExit(f"tables missing: {set(TABLES.values()) - set(tables)}")
-    cy = _numbers_in(model, "cy0")  # -0.02*beta + 0.021*dail + 0.086*drdr
-    cz = _numbers_in(model, "cz1")  # czt*(1 - (beta/rtd)^2) - 0.19*del
-    rtd = _numbers_in(model, "rtd")  # 180 / 3.14159265
+    cy = model.constants("cy0")  # -0.02*beta + 0.021*dail + 0.086*drdr
+    cz = model.constants("cz1")  # czt*(1 - (beta/rtd)^2) - 0.19*del
+    rtd = model.constants("rtd")  # 180 / 3.14159265
     constants = {
-        "de_scale": _numbers_in(model, "del")[0],
-        "da_scale": _numbers_in(model, "dail")[0],
-        "dr_scale": _numbers_in(model, "drdr")[0],
+        "de_scale": model.constants("del")[0],
+        "da_scale": model.constants("dail")[0],
+        "dr_scale": model.constants("drdr")[0],
         "CY_beta": cy[0],
         "CY_da": cy[1],
         "CY_dr": cy[2],

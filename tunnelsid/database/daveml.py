@@ -256,7 +256,7 @@ def interpolate_gridded(
         frac.append(t)
     data = np.asarray(data, dtype=float)
     extra = data.shape[d:]
-    n = int(np.prod(shape, dtype=np.int64))
+    n = math.prod(shape)
     out = np.zeros((n,) + extra)
     for corner in itertools.product((0, 1), repeat=d):
         w = np.ones(n)
@@ -555,6 +555,14 @@ class DaveModel:
         if key in self._by_name:
             return self._by_name[key]
         raise BadInput(f"{self.source}: no variable named {key!r}")
+
+    def constants(self, key: str) -> list[float]:
+        """The numbers (MathML ``cn``) in a variable's calculation, in document order."""
+        var = self.variables[self.resolve(key)]
+        if var.calculation is None:
+            return []
+        where = f"{self.source}: variable {var.var_id!r}"
+        return [_cn_value(c, where) for c in var.calculation.iter() if _local(c.tag) == "cn"]
 
     def input_ranges(self) -> dict[str, tuple[float, float]]:
         """Per input that indexes a table directly, the span of its breakpoints (over every

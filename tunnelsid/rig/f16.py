@@ -37,20 +37,37 @@ FT = 0.3048
 
 @dataclass(frozen=True)
 class F16Tables:
+    """The tables by key (axes, breakpoints, values) and, for evaluation, the same tables
+    stacked by shared axes so that each group is interpolated once."""
+
     constants: dict[str, float]
     tables: dict[str, tuple[tuple[str, ...], tuple[np.ndarray, ...], np.ndarray]]
+    groups: tuple[tuple[tuple[str, ...], tuple[np.ndarray, ...], np.ndarray, tuple[str, ...]], ...]
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> F16Tables:
         tables = {}
+        by_axes: dict[tuple, list[str]] = {}
         for key, t in data["tables"].items():
             bps = tuple(np.asarray(b, dtype=float) for b in t["breakpoints"])
             tables[key] = (tuple(t["axes"]), bps, np.asarray(t["values"], dtype=float))
-        return cls(constants=dict(data["constants"]), tables=tables)
+            sig = (tuple(t["axes"]), tuple(b.tobytes() for b in bps))
+            by_axes.setdefault(sig, []).append(key)
+        groups = []
+        for keys in by_axes.values():
+            axes, bps, _ = tables[keys[0]]
+            stacked = np.stack([tables[k][2] for k in keys], axis=-1)
+            groups.append((axes, bps, stacked, tuple(keys)))
+        return cls(constants=dict(data["constants"]), tables=tables, groups=tuple(groups))
 
-    def lookup(self, key: str, values: Mapping[str, np.ndarray]) -> np.ndarray:
-        axes, bps, data = self.tables[key]
-        return interpolate_gridded(bps, data, [values[a] for a in axes])
+    def lookup_all(self, values: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """Every table at the points ``values`` (axis name -> array), by key."""
+        out = {}
+        for axes, bps, stacked, keys in self.groups:
+            res = interpolate_gridded(bps, stacked, [values[a] for a in axes])
+            for i, k in enumerate(keys):
+                out[k] = res[..., i]
+        return out
 
     def ranges(self) -> dict[str, tuple[float, float]]:
         """Span of the breakpoints per input (beyond it the tables hold their end values)."""
@@ -98,38 +115,37 @@ def coefficients(
         *[np.asarray(x, dtype=float) for x in (alpha, beta, de, da, dr, p_hat, q_hat, r_hat)]
     )
     alpha, beta, de, da, dr, p_hat, q_hat, r_hat = arrays
-    v = {"alpha": alpha, "beta": beta, "absbeta": np.abs(beta), "de": de}
-    look = functools.partial(t.lookup, values=v)
+    T = t.lookup_all({"alpha": alpha, "beta": beta, "absbeta": np.abs(beta), "de": de})
     dail = da / c["da_scale"]
     drdr = dr / c["dr_scale"]
     sign = np.where(beta < 0, -1.0, 1.0)
-    cx = look("CX0") + q_hat * look("CXq")
+    cx = T["CX0"] + q_hat * T["CXq"]
     cy = (
         c["CY_beta"] * beta
         + c["CY_da"] * dail
         + c["CY_dr"] * drdr
-        + look("CYp") * p_hat
-        + look("CYr") * r_hat
+        + T["CYp"] * p_hat
+        + T["CYr"] * r_hat
     )
     cz = (
-        look("CZ0") * (1.0 - (beta / c["rtd"]) ** 2)
+        T["CZ0"] * (1.0 - (beta / c["rtd"]) ** 2)
         + c["CZ_de"] * de / c["de_scale"]
-        + q_hat * look("CZq")
+        + q_hat * T["CZq"]
     )
     cl = (
-        sign * look("Cl0_abs")
-        + look("Cl_da") * dail
-        + look("Cl_dr") * drdr
-        + look("Clp") * p_hat
-        + look("Clr") * r_hat
+        sign * T["Cl0_abs"]
+        + T["Cl_da"] * dail
+        + T["Cl_dr"] * drdr
+        + T["Clp"] * p_hat
+        + T["Clr"] * r_hat
     )
-    cm = look("Cm0") + q_hat * look("Cmq")
+    cm = T["Cm0"] + q_hat * T["Cmq"]
     cn = (
-        sign * look("Cn0_abs")
-        + look("Cn_da") * dail
-        + look("Cn_dr") * drdr
-        + look("Cnp") * p_hat
-        + look("Cnr") * r_hat
+        sign * T["Cn0_abs"]
+        + T["Cn_da"] * dail
+        + T["Cn_dr"] * drdr
+        + T["Cnp"] * p_hat
+        + T["Cnr"] * r_hat
     )
     return {"CX": cx, "CY": cy, "CZ": cz, "Cl": cl, "Cm": cm, "Cn": cn}
 

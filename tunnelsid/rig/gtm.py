@@ -73,9 +73,22 @@ def _decode(t: dict) -> Table:
 
 @functools.lru_cache(maxsize=1)
 def load_tables() -> dict[str, Table]:
-    """The packaged GTM tables (read and decoded once)."""
+    """The packaged GTM tables (read and decoded once), as stored in the NASA database."""
     text = resources.files("tunnelsid").joinpath("resources/gtm_t2.json").read_text("utf-8")
     return {k: _decode(t) for k, t in json.loads(text)["tables"].items()}
+
+
+@functools.lru_cache(maxsize=1)
+def _rate_increments() -> dict[str, Table]:
+    """The rate tables less their zero-rate column. Zero is a breakpoint of every rate axis,
+    so interpolating these equals interpolating the table and subtracting its value at zero
+    rate, in one lookup."""
+    out = {}
+    for key in ("dC3_p", "dC3_q", "dC3_r"):
+        t = load_tables()[key]
+        i0 = int(np.flatnonzero(t.breakpoints[1] == 0.0)[0])
+        out[key] = Table(t.axes, t.breakpoints, t.components, t.data - t.data[:, i0 : i0 + 1])
+    return out
 
 
 def ranges() -> dict[str, tuple[float, float]]:
@@ -111,11 +124,10 @@ def coefficients(
     C = C + t["dC3_ele"].six(alpha, beta, de)
     ail = t["dC6_ail"]
     C = C + ail(alpha, beta, da) + MIRROR * ail(alpha, -beta, -da)
-    rud = t["dC6_rud"]
-    negative = rud(alpha, beta, np.minimum(dr, 0.0))
-    positive = MIRROR * rud(alpha, -beta, -np.maximum(dr, 0.0))
-    C = C + np.where((dr > 0)[..., None], positive, negative)
-    zero = np.zeros_like(alpha)
+    mirrored = (dr > 0)[..., None]  # a positive deflection: the mirror image of -dr at -beta
+    rud = t["dC6_rud"](alpha, np.where(dr > 0, -beta, beta), -np.abs(dr))
+    C = C + np.where(mirrored, MIRROR * rud, rud)
+    rates = _rate_increments()
     for key, rate in (("dC3_p", p_hat), ("dC3_q", q_hat), ("dC3_r", r_hat)):
-        C = C + t[key].six(alpha, rate) - t[key].six(alpha, zero)
+        C = C + rates[key].six(alpha, rate)
     return {name: C[..., k] for k, name in enumerate(SIX)}
