@@ -12,6 +12,10 @@ For each response R the database holds, on the grid's dimensions:
   neither a breakpoint nor fixed: the damping derivative ``dR/d<rate>`` (terms linear in the
   rate, with the rate factor removed) and its confidence bounds ``R_<rate>_lower/_upper``;
   ``R`` itself is then the value at zero rate;
+- indicial models (:class:`tunnelsid.model.indicial.IndicialModel`) add their
+  ``to_xarray(alpha)`` tables ``R_a`` (1/deg), ``R_b`` (1/s), ``R_q``, ``R_static`` and
+  their ``_std``, broadcast over the other dimensions; partitioned models evaluate region
+  by region (their support is the union of the regions' boxes);
 - ``extrapolated`` (int8, 1 = outside the data's support): outside the box of every model's
   fitted ``ranges`` or, when the tunnel points are given as ``support``, outside their
   convex hull in the model inputs (the attr ``extrapolation`` says which test was used).
@@ -30,12 +34,14 @@ import math
 import os
 import shutil
 import tempfile
-from collections.abc import Callable, Iterable, Mapping, Sequence
+import threading
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pandas as pd
 import xarray as xr
 from scipy import stats
 
@@ -85,7 +91,7 @@ def load_model(source: Any) -> Any:
         return IncrementModel.from_json(obj)
     if kind == "partitioned" or "partitions" in obj:
         try:
-            from ..model import PartitionedModel  # type: ignore[attr-defined]
+            from ..model.partitioned import PartitionedModel
         except ImportError:
             raise BadInput(
                 "model: a partitioned model needs tunnelsid.model.PartitionedModel"
@@ -93,7 +99,7 @@ def load_model(source: Any) -> Any:
         return PartitionedModel.from_json(obj)
     if {"a", "b", "static"} <= set(obj):
         try:
-            from ..model.indicial import IndicialModel  # type: ignore[import-not-found]
+            from ..model.indicial import IndicialModel
         except ImportError:
             raise BadInput("model: an indicial model needs tunnelsid.model.indicial") from None
         return IndicialModel.from_json(obj)
@@ -163,9 +169,9 @@ class _OpaquePart:
     zero: tuple[str, ...]
 
     def evaluate(self, cells: Mapping[str, np.ndarray], n: int, bounds: bool):
-        cells = dict(cells)
+        cells = pd.DataFrame(dict(cells))
         for r in self.zero:
-            cells[r] = np.zeros(n)
+            cells[r] = 0.0
         y = np.asarray(self.model.predict(cells), dtype=float).reshape(-1)
         if not bounds:
             return y, None
@@ -189,20 +195,30 @@ class _Variable:
 
 @dataclass
 class _Support:
-    """The data's support: the box of the models' ranges and, optionally, a convex hull."""
+    """The data's support: boxes of the models' ranges and, optionally, a convex hull.
 
-    boxes: list[dict[str, tuple[float, float]]]
+    ``boxes`` holds one group per model; a partitioned model's group is the union of its
+    regions' boxes. A cell is extrapolated when it is outside any group (outside every box
+    of that group) or outside the hull.
+    """
+
+    boxes: list[list[dict[str, tuple[float, float]]]]
     hull: _Hull | None
     description: str
 
     def extrapolated(self, cells: Mapping[str, np.ndarray], n: int) -> np.ndarray:
         out = np.zeros(n, dtype=bool)
-        for box in self.boxes:
-            for v, (lo, hi) in box.items():
-                if v in cells:
-                    x = cells[v]
-                    tol = 1e-9 * max(1.0, abs(lo), abs(hi))
-                    out |= (x < lo - tol) | (x > hi + tol)
+        for group in self.boxes:
+            outside_all = np.ones(n, dtype=bool)
+            for box in group:
+                outside = np.zeros(n, dtype=bool)
+                for v, (lo, hi) in box.items():
+                    if v in cells:
+                        x = cells[v]
+                        tol = 1e-9 * max(1.0, abs(lo), abs(hi))
+                        outside |= (x < lo - tol) | (x > hi + tol)
+                outside_all &= outside
+            out |= outside_all
         if self.hull is not None:
             out |= ~self.hull.contains(cells, n)
         return out
@@ -264,6 +280,7 @@ class DatabasePlan:
     support: _Support
     level: float | None
     attrs: dict[str, Any]
+    tables: list[_Table] = field(default_factory=list)
 
     @property
     def names(self) -> list[str]:
@@ -273,7 +290,7 @@ class DatabasePlan:
             out.append(v.name)
             if self.level is not None:
                 out += [f"{v.name}_lower", f"{v.name}_upper"]
-        return out + ["extrapolated"]
+        return out + [t.name for t in self.tables] + ["extrapolated"]
 
     def evaluate_block(self, block: tuple[slice, ...]) -> dict[str, np.ndarray]:
         """Every data variable on ``block``, each shaped like the block."""
@@ -295,6 +312,8 @@ class DatabasePlan:
                 hw = np.sqrt(hw2)
                 out[f"{var.name}_lower"] = (y - hw).reshape(shape)
                 out[f"{var.name}_upper"] = (y + hw).reshape(shape)
+        for table in self.tables:
+            out[table.name] = table.evaluate(cells).reshape(shape)
         out["extrapolated"] = self.support.extrapolated(cells, n).astype(np.int8).reshape(shape)
         return out
 
@@ -336,6 +355,8 @@ class DatabasePlan:
                         "interval": interval,
                         "level": float(self.level),
                     }
+        for table in self.tables:
+            out[table.name] = dict(table.attrs)
         out["extrapolated"] = {
             "units": "1",
             "long_name": "cell outside the data's support (extrapolation)",
@@ -376,9 +397,10 @@ def plan_database(
         raise BadInput(f"database: level {level!r} must be between 0 and 1")
     inputs = grid.inputs()
     variables: dict[str, _Variable] = {}
-    loaded = []
+    loaded, indicial = [], []
     for source in models:
-        loaded.extend(_expand(load_model(source)))
+        m = load_model(source)
+        (indicial if _is_indicial(m) else loaded).append(m)
     for model in loaded:
         response = str(getattr(model, "response", ""))
         if not response:
@@ -397,17 +419,77 @@ def plan_database(
             _add_linear(model, value, rates, variables, level)
         else:
             value.parts.append(_OpaquePart(model, level or 0.95, tuple(rates)))
-    support_obj = _make_support(loaded, inputs, support)
-    attrs = _provenance(loaded, grid, provenance, level)
-    return DatabasePlan(grid, list(variables.values()), support_obj, level, attrs)
+    tables: list[_Table] = []
+    for model in indicial:
+        tables += _indicial_tables(model, grid, variables, level)
+    support_obj = _make_support(loaded + indicial, inputs, support)
+    attrs = _provenance(loaded + indicial, grid, provenance, level)
+    return DatabasePlan(grid, list(variables.values()), support_obj, level, attrs, tables)
 
 
-def _expand(model: Any) -> list[Any]:
-    """An indicial model contributes its static part as a model of its response."""
-    static = getattr(model, "static", None)
-    if hasattr(model, "to_xarray") and static is not None and hasattr(static, "predict"):
-        return [static]
-    return [model]
+def _is_indicial(model: Any) -> bool:
+    return hasattr(model, "to_xarray") and all(hasattr(model, k) for k in ("a", "b", "static"))
+
+
+@dataclass
+class _Table:
+    """A variable tabulated on one grid dimension (an indicial model's a, b, C_q over alpha),
+    broadcast over the others; evaluated at cells by np.interp (exact at the nodes)."""
+
+    name: str
+    dim: str
+    x: np.ndarray
+    y: np.ndarray
+    attrs: dict[str, Any]
+
+    def evaluate(self, cells: Mapping[str, np.ndarray]) -> np.ndarray:
+        return np.interp(cells[self.dim], self.x, self.y)
+
+
+@dataclass
+class _TablePart:
+    """A value part from a table with a standard deviation: y +- z std (normal quantile)."""
+
+    mean: _Table
+    std: _Table | None
+    z: float
+
+    def evaluate(self, cells: Mapping[str, np.ndarray], n: int, bounds: bool):
+        y = self.mean.evaluate(cells)
+        if not bounds:
+            return y, None
+        return y, self.z * (self.std.evaluate(cells) if self.std else np.zeros(n))
+
+
+def _indicial_tables(model: Any, grid: Grid, variables: dict, level) -> list[_Table]:
+    """The indicial model's ``to_xarray`` tables on the grid's alpha breakpoints.
+
+    Its static part becomes the value of the response only when no static model of that
+    response was given (a static model and the indicial static part would count twice).
+    """
+    if "alpha" not in grid.names:
+        raise BadInput(
+            f"database: the indicial model of {model.response} is tabulated on alpha;"
+            " the grid needs [grid.alpha]"
+        )
+    alpha = grid.dim("alpha").values
+    tab = model.to_xarray(alpha, **grid.fixed)
+    out = []
+    for name, da in tab.data_vars.items():
+        if da.dims != ("alpha",):
+            raise BadInput(f"database: indicial table {name} is not on alpha alone")
+        out.append(
+            _Table(str(name), "alpha", alpha, np.asarray(da.values, dtype=float), dict(da.attrs))
+        )
+    response = str(model.response)
+    static = f"{response}_static"
+    if response not in variables and static in tab:
+        std = next((t for t in out if t.name == f"{static}_std"), None)
+        mean = next(t for t in out if t.name == static)
+        z = float(stats.norm.ppf(0.5 + (level or 0.95) / 2.0))
+        var = _Variable(response, response, "value", None, [_TablePart(mean, std, z)], [model])
+        variables[response] = var
+    return out
 
 
 def _add_linear(model, value: _Variable, rates, variables, level) -> None:
@@ -458,13 +540,39 @@ def _add_linear(model, value: _Variable, rates, variables, level) -> None:
         )
 
 
+def _box(model: Any, inputs: set[str]) -> dict[str, tuple[float, float]]:
+    ranges = getattr(model, "ranges", None) or {}
+    return {v: (float(lo), float(hi)) for v, (lo, hi) in ranges.items() if v in inputs}
+
+
+def _region_boxes(model: Any) -> list[dict[str, tuple[float, float]]]:
+    """A partitioned model's support: each region's data box, reaching out to the region
+    bounds it shares with a neighbouring region (the joined model covers the seam)."""
+    regions = list(model.regions)
+    out = []
+    for k, r in enumerate(regions):
+        box = _box(r.model, set(_model_variables(r.model)) | set(r.bounds))
+        for v, (lo, hi) in r.bounds.items():
+            if v not in box:
+                continue
+            a, b = box[v]
+            others = [s.bounds[v] for j, s in enumerate(regions) if j != k and v in s.bounds]
+            if any(np.isclose(o[1], lo) for o in others):
+                a = min(a, float(lo))
+            if any(np.isclose(o[0], hi) for o in others):
+                b = max(b, float(hi))
+            box[v] = (a, b)
+        out.append(box)
+    return out
+
+
 def _make_support(models, inputs: set[str], support: Any) -> _Support:
     boxes = []
     for m in models:
-        ranges = getattr(m, "ranges", None) or {}
-        box = {v: (float(lo), float(hi)) for v, (lo, hi) in ranges.items() if v in inputs}
-        if box:
-            boxes.append(box)
+        group = _region_boxes(m) if hasattr(m, "regions") else [_box(m, inputs)]
+        group = [b for b in group if b]
+        if group:
+            boxes.append(group)
     if support is None:
         return _Support(boxes, None, "outside the box of the models' fitted ranges")
     frame = tsdata.to_frame(support)
@@ -524,13 +632,11 @@ def build_database(
     level: float | None = 0.95,
     provenance: Mapping[str, Any] | None = None,
     support: Any = None,
-    extras: Iterable[Any] = (),
 ) -> xr.Dataset:
     """Evaluate ``models`` on ``grid`` into an in-memory database (see the module docstring).
 
-    ``level=None`` skips the interval bounds. ``extras``: indicial models whose
-    ``to_xarray(alpha_grid)`` tables (a, b, C_q over alpha) are merged, broadcast on the grid.
-    For grids larger than memory use :func:`write_database`.
+    ``level=None`` skips the interval bounds. For grids larger than memory use
+    :func:`write_database` (same result, streamed block by block).
     """
     plan = plan_database(models, grid, level=level, provenance=provenance, support=support)
     shape = plan.grid.shape
@@ -540,30 +646,7 @@ def build_database(
     for block in plan.grid.blocks():
         for n, v in plan.evaluate_block(block).items():
             arrays[n][block] = v
-    ds = _assemble(plan, arrays)
-    for extra in list(extras) + [m for m in _indicial_models(models)]:
-        ds = _merge_indicial(ds, extra)
-    return ds
-
-
-def _indicial_models(models) -> list[Any]:
-    if not isinstance(models, (list, tuple)):
-        models = [models]
-    return [m for m in models if hasattr(m, "to_xarray") and hasattr(m, "predict")]
-
-
-def _merge_indicial(ds: xr.Dataset, model: Any) -> xr.Dataset:
-    if "alpha" not in ds.dims:
-        raise BadInput("database: an indicial model's tables need an alpha grid dimension")
-    tab = model.to_xarray(ds["alpha"].values)
-    prefix = f"{model.response}_"
-    renamed = {k: k if str(k).startswith(prefix) else f"{prefix}{k}" for k in tab.data_vars}
-    tab = tab.rename(renamed)
-    out = ds.copy()
-    for k, v in tab.data_vars.items():
-        out[k] = v.broadcast_like(ds["extrapolated"]).transpose(*ds["extrapolated"].dims)
-        out[k].attrs = dict(v.attrs)
-    return out
+    return _assemble(plan, arrays)
 
 
 def _assemble(plan: DatabasePlan, arrays: Mapping[str, np.ndarray]) -> xr.Dataset:
@@ -609,6 +692,22 @@ def _nc_attr(value: Any) -> Any:
     return json.dumps(value, default=_json_default)
 
 
+#: Serialises this package's netCDF/HDF5 file access between threads of one process (dask
+#: workers run as threads with processes=False). The HDF5 C library is not thread-safe and
+#: xarray does not lock metadata reads; taken before xarray's own lock, never after it.
+NETCDF_IO_LOCK = threading.RLock()
+
+
+def _netcdf_lock():
+    """xarray's lock around netCDF4/HDF5 calls, so direct netCDF4 writes respect it too."""
+    try:
+        from xarray.backends.netCDF4_ import NETCDF4_PYTHON_LOCK
+
+        return NETCDF4_PYTHON_LOCK
+    except ImportError:  # pragma: no cover - other xarray layouts
+        return threading.Lock()
+
+
 def _stream_netcdf(plan: DatabasePlan, path: Path, progress) -> None:
     import netCDF4
 
@@ -616,26 +715,45 @@ def _stream_netcdf(plan: DatabasePlan, path: Path, progress) -> None:
     vattrs = plan.variable_attrs()
     chunks = grid.storage_chunks()
     total, done = grid.n_cells, 0
+    xr_lock = _netcdf_lock()
+
+    class _Both:
+        def __enter__(self):
+            NETCDF_IO_LOCK.acquire()
+            xr_lock.acquire()
+
+        def __exit__(self, *exc):
+            xr_lock.release()
+            NETCDF_IO_LOCK.release()
+
+    lock = _Both()
     with tsdata.atomic_path(path) as tmp:
-        with netCDF4.Dataset(tmp, "w", format="NETCDF4") as nc:
-            for d in grid.dims:
-                nc.createDimension(d.name, d.size)
-            for name, (dim, values, attrs) in plan.coords().items():
-                v = nc.createVariable(name, "f8", (dim,))
-                v[:] = values
-                v.setncatts(attrs)
-            for name in plan.names:
-                dtype = "i1" if name == "extrapolated" else "f8"
-                v = nc.createVariable(name, dtype, grid.names, chunksizes=chunks)
-                v.setncatts({k: _nc_attr(a) for k, a in vattrs[name].items()})
-            nc.setncatts({k: _nc_attr(a) for k, a in plan.attrs.items()})
+        with lock:
+            nc = netCDF4.Dataset(tmp, "w", format="NETCDF4")
+        try:
+            with lock:
+                for d in grid.dims:
+                    nc.createDimension(d.name, d.size)
+                for name, (dim, values, attrs) in plan.coords().items():
+                    v = nc.createVariable(name, "f8", (dim,))
+                    v[:] = values
+                    v.setncatts(attrs)
+                for name in plan.names:
+                    dtype = "i1" if name == "extrapolated" else "f8"
+                    v = nc.createVariable(name, dtype, grid.names, chunksizes=chunks)
+                    v.setncatts({k: _nc_attr(a) for k, a in vattrs[name].items()})
+                nc.setncatts({k: _nc_attr(a) for k, a in plan.attrs.items()})
             for block in grid.blocks():
-                values = plan.evaluate_block(block)
-                for name, arr in values.items():
-                    nc.variables[name][block] = arr
+                values = plan.evaluate_block(block)  # numerics outside the lock
+                with lock:
+                    for name, arr in values.items():
+                        nc.variables[name][block] = arr
                 done += arr.size
                 if progress is not None:
                     progress(done, total)
+        finally:
+            with lock:
+                nc.close()
         share_permissions(tmp)
 
 

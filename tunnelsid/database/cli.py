@@ -63,6 +63,11 @@ def register(sub: Any) -> None:
     p.add_argument("--out", required=True, metavar="OUT", help="output folder")
     p.add_argument("--scheduler", help="dask.distributed scheduler address (default: local)")
     p.add_argument("--workers", type=int, default=1, help="local workers without --scheduler")
+    p.add_argument(
+        "--in-process",
+        action="store_true",
+        help="run the local workers as threads of this process (small jobs, tests)",
+    )
     add_json_flag(p)
     p.set_defaults(func=run_regenerate)
 
@@ -141,6 +146,7 @@ def run_regenerate(args: argparse.Namespace) -> int:
         args.out,
         scheduler=args.scheduler,
         n_workers=args.workers,
+        processes=not args.in_process,
         models=spec["models"],
         grid=spec["grid"],
         level=spec.get("level", 0.95),

@@ -107,12 +107,14 @@ def default_reducer(folder: str | os.PathLike) -> tuple[Any, str]:
     Returns (point table, description of the source).
     """
     try:
-        from ..campaign import reduce_campaign  # type: ignore[attr-defined]
+        from ..campaign.runner import reduce_campaign
     except ImportError:
-        reduce_campaign = None
-    if reduce_campaign is not None:
+        return tsdata.load(folder), "points.nc as recorded (no re-reduction available)"
+    try:
         return reduce_campaign(folder), "re-reduced from the raw samples"
-    return tsdata.load(folder), "points.nc as recorded"
+    except BadInput as exc:
+        # a folder without raw samples (an imported point table): its recorded reduction
+        return tsdata.load(folder), f"points.nc as recorded (not re-reduced: {exc})"
 
 
 def fit_models(data: Any, models: Mapping[str, Any]) -> list[Any]:
@@ -146,11 +148,12 @@ def regenerate_campaign(
     reducer: Callable[[Any], Any] | None = None,
 ) -> dict[str, Any]:
     """Reduce, model and rebuild one campaign; the dask task (plain, picklable arguments)."""
-    from .build import write_database
+    from .build import NETCDF_IO_LOCK, write_database
 
     folder = Path(folder)
     t0 = time.perf_counter()
-    result = (reducer or default_reducer)(folder)
+    with NETCDF_IO_LOCK:  # HDF5 is not thread-safe: one reader at a time per process
+        result = (reducer or default_reducer)(folder)
     data, source = result if isinstance(result, tuple) else (result, "reducer")
     fitted = fit_models(data, models)
     out = Path(out_dir) / folder.name
@@ -213,12 +216,14 @@ def regenerate(
         if scheduler is None:
             if n_workers < 1:
                 raise BadInput(f"regenerate: n_workers {n_workers} must be at least 1")
+            # worker processes talk over TCP on the loopback only; threads use inproc://
+            where = {"host": "127.0.0.1"} if processes else {}
             cluster = LocalCluster(
                 n_workers=n_workers,
                 threads_per_worker=1,
                 processes=processes,
-                host="127.0.0.1",
                 dashboard_address=None,
+                **where,
             )
             client = Client(cluster)
         else:

@@ -1,0 +1,159 @@
+"""Offline regeneration of many campaigns' models and databases on a dask cluster."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+import xarray as xr
+
+from tunnelsid import data as tsdata
+from tunnelsid.cli import main
+from tunnelsid.database import build_database, regenerate
+from tunnelsid.database.regeneration import campaign_folders, load_spec
+from tunnelsid.errors import BadInput
+from tunnelsid.model import fit_terms
+
+pytest.importorskip("distributed")
+
+MODELS = {"CL": ["1", "alpha", "alpha^2", "de"], "Cm": {"terms": ["1", "alpha", "de"]}}
+GRID = {
+    "grid": {"alpha": {"start": -4, "stop": 20, "step": 4}, "de": {"values": [-10, 0, 10]}},
+    "evaluation": {"chunk_cells": 5},
+}
+
+
+def make_campaign(folder, seed: int, cl_alpha: float):
+    """A campaign folder as the runner leaves it (points.nc) from a known truth."""
+    rng = np.random.default_rng(seed)
+    n = 60
+    df = pd.DataFrame({"alpha": rng.uniform(-4, 20, n), "de": rng.uniform(-10, 10, n)})
+    df["CL"] = 0.1 + cl_alpha * df.alpha - 0.001 * df.alpha**2 + 0.01 * df.de
+    df["CL"] += rng.normal(0, 1e-3, n)
+    df["Cm"] = 0.02 - 0.005 * df.alpha - 0.02 * df.de + rng.normal(0, 1e-3, n)
+    folder.mkdir(parents=True)
+    tsdata.write_table(df, folder / "points.nc")
+    return df
+
+
+@pytest.fixture
+def campaigns(tmp_path):
+    root = tmp_path / "campaigns"
+    frames = {f"run{k}": make_campaign(root / f"run{k}", k, 0.07 + 0.01 * k) for k in range(3)}
+    (root / "notes").mkdir()  # not a campaign folder: ignored
+    return root, frames
+
+
+def test_regenerate_rebuilds_every_campaign_on_a_two_worker_local_cluster(
+    tmp_path, campaigns, capsys
+):
+    root, frames = campaigns
+    out = tmp_path / "out"
+    summary = regenerate(
+        [root], out, models=MODELS, grid=GRID, n_workers=2, processes=False, progress=True
+    )
+    assert [c["name"] for c in summary["campaigns"]] == ["run0", "run1", "run2"]
+    assert json.loads((out / "regeneration.json").read_text())["n_cells"] == 21
+    for c in summary["campaigns"]:
+        df = frames[c["name"]]
+        expected = build_database(
+            [fit_terms(df, "CL", MODELS["CL"]), fit_terms(df, "Cm", MODELS["Cm"]["terms"])],
+            GRID,
+            support=df,
+        )
+        with xr.open_dataset(c["database"]) as db:
+            for name in expected.data_vars:
+                np.testing.assert_allclose(db[name], expected[name], rtol=1e-12, err_msg=name)
+            assert db.attrs["campaign"] == c["name"]
+            assert db.attrs["data"].startswith("points.nc as recorded")
+        assert c["n_points"] == 60
+    # each campaign's own truth shows through: CL slope 0.07, 0.08, 0.09
+    slopes = []
+    for c in summary["campaigns"]:
+        m = json.loads((out / c["name"] / "model_CL.json").read_text())
+        slopes.append(m["coefficients"][m["terms"].index("alpha")])
+    np.testing.assert_allclose(slopes, [0.07, 0.08, 0.09], atol=5e-4)  # se ~1e-4 at 60 points
+    assert "campaign" in capsys.readouterr().err  # tqdm progress on stderr
+
+
+def test_regenerate_uses_a_given_scheduler_address(tmp_path, campaigns):
+    from distributed import Client, LocalCluster
+
+    root, _ = campaigns
+    with LocalCluster(
+        n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None
+    ) as cluster:
+        summary = regenerate(
+            root,
+            tmp_path / "out",
+            scheduler=cluster.scheduler_address,
+            models=MODELS,
+            grid=GRID,
+            progress=False,
+        )
+        with Client(cluster) as client:
+            assert client.scheduler_info()["workers"]  # the cluster outlived the call
+    assert len(summary["campaigns"]) == 3
+
+
+def test_regenerate_with_a_custom_reducer_rereduces_each_folder(tmp_path, campaigns):
+    root, frames = campaigns
+    summary = regenerate(
+        root,
+        tmp_path / "out",
+        models={"CL": ["1", "alpha"]},
+        grid=GRID,
+        reducer=_halve_cl,
+        n_workers=1,
+        processes=False,
+        progress=False,
+    )
+    for c in summary["campaigns"]:
+        df = frames[c["name"]].assign(CL=frames[c["name"]].CL / 2)
+        want = fit_terms(df, "CL", ["1", "alpha"]).coefficients
+        got = json.loads((tmp_path / "out" / c["name"] / "model_CL.json").read_text())
+        np.testing.assert_allclose(got["coefficients"], want, rtol=1e-12)
+        assert c["source"] == "halved"
+
+
+def _halve_cl(folder):
+    ds = tsdata.load(folder)
+    return ds.assign(CL=ds.CL / 2), "halved"
+
+
+def test_cli_regenerate_reads_the_spec_and_prints_json(tmp_path, campaigns, capsys):
+    root, _ = campaigns
+    (tmp_path / "GRID.toml").write_text("[grid.alpha]\nvalues = [0, 5, 10]\n[fixed]\nde = 0\n")
+    spec = tmp_path / "REGEN.toml"
+    spec.write_text('grid = "GRID.toml"\nlevel = 0.9\n[models.CL]\nterms = ["1", "alpha", "de"]\n')
+    code = main(
+        [
+            "regenerate",
+            str(root),
+            "--spec",
+            str(spec),
+            "--out",
+            str(tmp_path / "o"),
+            "--in-process",
+            "--json",
+        ]
+    )
+    out = json.loads(capsys.readouterr().out)
+    assert code == 0 and len(out["campaigns"]) == 3 and out["n_cells"] == 3
+    with xr.open_dataset(out["campaigns"][0]["database"]) as db:
+        assert db.CL_lower.attrs["level"] == 0.9
+
+
+def test_bad_regeneration_inputs_are_refused(tmp_path, campaigns, capsys):
+    root, _ = campaigns
+    spec = tmp_path / "REGEN.toml"
+    spec.write_text('[models.CL]\nterms = ["1"]\nfactors = ["alpha"]\n[grid.alpha]\nvalues=[0]\n')
+    with pytest.raises(BadInput, match="exactly one of terms or factors"):
+        load_spec(spec)
+    with pytest.raises(BadInput, match="holds no campaign folder"):
+        campaign_folders(root / "notes")
+    spec.write_text('[models.CL]\nterms = ["1"]\n')
+    assert main(["regenerate", str(root), "--spec", str(spec), "--out", str(tmp_path / "o")]) == 2
+    assert "needs grid" in capsys.readouterr().err
