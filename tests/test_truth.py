@@ -285,6 +285,14 @@ def test_database_truth_converts_wind_axis_databases(tmp_path):
     assert got["Cm"] == pytest.approx(-0.1)
 
 
+def test_bad_states_are_one_line_errors():
+    truth = load_truth()
+    with pytest.raises(BadInput, match="'alpha' is not numeric"):
+        truth({"alpha": "high"})
+    with pytest.raises(BadInput, match="do not broadcast"):
+        truth({"alpha": np.zeros(3), "beta": np.zeros(4)})
+
+
 @pytest.mark.parametrize(
     "spec, field",
     [

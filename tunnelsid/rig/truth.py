@@ -102,8 +102,19 @@ class Truth:
             raise BadInput(
                 f"truth state: expected a mapping of names to arrays, got {type(state).__name__}"
             )
-        given = {k: np.asarray(v, dtype=float) for k, v in state.items() if k in self._reads()}
-        shape = np.broadcast_shapes(*(v.shape for v in given.values())) if given else ()
+        reads = self._reads()
+        given = {}
+        for k, v in state.items():
+            if k in reads:
+                try:
+                    given[k] = np.asarray(v, dtype=float)
+                except (TypeError, ValueError):
+                    raise BadInput(f"truth state: {k!r} is not numeric") from None
+        try:
+            shape = np.broadcast_shapes(*(v.shape for v in given.values()))
+        except ValueError:
+            shapes = {k: v.shape for k, v in given.items()}
+            raise BadInput(f"truth state: arrays of shapes {shapes} do not broadcast") from None
         x: dict[str, np.ndarray] = {}
         for hat, dim, length in _RATES:
             if hat in self.inputs and hat not in given and dim in given:
@@ -301,6 +312,11 @@ def _unit_factor(ours: str, units: str, where: str) -> float:
         return {"deg": 1.0, "rad": np.pi / 180.0}.get(u, 1.0)
     if ours_units == "deg/s":
         return {"deg_s": 1.0, "rad_s": np.pi / 180.0}.get(u, 1.0)
+    if ours_units == "Pa":
+        factors = {"pa": 1.0, "n_m2": 1.0, "psf": 1.0 / 47.880259, "lbf_ft2": 1.0 / 47.880259}
+        if u not in factors:
+            raise BadInput(f"{where}: dynamic pressure in units {units!r} is not understood")
+        return factors[u]
     if ours_units == "m/s":
         factors = {"m_s": 1.0, "ft_s": 1.0 / _FT, "kt": 1.0 / 0.514444, "kts": 1.0 / 0.514444}
         if u not in factors:
