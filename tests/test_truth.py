@@ -213,6 +213,28 @@ def test_daveml_truth_with_explicit_mapping_and_wind_axis_outputs(tmp_path):
     assert got["CX"] == pytest.approx(CX) and got["CZ"] == pytest.approx(CZ)
 
 
+def test_daveml_truth_tells_lift_CL_from_rolling_moment_Cl(tmp_path):
+    from tunnelsid.database.daveml import write_daveml
+
+    a = np.array([0.0, 10.0])
+    tables = {
+        k: {"breakpoints": {"alpha": a}, "values": v * a}
+        for k, v in (("CL", 0.1), ("CD", 0.001), ("Cl", -0.002))
+    }
+    path = write_daveml(
+        tmp_path / "c.dml",
+        header={"name": "case"},
+        inputs={"alpha": "deg"},
+        outputs={k: "1" for k in tables},
+        tables=tables,
+    )
+    truth = load_truth({"kind": "daveml", "path": str(path)})
+    assert truth.output_map == {"CL": "CL", "CD": "CD", "Cl": "Cl"}
+    got = truth({"alpha": 10.0})
+    assert got["Cl"] == pytest.approx(-0.02)
+    assert got["CZ"] == pytest.approx(wind_to_body(1.0, 0.01, 0.0, 10.0, 0.0)[2])
+
+
 def test_wind_to_body_inverts_the_reduction_wind_axes():
     steps = pytest.importorskip("tunnelsid.reduce.steps")
     rng = np.random.default_rng(4)

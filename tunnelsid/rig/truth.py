@@ -292,11 +292,21 @@ _GUESS_OUTPUTS = {
     "cn": "Cn",
     "aerobodymomentcoefficient_yaw": "Cn",
     "clift": "CL",
-    "aerolift coefficient": "CL",
     "aeroliftcoefficient": "CL",
     "cd": "CD",
     "aerodragcoefficient": "CD",
 }
+
+
+def _guess_output(var_id: str, name: str) -> str | None:
+    """Our coefficient for a file's output: its exact name first (CL is lift, Cl roll),
+    then common spellings in any case (the NASA files' cx ... cn are body axes)."""
+    for key in (var_id, name):
+        if key in COEFFICIENTS + ("CL", "CD"):
+            return key
+    return _GUESS_OUTPUTS.get(var_id.lower()) or _GUESS_OUTPUTS.get(name.lower())
+
+
 _LENGTH_NAMES = {
     "b": ("bspan", "referencewingspan", "bref", "span"),
     "c": ("cbar", "referencewingchord", "cref", "chord", "mac"),
@@ -359,11 +369,7 @@ class DaveMLTruth(Truth):
         self.output_map: dict[str, str] = {}
         for var in m.outputs:
             v = m.variables[var]
-            ours = (
-                given_out.get(var)
-                or _GUESS_OUTPUTS.get(var.lower())
-                or _GUESS_OUTPUTS.get(v.name.lower())
-            )
+            ours = given_out.get(var) or _guess_output(var, v.name)
             if ours in COEFFICIENTS + ("CL", "CD"):
                 self.output_map[var] = ours
         got = set(self.output_map.values())
