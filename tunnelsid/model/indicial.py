@@ -817,19 +817,14 @@ def identify(
     else:
         theta, oe = _output_error_on(coef, runs, response, fixed_static, max_iterations, tolerance)
         coef = theta
-    info.update(oe)
     info["selection_rounds"] = rounds
 
     # -- statistics at the ML estimate
     structure = {p: [t for (q, t) in coef if q == p] for p in PARTS}
-    rts = [_run_terms(r, response, *(structure[p] for p in PARTS), fixed_static) for r in runs]
-    sizes = tuple(len(structure[p]) for p in PARTS)
-    theta = np.array([coef[(p, t)] for p in PARTS for t in structure[p]])
-    ys, Ss = zip(*(_response_and_sensitivities(rt, theta, sizes) for rt in rts), strict=True)
-    resid = [rt.y - yh for rt, yh in zip(rts, ys, strict=True)]
-    v = np.concatenate(resid)
+    v, S = oe.pop("residuals"), oe.pop("sensitivities")
+    info.update(oe)
+    resid, Ss = _split_rows(v, runs), _split_rows(S, runs)
     R = float(v @ v / v.size)
-    S = np.vstack(Ss)
     try:
         info_inv = np.linalg.inv(S.T @ S)
     except np.linalg.LinAlgError:
@@ -1077,7 +1072,8 @@ def _output_error(rts, theta, sizes, max_iterations, tolerance):
         if dJ < tolerance * max(abs(J), 1.0) or np.max(np.abs(lam * step) / scale) < 1e-8:
             converged = True
             break
-    return theta, {"iterations": it, "converged": converged, "cost_history": history}
+    record = {"iterations": it, "converged": converged, "cost_history": history}
+    return theta, {**record, "residuals": v, "sensitivities": S}
 
 
 def quasi_steady(data: Any, response: str, **options: Any) -> IndicialModel:
