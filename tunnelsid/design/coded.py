@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -29,6 +30,11 @@ class CodedModel:
     exponents: np.ndarray
     hinges: tuple[tuple[int, int, int, float, int], ...]
 
+    @cached_property
+    def _int_exponents(self) -> tuple[np.ndarray, list[int]]:
+        E = self.exponents.astype(int)
+        return E, [int(E[:, j].max()) if E.size else 0 for j in range(E.shape[1])]
+
     @property
     def p(self) -> int:
         return len(self.terms)
@@ -36,11 +42,10 @@ class CodedModel:
     def __call__(self, U: np.ndarray) -> np.ndarray:
         """Regressor rows F[i, t] = f_t(U[i]) for coded points U (n, k)."""
         U = np.atleast_2d(np.asarray(U, dtype=float))
-        E = self.exponents.astype(int)
+        E, tops = self._int_exponents
         F = np.ones((len(U), self.p))
         for j in range(U.shape[1]):
-            col = E[:, j]
-            top = int(col.max()) if col.size else 0
+            col, top = E[:, j], tops[j]
             if top == 0:
                 continue
             P = np.ones((len(U), top + 1))

@@ -28,6 +28,7 @@ from .coded import CodedModel
 from .space import FactorSpace
 
 CRITERIA = ("d", "i", "a")
+_LOCAL = np.linspace(-1.0, 1.0, 9)  # local refinement grid, in units of the current width
 _RIDGE = 1e-8  # keeps A defined for a singular random start; negligible against X'X ~ N
 
 
@@ -52,6 +53,13 @@ def criterion_value(M: np.ndarray, criterion: str, W: np.ndarray | None) -> floa
     return float(np.trace(Minv if W is None else W @ Minv))
 
 
+_GRID = {21: np.linspace(-1.0, 1.0, 21)}  # constant: the default coordinate grid
+
+
+def _full_grid(n_grid: int) -> np.ndarray:
+    return _GRID[n_grid] if n_grid in _GRID else np.linspace(-1.0, 1.0, n_grid)
+
+
 def _candidates(space: FactorSpace, u: np.ndarray, j: int, n_grid: int) -> np.ndarray:
     f = space.factors[j]
     if f.is_discrete:
@@ -60,7 +68,7 @@ def _candidates(space: FactorSpace, u: np.ndarray, j: int, n_grid: int) -> np.nd
     if hi < lo:
         return np.array([u[j]])
     if lo == -1.0 and hi == 1.0 and n_grid % 2:
-        return np.linspace(-1.0, 1.0, n_grid)  # holds -1, 0 and 1 already
+        return _full_grid(n_grid)  # holds -1, 0 and 1 already
     base = np.linspace(lo, hi, n_grid)
     fixed = np.array([-1.0, 0.0, 1.0])
     return np.unique(np.r_[base, fixed[(fixed >= lo) & (fixed <= hi)]])
@@ -135,7 +143,7 @@ class _Exchanger:
                 if f.is_discrete:
                     continue
                 lo, hi = self.space.interval(u, j)
-                c = np.linspace(max(lo, u[j] - width), min(hi, u[j] + width), 9)
+                c = np.clip(u[j] + width * _LOCAL, lo, hi)
             c = c[np.abs(c - u[j]) > 1e-12]
             if c.size:
                 cands.append(c)
