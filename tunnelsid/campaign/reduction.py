@@ -192,7 +192,7 @@ def _means(raw: xr.Dataset) -> dict[str, Any]:
 
 def _row(ds: xr.Dataset) -> dict[str, Any]:
     out: dict[str, Any] = {}
-    for name, v in ds.data_vars.items():
+    for name, v in ds.variables.items():
         if v.dims == ("point",):
             value = v.values[0]
             out[str(name)] = value.item() if hasattr(value, "item") else value

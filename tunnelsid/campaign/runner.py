@@ -50,6 +50,9 @@ from .reduction import (
 DEFAULT_TOLERANCE = {"alpha": 0.05, "beta": 0.05, "de": 0.1, "da": 0.1, "dr": 0.1}
 QBAR_REL_TOLERANCE = 0.03
 SETTLE_RATE = 50.0  # Hz of the settle windows
+#: points.nc/csv are regenerated from the journal at most this often while running (wall s),
+#: and always at a live refit, a fault and the end (the journal holds every point anyway).
+POINTS_EVERY = 2.0
 
 
 @dataclass
@@ -111,16 +114,23 @@ class _Runner:
         self.progress = progress
         self.taken = 0
         self.live_reports: list[dict[str, Any]] = []
+        if resume and (out / "rig.toml").exists():
+            self.rig_file = out / "rig.toml"  # the rig file as run
+        elif isinstance(rig, (str, os.PathLike)):
+            self.rig_file = Path(rig)
+        else:
+            self.rig_file = Path(cfg.rig)
+        self.rig_config = load_rig_file(self.rig_file)
+        self.reduction = reduction_config(cfg.reduction, self.rig_config, cfg.tares.mode)
         self.journal = self._open_folder(resume)
         meta = self.journal.meta()
         self.factors: list[str] = meta["factors"]
-        self.rig_config = load_rig_file(out / "rig.toml")
-        self.reduction = reduction_config(cfg.reduction, self.rig_config, cfg.tares.mode)
         self.ranges = {k: tuple(v) for k, v in meta["ranges"].items()}
         self._rig_arg = rig
         self._overrides = {**cfg.rig_overrides, **(overrides or {})}
         self.rig: Any = None
         self._owns_rig = False
+        self._last_write = time.monotonic()
 
     # -- the folder ---------------------------------------------------------------------
     def _open_folder(self, resume: bool) -> Journal:
@@ -128,12 +138,14 @@ class _Runner:
         jpath = out / Journal.FILE
         if resume:
             if not jpath.exists():
+                if _only_creation_files(out):
+                    return self._create(out)  # killed while the folder was being created
                 raise BadInput(f"--resume: {out} holds no campaign journal")
             journal = Journal(jpath)
             meta = journal.meta()
             if not meta.get("planned"):
                 journal.close()
-                return self._create(out, fresh=False)
+                return self._create(out)
             if meta.get("campaign_sha256") != cfg.sha256:
                 journal.close()
                 raise BadInput(
@@ -145,17 +157,23 @@ class _Runner:
             raise BadInput(f"--out {out}: already holds a campaign (use --resume to continue it)")
         if out.exists() and any(out.iterdir()):
             raise BadInput(f"--out {out}: exists and is not empty")
-        return self._create(out, fresh=True)
+        return self._create(out)
 
-    def _create(self, out: Path, fresh: bool) -> Journal:
+    def _create(self, out: Path) -> Journal:
+        """Plan the campaign, check it against the envelope, then create the folder."""
         cfg = self.cfg
         matrix, factors, design_obj = design_matrix(cfg)
+        steps = plan_steps(cfg, matrix, factors)
+        self._check_envelope_dicts(steps)  # a bad matrix is refused before anything exists
         out.mkdir(parents=True, exist_ok=True)
         (out / "raw").mkdir(exist_ok=True)
         tsdata.write_text(out / "campaign.toml", cfg.text or cfg.source.read_text("utf-8"))
-        tsdata.write_text(out / "rig.toml", Path(cfg.rig).read_text(encoding="utf-8"))
+        tsdata.write_text(out / "rig.toml", self.rig_file.read_text(encoding="utf-8"))
         tsdata.write_table(matrix, out / "matrix.csv")
-        steps = plan_steps(cfg, matrix, factors)
+        # an empty point table first, so the folder is readable from the first instant
+        empty = points_dataset([], factors, {}, {"campaign": cfg.name})
+        tsdata.write_table(empty, out / "points.nc")
+        tsdata.write_table(empty, out / "points.csv")
         ranges = _ranges(design_obj, matrix, factors)
         journal = Journal(out / Journal.FILE, create=True)
         # the plan and its meta land in one transaction: the commit point of creation
@@ -166,7 +184,7 @@ class _Runner:
                 "campaign": cfg.name,
                 "campaign_sha256": cfg.sha256,
                 "campaign_source": str(cfg.source),
-                "rig_source": str(cfg.rig),
+                "rig_source": str(self.rig_file),
                 "design_source": str(cfg.design.get("matrix") or cfg.design.get("spec_source")),
                 "factors": factors,
                 "ranges": ranges,
@@ -176,7 +194,6 @@ class _Runner:
                 "tare_groups": _groups(steps),
                 "created": time.time(),
                 "software": f"tunnelsid {__version__}",
-                "time_offset": 0.0,
             },
         )
         return journal
@@ -255,6 +272,8 @@ class _Runner:
                 if step.kind == "data":
                     bar.update(1)
                     stop = self._after_data_point(bar)
+                    if time.monotonic() - self._last_write >= POINTS_EVERY:
+                        self.write_points()
                     if stop:
                         status = stop
                         self._skip_rest(stop)
@@ -540,12 +559,11 @@ class _Runner:
 
     # -- outputs ------------------------------------------------------------------------
     def write_points(self) -> xr.Dataset:
-        return write_points(
-            self.out, self.journal, self.ctx, self.units, self.cfg, self.live_reports
-        )
+        self._last_write = time.monotonic()
+        return write_points(self.out, self.journal, self.ctx, self.units, self.live_reports)
 
 
-def write_points(out: Path, journal: Journal, ctx, units, cfg=None, live=None) -> xr.Dataset:
+def write_points(out: Path, journal: Journal, ctx, units, live=None) -> xr.Dataset:
     """points.nc and points.csv from the journal's reduced data rows (atomic writes)."""
     meta = journal.meta()
     rows = [s.reduced for s in journal.steps("WHERE kind='data' AND state='reduced'")]
@@ -602,6 +620,22 @@ def _ranges(design_obj: Any, matrix, factors: list[str]) -> dict[str, list[float
             rng = (float(matrix[f].min()), float(matrix[f].max()))
         out[f] = [float(rng[0]), float(rng[1])]
     return out
+
+
+def _only_creation_files(out: Path) -> bool:
+    """True for a folder that a run left before its journal existed."""
+    if not out.is_dir():
+        return False
+    names = {p.name for p in out.iterdir() if not p.name.startswith(".")}
+    raw = out / "raw"
+    return names <= {
+        "campaign.toml",
+        "rig.toml",
+        "matrix.csv",
+        "points.nc",
+        "points.csv",
+        "raw",
+    } and (not raw.exists() or not any(raw.iterdir()))
 
 
 def _groups(steps: list[dict]) -> int:

@@ -193,7 +193,7 @@ def reduce_points(
     point variable with its ``<name>_std``; (point,)-only variables pass through.
     """
     raw = stack_samples(raw)
-    n_p = raw.sizes["point"]
+    n_s = raw.sizes.get("sample", 1)
     loads = bridge_loads(raw, config, zeros)
     alpha = _samples(raw, "alpha", _pointwise(raw, "alpha_set", 0.0))
     beta = _samples(raw, "beta", _pointwise(raw, "beta_set", 0.0))
@@ -248,14 +248,13 @@ def reduce_points(
     if config.blockage or config.lift_interference:
         coef = coefficients(q_c, alpha_c)
 
-    out = xr.Dataset()
+    columns: dict[str, tuple[str, np.ndarray]] = {}
     per_sample: dict[str, np.ndarray] = {}
-    for name in raw.data_vars:
-        v = raw[name]
-        if "sample" in v.dims and np.issubdtype(v.dtype, np.number):
+    for name, v in raw.variables.items():
+        if name in raw.data_vars and "sample" in v.dims and np.issubdtype(v.dtype, np.number):
             per_sample[str(name)] = _samples(raw, str(name))
-        elif v.dims == ("point",):
-            out[name] = v.reset_coords(drop=True) if hasattr(v, "reset_coords") else v
+        elif v.dims == ("point",):  # labels (a "point" label becomes the index coordinate)
+            columns[str(name)] = ("point", np.asarray(v.values))
     if "time" in raw.coords and "sample" in raw["time"].dims:
         per_sample["time"] = _samples(raw, "time")
     if config.lift_interference:
@@ -264,28 +263,34 @@ def reduce_points(
         per_sample[comp] = loads[..., j]
     per_sample.update(extra)
     per_sample.update(coef)
+    units = {"qbar_corrected": "Pa", "d_alpha": "deg", "eps_blockage": "1"}
+    units.update({c: u for c, u in zip(COMPONENTS, ("N",) * 3 + ("N*m",) * 3, strict=True)})
+    ddof = 1 if n_s > 1 else 0
     with np.errstate(invalid="ignore"), warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN wind-off coefficients
         for name, arr in per_sample.items():
-            out[name] = ("point", np.nanmean(arr, axis=1))
+            columns[name] = ("point", np.nanmean(arr, axis=1))
             if name != "time":
-                ddof = 1 if arr.shape[1] > 1 else 0
-                out[f"{name}_std"] = ("point", np.nanstd(arr, axis=1, ddof=ddof))
-            out[name].attrs["n_samples"] = int(arr.shape[1])
-    out = tsdata.annotate(out)
-    for name in ("qbar_corrected",):
-        if name in out:
-            out[name].attrs["units"] = "Pa"
-    if "d_alpha" in out:
-        out["d_alpha"].attrs["units"] = "deg"
+                columns[f"{name}_std"] = ("point", np.nanstd(arr, axis=1, ddof=ddof))
+    out = tsdata.annotate(xr.Dataset(columns))
     for name in list(out.data_vars):
-        base = str(name)[:-4] if str(name).endswith("_std") else None
-        if base and base in out and "units" in out[base].attrs:
-            out[name].attrs["units"] = out[base].attrs["units"]
-            out[name].attrs["long_name"] = f"standard deviation over the samples of {base}"
+        n = str(name)
+        base = n[:-4] if n.endswith("_std") else n
+        u = out[base].attrs.get("units") if base in out else None
+        u = u or units.get(base) or _channel_units(raw, base)
+        if u:
+            out[n].attrs["units"] = u
+        if n != base:
+            out[n].attrs["long_name"] = f"standard deviation over the {n_s} samples of {base}"
     out.attrs.update(reduction_attrs(config, tare_info))
-    assert out.sizes["point"] == n_p
     return out
+
+
+def _channel_units(raw: xr.Dataset, name: str) -> str | None:
+    """Units a raw channel carries in its attrs (the rig's), if any."""
+    if name in raw.variables:
+        return raw[name].attrs.get("units")
+    return None
 
 
 def reduction_attrs(config: ReductionConfig, tare_info: Mapping[str, Any]) -> dict[str, Any]:

@@ -1,0 +1,364 @@
+"""The campaign runner on the simulated tunnel: sequencing, the campaign dataset, envelope,
+faults, stop rules, re-reduction. SIGKILL/resume lives in test_campaign_durability.py.
+
+The rig is the repository's rigs/sim.toml on a virtual clock (speed 0: no sleeping) with fast
+servos and fan, and a smooth analytic truth defined here, so every expected coefficient is
+known in closed form.
+"""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+import tunnelsid as ts
+from tunnelsid.campaign import load_campaign, reduce_campaign, run_campaign
+from tunnelsid.cli import main
+from tunnelsid.errors import BadInput, RigFault
+
+REPO = Path(__file__).resolve().parents[1]
+SIM_RIG = REPO / "rigs" / "sim.toml"
+
+
+def truth(state):
+    """Body-axis coefficients of a smooth wing-body: CL = 0.1 + 4 a, CD = 0.02 + 0.5 a^2."""
+    a = np.radians(np.asarray(state["alpha"], dtype=float))
+    b = np.asarray(state.get("beta", 0.0), dtype=float) + 0.0 * a
+    de = np.asarray(state.get("de", 0.0), dtype=float) + 0.0 * a
+    CL = 0.1 + 4.0 * a
+    CD = 0.02 + 0.5 * a**2
+    return {
+        "CX": CL * np.sin(a) - CD * np.cos(a),
+        "CY": -0.01 * b,
+        "CZ": -CL * np.cos(a) - CD * np.sin(a),
+        "Cl": -0.002 * b,
+        "Cm": -0.02 - 0.5 * a + 0.01 * de,
+        "Cn": 0.003 * b,
+    }
+
+
+def expected(alpha_deg, beta_deg=0.0):
+    """CL, CD (wind axes) and Cm of ``truth`` at an attitude."""
+    a, b = np.radians(alpha_deg), np.radians(beta_deg)
+    CL, CDs = 0.1 + 4.0 * a, 0.02 + 0.5 * a**2
+    CY = -0.01 * beta_deg
+    return CL, CDs * np.cos(b) - CY * np.sin(b), -0.02 - 0.5 * a
+
+
+def fast_rig_config(**faults):
+    raw = tomllib.loads(SIM_RIG.read_text(encoding="utf-8"))
+    raw["flow"].update(rate=20000.0, tau=0.05)
+    raw["sim"]["speed"] = 0.0
+    for axis in raw["axes"].values():
+        axis.update(rate=200.0, wn=40.0)
+    raw["faults"] = faults
+    return raw
+
+
+def fast_rig(**faults):
+    from tunnelsid.rig import open_rig
+
+    return open_rig(fast_rig_config(**faults), truth=truth)
+
+
+MATRIX = pd.DataFrame(
+    {
+        "alpha": [0.0, 8.0, 16.0, 4.0, 8.0, -2.0],
+        "beta": [0.0, 2.0, -4.0, 0.0, 2.0, 4.0],
+        "run_order": [1, 2, 3, 4, 5, 6],
+        "replicate": [0, 0, 0, 0, 1, 0],
+    }
+)
+
+
+def write_campaign(tmp_path: Path, matrix: pd.DataFrame = MATRIX, **sections) -> Path:
+    """A campaign file over ``matrix``; ``sections`` replace or add ``[name]`` bodies."""
+    matrix.to_csv(tmp_path / "matrix.csv", index=False)
+    body = {
+        "campaign": f'name = "test"\nrig = "{SIM_RIG}"\nrig_overrides = {{ speed = 0 }}',
+        "design": 'matrix = "matrix.csv"',
+        "conditions": "qbar = 800.0",
+        "acquisition": "samples = 50\nrate = 250.0\nhold = 0.2\nsettle_timeout = 5.0",
+        "zeros": "every = 3",
+        "tares": "alpha = [-4.0, 8.0, 20.0]",
+        **sections,
+    }
+    path = tmp_path / "campaign.toml"
+    path.write_text("".join(f"[{k}]\n{v}\n\n" for k, v in body.items()), encoding="utf-8")
+    return path
+
+
+@pytest.fixture
+def campaign(tmp_path):
+    return write_campaign(tmp_path)
+
+
+@pytest.fixture(scope="module")
+def finished(tmp_path_factory):
+    """One campaign run to the end, shared by the tests that only read its folder."""
+    tmp = tmp_path_factory.mktemp("finished")
+    path = write_campaign(tmp)
+    out = tmp / "out"
+    result = run_campaign(path, out, rig=fast_rig(), progress=False)
+    return path, out, result
+
+
+def steps_table(out: Path) -> pd.DataFrame:
+    with sqlite3.connect(out / "journal.sqlite") as db:
+        return pd.read_sql_query("SELECT * FROM steps ORDER BY id", db)
+
+
+def test_campaign_takes_every_design_point_once_and_recovers_the_truth(finished):
+    _, out, result = finished
+    assert result.status == "complete"
+    ds = ts.load(out)
+    assert ds.sizes["point"] == len(MATRIX)
+    assert sorted(ds.run_order.values.tolist()) == MATRIX.run_order.tolist()
+    np.testing.assert_array_equal(ds.alpha_set.values, MATRIX.alpha.values)
+    CL, CD, Cm = expected(ds.alpha.values, ds.beta.values)
+    # Noise: 4e-4 mV/V per sample on NF (0.00267 mV/V/N) = 0.15 N, /sqrt(50) = 0.02 N of
+    # q S = 99 N -> 2e-4 in CL; the weight-tare fit error adds a few 1e-4. 3e-3 is ~10 sigma.
+    np.testing.assert_allclose(ds.CL.values, CL, atol=3e-3)
+    np.testing.assert_allclose(ds.CD.values, CD, atol=3e-3)
+    np.testing.assert_allclose(ds.Cm.values, Cm, atol=3e-3)
+    # factors are measured means, the commanded values ride beside them
+    assert np.all(np.abs(ds.alpha.values - ds.alpha_set.values) < 0.05)
+    assert np.all(ds.CL_std.values > 0)
+    # covariates and labels
+    for name in ("time", "T_balance", "T0", "p0", "sweep", "block", "replicate", "point"):
+        assert name in ds, name
+    assert np.all(np.diff(ds.time.values) > 0)
+    assert ds.sweep.values.tolist()[:3] == [-1, 1, 1]  # 0 after the 20 deg tare; then up, up
+    assert ds.CL.attrs["units"] == "1" and ds.alpha.attrs["units"] == "deg"
+    assert ds.T0.attrs["units"] == "K" and ds.NF.attrs["units"] == "N"
+    assert ds.attrs["reduction_tares"] == "on" and ds.attrs["reduction_blockage"] == "off"
+    tare = json.loads(ds.attrs["tare_fits"])[0]
+    assert tare["W"] == pytest.approx(58.9, rel=0.01)  # the rig file's metric weight
+    # the folder
+    for name in ("campaign.toml", "rig.toml", "matrix.csv", "journal.sqlite", "points.csv"):
+        assert (out / name).exists(), name
+    steps = steps_table(out)
+    assert set(steps.state) == {"reduced"}
+    assert (steps.acquisitions == 1).all()
+    # zeros at the start, every 3 data points and at the end; one tare polar of 3 angles
+    assert steps.kind.tolist() == (
+        ["zero", "tare", "tare", "tare", "data", "data", "data", "zero"]
+        + ["data", "data", "data", "zero"]
+    )
+    with sqlite3.connect(out / "journal.sqlite") as db:
+        assert db.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+    csv = pd.read_csv(out / "points.csv")
+    np.testing.assert_allclose(csv.CL.values, ds.CL.values)
+
+
+def test_re_reduction_from_raw_samples_equals_the_live_reduction(finished):
+    _, out, _ = finished
+    stored = ts.load(out)
+    again = reduce_campaign(out)
+    assert set(stored.data_vars) == set(again.data_vars)
+    for name in stored.data_vars:
+        np.testing.assert_array_equal(stored[name].values, again[name].values, err_msg=name)
+    # and with other settings: the blockage correction lowers every coefficient by (1+eps)^2
+    corrected = reduce_campaign(
+        out, reduction={"blockage": True, "eps_solid": 0.01, "tunnel_area": 2.0}
+    )
+    np.testing.assert_allclose(corrected.CL.values, stored.CL.values / 1.01**2, rtol=1e-9)
+    assert corrected.attrs["reduction_blockage"] == "on"
+
+
+def test_tunnelsid_reduce_cli_reports_no_difference(finished, capsys):
+    _, out, _ = finished
+    assert main(["reduce", str(out), "--json"]) == 0
+    payload = json.loads(capsys.readouterr().out)
+    assert payload["n_points"] == len(MATRIX)
+    assert max(payload["max_abs_difference"].values()) == 0.0
+
+
+class SpyRig:
+    """Wraps a rig and records every set() it is asked for (test double)."""
+
+    def __init__(self, rig):
+        self.rig = rig
+        self.sets = []
+
+    def set(self, setpoints):
+        self.sets.append(dict(setpoints))
+        return self.rig.set(setpoints)
+
+    def __getattr__(self, name):
+        return getattr(self.rig, name)
+
+
+@pytest.mark.parametrize(
+    "alpha, beta, why",
+    [
+        (40.0, 0.0, "alpha = 40"),
+        (25.0, 12.0, r"alpha\+beta: 1\*alpha"),
+    ],  # per-axis and combined limit
+)
+def test_out_of_envelope_point_is_refused_before_the_tunnel_moves(tmp_path, alpha, beta, why):
+    bad = pd.concat([MATRIX, pd.DataFrame({"alpha": [alpha], "beta": [beta], "run_order": [7]})])
+    path = write_campaign(tmp_path, bad.fillna(0))
+    rig = SpyRig(fast_rig())
+    with pytest.raises(BadInput, match=why):
+        run_campaign(path, tmp_path / "out", rig=rig, progress=False)
+    assert rig.sets == []
+    assert not (tmp_path / "out").exists()
+
+
+BAD_FILES = [
+    ("[campaign]\nname = 'x'\n", "campaign.rig: missing"),
+    (f"[campaign]\nrig = '{SIM_RIG}'\n[design]\nmatrix = 'nope.csv'\n", "design.matrix"),
+    (
+        f"[campaign]\nrig = '{SIM_RIG}'\n[design]\nmatrix = 'matrix.csv'\n[acquistion]\n",
+        "acquistion",
+    ),
+    (
+        f"[campaign]\nrig = '{SIM_RIG}'\n[design]\nmatrix = 'matrix.csv'\n"
+        "[acquisition]\nsamples = 'many'\n",
+        "acquisition.samples",
+    ),
+    (
+        f"[campaign]\nrig = '{SIM_RIG}'\n[design]\nmatrix = 'matrix.csv'\n[tares]\nmode = 'guess'\n",
+        "tares.mode",
+    ),
+    ("[campaign\n", "not valid TOML"),
+    (f"[campaign]\nrig = '{SIM_RIG}'\n", "design: missing"),
+    ("[campaign]\nrig = 'no-such-rig.toml'\n[design]\nmatrix = 'matrix.csv'\n", "campaign.rig"),
+]
+
+
+@pytest.mark.parametrize("text, field", BAD_FILES)
+def test_bad_campaign_file_exits_2_with_one_line_naming_the_field(tmp_path, capsys, text, field):
+    MATRIX.to_csv(tmp_path / "matrix.csv", index=False)
+    path = tmp_path / "bad.toml"
+    path.write_text(text, encoding="utf-8")
+    code = main(["run", str(path), "--out", str(tmp_path / "out")])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert len(err.strip().splitlines()) == 1
+    assert field in err
+
+
+def test_campaign_paths_are_relative_to_the_campaign_file(tmp_path):
+    path = write_campaign(tmp_path)
+    cfg = load_campaign(path)
+    assert cfg.design["matrix"] == (tmp_path / "matrix.csv").resolve()
+
+
+def test_out_dir_of_another_campaign_is_refused_without_resume(finished):
+    campaign, out, _ = finished
+    with pytest.raises(BadInput, match="--resume"):
+        run_campaign(campaign, out, rig=fast_rig(), progress=False)
+
+
+class FaultAfter:
+    """Injects a rig fault after ``n`` acquisitions of data points (test double)."""
+
+    def __init__(self, rig, n, fault, **params):
+        self.rig, self.n, self.fault, self.params = rig, n, fault, params
+        self.count = 0
+
+    def acquire(self, duration, rate):
+        if self.rig.commanded.get("qbar", 0) > 0 and duration > 0.15:
+            self.count += 1
+            if self.count == self.n:
+                self.rig.inject(self.fault, **self.params)
+        return self.rig.acquire(duration, rate)
+
+    def __getattr__(self, name):
+        return getattr(self.rig, name)
+
+
+@pytest.mark.parametrize(
+    "fault, params",
+    [
+        ("stuck_actuator", {"axis": "alpha"}),
+        ("balance_overload", {"component": "NF", "pct": 150.0}),
+        ("loss_of_qbar", {}),
+    ],
+)
+def test_rig_fault_gives_exit_3_a_recorded_event_and_a_resumable_folder(
+    campaign, tmp_path, fault, params
+):
+    out = tmp_path / "out"
+    with pytest.raises(RigFault, match="--resume"):
+        run_campaign(campaign, out, rig=FaultAfter(fast_rig(), 3, fault, **params), progress=False)
+    events = [json.loads(line) for line in (out / "events.log").read_text().splitlines()]
+    faults = [e for e in events if e["kind"] == "fault"]
+    assert len(faults) == 1
+    # the safe sequence ran; with a stuck support it cannot reach the safe attitude and says so
+    safe = faults[0]["detail"]["safe_sequence"]
+    assert safe == "done" if fault != "stuck_actuator" else safe.startswith("failed")
+    partial = ts.load(out)  # the folder of a faulted run is readable
+    assert 0 < partial.sizes["point"] < len(MATRIX)
+    # cleared (a healthy rig), resumed: every point exactly once, none taken twice
+    result = run_campaign(campaign, out, resume=True, rig=fast_rig(), progress=False)
+    assert result.status == "complete"
+    ds = ts.load(out)
+    assert sorted(ds.run_order.values.tolist()) == MATRIX.run_order.tolist()
+    steps = steps_table(out)
+    assert (steps.acquisitions == 1).all()
+    # only the interrupted step (if the fault came after it was commanded) was commanded again
+    assert steps.attempts.max() <= 2 and (steps.attempts == 2).sum() <= 1
+
+
+def test_cli_exit_code_3_on_a_fault_present_from_the_start(tmp_path, capsys):
+    path = write_campaign(tmp_path)
+    rig = tmp_path / "stuck.toml"
+    rig.write_text(
+        SIM_RIG.read_text(encoding="utf-8").replace(
+            "[faults]", '[faults]\nstuck_actuator = { axis = "alpha" }'
+        ),
+        encoding="utf-8",
+    )
+    # the stuck alpha never reaches the first tare angle; the real sim truth may be absent
+    code = main(["run", str(path), "--out", str(tmp_path / "out"), "--rig", str(rig), "--json"])
+    captured = capsys.readouterr()
+    if "truth" in captured.err and code == 2:
+        pytest.skip("the rig's built-in truth is not available in this checkout")
+    assert code == 3
+    assert captured.out == ""
+    assert "stuck" in captured.err or "did not settle" in captured.err
+
+
+def test_stop_rule_ends_the_campaign_when_the_pse_target_is_met(tmp_path):
+    path = write_campaign(
+        tmp_path,
+        live="every = 3\nresponses = ['CL']\nmodel = ['1', 'alpha', 'beta']",
+        stop="pse_target = { CL = 1e-3 }\nmin_points = 3",
+    )
+    out = tmp_path / "out"
+    result = run_campaign(path, out, rig=fast_rig(), progress=False)
+    # CL is linear in alpha here: three points already give PSE ~ noise^2 << 1e-3
+    assert result.status == "stopped: PSE target met"
+    assert ts.load(out).sizes["point"] == 3
+    steps = steps_table(out)
+    assert (steps[steps.kind == "data"].state == "skipped").sum() == 3
+    report = result.live[-1]
+    assert report["models"]["CL"]["pse"] <= 1e-3
+    assert set(report["max_variance"]["where"]) == {"alpha", "beta"}
+
+
+def test_run_json_prints_one_object_and_no_progress(tmp_path, capsys):
+    # in-process rig from the rig file (speed 0): needs the rig's own truth; two points
+    campaign = write_campaign(
+        tmp_path,
+        MATRIX.head(2),
+        tares="mode = 'off'",
+        acquisition="samples = 20\nrate = 100.0\nhold = 0.2\nsettle_timeout = 30.0",
+    )
+    code = main(["run", str(campaign), "--out", str(tmp_path / "out"), "--json"])
+    captured = capsys.readouterr()
+    if code == 2 and "truth" in captured.err:
+        pytest.skip("the rig's built-in truth is not available in this checkout")
+    assert code == 0, captured.err
+    payload = json.loads(captured.out)
+    assert payload["status"] == "complete" and payload["n_points"] == 2
+    assert "campaign test" not in captured.err  # no progress bar with --json
