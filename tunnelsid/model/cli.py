@@ -146,6 +146,7 @@ def fit_with_additions(
             else None
         ),
         method="least squares (base + additions)",
+        replicate_factors=base.info.get("replicate_factors"),
     )
     label = base.info.get("label") or base.info.get("method", "base")
     model.history = [*base.history, history_entry(base, str(label))]

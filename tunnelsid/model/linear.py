@@ -393,8 +393,12 @@ def fit_terms(
     exclude_nonfinite: bool = False,
     sigma_max2: float | None = None,
     method: str = "least squares",
+    replicate_factors: Sequence[str] | None = None,
 ) -> Model:
     """Ordinary least squares on explicit terms, with the statistics every fit carries.
+
+    Replicate groups (pure error, lack of fit, ``noise_sigma``) are formed over
+    ``replicate_factors`` when given, else over ``data.design_factors`` of the term variables.
 
     theta = R^-1 Q'y from the QR of X; covariance s^2 (X'X)^-1 (Eq. 23). ``model.info`` holds
     the coloured-residual standard errors (Eq. 25), collinearity diagnostics, outliers and
@@ -419,6 +423,7 @@ def fit_terms(
         sigma_max2=sigma_max2,
         method=method,
         R=R,
+        replicate_factors=replicate_factors,
     )
 
 
@@ -437,6 +442,7 @@ def assemble(
     method: str = "least squares",
     covariance: np.ndarray | None = None,
     R: np.ndarray | None = None,
+    replicate_factors: Sequence[str] | None = None,
 ) -> Model:
     """The :class:`Model` of coefficients ``theta`` on ``X``, with every statistic.
 
@@ -462,7 +468,10 @@ def assemble(
 
     # noise from replicates; terms in non-grouping covariates are removed from y first, so
     # a drift term does not inflate the pure error.
-    group_vars = tsdata.design_factors(frame, variables)
+    if replicate_factors is None:
+        group_vars = tsdata.design_factors(frame, variables)
+    else:
+        group_vars = [v for v in replicate_factors if v in frame.columns]
     sigma_pe, lof = None, None
     if group_vars:
         groups = tsdata.replicate_groups(frame, group_vars)

@@ -101,9 +101,10 @@ def fit_mof(
     for start in range(0, n, step):
         ss.update({v: c[start : start + step] for v, c in cols.items()})
 
-    # noise from replicates: groups over the design factors (commanded values where present)
+    # noise from replicates: groups over the design factors (commanded values where present);
+    # the model's factors always split groups, even where their values rarely repeat
     noise_var = noise_dof = None
-    group_vars = tsdata.design_factors(frame, factors)
+    group_vars = list(dict.fromkeys([*factors, *tsdata.design_factors(frame, factors)]))
     if group_vars:
         groups = tsdata.replicate_groups(frame, group_vars)
         ss_pe, df_pe = tsdata.pure_error(z, groups)
@@ -126,6 +127,7 @@ def fit_mof(
         sel.terms,
         sigma_max2=sel.bound.sigma_max2,
         method="MOF",
+        replicate_factors=group_vars,
     )
     model.info["sigma_max2_source"] = sel.bound.source
     model.info["n_excluded"] = int((~mask).sum())
