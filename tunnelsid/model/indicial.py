@@ -106,6 +106,8 @@ def dynamic_runs(
     *,
     l: float | None = None,
     V: float | None = None,
+    default_l: float | None = None,
+    default_V: float | None = None,
     what: str = "DATA",
 ) -> list[DynamicRun]:
     """Split dynamic data into runs, checking the variables in ``required`` are there.
@@ -113,7 +115,8 @@ def dynamic_runs(
     ``alpha_dot`` is derived from alpha by central differences when absent; ``q`` defaults
     to alpha_dot (pure pitch) when absent. NaN padding at the end of a (run, time) row is
     dropped; a NaN inside a run is bad input. ``l`` and ``V`` come from the arguments, else
-    ``l``/``V`` variables (mean over each run), else the Dataset attrs.
+    ``l``/``V`` variables (mean over each run), else the Dataset attrs, else ``default_l`` and
+    ``default_V`` (a model's own, when predicting).
     """
     if isinstance(data, Sequence) and data and isinstance(data[0], DynamicRun):
         return list(data)
@@ -159,8 +162,8 @@ def dynamic_runs(
         missing = [n for n in required if n not in cols]
         if missing:
             raise BadInput(f"{what}: no variable {missing[0]!r} in the dynamic data")
-        run_l = _scalar(l, ds.attrs.get("l"), cols.get("l"), "l (m)", what)
-        run_V = _scalar(V, ds.attrs.get("V"), cols.get("V"), "V (m/s)", what)
+        run_l = _scalar(l, ds.attrs.get("l", default_l), cols.get("l"), "l (m)", what)
+        run_V = _scalar(V, ds.attrs.get("V", default_V), cols.get("V"), "V (m/s)", what)
         runs.append(DynamicRun(int(run_id), t, cols, run_l, run_V))
     if not runs:
         raise BadInput(f"{what}: no run with finite samples")
@@ -352,13 +355,13 @@ class IndicialModel:
 
         l and V are taken from the data when it has them, else the model's.
         """
-        runs = dynamic_runs(
-            data,
-            self.variables,
-            l=None if _has_lv(data) else self.l,
-            V=None if _has_lv(data) else self.V,
-        )
-        return [self.simulate_run(r) for r in runs]
+        return [self.simulate_run(r) for r in self.runs_of(data)]
+
+    def runs_of(self, data: Any, required: Sequence[str] = ()) -> list[DynamicRun]:
+        """The runs of ``data`` with the variables this model needs; l and V from the data,
+        else the model's."""
+        need = list(dict.fromkeys([*required, *self.variables]))
+        return dynamic_runs(data, need, default_l=self.l, default_V=self.V)
 
     def static_part(self, columns: Mapping[str, np.ndarray]) -> np.ndarray:
         n = int(np.asarray(columns["alpha"]).size)
@@ -539,12 +542,6 @@ class IndicialModel:
 
     def __str__(self) -> str:
         return self.summary()
-
-
-def _has_lv(data: Any) -> bool:
-    if isinstance(data, xr.Dataset):
-        return "l" in data.attrs and "V" in data.attrs
-    return False
 
 
 def _num(x: float | None) -> float | None:

@@ -302,7 +302,7 @@ def validate(
     Returns overall and per-run rms of measured minus predicted, the ratio to the model's
     noise sigma and, with ``reference`` (e.g. the quasi-steady model), the same for it.
     """
-    runs = dynamic_runs(data, [model.response, *model.variables])
+    runs = model.runs_of(data, [model.response])
     out_runs, errs, ref_errs = [], [], []
     for run in runs:
         e = run[model.response] - model.simulate_run(run)
@@ -332,9 +332,9 @@ def hysteresis_loops(
 ) -> list[dict[str, Any]]:
     """Per run: alpha (deg), the measured response, and the model's prediction and its
     static part when ``model`` is given (the C-alpha loops)."""
-    required = [response] + (model.variables if model else [])
+    runs = model.runs_of(data, [response]) if model else dynamic_runs(data, [response])
     loops = []
-    for run in dynamic_runs(data, required):
+    for run in runs:
         loop = {"run": run.run, "alpha": run["alpha"], "measured": run[response]}
         if model is not None:
             loop["predicted"] = model.simulate_run(run)
@@ -362,7 +362,7 @@ def loops_figure(
     cols = min(3, len(loops))
     rows = math.ceil(len(loops) / cols)
     fig = make_subplots(rows=rows, cols=cols, subplot_titles=[f"run {lp['run']}" for lp in loops])
-    ref_runs = {r.run: r for r in dynamic_runs(data, [model.response])} if reference else {}
+    ref_runs = {r.run: r for r in reference.runs_of(data)} if reference else {}
     for i, lp in enumerate(loops):
         r, c = divmod(i, cols)
         first = i == 0

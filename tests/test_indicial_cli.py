@@ -1,0 +1,122 @@
+"""``tunnelsid indicial`` and dynamic runs on the simulated tunnel."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import xarray as xr
+from test_indicial_support import HELD_OUT, TERMS, TRAIN, dataset
+
+import tunnelsid as ts
+from tunnelsid.cli import main
+from tunnelsid.model.indicial import IndicialModel, as_frame, dynamic_runs
+
+
+@pytest.fixture
+def files(tmp_path):
+    train, held = tmp_path / "train.nc", tmp_path / "held.csv"
+    dataset(TRAIN, seed=21).to_netcdf(train)
+    frame = as_frame(dynamic_runs(dataset(HELD_OUT, seed=22)))
+    frame.to_csv(held, index=False)  # the CSV form: a run column, l/V given on the line
+    return train, held
+
+
+def test_cli_json_prints_one_model_object_and_writes_the_file(files, tmp_path, capsys):
+    train, _ = files
+    out = tmp_path / "m.json"
+    assert main(["indicial", str(train), "--response", "CL", "--json", "-o", str(out)]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    assert printed["a"]["terms"] == TERMS["a"] and printed["b"]["terms"] == TERMS["b"]
+    saved = IndicialModel.from_json(out)
+    assert saved.to_json()["a"] == printed["a"]
+
+
+def test_cli_validates_on_held_out_csv_and_reports_components(files, capsys):
+    train, held = files
+    args = ["indicial", str(train), "-r", "CL", "--validate", str(held), "--components"]
+    assert main([*args, "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    # the held-out CSV has no l/V attrs; its V column and the model's l are used
+    assert out["validation"]["rms"] < 1.5 * 0.004
+    assert len(out["components"]) == 5  # the five oscillation runs of TRAIN
+    assert main(args) == 0
+    text = capsys.readouterr().out
+    assert "held-out runs" in text and "a         alpha" in text
+
+
+def test_cli_given_terms_and_quasi_steady(files, capsys):
+    train, _ = files
+    assert (
+        main(["indicial", str(train), "-r", "CL", "--a-terms", "1", "--b-terms", "1", "--json"])
+        == 0
+    )
+    out = json.loads(capsys.readouterr().out)
+    assert out["a"]["terms"] == ["1"] and out["b"]["terms"] == ["1"]
+    assert main(["indicial", str(train), "-r", "CL", "--quasi-steady", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["a"]["terms"] == [] and out["b"]["terms"] == []
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--response", "Cm"], "no variable 'Cm'"),
+        (["--response", "CL", "--a-terms", "alpha^"], "cannot read"),
+        (["--response", "CL", "--static", "missing.json"], "no such file"),
+    ],
+)
+def test_cli_bad_input_is_one_line_and_exit_2(files, capsys, args, message):
+    train, _ = files
+    assert main(["indicial", str(train), *args]) == 2
+    err = capsys.readouterr().err
+    assert message in err and len(err.strip().splitlines()) == 1
+
+
+def test_cli_missing_l_and_v_is_bad_input(tmp_path, capsys):
+    path = tmp_path / "d.csv"
+    as_frame(dynamic_runs(dataset(TRAIN[:2], seed=0))).to_csv(path, index=False)
+    assert main(["indicial", str(path), "-r", "CL"]) == 2
+    assert "no l (m)" in capsys.readouterr().err
+    assert main(["indicial", str(path), "-r", "CL", "--l", "0.25", "--V", "10", "--json"]) == 0
+
+
+def test_top_level_api_identifies_from_a_dataset():
+    m = ts.indicial(dataset(TRAIN, seed=23), response="CL", a_terms="1,alpha", b_terms="1,alpha")
+    assert [str(t) for t in m.a.terms] == ["1", "alpha"]
+
+
+@pytest.mark.slow
+def test_dynamic_runs_on_the_simulated_tunnel_store_a_run_time_dataset(tmp_path):
+    from tunnelsid.campaign.dynamic import run_dynamic
+    from tunnelsid.rig import open_rig
+
+    def osc(alpha0, omega, seconds=1.5, rate=200.0):
+        t = np.arange(0.0, seconds, 1.0 / rate)
+        env = np.clip(t / 0.2, 0.0, 1.0)  # amplitude ramps in: the rig's acceleration limit
+        alpha = alpha0 + 2.0 * env * np.sin(omega * t)
+        attrs = {"kind": "forced_oscillation", "alpha0": alpha0, "omega": omega, "amplitude": 2.0}
+        return xr.Dataset({"alpha": ("time", alpha)}, coords={"time": t}, attrs=attrs)
+
+    schedule = [osc(6.0, 15.0), osc(12.0, 30.0), osc(12.0, 15.0)]
+    rig = open_rig(speed=0.0, seed=3)
+    rig.connect()
+    try:
+        ds = run_dynamic(rig, schedule, qbar=1000.0, out=tmp_path)
+    finally:
+        rig.close()
+    assert ds.sizes["run"] == 3 and ds.sizes["time"] >= 290  # 200 Hz over 1.5 s
+    for name in ("alpha", "alpha_dot", "q", "CL", "CZ", "Cm", "qbar", "V"):
+        assert ds[name].dims == ("run", "time")
+    rho = 101325.0 / (287.05 * 293.15)
+    assert ds.attrs["V"] == pytest.approx(np.sqrt(2 * 1000.0 / rho), rel=0.03)
+    assert ds.attrs["l"] == pytest.approx(0.115)
+    assert list(ds["omega"].values) == [15.0, 30.0, 15.0]
+    # the sting followed the commanded oscillation within the servo's lag
+    a = ds["alpha"].isel(run=1).values
+    assert np.ptp(a[100:]) == pytest.approx(4.0, rel=0.15)
+    back = xr.open_dataset(tmp_path / "dynamic.nc").load()
+    assert np.allclose(back["Cm"].values, ds["Cm"].values, equal_nan=True)
+    runs = dynamic_runs(tmp_path)  # a campaign folder holding dynamic.nc loads directly
+    assert len(runs) == 3 and np.all(np.isfinite(runs[0]["CZ"]))
