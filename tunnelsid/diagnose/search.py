@@ -38,7 +38,7 @@ import pandas as pd
 from scipy import stats
 
 from .. import data as tsdata
-from ..terms import Factor, Term, design_matrix, parse_term, term_variables
+from ..terms import Factor, Term, design_matrix, format_number, parse_term, term_variables
 from . import effects
 
 #: Columns never used as regressors (they label points or are other measurements).
@@ -236,6 +236,9 @@ def build_families(
         if _distinct(frame[v].to_numpy(dtype=float)).size > 2:
             groups.append((parse_term(f"{v}^2"),))
         groups += [(vt * t,) for t in nonconst]
+        vv = frame[v].to_numpy(dtype=float)
+        if _distinct(vv).size >= 10:  # a drift that starts, a threshold in temperature...
+            groups += [(hinge(v, c, d),) for c in knot_grid(vv, knots // 2) for d in (1, -1)]
         fams.append(Family("covariate", (v,), groups, max_groups=3))
     for v in roles["sweep"]:
         vt = parse_term(v)
@@ -259,7 +262,7 @@ def build_families(
     plain = [parse_term(x) for x in model_vars]
     for xd, cols in lags.items():
         zs = [parse_term(c) for c in cols if c not in exclude]
-        groups = [(z,) for z in zs] + [(z * x,) for z in zs for x in plain]
+        groups = [(parse_term(xd),)] + [(z,) for z in zs] + [(z * x,) for z in zs for x in plain]
         if groups:
             fams.append(Family("lag", (xd,), groups, max_groups=3))
     return fams
@@ -383,7 +386,7 @@ class Searcher:
             if best is None:
                 break
             new_pse, red, g, Zq = best
-            if family.kind in ("break", "sweep") and len(g) == 1:
+            if family.kind in ("break", "sweep", "covariate") and len(g) == 1:
                 g, red, Zq, new_pse = self._refine_knot(Q, r, g, red, Zq, new_pse, rss, p, s2)
             q = Zq.shape[1]
             den = self.noise_var(extra + list(g), rss - red, p + q)
@@ -396,7 +399,7 @@ class Searcher:
         if not chosen:
             return None
         first = list(chosen[0])
-        if family.kind in ("break", "sweep"):
+        if family.kind in ("break", "sweep", "covariate"):
             chosen = self._polish(chosen)
         terms = list(dict.fromkeys(t for g in chosen for t in g))
         rss = self._rss(terms)
@@ -558,7 +561,7 @@ class Searcher:
         knot, knot_var = None, None
         for t in terms:
             for f in t.factors:
-                if f.is_hinge and family.kind in ("break", "sweep"):
+                if f.is_hinge and family.kind in ("break", "sweep", "covariate"):
                     knot, knot_var = f.knot, f.var
                     break
             if knot is not None:
@@ -588,6 +591,12 @@ def _orth(Z: np.ndarray, reference: np.ndarray | None = None) -> tuple[np.ndarra
     """
     if Z.size == 0:
         return Z, 0
+    if Z.shape[1] == 1:  # one column: a norm, no QR
+        nz = float(np.linalg.norm(Z))
+        nr = float(np.linalg.norm(reference if reference is not None else Z)) or 1.0
+        if nz <= 1e-8 * nr:
+            return Z[:, :0], 0
+        return Z / nz, 1
     ref = np.linalg.norm(reference if reference is not None else Z, axis=0)
     ref = np.where(ref > 0, ref, 1.0)
     Qz, R = np.linalg.qr(Z)
@@ -621,4 +630,6 @@ def describe(result: Result) -> tuple[str, str]:
         name, why = effects.category(v)
     else:
         name, why = effects.covariate(v)
+        if result.knot is not None and result.knot_var == v:
+            why += f" (its slope changes near {v} = {format_number(result.knot)})"
     return name, effects.with_interactions(why, v, tvars)

@@ -60,7 +60,7 @@ def _pairs(diagnosis: Any, limit: int = 3) -> list[tuple[str, str]]:
     """Factor pairs for residual maps: model factor pairs, then (factor, suggested variable)."""
     factors = [f for f in diagnosis.factors if f in diagnosis.frame.columns]
     pairs = [(a, b) for i, a in enumerate(factors) for b in factors[i + 1 :]]
-    for s in diagnosis.suggestions[:2]:
+    for s in [s for s in diagnosis.suggestions if s.significant][:2]:
         for v in s.variables:
             if v not in factors and v in diagnosis.frame.columns and factors:
                 pairs.append((factors[0], v))
