@@ -161,3 +161,51 @@ def test_mof_bad_input_is_one_line():
         fit_mof(df, "CL", ["gamma"])
     m = fit_mof(df, "CL", ["alpha"], exclude_nonfinite=True, max_order=1)
     assert m.n_points == 3 and m.info["n_excluded"] == 1
+
+
+def test_expansion_of_the_orthogonal_function_model_to_physical_terms_is_exact():
+    rng = np.random.default_rng(12)
+    df = _design(rng, 100)
+    df["CL"] = _truth(df) + rng.normal(0, 0.004, len(df))
+    model = fit_mof(df, "CL", ["alpha", "beta", "de"], max_order=3, prune=False)
+    sel = model.info["selection"]
+    basis_terms = model.info["candidates"]
+    # the orthogonal-function model, fitted directly in the scaled factors
+    centre = dict(zip(basis_terms["factors"], basis_terms["centre"], strict=True))
+    half = dict(zip(basis_terms["factors"], basis_terms["half_range"], strict=True))
+    scaled = pd.DataFrame({f: (df[f] - centre[f]) / half[f] for f in centre})
+    funcs = [f.replace("s(", "").replace(")", "") for f in sel["orthogonal_functions"]]
+    Xs = np.column_stack([parse_terms([f])[0].evaluate(scaled, len(df)) for f in funcs])
+    theta_s, *_ = np.linalg.lstsq(Xs, df.CL.to_numpy(), rcond=None)
+    expanded = dict(zip(sel["expanded_terms"], sel["expanded_coefficients"], strict=True))
+    y_phys = sum(c * parse_terms([t])[0].evaluate(df, len(df)) for t, c in expanded.items())
+    np.testing.assert_allclose(y_phys, Xs @ theta_s, rtol=1e-9, atol=1e-12)
+
+
+def test_accumulated_replicate_groups_give_the_pure_error_of_the_data():
+    rng = np.random.default_rng(13)
+    df = _design(rng, 30, replicates=4)
+    for f in RANGES:
+        df[f"{f}_set"] = df[f]
+        df[f] = df[f] + rng.normal(0, 0.01, len(df))  # readbacks scatter about the setpoint
+    df["CL"] = _truth(df) + rng.normal(0, 0.004, len(df))
+    acc = SufficientStatistics.for_factors(
+        list(RANGES), "CL", 3, ranges=RANGES, replicate_factors=list(RANGES)
+    )
+    for start in range(0, len(df), 17):
+        acc.update(df.iloc[start : start + 17])
+    ss, dof = acc.pure_error()
+    groups = ts.data.replicate_groups(df, list(RANGES))
+    ref_ss, ref_dof = ts.data.pure_error(df.CL.to_numpy(), groups)
+    assert dof == ref_dof == 90
+    assert ss == pytest.approx(ref_ss, rel=1e-10)
+    assert acc.fit().info["selection"]["noise_bound"]["source"] == "replicates"
+
+
+def test_mof_with_fewer_points_than_candidates_still_selects():
+    rng = np.random.default_rng(14)
+    df = _design(rng, 15)  # 20 cubic candidates in 3 factors
+    df["CL"] = 0.1 + 0.08 * df.alpha + rng.normal(0, 0.004, len(df))
+    model = fit_mof(df, "CL", ["alpha", "beta", "de"], max_order=3)
+    assert {"1", "alpha"} <= {str(t) for t in model.terms}
+    assert model.info["selection"]["noise_bound"]["source"] == "response variance"

@@ -12,17 +12,27 @@ from typing import Any
 from ..errors import BadInput
 from ..terms import Term
 from .linear import Model, fit_terms
+from .mixed import fit_mixed
 from .mof import fit_mof
+from .partitioned import PartitionedModel, fit_partitioned
+from .splines import spline_candidates, spline_terms
+from .stepwise import fit_stepwise
 from .sufficient import CandidateBasis, Selection, SufficientStatistics
 
 __all__ = [
     "CandidateBasis",
     "Model",
+    "PartitionedModel",
     "Selection",
     "SufficientStatistics",
     "fit",
+    "fit_mixed",
     "fit_mof",
+    "fit_partitioned",
+    "fit_stepwise",
     "fit_terms",
+    "spline_candidates",
+    "spline_terms",
 ]
 
 

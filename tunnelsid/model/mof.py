@@ -63,9 +63,9 @@ def fit_mof(
     """
     table = _table(data)
     frame = tsdata.to_frame(table)
-    factors = list(factors)
     if isinstance(factors, str):
         factors = [f.strip() for f in factors.split(",")]
+    factors = list(factors)
     extra = parse_terms(list(candidates)) if candidates else []
     needed = list(dict.fromkeys([response, *factors, *(v for t in extra for v in t.variables)]))
     for name in needed:

@@ -344,6 +344,7 @@ class Selection:
     n_scaled: int
     scaled_terms: list[str]
     expanded_terms: list[Term]
+    expanded_coefficients: np.ndarray
     pruned: list[str]
     pse: float
 
@@ -354,6 +355,7 @@ class Selection:
             "n_orthogonal_functions": self.n_scaled,
             "orthogonal_functions": self.scaled_terms,
             "expanded_terms": [str(t) for t in self.expanded_terms],
+            "expanded_coefficients": [float(c) for c in self.expanded_coefficients],
             "pruned_terms": self.pruned,
             "path": self.path,
         }
@@ -865,10 +867,15 @@ def select_terms(
         for i, j in enumerate(order[: min(len(order), k_best + 1 + 10)])
     ]
 
-    # exact map to physical monomials: span of the chosen scaled monomials' expansions
+    # exact map to physical monomials: s^a = sum_b T[b, a] x^b, so the orthogonal-function
+    # model sum_a theta_a s^a is sum_b (T theta)_b x^b over the expansion's terms
     P = basis.physical_in_scaled()
     T = basis.scaled_in_physical()
     closure = sorted({b for j in chosen for b in np.flatnonzero(T[:, j])})
+    theta_s, _, _ = subset_fit(B, chosen, z)
+    expanded = T[np.ix_(closure, chosen)] @ theta_s
+    if const_forced:
+        expanded[closure.index(_constant_index(basis))] += ss.z_shift or 0.0
     Bp = np.zeros((B.shape[0], M))
     Bp[:, closure] = B[:, :-1] @ P[:, closure]
     keep = set(forced)
@@ -892,6 +899,7 @@ def select_terms(
         n_scaled=len(chosen),
         scaled_terms=[basis.scaled_label(j) for j in chosen],
         expanded_terms=[physical[j] for j in closure],
+        expanded_coefficients=expanded,
         pruned=[str(physical[j]) for j in removed],
         pse=float(rss_final / n + 2.0 * bound.sigma_max2 * len(kept) / n),
     )
