@@ -11,14 +11,14 @@ from test_indicial_support import HELD_OUT, TERMS, TRAIN, dataset
 
 import tunnelsid as ts
 from tunnelsid.cli import main
-from tunnelsid.model.indicial import IndicialModel, as_frame, dynamic_runs
+from tunnelsid.model.indicial import IndicialModel, dynamic_runs, runs_frame
 
 
 @pytest.fixture
 def files(tmp_path):
     train, held = tmp_path / "train.nc", tmp_path / "held.csv"
     dataset(TRAIN, seed=21).to_netcdf(train)
-    frame = as_frame(dynamic_runs(dataset(HELD_OUT, seed=22)))
+    frame = runs_frame(dynamic_runs(dataset(HELD_OUT, seed=22)))
     frame.to_csv(held, index=False)  # the CSV form: a run column, l/V given on the line
     return train, held
 
@@ -76,7 +76,7 @@ def test_cli_bad_input_is_one_line_and_exit_2(files, capsys, args, message):
 
 def test_cli_missing_l_and_v_is_bad_input(tmp_path, capsys):
     path = tmp_path / "d.csv"
-    as_frame(dynamic_runs(dataset(TRAIN[:2], seed=0))).to_csv(path, index=False)
+    runs_frame(dynamic_runs(dataset(TRAIN[:2], seed=0))).to_csv(path, index=False)
     assert main(["indicial", str(path), "-r", "CL"]) == 2
     assert "no l (m)" in capsys.readouterr().err
     assert main(["indicial", str(path), "-r", "CL", "--l", "0.25", "--V", "10", "--json"]) == 0
@@ -88,35 +88,35 @@ def test_top_level_api_identifies_from_a_dataset():
 
 
 @pytest.mark.slow
-def test_dynamic_runs_on_the_simulated_tunnel_store_a_run_time_dataset(tmp_path):
+def test_dynamic_runs_on_the_simulated_tunnel_recover_its_unsteady_truth(tmp_path):
     from tunnelsid.campaign.dynamic import run_dynamic
+    from tunnelsid.design.dynamic import oscillation_schedule
+    from tunnelsid.model.indicial import identify, quasi_steady
     from tunnelsid.rig import open_rig
 
-    def osc(alpha0, omega, seconds=1.5, rate=200.0):
-        t = np.arange(0.0, seconds, 1.0 / rate)
-        env = np.clip(t / 0.2, 0.0, 1.0)  # amplitude ramps in: the rig's acceleration limit
-        alpha = alpha0 + 2.0 * env * np.sin(omega * t)
-        attrs = {"kind": "forced_oscillation", "alpha0": alpha0, "omega": omega, "amplitude": 2.0}
-        return xr.Dataset({"alpha": ("time", alpha)}, coords={"time": t}, attrs=attrs)
-
-    schedule = [osc(6.0, 15.0), osc(12.0, 30.0), osc(12.0, 15.0)]
-    rig = open_rig(speed=0.0, seed=3)
+    # rigs/sim.toml's truth: CZ lag a = -0.012 - 0.0008 alpha (1/deg), b = 60 - alpha (1/s)
+    schedule = oscillation_schedule(
+        [6.0, 12.0], [2.0], [0.02, 0.05, 0.09], l=0.115, V=40.0, cycles=3
+    )
+    rig = open_rig(speed=0.0, seed=2)
     rig.connect()
     try:
         ds = run_dynamic(rig, schedule, qbar=1000.0, out=tmp_path)
     finally:
         rig.close()
-    assert ds.sizes["run"] == 3 and ds.sizes["time"] >= 290  # 200 Hz over 1.5 s
+    assert ds.sizes["run"] == 6
     for name in ("alpha", "alpha_dot", "q", "CL", "CZ", "Cm", "qbar", "V"):
         assert ds[name].dims == ("run", "time")
     rho = 101325.0 / (287.05 * 293.15)
     assert ds.attrs["V"] == pytest.approx(np.sqrt(2 * 1000.0 / rho), rel=0.03)
     assert ds.attrs["l"] == pytest.approx(0.115)
-    assert list(ds["omega"].values) == [15.0, 30.0, 15.0]
-    # the sting followed the commanded oscillation within the servo's lag
-    a = ds["alpha"].isel(run=1).values
-    assert np.ptp(a[100:]) == pytest.approx(4.0, rel=0.15)
+    assert np.allclose(ds["k"].values, schedule["k"].values)  # the schedule travels along
     back = xr.open_dataset(tmp_path / "dynamic.nc").load()
-    assert np.allclose(back["Cm"].values, ds["Cm"].values, equal_nan=True)
-    runs = dynamic_runs(tmp_path)  # a campaign folder holding dynamic.nc loads directly
-    assert len(runs) == 3 and np.all(np.isfinite(runs[0]["CZ"]))
+    assert np.allclose(back["CZ"].values, ds["CZ"].values, equal_nan=True)
+
+    m = identify(tmp_path, "CZ", a_terms=["1", "alpha"], b_terms=["1", "alpha"])
+    at = m.to_xarray([9.0])
+    # within 3 coloured standard errors of the rig's truth at alpha = 9 deg
+    assert abs(at["CZ_a"].item() - (-0.012 - 0.0008 * 9)) < 3 * at["CZ_a_std"].item()
+    assert abs(at["CZ_b"].item() - (60.0 - 9.0)) < 3 * at["CZ_b_std"].item()
+    assert quasi_steady(tmp_path, "CZ").rms_fit > 2 * m.rms_fit

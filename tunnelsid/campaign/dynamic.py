@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pandas as pd
 import xarray as xr
 
 from .. import data as tsdata
@@ -37,7 +38,7 @@ COEFFICIENTS = ("CL", "CD", "CY", "CX", "CZ", "Cl", "Cm", "Cn")
 
 def run_dynamic(
     rig: Any,
-    schedule: Sequence[xr.Dataset],
+    schedule: Sequence[xr.Dataset] | xr.Dataset | pd.DataFrame,
     *,
     qbar: float,
     out: str | os.PathLike | None = None,
@@ -48,7 +49,7 @@ def run_dynamic(
     tare_duration: float = 0.5,
     sample_rate_static: float = 200.0,
 ) -> xr.Dataset:
-    """Run ``schedule`` (trajectories) on ``rig`` at dynamic pressure ``qbar`` (Pa).
+    """Run ``schedule`` (see :func:`trajectories_of`) on ``rig`` at ``qbar`` (Pa).
 
     ``reduction``: the campaign's ``[reduction]`` settings (geometry defaults to the rig
     file's ``[model]``, calibration to its ``[balance]``); ``tare_alphas``: wind-off tare
@@ -57,12 +58,7 @@ def run_dynamic(
     """
     if not hasattr(rig, "move"):
         raise BadInput("dynamic runs: this rig has no dynamic mode (no move(trajectory) method)")
-    trajectories = list(schedule)
-    if not trajectories:
-        raise BadInput("dynamic runs: the schedule is empty")
-    for i, traj in enumerate(trajectories):
-        if not isinstance(traj, xr.Dataset) or "alpha" not in traj or "time" not in traj.coords:
-            raise BadInput(f"dynamic schedule run {i}: expected a Dataset with time and alpha")
+    trajectories = trajectories_of(schedule)
     if not (np.isfinite(qbar) and qbar > 0):
         raise BadInput(f"dynamic runs: qbar {qbar!r} must be a positive number of Pa")
     config = reduction_config(dict(reduction or {}), rig.config, "fit")
@@ -103,6 +99,43 @@ def run_dynamic(
     return result
 
 
+def trajectories_of(schedule: Any) -> list[xr.Dataset]:
+    """The runs of a schedule as trajectories (Datasets with dimension time and alpha, deg).
+
+    ``schedule``: a list of such Datasets (``tunnelsid.design.dynamic.forced_oscillation``,
+    ``ramp``, ``schroeder_sweep``, ``multisine``), a (run, time) Dataset
+    (``schedule_inputs``; NaN padding dropped, the run's attrs kept), or an
+    ``oscillation_schedule`` table (built with ``forced_oscillation`` at its l and V attrs).
+    """
+    if isinstance(schedule, pd.DataFrame):
+        from ..design.dynamic import forced_oscillation
+
+        l, V = schedule.attrs.get("l"), schedule.attrs.get("V")
+        if l is None or V is None:
+            raise BadInput("dynamic schedule: the table needs attrs l and V (oscillation_schedule)")
+        out = []
+        for r in schedule.itertuples():
+            traj = forced_oscillation(r.alpha0, r.amplitude, r.k, l, V, r.cycles, r.rate)
+            traj.attrs["schedule_run"] = int(r.run)
+            out.append(traj)
+        schedule = out
+    elif isinstance(schedule, xr.Dataset) and "run" in schedule.dims:
+        out = []
+        for i in range(schedule.sizes["run"]):
+            one = schedule.isel(run=i)
+            one = one.isel(time=np.flatnonzero(np.isfinite(one["alpha"].values)))
+            one.attrs = {**schedule.attrs, "schedule_run": int(np.asarray(one["run"]).item())}
+            out.append(one.drop_vars("run"))
+        schedule = out
+    trajectories = list(schedule)
+    if not trajectories:
+        raise BadInput("dynamic runs: the schedule is empty")
+    for i, traj in enumerate(trajectories):
+        if not isinstance(traj, xr.Dataset) or "alpha" not in traj or "time" not in traj.coords:
+            raise BadInput(f"dynamic schedule run {i}: expected a Dataset with time and alpha")
+    return trajectories
+
+
 def _as_points(samples: xr.Dataset, per_sample: bool) -> xr.Dataset:
     """Rig samples as raw (point, sample): one point per sample, or one point of them all."""
     data = {}
@@ -138,10 +171,13 @@ def reduce_run(
         cols["V"] = ("time", np.sqrt(2.0 * np.clip(cols["qbar"][1], 0.0, None) / rho))
     ds = xr.Dataset(cols, coords={"time": t - t[0]})
     ds.attrs.update({"run": int(run), "start_time": float(t[0])})
-    for source in (trajectory.attrs if trajectory is not None else {}, samples.attrs):
+    # the rig's attrs (its l, its rate) win over the trajectory's nominal ones; a nominal
+    # value named like a measured channel (the design's V) is kept as <name>_nominal
+    for source in (samples.attrs, trajectory.attrs if trajectory is not None else {}):
         for k, v in source.items():
-            if isinstance(v, (int, float, str, np.number)) and k not in ds.attrs:
-                ds.attrs[k] = v
+            key = f"{k}_nominal" if k in ds.data_vars else k
+            if isinstance(v, (int, float, str, np.number)) and key not in ds.attrs:
+                ds.attrs[key] = v
     return ds
 
 

@@ -232,26 +232,6 @@ def _scalar(arg: float | None, attr: Any, column: np.ndarray | None, name: str, 
     return value
 
 
-def runs_to_dataset(
-    runs: Sequence[DynamicRun], variables: Sequence[str] | None = None
-) -> xr.Dataset:
-    """Runs as one (run, time) Dataset, padded with NaN; time is the first run's sample times
-    extended at its mean interval (the runs must share a sample rate)."""
-    n = max(r.n for r in runs)
-    base = max(runs, key=lambda r: r.n).time
-    names = variables or list(dict.fromkeys(k for r in runs for k in r.columns))
-    data = {}
-    for name in names:
-        arr = np.full((len(runs), n), np.nan)
-        for i, r in enumerate(runs):
-            if name in r.columns:
-                arr[i, : r.n] = r.columns[name]
-        data[name] = (("run", "time"), arr)
-    ds = xr.Dataset(data, coords={"run": [r.run for r in runs], "time": base})
-    ds.attrs.update({"l": float(runs[0].l), "V": float(runs[0].V)})
-    return tsdata.annotate(ds)
-
-
 # -- the model -------------------------------------------------------------------------------
 
 
@@ -1081,8 +1061,8 @@ def quasi_steady(data: Any, response: str, **options: Any) -> IndicialModel:
     return model
 
 
-def as_frame(runs: Sequence[DynamicRun]) -> pd.DataFrame:
-    """Runs as a long table with ``run`` and ``time`` columns (the CSV form)."""
+def runs_frame(runs: Sequence[DynamicRun]) -> pd.DataFrame:
+    """Runs as a long table with ``run`` and ``time`` columns (the CSV form of dynamic data)."""
     frames = []
     for r in runs:
         df = pd.DataFrame({"run": r.run, "time": r.time, **r.columns})
