@@ -20,7 +20,8 @@ Sections
 
 ``[[registers]]``
     The register map: ``name``, ``table`` (holding | input | coil | discrete), ``address``
-    (0-based), ``type`` (float32 | int16 | uint16 | bit), ``units``, ``scale`` and ``offset``
+    (0-based), ``type`` (float32 | int16 | uint16 | bit, and float64 | uint32 for clocks and
+    counters), ``units``, ``scale`` and ``offset``
     (engineering value = raw * scale + offset; default 1 and 0). A setpoint and its readback
     share a name. When the file gives none, the default map of ``tunnelsid.rig.modbus`` is used
     (the one ``tunnelsid rig serve`` exposes).
@@ -96,7 +97,8 @@ Sections
 
 ``[dynamic]``
     ``l`` (m, characteristic length, default c/2), ``max_rate`` (deg/s), ``max_accel``
-    (deg/s^2), ``sample_rate`` (Hz, default of ``move``).
+    (deg/s^2), ``sample_rate`` (Hz, default of ``move``), ``wn`` (rad/s, the stiffer servo
+    gain of the oscillation drive while it follows a trajectory).
 
 ``[faults]``
     Faults active from the start, by name (see ``tunnelsid.rig.sim.FAULTS``), each ``true`` or
@@ -122,6 +124,8 @@ COMPONENTS = ("NF", "AF", "SF", "RM", "PM", "YM")
 AXES = ("alpha", "beta", "de", "da", "dr")
 TRANSPORTS = ("simulated", "modbus-tcp", "modbus-rtu", "serial-line")
 COEFFICIENTS = ("CX", "CY", "CZ", "Cl", "Cm", "Cn")
+#: register types and the 16-bit registers (or bits) each takes
+REGISTER_TYPES = {"float32": 2, "float64": 4, "int16": 1, "uint16": 1, "uint32": 2, "bit": 1}
 
 _AXIS_DEFAULTS = {
     "alpha": dict(limits=(-10.0, 30.0), rate=8.0, wn=9.0, zeta=0.55, tolerance=0.02, noise=0.003),
@@ -157,7 +161,7 @@ class Register:
     @property
     def width(self) -> int:
         """Registers (or bits) the value takes."""
-        return 2 if self.type == "float32" else 1
+        return REGISTER_TYPES[self.type]
 
 
 @dataclass(frozen=True)
@@ -561,8 +565,8 @@ def rig_config_from_dict(raw: Mapping[str, Any], source: str = "<rig>") -> RigCo
         if isinstance(addr, bool) or not isinstance(addr, int) or not 0 <= addr <= 65535:
             raise BadInput(f"{rw}.address: expected an integer 0..65535, got {addr!r}")
         typ = r.get("type", "bit" if table in ("coil", "discrete") else "float32")
-        if typ not in ("float32", "int16", "uint16", "bit"):
-            raise BadInput(f"{rw}.type: {typ!r}: expected float32, int16, uint16 or bit")
+        if typ not in REGISTER_TYPES:
+            raise BadInput(f"{rw}.type: {typ!r}: expected one of {list(REGISTER_TYPES)}")
         if (typ == "bit") != (table in ("coil", "discrete")):
             raise BadInput(f"{rw}.type: {typ!r} does not fit table {table!r}")
         if (name, table) in seen:
@@ -749,12 +753,13 @@ def rig_config_from_dict(raw: Mapping[str, Any], source: str = "<rig>") -> RigCo
 
     d = _table(raw, "dynamic", source)
     w = f"{source}: dynamic"
-    _known(d, {"l", "max_rate", "max_accel", "sample_rate"}, w)
+    _known(d, {"l", "max_rate", "max_accel", "sample_rate", "wn"}, w)
     dynamic = {
         "l": _num(d.get("l", model["c"] / 2), f"{w}.l", positive=True),
         "max_rate": _num(d.get("max_rate", 120.0), f"{w}.max_rate", positive=True),
         "max_accel": _num(d.get("max_accel", 3000.0), f"{w}.max_accel", positive=True),
         "sample_rate": _num(d.get("sample_rate", 200.0), f"{w}.sample_rate", positive=True),
+        "wn": _num(d.get("wn", 60.0), f"{w}.wn", positive=True),
     }
 
     faults = _faults(raw.get("faults", {}), f"{source}: faults")

@@ -95,7 +95,7 @@ class SimRig(BaseRig):
         n = max(2, int(round(duration * rate)) + 1)
         with tun.lock:
             tun.command_trajectory(t - t[0], a)
-            tun.start_recording(rate, n)
+            tun.start_recording(rate, n, sync=False)  # the first sample at the start
         tun.sleep((n - 1) / rate)
         while tun.recording:
             tun.sleep(0.5 / rate)

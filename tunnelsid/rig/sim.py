@@ -9,9 +9,11 @@ in-process.
 Physics, all in the units of CONVENTIONS:
 
 - support and control actuators (alpha, beta, de, da, dr): second-order servos
-  ``x'' = wn^2 (u - x) + 2 zeta wn (u' - x')`` with the velocity clamped to the rate limit, so
-  steps overshoot (zeta < 1) and settle; the commanded u may follow a trajectory (dynamic
-  mode) with its rate as feed-forward. ``sweep`` tracks the direction alpha was last moved.
+  ``x'' = u'' + wn^2 (u - x) + 2 zeta wn (u' - x')`` with the velocity clamped to the rate
+  limit, so steps overshoot (zeta < 1) and settle; the commanded u may follow a trajectory
+  (dynamic mode) whose rate and acceleration are fed forward (u' = u'' = 0 for steps), with
+  the stiffer gain ``[dynamic] wn`` and the acceleration limit ``[dynamic] max_accel``.
+  ``sweep`` tracks the direction alpha was last moved (+1 up, -1 down).
 - qbar: first-order fan lag with a rate limit, plus a turbulence fluctuation (an
   Ornstein-Uhlenbeck process of relative rms ``turbulence``).
 - T0 warms with qbar and cools towards ambient; T_balance lags T0.
@@ -162,6 +164,25 @@ def resolve_truth(spec: Any) -> Callable[[Mapping[str, np.ndarray]], Mapping[str
     return load_truth(dict(spec))
 
 
+class Recorder:
+    """Samples at ``rate`` Hz: ``left`` to take (-1: continuous), ``rows`` not yet drained."""
+
+    def __init__(self) -> None:
+        self.rate = 0.0
+        self.next = 0.0
+        self.left = 0
+        self.rows: list[tuple] = []
+
+    def start(self, rate: float, count: int, t: float) -> None:
+        self.rate, self.next, self.left, self.rows = float(rate), t, int(count), []
+
+    def add(self, row: tuple) -> None:
+        self.rows.append(row)
+        self.next += 1.0 / self.rate
+        if self.left > 0:
+            self.left -= 1
+
+
 class SimTunnel:
     """The simulated tunnel. Thread-safe: every public method takes the tunnel's lock."""
 
@@ -186,7 +207,7 @@ class SimTunnel:
         self.vel = [0.0] * len(AXES)
         self.cmd = list(self.pos)
         self.sweep = 0.0
-        self.trajectory: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self.trajectory: tuple[np.ndarray, ...] | None = None  # t, alpha, rate, acceleration
         self.q = 0.0
         self.q_cmd = 0.0
         self.turb = 0.0
@@ -218,12 +239,9 @@ class SimTunnel:
         self.faults: dict[str, dict[str, Any]] = {}
         for name, params in cfg.faults.items():
             self.inject(name, **params)
-        # recorder: samples at fixed times, drained by readers
-        self._rec_rate = 0.0
-        self._rec_next = 0.0
-        self._rec_left = 0  # -1: continuous
-        self._rec_rows: list[tuple] = []
-        self.samples_taken = 0
+        # recorders: samples at fixed times, drained by readers; the first is the rig's
+        self.recorder = Recorder()
+        self.recorders: list[Recorder] = [self.recorder]
 
     # ------------------------------------------------------------------ faults
     def inject(self, name: str, **params: Any) -> None:
@@ -281,7 +299,8 @@ class SimTunnel:
             t = np.asarray(times, dtype=float) + self.t
             a = np.asarray(alpha, dtype=float)
             rate = np.gradient(a, t) if len(t) > 1 else np.zeros_like(a)
-            self.trajectory = (t, a, rate)
+            accel = np.gradient(rate, t) if len(t) > 1 else np.zeros_like(a)
+            self.trajectory = (t, a, rate, accel)
             return float(t[0])
 
     def stop(self) -> None:
@@ -324,17 +343,15 @@ class SimTunnel:
         if t_end <= self.t:
             return
         while self.t < t_end:
-            if self._rec_left != 0:
-                t_next = min(t_end, self._rec_next)
-            else:
-                t_next = t_end
+            active = [r for r in self.recorders if r.left != 0]
+            t_next = min([t_end, *(r.next for r in active)])
             if t_next > self.t:
                 self._integrate(t_next)
-            if self._rec_left != 0 and self.t >= self._rec_next - 1e-12:
-                self._record()
-                self._rec_next += 1.0 / self._rec_rate
-                if self._rec_left > 0:
-                    self._rec_left -= 1
+            due = [r for r in active if self.t >= r.next - 1e-12]
+            if due:
+                row = self._snapshot()
+                for r in due:
+                    r.add(row)
 
     def _integrate(self, t_end: float) -> None:
         """Integrate the state from self.t to t_end with steps of at most dt."""
@@ -370,25 +387,16 @@ class SimTunnel:
             if AXES[i] == stuck:
                 self.vel[i] = 0.0
                 continue
-            u, ud = self.cmd[i], 0.0
-            rate = ax.rate
-            if i == 0 and traj is not None:
-                tt, aa, rr = traj
-                u = float(np.interp(t_new, tt, aa))
-                ud = float(np.interp(t_new, tt, rr)) if t_new <= tt[-1] else 0.0
-                rate = max(rate, self.config.dynamic["max_rate"])
-                self.cmd[0] = u
             x, v = self.pos[i], self.vel[i]
-            acc = ax.wn * ax.wn * (u - x) + 2.0 * ax.zeta * ax.wn * (ud - v)
-            v += acc * h
-            if v > rate:
-                v = rate
-            elif v < -rate:
-                v = -rate
+            if i == 0 and traj is not None:
+                self.pos[0], self.vel[0] = self._track(traj, ax, x, v, h, t_new)
+                continue
+            u, rate, wn = self.cmd[i], ax.rate, ax.wn
+            v += (wn * wn * (u - x) - 2.0 * ax.zeta * wn * v) * h
+            v = max(-rate, min(rate, v))
             x += v * h
-            if traj is None or i != 0:
-                if abs(x - u) < 1e-7 and abs(v) < 1e-6:
-                    x, v = u, 0.0
+            if abs(x - u) < 1e-7 and abs(v) < 1e-6:
+                x, v = u, 0.0
             self.pos[i], self.vel[i] = x, v
         if traj is not None:
             if self.vel[0] > 1e-6:
@@ -433,6 +441,29 @@ class SimTunnel:
                 elif v < r.off:
                     self.relay_on[k] = 0.0
 
+    def _track(self, traj, ax, x: float, v: float, h: float, t_new: float) -> tuple[float, float]:
+        """The oscillation drive following alpha(t): the tracking error e = x - u obeys
+        e'' = -wn^2 e - 2 zeta wn e' (rate and acceleration fed forward), integrated on e so a
+        converged drive follows u exactly; the rate and acceleration limits still clamp."""
+        dyn = self.config.dynamic
+        wn = max(ax.wn, dyn["wn"])
+        tt, aa, rr, acc_ff = traj
+        u0 = float(np.interp(self.t, tt, aa))
+        ud0 = float(np.interp(self.t, tt, rr)) if self.t <= tt[-1] else 0.0
+        u1 = float(np.interp(t_new, tt, aa))
+        ud1 = float(np.interp(t_new, tt, rr)) if t_new <= tt[-1] else 0.0
+        udd = float(np.interp(t_new, tt, acc_ff)) if t_new <= tt[-1] else 0.0
+        e, ed = x - u0, v - ud0
+        e_acc = -wn * wn * e - 2.0 * ax.zeta * wn * ed
+        amax = dyn["max_accel"]
+        e_acc = max(-amax - udd, min(amax - udd, e_acc))
+        ed += e_acc * h
+        rate = max(ax.rate, dyn["max_rate"])
+        ed = max(-rate - ud1, min(rate - ud1, ed))
+        e += ed * h
+        self.cmd[0] = u1
+        return u1 + e, ud1 + ed
+
     def _env_scalar(self) -> dict[str, float]:
         env = dict(zip(AXES, self.pos, strict=True))
         env.update(
@@ -471,40 +502,44 @@ class SimTunnel:
             *self.relay_on,
         )
 
-    def _record(self) -> None:
-        self._rec_rows.append(self._snapshot())
-
-    def start_recording(self, rate: float, count: int = -1) -> float:
-        """Record ``count`` samples (-1: until stopped) at ``rate`` Hz from now; returns the
-        time of the first sample. Pending samples are discarded."""
+    def start_recording(
+        self, rate: float, count: int = -1, recorder: Recorder | None = None, *, sync=True
+    ) -> float:
+        """Record ``count`` samples (-1: until stopped) at ``rate`` Hz from now, the first
+        one now (its time is returned). Pending samples of that recorder are discarded.
+        ``sync=False``: from the state's time (right after a command, the same instant)."""
         if not rate > 0:
             raise BadInput(f"acquisition rate {rate!r}: must be > 0 Hz")
+        rec = recorder or self.recorder
         with self.lock:
-            self.sync()
-            self._rec_rows = []
-            self._rec_rate = float(rate)
-            self._rec_next = self.t
-            self._rec_left = int(count)
-            if count != 0 and self.t >= self._rec_next:
-                self._record()
-                self._rec_next += 1.0 / self._rec_rate
-                if self._rec_left > 0:
-                    self._rec_left -= 1
-            return self._rec_next - 1.0 / self._rec_rate
+            if sync:
+                self.sync()
+            if rec not in self.recorders:
+                self.recorders.append(rec)
+            rec.start(rate, count, self.t)
+            if count != 0:
+                rec.add(self._snapshot())
+            return self.t
 
-    def stop_recording(self) -> None:
+    def stop_recording(self, recorder: Recorder | None = None) -> None:
         with self.lock:
-            self._rec_left = 0
+            (recorder or self.recorder).left = 0
 
     @property
     def recording(self) -> bool:
-        return self._rec_left != 0
+        return self.recorder.left != 0
 
-    def take_samples(self, dynamic: bool = False) -> dict[str, np.ndarray]:
+    def pending(self, recorder: Recorder | None = None) -> int:
+        return len((recorder or self.recorder).rows)
+
+    def take_samples(
+        self, dynamic: bool = False, recorder: Recorder | None = None
+    ) -> dict[str, np.ndarray]:
         """Drain the recorded samples: a dict channel -> array (with ``time``)."""
+        rec = recorder or self.recorder
         with self.lock:
             self.sync()
-            rows, self._rec_rows = self._rec_rows, []
+            rows, rec.rows = rec.rows, []
         return self.measure(rows, dynamic=dynamic)
 
     def read_now(self, dynamic: bool = False) -> dict[str, float]:

@@ -1,0 +1,414 @@
+"""Modbus driver (pymodbus 3.x sync client): ``transport.kind = "modbus-tcp" | "modbus-rtu"``.
+
+What a real link needs and this driver does:
+
+- register map from the rig file (``tunnelsid.rig.registers`` when it gives none): float32,
+  float64, int16, uint16, uint32, bits; word order; scale and offset;
+- a timeout per request, ``retries`` more tries with a doubling ``backoff``; a failed link is
+  recovered by ``close()`` then ``connect()`` (the sync client's ``connect()`` alone reports
+  True on a dead socket);
+- every setpoint write is verified by reading the holding registers back;
+- no write is re-sent blindly after a reconnect: the holding registers are read first, and
+  the write is repeated only when the value did not land;
+- Modbus exception replies, a silent peer, a refused connection each raise ``RigFault`` with
+  the address, the operation and what it likely means.
+"""
+
+from __future__ import annotations
+
+import logging
+import time as _time
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
+
+import numpy as np
+import xarray as xr
+
+from ..errors import BadInput, RigFault
+from .base import BaseRig, samples_to_dataset
+from .config import AXES, RigConfig
+from .inproc import _trajectory_arrays
+from .registers import (
+    COMMANDS,
+    DEFAULT_MAP,
+    LAYOUTS,
+    SETPOINT_CHANNELS,
+    STATUS_BITS,
+    TRAJ_BASE,
+    TRAJ_MAX,
+    WINDOW_BASE,
+    blocks,
+    by_name,
+    decode,
+    encode,
+    stride,
+    window_size,
+    words_to_float32_block,
+)
+
+# pymodbus logs every timeout with frame dumps; our RigFault says it once, clearly
+logging.getLogger("pymodbus").addHandler(logging.NullHandler())
+
+EXCEPTION_TEXT = {
+    1: "illegal function",
+    2: "illegal data address",
+    3: "illegal data value (the tunnel refused it: outside its own limits?)",
+    4: "server device failure",
+    5: "acknowledge (busy with a long command)",
+    6: "server device busy",
+    8: "memory parity error",
+    10: "gateway path unavailable",
+    11: "gateway target failed to respond",
+}
+
+
+class ModbusRig(BaseRig):
+    """A rig over Modbus TCP or RTU (RTU over ``socket://host:port`` or a serial device)."""
+
+    #: wall seconds between polls while waiting for the tunnel
+    poll_wall = 0.004
+
+    def __init__(self, config: RigConfig) -> None:
+        super().__init__(config)
+        t = config.transport
+        self.kind = t["kind"]
+        self.device_id = int(t["device_id"])
+        self.word_order = t["word_order"]
+        self.timeout = float(t["timeout"])
+        self.retries = int(t["retries"])
+        self.backoff = float(t["backoff"])
+        regs = tuple(config.registers) or DEFAULT_MAP
+        self.holding = by_name(regs, "holding")
+        self.inputs = by_name(regs, "input")
+        self.coils = by_name(regs, "coil")
+        self.discretes = by_name(regs, "discrete")
+        for need in (*SETPOINT_CHANNELS, "command"):
+            if need not in self.holding:
+                raise BadInput(f"{config.source}: registers: no holding register for {need!r}")
+        for need in (*SETPOINT_CHANNELS, "time", "status"):
+            if need not in self.inputs:
+                raise BadInput(f"{config.source}: registers: no input register for {need!r}")
+        self._read_blocks = blocks([r for r in self.inputs.values() if r.address < WINDOW_BASE])
+        self.client = None
+        self.reconnects = 0
+        self.requests = 0
+        self.dropped = 0
+        self._plc_cache: dict[str, Any] = {}
+
+    # ------------------------------------------------------------ link
+    @property
+    def where(self) -> str:
+        t = self.config.transport
+        if self.kind == "modbus-tcp":
+            return f"{t['host']}:{t['port']}"
+        return str(t["serial_port"])
+
+    def _make_client(self):
+        from pymodbus.client import ModbusSerialClient, ModbusTcpClient
+        from pymodbus.framer import FramerType
+
+        t = self.config.transport
+        if self.kind == "modbus-tcp":
+            return ModbusTcpClient(
+                t["host"], port=int(t["port"]), timeout=self.timeout, retries=0, reconnect_delay=0
+            )
+        return ModbusSerialClient(
+            t["serial_port"],
+            framer=FramerType.RTU,
+            baudrate=int(t["baudrate"]),
+            parity=t["parity"],
+            timeout=self.timeout,
+            retries=0,
+            reconnect_delay=0,
+        )
+
+    def connect(self) -> None:
+        if self.client is None:
+            self.client = self._make_client()
+        if not self.client.connect():
+            self.client.close()
+            raise RigFault(f"cannot connect to the rig at {self.where} (nothing listening?)")
+
+    def close(self) -> None:
+        if self.client is not None:
+            self.client.close()
+            self.client = None
+
+    def _reconnect(self) -> bool:
+        self.reconnects += 1
+        try:
+            if self.client is not None:
+                self.client.close()
+            self.client = self._make_client()
+            return bool(self.client.connect())
+        except Exception:  # noqa: BLE001 - a failed reconnect is retried or reported
+            return False
+
+    def _call(self, what: str, fn: Callable[[Any], Any]) -> Any:
+        """One request with retries, backoff and reconnect; RigFault when it cannot be done."""
+        from pymodbus.exceptions import ModbusException
+        from pymodbus.pdu import ExceptionResponse
+
+        attempts = self.retries + 1
+        delay = self.backoff
+        last = ""
+        for attempt in range(attempts):
+            if self.client is None:
+                self._reconnect()
+            try:
+                self.requests += 1
+                resp = fn(self.client)
+            except (ModbusException, OSError) as exc:
+                last = " ".join(str(exc).split()) or type(exc).__name__
+                if attempt + 1 < attempts:
+                    _time.sleep(delay)
+                    delay *= 2
+                    self._reconnect()
+                continue
+            if isinstance(resp, ExceptionResponse) or (hasattr(resp, "isError") and resp.isError()):
+                code = int(getattr(resp, "exception_code", 0))
+                if code == 6 and attempt + 1 < attempts:  # busy: worth another try
+                    _time.sleep(delay)
+                    delay *= 2
+                    continue
+                raise RigFault(
+                    f"Modbus exception {code} ({EXCEPTION_TEXT.get(code, 'unknown')}) from the rig "
+                    f"at {self.where} on {what}"
+                )
+            return resp
+        raise RigFault(
+            f"no answer from the rig at {self.where} on {what} after {attempts} tries "
+            f"(timeout {self.timeout:g} s each; silent peer or link down): {last}"
+        )
+
+    # ------------------------------------------------------------ register access
+    def _read_holding_words(self, address: int, count: int) -> list[int]:
+        resp = self._call(
+            f"reading holding registers {address}..{address + count - 1}",
+            lambda c: c.read_holding_registers(address, count=count, device_id=self.device_id),
+        )
+        return list(resp.registers)
+
+    def _read_input_words(self, address: int, count: int) -> list[int]:
+        resp = self._call(
+            f"reading input registers {address}..{address + count - 1}",
+            lambda c: c.read_input_registers(address, count=count, device_id=self.device_id),
+        )
+        return list(resp.registers)
+
+    def _write_words(self, address: int, words: Sequence[int], what: str) -> None:
+        """Write holding registers. After a link failure the registers are read first and the
+        write repeated only when the value did not land (never re-sent blindly)."""
+        from pymodbus.exceptions import ModbusException
+
+        words = [int(w) for w in words]
+        try:
+            self.requests += 1
+            resp = self.client.write_registers(address, words, device_id=self.device_id)
+            if not resp.isError():
+                return
+        except (ModbusException, OSError, AttributeError):
+            self._reconnect()
+            current = self._read_holding_words(address, len(words))
+            if current == words:
+                return  # the write landed before the link failed
+        self._call(what, lambda c: c.write_registers(address, words, device_id=self.device_id))
+
+    def _write_values(self, values: Mapping[str, float], *, verify: bool = True) -> None:
+        regs = [self.holding[n] for n in values]
+        for start, count, members in blocks(regs, max_count=120, max_gap=0):
+            words = [0] * count
+            for r in members:
+                words[r.address - start : r.address - start + r.width] = encode(
+                    values[r.name], r, self.word_order
+                )
+            names = ", ".join(r.name for r in members)
+            self._write_words(start, words, f"writing {names}")
+            if verify:
+                back = self._read_holding_words(start, count)
+                if back != words:
+                    got = {
+                        r.name: decode(back[r.address - start :], r, self.word_order)
+                        for r in members
+                    }
+                    raise RigFault(
+                        f"setpoint readback mismatch at {self.where}: wrote {dict(values)}, "
+                        f"holding registers hold {got}"
+                    )
+
+    def _command(self, name: str) -> None:
+        """Write a command word and wait for the acknowledgement counter to move."""
+        ack0 = self._read_input_value("cmd_ack")
+        self._write_values({"command": COMMANDS[name]}, verify=False)
+        ack = self._read_input_value("cmd_ack")
+        if ack == ack0:
+            raise RigFault(f"the rig at {self.where} did not acknowledge command {name!r}")
+
+    def _read_input_value(self, name: str) -> float:
+        r = self.inputs[name]
+        return decode(self._read_input_words(r.address, r.width), r, self.word_order)
+
+    def _read(self) -> dict[str, float]:
+        out: dict[str, float] = {}
+        for start, count, members in self._read_blocks:
+            words = self._read_input_words(start, count)
+            for r in members:
+                out[r.name] = decode(words[r.address - start :], r, self.word_order)
+        status = int(out.get("status", 0))
+        self._plc_cache = {k: bool(status >> bit & 1) for k, bit in STATUS_BITS.items()}
+        return out
+
+    # ------------------------------------------------------------ BaseRig hooks
+    def _send(self, setpoints: Mapping[str, float]) -> None:
+        self._write_values(setpoints)
+
+    def _now(self) -> float:
+        return self._read_input_value("time")
+
+    def _sleep(self, dt: float) -> None:
+        _time.sleep(min(max(dt, 0.0), self.poll_wall))
+
+    def _stop(self) -> None:
+        self._command("stop")
+
+    def _current_commands(self) -> dict[str, float]:
+        out = {}
+        for start, count, members in blocks([self.holding[n] for n in SETPOINT_CHANNELS]):
+            words = self._read_holding_words(start, count)
+            for r in members:
+                out[r.name] = decode(words[r.address - start :], r, self.word_order)
+        return out
+
+    def _plc_status(self) -> dict[str, Any]:
+        status = int(self._read_input_value("status"))
+        st = {k: bool(status >> bit & 1) for k, bit in STATUS_BITS.items()}
+        text = {}
+        if st["flow_fault"]:
+            text["flow"] = "the tunnel reports a fan trip (loss of dynamic pressure)"
+        if st["actuator_fault"]:
+            text["actuator"] = "the tunnel reports an actuator fault"
+        st["fault_text"] = text
+        return st
+
+    def safe(self):
+        self._event("safe", "safe sequence: stop, safe attitude, qbar down")
+        self._command("safe")
+        cfg = self.config
+        targets = {**{a: cfg.axes[a].safe for a in AXES}, "qbar": 0.0}
+        self.commanded.update(targets)
+        from .base import SettleStatus
+
+        return SettleStatus(self, targets)
+
+    def _record(self, duration: float, rate: float, layout: int = 0) -> dict[str, np.ndarray]:
+        n = max(1, int(round(duration * rate)))
+        self._write_values({"acq_rate": rate, "acq_count": n, "acq_layout": layout})
+        self._command("acquire")
+        return self._collect(n, layout)
+
+    def _collect(self, n: int, layout: int, dynamic: bool = False) -> dict[str, np.ndarray]:
+        """Read ``n`` samples of the current acquisition through the sample window."""
+        first = int(self._read_input_value("acq_first"))
+        t0 = self._read_input_value("acq_t0")
+        rate = self._read_input_value("acq_rate")
+        chans = LAYOUTS[layout]
+        s = stride(layout)
+        per_read = 120 // s
+        wsize = window_size(layout)
+        got: list[np.ndarray] = []
+        have = 0
+        win = None
+        idle_since = _time.monotonic()
+        dropped = 0
+        while have < n:
+            done = int(self._read_input_value("acq_done"))
+            oldest = int(self._read_input_value("buf_oldest"))
+            if first + have < oldest:  # the ring overwrote samples we had not read
+                lost = oldest - (first + have)
+                dropped += lost
+                have += lost
+                continue
+            avail = min(done, n) - have
+            if avail <= 0:
+                if _time.monotonic() - idle_since > max(5.0, self.timeout * (self.retries + 1)):
+                    raise RigFault(
+                        f"the rig at {self.where} stopped delivering samples ({have} of {n})"
+                    )
+                _time.sleep(self.poll_wall)
+                continue
+            idle_since = _time.monotonic()
+            while avail > 0:
+                seq = first + have
+                if win is None or not (win <= seq < win + wsize - per_read):
+                    win = seq
+                    self._write_values({"win_start": win}, verify=False)
+                k = min(per_read, avail)
+                words = self._read_input_words(WINDOW_BASE + (seq - win) * s, k * s)
+                got.append(words_to_float32_block(words, len(chans), self.word_order))
+                have += k
+                avail -= k
+        block = np.concatenate(got)[:n] if got else np.zeros((0, len(chans)))
+        out = {"time": t0 + np.arange(len(block)) / rate}
+        for j, c in enumerate(chans):
+            out[c] = block[:, j]
+        if layout == 0:
+            out["sweep"] = np.full(len(block), self._read_input_value("sweep"))
+            if dynamic:
+                out["q"] = out["alpha_dot"]  # pure pitch
+            else:
+                out.pop("alpha_dot")
+        self.dropped += dropped
+        out["_dropped"] = dropped
+        return out
+
+    def acquire_stream(self, duration: float, rate: float, layout: int = 1) -> xr.Dataset:
+        """High-rate acquisition of the bridges only (layout 1): the 1 kHz x 6 channel path."""
+        data = self._record(duration, rate, layout=layout)
+        dropped = int(data.pop("_dropped"))
+        return samples_to_dataset(data, {"rate": rate, "dropped": dropped, "rig": self.where})
+
+    def move(
+        self, trajectory: xr.Dataset | Mapping[str, Any], rate: float | None = None
+    ) -> xr.Dataset:
+        """Dynamic mode over Modbus: the trajectory is uploaded as points (holding registers
+        from 1000, verified by reading back), started with the acquisition, and the buffered
+        samples read back. Same result as ``SimRig.move``."""
+        t, a = _trajectory_arrays(trajectory)
+        rate = float(rate or self.config.dynamic["sample_rate"])
+        self.safety.check_trajectory(t, a, self._current_commands())
+        dt = float(np.min(np.diff(t)))
+        grid = np.arange(t[0], t[-1] + dt / 2, dt)
+        if len(grid) > TRAJ_MAX:
+            raise BadInput(f"trajectory: {len(grid)} points at dt {dt:g} s; at most {TRAJ_MAX}")
+        pts = np.interp(grid, t, a)
+        self.set({"alpha": float(pts[0])}).wait()
+        words = np.ascontiguousarray(pts, dtype=">f4").view(">u2").reshape(-1, 2)
+        if self.word_order == "little":
+            words = words[:, ::-1]
+        flat = words.astype(int).ravel().tolist()
+        for i in range(0, len(flat), 120):
+            chunk = flat[i : i + 120]
+            self._write_words(TRAJ_BASE + i, chunk, "writing trajectory points")
+        back: list[int] = []
+        for i in range(0, len(flat), 120):
+            back += self._read_holding_words(TRAJ_BASE + i, min(120, len(flat) - i))
+        if back != flat:
+            raise RigFault(f"trajectory readback mismatch at {self.where}")
+        n = max(2, int(round((grid[-1] - grid[0]) * rate)) + 1)
+        self._write_values(
+            {"traj_dt": dt, "traj_n": len(pts), "acq_rate": rate, "acq_count": n, "acq_layout": 0}
+        )
+        self._command("trajectory")
+        data = self._collect(n, 0, dynamic=True)
+        data.pop("_dropped")
+        self.commanded["alpha"] = float(pts[-1])
+        self._watch_samples(data)
+        return samples_to_dataset(
+            data,
+            {
+                "rate": rate,
+                "rig": self.config.source,
+                "mode": "dynamic",
+                "l": self.config.dynamic["l"],
+            },
+        )
