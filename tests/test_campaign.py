@@ -9,6 +9,10 @@ known in closed form.
 from __future__ import annotations
 
 import json
+import os
+import random
+import re
+import signal
 import sqlite3
 import tomllib
 from pathlib import Path
@@ -51,20 +55,38 @@ def expected(alpha_deg, beta_deg=0.0):
     return CL, CDs * np.cos(b) - CY * np.sin(b), -0.02 - 0.5 * a
 
 
-def fast_rig_config(**faults):
-    raw = tomllib.loads(SIM_RIG.read_text(encoding="utf-8"))
-    raw["flow"].update(rate=20000.0, tau=0.05)
-    raw["sim"]["speed"] = 0.0
-    for axis in raw["axes"].values():
-        axis.update(rate=200.0, wn=40.0)
-    raw["faults"] = faults
-    return raw
+#: (section, key) -> value: fast servos and fan on a virtual clock, so tests do not wait
+FAST = {
+    ("flow", "rate"): "20000.0",
+    ("flow", "tau"): "0.05",
+    ("axes", "rate"): "200.0",
+    ("axes", "wn"): "40.0",
+    ("sim", "speed"): "0.0",
+}
+
+
+def fast_rig_text(extra_faults: str = "") -> str:
+    """rigs/sim.toml with the FAST values (same balance, model and envelope)."""
+    out, section = [], ""
+    for line in SIM_RIG.read_text(encoding="utf-8").splitlines():
+        head = re.match(r"^\s*\[+\s*([\w.]+)\s*\]+", line)
+        if head:
+            section = head.group(1).split(".")[0]
+        key = re.match(r"^\s*(\w+)\s*=", line)
+        if key and (section, key.group(1)) in FAST:
+            line = f"{key.group(1)} = {FAST[(section, key.group(1))]}"
+        out.append(line)
+        if head and section == "faults" and extra_faults:
+            out.append(extra_faults)
+    return "\n".join(out) + "\n"
 
 
 def fast_rig(**faults):
     from tunnelsid.rig import open_rig
 
-    return open_rig(fast_rig_config(**faults), truth=truth)
+    raw = tomllib.loads(fast_rig_text())
+    raw["faults"] = faults
+    return open_rig(raw, truth=truth)
 
 
 MATRIX = pd.DataFrame(
@@ -225,7 +247,8 @@ BAD_FILES = [
         "acquisition.samples",
     ),
     (
-        f"[campaign]\nrig = '{SIM_RIG}'\n[design]\nmatrix = 'matrix.csv'\n[tares]\nmode = 'guess'\n",
+        f"[campaign]\nrig = '{SIM_RIG}'\n[design]\nmatrix = 'matrix.csv'\n"
+        "[tares]\nmode = 'guess'\n",
         "tares.mode",
     ),
     ("[campaign\n", "not valid TOML"),
@@ -312,12 +335,7 @@ def test_rig_fault_gives_exit_3_a_recorded_event_and_a_resumable_folder(
 def test_cli_exit_code_3_on_a_fault_present_from_the_start(tmp_path, capsys):
     path = write_campaign(tmp_path)
     rig = tmp_path / "stuck.toml"
-    rig.write_text(
-        SIM_RIG.read_text(encoding="utf-8").replace(
-            "[faults]", '[faults]\nstuck_actuator = { axis = "alpha" }'
-        ),
-        encoding="utf-8",
-    )
+    rig.write_text(fast_rig_text('stuck_actuator = { axis = "alpha" }'), encoding="utf-8")
     # the stuck alpha never reaches the first tare angle; the real sim truth may be absent
     code = main(["run", str(path), "--out", str(tmp_path / "out"), "--rig", str(rig), "--json"])
     captured = capsys.readouterr()
@@ -347,14 +365,11 @@ def test_stop_rule_ends_the_campaign_when_the_pse_target_is_met(tmp_path):
 
 
 def test_run_json_prints_one_object_and_no_progress(tmp_path, capsys):
-    # in-process rig from the rig file (speed 0): needs the rig's own truth; two points
-    campaign = write_campaign(
-        tmp_path,
-        MATRIX.head(2),
-        tares="mode = 'off'",
-        acquisition="samples = 20\nrate = 100.0\nhold = 0.2\nsettle_timeout = 30.0",
-    )
-    code = main(["run", str(campaign), "--out", str(tmp_path / "out"), "--json"])
+    # in-process rig from a rig file: the rig's own (F-16) truth
+    campaign = write_campaign(tmp_path, MATRIX.head(2), tares="mode = 'off'")
+    rig = tmp_path / "fast.toml"
+    rig.write_text(fast_rig_text(), encoding="utf-8")
+    code = main(["run", str(campaign), "--out", str(tmp_path / "out"), "--rig", str(rig), "--json"])
     captured = capsys.readouterr()
     if code == 2 and "truth" in captured.err:
         pytest.skip("the rig's built-in truth is not available in this checkout")
@@ -362,3 +377,60 @@ def test_run_json_prints_one_object_and_no_progress(tmp_path, capsys):
     payload = json.loads(captured.out)
     assert payload["status"] == "complete" and payload["n_points"] == 2
     assert "campaign test" not in captured.err  # no progress bar with --json
+
+
+# ------------------------------------------------------------------ SIGKILL and resume
+
+SMALL = MATRIX.head(5)
+
+
+def _campaign_child(campaign: str, out: str, rig: str, resume: bool) -> None:
+    """The runner in a forked child (the parent's imports are already there: no start-up)."""
+    try:
+        run_campaign(campaign, out, resume=resume, rig=rig, progress=False)
+    except BaseException:  # noqa: BLE001 - the exit code says it
+        os._exit(1)
+    os._exit(0)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_sigkill_at_a_random_instant_then_resume_loses_and_repeats_nothing(tmp_path, seed):
+    """SIGKILL the runner process at a random instant, twice, resume until done: every design
+    point lands exactly once and every step was acquired exactly once."""
+    import multiprocessing
+
+    ctx = multiprocessing.get_context("fork")
+    campaign = write_campaign(tmp_path, SMALL, tares="alpha = [-4.0, 12.0]")
+    rig = tmp_path / "fast.toml"
+    rig.write_text(fast_rig_text(), encoding="utf-8")
+    out = tmp_path / "out"
+    rng = random.Random(seed)
+    kills = 0
+    for attempt in range(5):  # bounded: two kills, then it runs to the end
+        proc = ctx.Process(
+            target=_campaign_child, args=(str(campaign), str(out), str(rig), attempt > 0)
+        )
+        proc.start()
+        if kills < 2:
+            proc.join(timeout=rng.uniform(0.05, 2.0))  # a random instant of the campaign
+            if proc.is_alive():
+                os.kill(proc.pid, signal.SIGKILL)
+                kills += 1
+        proc.join(timeout=120)
+        if proc.exitcode == 0 and kills >= 2:
+            break
+        assert proc.exitcode in (0, -signal.SIGKILL)
+        if (out / "points.nc").exists():
+            ts.load(out)  # the folder of a crashed run is readable
+    else:
+        pytest.fail("the campaign did not finish after the kills")
+    ds = ts.load(out)
+    assert sorted(ds.run_order.values.tolist()) == SMALL.run_order.tolist()
+    steps = steps_table(out)
+    assert set(steps.state) == {"reduced"}
+    assert (steps.acquisitions == 1).all()  # nothing acquired twice, nothing lost
+    assert (steps.attempts >= 1).all() and (steps.attempts == 2).sum() <= kills
+    # the final table is exactly what the raw samples give
+    again = reduce_campaign(out)
+    np.testing.assert_array_equal(again.CL.values, ds.CL.values)

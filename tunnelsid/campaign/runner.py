@@ -139,7 +139,8 @@ class _Runner:
         if resume:
             if not jpath.exists():
                 if _only_creation_files(out):
-                    return self._create(out)  # killed while the folder was being created
+                    # never started, or killed while the folder was being created
+                    return self._create(out)
                 raise BadInput(f"--resume: {out} holds no campaign journal")
             journal = Journal(jpath)
             meta = journal.meta()
@@ -201,6 +202,7 @@ class _Runner:
     # -- the run ------------------------------------------------------------------------
     def run(self) -> CampaignResult:
         try:
+            _remove_partial_writes(self.out)
             steps = self.journal.steps()
             self._check_envelope(steps)
             self.rig = self._open_rig()
@@ -622,8 +624,17 @@ def _ranges(design_obj: Any, matrix, factors: list[str]) -> dict[str, list[float
     return out
 
 
+def _remove_partial_writes(out: Path) -> None:
+    """Temporary files of atomic writes a kill interrupted (never the real files)."""
+    for pattern in (".points.*", ".campaign.toml.*", ".rig.toml.*", ".matrix.csv.*", "raw/.step_*"):
+        for p in out.glob(pattern):
+            p.unlink(missing_ok=True)
+
+
 def _only_creation_files(out: Path) -> bool:
     """True for a folder that a run left before its journal existed."""
+    if not out.exists():
+        return True
     if not out.is_dir():
         return False
     names = {p.name for p in out.iterdir() if not p.name.startswith(".")}
