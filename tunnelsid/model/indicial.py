@@ -133,19 +133,15 @@ def dynamic_runs(
         if "alpha" not in cols:
             raise BadInput(f"{what}: no variable 'alpha' (deg) in the dynamic data")
         keep = np.isfinite(t) & np.isfinite(cols["alpha"])
-        for name in required:
-            if name in cols:
-                keep &= np.isfinite(cols[name])
+        checked = [n for n in dict.fromkeys(("alpha_dot", "q", *required)) if n in cols]
+        for name in checked:
+            keep &= np.isfinite(cols[name])
         if not keep.any():
             continue
         last = int(np.flatnonzero(keep)[-1]) + 1
         first = int(np.flatnonzero(keep)[0])
         if not keep[first:last].all():
-            bad = [
-                n
-                for n in ("alpha", *required)
-                if n in cols and not np.isfinite(cols[n][first:last]).all()
-            ]
+            bad = [n for n in ("alpha", *checked) if not np.isfinite(cols[n][first:last]).all()]
             raise BadInput(
                 f"{what}: run {run_id} has NaN inside the run in {', '.join(bad) or 'time'}"
             )
@@ -155,9 +151,9 @@ def dynamic_runs(
             raise BadInput(f"{what}: run {run_id} has only {t.size} samples")
         if np.any(np.diff(t) <= 0):
             raise BadInput(f"{what}: run {run_id}: time is not strictly increasing")
-        if "alpha_dot" not in cols or not np.isfinite(cols["alpha_dot"]).all():
+        if "alpha_dot" not in cols:
             cols["alpha_dot"] = np.gradient(cols["alpha"], t)
-        if "q" not in cols or not np.isfinite(cols["q"]).all():
+        if "q" not in cols:
             cols["q"] = cols["alpha_dot"]
         missing = [n for n in required if n not in cols]
         if missing:
@@ -306,15 +302,6 @@ class IndicialModel:
         if len(idx) != len(self.part(part).terms):
             return None
         return np.sqrt(np.clip(np.diag(cov)[idx], 0.0, None))
-
-    def coefficient_vector(self) -> np.ndarray:
-        """Coefficients in the order of ``parameters``."""
-        out = []
-        for label in self.parameters:
-            part, term = label.split(":", 1)
-            p = self.part(part)
-            out.append(p.coefficients[[str(t) for t in p.terms].index(term)])
-        return np.asarray(out, dtype=float)
 
     # -- evaluation ---------------------------------------------------------------------
     def simulate_run(self, run: DynamicRun, *, l_over_V: float | None = None) -> np.ndarray:
