@@ -649,21 +649,19 @@ def _lag_regressors(rt: _RunTerms, b: float) -> np.ndarray:
 
 
 def _response_and_sensitivities(
-    rt: _RunTerms, theta: np.ndarray, sizes: tuple[int, int, int, int], want: bool = True
-):
+    rt: _RunTerms, theta: np.ndarray, sizes: tuple[int, int, int, int]
+) -> tuple[np.ndarray, np.ndarray]:
     """Model output for one run and dC/dtheta (n, p), theta = [c_s, c_q, c_a, c_b]."""
     ps, pq, pa, pb = sizes
     cs, cq, ca, cb = np.split(theta, np.cumsum([ps, pq, pa]))
     y = rt.static + rt.Xs @ cs + rt.Q @ cq
     if pa == 0:
-        return y, (np.hstack([rt.Xs, rt.Q]) if want else None)
+        return y, np.hstack([rt.Xs, rt.Q])
     b = rt.Xb @ cb
     d = eng.discretise(rt.h, b)
     xi = eng.state_scan(d.z, eng.forcing(d, rt.U))  # (pa, n)
     x = ca @ xi
     y = y - x
-    if not want:
-        return y, None
     u = ca @ rt.U
     common = d.dphi_db * x[:-1] + d.dg_now_db * u[:-1] + d.dg_next_db * u[1:]
     dx_db = eng.state_scan(d.z, (rt.Xb * common[:, None]).T)  # (pb, n)
@@ -708,9 +706,17 @@ def identify(
     """
     if not isinstance(response, str) or not response:
         raise BadInput("indicial: give the response to model (e.g. CL)")
+    for name, value in (("max_order", max_order), ("static_order", static_order)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+            raise BadInput(f"indicial: {name} = {value!r} must be an integer >= 0")
+    for name, value in (("f_enter", f_enter), ("f_remove", f_remove)):
+        if not (np.isfinite(value) and value > 0):
+            raise BadInput(f"indicial: {name} = {value!r} must be a positive number")
+    if f_remove > f_enter:
+        raise BadInput(f"indicial: f_remove = {f_remove:g} above f_enter = {f_enter:g} would cycle")
     runs = dynamic_runs(data, [response], l=l, V=V)
 
-    # -- candidates per part; None in `selectable` means the part's terms are given
+    # -- candidates per part; `given[part]` is None where the part's terms are selected
     fixed_static, static_part = _fixed_static(static, runs)
     alpha_polys = polynomial_terms(["alpha"], max_order)
     given = {
