@@ -153,3 +153,104 @@ def test_rig_file_errors_name_the_field(tmp_path):
         load_rig_file(bad)
     with pytest.raises(BadInput, match="not found"):
         load_rig_file(tmp_path / "missing.toml")
+
+
+def _pair(effects, **kw):
+    """Two tunnels with the same seed, with and without hidden effects: same noise draws."""
+    import copy
+
+    base = load_rig_file(SIM)
+    raw = copy.deepcopy(base.raw)
+    raw["effects"] = effects
+    from tunnelsid.rig.config import rig_config_from_dict
+
+    with_fx = rig_config_from_dict(raw, "with-effects")
+    a = open_rig(base, truth=linear_truth, speed=0, seed=11, **kw)
+    b = open_rig(with_fx, truth=linear_truth, speed=0, seed=11, **kw)
+    return a, b
+
+
+def _mean_loads(rig, ds):
+    return rig.safety.loads({k: ds[k].values for k in ds.data_vars}).mean(axis=0)
+
+
+def test_a_terms_effect_adds_its_increment_over_recorded_variables():
+    fx = [
+        {
+            "name": "qbar-dependent Cm",
+            "coefficient": "Cm",
+            "terms": ["qbar", "alpha*beta"],
+            "coefficients": [2e-5, 1e-3],
+        }
+    ]
+    plain, hidden = _pair(fx)
+    for r in (plain, hidden):
+        r.set({"alpha": 8.0, "beta": 3.0, "qbar": 1000.0}).wait()
+    d0, d1 = plain.acquire(0.2, 500.0), hidden.acquire(0.2, 500.0)
+    q = float(d1["qbar"].mean())
+    dPM = _mean_loads(hidden, d1)[4] - _mean_loads(plain, d0)[4]
+    m = plain.config.model
+    want = q * m["S"] * m["c"] * (2e-5 * q + 1e-3 * 8.0 * 3.0)
+    assert abs(dPM - want) < 1e-3 * abs(want) + 1e-3, (dPM, want)
+
+
+def test_a_hysteresis_effect_depends_on_the_way_alpha_came():
+    fx = [
+        {
+            "kind": "hysteresis",
+            "coefficient": "CZ",
+            "on": 14.0,
+            "off": 10.0,
+            "terms": ["1"],
+            "coefficients": [-0.1],
+        }
+    ]
+    _, rig = _pair(fx)
+    rig.set({"alpha": 12.0, "qbar": 800.0}).wait()
+    up = _mean_loads(rig, rig.acquire(0.2, 500.0))[0]
+    rig.set({"alpha": 16.0}).wait()
+    rig.set({"alpha": 12.0}).wait()
+    ds = rig.acquire(0.2, 500.0)
+    down = _mean_loads(rig, ds)[0]
+    assert float(ds["sweep"][0]) == -1.0
+    want = float(ds["qbar"].mean()) * rig.config.model["S"] * 0.1  # NF = -Z: +0.1 qS
+    assert abs((down - up) - want) < 0.03 * want + 0.3, (down - up, want)
+
+
+def test_a_lag_effect_follows_its_first_order_state_on_a_ramp():
+    a, b = 0.002, 5.0  # 1/deg, 1/s
+    fx = [
+        {
+            "kind": "lag",
+            "coefficient": "Cm",
+            "a": {"terms": ["1"], "coefficients": [a]},
+            "b": {"terms": ["1"], "coefficients": [b]},
+        }
+    ]
+    plain, hidden = _pair(fx)
+    t = np.linspace(0.0, 2.0, 401)
+    ramp = {"time": t, "alpha": 2.0 + 5.0 * t}  # 5 deg/s
+    for r in (plain, hidden):
+        r.set({"alpha": 2.0, "qbar": 900.0}).wait()
+    d0, d1 = plain.move(ramp, rate=200.0), hidden.move(ramp, rate=200.0)
+    late = slice(300, 400)  # x -> a r / b after 1.5 s (time constant 0.2 s)
+    L0 = plain.safety.loads({k: d0[k].values[late] for k in d0.data_vars})
+    L1 = hidden.safety.loads({k: d1[k].values[late] for k in d1.data_vars})
+    q = d1["qbar"].values[late]
+    m = plain.config.model
+    dCm = ((L1 - L0)[:, 4] / (q * m["S"] * m["c"])).mean()
+    assert abs(dCm - (-a * 5.0 / b)) < 0.03 * a * 5.0 / b, dCm
+    assert "alpha_dot" in d1 and abs(float(d1["alpha_dot"][late].mean()) - 5.0) < 0.05
+
+
+def test_default_rig_runs_the_f16_truth_end_to_end():
+    pytest.importorskip("tunnelsid.rig.truth")
+    with open_rig(SIM, speed=0) as r:
+        r.set({"alpha": 10.0, "qbar": 1000.0}).wait()
+        ds = r.acquire(0.2, 500.0)
+        C = r.tunnel.truth({"alpha": np.array([10.0]), "beta": np.zeros(1), "de": np.zeros(1)})
+        NF = _mean_loads(r, ds)[0]
+        q = float(ds["qbar"].mean())
+        W = r.config.weight["W"]
+        want = -float(C["CZ"][0]) * q * r.config.model["S"] - W * np.cos(np.radians(10.0))
+        assert abs(NF - want) < 0.01 * abs(want) + 1.0

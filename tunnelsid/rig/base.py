@@ -70,7 +70,7 @@ class SettleStatus:
         first = None
         values: dict[str, float] = {}
         while True:
-            values = rig._read()
+            values = rig._read_readbacks()
             now = values.get("time", rig._now())
             if first is None:
                 first = dict(values)
@@ -148,6 +148,10 @@ class BaseRig:
 
     def _plc_status(self) -> dict[str, Any]:
         return {}
+
+    def _read_readbacks(self) -> dict[str, float]:
+        """At least the setpoint channels' readbacks and ``time`` (settling polls this)."""
+        return self._read()
 
     def _current_commands(self) -> dict[str, float]:
         return dict(self.commanded)

@@ -41,6 +41,10 @@ class SimRig(BaseRig):
         self._check_open()
         return self.tunnel.read_now()
 
+    def _read_readbacks(self) -> dict[str, float]:
+        self._check_open()
+        return self.tunnel.read_readbacks()
+
     def _now(self) -> float:
         return self.tunnel.now()
 

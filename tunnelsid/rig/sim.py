@@ -550,6 +550,17 @@ class SimTunnel:
         out = self.measure([row], dynamic=dynamic)
         return {k: float(v[0]) for k, v in out.items()}
 
+    def read_readbacks(self) -> dict[str, float]:
+        """Readbacks of the setpoint channels and the time only (no balance: cheap)."""
+        with self.lock:
+            self.sync()
+            row = self._snapshot()
+        out = {"time": self.t}
+        for i, ax in enumerate(self._axes):
+            out[ax.name] = row[1 + i] + float(self.rng.standard_normal()) * ax.noise
+        out["qbar"] = max(row[2 + len(AXES)], 0.0) + float(self.rng.standard_normal()) * 0.2
+        return out
+
     def measure(self, rows: list[tuple], dynamic: bool = False) -> dict[str, np.ndarray]:
         """Turn state snapshots into measured channels (vectorised over the rows)."""
         cfg = self.config

@@ -1,0 +1,82 @@
+"""The balance conditioner's ASCII stream over a pty, and Modbus RTU over a pty."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tunnelsid.errors import RigFault
+from tunnelsid.rig import open_rig, serve_in_background
+from tunnelsid.rig.serial_line import BalanceStream, format_frame, parse_frame
+
+sys.path.insert(0, str(Path(__file__).parent))
+from test_rig_sim import linear_truth  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+RIG = REPO / "rigs" / "sim-modbus.toml"
+pytestmark = pytest.mark.network
+
+
+def test_frames_round_trip_and_bad_checksums_are_refused():
+    f = format_frame(42, 1.5, np.arange(6) * 0.1, 293.2)
+    assert f.startswith(b"$BAL,42,") and f.endswith(b"\r\n")
+    v = parse_frame(f)
+    assert v[0] == 42 and v[1] == 1.5 and v[2:8] == pytest.approx(np.arange(6) * 0.1)
+    assert parse_frame(f.replace(b",0.1000000,", b",0.1000001,")) is None
+    assert parse_frame(b"$BAL,1,2*00\r\n") is None
+
+
+def test_stream_resyncs_after_garbage_and_counts_drops():
+    s = BalanceStream("loop://", timeout=0.5)
+    s.open()
+    frames = [format_frame(i, i * 1e-3, np.full(6, 0.01 * i), 293.0) for i in range(10)]
+    blob = b"noise\x00\xff" + frames[0] + frames[1][:15] + b"\x13garbage" + frames[2]
+    blob += b"".join(frames[3:5]) + b"".join(frames[7:10])  # 5 and 6 lost on the line
+    s.serial.write(blob)
+    got = s.read_frames(7)
+    assert list(got[:, 0].astype(int)) == [0, 2, 3, 4, 7, 8, 9]
+    st = s.stats()
+    assert st["frames_bad"] == 1 and st["garbage_bytes"] >= 7
+    assert st["dropped"] == 1 + 2  # frame 1 (cut) and frames 5, 6
+    s.close()
+
+
+def test_balance_stream_over_a_pty_at_1khz_with_corrupted_frames():
+    with serve_in_background(RIG, port=0, stream_pty=True, truth=linear_truth, speed=1) as h:
+        s = BalanceStream(h.stream_pty, timeout=2.0)
+        s.open()
+        d = s.acquire(300)
+        assert d["_dropped"] == 0 and len(d["time"]) == 300
+        assert np.allclose(np.diff(d["time"]), 1e-3, atol=1e-6)
+        h.tunnel.inject("corrupt_frames", every=10)
+        d = s.acquire(300)
+        assert s.frames_bad >= 20  # every 10th of >= 300 frames
+        assert len(d["time"]) == 300 and np.all(np.isfinite(d["bridge_NF"]))
+        s.close()
+
+
+def test_serial_line_rig_reads_the_stream():
+    with serve_in_background(RIG, port=0, stream_pty=True, truth=linear_truth, speed=1) as h:
+        rig = open_rig(RIG, kind="serial-line", serial_port=h.stream_pty, timeout=2.0)
+        ds = rig.acquire(0.2, 1000.0)
+        assert ds.sizes["sample"] == 200 and ds.attrs["dropped"] == 0
+        assert "bridge_PM" in ds and rig.health().ok
+        rig.close()
+
+
+def test_a_silent_stream_is_a_rig_fault():
+    s = BalanceStream("loop://", timeout=0.2)
+    s.open()
+    with pytest.raises(RigFault, match="went quiet"):
+        s.read_frames(5)
+
+
+def test_modbus_rtu_over_a_pty_pair():
+    with serve_in_background(RIG, port=0, rtu_pty=True, truth=linear_truth, speed=50) as h:
+        rig = open_rig(RIG, kind="modbus-rtu", serial_port=h.rtu_pty, timeout=0.5)
+        rig.set({"alpha": -2.0}).wait()
+        assert abs(rig.read()["alpha"] + 2.0) < 0.05
+        rig.close()
