@@ -135,17 +135,28 @@ class ContinuousOptimum:
 
 
 def continuous_d_optimum(
-    F: np.ndarray, points: np.ndarray, *, tol: float = 1e-4, max_iter: int = 20000
+    F: np.ndarray,
+    points: np.ndarray,
+    *,
+    tol: float = 1e-4,
+    max_iter: int = 3000,
+    w0: np.ndarray | None = None,
 ) -> ContinuousOptimum:
-    """Multiplicative algorithm w <- w d(u)/p with Harman-Pronzato elimination of points.
+    """Approximate D-optimal weights on candidate rows F by a cocktail of two updates.
 
-    Stops when max d(u) / p - 1 < tol; then ln det M* - ln det M <= max d - p bounds the gap.
+    Each iteration takes a multiplicative step w_i <- w_i d(u_i) / p (Silvey, Titterington)
+    and a vertex-exchange step moving weight delta from the support point of least d to the
+    point of largest d, with the exact best delta = (d_i - d_j) / (2 (d_i d_j - d_ij^2))
+    (Boehning). Points that cannot carry weight in the optimum (d(u) < h p, Harman &
+    Pronzato 2007) are dropped. Stops when max d / p - 1 < tol; then
+    ln det M* - ln det M <= max d - p bounds the gap. ``w0``: warm-start weights.
     """
     n, p = F.shape
     keep = np.arange(n)
-    w = np.full(n, 1.0 / n)
-    d = np.zeros(n)
+    w = np.full(n, 1.0 / n) if w0 is None else np.maximum(np.asarray(w0, float), 1e-12)
+    w = w / w.sum()
     eps = np.inf
+    L = None
     for it in range(max_iter):
         Fk = F[keep]
         M = (Fk * w[:, None]).T @ Fk
@@ -161,26 +172,46 @@ def continuous_d_optimum(
         eps = d.max() / p - 1.0
         if eps < tol:
             break
+        # vertex exchange: from the supporting point of least d to the point of largest d
+        i = int(np.argmax(d))
+        support = np.flatnonzero(w > 1e-12)
+        j = int(support[np.argmin(d[support])])
+        if i != j:
+            dij = float(Z[:, i] @ Z[:, j])
+            den = 2.0 * (d[i] * d[j] - dij**2)
+            delta = (d[i] - d[j]) / den if den > 0 else w[j]
+            delta = float(np.clip(delta, 0.0, w[j]))
+            w[i] += delta
+            w[j] -= delta
         w = w * d / p
+        w /= w.sum()
         if it % 10 == 9 and len(keep) > p:
-            # Harman & Pronzato (2007): u cannot carry weight in the optimum if d(u) < h p
             h = 1 + eps / 2 - np.sqrt(eps * (4 + eps - 4 / p)) / 2
             alive = d >= h * p
             if alive.sum() >= p and not alive.all():
-                keep, w = keep[alive], w[alive]
-        w /= w.sum()
+                keep, w = keep[alive], w[alive] / w[alive].sum()
+    assert L is not None
     logdet = 2.0 * float(np.sum(np.log(np.diag(L))))
     return ContinuousOptimum(points[keep], w, logdet, float(np.exp(max(eps, 0.0)) - 1.0))
 
 
 def d_optimum(
-    model: CodedModel, space: FactorSpace, extra: np.ndarray | None = None, seed: int = 0
+    model: CodedModel,
+    space: FactorSpace,
+    extra: np.ndarray | None = None,
+    seed: int = 0,
+    search: np.ndarray | None = None,
+    rounds: int = 4,
 ) -> ContinuousOptimum:
     """The continuous D-optimum for ``model`` over the region of ``space``.
 
     Candidates: the product of Lobatto points (levels for discrete factors), the vertices of
     the constrained box, Sobol points where constraints cut the box, and ``extra`` points
-    (the exact design itself, so that its efficiency can never exceed 1).
+    (the exact design itself, so that its efficiency can never exceed 1). With ``search``
+    (points spread over the region) the optimum is certified over the whole region, not just
+    the candidates: the point of largest d(u) = f'M*^-1 f (searched, then polished) joins the
+    candidates until max d <= p (1 + 3e-4) (at most ``rounds`` times), and ``gap`` is exp(max d / p - 1) - 1 over the
+    region (equivalence theorem: ln det M_true* - ln det M* <= max d - p).
     """
     per = [factor_points(model, space, j, dense=False) for j in range(space.k)]
     pts = [space.grid(per)]
@@ -190,7 +221,27 @@ def d_optimum(
     if extra is not None and len(extra):
         pts.append(np.atleast_2d(extra))
     U = np.unique(np.round(np.concatenate(pts), 12), axis=0)
-    return continuous_d_optimum(model(U), U)
+    tol = 1e-4 if len(U) * model.p**2 < 2e5 else 1e-3  # big cubic problems: 0.1 % is plenty
+    opt = continuous_d_optimum(model(U), U, tol=tol)
+    if search is None or not len(search):
+        return opt
+    p = model.p
+    for r in range(rounds + 1):
+        Fs = model(opt.support)
+        Minv = np.linalg.inv((Fs * opt.weights[:, None]).T @ Fs)
+        F = model(search)
+        d = np.einsum("ij,jk,ik->i", F, Minv, F)
+        dmax, where = max_prediction_variance(model, space, Minv, search)
+        gap = float(np.exp(max(dmax / p - 1.0, 0.0)) - 1.0)
+        opt = ContinuousOptimum(opt.support, opt.weights, opt.logdet, max(gap, opt.gap))
+        if dmax <= p * (1 + 3e-4) or r == rounds:
+            break
+        new = np.vstack([where[None, :], search[np.argsort(d)[::-1][: 2 * p]]])
+        # warm start: the current support and weights, a little weight on the new points
+        U = np.vstack([opt.support, new])
+        w0 = np.r_[0.9 * opt.weights, np.full(len(new), 0.1 / len(new))]
+        opt = continuous_d_optimum(model(U), U, w0=w0, tol=tol)
+    return opt
 
 
 # -- exact-design figures ------------------------------------------------------------------
@@ -367,7 +418,7 @@ def figures(
         )
     XtX_inv = np.linalg.inv(XtX)
     reg = reg or region(model, space, seed)
-    opt = d_optimum(model, space, extra=U, seed=seed)
+    opt = d_optimum(model, space, extra=U, seed=seed, search=reg.search)
     ld = logdet_normalised(F)
     d_eff = float(np.exp((ld - opt.logdet) / p))
     vmax, where = max_prediction_variance(model, space, XtX_inv, np.vstack([reg.search, U]))
