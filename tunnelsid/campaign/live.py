@@ -31,9 +31,15 @@ def live_terms(model: Any, factors: Sequence[str], design_obj: Any = None) -> li
 
 
 def candidate_points(
-    ranges: Mapping[str, Sequence[float]], n: int = 512, seed: int = 0
+    ranges: Mapping[str, Sequence[float]], design_obj: Any = None, n: int = 512, seed: int = 0
 ) -> pd.DataFrame:
-    """A scrambled Sobol cover of the factor box (plus its corners), for variance search."""
+    """Points covering the test region, for the variance search: the design's own feasible
+    region sample (constraints honoured) when there is a Design, else a scrambled Sobol cover
+    of the factor box plus its corners."""
+    space = getattr(design_obj, "factors", None)
+    if space is not None and hasattr(space, "sample"):
+        U = space.sample(n, np.random.default_rng(seed))
+        return pd.DataFrame(space.decode(U), columns=list(space.names))
     from scipy.stats import qmc
 
     names = list(ranges)
@@ -41,17 +47,16 @@ def candidate_points(
     hi = np.array([ranges[k][1] for k in names], dtype=float)
     u = qmc.Sobol(d=len(names), scramble=True, seed=seed).random(n)
     corners = np.array(np.meshgrid(*[[0.0, 1.0]] * len(names))).reshape(len(names), -1).T
-    u = np.vstack([u, corners])
-    return pd.DataFrame(lo + u * (hi - lo), columns=names)
+    return pd.DataFrame(lo + np.vstack([u, corners]) * (hi - lo), columns=names)
 
 
 def live_fit(
     data: xr.Dataset | pd.DataFrame,
     responses: Sequence[str],
     terms: Sequence[Term],
-    ranges: Mapping[str, Sequence[float]],
+    candidates: pd.DataFrame,
 ) -> dict[str, Any]:
-    """Fit every response on the points so far; the variance search over ``ranges``.
+    """Fit every response on the points so far; the variance search over ``candidates``.
 
     Returns ``{"n_points", "models": {response: {pse, rms_fit, noise_sigma, r2, ...}},
     "max_variance": {"where": {factor: value}, "v": x'(X'X)^-1 x}}``; a response that cannot
@@ -88,7 +93,7 @@ def live_fit(
         except np.linalg.LinAlgError:
             xtx_inv = None
         if xtx_inv is not None:
-            cand = candidate_points(ranges)
+            cand = candidates
             Xc = design_matrix(list(terms), cand)
             v = np.einsum("ij,jk,ik->i", Xc, xtx_inv, Xc)
             i = int(np.argmax(v))

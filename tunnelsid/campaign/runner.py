@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pandas as pd
 import xarray as xr
 
 from .. import __version__
@@ -34,7 +35,7 @@ from .. import data as tsdata
 from ..errors import BadInput, RigFault
 from .config import CampaignConfig, load_campaign
 from .journal import Journal, Step
-from .live import live_fit, live_terms, targets_met
+from .live import candidate_points, live_fit, live_terms, targets_met
 from .plan import design_matrix, plan_steps
 from .reduction import (
     ReductionContext,
@@ -125,7 +126,7 @@ class _Runner:
         self.journal = self._open_folder(resume)
         meta = self.journal.meta()
         self.factors: list[str] = meta["factors"]
-        self.ranges = {k: tuple(v) for k, v in meta["ranges"].items()}
+        self.candidates = pd.DataFrame(meta["candidates"], columns=self.factors)
         self._rig_arg = rig
         self._overrides = {**cfg.rig_overrides, **(overrides or {})}
         self.rig: Any = None
@@ -176,6 +177,7 @@ class _Runner:
         tsdata.write_table(empty, out / "points.nc")
         tsdata.write_table(empty, out / "points.csv")
         ranges = _ranges(design_obj, matrix, factors)
+        candidates = candidate_points(ranges, design_obj)
         journal = Journal(out / Journal.FILE, create=True)
         # the plan and its meta land in one transaction: the commit point of creation
         journal.add_steps(
@@ -189,6 +191,7 @@ class _Runner:
                 "design_source": str(cfg.design.get("matrix") or cfg.design.get("spec_source")),
                 "factors": factors,
                 "ranges": ranges,
+                "candidates": candidates[factors].to_numpy().tolist(),
                 "terms": [str(t) for t in live_terms(cfg.live.model, factors, design_obj)],
                 "n_design": int(len(matrix)),
                 "augment_rounds": 0,
@@ -472,10 +475,10 @@ class _Runner:
         return None
 
     def live_fit(self, rows: list[dict[str, Any]]) -> dict[str, Any]:
-        import pandas as pd
-
         meta = self.journal.meta()
-        report = live_fit(pd.DataFrame(rows), self.cfg.live.responses, _terms(meta), self.ranges)
+        report = live_fit(
+            pd.DataFrame(rows), self.cfg.live.responses, _terms(meta), self.candidates
+        )
         report["time"] = time.time()
         self.live_reports.append(report)
         return report
@@ -491,11 +494,11 @@ class _Runner:
         report = self.live_fit(rows)
         if targets_met(report, stop.pse_target):
             return 0
-        import pandas as pd
-
         from ..design import augment
 
-        existing = pd.DataFrame(rows)[self.factors]
+        done = pd.DataFrame(rows)
+        cols = self.factors + [f"{f}_set" for f in self.factors if f"{f}_set" in done] + ["point"]
+        existing = done[[c for c in cols if c in done]]
         new = augment(existing, self.cfg.design["spec"], stop.augment, stop.criterion)
         first = 1 + max(s.point for s in self.journal.steps("WHERE kind='data'"))
         new = _augment_rows(new, self.factors, first, existing)
@@ -609,19 +612,13 @@ def load_raw(path: Path) -> xr.Dataset:
         raise BadInput(f"raw samples {path}: unreadable ({exc})") from None
 
 
-def _ranges(design_obj: Any, matrix, factors: list[str]) -> dict[str, list[float]]:
-    space = getattr(design_obj, "factors", None)
-    out = {}
-    for f in factors:
-        rng = None
-        try:
-            rng = space[f].range if space is not None else None  # type: ignore[index]
-        except (KeyError, TypeError, AttributeError):
-            rng = None
-        if rng is None:
-            rng = (float(matrix[f].min()), float(matrix[f].max()))
-        out[f] = [float(rng[0]), float(rng[1])]
-    return out
+def _ranges(design_obj: Any, matrix: pd.DataFrame, factors: list[str]) -> dict[str, list[float]]:
+    """Factor ranges: the design's region, else the span of the matrix."""
+    space_ranges = getattr(getattr(design_obj, "factors", None), "ranges", None) or {}
+    return {
+        f: [float(x) for x in space_ranges.get(f, (matrix[f].min(), matrix[f].max()))]
+        for f in factors
+    }
 
 
 def _remove_partial_writes(out: Path) -> None:
@@ -659,28 +656,29 @@ def _terms(meta: dict[str, Any]):
     return parse_terms(meta["terms"])
 
 
-def _augment_rows(new, factors: list[str], first_point: int, existing):
-    """Augmented runs as matrix rows (new point ids from ``first_point``, in given order).
-
-    Accepts either only the new runs or the existing runs followed by the new ones.
-    """
-    import pandas as pd
-
-    df = pd.DataFrame(new)
-    if not set(factors) <= set(df.columns):
-        raise BadInput(f"design.augment returned columns {list(df.columns)}, not the factors")
-    df = df[factors]
-    n_old = len(existing)
-    if len(df) > n_old and np.allclose(
-        df.head(n_old).to_numpy(dtype=float), existing[factors].to_numpy(dtype=float)
-    ):
-        df = df.iloc[n_old:]
-    df = df.reset_index(drop=True)
-    ids = np.arange(len(df)) + first_point
+def _augment_rows(
+    new: pd.DataFrame, factors: list[str], first_point: int, existing
+) -> pd.DataFrame:
+    """Augmented runs as matrix rows: a run that repeats a point taken keeps its point id
+    (a replicate), a new location gets a new id from ``first_point``; run order follows."""
+    if not set(factors) <= set(new.columns):
+        raise BadInput(f"design.augment returned columns {list(new.columns)}, not the factors")
+    df = new[factors].reset_index(drop=True).astype(float)
+    taken = {}
+    for _, row in existing.iterrows():
+        key = tuple(np.round([row.get(f"{f}_set", row[f]) for f in factors], 9))
+        taken.setdefault(key, int(row["point"]))
+    ids, fresh = [], first_point
+    for _, row in df.iterrows():
+        key = tuple(np.round(row[factors].to_numpy(dtype=float), 9))
+        if key not in taken:
+            taken[key] = fresh
+            fresh += 1
+        ids.append(taken[key])
     df["point"] = ids
-    df["run_order"] = ids
-    df["block"] = 0
-    df["replicate"] = 0
+    df["run_order"] = np.arange(len(df)) + first_point
+    df["block"] = int(new["block"].iloc[0]) if "block" in new else 0
+    df["replicate"] = [sum(1 for j in ids[:i] if j == p) for i, p in enumerate(ids)]
     df["check_standard"] = 0
     return df
 
