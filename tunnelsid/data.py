@@ -210,8 +210,18 @@ def replicate_groups(data: Any, factors: Sequence[str]) -> np.ndarray:
         keys.append(np.round(x / scale).astype(np.int64))
     if not keys:
         return np.zeros(len(df), dtype=int)
-    _, labels = np.unique(np.column_stack(keys), axis=0, return_inverse=True)
-    return labels.ravel()
+    # labels in lexicographic key order, as np.unique(axis=0) would give, built one column at
+    # a time (1-D sorts; stops once every point is its own group)
+    _, code = np.unique(keys[0], return_inverse=True)
+    code = code.ravel()
+    for k in keys[1:]:
+        if code.size == 0 or code.max() + 1 == code.size:
+            break
+        _, r = np.unique(k, return_inverse=True)
+        r = r.ravel()
+        _, code = np.unique(code * (int(r.max()) + 1) + r, return_inverse=True)
+        code = code.ravel()
+    return code
 
 
 def pure_error(y: np.ndarray, groups: np.ndarray) -> tuple[float, int]:
