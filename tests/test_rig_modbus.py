@@ -77,13 +77,13 @@ def test_a_write_whose_reply_is_lost_is_not_sent_again_after_the_reconnect(
     real_write = plc.write_holding
     monkeypatch.setattr(plc, "write_holding", lambda a, w: writes.append(a) or real_write(a, w))
     client = rig.client
-    real_client_write = client.write_registers
+    real_client_write = client.readwrite_registers
 
-    def lost_reply(address, values, **kw):
-        real_client_write(address, values, **kw)  # lands on the server...
+    def lost_reply(**kw):
+        real_client_write(**kw)  # lands on the server...
         raise ConnectionException("connection reset")  # ...but the reply never arrives
 
-    monkeypatch.setattr(client, "write_registers", lost_reply)
+    monkeypatch.setattr(client, "readwrite_registers", lost_reply)
     rig.set({"alpha": 3.0})
     assert writes.count(0) == 1  # alpha written exactly once
     assert rig.reconnects == 1

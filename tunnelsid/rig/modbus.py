@@ -94,6 +94,8 @@ class ModbusRig(BaseRig):
         self.requests = 0
         self.dropped = 0
         self._plc_cache: dict[str, Any] = {}
+        self._fc23 = True
+        self._cmd_cache: dict[str, float] | None = None  # commands as last verified
 
     # ------------------------------------------------------------ link
     @property
@@ -136,6 +138,7 @@ class ModbusRig(BaseRig):
 
     def _reconnect(self) -> bool:
         self.reconnects += 1
+        self._cmd_cache = None  # read the state again before relying on it
         try:
             if self.client is not None:
                 self.client.close()
@@ -196,23 +199,52 @@ class ModbusRig(BaseRig):
         )
         return list(resp.registers)
 
-    def _write_words(self, address: int, words: Sequence[int], what: str) -> None:
-        """Write holding registers. After a link failure the registers are read first and the
-        write repeated only when the value did not land (never re-sent blindly)."""
-        from pymodbus.exceptions import ModbusException
+    def _write_words(
+        self, address: int, words: Sequence[int], what: str, verify: bool = False
+    ) -> list[int] | None:
+        """Write holding registers; with ``verify`` read them back in the same transaction
+        (function 23, read/write multiple registers; a separate read where the device does
+        not support it) and return what they hold. After a link failure the registers are
+        read first and the write repeated only when the value did not land (never blindly)."""
+        from pymodbus.exceptions import ConnectionException, ModbusException
 
         words = [int(w) for w in words]
+        n = len(words)
+
+        def send(c):
+            if verify and self._fc23:
+                return c.readwrite_registers(
+                    read_address=address,
+                    read_count=n,
+                    write_address=address,
+                    values=words,
+                    device_id=self.device_id,
+                )
+            return c.write_registers(address, words, device_id=self.device_id)
+
+        def result(resp) -> list[int] | None:
+            if not verify:
+                return None
+            if self._fc23:
+                return list(resp.registers)
+            return self._read_holding_words(address, n)
+
         try:
+            if self.client is None:
+                raise ConnectionException("not connected")
             self.requests += 1
-            resp = self.client.write_registers(address, words, device_id=self.device_id)
+            resp = send(self.client)
             if not resp.isError():
-                return
-        except (ModbusException, OSError, AttributeError):
+                return result(resp)
+            if verify and self._fc23 and getattr(resp, "exception_code", 0) == 1:
+                self._fc23 = False  # no function 23 on this device: write, then read back
+                return self._write_words(address, words, what, verify)
+        except (ModbusException, OSError):
             self._reconnect()
-            current = self._read_holding_words(address, len(words))
+            current = self._read_holding_words(address, n)
             if current == words:
-                return  # the write landed before the link failed
-        self._call(what, lambda c: c.write_registers(address, words, device_id=self.device_id))
+                return current if verify else None  # it landed before the link failed
+        return result(self._call(what, send))
 
     def _write_values(self, values: Mapping[str, float], *, verify: bool = True) -> None:
         regs = [self.holding[n] for n in values]
@@ -223,21 +255,22 @@ class ModbusRig(BaseRig):
                     values[r.name], r, self.word_order
                 )
             names = ", ".join(r.name for r in members)
-            self._write_words(start, words, f"writing {names}")
-            if verify:
-                back = self._read_holding_words(start, count)
-                if back != words:
-                    got = {
-                        r.name: decode(back[r.address - start :], r, self.word_order)
-                        for r in members
-                    }
-                    raise RigFault(
-                        f"setpoint readback mismatch at {self.where}: wrote {dict(values)}, "
-                        f"holding registers hold {got}"
-                    )
+            back = self._write_words(start, words, f"writing {names}", verify=verify)
+            if verify and back != words:
+                got = {
+                    r.name: decode(back[r.address - start :], r, self.word_order) for r in members
+                }
+                raise RigFault(
+                    f"setpoint readback mismatch at {self.where}: wrote {dict(values)}, "
+                    f"holding registers hold {got}"
+                )
+            for r in members:
+                if r.name in SETPOINT_CHANNELS and self._cmd_cache is not None:
+                    self._cmd_cache[r.name] = decode(words[r.address - start :], r, self.word_order)
 
     def _command(self, name: str) -> None:
         """Write a command word and wait for the acknowledgement counter to move."""
+        self._cmd_cache = None  # a command (stop, safe, trajectory) changes the setpoints
         ack0 = self._read_input_value("cmd_ack")
         self._write_values({"command": COMMANDS[name]}, verify=False)
         ack = self._read_input_value("cmd_ack")
@@ -272,11 +305,14 @@ class ModbusRig(BaseRig):
         self._command("stop")
 
     def _current_commands(self) -> dict[str, float]:
+        if self._cmd_cache is not None:
+            return dict(self._cmd_cache)
         out = {}
         for start, count, members in blocks([self.holding[n] for n in SETPOINT_CHANNELS]):
             words = self._read_holding_words(start, count)
             for r in members:
                 out[r.name] = decode(words[r.address - start :], r, self.word_order)
+        self._cmd_cache = dict(out)
         return out
 
     def _plc_status(self) -> dict[str, Any]:
@@ -388,12 +424,9 @@ class ModbusRig(BaseRig):
         flat = words.astype(int).ravel().tolist()
         for i in range(0, len(flat), 120):
             chunk = flat[i : i + 120]
-            self._write_words(TRAJ_BASE + i, chunk, "writing trajectory points")
-        back: list[int] = []
-        for i in range(0, len(flat), 120):
-            back += self._read_holding_words(TRAJ_BASE + i, min(120, len(flat) - i))
-        if back != flat:
-            raise RigFault(f"trajectory readback mismatch at {self.where}")
+            back = self._write_words(TRAJ_BASE + i, chunk, "writing trajectory points", True)
+            if back != chunk:
+                raise RigFault(f"trajectory readback mismatch at {self.where} (point {i // 2})")
         n = max(2, int(round((grid[-1] - grid[0]) * rate)) + 1)
         self._write_values(
             {"traj_dt": dt, "traj_n": len(pts), "acq_rate": rate, "acq_count": n, "acq_layout": 0}
