@@ -89,34 +89,48 @@ def test_top_level_api_identifies_from_a_dataset():
 
 @pytest.mark.slow
 def test_dynamic_runs_on_the_simulated_tunnel_recover_its_unsteady_truth(tmp_path):
-    from tunnelsid.campaign.dynamic import run_dynamic
-    from tunnelsid.design.dynamic import oscillation_schedule
+    from tunnelsid.campaign.dynamic import run_dynamic, trajectories_of
+    from tunnelsid.design.dynamic import oscillation_schedule, ramp, schroeder_sweep
     from tunnelsid.model.indicial import identify, quasi_steady
+    from tunnelsid.model.indicial_reduce import validate
     from tunnelsid.rig import open_rig
 
-    # rigs/sim.toml's truth: CZ lag a = -0.012 - 0.0008 alpha (1/deg), b = 60 - alpha (1/s)
+    # rigs/sim.toml's truth: CZ lag a = -0.012 - 0.0008 alpha (1/deg), b = 60 - alpha (1/s).
+    # Six forced oscillations to fit; a pitch-up and a pitch-down ramp and a Schroeder sweep
+    # held out.
     schedule = oscillation_schedule(
         [6.0, 12.0], [2.0], [0.02, 0.05, 0.09], l=0.115, V=40.0, cycles=3
     )
+    held_out = [
+        ramp(4, 14, 20, hold=0.3),
+        ramp(14, 4, 20, hold=0.3),
+        schroeder_sweep(9, 2.5, 0.5, 5, 3.0),
+    ]
     rig = open_rig(speed=0.0, seed=2)
     rig.connect()
     try:
-        ds = run_dynamic(rig, schedule, qbar=1000.0, out=tmp_path)
+        ds = run_dynamic(rig, [*trajectories_of(schedule), *held_out], qbar=1000.0, out=tmp_path)
     finally:
         rig.close()
-    assert ds.sizes["run"] == 6
+    assert ds.sizes["run"] == 9
     for name in ("alpha", "alpha_dot", "q", "CL", "CZ", "Cm", "qbar", "V"):
         assert ds[name].dims == ("run", "time")
     rho = 101325.0 / (287.05 * 293.15)
     assert ds.attrs["V"] == pytest.approx(np.sqrt(2 * 1000.0 / rho), rel=0.03)
     assert ds.attrs["l"] == pytest.approx(0.115)
-    assert np.allclose(ds["k"].values, schedule["k"].values)  # the schedule travels along
+    assert np.allclose(ds["k"].values[:6], schedule["k"].values)  # the schedule travels along
+    assert list(ds["input"].values[6:]) == ["ramp", "ramp", "schroeder_sweep"]
     back = xr.open_dataset(tmp_path / "dynamic.nc").load()
     assert np.allclose(back["CZ"].values, ds["CZ"].values, equal_nan=True)
 
-    m = identify(tmp_path, "CZ", a_terms=["1", "alpha"], b_terms=["1", "alpha"])
+    train, held = ds.isel(run=range(6)), ds.isel(run=[6, 7, 8])
+    m = identify(train, "CZ", a_terms=["1", "alpha"], b_terms=["1", "alpha"])
     at = m.to_xarray([9.0])
     # within 3 coloured standard errors of the rig's truth at alpha = 9 deg
     assert abs(at["CZ_a"].item() - (-0.012 - 0.0008 * 9)) < 3 * at["CZ_a_std"].item()
     assert abs(at["CZ_b"].item() - (60.0 - 9.0)) < 3 * at["CZ_b_std"].item()
-    assert quasi_steady(tmp_path, "CZ").rms_fit > 2 * m.rms_fit
+    # held-out ramps and sweep at the fit's noise level (1.5x accepts), quasi-steady far off
+    selected = identify(train, "CZ")
+    val = validate(selected, held, reference=quasi_steady(train, "CZ"))
+    assert all(r["rms"] < 1.5 * selected.noise_sigma for r in val["per_run"]), val
+    assert val["rms_reference"] > 2 * val["rms"]

@@ -183,7 +183,8 @@ def reduce_run(
 
 def stack_runs(runs: Sequence[xr.Dataset], *, l: float) -> xr.Dataset:
     """Runs (dimension time each) as one (run, time) Dataset padded with NaN; the runs'
-    scalar attrs become (run,) variables; attrs l (m) and V (mean airspeed, m/s)."""
+    scalar attrs become (run,) variables (NaN or "" where a run lacks one); attrs l (m) and V
+    (mean airspeed, m/s). Runs are aligned by sample index: rig clocks jitter."""
     n = max(r.sizes["time"] for r in runs)
     longest = max(runs, key=lambda r: r.sizes["time"])
     names = list(dict.fromkeys(str(k) for r in runs for k in r.data_vars))
@@ -200,8 +201,8 @@ def stack_runs(runs: Sequence[xr.Dataset], *, l: float) -> xr.Dataset:
     keys = list(dict.fromkeys(k for r in runs for k in r.attrs if k not in ("run", "rig", "mode")))
     for k in keys:
         values = [r.attrs.get(k) for r in runs]
-        if all(isinstance(v, (int, float, np.number)) for v in values):
-            ds[k] = ("run", np.asarray(values, dtype=float))
+        if all(v is None or isinstance(v, (int, float, np.number)) for v in values):
+            ds[k] = ("run", np.array([np.nan if v is None else v for v in values], dtype=float))
         else:
             ds[k] = ("run", np.asarray(["" if v is None else str(v) for v in values]))
     ds.attrs.update(
