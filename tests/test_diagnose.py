@@ -251,3 +251,47 @@ def test_noise_only_flags_nothing(seed):
     assert d.at_noise_floor and "noise floor" in d.statement
     assert d.worst == []
     assert d.to_json()["suggestions"] == [] or not d.to_json()["suggestions"][0]["significant"]
+
+
+def test_unsteady_lag_time_constant_is_identified_from_schroeder_sweeps():
+    """Broadband runs (Schroeder sweeps 0.2-3 Hz, beyond b = 5 1/s) given as the dynamic
+    (run, time) Dataset: the rate alone cannot fit, the lag state with tau = 1/b does."""
+    xr = pytest.importorskip("xarray")
+    from tunnelsid.design.dynamic import schroeder_sweep
+
+    rng = np.random.default_rng(19)
+    b, a_lag, sigma = 5.0, 0.01, 2e-3
+    runs = []
+    for alpha0 in (4.0, 8.0, 12.0):
+        ds = schroeder_sweep(alpha0, 4.0, 0.2, 3.0, 10.0, rate=50.0)
+        t, alpha, alpha_dot = ds.time.values, ds.alpha.values, ds.alpha_dot.values
+        x = np.zeros_like(t)
+        phi = np.exp(-b * np.diff(t))
+        for k in range(1, t.size):
+            x[k] = phi[k - 1] * x[k - 1] + (1 - phi[k - 1]) / b * a_lag * alpha_dot[k - 1]
+        cl = 0.2 + 0.085 * alpha - 1e-3 * alpha**2 - x + rng.normal(0, sigma, t.size)
+        runs.append((alpha + rng.normal(0, 0.01, t.size), alpha_dot, ds.q.values, cl))
+    names = ["alpha", "alpha_dot", "q", "CL"]
+    data = xr.Dataset(
+        {k: (("run", "time"), np.array([r[i] for r in runs])) for i, k in enumerate(names)},
+        coords={"run": [1, 2, 3], "time": t},
+        attrs={"l": 0.5, "V": 30.0},
+    )
+    from tunnelsid.diagnose import as_frame
+
+    rows = as_frame(data)
+    assert len(rows) == 3 * t.size and {"run", "time"} <= set(rows.columns)
+    start = fit_terms(rows, "CL", ["1", "alpha", "alpha^2"])
+    assert start.rms_fit > 2 * sigma
+    d = diagnose(data, start)
+    top = d.suggestions[0]
+    assert top.effect.startswith("unsteady lag") and top.significant
+    rate_only = [s for s in d.suggestions if [str(t) for t in s.terms] == ["alpha_dot"]]
+    assert not rate_only or rate_only[0].rms_after > 1.5 * top.rms_after
+    assert len(top.variables) == 1, d.summary()
+    (lag,) = top.variables
+    # the fine scan moves in steps of about 4 % around the coarse grid
+    assert int(lag.removeprefix("alpha_dot_lag").removesuffix("ms")) == pytest.approx(200, rel=0.05)
+    better = d.add("s1")
+    assert better.rms_fit < 1.2 * sigma
+    assert better.coefficients[-1] == pytest.approx(-a_lag / b, rel=0.05)

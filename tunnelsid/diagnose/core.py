@@ -282,6 +282,7 @@ def diagnose(
     families = build_families(frame, resp, model.terms, exclude=exclude, knots=knots, lags=lags)
     m = max(sum(len(f.groups) for f in families), 1)
     results = [r for r in (searcher.search(f, sigma_max2) for f in families) if r is not None]
+    frame = searcher.frame  # holds any lag state the search polished
     suggestions = _rank(frame, model, searcher, results, m, level, sigma_max2)[:max_suggestions]
 
     factors = list(model.variables)

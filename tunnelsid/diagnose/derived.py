@@ -26,7 +26,7 @@ import numpy as np
 import pandas as pd
 from scipy.signal import lfilter
 
-_LAG = re.compile(r"^(?P<x>[A-Za-z_][A-Za-z0-9_]*)_dot_lag(?P<ms>\d+)ms$")
+LAG_NAME = re.compile(r"^(?P<x>[A-Za-z_][A-Za-z0-9_]*)_dot_lag(?P<ms>\d+)ms$")
 _RATE = re.compile(r"^(?P<x>[A-Za-z_][A-Za-z0-9_]*)_dot$")
 
 
@@ -93,10 +93,10 @@ def lag_constants(frame: pd.DataFrame, slices: Sequence[np.ndarray], n: int = 25
     if hi <= lo:
         return []
     values = np.exp(np.linspace(math.log(lo), math.log(hi), n)) * 1000.0
-    return sorted({_round2(v) for v in values})
+    return sorted({round_ms(v) for v in values})
 
 
-def _round2(v: float) -> int:
+def round_ms(v: float) -> int:
     """Round to two significant digits, at least 1 ms."""
     e = max(int(math.floor(math.log10(v))) - 1, 0)
     return max(int(round(v / 10**e) * 10**e), 1)
@@ -121,7 +121,7 @@ def derive_columns(
     taus = lag_constants(frame, slices)
     wanted = list(dict.fromkeys(list(factors)))
     for name in names:
-        m = _LAG.match(name) or _RATE.match(name)
+        m = LAG_NAME.match(name) or _RATE.match(name)
         if m and m.group("x") in frame.columns and name not in frame.columns:
             wanted.append(m.group("x"))
     for x in dict.fromkeys(wanted):
@@ -133,7 +133,9 @@ def derive_columns(
         u = frame[xd].to_numpy(dtype=float)
         if not np.all(np.isfinite(u)) or np.ptp(u) == 0:
             continue
-        extra = [int(m.group("ms")) for n in names if (m := _LAG.match(n)) and m.group("x") == x]
+        extra = [
+            int(m.group("ms")) for n in names if (m := LAG_NAME.match(n)) and m.group("x") == x
+        ]
         cols = []
         for ms in sorted(set(taus) | set(extra)):
             col = f"{xd}_lag{ms}ms"

@@ -39,7 +39,7 @@ from scipy import stats
 
 from .. import data as tsdata
 from ..terms import Factor, Term, design_matrix, format_number, parse_term, term_variables
-from . import effects
+from . import derived, effects
 
 #: Columns never used as regressors (they label points or are other measurements).
 NEVER_REGRESSORS = {"point", "replicate", "run_order_set"}
@@ -57,6 +57,7 @@ class Family:
     variables: tuple[str, ...]
     groups: list[tuple[Term, ...]]
     max_groups: int = 4
+    order: int = 0  # for "order" families: the model's own power of the factor
 
 
 @dataclass
@@ -201,7 +202,7 @@ def build_families(
             if g:
                 groups.append(g)
         if groups and _distinct(frame[x].to_numpy(dtype=float)).size > d + 1:
-            fams.append(Family("order", (x,), groups, max_groups=2))
+            fams.append(Family("order", (x,), groups, max_groups=2, order=d))
     for i, x in enumerate(model_vars):
         for z in model_vars[i + 1 :]:
             top = min(max(order, 2) + 1, 4)
@@ -287,7 +288,7 @@ class Searcher:
         f_enter: float = 4.0,
         min_df_pe: int = 3,
     ) -> None:
-        self.frame = frame
+        self.frame = frame.copy()  # lag states polished during the search are added here
         self.response = response
         self.base = list(base_terms)
         self.base_vars = term_variables(self.base)
@@ -388,9 +389,18 @@ class Searcher:
             new_pse, red, g, Zq = best
             if family.kind in ("break", "sweep", "covariate") and len(g) == 1:
                 g, red, Zq, new_pse = self._refine_knot(Q, r, g, red, Zq, new_pse, rss, p, s2)
+            if family.kind == "lag":
+                g, red, Zq = self._refine_lag(Q, r, g)
+                new_pse = (rss - red) / n + 2.0 * s2 * (p + Zq.shape[1]) / n
             q = Zq.shape[1]
             den = self.noise_var(extra + list(g), rss - red, p + q)
-            if new_pse >= pse or den <= 0 or (red / q) / den < self.f_enter:
+            f_crit = self.f_enter
+            if chosen:  # later groups must stand out of what is still unexplained, and
+                # out of the best of the pool by chance (5 % Bonferroni over the pool)
+                den = max(den, (rss - red) / max(n - p - q, 1))
+                pool = max(len(family.groups) - len(chosen), 1)
+                f_crit = max(f_crit, float(stats.f.isf(0.05 / pool, q, max(n - p - q, 1))))
+            if new_pse >= pse or den <= 0 or (red / q) / den < f_crit:
                 break
             chosen.append(g)
             Q = np.column_stack([Q, Zq])
@@ -401,6 +411,8 @@ class Searcher:
         first = list(chosen[0])
         if family.kind in ("break", "sweep", "covariate"):
             chosen = self._polish(chosen)
+        if family.kind == "lag":
+            chosen = self._polish_lags(chosen)
         terms = list(dict.fromkeys(t for g in chosen for t in g))
         rss = self._rss(terms)
         result = self.test(family, terms, rss, len(terms))
@@ -412,6 +424,63 @@ class Searcher:
         Qb, _ = _orth(self.columns(list(self.base) + list(extra)))
         r = self.y - Qb @ (Qb.T @ self.y)
         return float(r @ r)
+
+    def _polish_lags(self, chosen: list[tuple[Term, ...]]) -> list[tuple[Term, ...]]:
+        """Move each lag state's time constant to its best place given the other groups,
+        then drop groups whose F-to-remove falls below ``f_enter``."""
+        chosen = list(chosen)
+        for i, g in enumerate(chosen):
+            others = [tt for j, h in enumerate(chosen) if j != i for tt in h]
+            Qb, _ = _orth(self.columns(list(self.base) + others))
+            rb = self.y - Qb @ (Qb.T @ self.y)
+            chosen[i] = self._refine_lag(Qb, rb, g)[0]
+        return self._backward(list(dict.fromkeys(chosen)))
+
+    def _refine_lag(self, Q: np.ndarray, r: np.ndarray, g: tuple[Term, ...]):
+        """The group with its one lag state moved to the best time constant of a fine log
+        grid (9 steps over -15 % .. +18 %, the scan's spacing); new state columns are added
+        to the frame. Returns (group, reduction, basis)."""
+        best_red, best_Z = self._reduction(Q, r, g)
+        best = g
+        slices = derived.run_slices(self.frame)
+        lag = [(v, m) for v in term_variables(g) if (m := derived.LAG_NAME.match(v))]
+        if slices is None or len(lag) != 1:
+            return best, best_red, best_Z
+        name, m = lag[0]
+        xd, ms = f"{m.group('x')}_dot", int(m.group("ms"))
+        if xd not in self.frame.columns:
+            return best, best_red, best_Z
+        t = self.frame["time"].to_numpy(dtype=float)
+        u = self.frame[xd].to_numpy(dtype=float)
+        for f in np.exp(np.linspace(np.log(0.85), np.log(1.18), 9)):
+            new_name = f"{xd}_lag{derived.round_ms(ms * f)}ms"
+            if new_name == name:
+                continue
+            if new_name not in self.frame.columns:
+                ms_new = int(derived.LAG_NAME.match(new_name).group("ms"))
+                self.frame[new_name] = derived.lagged(u, t, ms_new / 1000.0, slices)
+            cand = tuple(_rename(tt, name, new_name) for tt in g)
+            red, Zq = self._reduction(Q, r, cand)
+            if Zq is not None and red > best_red * (1 + 1e-9):
+                best_red, best, best_Z = red, cand, Zq
+        return best, best_red, best_Z
+
+    def _backward(self, chosen: list[tuple[Term, ...]]) -> list[tuple[Term, ...]]:
+        """Drop the weakest group while its F-to-remove is below ``f_enter``."""
+        while len(chosen) > 1:
+            terms = [t for g in chosen for t in g]
+            rss = self._rss(terms)
+            s2 = self.noise_var(terms, rss, self.p0 + len(terms))
+            weakest = min(
+                range(len(chosen)),
+                key=lambda i: self._rss([t for j, g in enumerate(chosen) if j != i for t in g]),
+            )
+            rest = [t for j, g in enumerate(chosen) if j != weakest for t in g]
+            F = (self._rss(rest) - rss) / len(chosen[weakest]) / s2 if s2 > 0 else np.inf
+            if F >= self.f_enter:
+                break
+            chosen.pop(weakest)
+        return chosen
 
     def _polish(self, chosen: list[tuple[Term, ...]]) -> list[tuple[Term, ...]]:
         """Move each hinge knot to its best place given the other chosen groups
@@ -456,21 +525,7 @@ class Searcher:
                     changed = True
             if not changed:
                 break
-        chosen = list(dict.fromkeys(chosen))
-        while len(chosen) > 1:
-            terms = [t for g in chosen for t in g]
-            rss = self._rss(terms)
-            s2 = self.noise_var(terms, rss, self.p0 + len(terms))
-            weakest = min(
-                range(len(chosen)),
-                key=lambda i: self._rss([t for j, g in enumerate(chosen) if j != i for t in g]),
-            )
-            rest = [t for j, g in enumerate(chosen) if j != weakest for t in g]
-            F = (self._rss(rest) - rss) / len(chosen[weakest]) / s2 if s2 > 0 else np.inf
-            if F >= self.f_enter:
-                break
-            chosen.pop(weakest)
-        return chosen
+        return self._backward(list(dict.fromkeys(chosen)))
 
     def noise_var(self, extra: Sequence[Term], rss: float, p: int) -> float:
         """Noise variance with ``extra`` terms in the model: pure error adjusted for the
@@ -571,6 +626,16 @@ class Searcher:
         )
 
 
+def _rename(term: Term, old: str, new: str) -> Term:
+    """The term with variable ``old`` replaced by ``new``."""
+    return Term(
+        tuple(
+            Factor(new if f.var == old else f.var, f.power, f.knot, f.direction)
+            for f in term.factors
+        )
+    )
+
+
 def _single_hinge(term: Term) -> Factor | None:
     hinges = [f for f in term.factors if f.is_hinge]
     return hinges[0] if len(hinges) == 1 else None
@@ -615,7 +680,7 @@ def describe(result: Result) -> tuple[str, str]:
     tvars = term_variables(result.terms)
     if fam.kind == "order":
         x = fam.variables[0]
-        return effects.higher_order(x, max(t.power_of(x) for t in result.terms) - 1)
+        return effects.higher_order(x, fam.order)
     if fam.kind == "interaction":
         return effects.interaction(*fam.variables)
     if fam.kind == "break":
