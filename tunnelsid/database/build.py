@@ -137,6 +137,68 @@ def _strip(term: Term, rate: str) -> Term:
     return Term(tuple(f for f in term.factors if not (f.var == rate and f.knot is None)))
 
 
+class BlockCells(Mapping):
+    """The inputs of one grid block, kept separable.
+
+    ``column(name)`` is a breakpoint's 1-D values shaped to broadcast along its own axis
+    (``(1, n, 1)``) or a fixed input's scalar; ``cells[name]`` is the full flattened array
+    (C order), built on first use. Term values on a grid are outer products of per-axis
+    factors, so the design matrix needs one pass over the block per term.
+    """
+
+    def __init__(self, grid: Grid, block: tuple[slice, ...]):
+        self.shape = tuple(s.stop - s.start for s in block)
+        self.n = int(math.prod(self.shape))
+        k = len(self.shape)
+        self._cols: dict[str, np.ndarray] = {}
+        for i, (d, sl) in enumerate(zip(grid.dims, block, strict=True)):
+            shape = [1] * k
+            shape[i] = self.shape[i]
+            self._cols[d.name] = np.asarray(d.values[sl], dtype=float).reshape(shape)
+        for name, v in grid.fixed.items():
+            self._cols[name] = np.asarray(float(v))
+        self._full: dict[str, np.ndarray] = {}
+
+    def column(self, name: str) -> np.ndarray:
+        try:
+            return self._cols[name]
+        except KeyError:
+            raise BadInput(f"grid has no input {name!r} (a model term needs it)") from None
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        if name not in self._full:
+            self._full[name] = np.broadcast_to(self.column(name), self.shape).reshape(-1)
+        return self._full[name]
+
+    def __iter__(self):
+        return iter(self._cols)
+
+    def __len__(self) -> int:
+        return len(self._cols)
+
+    def design(self, terms: Sequence[Term]) -> np.ndarray:
+        """X[i, j] = term_j at cell i (Fortran order: each column one contiguous pass)."""
+        X = np.empty((self.n, len(terms)), order="F")
+        for j, term in enumerate(terms):
+            out = X[:, j].reshape(self.shape)
+            if not term.factors:
+                out[...] = 1.0
+                continue
+            per_var: dict[str, np.ndarray] = {}
+            for f in term.factors:  # factors of one variable multiply on its 1-D axis
+                v = f.evaluate(self.column(f.var))
+                per_var[f.var] = v if f.var not in per_var else per_var[f.var] * v
+            parts = sorted(per_var.values(), key=np.size)
+            acc = parts[0]
+            for v in parts[1:-1]:
+                acc = acc * v
+            if len(parts) == 1:
+                out[...] = acc
+            else:
+                np.multiply(acc, parts[-1], out=out)
+        return X
+
+
 @dataclass
 class _LinearPart:
     """sum_j c_j term_j with covariance; ``noise`` adds s^2 (prediction) or not (confidence)."""
@@ -149,12 +211,19 @@ class _LinearPart:
     noise: bool
 
     def evaluate(self, cells: Mapping[str, np.ndarray], n: int, bounds: bool):
-        X = design_matrix(self.terms, cells) if self.terms else np.zeros((n, 0))
-        y = X @ self.coefficients
+        if not self.terms:
+            X = np.zeros((n, 0))
+        elif isinstance(cells, BlockCells):
+            X = cells.design(self.terms)
+        else:
+            X = design_matrix(self.terms, cells)
+        # work on X' (terms x cells, C order): BLAS runs the long axis contiguously
+        XT = X.T
+        y = self.coefficients @ XT
         if not bounds:
             return y, None
-        XA = X @ self.factor
-        var = np.einsum("ij,ij->i", XA, XA)
+        Z = self.factor.T @ XT  # (A'X'): var_i = |A' x_i|^2 = x_i' Cov x_i
+        var = np.einsum("ji,ji->i", Z, Z)
         if self.noise:
             var += self.sigma**2
         return y, self.t * np.sqrt(var)
@@ -169,7 +238,7 @@ class _OpaquePart:
     zero: tuple[str, ...]
 
     def evaluate(self, cells: Mapping[str, np.ndarray], n: int, bounds: bool):
-        cells = pd.DataFrame(dict(cells))
+        cells = pd.DataFrame({k: cells[k] for k in cells})
         for r in self.zero:
             cells[r] = 0.0
         y = np.asarray(self.model.predict(cells), dtype=float).reshape(-1)
@@ -214,9 +283,10 @@ class _Support:
                 outside = np.zeros(n, dtype=bool)
                 for v, (lo, hi) in box.items():
                     if v in cells:
-                        x = cells[v]
+                        x = cells.column(v) if isinstance(cells, BlockCells) else cells[v]
                         tol = 1e-9 * max(1.0, abs(lo), abs(hi))
-                        outside |= (x < lo - tol) | (x > hi + tol)
+                        bad = (x < lo - tol) | (x > hi + tol)
+                        outside |= np.broadcast_to(bad, getattr(cells, "shape", (n,))).reshape(-1)
                 outside_all &= outside
             out |= outside_all
         if self.hull is not None:
@@ -253,6 +323,42 @@ class _Hull:
             self.equations = ConvexHull(z).equations
 
     def contains(self, cells: Mapping[str, np.ndarray], n: int) -> np.ndarray:
+        full_rank = self.equations is not None and self.basis.shape[1] == len(self.names)
+        if full_rank and isinstance(cells, BlockCells):
+            sizes = [cells.column(v).size for v in self.names]
+            if max(sizes) > 1:
+                return self._contains_lines(cells, int(np.argmax(sizes)))
+        return self._contains_points(cells)
+
+    def _contains_lines(self, cells: BlockCells, line: int) -> np.ndarray:
+        """The hull test along grid lines: on a line where only input ``line`` varies, each
+        facet g.q + h <= tol bounds q_line on one side, so the hull cuts the line to one
+        interval [lo, hi]; cost (cells / line length) x facets instead of cells x facets."""
+        tol = 1e-9
+        A, b = self.equations[:, :-1], self.equations[:, -1]
+        g = self.basis @ A.T  # (inputs, facets): facet value = sum_v g[v] q_v + h
+        h = b - self.center @ g
+        cols = [
+            (cells.column(v) - lo) / s
+            for v, lo, s in zip(self.names, self.lo, self.scale, strict=True)
+        ]
+        P = h
+        for k, c in enumerate(cols):
+            if k != line:
+                P = P + np.asarray(c)[..., None] * g[k]
+        slope = g[line]
+        up, down = slope > 1e-12, slope < -1e-12
+        flat = ~(up | down)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            bound = (tol - P) / np.where(flat, 1.0, slope)
+        hi = np.min(np.where(up, bound, np.inf), axis=-1)
+        lo = np.max(np.where(down, bound, -np.inf), axis=-1)
+        ok = np.all(np.where(flat, P <= tol, True), axis=-1)
+        q = cols[line]
+        inside = ok & (q >= lo) & (q <= hi)
+        return np.broadcast_to(inside, cells.shape).reshape(-1)
+
+    def _contains_points(self, cells: Mapping[str, np.ndarray]) -> np.ndarray:
         tol = 1e-9
         q = np.column_stack(
             [(cells[v] - lo) / s for v, lo, s in zip(self.names, self.lo, self.scale, strict=True)]
@@ -294,9 +400,8 @@ class DatabasePlan:
 
     def evaluate_block(self, block: tuple[slice, ...]) -> dict[str, np.ndarray]:
         """Every data variable on ``block``, each shaped like the block."""
-        cells = self.grid.cells(block)
-        shape = tuple(s.stop - s.start for s in block)
-        n = int(math.prod(shape))
+        cells = BlockCells(self.grid, block)
+        shape, n = cells.shape, cells.n
         out: dict[str, np.ndarray] = {}
         bounds = self.level is not None
         for var in self.variables:
@@ -443,6 +548,9 @@ class _Table:
     attrs: dict[str, Any]
 
     def evaluate(self, cells: Mapping[str, np.ndarray]) -> np.ndarray:
+        if isinstance(cells, BlockCells):
+            y = np.interp(cells.column(self.dim), self.x, self.y)
+            return np.broadcast_to(y, cells.shape).reshape(-1)
         return np.interp(cells[self.dim], self.x, self.y)
 
 
