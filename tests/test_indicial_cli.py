@@ -33,9 +33,11 @@ def test_cli_json_prints_one_model_object_and_writes_the_file(files, tmp_path, c
     assert saved.to_json()["a"] == printed["a"]
 
 
-def test_cli_validates_on_held_out_csv_and_reports_components(files, capsys):
+def test_cli_validates_on_held_out_csv_and_reports_components(files, tmp_path, capsys):
     train, held = files
+    fig = tmp_path / "loops.html"
     args = ["indicial", str(train), "-r", "CL", "--validate", str(held), "--components"]
+    args += ["--figure", str(fig)]
     assert main([*args, "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     # the held-out CSV has no l/V attrs; its V column and the model's l are used
@@ -44,6 +46,8 @@ def test_cli_validates_on_held_out_csv_and_reports_components(files, capsys):
     assert main(args) == 0
     text = capsys.readouterr().out
     assert "held-out runs" in text and "a         alpha" in text
+    html = fig.read_text()
+    assert "plotly" in html and html.count("quasi-steady") >= 1
 
 
 def test_cli_given_terms_and_quasi_steady(files, capsys):

@@ -50,6 +50,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         action="store_true",
         help="also report in-phase/out-of-phase components of the oscillation runs",
     )
+    p.add_argument(
+        "--figure",
+        metavar="LOOPS.html",
+        help="write the measured and predicted hysteresis loops (held-out runs if given)",
+    )
     add_json_flag(p)
     p.set_defaults(func=run_indicial)
 
@@ -99,6 +104,14 @@ def run_indicial(args: argparse.Namespace) -> int:
         payload["components"] = comp.to_dict(orient="records")
         text.append("oscillation components (per deg):")
         text.append(comp.to_string(index=False) if not comp.empty else "  (no oscillation runs)")
+    if args.figure:
+        from ..data import write_text
+        from .indicial_reduce import loops_figure
+
+        reference = None if args.quasi_steady else quasi_steady(args.data, args.response, **options)
+        fig = loops_figure(model, args.validate or args.data, reference=reference)
+        write_text(args.figure, fig.to_html(include_plotlyjs=True, full_html=True))
+        text.append(f"loops figure written to {args.figure}")
     if args.output:
         model.save(args.output)
         text.append(f"model written to {args.output}")

@@ -74,13 +74,15 @@ def oscillation_frequency(t: np.ndarray, alpha: np.ndarray) -> float:
 
 
 def _run_omega(run: DynamicRun) -> float | None:
-    for name in ("omega",):
-        if name in run.columns:
-            return float(run[name][0])
-    if "frequency" in run.columns:
-        return float(2 * np.pi * run["frequency"][0])
-    if "k" in run.columns:
-        return float(run["k"][0] / run.l_over_V)
+    """The oscillation frequency (rad/s) the run records (omega, frequency_hz or k), if any."""
+    for name, to_omega in (
+        ("omega", 1.0),
+        ("frequency_hz", 2 * np.pi),
+        ("frequency", 2 * np.pi),
+        ("k", 1.0 / run.l_over_V),
+    ):
+        if name in run.columns and np.isfinite(run[name][0]) and run[name][0] > 0:
+            return float(run[name][0] * to_omega)
     return None
 
 
