@@ -2,6 +2,20 @@
 
 Modelled on ophyd: a device is read, described and set; ``set`` returns a status to wait on.
 Drivers (Modbus, serial, in-process simulator) implement it; the campaign knows nothing else.
+
+Besides the protocol, the rigs of ``tunnelsid.rig`` (``open_rig``) have:
+
+- ``check(setpoints)``: the envelope check alone (SafetyAbort when outside), and
+  ``safety.violations(state) -> list[str]`` for checking a whole matrix before a campaign;
+- ``events`` (list of dicts: ``time``, ``utc``, ``kind`` = warn | trip | fault | safe,
+  ``message``, data) and ``on_event(callback)``;
+- ``move(trajectory, rate=None) -> xr.Dataset`` (``DynamicRig``): the dynamic mode;
+- ``config`` (the ``RigConfig``); the in-process simulator also ``tunnel`` and
+  ``inject(name, **params)`` / ``clear(name=None)`` for faults.
+
+Errors: ``BadInput`` for a malformed request, ``SafetyAbort`` for a setpoint outside the
+envelope (nothing was sent) or a trip (the safe sequence has run), ``RigFault`` for a link or
+tunnel fault.
 """
 
 from __future__ import annotations
@@ -41,7 +55,10 @@ class Health:
 
 @runtime_checkable
 class Status(Protocol):
-    """Completion of a ``set`` or ``safe``: ``wait`` returns when done or raises RigFault."""
+    """Completion of a ``set`` or ``safe``: ``wait`` returns when done or raises RigFault.
+
+    ``timeout`` is in seconds of the rig clock (sim time for the simulator; default the rig
+    file's ``[support] settle_timeout``)."""
 
     @property
     def done(self) -> bool: ...
@@ -71,3 +88,12 @@ class Rig(Protocol):
     def safe(self) -> Status: ...
 
     def health(self) -> Health: ...
+
+
+@runtime_checkable
+class DynamicRig(Rig, Protocol):
+    """A rig with a dynamic mode: the sting follows ``alpha(time)`` (a Dataset with dimension
+    ``time``, variable ``alpha`` in deg) and samples come back at ``rate`` Hz with ``alpha_dot``
+    and ``q`` (deg/s) besides the usual channels."""
+
+    def move(self, trajectory: xr.Dataset, rate: float | None = None) -> xr.Dataset: ...
