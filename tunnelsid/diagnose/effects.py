@@ -136,7 +136,13 @@ def higher_order(var: str, order: int) -> tuple[str, str]:
     )
 
 
-def interaction(a: str, b: str) -> tuple[str, str]:
+def interaction(a: str, b: str, *more: str) -> tuple[str, str]:
+    if more:
+        names = [a, b, *more]
+        return (
+            f"{'/'.join(names)} interaction",
+            f"the {word(a)}/{word(b)} coupling changes with {', '.join(word(m) for m in more)}",
+        )
     key = frozenset({a, b})
     if key in _PAIRS:
         return _PAIRS[key]

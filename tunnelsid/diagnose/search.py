@@ -158,10 +158,10 @@ def column_roles(
         integer = np.allclose(levels, np.round(levels))
         few = 3 <= levels.size <= min(12, len(x) // 3)
         if c in CATEGORY_NAMES:
-            if levels.size == 2 or few:
+            if levels.size == 2 or few or levels.size <= min(30, len(x) // 4):
                 cats.append(c)
-            else:
-                numeric.append(c)  # many runs: a trend, not offsets
+            if levels.size > 12:
+                numeric.append(c)  # many runs: also a trend
             continue
         numeric.append(c)
         if integer and few and c not in tsdata.FACTOR_NAMES and not c.startswith("d_"):
@@ -214,6 +214,12 @@ def build_families(
                         groups.append(g)
             if groups:
                 fams.append(Family("interaction", (x, z), groups, max_groups=3))
+    for i, x in enumerate(model_vars):
+        for j, z in enumerate(model_vars[i + 1 :], start=i + 1):
+            for w in model_vars[j + 1 :]:
+                g = new([parse_term(f"{x}*{z}*{w}")])
+                if g:
+                    fams.append(Family("interaction", (x, z, w), [g], max_groups=1))
     for x in model_vars:
         xv = frame[x].to_numpy(dtype=float)
         if _distinct(xv).size < 6:
@@ -258,7 +264,9 @@ def build_families(
     for v in roles["category"]:
         levels = _distinct(frame[v].to_numpy(dtype=float))
         basis = level_basis(v, levels)
-        groups = [basis] + [tuple(b * t for b in basis) for t in nonconst]
+        groups = [basis]
+        if levels.size <= 8:  # level-dependent slopes only for a few levels
+            groups += [tuple(b * t for b in basis) for t in nonconst]
         fams.append(Family("category", (v,), groups, max_groups=2))
     plain = [parse_term(x) for x in model_vars]
     for xd, cols in lags.items():
