@@ -35,7 +35,10 @@ def _space_model(spec_or_design: Any) -> tuple[FactorSpace, CodedModel]:
         return spec_or_design.factors, compile_terms(spec_or_design.terms, spec_or_design.factors)
     spec = load_spec(spec_or_design)
     table = spec.get("design") or {}
-    space = space_from_spec(spec.get("factors"), table.get("constraints", spec.get("constraints")))
+    space = space_from_spec(
+        spec.get("factors", table.get("factors")),
+        table.get("constraints", spec.get("constraints")),
+    )
     terms = model_terms(space.names, table.get("model", "quadratic"))
     return space, compile_terms(terms, space)
 

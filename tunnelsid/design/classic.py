@@ -172,11 +172,12 @@ def ccd(
 ) -> tuple[np.ndarray, float]:
     """Central composite design: 2^k (or a fraction) cube, 2k axial points, centre points.
 
-    Axial distance a (coded): face-centred 1; rotatable a = n_F^(1/4); orthogonal
-    a = sqrt(k (sqrt(N) - sqrt(n_F))^2 / 4 ... ) solved so that the quadratic columns are
-    orthogonal; circumscribed keeps the cube at +-1 (axial points at +-a beyond the range),
-    inscribed scales the whole design by 1/a so the axial points sit on the range ends.
-    Returns the runs and a.
+    Axial distance a (coded units of the cube): face-centred a = 1; rotatable a = n_F^(1/4);
+    orthogonal a^2 = sqrt(n_F) (sqrt(N) - sqrt(n_F)) / 2 with N = n_F + 2k + n_0 (Box &
+    Hunter: the quadratic columns orthogonal); or a given number. Circumscribed keeps the
+    cube at +-1, so the axial points lie a beyond the range (they must fit the factors'
+    limits); inscribed divides the whole design by a so the axial points sit on the range
+    ends. Returns the runs and a.
     """
     cube = fraction.runs if fraction is not None else two_level(k)
     nf = len(cube)

@@ -38,7 +38,7 @@ from .. import data as tsdata
 from ..errors import BadInput
 from ..terms import Term, model_terms, polynomial_terms
 from . import classic, spacefill
-from .coded import CodedModel, compile_terms
+from .coded import compile_terms
 from .figures import figures as compute_figures
 from .figures import region
 from .optimal import coordinate_exchange
@@ -83,6 +83,7 @@ _DESIGN_KEYS = {
     "points_per_sweep",
     "polar",
     "power",
+    "factors",
 }
 _POWER_KEYS = {"effect", "sigma", "alpha", "target"}
 
@@ -365,7 +366,9 @@ def build(spec: Any) -> Design:
     if kind not in KINDS:
         raise BadInput(f"design.kind = {kind!r}: unknown kind (expected one of {', '.join(KINDS)})")
     constraints = table.get("constraints", spec.get("constraints"))
-    space = space_from_spec(spec.get("factors"), constraints)
+    # the factors may also sit inside the design table (a campaign file's [design.factors])
+    factors = spec.get("factors", table.get("factors"))
+    space = space_from_spec(factors, constraints)
     seed = _int(table, "seed", 1)
     rng = np.random.default_rng(seed)
     model_spec = table.get("model")
@@ -499,6 +502,8 @@ def build(spec: Any) -> Design:
     info["order"] = ordered.info
     figs = compute_figures(model, space, ordered.U, power=power, seed=seed)
     figs["n_check_standard"] = int(ordered.check_standard.sum())
+    where = space.decode(np.asarray(figs["max_variance_at"])[None, :])[0]
+    figs["max_variance_at"] = {n: float(x) for n, x in zip(space.names, where, strict=True)}
     if "resolution" in info:
         figs["resolution"] = info["resolution"]
     matrix = _matrix(space, ordered)
@@ -577,7 +582,3 @@ def _matrix(space: FactorSpace, ordered) -> pd.DataFrame:
     if ordered.whole_plot is not None:
         cols["whole_plot"] = ordered.whole_plot.astype(int)
     return pd.DataFrame(cols)
-
-
-def matrix_terms(model: CodedModel) -> list[str]:
-    return [str(t) for t in model.terms]

@@ -4,7 +4,7 @@ Every function returns an xarray Dataset with dimension ``time`` (s) and variabl
 (deg), ``alpha_dot`` (deg/s) and ``q`` (deg/s; pure pitch, q = alpha_dot), with attrs that
 describe the input. Derivatives are analytic, not differenced.
 
-- forced oscillation  alpha = alpha_0 + A sin(omega t),  omega = 2 k V / l ... with k = omega l / V
+- forced oscillation  alpha = alpha_0 + A sin(omega t), omega = k V / l (k = omega l / V)
 - ramp                hold, constant-rate ramp, hold
 - Schroeder sweep     sum of harmonics of f_0 = 1/T with phases phi_j = -pi j^2 / N
 - multisine           several inputs on disjoint harmonic sets (mutually orthogonal over

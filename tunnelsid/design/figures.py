@@ -25,7 +25,6 @@ from typing import Any
 
 import numpy as np
 from scipy import optimize, stats
-from scipy.stats import qmc
 
 from ..errors import BadInput
 from .coded import CodedModel
@@ -210,8 +209,9 @@ def d_optimum(
     (the exact design itself, so that its efficiency can never exceed 1). With ``search``
     (points spread over the region) the optimum is certified over the whole region, not just
     the candidates: the point of largest d(u) = f'M*^-1 f (searched, then polished) joins the
-    candidates until max d <= p (1 + 3e-4) (at most ``rounds`` times), and ``gap`` is exp(max d / p - 1) - 1 over the
-    region (equivalence theorem: ln det M_true* - ln det M* <= max d - p).
+    candidates until max d <= p (1 + 3e-4) (at most ``rounds`` times), and ``gap`` is
+    exp(max d / p - 1) - 1 over the region (equivalence theorem: ln det M_true* - ln det M*
+    <= max d - p), an upper bound on how far det(M*)^(1/p) may be below the true optimum.
     """
     per = [factor_points(model, space, j, dense=False) for j in range(space.k)]
     pts = [space.grid(per)]
@@ -245,10 +245,6 @@ def d_optimum(
 
 
 # -- exact-design figures ------------------------------------------------------------------
-def information(F: np.ndarray) -> np.ndarray:
-    return F.T @ F
-
-
 def logdet_normalised(F: np.ndarray) -> float:
     """ln det(X'X / N); -inf when singular."""
     sign, ld = np.linalg.slogdet(F.T @ F / len(F))
@@ -449,7 +445,3 @@ def figures(
             XtX_inv, n, term_spans(model, reg.search), [str(t) for t in model.terms], **power
         )
     return out
-
-
-def sobol_unit(n: int, k: int, rng: np.random.Generator) -> np.ndarray:
-    return qmc.Sobol(k, scramble=True, seed=rng).random(n)

@@ -85,42 +85,54 @@ def assign_blocks(
     n_blocks: int,
     rng: np.random.Generator,
     has_constant: bool,
-    max_swaps_n: int = 150,
+    max_swaps_n: int = 300,
+    passes: int = 6,
 ) -> np.ndarray:
     """Block labels 1..B of near-equal size chosen so block effects disturb the model least.
 
-    Maximises det(D'(I - H)D) (D the block indicators, H the hat matrix of the model), i.e.
-    det [X D]'[X D] for fixed X, by pairwise swaps of runs between blocks from a random
-    balanced start. Designs over ``max_swaps_n`` runs keep the random balanced start.
+    Maximises det S, S = D'(I - H)D (D the block indicators, one dropped when the model has
+    a constant; H the hat matrix of the model), i.e. det [X D]'[X D] for fixed X, by pairwise
+    swaps of runs between blocks from a random balanced start. A swap of runs a and b changes
+    D by (e_a - e_b) delta' (delta = d_b - d_a), so with v = Q(e_a - e_b), g = D'v and
+    c = v_a - v_b: S' = S + g delta' + delta g' + c delta delta' (no refactorisation).
+    Designs over ``max_swaps_n`` runs keep the random balanced start.
     """
     n = len(F)
     labels = rng.permutation(np.arange(n) % n_blocks)
-    if n_blocks == 1:
+    if n_blocks == 1 or n > max_swaps_n:
         return labels + 1
-    XtX_pinv = np.linalg.pinv(F.T @ F)
-    Q = np.eye(n) - F @ XtX_pinv @ F.T
-    cols = range(1, n_blocks) if has_constant else range(n_blocks)
+    Q = np.eye(n) - F @ np.linalg.pinv(F.T @ F) @ F.T
+    cols = list(range(1, n_blocks)) if has_constant else list(range(n_blocks))
 
-    def score(lab: np.ndarray) -> float:
-        D = np.column_stack([(lab == b).astype(float) for b in cols])
-        sign, ld = np.linalg.slogdet(D.T @ Q @ D)
+    def indicators(lab: np.ndarray) -> np.ndarray:
+        return np.column_stack([(lab == b).astype(float) for b in cols])
+
+    D = indicators(labels)
+    QD = Q @ D
+    S = D.T @ QD
+
+    def logdet(M: np.ndarray) -> float:
+        sign, ld = np.linalg.slogdet(M)
         return ld if sign > 0 else -np.inf
 
-    if n > max_swaps_n:
-        return labels + 1
-    best = score(labels)
-    for _ in range(6):
+    best = logdet(S)
+    for _ in range(passes):
         changed = False
         for a in range(n):
             for b in range(a + 1, n):
                 if labels[a] == labels[b]:
                     continue
-                labels[[a, b]] = labels[[b, a]]
-                s = score(labels)
-                if s > best + 1e-10:
-                    best, changed = s, True
-                else:
+                delta = D[b] - D[a]
+                g = QD[a] - QD[b]
+                c = Q[a, a] - 2 * Q[a, b] + Q[b, b]
+                S_new = S + np.outer(g, delta) + np.outer(delta, g) + c * np.outer(delta, delta)
+                val = logdet(S_new)
+                if val > best + 1e-10:
+                    v = Q[:, a] - Q[:, b]
+                    QD += np.outer(v, delta)
+                    D[a], D[b] = D[b].copy(), D[a].copy()
                     labels[[a, b]] = labels[[b, a]]
+                    S, best, changed = S_new, val, True
         if not changed:
             break
     return labels + 1
