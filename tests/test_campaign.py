@@ -25,6 +25,7 @@ import tunnelsid as ts
 from tunnelsid.campaign import load_campaign, reduce_campaign, run_campaign
 from tunnelsid.cli import main
 from tunnelsid.errors import BadInput, RigFault
+from tunnelsid.rig import load_rig_file
 
 REPO = Path(__file__).resolve().parents[1]
 SIM_RIG = REPO / "rigs" / "sim.toml"
@@ -282,18 +283,22 @@ def test_out_dir_of_another_campaign_is_refused_without_resume(finished):
 
 
 class FaultAfter:
-    """Injects a rig fault after ``n`` acquisitions of data points (test double)."""
+    """Injects a rig fault right after the ``n``-th wind-on set (test double): data points
+    1..n-1 are complete, point n is interrupted. ``tunnel``: where to inject (the in-process
+    rig, or a served tunnel)."""
 
-    def __init__(self, rig, n, fault, **params):
+    def __init__(self, rig, n, fault, tunnel=None, **params):
         self.rig, self.n, self.fault, self.params = rig, n, fault, params
+        self.tunnel = tunnel if tunnel is not None else rig
         self.count = 0
 
-    def acquire(self, duration, rate):
-        if self.rig.commanded.get("qbar", 0) > 0 and duration > 0.15:
+    def set(self, setpoints):
+        status = self.rig.set(setpoints)
+        if setpoints.get("qbar", 0) > 0:
             self.count += 1
             if self.count == self.n:
-                self.rig.inject(self.fault, **self.params)
-        return self.rig.acquire(duration, rate)
+                self.tunnel.inject(self.fault, **self.params)
+        return status
 
     def __getattr__(self, name):
         return getattr(self.rig, name)
@@ -434,3 +439,87 @@ def test_sigkill_at_a_random_instant_then_resume_loses_and_repeats_nothing(tmp_p
     # the final table is exactly what the raw samples give
     again = reduce_campaign(out)
     np.testing.assert_array_equal(again.CL.values, ds.CL.values)
+
+
+def test_augmentation_adds_points_where_variance_is_highest_when_the_target_is_not_met(tmp_path):
+    design = (
+        'kind = "full-factorial"\nmodel = "linear"\nlevels = 2\ncenter_points = 1\nseed = 3\n'
+        "[design.factors.alpha]\nrange = [-4.0, 16.0]\n[design.factors.beta]\nrange = [-6.0, 6.0]"
+    )
+    path = write_campaign(
+        tmp_path,
+        design=design,
+        zeros="every = 0",
+        live="every = 5\nresponses = ['CD']\nmodel = 'interaction'",
+        # CD is quadratic in alpha here: an interaction model never reaches 1e-12
+        stop="pse_target = { CD = 1e-12 }\naugment = 3\naugment_rounds = 1\ncriterion = 'd'",
+    )
+    out = tmp_path / "out"
+    result = run_campaign(path, out, rig=fast_rig(), progress=False)
+    assert result.status == "complete: PSE target not met"
+    ds = ts.load(out)
+    assert ds.sizes["point"] == 5 + 3
+    steps = steps_table(out)
+    added = steps[(steps.kind == "data") & (steps.origin == "augment-1")]
+    assert len(added) == 3 and (added.state == "reduced").all()
+    events = [json.loads(line) for line in (out / "events.log").read_text().splitlines()]
+    aug = [e for e in events if e["kind"] == "augment"]
+    assert len(aug) == 1 and len(aug[0]["detail"]["points"]) == 3
+    # D-augmentation of a 2^2 + centre design for alpha*beta goes to the corners of the box
+    new = pd.DataFrame(aug[0]["detail"]["points"])
+    assert np.all(np.isin(new.alpha.round(6), [-4.0, 16.0]))
+    assert np.all(np.isin(new.beta.round(6), [-6.0, 6.0]))
+
+
+def test_the_demo_campaign_plans_inside_the_envelope():
+    from tunnelsid.campaign.plan import design_matrix, plan_steps
+    from tunnelsid.rig.safety import Safety
+
+    cfg = load_campaign(REPO / "designs" / "demo.toml")
+    matrix, factors, design = design_matrix(cfg)
+    assert factors == ["alpha", "beta", "de"]
+    assert matrix.check_standard.sum() >= 2 and matrix.replicate.max() >= 1
+    steps = plan_steps(cfg, matrix, factors)
+    assert [s["kind"] for s in steps].count("data") == len(matrix)
+    assert steps[0]["kind"] == "zero" and steps[-1]["kind"] == "zero"
+    safety = Safety(load_rig_file(cfg.rig))
+    state = {}
+    for s in steps:
+        state.update(s["setpoints"])
+        assert safety.violations(state) == [], s
+
+
+@pytest.mark.network
+@pytest.mark.parametrize("fault", ["silent_peer", "drop_connection", "modbus_exception"])
+def test_link_fault_over_modbus_gives_a_rig_fault_and_a_resumable_folder(tmp_path, fault):
+    from tunnelsid.rig import open_rig, serve_in_background
+
+    served = tmp_path / "served.toml"
+    served.write_text(fast_rig_text(), encoding="utf-8")
+    client = REPO / "rigs" / "sim-modbus.toml"  # same balance and model as rigs/sim.toml
+    campaign = write_campaign(tmp_path, SMALL, tares="alpha = [-4.0, 12.0]")
+    out = tmp_path / "out"
+    handle = serve_in_background(served, port=0, truth=truth, speed=50.0)
+    try:
+
+        def link():
+            return open_rig(client, port=handle.port, timeout=0.2, retries=1, backoff=0.01)
+
+        with pytest.raises(RigFault):
+            run_campaign(
+                campaign,
+                out,
+                rig=FaultAfter(link(), 3, fault, tunnel=handle.tunnel),
+                progress=False,
+            )
+        events = [json.loads(line) for line in (out / "events.log").read_text().splitlines()]
+        assert [e["kind"] for e in events].count("fault") == 1
+        assert 0 < ts.load(out).sizes["point"] < len(SMALL)
+        handle.tunnel.clear()  # the operator clears the fault, then resumes
+        result = run_campaign(campaign, out, resume=True, rig=link(), progress=False)
+    finally:
+        handle.stop()
+    assert result.status == "complete"
+    ds = ts.load(out)
+    assert sorted(ds.run_order.values.tolist()) == SMALL.run_order.tolist()
+    assert (steps_table(out).acquisitions == 1).all()

@@ -284,6 +284,9 @@ class _Runner:
                         self._skip_rest(stop)
         finally:
             bar.close()
+        if status == "complete" and self.cfg.stop.pse_target and self.live_reports:
+            if not targets_met(self.live_fit(self._data_rows()), self.cfg.stop.pse_target):
+                status = "complete: PSE target not met"
         return status
 
     def _bar(self):
