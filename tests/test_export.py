@@ -329,3 +329,72 @@ def test_cli_export_formats_and_bad_format_exit_2(tmp_path, wind_db, capsys):
     assert main(["export", str(db), "-o", str(tmp_path / "a.bin")]) == 2
     assert "--format" in capsys.readouterr().err
     assert main(["export", str(tmp_path / "missing.nc"), "-o", str(tmp_path / "b.csv")]) == 2
+
+
+def test_spline_terms_and_a_flap_effector_fly_in_jsbsim_at_grid_nodes(tmp_path):
+    """A stall break (hinge term at 12 deg) and a flap effector d_flap: general terms, other
+    effectors, another JSBSim property (fcs/flap-pos-deg)."""
+    rng = np.random.default_rng(8)
+    n = 200
+    df = pd.DataFrame({"alpha": rng.uniform(-4, 24, n), "d_flap": rng.uniform(0, 30, n)})
+    df["CL"] = (
+        0.1
+        + 0.09 * df.alpha
+        - 0.012 * np.maximum(df.alpha - 12, 0) ** 2
+        + 0.012 * df.d_flap
+        + rng.normal(0, 2e-3, n)
+    )
+    df["Cm"] = -0.004 * df.alpha - 0.002 * df.d_flap + rng.normal(0, 5e-4, n)
+    cl = fit_terms(df, "CL", ["1", "alpha", "max(alpha-12,0)^2", "d_flap"])
+    cm = fit_terms(df, "Cm", ["1", "alpha", "d_flap", "alpha*d_flap"])
+    grid = {
+        "grid": {
+            "alpha": {"start": -4, "stop": 24, "step": 2},
+            "d_flap": {"values": [0.0, 10.0, 20.0, 30.0]},
+        },
+        "reference": {"S": 1.2, "b": 3.0, "c": 0.45},
+    }
+    db = build_database([cl, cm], grid)
+    cells = {"alpha": np.repeat(db.alpha.values, 4), "d_flap": np.tile(db.d_flap.values, 15)}
+    np.testing.assert_allclose(db.CL.values.ravel(), cl.predict(cells), rtol=1e-13)
+    root = write_jsbsim_aircraft(db, tmp_path)
+    S, c = 1.2 * FT2_PER_M2, 0.45 * FT_PER_M
+    for alpha, flap in ((14.0, 20.0), (-2.0, 0.0), (24.0, 30.0)):
+        fdm = jsbsim.FGFDMExec(str(root))
+        fdm.set_debug_level(0)
+        assert fdm.load_model("tunnelsid_model")
+        fdm["ic/h-sl-ft"], fdm["ic/vt-fps"] = 1000.0, 120.0
+        fdm["ic/alpha-deg"], fdm["ic/beta-deg"] = alpha, 0.0
+        fdm["fcs/flap-pos-deg"] = flap
+        assert fdm.run_ic()
+        state = {
+            "alpha": np.array([fdm["aero/alpha-deg"]]),
+            "d_flap": np.array([fdm["fcs/flap-pos-deg"]]),
+        }
+        qS = fdm["aero/qbar-psf"] * S
+        assert _rel(fdm["forces/fwz-aero-lbs"], cl.predict(state)[0] * qS) < REL
+        assert _rel(fdm["moments/m-aero-lbsft"], cm.predict(state)[0] * qS * c) < REL
+
+
+def test_cli_export_aircraft_folder_loads_in_jsbsim(tmp_path, wind_db, capsys):
+    db = export(wind_db, "netcdf", tmp_path / "db.nc")
+    code = main(
+        [
+            "export",
+            str(db),
+            "--format",
+            "jsbsim",
+            "--aircraft",
+            "wt_model",
+            "-o",
+            str(tmp_path / "sim"),
+            "--json",
+        ]
+    )
+    out = json.loads(capsys.readouterr().out)
+    assert code == 0 and out["root"] == str(tmp_path / "sim")
+    fdm = jsbsim.FGFDMExec(out["root"])
+    fdm.set_debug_level(0)
+    assert fdm.load_model("wt_model")
+    assert fdm["metrics/Sw-sqft"] == pytest.approx(REF["S"] * FT2_PER_M2, rel=1e-12)
+    assert fdm["metrics/cbarw-ft"] == pytest.approx(REF["c"] * FT_PER_M, rel=1e-12)

@@ -47,6 +47,12 @@ def register(sub: Any) -> None:
         metavar="NAME=PROP",
         help="JSBSim property a dimension is looked up on, e.g. da=fcs/aileron-pos-deg",
     )
+    p.add_argument(
+        "--aircraft",
+        metavar="NAME",
+        help="jsbsim: write a minimal aircraft PATH/aircraft/NAME/ (metrics from the database's"
+        " reference geometry) that jsbsim.FGFDMExec(PATH) loads",
+    )
     add_json_flag(p)
     p.set_defaults(func=run_export)
 
@@ -62,6 +68,9 @@ def register(sub: Any) -> None:
     p.add_argument("--spec", required=True, metavar="REGEN.toml", help="models and grid")
     p.add_argument("--out", required=True, metavar="OUT", help="output folder")
     p.add_argument("--scheduler", help="dask.distributed scheduler address (default: local)")
+    p.add_argument(
+        "--format", choices=("netcdf", "zarr"), default="netcdf", help="database store format"
+    )
     p.add_argument("--workers", type=int, default=1, help="local workers without --scheduler")
     p.add_argument(
         "--in-process",
@@ -129,6 +138,22 @@ def run_export(args: argparse.Namespace) -> int:
             raise BadInput(f"--property {item!r}: expected NAME=PROPERTY")
         k, v = item.split("=", 1)
         props[k.strip()] = v.strip()
+    if args.aircraft:
+        from .exports import open_database
+        from .jsbsim import write_jsbsim_aircraft
+
+        if args.format not in (None, "jsbsim"):
+            raise BadInput("--aircraft goes with --format jsbsim")
+        root = write_jsbsim_aircraft(
+            open_database(args.database).load(), args.out, args.aircraft, properties=props or None
+        )
+        xml = root / "aircraft" / args.aircraft / f"{args.aircraft}.xml"
+        emit(
+            args,
+            {"path": str(xml), "root": str(root), "format": "jsbsim"},
+            f"wrote {xml} (load with jsbsim.FGFDMExec({str(root)!r}))",
+        )
+        return 0
     fmt = format_of(args.out, args.format)
     path = export(
         args.database, fmt, args.out, check_points=args.check_points, properties=props or None
@@ -147,6 +172,7 @@ def run_regenerate(args: argparse.Namespace) -> int:
         scheduler=args.scheduler,
         n_workers=args.workers,
         processes=not args.in_process,
+        db_format=args.format,
         models=spec["models"],
         grid=spec["grid"],
         level=spec.get("level", 0.95),

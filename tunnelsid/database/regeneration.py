@@ -146,6 +146,7 @@ def regenerate_campaign(
     grid: Mapping[str, Any] | Grid,
     level: float = 0.95,
     reducer: Callable[[Any], Any] | None = None,
+    db_format: str = "netcdf",
 ) -> dict[str, Any]:
     """Reduce, model and rebuild one campaign; the dask task (plain, picklable arguments)."""
     from .build import NETCDF_IO_LOCK, write_database
@@ -163,7 +164,8 @@ def regenerate_campaign(
     db_path = write_database(
         fitted,
         grid,
-        out / "database.nc",
+        out / ("database.zarr" if db_format == "zarr" else "database.nc"),
+        format=db_format,
         level=level,
         support=data,
         provenance={"campaign": folder.name, "campaign_path": str(folder), "data": source},
@@ -191,14 +193,17 @@ def regenerate(
     n_workers: int = 1,
     processes: bool = True,
     progress: bool = True,
+    db_format: str = "netcdf",
 ) -> dict[str, Any]:
     """Regenerate every campaign's models and database on dask; returns a JSON-able summary.
 
     ``scheduler``: None (a LocalCluster of ``n_workers`` single-threaded workers, in
     processes unless ``processes=False``), a scheduler address (``tcp://host:8786``) or a
     ``distributed.Client``. Writes ``OUT/<campaign>/{database.nc, model_<R>.json}`` and
-    ``OUT/regeneration.json``.
+    ``OUT/regeneration.json``. ``db_format``: netcdf (database.nc) or zarr (database.zarr).
     """
+    if db_format not in ("netcdf", "zarr"):
+        raise BadInput(f"regenerate: database format {db_format!r}, expected netcdf or zarr")
     from distributed import Client, LocalCluster, as_completed
 
     folders = campaign_folders(campaign_dirs)
@@ -239,6 +244,7 @@ def regenerate(
                 grid_spec,
                 level,
                 reducer,
+                db_format,
                 key=f"regenerate-{f.name}-{time.time_ns()}",
                 pure=False,
             )
