@@ -109,6 +109,7 @@ def test_regenerate_with_a_custom_reducer_rereduces_each_folder(tmp_path, campai
         n_workers=1,
         processes=False,
         progress=False,
+        db_format="zarr",
     )
     for c in summary["campaigns"]:
         df = frames[c["name"]].assign(CL=frames[c["name"]].CL / 2)
@@ -116,6 +117,8 @@ def test_regenerate_with_a_custom_reducer_rereduces_each_folder(tmp_path, campai
         got = json.loads((tmp_path / "out" / c["name"] / "model_CL.json").read_text())
         np.testing.assert_allclose(got["coefficients"], want, rtol=1e-12)
         assert c["source"] == "halved"
+        with xr.open_zarr(c["database"]) as db:
+            assert db.CL.shape == (7, 3) and db.attrs["data"] == "halved"
 
 
 def _halve_cl(folder):
