@@ -301,6 +301,7 @@ def test_daveml_export_read_back_passes_its_own_checkdata_at_tunnel_points(
     daveml = pytest.importorskip("tunnelsid.database.daveml")
     check = points.iloc[:6][["alpha", "beta", "de", "CL", "Cm"]]
     path = export(wind_db, "daveml", tmp_path / "db.dml", check_points=check)
+    assert daveml.structure_problems(path) == []  # the S-119 content model (no DTD offline)
     model = daveml.read_daveml(path)
     results = model.check()
     assert len(results) >= 6 * 6  # six shots, each with every coefficient
