@@ -311,3 +311,107 @@ def test_bad_specs_raise_one_line_bad_input(change, message):
     with pytest.raises(BadInput, match=message) as exc:
         design(s)
     assert "\n" not in str(exc.value)
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("alpha*beta <= 3", "not linear"),
+        ("alpha + gamma <= 3", "not a factor"),
+        ("abs(beta) >= 3", "not a convex"),
+        ("alpha == 3", "equality"),
+        ("alpha <= 3 <= 5", "one comparison"),
+        ("alpha + <= 4", "unexpected"),
+    ],
+)
+def test_constraint_text_errors_name_the_problem(text, message):
+    with pytest.raises(BadInput, match=message):
+        design(spec("d-optimal", runs=12, constraints=[text]))
+
+
+def test_constraint_parser_reads_linear_forms_in_natural_units():
+    from tunnelsid.design.space import parse_constraint, space_from_spec
+
+    space = space_from_spec(spec("d-optimal")["factors"])
+    c = parse_constraint("2*alpha - (beta + 4)/2 >= -3 if de > 0", space.factors)
+    X = np.array([[0.0, 0.0, 5.0], [-4.0, 10.0, 5.0], [-4.0, 10.0, -5.0]])
+    # 2*0 - 2 = -2 >= -3 holds; 2*(-4) - 7 = -15 fails where de > 0, holds where de < 0
+    assert c.satisfied(space.code(X)).tolist() == [True, False, True]
+
+
+def test_levels_too_few_for_the_model_are_refused():
+    f = {"alpha": {"range": [0.0, 10.0], "levels": 2}, "beta": {"range": [0.0, 5.0]}}
+    with pytest.raises(BadInput):
+        design(spec("d-optimal", f, runs=10, model="quadratic"))
+
+
+def test_discrete_levels_are_honoured_by_optimal_designs():
+    f = {
+        "alpha": {"range": [0.0, 12.0], "levels": [0.0, 4.0, 8.0, 12.0]},
+        "beta": {"range": [-5.0, 5.0]},
+    }
+    d = design(spec("i-optimal", f, runs=12, model="quadratic"))
+    assert set(d.matrix.alpha) <= {0.0, 4.0, 8.0, 12.0}
+    assert d.figures["i_moments"] == "exact"
+
+
+def test_spec_as_toml_text_and_as_path_and_factors_inside_design(tmp_path):
+    text = (
+        "[factors.alpha]\nrange = [0.0, 10.0]\n[factors.beta]\nrange = [-5.0, 5.0]\n"
+        '[design]\nkind = "ccd"\nccd_type = "face-centred"\ncenter_points = 2\n'
+    )
+    a = design(text)
+    path = tmp_path / "s.toml"
+    path.write_text(text)
+    b = design(str(path))
+    nested = {
+        "design": {
+            "kind": "ccd",
+            "ccd_type": "face-centred",
+            "center_points": 2,
+            "factors": {"alpha": {"range": [0.0, 10.0]}, "beta": {"range": [-5.0, 5.0]}},
+        }
+    }
+    c = design(nested)
+    assert a.matrix.equals(b.matrix) and a.matrix.equals(c.matrix)
+    with pytest.raises(BadInput, match="no such file"):
+        design(str(tmp_path / "missing.toml"))
+
+
+def test_one_factor_at_a_time_sweeps_hold_the_others_at_baseline():
+    f = {"alpha": {"range": [-4.0, 20.0], "baseline": 0.0}, "beta": {"range": [-10.0, 10.0]}}
+    d = design(spec("ofat", f, points_per_sweep=5, model="linear"))
+    m = d.matrix
+    assert len(m) == 10 and d.info["order"]["method"] == "standard"
+    alpha_sweep, beta_sweep = m.iloc[:5], m.iloc[5:]
+    assert alpha_sweep.alpha.tolist() == [-4.0, 2.0, 8.0, 14.0, 20.0]
+    assert (alpha_sweep.beta == 0.0).all()
+    assert beta_sweep.beta.tolist() == [-10.0, -5.0, 0.0, 5.0, 10.0]
+    assert (beta_sweep.alpha == 0.0).all()
+
+
+def test_hinge_terms_in_an_explicit_model_get_runs_on_both_sides_of_the_knot():
+    f = {"alpha": {"range": [-4.0, 20.0]}}
+    d = design(spec("d-optimal", f, runs=8, model=["1", "alpha", "max(alpha-12,0)"]))
+    a = d.matrix.alpha
+    assert (a < 12).any() and (a > 12).any()
+    assert 0 < d.figures["d_efficiency"] <= 1 + 1e-12
+
+
+def test_i_augmentation_lowers_the_average_prediction_variance():
+    from tunnelsid.design import augment
+    from tunnelsid.design.coded import compile_terms
+    from tunnelsid.design.figures import region
+
+    d = design(spec("d-optimal", runs=11, model="quadratic"))
+    new = augment(d.matrix, d, 3, criterion="i")
+    model = compile_terms(d.terms, d.factors)
+    W = region(model, d.factors).moments
+    both = np.vstack([d.coded, d.factors.code(new[d.factors.names].to_numpy())])
+
+    def avg_var(U):
+        F = model(U)
+        return np.trace(np.linalg.solve(F.T @ F, W))
+
+    assert avg_var(both) < avg_var(d.coded)
+    assert avg_var(both) < d.figures["i_criterion"] * 11 / 14 * 1.05
