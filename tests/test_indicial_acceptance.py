@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from test_indicial_support import HELD_OUT, LV, TERMS, TRUTH, dataset
+from test_indicial_support import HELD_OUT, LV, MOMENT_TRUTH, TERMS, TRUTH, dataset
 
 from tunnelsid.model.indicial import identify, quasi_steady
 from tunnelsid.model.indicial_reduce import (
@@ -74,6 +74,19 @@ def test_stepwise_selects_the_true_structure_in_ninety_percent_of_seeds():
     for s in range(10):
         m = identify(dataset(seed=300 + s, sigma=SIGMA), "CL")
         right += all([str(t) for t in m.part(p).terms] == TERMS[p] for p in TRUTH)
+    assert right >= 9
+
+
+def test_stepwise_finds_a_moment_like_truth_with_quadratic_lag_terms():
+    # cubic static part, C_q(alpha), negative a: a(alpha), b(alpha) quadratic, not linear;
+    # the slow lag (b ~ 4-12 1/s) makes a alpha^2 nearly collinear with static alpha^3
+    right = 0
+    for s in range(10):
+        m = identify(dataset(seed=400 + s, sigma=0.001, truth="moment"), "CL")
+        right += all(
+            sorted(str(t) for t in m.part(p).terms) == sorted(MOMENT_TRUTH[p]["terms"])
+            for p in MOMENT_TRUTH
+        )
     assert right >= 9
 
 

@@ -2,8 +2,8 @@
 the analytic input), for the indicial tests. No tests here.
 
 Truth (units as in CONVENTIONS): C_static = 0.1 + 0.09 alpha - 0.002 alpha^2 (alpha deg),
-C_q = 0.09 /deg (q in deg/s), a(alpha) = 0.012 + 0.0006 alpha (1/deg), b(alpha) = 9 - 0.2 alpha (1/s),
-l = 0.25 m, V = 10 m/s (l/V = 0.025 s, so k = 0.025 omega).
+C_q = 0.09 /deg (q in deg/s), a(alpha) = 0.012 + 0.0006 alpha (1/deg),
+b(alpha) = 9 - 0.2 alpha (1/s), l = 0.25 m, V = 10 m/s (l/V = 0.025 s, so k = 0.025 omega).
 """
 
 from __future__ import annotations
@@ -13,6 +13,8 @@ import functools
 import numpy as np
 import xarray as xr
 from scipy.integrate import solve_ivp
+
+from tunnelsid.terms import parse_terms
 
 L_REF, V_REF = 0.25, 10.0
 LV = L_REF / V_REF
@@ -24,11 +26,28 @@ TRUTH = {
     "b": {"terms": ["1", "alpha"], "coefficients": [9.0, -0.2]},
 }
 TERMS = {p: TRUTH[p]["terms"] for p in TRUTH}
+#: A second truth, pitching-moment-like: cubic static part, C_q(alpha), a negative a and
+#: quadratic (not linear) alpha-dependence in a and b.
+MOMENT_TRUTH = {
+    "static": {
+        "terms": ["1", "alpha", "alpha^2", "alpha^3"],
+        "coefficients": [0.02, -0.01, 0.0006, -2e-5],
+    },
+    "q": {"terms": ["1", "alpha"], "coefficients": [-0.1, 0.002]},
+    "a": {"terms": ["1", "alpha^2"], "coefficients": [-0.004, -3e-5]},
+    "b": {"terms": ["1", "alpha^2"], "coefficients": [12.0, -0.02]},
+}
+TRUTHS = {"lift": TRUTH, "moment": MOMENT_TRUTH}
 
 
-def _poly(part, alpha):
-    c = TRUTH[part]["coefficients"]
-    return sum(ci * alpha**i for i, ci in enumerate(c))
+def _poly(part, alpha, truth="lift"):
+    """The truth polynomial of ``part`` (its terms are in alpha only) at alpha (deg)."""
+    alpha = np.asarray(alpha, dtype=float)
+    c = TRUTHS[truth][part]["coefficients"]
+    terms = parse_terms(TRUTHS[truth][part]["terms"])
+    return sum(
+        ci * t.evaluate({"alpha": np.atleast_1d(alpha)}) for ci, t in zip(c, terms, strict=True)
+    ).reshape(alpha.shape)
 
 
 def oscillation(alpha0, amplitude, k, cycles=2.0, min_duration=3.0):
@@ -77,18 +96,18 @@ def ramp(alpha_start, alpha_end, rate, blend=0.1, hold=1.0):
 
 
 @functools.lru_cache(maxsize=64)
-def _clean(spec):
+def _clean(spec, truth="lift"):
     maker, args = spec
     alpha_fn, duration, attrs = {"osc": oscillation, "ramp": ramp}[maker](*args)
     t = np.arange(0.0, duration, 1.0 / RATE)
 
     def rhs(tt, x):
         al, ad = alpha_fn(tt)
-        return [-_poly("b", al) * x[0] + _poly("a", al) * ad]
+        return [-_poly("b", al, truth) * x[0] + _poly("a", al, truth) * ad]
 
     sol = solve_ivp(rhs, (0.0, t[-1]), [0.0], t_eval=t, rtol=1e-10, atol=1e-12, max_step=0.01)
     al, ad = alpha_fn(t)
-    C = _poly("static", al) + LV * _poly("q", al) * ad - sol.y[0]
+    C = _poly("static", al, truth) + LV * _poly("q", al, truth) * ad - sol.y[0]
     return t, al, ad, C, attrs
 
 
@@ -110,11 +129,12 @@ HELD_OUT = (
 )
 
 
-def dataset(specs=TRAIN, sigma=0.004, seed=0, ar=0.0):
+def dataset(specs=TRAIN, sigma=0.004, seed=0, ar=0.0, truth="lift"):
     """(run, time) Dataset of the truth on ``specs`` with noise of standard deviation
-    ``sigma`` on C (AR(1) with coefficient ``ar`` when nonzero), seeded."""
+    ``sigma`` on C (AR(1) with coefficient ``ar`` when nonzero), seeded; ``truth`` names
+    one of TRUTHS."""
     rng = np.random.default_rng(seed)
-    runs = [_clean(s) for s in specs]
+    runs = [_clean(s, truth) for s in specs]
     n = max(r[0].size for r in runs)
     shape = (len(runs), n)
     arrs = {k: np.full(shape, np.nan) for k in ("alpha", "alpha_dot", "q", "CL")}

@@ -934,8 +934,10 @@ def _reselect(coef, cands, given, runs, response, fixed_static, b0, f_enter, f_r
     Ss = [S[:, live] for S in Ss]
     labels = [labels[j] for j in live]
     S, z = np.vstack(Ss), np.concatenate(zs)
-    resid = [zz - SS @ theta[live] for zz, SS in zip(zs, Ss, strict=True)]
-    r_vv, _ = eng.residual_autocovariance(resid)
+    # the residual colour is taken from the fit with every candidate in (as stage 1 does):
+    # misfit the candidates can explain must not inflate the variances that test them
+    full_fit = _lsq(S, z)
+    r_vv, _ = eng.residual_autocovariance(_split_rows(z - S @ full_fit, runs))
     forced = _forced(labels, given)
     if any(p == "a" for p, _ in coef):
         forced += [j for j, (p, t) in enumerate(labels) if p == "b" and t.is_constant]
