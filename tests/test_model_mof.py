@@ -209,3 +209,17 @@ def test_mof_with_fewer_points_than_candidates_still_selects():
     model = fit_mof(df, "CL", ["alpha", "beta", "de"], max_order=3)
     assert {"1", "alpha"} <= {str(t) for t in model.terms}
     assert model.info["selection"]["noise_bound"]["source"] == "response variance"
+
+
+def test_a_truth_sparse_in_physical_units_is_found_over_an_off_centre_range():
+    # beta^3 over beta in [8, 34] deg (no beta or beta^2 in the truth): in the centred factor
+    # it spreads over 1, s, s^2, s^3; the PSE local search over physical monomials must find
+    # the three physical terms. Noise 0.002 against a beta^3 swing of 0.78: t ~ 300.
+    hits = 0
+    for seed in range(10):
+        rng = np.random.default_rng(200 + seed)
+        df = pd.DataFrame({"beta": rng.uniform(8, 34, 120), "de": rng.uniform(-14, 21, 120)})
+        df["Cn"] = 0.05 + 2e-5 * df.beta**3 + 0.001 * df.de**2 + rng.normal(0, 0.002, 120)
+        model = fit_mof(df, "Cn", ["beta", "de"], max_order=3)
+        hits += {str(t) for t in model.terms} == {"1", "beta^3", "de^2"}
+    assert hits >= 9

@@ -11,8 +11,11 @@ space from the data alone:
 4. PSE = rss/N + 2 sigma_max^2 p/N over the whole path, stop at its minimum; sigma_max^2 from
    the replicates' pure error when the design has replicates (see :func:`noise_bound`);
 5. exact expansion to ordinary polynomial terms in physical units, pruning of physical terms
-   whose removal lowers PSE (with a refit each time), final least squares through
-   ``fit_terms`` so statistics are computed in one place.
+   whose removal lowers PSE (with a refit each time);
+6. a local search on the same PSE over all physical monomials (add, remove, swap one term;
+   every move lowers PSE): a truth sparse in physical units (``beta^3`` over beta in [8, 34])
+   is found even where centred orthogonal functions spread it over ``1, s, s^2, s^3``;
+7. final least squares through ``fit_terms`` so statistics are computed in one place.
 """
 
 from __future__ import annotations
@@ -48,6 +51,7 @@ def fit_mof(
     candidates: Sequence[str | Term] = (),
     max_terms: int | None = None,
     prune: bool = True,
+    refine: bool = True,
     method: str = "gram",
     chunk_rows: int = CHUNK_ROWS,
 ) -> Model:
@@ -120,6 +124,7 @@ def fit_mof(
         force=force,
         max_terms=max_terms,
         prune=prune,
+        refine=refine,
     )
     model = fit_terms(
         frame,

@@ -347,6 +347,8 @@ class Selection:
     expanded_coefficients: np.ndarray
     pruned: list[str]
     pse: float
+    refinement: list[dict[str, Any]] = field(default_factory=list)
+    start: str = "orthogonal functions"
 
     def info(self) -> dict[str, Any]:
         """What ``Model.info['selection']`` records."""
@@ -357,6 +359,8 @@ class Selection:
             "expanded_terms": [str(t) for t in self.expanded_terms],
             "expanded_coefficients": [float(c) for c in self.expanded_coefficients],
             "pruned_terms": self.pruned,
+            "refinement": self.refinement,
+            "search_start": self.start,
             "path": self.path,
         }
 
@@ -600,6 +604,7 @@ class SufficientStatistics:
         force: Sequence[str | Term] = ("1",),
         max_terms: int | None = None,
         prune: bool = True,
+        refine: bool = True,
     ) -> Selection:
         """MOF selection with PSE stopping from the accumulated statistics.
 
@@ -619,6 +624,7 @@ class SufficientStatistics:
             force=force,
             max_terms=max_terms,
             prune=prune,
+            refine=refine,
         )
 
     def fit(self, **select_options: Any):
@@ -781,6 +787,82 @@ def backward_prune(
     return cols, removed
 
 
+def refine_physical(
+    B: np.ndarray,
+    cols: list[int],
+    z: np.ndarray,
+    keep: set[int],
+    threshold: float,
+    allowed: Sequence[int],
+    tol: float = COLLINEAR_TOL,
+    max_moves: int = 200,
+) -> tuple[list[int], list[dict[str, Any]]]:
+    """Local search on PSE = rss/N + threshold p/N over physical terms, from ``cols``.
+
+    Moves, each taken only if it lowers PSE: add the candidate of largest error reduction
+    (if > ``threshold`` = 2 sigma_max^2), remove the term of smallest rise (if < threshold),
+    swap one term for one candidate when that lowers rss at the same size. PSE falls strictly
+    with every move, so the search ends. Returns the terms and the moves made.
+    """
+    X = B[:, :-1]
+    norms = np.linalg.norm(X, axis=0)
+    cols = list(cols)
+    moves: list[dict[str, Any]] = []
+
+    def residuals(model: list[int]) -> tuple[np.ndarray, np.ndarray, float]:
+        if model:
+            Xm = X[:, model] / np.where(norms[model] > 0, norms[model], 1.0)
+            Q, _ = np.linalg.qr(Xm)
+            W = X[:, allowed] - Q @ (Q.T @ X[:, allowed])
+            W -= Q @ (Q.T @ W)  # twice: candidates nearly in the span stay exact
+            r = z - Q @ (Q.T @ z)
+        else:
+            W, r = X[:, allowed].copy(), z.copy()
+        return W, r, float(r @ r)
+
+    def best_addition(model: list[int]) -> tuple[int | None, float, float]:
+        W, r, rss = residuals(model)
+        d2 = np.einsum("ij,ij->j", W, W)
+        ok = (d2 > (tol * norms[allowed]) ** 2) & (norms[allowed] > 0)
+        ok &= ~np.isin(allowed, model)
+        if not ok.any():
+            return None, 0.0, rss
+        c = W.T @ r
+        gain = np.where(ok, c * c / np.where(ok, d2, 1.0), -1.0)
+        k = int(np.argmax(gain))
+        return int(allowed[k]), float(gain[k]), rss
+
+    for _ in range(max_moves):
+        j, gain, rss = best_addition(cols)
+        if j is not None and gain > threshold:
+            cols.append(j)
+            moves.append({"add": j, "rss_change": -gain})
+            continue
+        free = [i for i, c in enumerate(cols) if c not in keep]
+        if free:
+            theta, cov, _ = subset_fit(B, cols, z)
+            diag = np.diag(cov)
+            rise = np.array([theta[i] ** 2 / diag[i] if diag[i] > 0 else np.inf for i in free])
+            i = int(np.argmin(rise))
+            if rise[i] < threshold:
+                moves.append({"remove": cols[free[i]], "rss_change": float(rise[i])})
+                cols.pop(free[i])
+                continue
+        best = None
+        for i in free:
+            rest = cols[:i] + cols[i + 1 :]
+            k, g, rss_rest = best_addition(rest)
+            if k is not None and k != cols[i] and rss_rest - g < rss * (1 - 1e-9):
+                if best is None or rss_rest - g < best[2]:
+                    best = (i, k, rss_rest - g)
+        if best is None:
+            break
+        i, k, new_rss = best
+        moves.append({"swap": cols[i], "for": k, "rss_change": new_rss - rss})
+        cols[i] = k
+    return cols, moves
+
+
 def select_terms(
     ss: SufficientStatistics,
     *,
@@ -793,6 +875,7 @@ def select_terms(
     force: Sequence[str | Term] = ("1",),
     max_terms: int | None = None,
     prune: bool = True,
+    refine: bool = True,
 ) -> Selection:
     """MOF: greedy orthogonal-function selection in scaled factors, PSE stop at the global
     minimum of the path, exact expansion to physical monomials, PSE pruning with refit."""
@@ -876,11 +959,30 @@ def select_terms(
     expanded = T[np.ix_(closure, chosen)] @ theta_s
     if const_forced:
         expanded[closure.index(_constant_index(basis))] += ss.z_shift or 0.0
-    Bp = np.zeros((B.shape[0], M))
-    Bp[:, closure] = B[:, :-1] @ P[:, closure]
+    Bp = B[:, :-1] @ P  # virtual data of the physical monomials
     keep = set(forced)
+    moves: list[dict[str, Any]] = []
+    start = "orthogonal functions"
+    threshold = 2.0 * bound.sigma_max2
     if prune:
-        kept, removed = backward_prune(Bp, closure, z, keep, 2.0 * bound.sigma_max2)
+        kept, removed = backward_prune(Bp, closure, z, keep, threshold)
+        if refine:
+            Bz = np.column_stack([Bp, z])
+            every = list(range(M))
+            kept, moves = refine_physical(Bz, kept, z, keep, threshold, every)
+            # a second start: the greedy path over the physical monomials themselves
+            p_order, p_rss, _ = forward_path(Bz, forced, limit)
+            p_pse = np.asarray(p_rss) + threshold * np.arange(1, len(p_order) + 1)
+            p_best = first + int(np.argmin(p_pse[first:]))
+            alt, alt_moves = refine_physical(Bz, p_order[: p_best + 1], z, keep, threshold, every)
+
+            def score(cols: list[int]) -> tuple[float, int]:
+                return subset_fit(Bp, cols, z)[2] + threshold * len(cols), len(cols)
+
+            if score(alt) < score(kept) and (
+                score(kept)[0] - score(alt)[0] > 1e-9 * max(score(kept)[0], 1e-300)
+            ):
+                kept, moves, start = alt, alt_moves, "physical monomials"
     else:
         kept, removed = closure, []
     kept = sorted(kept)
@@ -900,8 +1002,16 @@ def select_terms(
         scaled_terms=[basis.scaled_label(j) for j in chosen],
         expanded_terms=[physical[j] for j in closure],
         expanded_coefficients=expanded,
+        refinement=[
+            {
+                k: (str(physical[v]) if k in ("add", "remove", "swap", "for") else float(v))
+                for k, v in mv.items()
+            }
+            for mv in moves
+        ],
         pruned=[str(physical[j]) for j in removed],
         pse=float(rss_final / n + 2.0 * bound.sigma_max2 * len(kept) / n),
+        start=start,
     )
 
 
