@@ -184,8 +184,14 @@ def test_jsbsim_flies_a_body_axis_database_on_x_y_z(tmp_path, body_models):
             assert _rel(fdm[f"forces/{prop}-aero-lbs"], want) < REL, (node, r)
 
 
-def test_jsbsim_between_nodes_and_beyond_the_grid_interpolates_like_tunnelsid(tmp_path, wind_db):
-    root = write_jsbsim_aircraft(wind_db, tmp_path)
+@pytest.mark.parametrize("angles", ["deg", "rad"])
+def test_jsbsim_between_nodes_and_beyond_the_grid_interpolates_like_tunnelsid(
+    tmp_path, wind_db, angles
+):
+    # linear interpolation commutes with the affine deg -> rad map of the breakpoints
+    root = write_jsbsim_aircraft(wind_db, tmp_path, angles=angles)
+    text = (root / "aircraft/tunnelsid_model/tunnelsid_model_aero.xml").read_text()
+    assert f"aero/alpha-{angles}" in text and f"fcs/elevator-pos-{angles}" in text
     S = REF["S"] * FT2_PER_M2
     # off-node states, one beyond the grid in alpha and de (tables clamp at the ends)
     for node in ({"alpha": 5.3, "beta": 2.2, "de": -3.7}, {"alpha": 23.0, "beta": -7.5, "de": 14}):

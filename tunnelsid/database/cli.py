@@ -48,6 +48,9 @@ def register(sub: Any) -> None:
         help="JSBSim property a dimension is looked up on, e.g. da=fcs/aileron-pos-deg",
     )
     p.add_argument(
+        "--angles", choices=("deg", "rad"), default="deg", help="jsbsim: angle lookups in"
+    )
+    p.add_argument(
         "--aircraft",
         metavar="NAME",
         help="jsbsim: write a minimal aircraft PATH/aircraft/NAME/ (metrics from the database's"
@@ -145,7 +148,11 @@ def run_export(args: argparse.Namespace) -> int:
         if args.format not in (None, "jsbsim"):
             raise BadInput("--aircraft goes with --format jsbsim")
         root = write_jsbsim_aircraft(
-            open_database(args.database).load(), args.out, args.aircraft, properties=props or None
+            open_database(args.database).load(),
+            args.out,
+            args.aircraft,
+            properties=props or None,
+            angles=args.angles,
         )
         xml = root / "aircraft" / args.aircraft / f"{args.aircraft}.xml"
         emit(
@@ -156,7 +163,12 @@ def run_export(args: argparse.Namespace) -> int:
         return 0
     fmt = format_of(args.out, args.format)
     path = export(
-        args.database, fmt, args.out, check_points=args.check_points, properties=props or None
+        args.database,
+        fmt,
+        args.out,
+        check_points=args.check_points,
+        properties=props or None,
+        angles=args.angles,
     )
     emit(args, {"path": str(path), "format": fmt}, f"wrote {path} ({fmt})")
     return 0

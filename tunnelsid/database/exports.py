@@ -60,12 +60,13 @@ def export(
     *,
     check_points: Any = None,
     properties: Mapping[str, str] | None = None,
+    angles: str = "deg",
 ) -> Path:
     """Write the database ``db`` as ``format`` to ``path`` atomically; returns the path.
 
     ``check_points``: tunnel points (DataFrame, Dataset or path) that become DAVE-ML
     checkData static shots. ``properties``: JSBSim property for a dimension, overriding
-    :data:`tunnelsid.database.jsbsim.PROPERTIES`.
+    :data:`tunnelsid.database.jsbsim.PROPERTIES`; ``angles``: JSBSim lookups in deg or rad.
     """
     ds = open_database(db)
     fmt = format_of(path, format)
@@ -99,7 +100,7 @@ def export(
     else:
         from .jsbsim import write_jsbsim_aero
 
-        write_jsbsim_aero(ds.load(), path, properties=properties)
+        write_jsbsim_aero(ds.load(), path, properties=properties, angles=angles)
     return path
 
 

@@ -127,7 +127,18 @@ def _num(x: float) -> str:
     return repr(float(x))
 
 
-def _table_xml(da: xr.DataArray, properties: Mapping[str, str] | None, indent: str) -> str:
+def _lookup(name: str, properties: Mapping[str, str] | None, angles: str) -> tuple[str, float]:
+    """(JSBSim property, breakpoint scale) of a dimension; ``angles="rad"`` looks degree
+    inputs up on their ``-rad`` property with breakpoints in radians."""
+    prop = property_of(name, properties)
+    if angles == "rad" and prop.endswith("-deg"):
+        return prop[: -len("-deg")] + "-rad", math.pi / 180.0
+    return prop, 1.0
+
+
+def _table_xml(
+    da: xr.DataArray, properties: Mapping[str, str] | None, indent: str, angles: str = "deg"
+) -> str:
     """A JSBSim <table> (or <value>) for a DataArray on at most three dimensions."""
     da = da.squeeze(drop=True)  # single-breakpoint dimensions are constant in them
     dims = [str(d) for d in da.dims]
@@ -149,10 +160,10 @@ def _table_xml(da: xr.DataArray, properties: Mapping[str, str] | None, indent: s
     lines = [f"{indent}<table>"]
     for d, lookup in zip(dims, lookups, strict=False):
         lines.append(
-            f'{indent}  <independentVar lookup="{lookup}">{property_of(d, properties)}'
+            f'{indent}  <independentVar lookup="{lookup}">{_lookup(d, properties, angles)[0]}'
             "</independentVar>"
         )
-    bps = [np.asarray(da[d].values, dtype=float) for d in dims]
+    bps = [np.asarray(da[d].values, dtype=float) * _lookup(d, properties, angles)[1] for d in dims]
 
     def block2(v2: np.ndarray, ind: str) -> list[str]:
         out = [ind + "  " + " ".join(_num(c) for c in bps[1])]
@@ -178,9 +189,19 @@ def _table_xml(da: xr.DataArray, properties: Mapping[str, str] | None, indent: s
 
 
 def jsbsim_aerodynamics_xml(
-    db: xr.Dataset, *, properties: Mapping[str, str] | None = None, prefix: str = "aero/coefficient"
+    db: xr.Dataset,
+    *,
+    properties: Mapping[str, str] | None = None,
+    prefix: str = "aero/coefficient",
+    angles: str = "deg",
 ) -> str:
-    """The database as a JSBSim ``<aerodynamics>`` element (text), see the module docstring."""
+    """The database as a JSBSim ``<aerodynamics>`` element (text), see the module docstring.
+
+    ``angles``: look angles up in degrees (``aero/alpha-deg``, breakpoints as in the
+    database) or radians (``aero/alpha-rad``, breakpoints converted).
+    """
+    if angles not in ("deg", "rad"):
+        raise BadInput(f"jsbsim export: angles {angles!r}, expected deg or rad")
     entries = _entries(db)
     axes: dict[str, list[str]] = {}
     for e in entries:
@@ -197,7 +218,7 @@ def jsbsim_aerodynamics_xml(
             "      <product>",
         ]
         body += [f"        <property>{p}</property>" for p in factors]
-        body.append(_table_xml(db[e.variable], properties, "        ").rstrip("\n"))
+        body.append(_table_xml(db[e.variable], properties, "        ", angles).rstrip("\n"))
         body += ["      </product>", "    </function>"]
         axes.setdefault(e.axis, []).append("\n".join(body))
     prov = ", ".join(
@@ -222,10 +243,15 @@ def _xml_comment(s: str) -> str:
 
 
 def write_jsbsim_aero(
-    db: xr.Dataset, path: str | os.PathLike, *, properties: Mapping[str, str] | None = None
+    db: xr.Dataset,
+    path: str | os.PathLike,
+    *,
+    properties: Mapping[str, str] | None = None,
+    angles: str = "deg",
 ) -> Path:
     """Write the database's ``<aerodynamics>`` as a stand-alone XML file, atomically."""
-    text = '<?xml version="1.0"?>\n' + jsbsim_aerodynamics_xml(db, properties=properties)
+    xml = jsbsim_aerodynamics_xml(db, properties=properties, angles=angles)
+    text = '<?xml version="1.0"?>\n' + xml
     return tsdata.write_text(path, text)
 
 
@@ -253,6 +279,7 @@ def write_jsbsim_aircraft(
     reference: Mapping[str, float] | None = None,
     properties: Mapping[str, str] | None = None,
     weight_lbs: float = 1000.0,
+    angles: str = "deg",
 ) -> Path:
     """A minimal JSBSim aircraft ``root/aircraft/<name>/<name>.xml`` flying the database.
 
@@ -264,7 +291,7 @@ def write_jsbsim_aircraft(
     ref = reference_geometry(db, reference)
     root = Path(root)
     folder = root / "aircraft" / name
-    write_jsbsim_aero(db, folder / f"{name}_aero.xml", properties=properties)
+    write_jsbsim_aero(db, folder / f"{name}_aero.xml", properties=properties, angles=angles)
     S, b, c = ref["S"] * FT2_PER_M2, ref["b"] * FT_PER_M, ref["c"] * FT_PER_M
     zero = "<x> 0 </x> <y> 0 </y> <z> 0 </z>"
     text = f"""<?xml version="1.0"?>
