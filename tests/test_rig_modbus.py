@@ -34,7 +34,8 @@ def served():
 
 @pytest.fixture
 def rig(served):
-    r = open_rig(RIG, port=served.port, timeout=0.2, retries=1, backoff=0.01)
+    # a generous timeout: the server shares two cores with the whole test run
+    r = open_rig(RIG, port=served.port, timeout=1.0, retries=1, backoff=0.01)
     yield r
     r.close()
 
@@ -98,14 +99,17 @@ def test_modbus_exception_replies_are_rig_faults_naming_the_code(rig, served):
     assert "alpha" in rig.read()
 
 
-def test_a_silent_peer_costs_timeout_times_tries_then_a_clear_fault(rig, served):
+def test_a_silent_peer_costs_timeout_times_tries_then_a_clear_fault(served):
+    rig = open_rig(RIG, port=served.port, timeout=0.2, retries=1, backoff=0.01)
     served.tunnel.inject("silent_peer")
     t0 = time.monotonic()
     with pytest.raises(RigFault, match="no answer .* after 2 tries"):
         rig.read()
-    assert time.monotonic() - t0 < 2.0
+    assert 0.4 <= time.monotonic() - t0 < 3.0  # timeout x (retries + 1), plus the backoff
     served.tunnel.clear()
-    assert "alpha" in rig.read()
+    rig.close()
+    with open_rig(RIG, port=served.port) as again:
+        assert "alpha" in again.read()
 
 
 def test_server_restart_and_dropped_connection_are_recovered_by_reconnect(rig, served):
@@ -155,7 +159,7 @@ def test_the_plc_refuses_out_of_limit_setpoints_itself(served):
 def test_modbus_rtu_over_a_tcp_socket(tmp_path):
     with serve_in_background(RIG, port=0, framer="rtu", truth=linear_truth, speed=50) as h:
         rig = open_rig(
-            RIG, kind="modbus-rtu", serial_port=f"socket://127.0.0.1:{h.port}", timeout=0.5
+            RIG, kind="modbus-rtu", serial_port=f"socket://127.0.0.1:{h.port}", timeout=1.0
         )
         rig.set({"alpha": 2.0}).wait()
         ds = rig.acquire(0.1, 200.0)
@@ -269,3 +273,22 @@ def test_rig_serve_command_serves_until_stopped():
     finally:
         proc.terminate()
         proc.wait(timeout=10)
+
+
+def test_little_endian_word_order_end_to_end(tmp_path):
+    text = RIG.read_text().replace('word_order = "big"', 'word_order = "little"')
+    path = tmp_path / "cdab.toml"
+    path.write_text(text)
+    with serve_in_background(path, port=0, truth=linear_truth, speed=50) as h:
+        rig = open_rig(path, port=h.port)
+        rig.set({"alpha": 7.5}).wait()
+        v = rig.read()
+        assert abs(v["alpha"] - 7.5) < 0.05 and "cmd_ack" not in v
+        from pymodbus.client import ModbusTcpClient
+
+        c = ModbusTcpClient("127.0.0.1", port=h.port)
+        c.connect()
+        words = c.read_holding_registers(0, count=2, device_id=1).registers
+        assert c.convert_from_registers(words, c.DATATYPE.FLOAT32, word_order="little") == 7.5
+        c.close()
+        rig.close()

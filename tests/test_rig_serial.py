@@ -76,7 +76,7 @@ def test_a_silent_stream_is_a_rig_fault():
 
 def test_modbus_rtu_over_a_pty_pair():
     with serve_in_background(RIG, port=0, rtu_pty=True, truth=linear_truth, speed=50) as h:
-        rig = open_rig(RIG, kind="modbus-rtu", serial_port=h.rtu_pty, timeout=0.5)
+        rig = open_rig(RIG, kind="modbus-rtu", serial_port=h.rtu_pty, timeout=1.0)
         rig.set({"alpha": -2.0}).wait()
         assert abs(rig.read()["alpha"] + 2.0) < 0.05
         rig.close()

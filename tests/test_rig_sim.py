@@ -254,3 +254,12 @@ def test_default_rig_runs_the_f16_truth_end_to_end():
         W = r.config.weight["W"]
         want = -float(C["CZ"][0]) * q * r.config.model["S"] - W * np.cos(np.radians(10.0))
         assert abs(NF - want) < 0.01 * abs(want) + 1.0
+
+
+def test_high_balance_load_warns_without_tripping(rig):
+    rig.set({"alpha": 2.0, "qbar": 300.0}).wait()
+    rig.inject("balance_overload", component="AF", pct=85.0)
+    ds = rig.acquire(0.1, 500.0)
+    warn = [e for e in rig.events if e["kind"] == "warn"]
+    assert warn and "AF at 8" in warn[-1]["message"] and ds.sizes["sample"] == 50
+    assert not [e for e in rig.events if e["kind"] == "trip"]

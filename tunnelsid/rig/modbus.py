@@ -62,6 +62,20 @@ EXCEPTION_TEXT = {
 }
 
 
+#: input registers that belong to the link (acquisition bookkeeping), not to the tunnel
+_LINK_REGISTERS = {
+    "status",
+    "cmd_ack",
+    "acq_first",
+    "acq_done",
+    "buf_oldest",
+    "buf_next",
+    "acq_t0",
+    "acq_rate",
+    "acq_layout",
+}
+
+
 class ModbusRig(BaseRig):
     """A rig over Modbus TCP or RTU (RTU over ``socket://host:port`` or a serial device)."""
 
@@ -290,6 +304,10 @@ class ModbusRig(BaseRig):
         status = int(out.get("status", 0))
         self._plc_cache = {k: bool(status >> bit & 1) for k, bit in STATUS_BITS.items()}
         return out
+
+    def read(self) -> dict[str, float]:
+        """Latest values of the channels (the link's own counters and words left out)."""
+        return {k: v for k, v in self._read().items() if k not in _LINK_REGISTERS}
 
     # ------------------------------------------------------------ BaseRig hooks
     def _send(self, setpoints: Mapping[str, float]) -> None:
