@@ -87,7 +87,7 @@ def run_dynamic(
         for i, traj in enumerate(trajectories):
             samples = rig.move(traj, rate) if rate else rig.move(traj)
             runs.append(reduce_run(samples, config, zeros, tare, run=i, trajectory=traj))
-            result = stack_runs(runs, l=float(samples.attrs.get("l", np.nan)))
+            result = stack_reduced_runs(runs, l=float(samples.attrs.get("l", np.nan)))
             if out_path is not None:
                 write_dynamic(result, out_path)
     finally:
@@ -181,7 +181,7 @@ def reduce_run(
     return ds
 
 
-def stack_runs(runs: Sequence[xr.Dataset], *, l: float) -> xr.Dataset:
+def stack_reduced_runs(runs: Sequence[xr.Dataset], *, l: float) -> xr.Dataset:
     """Runs (dimension time each) as one (run, time) Dataset padded with NaN; the runs'
     scalar attrs become (run,) variables (NaN or "" where a run lacks one); attrs l (m) and V
     (mean airspeed, m/s). Runs are aligned by sample index: rig clocks jitter."""
