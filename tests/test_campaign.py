@@ -523,3 +523,18 @@ def test_link_fault_over_modbus_gives_a_rig_fault_and_a_resumable_folder(tmp_pat
     ds = ts.load(out)
     assert sorted(ds.run_order.values.tolist()) == SMALL.run_order.tolist()
     assert (steps_table(out).acquisitions == 1).all()
+
+
+def test_live_model_from_sufficient_statistics_finds_the_lift_slope(tmp_path):
+    path = write_campaign(
+        tmp_path,
+        live="every = 6\nresponses = ['CL']\nmethod = 'mof'\nmax_order = 2",
+    )
+    result = run_campaign(path, tmp_path / "out", rig=fast_rig(), progress=False)
+    report = result.live[-1]
+    assert report["method"] == "mof" and report["n_points"] == len(MATRIX)
+    model = report["models"]["CL"]
+    # the truth is CL = 0.1 + 4 alpha(rad): MOF keeps alpha, and the fit error is at the
+    # noise level (2e-4 per point, see the first test), far below the CL spread (~0.5)
+    assert "alpha" in model["terms"]
+    assert model["rms_fit"] < 2e-3

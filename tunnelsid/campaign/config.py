@@ -45,7 +45,9 @@ Sections
 
 ``[live]``
     ``every`` (refit after this many data points, 0 = off), ``responses`` (coefficients),
-    ``model`` (``"design"``: the design's model terms, a named model or a term list).
+    ``method``: ``terms`` (least squares on ``model``: ``"design"`` for the design's model
+    terms, a named model or a term list) or ``mof`` (MOF term selection up to ``max_order``
+    from sufficient statistics accumulated point by point).
 
 ``[stop]``
     ``pse_target`` (table response -> PSE: stop when every listed response meets it),
@@ -114,6 +116,8 @@ class LiveSettings:
     every: int = 0
     responses: tuple[str, ...] = ("CL", "CD", "Cm")
     model: Any = "design"
+    method: str = "terms"
+    max_order: int = 3
 
 
 @dataclass(frozen=True)
@@ -271,7 +275,7 @@ def campaign_from_dict(raw: Mapping[str, Any], source: Path, text: str = "") -> 
 
     lv = _table(raw, "live", where)
     w = f"{where}: live"
-    _known(lv, {"every", "responses", "model"}, where, "live")
+    _known(lv, {"every", "responses", "model", "method", "max_order"}, where, "live")
     responses = lv.get("responses", list(LiveSettings.responses))
     if not isinstance(responses, list) or not all(isinstance(x, str) for x in responses):
         raise BadInput(f"{w}.responses: expected a list of coefficient names")
@@ -291,10 +295,15 @@ def campaign_from_dict(raw: Mapping[str, Any], source: Path, text: str = "") -> 
             parse_terms(model)
         except BadInput as exc:
             raise BadInput(f"{w}.model: {exc}") from None
+    method = lv.get("method", "terms")
+    if method not in ("terms", "mof"):
+        raise BadInput(f"{w}.method: {method!r}: expected terms or mof")
     live = LiveSettings(
         every=_int(lv.get("every", 0), f"{w}.every", minimum=0),
         responses=tuple(responses),
         model=model,
+        method=method,
+        max_order=_int(lv.get("max_order", 3), f"{w}.max_order", minimum=1),
     )
 
     s = _table(raw, "stop", where)

@@ -1,10 +1,11 @@
 """The live model: refit as the campaign runs, report PSE and where the prediction variance
 is highest, and decide the stop rules (sequential MDOE).
 
-Every ``live.every`` data points the model terms are fitted by ``tunnelsid.model.fit_terms``
-(the one least-squares fit: its PSE, noise from replicates, covariance) on the points so far.
-The scaled prediction variance ``v(x) = x' (X'X)^-1 x`` is evaluated over a quasi-random
-cover of the factor box; its maximum says where the next points help most.
+Every ``live.every`` data points each response is refitted: by ``tunnelsid.model.fit_terms``
+on the model terms (its PSE, noise from replicates, covariance), or by MOF selection from
+sufficient statistics accumulated point by point (``tunnelsid.model.SufficientStatistics``).
+The scaled prediction variance ``v(x) = x' (X'X)^-1 x`` of the model is evaluated over a
+quasi-random cover of the test region; its maximum says where the next points help most.
 """
 
 from __future__ import annotations
@@ -14,7 +15,6 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
-import xarray as xr
 
 from ..errors import BadInput
 from ..terms import Term, design_matrix, model_terms
@@ -50,59 +50,127 @@ def candidate_points(
     return pd.DataFrame(lo + np.vstack([u, corners]) * (hi - lo), columns=names)
 
 
-def live_fit(
-    data: xr.Dataset | pd.DataFrame,
-    responses: Sequence[str],
-    terms: Sequence[Term],
-    candidates: pd.DataFrame,
-) -> dict[str, Any]:
-    """Fit every response on the points so far; the variance search over ``candidates``.
+class LiveModel:
+    """The campaign's running model of each response, fed one reduced point at a time.
 
-    Returns ``{"n_points", "models": {response: {pse, rms_fit, noise_sigma, r2, ...}},
-    "max_variance": {"where": {factor: value}, "v": x'(X'X)^-1 x}}``; a response that cannot
-    be fitted yet (too few points) carries ``{"error": "..."}``.
+    ``method="terms"``: least squares (``tunnelsid.model.fit_terms``) on ``terms`` over the
+    points so far. ``method="mof"``: one ``tunnelsid.model.SufficientStatistics`` accumulator
+    per response (candidates up to ``max_order`` in the factors, scaled by ``ranges``, pure
+    error from the commanded settings), updated point by point and refitted from the
+    accumulated statistics alone (MOF selection with PSE).
     """
-    from ..model import fit_terms
 
-    frame = data if isinstance(data, pd.DataFrame) else _frame(data)
-    out: dict[str, Any] = {"n_points": int(len(frame)), "models": {}, "max_variance": None}
-    models = {}
-    for r in responses:
-        if r not in frame.columns:
-            out["models"][r] = {"error": f"no column {r!r}"}
-            continue
-        try:
-            m = fit_terms(frame, r, list(terms), exclude_nonfinite=True)
-        except BadInput as exc:
-            out["models"][r] = {"error": str(exc)}
-            continue
-        models[r] = m
-        out["models"][r] = {
-            "pse": m.pse,
-            "rms_fit": m.rms_fit,
-            "noise_sigma": m.noise_sigma,
-            "r2": m.r2,
-            "n_points": m.n_points,
-            "terms": [str(t) for t in m.terms],
+    def __init__(
+        self,
+        responses: Sequence[str],
+        factors: Sequence[str],
+        terms: Sequence[Term],
+        candidates: pd.DataFrame,
+        *,
+        method: str = "terms",
+        max_order: int = 3,
+        ranges: Mapping[str, Sequence[float]] | None = None,
+    ) -> None:
+        if method not in ("terms", "mof"):
+            raise BadInput(f"live.method {method!r}: expected terms or mof")
+        self.responses = list(responses)
+        self.factors = list(factors)
+        self.terms = list(terms)
+        self.candidates = candidates
+        self.method = method
+        self.rows: list[dict[str, Any]] = []
+        self.stats: dict[str, Any] = {}
+        if method == "mof":
+            from ..model import SufficientStatistics
+
+            self.stats = {
+                r: SufficientStatistics.for_factors(
+                    self.factors,
+                    r,
+                    max_order,
+                    ranges=dict(ranges or {}),
+                    replicate_factors=self.factors,
+                )
+                for r in self.responses
+            }
+
+    def add(self, row: Mapping[str, Any]) -> None:
+        """Take in one reduced data point (a row of the campaign dataset)."""
+        self.rows.append(dict(row))
+        for r, acc in self.stats.items():
+            if r in row and row[r] is not None and np.isfinite(row[r]):
+                acc.update({k: [v] for k, v in row.items() if isinstance(v, (int, float))})
+
+    def report(self) -> dict[str, Any]:
+        """Fit every response on the points so far; where the prediction variance peaks.
+
+        ``{"n_points", "method", "models": {response: {pse, rms_fit, noise_sigma, r2,
+        n_points, terms}}, "max_variance": {"response", "where": {factor: value}, "v",
+        "v_mean", "std"}}``; a response that cannot be fitted yet carries ``{"error": ...}``.
+        ``v = x' (X'X)^-1 x`` of the response's model over the candidate points (the design
+        region); ``std = sigma sqrt(v)`` at its maximum.
+        """
+        frame = pd.DataFrame(self.rows)
+        out: dict[str, Any] = {
+            "n_points": len(self.rows),
+            "method": self.method,
+            "models": {},
+            "max_variance": None,
         }
-    if models:
-        X = design_matrix(list(terms), frame)
-        X = X[np.all(np.isfinite(X), axis=1)]
-        try:
-            xtx_inv = np.linalg.inv(X.T @ X)
-        except np.linalg.LinAlgError:
-            xtx_inv = None
-        if xtx_inv is not None:
-            cand = candidates
-            Xc = design_matrix(list(terms), cand)
-            v = np.einsum("ij,jk,ik->i", Xc, xtx_inv, Xc)
+        models = {}
+        for r in self.responses:
+            try:
+                m = self._fit(frame, r)
+            except BadInput as exc:
+                out["models"][r] = {"error": str(exc)}
+                continue
+            models[r] = m
+            out["models"][r] = {
+                "pse": float(m.pse),
+                "rms_fit": float(m.rms_fit),
+                "noise_sigma": m.noise_sigma,
+                "r2": float(m.r2),
+                "n_points": int(m.n_points),
+                "terms": [str(t) for t in m.terms],
+            }
+        for r, m in models.items():  # the first response with a model
+            v = self._scaled_variance(m, frame)
+            if v is None:
+                continue
             i = int(np.argmax(v))
             out["max_variance"] = {
-                "where": {k: float(cand.iloc[i][k]) for k in cand.columns},
+                "response": r,
+                "where": {k: float(self.candidates.iloc[i][k]) for k in self.factors},
                 "v": float(v[i]),
                 "v_mean": float(np.mean(v)),
+                "std": float(m.sigma * np.sqrt(v[i])),
             }
-    return out
+            break
+        return out
+
+    def _scaled_variance(self, m: Any, frame: pd.DataFrame) -> np.ndarray | None:
+        """``v(x) = x' (X'X)^-1 x`` over the candidates (prediction variance / sigma^2)."""
+        if m.sigma > 0 and np.all(np.isfinite(m.covariance)):
+            xtx_inv = m.covariance / m.sigma**2
+        else:  # an exact fit (no residual dof): the data's own X'X
+            X = design_matrix(list(m.terms), frame)
+            X = X[np.all(np.isfinite(X), axis=1)]
+            xtx_inv = np.linalg.pinv(X.T @ X)
+        Xc = design_matrix(list(m.terms), self.candidates)
+        v = np.einsum("ij,jk,ik->i", Xc, xtx_inv, Xc)
+        return v if np.all(np.isfinite(v)) else None
+
+    def _fit(self, frame: pd.DataFrame, response: str):
+        if self.method == "mof":
+            acc = self.stats[response]
+            if acc.n < 3:
+                raise BadInput(f"{acc.n} points: too few for a model yet")
+            return acc.fit()
+        from ..model import fit_terms
+
+        if response not in frame.columns:
+            raise BadInput(f"no column {response!r}")
+        return fit_terms(frame, response, self.terms, exclude_nonfinite=True)
 
 
 def targets_met(report: Mapping[str, Any], targets: Mapping[str, float]) -> bool:
@@ -114,7 +182,3 @@ def targets_met(report: Mapping[str, Any], targets: Mapping[str, float]) -> bool
         if not m or "pse" not in m or not (m["pse"] <= target):
             return False
     return True
-
-
-def _frame(ds: xr.Dataset) -> pd.DataFrame:
-    return pd.DataFrame({str(k): v.values for k, v in ds.data_vars.items() if v.dims == ("point",)})

@@ -35,7 +35,7 @@ from .. import data as tsdata
 from ..errors import BadInput, RigFault
 from .config import CampaignConfig, load_campaign
 from .journal import Journal, Step
-from .live import candidate_points, live_fit, live_terms, targets_met
+from .live import LiveModel, candidate_points, live_terms, targets_met
 from .plan import design_matrix, plan_steps
 from .reduction import (
     ReductionContext,
@@ -132,6 +132,7 @@ class _Runner:
         self.rig: Any = None
         self._owns_rig = False
         self._last_write = time.monotonic()
+        self._fit_text = "no fit yet"
 
     # -- the folder ---------------------------------------------------------------------
     def _open_folder(self, resume: bool) -> Journal:
@@ -214,6 +215,7 @@ class _Runner:
             self.journal.set_meta({"units": self.units})
             self.ctx = ReductionContext(self.reduction)
             replay(self.ctx, steps)
+            self.live = self._live_model(steps)
             self.t_offset = self._time_offset(steps)
             status = self._loop()
             ds = self.write_points()
@@ -273,6 +275,7 @@ class _Runner:
                         bar.refresh()
                         continue
                     break
+                bar.set_postfix_str(f"{_describe(step)} | {self._fit_text}", refresh=False)
                 self._do_step(step)
                 if step.kind == "data":
                     bar.update(1)
@@ -285,7 +288,7 @@ class _Runner:
         finally:
             bar.close()
         if status == "complete" and self.cfg.stop.pse_target and self.live_reports:
-            if not targets_met(self.live_fit(self._data_rows()), self.cfg.stop.pse_target):
+            if not targets_met(self.live_fit(), self.cfg.stop.pse_target):
                 status = "complete: PSE target not met"
         return status
 
@@ -321,6 +324,8 @@ class _Runner:
         raw = self._load_raw(step)
         row = run_step_reduction(self.ctx, step, raw)
         self.journal.reduced(step.id, row)
+        if step.kind == "data":
+            self.live.add(row)
 
     def _take(self, step: Step) -> None:
         rig, acq = self.rig, self.cfg.acquisition
@@ -458,30 +463,39 @@ class _Runner:
         return ev
 
     # -- live model and stop rules ------------------------------------------------------
-    def _data_rows(self) -> list[dict[str, Any]]:
-        return [s.reduced for s in self.journal.steps("WHERE kind='data' AND state='reduced'")]
-
     def _after_data_point(self, bar) -> str | None:
         live, stop = self.cfg.live, self.cfg.stop
-        rows = self._data_rows()
-        n = len(rows)
+        n = len(self.live.rows)
         if stop.max_points is not None and n >= stop.max_points:
             return f"stopped: max_points {stop.max_points} reached"
         if live.every <= 0 or n % live.every:
             return None
-        report = self.live_fit(rows)
+        report = self.live_fit()
         self.write_points()
-        bar.set_postfix_str(_postfix(report), refresh=True)
+        self._fit_text = _postfix(report)
         if stop.pse_target and n >= stop.min_points and targets_met(report, stop.pse_target):
             self._event("stop", f"PSE targets met after {n} points", detail=report)
             return "stopped: PSE target met"
         return None
 
-    def live_fit(self, rows: list[dict[str, Any]]) -> dict[str, Any]:
-        meta = self.journal.meta()
-        report = live_fit(
-            pd.DataFrame(rows), self.cfg.live.responses, _terms(meta), self.candidates
+    def _live_model(self, steps: list[Step]) -> LiveModel:
+        meta, live = self.journal.meta(), self.cfg.live
+        model = LiveModel(
+            live.responses,
+            self.factors,
+            _terms(meta),
+            self.candidates,
+            method=live.method,
+            max_order=live.max_order,
+            ranges=meta["ranges"],
         )
+        for s in steps:
+            if s.kind == "data" and s.state == "reduced" and s.reduced is not None:
+                model.add(s.reduced)
+        return model
+
+    def live_fit(self) -> dict[str, Any]:
+        report = self.live.report()
         report["time"] = time.time()
         self.live_reports.append(report)
         return report
@@ -493,8 +507,8 @@ class _Runner:
         rounds = int(meta.get("augment_rounds", 0))
         if not stop.augment or rounds >= stop.augment_rounds or not stop.pse_target:
             return 0
-        rows = self._data_rows()
-        report = self.live_fit(rows)
+        rows = self.live.rows
+        report = self.live_fit()
         if targets_met(report, stop.pse_target):
             return 0
         from ..design import augment
@@ -517,7 +531,9 @@ class _Runner:
             initial=False,
         )
         self._check_envelope_dicts(steps)
-        self.journal.add_steps(steps, meta={"augment_rounds": rounds + 1})
+        self.journal.add_steps(
+            steps, meta={"augment_rounds": rounds + 1, "tare_groups": groups + _groups(steps)}
+        )
         self._event(
             "augment",
             f"{len(new)} points added where the prediction variance is highest",
@@ -684,6 +700,14 @@ def _augment_rows(
     df["replicate"] = [sum(1 for j in ids[:i] if j == p) for i, p in enumerate(ids)]
     df["check_standard"] = 0
     return df
+
+
+def _describe(step: Step) -> str:
+    """The current step for the progress line: 'point 12: alpha=8 beta=2'."""
+    where = " ".join(f"{k}={v:g}" for k, v in step.setpoints.items() if k != "qbar")
+    if step.kind == "data":
+        return f"point {step.point}: {where}"
+    return f"{'wind-off zero' if step.kind == 'zero' else 'tare'}: {where}"
 
 
 def _postfix(report: dict[str, Any]) -> str:
