@@ -397,7 +397,7 @@ def _press_rms(frame: pd.DataFrame, response: str, terms: list[Term]) -> float |
     X = design_matrix(terms, frame)
     y = frame[response].to_numpy(dtype=float)
     Q, R = np.linalg.qr(X)
-    if np.any(np.abs(np.diag(R)) < 1e-12 * np.linalg.norm(X, axis=0).clip(1e-300)):
+    if np.any(np.abs(np.diag(R)) < 1e-12 * np.sqrt(np.sum(X * X, axis=0)).clip(1e-300)):
         return None
     e = y - Q @ (Q.T @ y)
     h = np.einsum("ij,ij->i", Q, Q)

@@ -656,6 +656,11 @@ def _with_knot(term: Term, knot: float) -> Term:
     return others * Term((Factor(h.var, h.power, round(knot, 12), h.direction),))
 
 
+def _norm(x: np.ndarray) -> float:
+    """Euclidean norm by a plain sum of squares (no BLAS call: cheap under thread load)."""
+    return float(np.sqrt(np.sum(x * x)))
+
+
 def _orth(Z: np.ndarray, reference: np.ndarray | None = None) -> tuple[np.ndarray, int]:
     """Orthonormal basis of the columns of Z that are not (numerically) zero.
 
@@ -665,12 +670,12 @@ def _orth(Z: np.ndarray, reference: np.ndarray | None = None) -> tuple[np.ndarra
     if Z.size == 0:
         return Z, 0
     if Z.shape[1] == 1:  # one column: a norm, no QR
-        nz = float(np.linalg.norm(Z))
-        nr = float(np.linalg.norm(reference if reference is not None else Z)) or 1.0
+        nz = _norm(Z)
+        nr = _norm(reference if reference is not None else Z) or 1.0
         if nz <= 1e-8 * nr:
             return Z[:, :0], 0
         return Z / nz, 1
-    ref = np.linalg.norm(reference if reference is not None else Z, axis=0)
+    ref = np.sqrt(np.sum((reference if reference is not None else Z) ** 2, axis=0))
     ref = np.where(ref > 0, ref, 1.0)
     Qz, R = np.linalg.qr(Z)
     keep = np.abs(np.diag(R)) > 1e-8 * ref
