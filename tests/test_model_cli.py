@@ -101,3 +101,20 @@ def test_fit_fewer_points_than_terms_is_bad_input(tmp_path, capsys):
     pd.DataFrame({"alpha": [0.0, 1.0, 2.0], "CL": [0.0, 0.1, 0.3]}).to_csv(path, index=False)
     code, _, err = _run(capsys, "fit", path, "-r", "CL", "--terms", "1,alpha,alpha^2,alpha^3")
     assert code == 2 and "3 points cannot fit 4 terms" in err
+
+
+def test_fit_with_knots_and_stepwise_finds_the_stall_kink(tmp_path, capsys):
+    rng = np.random.default_rng(2)
+    a = rng.uniform(-4, 30, 200)
+    b = rng.uniform(-10, 10, 200)
+    y = 0.1 + 0.08 * a - 0.06 * np.maximum(a - 12, 0) + 0.002 * a * b + rng.normal(0, 0.01, 200)
+    path = tmp_path / "stall.csv"
+    pd.DataFrame({"alpha": a, "beta": b, "CL": y}).to_csv(path, index=False)
+    expected = {"1", "alpha", "alpha*beta", "max(alpha-12,0)"}
+    for extra in ([], ["--method", "stepwise", "--f-in", "20", "--f-out", "20"]):
+        code, out, _ = _run(
+            capsys, "fit", path, "-r", "CL", "--factors", "alpha,beta", "--max-order", "2",
+            "--knots", "alpha=8,12,16", "--json", *extra,
+        )  # fmt: skip
+        assert code == 0
+        assert set(json.loads(out)["terms"]) == expected

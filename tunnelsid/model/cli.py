@@ -47,6 +47,22 @@ def register(subparsers: Any) -> None:
     )
     p.add_argument("--sigma-max2", type=float, default=None, help="give the PSE bound directly")
     p.add_argument(
+        "--method",
+        choices=("mof", "stepwise"),
+        default="mof",
+        help="with --factors: MOF with PSE (default) or stepwise F-to-enter/F-to-remove",
+    )
+    p.add_argument("--f-in", type=float, default=4.0, help="stepwise F-to-enter (default 4)")
+    p.add_argument("--f-out", type=float, default=4.0, help="stepwise F-to-remove (default 4)")
+    p.add_argument(
+        "--knots",
+        action="append",
+        default=[],
+        metavar="VAR=C1,C2",
+        help="spline candidates max(VAR-C,0)^k at these knots (with --factors); repeatable",
+    )
+    p.add_argument("--spline-order", type=int, default=1, help="order k of the spline terms")
+    p.add_argument(
         "--add",
         action="append",
         default=[],
@@ -84,6 +100,22 @@ def _per_factor(text: str | None) -> dict[str, int] | None:
             out[name.strip()] = int(value)
         except ValueError:
             raise BadInput(f"--per-factor {item!r}: expected name=order, e.g. alpha=3") from None
+    return out
+
+
+def _knots(items: Sequence[str], order: int) -> list:
+    from .splines import spline_terms
+
+    out: list = []
+    for item in items:
+        name, sep, values = item.partition("=")
+        try:
+            if not sep or not name.strip():
+                raise ValueError
+            knots = [float(v) for v in values.split(",")]
+        except ValueError:
+            raise BadInput(f"--knots {item!r}: expected VAR=C1,C2,... e.g. alpha=12,16") from None
+        out += [t for t in spline_terms(name.strip(), knots, order) if t not in out]
     return out
 
 
@@ -165,16 +197,32 @@ def run_fit(args: argparse.Namespace) -> int:
         factors = _split(args.factors, "--factors")
         if args.max_order < 1:
             raise BadInput(f"--max-order {args.max_order}: must be at least 1")
-        model = fit(
-            data,
-            args.response,
-            factors=factors,
-            max_order=args.max_order,
-            per_factor=_per_factor(args.per_factor),
-            sigma_max2=args.sigma_max2,
-            noise_bound=args.noise_bound,
-            **options,
-        )
+        splines = _knots(args.knots, args.spline_order)
+        if args.method == "stepwise":
+            from ..terms import polynomial_terms
+            from .stepwise import fit_stepwise
+
+            cand = polynomial_terms(factors, args.max_order, _per_factor(args.per_factor))
+            model = fit_stepwise(
+                data,
+                args.response,
+                cand + [t for t in splines if t not in cand],
+                f_in=args.f_in,
+                f_out=args.f_out,
+                **options,
+            )
+        else:
+            model = fit(
+                data,
+                args.response,
+                factors=factors,
+                max_order=args.max_order,
+                per_factor=_per_factor(args.per_factor),
+                sigma_max2=args.sigma_max2,
+                noise_bound=args.noise_bound,
+                candidates=splines,
+                **options,
+            )
     else:
         model = fit(data, args.response, terms=args.terms, sigma_max2=args.sigma_max2, **options)
     if args.add:
