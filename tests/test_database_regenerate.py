@@ -160,3 +160,84 @@ def test_bad_regeneration_inputs_are_refused(tmp_path, campaigns, capsys):
     spec.write_text('[models.CL]\nterms = ["1"]\n')
     assert main(["regenerate", str(root), "--spec", str(spec), "--out", str(tmp_path / "o")]) == 2
     assert "needs grid" in capsys.readouterr().err
+
+
+def test_regenerate_re_reduces_real_campaign_folders_from_their_raw_samples(tmp_path):
+    """A campaign run on the simulated tunnel, regenerated: with its own reduction settings
+    the database equals one built from its points.nc; with the blockage correction switched
+    on every coefficient drops by (1 + eps)^2 (q_c = q_u (1 + eps)^2)."""
+    runner = pytest.importorskip("tunnelsid.campaign.runner")
+    rig_mod = pytest.importorskip("tunnelsid.rig")
+    import re
+    import tomllib
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parents[1]
+    rig_file = repo / "rigs" / "sim.toml"
+    if not rig_file.exists():
+        pytest.skip("rigs/sim.toml is absent")
+    # the simulated rig on a virtual clock with fast servos and fan (no waiting)
+    fast = {
+        ("flow", "rate"): "20000.0",
+        ("flow", "tau"): "0.05",
+        ("axes", "rate"): "200.0",
+        ("axes", "wn"): "40.0",
+        ("sim", "speed"): "0.0",
+    }
+    lines, section = [], ""
+    for line in rig_file.read_text(encoding="utf-8").splitlines():
+        head = re.match(r"^\s*\[+\s*([\w.]+)\s*\]+", line)
+        section = head.group(1).split(".")[0] if head else section
+        key = re.match(r"^\s*(\w+)\s*=", line)
+        if key and (section, key.group(1)) in fast:
+            line = f"{key.group(1)} = {fast[(section, key.group(1))]}"
+        lines.append(line)
+    rig = rig_mod.open_rig(tomllib.loads("\n".join(lines)))
+    matrix = pd.DataFrame({"alpha": [0.0, 4, 8, 12, -2, 6], "beta": 0.0})
+    matrix["run_order"], matrix["replicate"] = range(1, 7), 0
+    camp = tmp_path / "setup"
+    camp.mkdir()
+    matrix.to_csv(camp / "matrix.csv", index=False)
+    sections = {
+        "campaign": f'name = "wt1"\nrig = "{rig_file}"\nrig_overrides = {{ speed = 0 }}',
+        "design": 'matrix = "matrix.csv"',
+        "conditions": "qbar = 800.0",
+        "acquisition": "samples = 40\nrate = 250.0\nhold = 0.2\nsettle_timeout = 5.0",
+        "zeros": "every = 6",
+        "tares": "alpha = [-4.0, 8.0, 16.0]",
+    }
+    (camp / "campaign.toml").write_text("".join(f"[{k}]\n{v}\n\n" for k, v in sections.items()))
+    folder = tmp_path / "campaigns" / "wt1"
+    assert runner.run_campaign(camp / "campaign.toml", folder, rig=rig, progress=False).status == (
+        "complete"
+    )
+    models, grid = {"CL": ["1", "alpha"]}, {"grid": {"alpha": {"values": [0.0, 5.0, 10.0]}}}
+    plain = regenerate(
+        folder,
+        tmp_path / "a",
+        models=models,
+        grid=grid,
+        n_workers=1,
+        processes=False,
+        progress=False,
+    )
+    blocked = regenerate(
+        folder,
+        tmp_path / "b",
+        models=models,
+        grid=grid,
+        n_workers=1,
+        processes=False,
+        progress=False,
+        reduction={"blockage": True, "eps_solid": 0.01, "tunnel_area": 2.0},
+    )
+    assert plain["campaigns"][0]["source"] == "re-reduced from the raw samples"
+    assert "blockage=True" in blocked["campaigns"][0]["source"]
+    recorded = tsdata.load(folder)
+    direct = build_database([fit_terms(recorded, "CL", ["1", "alpha"])], grid)
+    with (
+        xr.open_dataset(plain["campaigns"][0]["database"]) as a,
+        xr.open_dataset(blocked["campaigns"][0]["database"]) as b,
+    ):
+        np.testing.assert_allclose(a.CL, direct.CL, rtol=1e-12)  # re-reduction == recorded
+        np.testing.assert_allclose(b.CL, a.CL / 1.01**2, rtol=1e-9)

@@ -185,6 +185,7 @@ def run_regenerate(args: argparse.Namespace) -> int:
         n_workers=args.workers,
         processes=not args.in_process,
         db_format=args.format,
+        reduction=spec.get("reduction"),
         models=spec["models"],
         grid=spec["grid"],
         level=spec.get("level", 0.95),

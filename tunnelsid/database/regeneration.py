@@ -10,13 +10,17 @@ in memory. Works on a :class:`distributed.LocalCluster` (default) or on any
 The regeneration spec (REGEN.toml) holds the models and the grid::
 
     level = 0.95                         # prediction-interval level (optional)
+    grid = "GRID.toml"                   # a GRID.toml path (relative to the spec), or
+                                         # inline [grid.alpha] / [fixed] / [reference] /
+                                         # [evaluation] tables as in GRID.toml
     [models.CL]
     terms = ["1", "alpha", "alpha^2", "de"]     # least squares on these terms, or
     [models.Cm]
     factors = ["alpha", "de"]            # MOF term selection (tunnelsid.model.fit)
     max_order = 3
-    grid = "GRID.toml"                   # a GRID.toml path (relative to the spec) ...
-    # ... or inline [grid.alpha] / [fixed] / [reference] / [evaluation] tables as in GRID.toml
+    [reduction]                          # optional: new reduction settings for the
+    blockage = true                      # re-reduction from the raw samples (the campaign
+    eps_solid = 0.01                     # file's [reduction] keys)
 """
 
 from __future__ import annotations
@@ -36,7 +40,7 @@ from .grid import Grid, load_grid
 
 
 def load_spec(path: str | os.PathLike) -> dict[str, Any]:
-    """Read a REGEN.toml: ``{"models": {...}, "grid": Grid, "level": float}``."""
+    """Read a REGEN.toml: ``{"models": {...}, "grid": Grid, "level": float, "reduction": ...}``."""
     path = Path(path)
     if not path.exists():
         raise BadInput(f"regeneration spec {path}: no such file")
@@ -59,7 +63,15 @@ def load_spec(path: str | os.PathLike) -> dict[str, Any]:
     level = raw.get("level", 0.95)
     if isinstance(level, bool) or not isinstance(level, (int, float)) or not 0 < level < 1:
         raise BadInput(f"regeneration spec {path}: level must be a number in (0, 1)")
-    return {"models": dict(models), "grid": grid, "level": float(level)}
+    reduction = raw.get("reduction")
+    if reduction is not None and not isinstance(reduction, Mapping):
+        raise BadInput(f"regeneration spec {path}: [reduction] must be a table")
+    return {
+        "models": dict(models),
+        "grid": grid,
+        "level": float(level),
+        "reduction": dict(reduction) if reduction else None,
+    }
 
 
 def _check_model_spec(response: str, m: Any, where: str) -> None:
@@ -101,20 +113,32 @@ def _is_campaign(p: Path) -> bool:
     return (p / "points.nc").exists() or (p / "points.csv").exists()
 
 
-def default_reducer(folder: str | os.PathLike) -> tuple[Any, str]:
-    """Re-reduce ``folder`` with the campaign stage when it offers it, else read points.nc.
+def default_reducer(
+    folder: str | os.PathLike, reduction: Mapping[str, Any] | None = None
+) -> tuple[Any, str]:
+    """Re-reduce ``folder`` from its raw samples (``tunnelsid.campaign.runner.reduce_campaign``,
+    with ``reduction`` settings overriding the folder's own), else read its points.nc.
 
+    A folder that cannot be re-reduced (no journal or raw samples, e.g. an imported point
+    table) keeps its recorded reduction, unless new ``reduction`` settings were asked for.
     Returns (point table, description of the source).
     """
     try:
         from ..campaign.runner import reduce_campaign
     except ImportError:
+        if reduction:
+            raise BadInput("regenerate: [reduction] settings need tunnelsid.campaign") from None
         return tsdata.load(folder), "points.nc as recorded (no re-reduction available)"
     try:
-        return reduce_campaign(folder), "re-reduced from the raw samples"
+        ds = reduce_campaign(folder, reduction=dict(reduction) if reduction else None)
     except BadInput as exc:
-        # a folder without raw samples (an imported point table): its recorded reduction
+        if reduction:
+            raise
         return tsdata.load(folder), f"points.nc as recorded (not re-reduced: {exc})"
+    how = "re-reduced from the raw samples"
+    if reduction:
+        how += " with " + ", ".join(f"{k}={v}" for k, v in reduction.items())
+    return ds, how
 
 
 def fit_models(data: Any, models: Mapping[str, Any]) -> list[Any]:
@@ -147,6 +171,7 @@ def regenerate_campaign(
     level: float = 0.95,
     reducer: Callable[[Any], Any] | None = None,
     db_format: str = "netcdf",
+    reduction: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Reduce, model and rebuild one campaign; the dask task (plain, picklable arguments)."""
     from .build import NETCDF_IO_LOCK, write_database
@@ -154,7 +179,7 @@ def regenerate_campaign(
     folder = Path(folder)
     t0 = time.perf_counter()
     with NETCDF_IO_LOCK:  # HDF5 is not thread-safe: one reader at a time per process
-        result = (reducer or default_reducer)(folder)
+        result = reducer(folder) if reducer else default_reducer(folder, reduction)
     data, source = result if isinstance(result, tuple) else (result, "reducer")
     fitted = fit_models(data, models)
     out = Path(out_dir) / folder.name
@@ -194,6 +219,7 @@ def regenerate(
     processes: bool = True,
     progress: bool = True,
     db_format: str = "netcdf",
+    reduction: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Regenerate every campaign's models and database on dask; returns a JSON-able summary.
 
@@ -201,7 +227,11 @@ def regenerate(
     processes unless ``processes=False``), a scheduler address (``tcp://host:8786``) or a
     ``distributed.Client``. Writes ``OUT/<campaign>/{database.nc, model_<R>.json}`` and
     ``OUT/regeneration.json``. ``db_format``: netcdf (database.nc) or zarr (database.zarr).
+    ``reduction``: reduction settings (a campaign ``[reduction]`` table, e.g. wall corrections
+    switched on) for the re-reduction from raw samples; ``reducer(folder)`` replaces it all.
     """
+    if reduction and reducer:
+        raise BadInput("regenerate: give reduction settings or a reducer, not both")
     if db_format not in ("netcdf", "zarr"):
         raise BadInput(f"regenerate: database format {db_format!r}, expected netcdf or zarr")
     from distributed import Client, LocalCluster, as_completed
@@ -245,6 +275,7 @@ def regenerate(
                 level,
                 reducer,
                 db_format,
+                dict(reduction) if reduction else None,
                 key=f"regenerate-{f.name}-{time.time_ns()}",
                 pure=False,
             )
