@@ -223,3 +223,14 @@ def test_a_truth_sparse_in_physical_units_is_found_over_an_off_centre_range():
         model = fit_mof(df, "Cn", ["beta", "de"], max_order=3)
         hits += {str(t) for t in model.terms} == {"1", "beta^3", "de^2"}
     assert hits >= 9
+
+
+def test_degenerate_data_give_the_constant_model():
+    rng = np.random.default_rng(15)
+    flat = pd.DataFrame({"alpha": rng.uniform(0, 10, 30), "CL": np.full(30, 0.5)})
+    two = pd.DataFrame({"alpha": [1.0, 2.0], "CL": [0.1, 0.2]})
+    for df in (flat, two):
+        assert [str(t) for t in fit_mof(df, "CL", ["alpha"], max_order=3).terms] == ["1"]
+    from tunnelsid.model import fit_stepwise
+
+    assert [str(t) for t in fit_stepwise(flat, "CL", factors=["alpha"]).terms] == ["1"]

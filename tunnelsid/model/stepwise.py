@@ -56,7 +56,8 @@ def stepwise_path(
         rss = float(r @ r)
         p = len(model)
         dof = n - p - 1
-        if dof > 0:
+        exact = rss <= 1e-26 * max(float(z @ z), 1e-300)  # nothing left to explain
+        if dof > 0 and not exact:
             d2 = np.einsum("ij,ij->j", W, W)
             ok = (d2 > (COLLINEAR_TOL * norms) ** 2) & (norms > 0)
             ok[model] = False

@@ -796,6 +796,7 @@ def refine_physical(
     allowed: Sequence[int],
     tol: float = COLLINEAR_TOL,
     max_moves: int = 200,
+    max_terms: int | None = None,
 ) -> tuple[list[int], list[dict[str, Any]]]:
     """Local search on PSE = rss/N + threshold p/N over physical terms, from ``cols``.
 
@@ -834,7 +835,8 @@ def refine_physical(
 
     for _ in range(max_moves):
         j, gain, rss = best_addition(cols)
-        if j is not None and gain > threshold:
+        room = max_terms is None or len(cols) < max_terms
+        if j is not None and gain > threshold and room:
             cols.append(j)
             moves.append({"add": j, "rss_change": -gain})
             continue
@@ -969,12 +971,14 @@ def select_terms(
         if refine:
             Bz = np.column_stack([Bp, z])
             every = list(range(M))
-            kept, moves = refine_physical(Bz, kept, z, keep, threshold, every)
+            kept, moves = refine_physical(Bz, kept, z, keep, threshold, every, max_terms=limit)
             # a second start: the greedy path over the physical monomials themselves
             p_order, p_rss, _ = forward_path(Bz, forced, limit)
             p_pse = np.asarray(p_rss) + threshold * np.arange(1, len(p_order) + 1)
             p_best = first + int(np.argmin(p_pse[first:]))
-            alt, alt_moves = refine_physical(Bz, p_order[: p_best + 1], z, keep, threshold, every)
+            alt, alt_moves = refine_physical(
+                Bz, p_order[: p_best + 1], z, keep, threshold, every, max_terms=limit
+            )
 
             def score(cols: list[int]) -> tuple[float, int]:
                 return subset_fit(Bp, cols, z)[2] + threshold * len(cols), len(cols)
