@@ -69,7 +69,10 @@ class SimRig(BaseRig):
 
     def _plc_status(self) -> dict[str, Any]:
         st = self.tunnel.status()
-        st["fault_text"] = {k: FAULTS[k] for k in st["faults"]}
+        st["fault_text"] = {
+            k + "".join(f" {p}={v}" for p, v in params.items()): FAULTS[k]
+            for k, params in st["faults"].items()
+        }
         return st
 
     def inject(self, name: str, **params: Any) -> None:

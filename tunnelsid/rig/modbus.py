@@ -139,11 +139,22 @@ class ModbusRig(BaseRig):
         )
 
     def connect(self) -> None:
-        if self.client is None:
-            self.client = self._make_client()
-        if not self.client.connect():
+        """Connect, with ``retries`` more tries and a doubling backoff."""
+        delay = self.backoff
+        for attempt in range(self.retries + 1):
+            if self.client is None:
+                self.client = self._make_client()
+            if self.client.connect():
+                return
             self.client.close()
-            raise RigFault(f"cannot connect to the rig at {self.where} (nothing listening?)")
+            self.client = None
+            if attempt < self.retries:
+                _time.sleep(delay)
+                delay *= 2
+        raise RigFault(
+            f"cannot connect to the rig at {self.where} after {self.retries + 1} tries "
+            "(nothing listening?)"
+        )
 
     def close(self) -> None:
         if self.client is not None:

@@ -347,6 +347,7 @@ class RigServer:
         self.device_id = int(config.transport["device_id"])
         self.tunnel = tunnel if tunnel is not None else SimTunnel(config, truth=truth)
         self.plc = TunnelPLC(self.tunnel)
+        self.tunnel.fault_listeners.append(self._faults_changed)
         self._server = None
         self._stopping: asyncio.Event | None = None
         self.loop: asyncio.AbstractEventLoop | None = None
@@ -390,13 +391,7 @@ class RigServer:
         self.ready.set()
         try:
             while not self._stopping.is_set():
-                dropped = "drop_connection" in self.tunnel.faults
-                async with self._switch:
-                    if dropped and self._server is not None:
-                        await self._halt()
-                    elif not dropped and self._server is None:
-                        await self._start()
-                        self.restarts += 1
+                await self._follow_faults()
                 with self.tunnel.lock:
                     self.plc.drain()
                 try:
@@ -405,6 +400,29 @@ class RigServer:
                     pass
         finally:
             await self._halt()
+
+    async def _follow_faults(self) -> None:
+        """Listen or not, as the drop_connection fault says."""
+        dropped = "drop_connection" in self.tunnel.faults
+        async with self._switch:
+            if dropped and self._server is not None:
+                await self._halt()
+            elif not dropped and self._server is None:
+                await self._start()
+                self.restarts += 1
+
+    def _faults_changed(self, faults) -> None:
+        """Called by the tunnel on inject/clear: apply a drop or a restore before returning,
+        so a client connecting right after ``clear()`` finds the server listening."""
+        loop = self.loop
+        if loop is None or not loop.is_running() or self._switch is None:
+            return
+        try:
+            if asyncio.get_running_loop() is loop:
+                return  # called from the server itself: the loop applies it on its next turn
+        except RuntimeError:
+            pass
+        asyncio.run_coroutine_threadsafe(self._follow_faults(), loop).result(timeout=10)
 
     async def restart_async(self) -> None:
         async with self._switch:

@@ -235,8 +235,10 @@ class SimTunnel:
         self.relays = [_Relay(e) for e in cfg.effects if e["kind"] == "hysteresis"]
         self.lag_x = [0.0] * len(self.lags)
         self.relay_on = [0.0] * len(self.relays)
-        # faults
+        # faults; listeners are called with the fault names after every change (a server
+        # drops or restores its connections at once)
         self.faults: dict[str, dict[str, Any]] = {}
+        self.fault_listeners: list[Callable[[dict[str, dict[str, Any]]], None]] = []
         for name, params in cfg.faults.items():
             self.inject(name, **params)
         # recorders: samples at fixed times, drained by readers; the first is the rig's
@@ -266,6 +268,11 @@ class SimTunnel:
             if name == "corrupt_frames":
                 params.setdefault("every", 5)
             self.faults[name] = dict(params)
+        self._faults_changed()
+
+    def _faults_changed(self) -> None:
+        for cb in list(self.fault_listeners):
+            cb(dict(self.faults))
 
     def clear(self, name: str | None = None) -> None:
         """Clear one fault, or all of them."""
@@ -275,6 +282,7 @@ class SimTunnel:
                 self.faults.clear()
             else:
                 self.faults.pop(name, None)
+        self._faults_changed()
 
     # ------------------------------------------------------------------ commands
     def command(self, setpoints: Mapping[str, float]) -> None:
