@@ -55,6 +55,10 @@ def test_balance_stream_over_a_pty_at_1khz_with_corrupted_frames():
         d = s.acquire(300)
         assert s.frames_bad >= 20  # every 10th of >= 300 frames
         assert len(d["time"]) == 300 and np.all(np.isfinite(d["bridge_NF"]))
+        assert s.stats()["rate_hz"] == pytest.approx(1000.0, rel=0.01)
+        h.tunnel.inject("corrupt_frames", every=2)
+        with pytest.raises(RigFault, match="corrupted: .* bad frames"):
+            s.acquire(200)
         s.close()
 
 
@@ -80,3 +84,40 @@ def test_modbus_rtu_over_a_pty_pair():
         rig.set({"alpha": -2.0}).wait()
         assert abs(rig.read()["alpha"] + 2.0) < 0.05
         rig.close()
+
+
+def test_rig_serve_on_ptys_for_rtu_and_the_stream():
+    import json
+    import subprocess
+
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "tunnelsid.cli",
+            "rig",
+            "serve",
+            str(RIG),
+            "--rtu-pty",
+            "--stream-pty",
+            "--json",
+            "--duration",
+            "30",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        info = json.loads(proc.stdout.readline())
+        assert info["framer"] == "rtu" and info["rtu_pty"] and info["stream_pty"]
+        s = BalanceStream(info["stream_pty"], timeout=3.0)
+        s.open()
+        assert len(s.acquire(50)["time"]) == 50
+        s.close()
+        rig = open_rig(RIG, kind="modbus-rtu", serial_port=info["rtu_pty"], timeout=1.0)
+        assert abs(rig.read()["alpha"]) < 0.05
+        rig.close()
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)

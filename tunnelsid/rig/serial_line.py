@@ -63,8 +63,12 @@ def parse_frame(line: bytes) -> tuple[float, ...] | None:
 class BalanceStream:
     """Reader of the conditioner's stream (pyserial)."""
 
-    def __init__(self, port: str, baudrate: int = 921600, timeout: float = 1.0) -> None:
+    def __init__(
+        self, port: str, baudrate: int = 921600, timeout: float = 1.0, max_bad: float = 0.2
+    ) -> None:
         self.port = port
+        self.max_bad = float(max_bad)
+        self.rate = float("nan")
         self.baudrate = int(baudrate)
         self.timeout = float(timeout)
         self.serial = None
@@ -152,18 +156,31 @@ class BalanceStream:
                 )
         return np.asarray(got[:n], dtype=float)
 
-    def stats(self) -> dict[str, int]:
+    def stats(self) -> dict[str, float]:
+        """Counts since opening, and ``rate_hz``: the instrument's frame rate over the last
+        acquisition (sequence numbers over time stamps, so bad frames do not lower it)."""
         return {
             "frames_ok": self.frames_ok,
             "frames_bad": self.frames_bad,
             "garbage_bytes": self.garbage_bytes,
             "dropped": self.dropped,
+            "rate_hz": self.rate,
         }
 
     def acquire(self, n: int) -> dict[str, np.ndarray]:
+        """``n`` fresh frames; RigFault when more than ``max_bad`` of them were corrupted."""
         self.flush()
-        d0 = self.dropped
+        d0, b0 = self.dropped, self.frames_bad
         arr = self.read_frames(n)
+        bad = self.frames_bad - b0
+        if bad > self.max_bad * n:
+            raise RigFault(
+                f"the balance stream at {self.port} is corrupted: {bad} bad frames (checksum or "
+                f"framing) for {n} good ones, more than {self.max_bad:.0%}"
+            )
+        seq, t = arr[:, 0], arr[:, 1]
+        span = t[-1] - t[0] if len(t) > 1 else 0.0
+        self.rate = (seq[-1] - seq[0]) / span if span > 0 else float("nan")
         out = {name: arr[:, j] for j, name in enumerate(FIELDS) if name != "seq"}
         out["_dropped"] = self.dropped - d0
         return out
