@@ -295,3 +295,33 @@ def test_unsteady_lag_time_constant_is_identified_from_schroeder_sweeps():
     better = d.add("s1")
     assert better.rms_fit < 1.2 * sigma
     assert better.coefficients[-1] == pytest.approx(-a_lag / b, rel=0.05)
+
+
+@pytest.mark.parametrize("seed", [31, 32, 33])
+def test_coloured_noise_on_dynamic_runs_flags_nothing(seed):
+    """AR(1) noise (rho = 0.9, the turbulence of a dynamic test) under white noise: a lag
+    state or a run offset fits slow noise, so the tests divide F by the residuals'
+    long-run variance ratio (about 16 here) and nothing is flagged."""
+    from scipy.signal import lfilter
+
+    rng = np.random.default_rng(seed)
+    frames = []
+    for run, (alpha0, omega) in enumerate([(4.0, 1.0), (4.0, 2.0), (10.0, 1.0), (10.0, 3.0)]):
+        t = np.arange(0.0, 6.0, 0.02)
+        alpha = alpha0 - 5.0 * np.cos(omega * t)
+        slow = lfilter([1.0], [1.0, -0.9], rng.normal(0, 1, t.size))
+        noise = 2e-3 * slow / slow.std() + rng.normal(0, 8e-4, t.size)
+        frames.append(
+            pd.DataFrame(
+                {
+                    "run": run + 1,
+                    "time": t,
+                    "alpha": alpha,
+                    "alpha_dot": 5.0 * omega * np.sin(omega * t),
+                    "CL": 0.2 + 0.085 * alpha - 1e-3 * alpha**2 + noise,
+                }
+            )
+        )
+    df = pd.concat(frames, ignore_index=True)
+    d = diagnose(df, fit_terms(df, "CL", ["1", "alpha", "alpha^2"]))
+    assert d.at_noise_floor, d.summary()

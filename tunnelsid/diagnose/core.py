@@ -296,6 +296,7 @@ def diagnose(
         noise if noise is not None else math.sqrt(resid_var),
         level,
         sigma_df=searcher.df_pe0 if noise is not None else n - p0,
+        colour=searcher.colour(residuals),
     )
     return Diagnosis(
         response=resp,
@@ -418,13 +419,16 @@ def worst_regions(
     level: float = 0.01,
     max_regions: int = 6,
     sigma_df: int | None = None,
+    colour: float = 1.0,
 ) -> list[dict[str, Any]]:
     """Boxes of the factor space whose rms residual exceeds the noise.
 
     Each factor's range is cut into 1-2-5 bins (and each pair of factors into a grid); a
     box with n_b >= 3 points is flagged when sum(e^2)/sigma^2 > chi2_{n_b} at ``level``
     Bonferroni-corrected over all boxes (with an estimated sigma of ``sigma_df`` degrees of
-    freedom, (sum(e^2)/n_b)/sigma^2 > F_{n_b, sigma_df} instead). Returns the flagged
+    freedom, (sum(e^2)/n_b)/sigma^2 > F_{n_b, sigma_df} instead; ``colour`` > 1, the
+    long-run variance ratio of coloured residuals, divides the degrees of freedom n_b).
+    Returns the flagged
     boxes, worst rms first:
     ``[{"where": {"alpha": [12, 16]}, "rms": ..., "ratio": rms/sigma, "n_points": ...}]``.
     """
@@ -458,10 +462,11 @@ def worst_regions(
     for where, m in boxes:
         nb = int(m.sum())
         ss = float(np.sum(e[m] ** 2))
+        nb_eff = max(nb / colour, 1.0)  # coloured residuals: sum(e^2)/sigma^2 ~ c chi2(n/c)
         if sigma_df:
-            p = float(stats.f.sf(ss / nb / sigma**2, nb, sigma_df)) * len(boxes)
+            p = float(stats.f.sf(ss / nb / sigma**2, nb_eff, sigma_df)) * len(boxes)
         else:
-            p = float(stats.chi2.sf(ss / sigma**2, nb)) * len(boxes)
+            p = float(stats.chi2.sf(ss / sigma**2 / colour, nb_eff)) * len(boxes)
         if p < level:
             r = math.sqrt(ss / nb)
             out.append(

@@ -304,6 +304,8 @@ class Searcher:
         self.n = self.y.size
         self.f_enter = f_enter
         self.min_df_pe = min_df_pe
+        #: runs of time histories (None for point tables): tests allow for coloured residuals
+        self.slices = derived.run_slices(frame)
         self._cols: dict[Term, np.ndarray] = {}
         self._groups: dict[tuple[str, ...], tuple[tuple[str, ...], np.ndarray]] = {}
         X0 = self.columns(self.base)
@@ -408,6 +410,8 @@ class Searcher:
                 den = max(den, (rss - red) / max(n - p - q, 1))
                 pool = max(len(family.groups) - len(chosen), 1)
                 f_crit = max(f_crit, float(stats.f.isf(0.05 / pool, q, max(n - p - q, 1))))
+            if self.slices is not None:
+                den *= self.colour(r - Zq @ (Zq.T @ r))
             if new_pse >= pse or den <= 0 or (red / q) / den < f_crit:
                 break
             chosen.append(g)
@@ -429,9 +433,44 @@ class Searcher:
         return result
 
     def _rss(self, extra: Sequence[Term]) -> float:
-        Qb, _ = _orth(self.columns(list(self.base) + list(extra)))
-        r = self.y - Qb @ (Qb.T @ self.y)
+        r = self._resid(extra)
         return float(r @ r)
+
+    def _resid(self, extra: Sequence[Term]) -> np.ndarray:
+        Qb, _ = _orth(self.columns(list(self.base) + list(extra)))
+        return self.y - Qb @ (Qb.T @ self.y)
+
+    def colour(self, e: np.ndarray) -> float:
+        """Variance inflation of a regression on smooth regressors by coloured residuals.
+
+        For time histories: the ratio of the long-run variance of the residuals ``e`` to
+        their variance, the larger of the AR(1) value (1 + rho) / (1 - rho) (rho the lag-1
+        autocorrelation within runs) and the batch-means value B var(batch means) / var(e)
+        over batches of B = run length / 10 samples (which also sees slow noise under fast
+        white noise). F statistics are divided by it. 1 for point tables.
+        """
+        if self.slices is None:
+            return 1.0
+        num = sum(float(e[s][1:] @ e[s][:-1]) for s in self.slices)
+        den = sum(float(e[s] @ e[s]) for s in self.slices)
+        if den <= 0:
+            return 1.0
+        rho = min(max(num / den, 0.0), 0.999)
+        c_ar = (1.0 + rho) / (1.0 - rho)
+        means, size = [], []
+        for s in self.slices:
+            B = max(5, len(s) // 10)
+            k = len(s) // B
+            if k >= 2:
+                means.append(e[s][: k * B].reshape(k, B).mean(axis=1))
+                size.append(B)
+        if not means:
+            return c_ar
+        c_bm = sum(B * float(m @ m) for B, m in zip(size, means, strict=True)) / sum(
+            m.size for m in means
+        )
+        c_bm /= den / sum(len(s) for s in self.slices)
+        return float(min(max(c_ar, c_bm, 1.0), 2000.0))
 
     def _polish_lags(self, chosen: list[tuple[Term, ...]]) -> list[tuple[Term, ...]]:
         """Move each lag state's time constant to its best place given the other groups,
@@ -606,7 +645,8 @@ class Searcher:
             den = rss1 / df_den
         if den <= 0:
             return 0.0
-        return float(stats.f.sf((red / q) / den, q, df_den))
+        c = self.colour(rb - Zq @ (Zq.T @ rb))
+        return float(stats.f.sf((red / q) / den / c, q, df_den))
 
     def test(self, family: Family, terms: list[Term], rss: float, q: int) -> Result:
         """Partial F of ``terms`` added to the model, against pure error where possible."""
@@ -619,6 +659,8 @@ class Searcher:
             df_den = n - self.p0 - q
             den, kind, noise = (rss / df_den if df_den > 0 else np.nan), "residual", None
         num = max(self.rss0 - rss, 0.0) / max(q, 1)
+        if self.slices is not None:
+            num /= self.colour(self._resid(terms))
         F = num / den if den and np.isfinite(den) and den > 0 else np.inf
         p = float(stats.f.sf(F, q, df_den)) if np.isfinite(F) and df_den > 0 else 0.0
         knot, knot_var = None, None
