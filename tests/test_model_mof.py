@@ -234,3 +234,23 @@ def test_degenerate_data_give_the_constant_model():
     from tunnelsid.model import fit_stepwise
 
     assert [str(t) for t in fit_stepwise(flat, "CL", factors=["alpha"]).terms] == ["1"]
+
+
+def test_bonferroni_bound_keeps_weak_true_terms_that_5sigma_loses_without_aics_noise_terms():
+    # noise 0.012: the weakest true term (alpha*de) has t ~ 5. Morelli's 25 sigma^2 bound
+    # needs t > 7 and drops it; sigma_max^2 = sigma^2 (AIC, t > 1.4) lets noise terms in;
+    # the Bonferroni bound (t > ~3.3 over 19 candidates) keeps the true ones only.
+    outcome = {rule: [0, 0, 0] for rule in ("bonferroni", "5sigma", "sigma")}
+    for seed in range(20):
+        rng = np.random.default_rng(seed)
+        df = _design(rng, 150)
+        df["CL"] = _truth(df) + rng.normal(0, 0.012, len(df))
+        for rule, tally in outcome.items():
+            model = fit_mof(df, "CL", ["alpha", "beta", "de"], max_order=3, noise_bound=rule)
+            missed, spurious = _recovery(model, TRUTH)
+            tally[0] += missed == 0 and spurious <= 1
+            tally[1] += missed > 0
+            tally[2] += spurious
+    assert outcome["bonferroni"][0] >= 18
+    assert outcome["5sigma"][1] >= 15  # a true term lost in most fits
+    assert outcome["sigma"][2] >= 20  # more than one noise term per fit on average
