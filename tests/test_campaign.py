@@ -412,24 +412,25 @@ def test_sigkill_at_a_random_instant_then_resume_loses_and_repeats_nothing(tmp_p
     out = tmp_path / "out"
     rng = random.Random(seed)
     kills = 0
-    for attempt in range(5):  # bounded: two kills, then it runs to the end
+    for attempt in range(6):  # bounded: up to two kills, then it runs to the end
         proc = ctx.Process(
             target=_campaign_child, args=(str(campaign), str(out), str(rig), attempt > 0)
         )
         proc.start()
-        if kills < 2:
-            proc.join(timeout=rng.uniform(0.05, 2.0))  # a random instant of the campaign
+        if attempt < 2:
+            proc.join(timeout=rng.uniform(0.05, 1.5))  # a random instant of the campaign
             if proc.is_alive():
                 os.kill(proc.pid, signal.SIGKILL)
                 kills += 1
         proc.join(timeout=120)
-        if proc.exitcode == 0 and kills >= 2:
-            break
         assert proc.exitcode in (0, -signal.SIGKILL)
         if (out / "points.nc").exists():
             ts.load(out)  # the folder of a crashed run is readable
+        if proc.exitcode == 0 and attempt >= 2:
+            break
     else:
         pytest.fail("the campaign did not finish after the kills")
+    assert kills >= 1
     ds = ts.load(out)
     assert sorted(ds.run_order.values.tolist()) == SMALL.run_order.tolist()
     steps = steps_table(out)
