@@ -4,7 +4,7 @@
    and the extrapolation flag) against plain numpy evaluation of the same polynomial on the
    same meshgrid (target: values-only at most 1.2x the numpy time).
 2. Streaming the same grid into netCDF block by block (write_database) against the
-   in-memory build.
+   in-memory build; a 10^7-cell grid streamed with its peak memory.
 3. Regeneration of several campaigns with 1 and 2 dask worker processes (LocalCluster).
 
     python benchmarks/bench_database.py [--cells 4000000] [--campaigns 4]
@@ -91,6 +91,35 @@ def bench_grid(cells: int) -> None:
     print(f"  max |database - numpy|      {err:.2e}")
 
 
+def bench_stream(cells: int) -> None:
+    """A grid larger than comfortable in memory, streamed to netCDF: time and peak memory."""
+    import tracemalloc
+
+    df = synthetic()
+    model = fit_terms(df, "Cm", polynomial_terms(["alpha", "beta", "de"], 3))
+    side = round(cells ** (1 / 3))
+    grid = {
+        "grid": {
+            n: {"start": lo, "stop": hi, "num": side}
+            for n, lo, hi in (("alpha", -4, 20), ("beta", -10, 10), ("de", -10, 10))
+        },
+        "evaluation": {"chunk_cells": 250_000},
+    }
+    n = side**3
+    full = n * 8 * 3 + n  # Cm, Cm_lower, Cm_upper (float64) + extrapolated (int8)
+    with tempfile.TemporaryDirectory() as d:
+        tracemalloc.start()
+        t0 = time.perf_counter()
+        path = write_database([model], grid, Path(d) / "big.nc", support=df)
+        t = time.perf_counter() - t0
+        _, peak = tracemalloc.get_traced_memory()
+        tracemalloc.stop()
+        size = path.stat().st_size
+    print(f"streamed build of {n:,} cells to netCDF (bounds, convex-hull flag)")
+    print(f"  {t:7.2f} s  ({n / t / 1e6:.1f} Mcells/s), file {size / 1e6:.0f} MB")
+    print(f"  peak traced memory {peak / 1e6:.0f} MB = {peak / full:.3f} x the in-memory database")
+
+
 def _warm_up() -> None:
     import tunnelsid.database.build  # noqa: F401
     import tunnelsid.model  # noqa: F401
@@ -150,8 +179,10 @@ def main() -> None:
     p.add_argument("--cells", type=int, default=4_000_000)
     p.add_argument("--campaigns", type=int, default=4)
     p.add_argument("--regen-cells", type=int, default=1_000_000)
+    p.add_argument("--stream-cells", type=int, default=10_000_000)
     args = p.parse_args()
     bench_grid(args.cells)
+    bench_stream(args.stream_cells)
     bench_regeneration(args.campaigns, args.regen_cells)
 
 

@@ -821,7 +821,11 @@ def _stream_netcdf(plan: DatabasePlan, path: Path, progress) -> None:
 
     grid = plan.grid
     vattrs = plan.variable_attrs()
-    chunks = grid.storage_chunks()
+    blocks = grid.blocks()
+    # HDF5 chunks: the [grid.<dim>] chunk lengths if given, else the evaluation block shape,
+    # so that every block write fills whole chunks (no read-modify-write of a huge chunk)
+    block_shape = tuple(s.stop - s.start for s in blocks[0])
+    chunks = tuple(d.chunk or b for d, b in zip(grid.dims, block_shape, strict=True))
     total, done = grid.n_cells, 0
     xr_lock = _netcdf_lock()
 
@@ -851,7 +855,7 @@ def _stream_netcdf(plan: DatabasePlan, path: Path, progress) -> None:
                     v = nc.createVariable(name, dtype, grid.names, chunksizes=chunks)
                     v.setncatts({k: _nc_attr(a) for k, a in vattrs[name].items()})
                 nc.setncatts({k: _nc_attr(a) for k, a in plan.attrs.items()})
-            for block in grid.blocks():
+            for block in blocks:
                 values = plan.evaluate_block(block)  # numerics outside the lock
                 with lock:
                     for name, arr in values.items():

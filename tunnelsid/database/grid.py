@@ -25,7 +25,7 @@ reference geometry the dimensional exports (JSBSim) scale by::
     c = 0.17                     # mean aerodynamic chord, m
 
     [evaluation]                 # optional
-    chunk_cells = 1000000        # cells evaluated at a time (memory bound of the build)
+    chunk_cells = 250000         # cells evaluated at a time (memory ~ 16 bytes x terms each)
 
 Rate inputs (``p_hat``, ``q_hat``, ``r_hat``) that are neither breakpoints nor fixed are
 tabulated as derivatives (damping tables), see :mod:`tunnelsid.database.build`.
@@ -46,7 +46,7 @@ import numpy as np
 from .. import data as tsdata
 from ..errors import BadInput
 
-DEFAULT_CHUNK_CELLS = 1_000_000
+DEFAULT_CHUNK_CELLS = 250_000
 
 
 @dataclass(frozen=True)
