@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from scipy import linalg, stats
+from scipy import stats
 
 from .. import data as tsdata
 from ..errors import BadInput
@@ -406,9 +406,9 @@ def fit_terms(
     """
     frame, mask, terms, X, y = prepare(data, response, terms, exclude_nonfinite=exclude_nonfinite)
     Q, R = _qr_checked(X, terms)
-    theta = linalg.solve_triangular(R, Q.T @ y)
+    theta = np.linalg.solve(R, Q.T @ y)
     p = X.shape[1]
-    Rinv = linalg.solve_triangular(R, np.eye(p))
+    Rinv = np.linalg.solve(R, np.eye(p))
     xtx_inv = Rinv @ Rinv.T
     return assemble(
         frame,

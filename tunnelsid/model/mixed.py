@@ -17,7 +17,6 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
-from scipy import linalg
 
 from ..errors import BadInput
 from ..terms import Term, parse_term
@@ -85,11 +84,11 @@ def fit_mixed(
     if S.shape != (q, q):
         raise BadInput(f"mixed estimation: prior_cov must be ({q}, {q})")
     try:
-        Lc = linalg.cholesky(S, lower=True)
-    except linalg.LinAlgError:
+        Lc = np.linalg.cholesky(S)
+    except np.linalg.LinAlgError:
         raise BadInput("mixed estimation: prior_cov is not positive definite") from None
     Q, R = np.linalg.qr(X)
-    Rinv = linalg.solve_triangular(R, np.eye(p))
+    Rinv = np.linalg.solve(R, np.eye(p))
     xtx_inv = Rinv @ Rinv.T
     if sigma2 is None:
         if n <= p:
@@ -100,13 +99,13 @@ def fit_mixed(
     if not np.isfinite(sigma2) or sigma2 <= 0:
         raise BadInput(f"mixed estimation: sigma^2 {sigma2} must be positive")
     s = np.sqrt(sigma2)
-    Aw = linalg.solve_triangular(Lc, A, lower=True)  # Sigma^-1/2 A
-    dw = linalg.solve_triangular(Lc, d, lower=True)
+    Aw = np.linalg.solve(Lc, A)  # Sigma^-1/2 A
+    dw = np.linalg.solve(Lc, d)
     stacked = np.vstack([X / s, Aw])
     rhs = np.concatenate([y / s, dw])
     Qs, Rs = np.linalg.qr(stacked)
-    theta = linalg.solve_triangular(Rs, Qs.T @ rhs)
-    Rsi = linalg.solve_triangular(Rs, np.eye(p))
+    theta = np.linalg.solve(Rs, Qs.T @ rhs)
+    Rsi = np.linalg.solve(Rs, np.eye(p))
     cov = Rsi @ Rsi.T
     model = assemble(
         frame, mask, response, terms, X, y, theta, xtx_inv, Q, method="mixed", covariance=cov, R=R

@@ -19,7 +19,6 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
-from scipy import linalg
 
 #: Externally studentised residuals beyond this are reported as outliers (sigma units).
 OUTLIER_SIGMA = 3.0
@@ -138,7 +137,7 @@ def collinearity(
         norm = np.linalg.norm(R22, axis=0)
         d = np.abs(np.diag(R22))
         if np.all(d > 1e-12 * np.where(norm > 0, norm, 1.0)):
-            Rinv = linalg.solve_triangular(R22, np.eye(R22.shape[0]))
+            Rinv = np.linalg.solve(R22, np.eye(R22.shape[0]))
             diag = np.einsum("ij,ij->i", Rinv, Rinv) * norm**2
             for j, v in zip(others, diag, strict=True):
                 vif[j] = float(v)

@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from scipy import linalg, stats
+from scipy import stats
 
 from ..errors import BadInput
 from ..terms import Factor, Term, column_getter, parse_terms, polynomial_terms
@@ -490,7 +490,7 @@ class SufficientStatistics:
             self._acc += A.T @ A
         else:
             stacked = np.vstack([self._acc, A])
-            self._acc = linalg.qr(stacked, mode="r", check_finite=False)[0][: A.shape[1]]
+            self._acc = np.linalg.qr(stacked, mode="r")[: A.shape[1]]
             if self._acc.shape[0] < A.shape[1]:
                 pad = np.zeros((A.shape[1] - self._acc.shape[0], A.shape[1]))
                 self._acc = np.vstack([self._acc, pad])
@@ -541,7 +541,7 @@ class SufficientStatistics:
             self._acc += other._acc
         else:
             m = self._acc.shape[1]
-            self._acc = linalg.qr(np.vstack([self._acc, other._acc]), mode="r")[0][:m]
+            self._acc = np.linalg.qr(np.vstack([self._acc, other._acc]), mode="r")[:m]
         self.n += other.n
         self.sum_z += other.sum_z
         self.lo = np.minimum(self.lo, other.lo)
@@ -754,8 +754,8 @@ def subset_fit(
     scale = np.where(scale > 0, scale, 1.0)
     Q, R = np.linalg.qr(X / scale)
     qz = Q.T @ z
-    theta = linalg.solve_triangular(R, qz) / scale
-    Rinv = linalg.solve_triangular(R, np.eye(R.shape[0]))
+    theta = np.linalg.solve(R, qz) / scale
+    Rinv = np.linalg.solve(R, np.eye(R.shape[0]))
     cov = (Rinv @ Rinv.T) / np.outer(scale, scale)
     rss = float(max(z @ z - qz @ qz, 0.0))
     return theta, cov, rss
