@@ -194,6 +194,64 @@ def continuous_d_optimum(
     return ContinuousOptimum(points[keep], w, logdet, float(np.exp(max(eps, 0.0)) - 1.0))
 
 
+def polish_support(
+    model: CodedModel, space: FactorSpace, opt: ContinuousOptimum, max_iter: int = 150
+) -> ContinuousOptimum:
+    """Move the support points and weights of a continuous design to raise ln det M.
+
+    Maximises ln det sum_i w_i f(u_i) f(u_i)' over the continuous coordinates of the support
+    (inside the box; discrete factors stay on their levels) and the weights (w = softmax(z))
+    by L-BFGS-B with the gradients d lndet / dz_i = w_i (d_i - p) and
+    d lndet / du_i = 2 w_i J_i' M^-1 f_i (J_i = df/du by central differences).
+    Only for regions without constraints (a moved point must stay feasible).
+    """
+    cont = [j for j, f in enumerate(space.factors) if not f.is_discrete]
+    if space.constraints or not cont:
+        return opt
+    order = np.argsort(opt.weights)[::-1][: 3 * model.p]  # the points that carry the weight
+    keep = order[opt.weights[order] > 1e-4]
+    U0, w0 = opt.support[keep], opt.weights[keep] / opt.weights[keep].sum()
+    m, kc, p = len(U0), len(cont), model.p
+    h = 1e-6
+
+    def unpack(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        U = U0.copy()
+        U[:, cont] = x[: m * kc].reshape(m, kc)
+        z = x[m * kc :]
+        w = np.exp(z - z.max())
+        return U, w / w.sum()
+
+    def objective(x: np.ndarray) -> tuple[float, np.ndarray]:
+        U, w = unpack(x)
+        F = model(U)
+        M = (F * w[:, None]).T @ F
+        sign, ld = np.linalg.slogdet(M)
+        if sign <= 0:
+            return 1e10, np.zeros_like(x)
+        Minv = np.linalg.inv(M)
+        G = F @ Minv  # rows M^-1 f_i
+        d = np.sum(G * F, axis=1)
+        gu = np.zeros((m, kc))
+        for c, j in enumerate(cont):
+            Up, Um = U.copy(), U.copy()
+            Up[:, j] += h
+            Um[:, j] -= h
+            J = (model(Up) - model(Um)) / (2 * h)
+            gu[:, c] = 2 * w * np.sum(J * G, axis=1)
+        gz = w * (d - p)
+        return -float(ld), -np.concatenate([gu.ravel(), gz])
+
+    x0 = np.concatenate([U0[:, cont].ravel(), np.log(w0)])
+    bounds = [(-1.0, 1.0)] * (m * kc) + [(None, None)] * m
+    res = optimize.minimize(
+        objective, x0, jac=True, method="L-BFGS-B", bounds=bounds, options={"maxiter": max_iter}
+    )
+    if not np.isfinite(res.fun) or -res.fun <= opt.logdet:
+        return opt
+    U, w = unpack(res.x)
+    return ContinuousOptimum(U, w, -float(res.fun), opt.gap)
+
+
 def d_optimum(
     model: CodedModel,
     space: FactorSpace,
@@ -241,6 +299,14 @@ def d_optimum(
         U = np.vstack([opt.support, new])
         w0 = np.r_[0.9 * opt.weights, np.full(len(new), 0.1 / len(new))]
         opt = continuous_d_optimum(model(U), U, w0=w0, tol=tol)
+        if r == rounds - 1 or dmax <= p * (1 + 3e-3):
+            # near the end: move the support off the candidate points, then re-weight over
+            # the moved and the old points together so the weights are optimal again
+            moved = polish_support(model, space, opt)
+            if moved is not opt:
+                U = np.vstack([moved.support, opt.support])
+                w0 = np.r_[0.5 * moved.weights, 0.5 * opt.weights]
+                opt = continuous_d_optimum(model(U), U, w0=w0, tol=tol)
     return opt
 
 
@@ -252,13 +318,17 @@ def logdet_normalised(F: np.ndarray) -> float:
 
 
 def max_prediction_variance(
-    model: CodedModel, space: FactorSpace, XtX_inv: np.ndarray, search: np.ndarray
+    model: CodedModel,
+    space: FactorSpace,
+    XtX_inv: np.ndarray,
+    search: np.ndarray,
+    n_starts: int = 10,
 ) -> tuple[float, np.ndarray]:
     """max over the region of f(u)'(X'X)^-1 f(u), searched on ``search`` then polished.
 
-    The best few search points are refined by a bounded quasi-Newton search over the
-    continuous factors (discrete ones held at their level); a refined point counts only if it
-    is inside every constraint.
+    The best ``n_starts`` distinct search points are refined by a bounded quasi-Newton search
+    over the continuous factors (discrete ones held at their level); a refined point counts
+    only if it is inside every constraint.
     """
     F = model(search)
     v = np.einsum("ij,jk,ik->i", F, XtX_inv, F)
@@ -267,7 +337,13 @@ def max_prediction_variance(
     cont = [j for j, f in enumerate(space.factors) if not f.is_discrete]
     if not cont:
         return best, where
-    for i in order[:8]:
+    starts: list[int] = []
+    for i in order:  # the best few search points at least 0.25 apart (distinct local maxima)
+        if all(np.max(np.abs(search[i] - search[j])) > 0.25 for j in starts):
+            starts.append(int(i))
+        if len(starts) == n_starts:
+            break
+    for i in starts:
         u0 = search[i].copy()
 
         def neg(x, u0=u0):
