@@ -161,6 +161,8 @@ def test_mof_bad_input_is_one_line():
         fit_mof(df, "CL", ["gamma"])
     m = fit_mof(df, "CL", ["alpha"], exclude_nonfinite=True, max_order=1)
     assert m.n_points == 3 and m.info["n_excluded"] == 1
+    with pytest.raises(BadInput, match="'CL' is not numeric"):
+        fit_mof(df.assign(CL=["a", "b", "c", "d"]), "CL", ["alpha"], exclude_nonfinite=True)
 
 
 def test_expansion_of_the_orthogonal_function_model_to_physical_terms_is_exact():

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pandas as pd
 from scipy import stats
 
 from .. import data as tsdata
@@ -320,6 +321,12 @@ def finite_rows(
     missing = [c for c in columns if c not in df.columns]
     if missing:
         raise BadInput(f"data has no column {missing[0]!r}")
+    for c in columns:
+        if not (pd.api.types.is_numeric_dtype(df[c]) or pd.api.types.is_bool_dtype(df[c])):
+            try:
+                df[c].to_numpy(dtype=float)
+            except (TypeError, ValueError):
+                raise BadInput(f"column {c!r} is not numeric (e.g. {df[c].iloc[0]!r})") from None
     values = df[list(columns)].to_numpy(dtype=float)
     ok = np.all(np.isfinite(values), axis=1)
     if not ok.all() and not exclude_nonfinite:
