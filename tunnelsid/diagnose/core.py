@@ -151,9 +151,16 @@ class Diagnosis:
         """The model refit with the suggestion's terms added; its history holds this model."""
         s = self.suggestion(key)
         new = [t for t in s.terms if t not in self.model.terms]
-        return refit_with(
+        model = refit_with(
             self.frame, self.model, new, label=label or f"+ {s.id}: {s.effect}", source=s.id
         )
+        # the base version's noise and lack of fit as this diagnosis measured them (its
+        # replicate groups also separate the sweep directions)
+        if self.lack_of_fit is not None:
+            model.history[-1]["lack_of_fit_p"] = _f(self.lack_of_fit["p"])
+        if self.noise_sigma is not None:
+            model.history[-1]["noise_sigma"] = _f(self.noise_sigma)
+        return model
 
     # -- output --------------------------------------------------------------------------
     def to_json(self) -> dict[str, Any]:

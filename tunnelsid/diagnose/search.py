@@ -330,9 +330,13 @@ class Searcher:
         return out
 
     def groups_for(self, variables: Sequence[str]) -> tuple[tuple[str, ...], np.ndarray]:
+        """Replicate groups: the design factors of ``variables`` (tunnelsid.data), and the
+        sweep direction when the data records one (points approached from opposite sides
+        are different test conditions, so hysteresis is lack of fit, not noise)."""
         key = tuple(dict.fromkeys(variables))
         if key not in self._groups:
-            gv = tuple(tsdata.design_factors(self.frame, list(key)))
+            extra = ["sweep"] if "sweep" in self.frame.columns else []
+            gv = tuple(tsdata.design_factors(self.frame, list(key) + extra))
             labels = tsdata.replicate_groups(self.frame, gv) if gv else np.arange(self.n)
             self._groups[key] = (gv, labels)
         return self._groups[key]

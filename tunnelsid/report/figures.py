@@ -187,9 +187,23 @@ def model_slice(
     values, which default to the medians)."""
     variables = list(model.variables)
     fixed = dict(fixed or {})
+    levels_of = None
     for v in variables:
-        if v not in fixed and v not in (x, z):
-            fixed[v] = float(np.median(frame[v].to_numpy(dtype=float)))
+        if v in fixed or v in (x, z):
+            continue
+        col = frame[v].to_numpy(dtype=float)
+        levels = np.unique(col)
+        if z is None and levels_of is None and levels.size <= 4:
+            levels_of = (v, levels)  # a curve per level (sweep direction, block, ...)
+            continue
+        # discrete variables sit at their most common level, continuous at the median
+        if levels.size <= 12:
+            values, counts = np.unique(col, return_counts=True)
+            fixed[v] = float(values[np.argmax(counts)])
+        else:
+            fixed[v] = float(np.median(col))
+    if levels_of is not None:
+        return _curves_by_level(model, frame, x, fixed, levels_of, n)
     near = np.ones(len(frame), dtype=bool)
     for v, val in fixed.items():
         if v in frame.columns:
@@ -278,6 +292,54 @@ def model_slice(
         xaxis_title=_label(x),
         yaxis_title=_label(z),
         height=500,
+    )
+    return fig
+
+
+def _curves_by_level(model, frame, x, fixed, levels_of, n):
+    """The model against ``x``, one curve (and its points) per level of a discrete variable."""
+    var, levels = levels_of
+    near = np.ones(len(frame), dtype=bool)
+    for v, val in fixed.items():
+        col = frame[v].to_numpy(dtype=float)
+        near &= np.abs(col - val) <= 0.1 * (float(np.ptp(col)) or 1.0) + 1e-12
+    xs = np.linspace(float(frame[x].min()), float(frame[x].max()), n)
+    fig = go.Figure()
+    palette = ["#1f77b4", "#d62728", "#2ca02c", "#9467bd"]
+    for k, level in enumerate(levels):
+        colr = palette[k % len(palette)]
+        grid = pd.DataFrame(
+            {x: xs, var: np.full(n, level), **{a: np.full(n, b) for a, b in fixed.items()}}
+        )
+        name = _t(f"{var} = {level:g}")
+        fig.add_trace(
+            go.Scatter(
+                x=xs,
+                y=model.predict(grid),
+                mode="lines",
+                name=f"model, {name}",
+                line={"color": colr},
+            )
+        )
+        pts = frame.loc[near & (frame[var].to_numpy(dtype=float) == level)]
+        if model.response in pts.columns and len(pts):
+            fig.add_trace(
+                go.Scatter(
+                    x=pts[x],
+                    y=pts[model.response],
+                    mode="markers",
+                    name=f"measured, {name}",
+                    marker={"size": 6, "color": colr},
+                )
+            )
+    fixed_text = ", ".join(f"{k} = {v:.3g}" for k, v in fixed.items())
+    title = f"{model.response} model by {var}" + (f" at {fixed_text}" if fixed_text else "")
+    fig.update_layout(
+        template=_TEMPLATE,
+        title=_t(title),
+        xaxis_title=_label(x),
+        yaxis_title=_t(model.response),
+        height=460,
     )
     return fig
 
