@@ -117,10 +117,11 @@ def test_sobol_points_respect_constraints_and_the_region_cut():
 
 
 def test_same_seed_same_matrix_other_seed_other_order():
-    s = spec("d-optimal", runs=12, model="quadratic")
+    f = {"alpha": {"range": [-4.0, 20.0]}, "beta": {"range": [-10.0, 10.0]}}
+    s = spec("d-optimal", f, runs=9, model="quadratic")
     a, b = design(s), design(s)
     assert a.matrix.equals(b.matrix)
-    s2 = spec("d-optimal", runs=12, model="quadratic")
+    s2 = spec("d-optimal", f, runs=9, model="quadratic")
     s2["design"]["seed"] = 4
     assert not design(s2).matrix.equals(a.matrix)
 
@@ -153,6 +154,8 @@ def test_optimal_split_plot_moves_the_hard_factor_per_whole_plot_only():
     assert m.whole_plot.nunique() == 4
     assert (m.groupby("whole_plot").flap.nunique() == 1).all()
     assert np.count_nonzero(np.diff(m.whole_plot.to_numpy())) == 3
+    # whole-plot terms 1, flap, flap^2 leave 4 - 3 = 1 df for whole-plot error
+    assert d.figures["whole_plots"] == 4 and d.figures["df_whole_plot_error"] == 1
 
 
 def test_replicates_blocks_and_check_standards_at_block_start_and_end():
@@ -278,7 +281,7 @@ def test_power_grows_with_replicates_and_runs_needed_reaches_the_target():
 def test_matrix_saves_as_csv_and_netcdf(tmp_path):
     from tunnelsid.data import load
 
-    d = design(spec("d-optimal", runs=10, model="quadratic", replicates=1))
+    d = design(spec("ccd", ccd_type="face-centred", replicates=1))
     d.save(tmp_path / "m.csv")
     d.save(tmp_path / "m.nc")
     csv = load(tmp_path / "m.csv")

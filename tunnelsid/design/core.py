@@ -502,6 +502,14 @@ def build(spec: Any) -> Design:
     info["order"] = ordered.info
     figs = compute_figures(model, space, ordered.U, power=power, seed=seed)
     figs["n_check_standard"] = int(ordered.check_standard.sum())
+    if ordered.whole_plot is not None:
+        # split plot: whole-plot terms (only hard-to-change factors, and the constant) are
+        # tested against whole-plot error, which has n_whole_plots - p_whole degrees of freedom
+        htc = set(space.hard_to_change)
+        p_whole = sum(1 for t in terms if set(t.variables) <= htc)
+        n_wp = int(ordered.whole_plot.max())
+        figs["whole_plots"] = n_wp
+        figs["df_whole_plot_error"] = n_wp - p_whole
     where = space.decode(np.asarray(figs["max_variance_at"])[None, :])[0]
     figs["max_variance_at"] = {n: float(x) for n, x in zip(space.names, where, strict=True)}
     if "resolution" in info:
