@@ -866,7 +866,6 @@ def _stream_netcdf(plan: DatabasePlan, path: Path, progress) -> None:
         finally:
             with lock:
                 nc.close()
-        share_permissions(tmp)
 
 
 def _stream_zarr(plan: DatabasePlan, path: Path, progress) -> None:
@@ -901,11 +900,8 @@ def _stream_zarr(plan: DatabasePlan, path: Path, progress) -> None:
 
 
 def share_permissions(path: Path) -> None:
-    """Give a temporary file or folder the umask's usual permissions (mkstemp/mkdtemp make
-    them owner-only)."""
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(path, (0o777 if Path(path).is_dir() else 0o666) & ~umask)
+    """Give a temporary folder the umask's usual permissions (mkdtemp makes it owner-only)."""
+    os.chmod(path, (0o777 if Path(path).is_dir() else 0o666) & ~tsdata.current_umask())
 
 
 class atomic_dir:

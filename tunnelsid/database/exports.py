@@ -20,7 +20,7 @@ import xarray as xr
 
 from .. import data as tsdata
 from ..errors import BadInput
-from .build import atomic_dir, share_permissions
+from .build import atomic_dir
 
 FORMATS = ("netcdf", "zarr", "csv", "daveml", "jsbsim")
 SUFFIXES = {".nc": "netcdf", ".zarr": "zarr", ".csv": "csv", ".dml": "daveml", ".xml": "jsbsim"}
@@ -75,7 +75,6 @@ def export(
         out = _encodable(ds)
         with tsdata.atomic_path(path) as tmp:
             out.to_netcdf(tmp, engine="netcdf4")
-            share_permissions(tmp)
     elif fmt == "zarr":
         out = _encodable(ds)
         for v in out.variables.values():
@@ -87,7 +86,6 @@ def export(
         frame = tidy_frame(ds)
         with tsdata.atomic_path(path) as tmp:
             frame.to_csv(tmp, index=False)
-            share_permissions(tmp)
     elif fmt == "daveml":
         try:
             from .daveml import write_database_daveml

@@ -38,6 +38,7 @@ class TablePrior:
     kind: str
     path: str
     mapping: dict[str, str] = field(default_factory=dict)
+    fixed: dict[str, float] = field(default_factory=dict)
     _impl: Any = field(default=None, repr=False)
 
     @property
@@ -53,7 +54,12 @@ class TablePrior:
         return self._impl(state)
 
     def to_json(self) -> dict[str, Any]:
-        return {"kind": self.kind, "path": self.path, "mapping": dict(self.mapping)}
+        return {
+            "kind": self.kind,
+            "path": self.path,
+            "mapping": dict(self.mapping),
+            "fixed": dict(self.fixed),
+        }
 
 
 class _NetcdfTables:
@@ -94,32 +100,73 @@ class _NetcdfTables:
         return out
 
 
+#: DAVE-ML / AIAA S-119 standard names (and common varIDs) -> tunnel names.
+DAVEML_NAMES = {
+    "angleOfAttack": "alpha",
+    "angleOfSideslip": "beta",
+    "elevatorDeflection": "de",
+    "aileronDeflection": "da",
+    "rudderDeflection": "dr",
+    "el": "de",
+    "ail": "da",
+    "rdr": "dr",
+    "mach": "mach",
+    "machNumber": "mach",
+    "aeroBodyForceCoefficient_X": "CX",
+    "aeroBodyForceCoefficient_Y": "CY",
+    "aeroBodyForceCoefficient_Z": "CZ",
+    "aeroBodyMomentCoefficient_Roll": "Cl",
+    "aeroBodyMomentCoefficient_Pitch": "Cm",
+    "aeroBodyMomentCoefficient_Yaw": "Cn",
+    "aeroStabilityForceCoefficient_Lift": "CL",
+    "aeroStabilityForceCoefficient_Drag": "CD",
+}
+_RAD = {"rad", "radian", "radians"}
+
+
 class _DavemlTables:
-    def __init__(self, path: str, mapping: Mapping[str, str]):
+    """A DAVE-ML model in tunnel names: ``mapping`` tunnel name -> file varID or name, else
+    the standard names in :data:`DAVEML_NAMES`, else the file's own names; ``fixed`` gives
+    file inputs the tunnel data does not have (e.g. true airspeed, zero body rates)."""
+
+    def __init__(self, path: str, mapping: Mapping[str, str], fixed: Mapping[str, float]):
         from .daveml import read_daveml
 
         self.model = read_daveml(path)
-        self.mapping = dict(mapping)
-        self.out_ids = {}
-        for o in self.model.outputs:
-            tunnel = next((t for t, f in self.mapping.items() if self.model.resolve(f) == o), None)
-            self.out_ids[tunnel or self.model.variables[o].name] = o
+        m = self.model
+        by_id = {m.resolve(f): t for t, f in dict(mapping).items()}
+
+        def tunnel(var_id: str) -> str:
+            v = m.variables[var_id]
+            return (
+                by_id.get(var_id)
+                or DAVEML_NAMES.get(v.name)
+                or DAVEML_NAMES.get(var_id)
+                or (var_id if tsdata.units_of(var_id) else v.name)
+            )
+
+        self.fixed = {m.resolve(k): float(v) for k, v in dict(fixed).items()}
+        self.out_ids = {tunnel(o): o for o in m.outputs}
         self.responses = list(self.out_ids)
-        self.in_ids = {}
-        for i in self.model.inputs:
-            tunnel = next((t for t, f in self.mapping.items() if self.model.resolve(f) == i), None)
-            self.in_ids[tunnel or self.model.variables[i].name] = i
+        self.in_ids = {tunnel(i): i for i in m.inputs if i not in self.fixed}
         self.inputs = list(self.in_ids)
+        self.scale = {}
+        for t, i in self.in_ids.items():
+            units = (m.variables[i].units or "").strip().lower()
+            self.scale[t] = np.pi / 180.0 if tsdata.units_of(t) == "deg" and units in _RAD else 1.0
 
     def __call__(self, state: Any) -> dict[str, np.ndarray]:
         get = column_getter(state)
-        given = {}
-        for tunnel, var_id in self.in_ids.items():
+        given: dict[str, Any] = dict(self.fixed)
+        for t, var_id in self.in_ids.items():
             try:
-                given[var_id] = get(tunnel)
+                given[var_id] = get(t) * self.scale[t]
             except BadInput:
                 if self.model.variables[var_id].initial is None:
-                    raise
+                    raise BadInput(
+                        f"prior {self.model.source}: input {var_id!r} needs a {t!r} column"
+                        " or a fixed value"
+                    ) from None
         values = self.model.evaluate(given, outputs=list(self.out_ids.values()))
         return {t: np.asarray(values[i], dtype=float) for t, i in self.out_ids.items()}
 
@@ -169,9 +216,17 @@ class _JsbsimTables:
 
 
 def load_prior(
-    source: str | os.PathLike, *, kind: str | None = None, mapping: Mapping[str, str] | None = None
+    source: str | os.PathLike,
+    *,
+    kind: str | None = None,
+    mapping: Mapping[str, str] | None = None,
+    fixed: Mapping[str, float] | None = None,
 ) -> TablePrior:
-    """A :class:`TablePrior` from a .nc/.zarr database, a .dml DAVE-ML file or a JSBSim .xml."""
+    """A :class:`TablePrior` from a .nc/.zarr database, a .dml DAVE-ML file or a JSBSim .xml.
+
+    ``mapping``: tunnel name -> the file's name (DAVE-ML varID/name, JSBSim property).
+    ``fixed``: values of DAVE-ML inputs the data lacks (file names), e.g. ``{"vt": 500}``.
+    """
     path = Path(source)
     if not path.exists():
         raise BadInput(f"prior {path}: no such file")
@@ -182,12 +237,12 @@ def load_prior(
     if kind == "netcdf":
         impl: Any = _NetcdfTables(str(path))
     elif kind == "daveml":
-        impl = _DavemlTables(str(path), mapping or {})
+        impl = _DavemlTables(str(path), mapping or {}, fixed or {})
     elif kind == "jsbsim":
         impl = _JsbsimTables(str(path), mapping or {})
     else:
         raise BadInput(f"prior {path}: kind {kind!r}, expected netcdf, daveml or jsbsim")
-    return TablePrior(kind, str(path), dict(mapping or {}), impl)
+    return TablePrior(kind, str(path), dict(mapping or {}), dict(fixed or {}), impl)
 
 
 @dataclass
@@ -240,7 +295,9 @@ class IncrementModel:
 
         try:
             p = obj["prior"]
-            prior = load_prior(p["path"], kind=p.get("kind"), mapping=p.get("mapping"))
+            prior = load_prior(
+                p["path"], kind=p.get("kind"), mapping=p.get("mapping"), fixed=p.get("fixed")
+            )
             return cls(str(obj["response"]), prior, Model.from_json(dict(obj["increment"])))
         except KeyError as exc:
             raise BadInput(f"increment model: missing key {exc.args[0]!r}") from None
