@@ -256,3 +256,13 @@ def test_bonferroni_bound_keeps_weak_true_terms_that_5sigma_loses_without_aics_n
     assert outcome["bonferroni"][0] >= 18
     assert outcome["5sigma"][1] >= 15  # a true term lost in most fits
     assert outcome["sigma"][2] >= 20  # more than one noise term per fit on average
+
+
+def test_two_level_factor_gets_its_linear_term_not_an_equal_higher_power():
+    # at two levels de^2 and de are the same function given the constant; the lower order wins
+    rng = np.random.default_rng(16)
+    df = pd.DataFrame({"de": rng.choice([0.0, 10.0], 80), "alpha": rng.uniform(2, 20, 80)})
+    df["Cm"] = 0.01 - 0.01 * df.de + 0.002 * df.alpha * df.de + 0.001 * df.alpha**2
+    df["Cm"] += rng.normal(0, 1e-3, 80)
+    model = fit_mof(df, "Cm", ["alpha", "de"], max_order=4)
+    assert {str(t) for t in model.terms} == {"1", "de", "alpha^2", "alpha*de"}

@@ -738,8 +738,16 @@ def forward_path(
             break
         c = W.T @ z
         gain = np.where(ok, c * c / np.where(ok, d2, 1.0), -1.0)
-        enter(int(np.argmax(gain)))
+        enter(_first_best(gain))
     return order, rss, err
+
+
+def _first_best(gain: np.ndarray, rel: float = 1e-9) -> int:
+    """Index of the largest gain; among gains equal to it within ``rel`` (candidates that are
+    the same function over these data, e.g. s^3 = s at three levels) the first, i.e. the
+    lowest-order candidate."""
+    top = float(np.max(gain))
+    return int(np.flatnonzero(gain >= top - rel * abs(top))[0])
 
 
 def subset_fit(
@@ -753,6 +761,13 @@ def subset_fit(
     scale = np.linalg.norm(X, axis=0)
     scale = np.where(scale > 0, scale, 1.0)
     Q, R = np.linalg.qr(X / scale)
+    if R.shape[0] < R.shape[1] or np.min(np.abs(np.diag(R)), initial=1.0) < COLLINEAR_TOL**2:
+        # a rank-deficient subset (a physical expansion the data cannot separate): minimum-
+        # norm solution; the pruning removes such terms first (their rise in rss is ~0)
+        Xs = X / scale
+        theta_s, *_ = np.linalg.lstsq(Xs, z, rcond=None)
+        e = z - Xs @ theta_s
+        return theta_s / scale, np.linalg.pinv(Xs.T @ Xs) / np.outer(scale, scale), float(e @ e)
     qz = Q.T @ z
     theta = np.linalg.solve(R, qz) / scale
     Rinv = np.linalg.solve(R, np.eye(R.shape[0]))
@@ -830,7 +845,7 @@ def refine_physical(
             return None, 0.0, rss
         c = W.T @ r
         gain = np.where(ok, c * c / np.where(ok, d2, 1.0), -1.0)
-        k = int(np.argmax(gain))
+        k = _first_best(gain)
         return int(allowed[k]), float(gain[k]), rss
 
     for _ in range(max_moves):
@@ -880,7 +895,9 @@ def select_terms(
     refine: bool = True,
 ) -> Selection:
     """MOF: greedy orthogonal-function selection in scaled factors, PSE stop at the global
-    minimum of the path, exact expansion to physical monomials, PSE pruning with refit."""
+    minimum of the path, exact expansion to physical monomials, PSE pruning with refit, then
+    (``refine``) a PSE local search over all physical monomials from that model and from the
+    greedy path over the physical monomials; the lower PSE wins (``search_start``)."""
     basis = ss.basis
     n = ss.n
     M = basis.n_candidates
