@@ -36,6 +36,9 @@ def test_two_level_factorial_is_d_and_g_optimal_for_the_linear_model():
 def test_package_function_and_module_both_build_designs():
     d = ts.design(spec("full-factorial", model="linear"))
     assert len(d.matrix) == 8
+    import tunnelsid.design
+
+    assert len(tunnelsid.design(spec("full-factorial", model="linear"), replicates=1).matrix) == 16
 
 
 def test_face_centred_ccd_vifs_match_the_hand_computation():

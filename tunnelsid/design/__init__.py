@@ -23,8 +23,15 @@ from .space import FactorSpace, space_from_spec
 __all__ = ["KINDS", "Design", "FactorSpace", "augment", "design", "load_spec"]
 
 
-def design(spec: Any) -> Design:
-    """A test matrix and its figures of merit from a design spec (dict, TOML path or text)."""
+def design(spec: Any, **overrides: Any) -> Design:
+    """A test matrix and its figures of merit from a design spec (dict, TOML path or text).
+
+    Keyword arguments override keys of the spec's ``[design]`` table, e.g.
+    ``design("designs/mdoe_static.toml", seed=2, runs=20)``.
+    """
+    if overrides:
+        spec = load_spec(spec)
+        spec = {**spec, "design": {**(spec.get("design") or {}), **overrides}}
     return build(spec)
 
 
@@ -154,8 +161,8 @@ class _CallableModule(types.ModuleType):
     module builds a design, so ``ts.design(spec)`` works whichever was bound last.
     """
 
-    def __call__(self, spec: Any) -> Design:
-        return design(spec)
+    def __call__(self, spec: Any, **overrides: Any) -> Design:
+        return design(spec, **overrides)
 
 
 sys.modules[__name__].__class__ = _CallableModule
