@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 import tempfile
 from collections.abc import Iterator, Sequence
 from pathlib import Path
@@ -62,6 +63,41 @@ VARIABLES: dict[str, tuple[str, str]] = {
 COEFFICIENTS = ("CL", "CD", "CY", "CX", "CZ", "Cl", "Cm", "Cn")
 #: Columns that label points rather than measure them (never regressors by default).
 LABELS = ("run", "point", "block", "replicate", "run_order")
+#: Balance loads: measured outputs like the coefficients.
+LOADS = ("NF", "AF", "SF", "RM", "PM", "YM")
+#: Roles a point-table column can have (attrs["role"] in a campaign dataset).
+ROLES = ("factor", "setpoint", "covariate", "category", "label", "response", "spread")
+_RESPONSE_RE = re.compile(r"^(C[LDYXZlmnNAC]|CN|CA|CC)(_[A-Za-z0-9_]+)?$")
+_ID_LABELS = ("point", "replicate", "check_standard", "step", "zero_step", "tare_step")
+_CATEGORIES = ("block", "run", "config", "configuration", "entry", "day")
+
+
+def variable_role(data: Any, name: str) -> str:
+    """What a point-table column is, so that no stage explains one response by another.
+
+    ``attrs["role"]`` when the dataset records it (a campaign dataset does), else by name:
+    ``response`` (coefficients in any axes or variant such as ``Cl_s`` or ``CY_body``, balance
+    loads, bridge outputs), ``spread`` (``*_std``), ``setpoint`` (``*_set``), ``label`` (point,
+    replicate, step ids), ``category`` (block, run, configuration), ``factor`` (the
+    conventional factor names and ``d_<name>`` effectors), else ``covariate`` (time,
+    temperatures, pressures, the sweep direction, any other recorded variable).
+    """
+    attrs = getattr(getattr(data, "variables", {}).get(name, None), "attrs", None)
+    if attrs and attrs.get("role") in ROLES:
+        return str(attrs["role"])
+    if name.endswith("_std"):
+        return "spread"
+    if name.endswith("_set"):
+        return "setpoint"
+    if name in LOADS or name.startswith("bridge_") or _RESPONSE_RE.match(name):
+        return "response"
+    if name in _ID_LABELS:
+        return "label"
+    if name in _CATEGORIES:
+        return "category"
+    if name in FACTOR_NAMES or name.startswith("d_") or name in ("alpha", "beta"):
+        return "factor"
+    return "covariate"
 
 
 def units_of(name: str) -> str | None:
