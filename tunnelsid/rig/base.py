@@ -89,8 +89,8 @@ class SettleStatus:
                     return
             else:
                 since = None
-            if now - t0 > timeout:
-                break
+                if now - t0 > timeout:  # (in tolerance at the deadline: let the hold finish)
+                    break
             rig._sleep(rig.poll_interval)
         bad = []
         for k, v in self.targets.items():
