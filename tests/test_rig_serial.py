@@ -121,3 +121,15 @@ def test_rig_serve_on_ptys_for_rtu_and_the_stream():
     finally:
         proc.terminate()
         proc.wait(timeout=10)
+
+
+def test_modbus_rig_takes_fast_balance_samples_from_the_stream():
+    with serve_in_background(RIG, port=0, stream_pty=True, truth=linear_truth, speed=1) as h:
+        rig = open_rig(RIG, port=h.port, stream_port=h.stream_pty, timeout=2.0)
+        ds = rig.acquire_stream(0.3, 1000.0)
+        assert ds.sizes["sample"] == 300 and ds.attrs["dropped"] == 0
+        assert "T_balance" in ds and ds.attrs["rig"] == h.stream_pty
+        h.tunnel.inject("balance_overload", component="YM", pct=140.0)
+        with pytest.raises(Exception, match="YM at 1[34]\\d% of capacity"):
+            rig.acquire_stream(0.05, 1000.0)
+        rig.close()

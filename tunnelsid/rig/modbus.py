@@ -104,6 +104,11 @@ class ModbusRig(BaseRig):
                 raise BadInput(f"{config.source}: registers: no input register for {need!r}")
         self._read_blocks = blocks([r for r in self.inputs.values() if r.address < WINDOW_BASE])
         self.client = None
+        self.stream = None
+        if t.get("stream_port"):
+            from .serial_line import BalanceStream
+
+            self.stream = BalanceStream(t["stream_port"], t["stream_baudrate"], self.timeout)
         self.reconnects = 0
         self.requests = 0
         self.dropped = 0
@@ -145,6 +150,8 @@ class ModbusRig(BaseRig):
             if self.client is None:
                 self.client = self._make_client()
             if self.client.connect():
+                if self.stream is not None and self.stream.serial is None:
+                    self.stream.open()
                 return
             self.client.close()
             self.client = None
@@ -157,6 +164,8 @@ class ModbusRig(BaseRig):
         )
 
     def close(self) -> None:
+        if self.stream is not None:
+            self.stream.close()
         if self.client is not None:
             self.client.close()
             self.client = None
@@ -427,10 +436,23 @@ class ModbusRig(BaseRig):
         return out
 
     def acquire_stream(self, duration: float, rate: float, layout: int = 1) -> xr.Dataset:
-        """High-rate acquisition of the bridges only (layout 1): the 1 kHz x 6 channel path."""
-        data = self._record(duration, rate, layout=layout)
+        """High-rate acquisition of the bridges: from the balance conditioner's serial stream
+        when the rig file names ``transport.stream_port`` (at the stream's own rate), else
+        through the Modbus sample window with the bridges-only layout."""
+        if self.stream is not None:
+            n = max(1, int(round(duration * rate)))
+            data = self.stream.acquire(n)
+            where = self.stream.port
+        else:
+            data = self._record(duration, rate, layout=layout)
+            where = self.where
         dropped = int(data.pop("_dropped"))
-        return samples_to_dataset(data, {"rate": rate, "dropped": dropped, "rig": self.where})
+        level, message, info = self.safety.assess(data)  # loads on the raw fast samples
+        if level == "warn":
+            self._event("warn", message, loads_pct=info)
+        elif level == "abort":
+            self.trip(message, loads_pct=info)
+        return samples_to_dataset(data, {"rate": rate, "dropped": dropped, "rig": where})
 
     def move(
         self, trajectory: xr.Dataset | Mapping[str, Any], rate: float | None = None

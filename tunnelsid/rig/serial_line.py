@@ -233,19 +233,28 @@ class StreamServer:
                     frame = frame[:i] + b"#\x07garbage" + frame[i + 2 :]
                 parts.append(frame)
                 self.seq += 1
-            pending += b"".join(parts)
-            if pending:
+            # like a real conditioner, no backlog: what the line cannot take now is lost
+            # (only the rest of a frame already started is kept, so frames are never cut)
+            for frame in parts:
+                if pending:
+                    self.overruns += 1
+                    continue
+                pending = frame
                 try:
-                    written = os.write(self.fd, pending)
-                    pending = pending[written:]
+                    pending = pending[os.write(self.fd, pending) :]
                 except BlockingIOError:
-                    pass
+                    if len(pending) == len(frame):
+                        pending = b""  # not started: drop it whole
+                        self.overruns += 1
                 except OSError as exc:
                     if exc.errno not in (errno.EIO, errno.EAGAIN):
                         raise
-                if len(pending) > 1 << 20:  # nobody reads: the conditioner overruns
-                    self.overruns += 1
                     pending = b""
+            if pending:
+                try:
+                    pending = pending[os.write(self.fd, pending) :]
+                except (BlockingIOError, OSError):
+                    pass
             _time.sleep(0.002)
 
 

@@ -519,6 +519,11 @@ def serve_in_background(
     overrides = {k: v for k, v in overrides.items() if v is not None}
     if overrides:
         cfg = cfg.with_overrides(**overrides)
+    if cfg.sim["speed"] <= 0:
+        raise BadInput(
+            f"{cfg.source}: sim.speed = 0 (a virtual clock) cannot be served: a served tunnel "
+            "runs on wall time; give a speed > 0"
+        )
     link = PtyLink() if rtu_pty else None
     if link is not None:
         framer, serial_port = "rtu", link.server_path
