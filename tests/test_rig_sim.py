@@ -263,3 +263,20 @@ def test_high_balance_load_warns_without_tripping(rig):
     warn = [e for e in rig.events if e["kind"] == "warn"]
     assert warn and "AF at 8" in warn[-1]["message"] and ds.sizes["sample"] == 50
     assert not [e for e in rig.events if e["kind"] == "trip"]
+
+
+def test_effects_are_validated_when_the_rig_file_is_read():
+    base = load_rig_file(SIM)
+    bad = [{"coefficient": "Cm", "terms": ["alpha*humidity"], "coefficients": [1.0]}]
+    with pytest.raises(BadInput, match="effects\\[0\\].terms: variable 'humidity'"):
+        base.with_overrides(effects=bad)
+    with pytest.raises(BadInput, match="effects\\[0\\].coefficient"):
+        base.with_overrides(effects=[{"coefficient": "CL", "terms": ["1"], "coefficients": [1]}])
+    lag = {
+        "kind": "lag",
+        "coefficient": "CZ",
+        "a": {"terms": ["qbar"], "coefficients": [1]},
+        "b": {"terms": ["1"], "coefficients": [5.0]},
+    }
+    with pytest.raises(BadInput, match="effects\\[0\\].a.terms: variable 'qbar'"):
+        base.with_overrides(effects=[lag])

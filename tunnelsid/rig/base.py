@@ -5,7 +5,6 @@ sequence, the event record. A driver supplies the link: ``_send``, ``_read``, ``
 
 from __future__ import annotations
 
-import time as _time
 from collections.abc import Callable, Mapping
 from datetime import UTC, datetime
 from typing import Any
@@ -290,10 +289,6 @@ class BaseRig:
     def _fault(self, message: str) -> None:
         self._event("fault", message)
         raise RigFault(message)
-
-
-def wall_sleep(dt: float) -> None:
-    _time.sleep(dt)
 
 
 __all__ = ["BaseRig", "DoneStatus", "SettleStatus", "SETPOINTS", "samples_to_dataset"]

@@ -86,7 +86,7 @@ Sections
     syntax over any recorded variable: alpha, beta, de, da, dr, qbar, time, T_balance, T0, p0,
     sweep, mach, V, alpha_dot, q) and ``coefficients``: increment = sum c_i term_i.
     ``kind = "lag"``: first-order state ``x_dot = -b(alpha) x + a(alpha) alpha_dot``, increment
-    ``-x``; ``a`` and ``b`` are ``{terms, coefficients}`` (a in 1/deg, b in 1/s).
+    ``-x``; ``a`` and ``b`` are ``{terms, coefficients}`` in alpha (a in 1/deg, b in 1/s).
     ``kind = "hysteresis"``: a relay on ``variable`` (default alpha) that switches on above
     ``on`` and off below ``off``; increment = state * sum c_i term_i.
     Each effect has an optional ``name``.
@@ -209,8 +209,10 @@ class RigConfig:
                 changes["truth"] = value
             elif key == "faults":
                 changes["faults"] = _faults(value, f"{self.source}: faults")
-            elif key in ("effects", "unsteady"):
-                changes[key] = tuple(value)
+            elif key == "effects":
+                changes[key] = _effects(list(value), f"{self.source}: effects")
+            elif key == "unsteady":
+                changes[key] = _unsteady(list(value), f"{self.source}: unsteady")
             else:
                 raise BadInput(f"{self.source}: unknown override {key!r}")
         kind = transport.get("kind")
@@ -339,6 +341,23 @@ def _terms_block(v: Any, where: str) -> dict[str, Any]:
     }
 
 
+#: variables a hidden effect may use (what the simulator records at every sample)
+EFFECT_VARIABLES = (
+    *("alpha", "beta", "de", "da", "dr", "qbar", "time", "T_balance", "T0", "p0", "sweep"),
+    *("mach", "V", "alpha_dot", "q", "p_hat", "q_hat", "r_hat"),
+)
+#: variables a relay can switch on (the state the integrator steps)
+RELAY_VARIABLES = EFFECT_VARIABLES[:11] + ("alpha_dot", "q")
+
+
+def _check_variables(block: Mapping[str, Any], allowed: tuple[str, ...], where: str) -> None:
+    from ..terms import parse_terms, term_variables
+
+    for v in term_variables(parse_terms(block["terms"])):
+        if v not in allowed:
+            raise BadInput(f"{where}.terms: variable {v!r} is not one of {list(allowed)}")
+
+
 def _coefficient(v: Any, where: str) -> str:
     if v not in COEFFICIENTS:
         raise BadInput(f"{where}: {v!r} is not one of {COEFFICIENTS}")
@@ -357,12 +376,15 @@ def _effects(items: Any, where: str) -> tuple[dict[str, Any], ...]:
         if kind == "terms":
             _known(e, {"kind", "name", "coefficient", "terms", "coefficients"}, w)
             body = _terms_block({k: e.get(k) for k in ("terms", "coefficients")}, w)
+            _check_variables(body, EFFECT_VARIABLES, w)
         elif kind == "lag":
             _known(e, {"kind", "name", "coefficient", "a", "b"}, w)
             body = {
                 "a": _terms_block(e.get("a"), f"{w}.a"),
                 "b": _terms_block(e.get("b"), f"{w}.b"),
             }
+            _check_variables(body["a"], ("alpha",), f"{w}.a")
+            _check_variables(body["b"], ("alpha",), f"{w}.b")
         elif kind == "hysteresis":
             _known(
                 e,
@@ -370,7 +392,10 @@ def _effects(items: Any, where: str) -> tuple[dict[str, Any], ...]:
                 w,
             )
             body = _terms_block({k: e.get(k) for k in ("terms", "coefficients")}, w)
+            _check_variables(body, EFFECT_VARIABLES, w)
             body["variable"] = str(e.get("variable", "alpha"))
+            if body["variable"] not in RELAY_VARIABLES:
+                raise BadInput(f"{w}.variable: {body['variable']!r} not one of {RELAY_VARIABLES}")
             body["on"] = _num(e.get("on"), f"{w}.on")
             body["off"] = _num(e.get("off"), f"{w}.off")
             if body["off"] > body["on"]:
@@ -404,8 +429,11 @@ def _unsteady(items: Any, where: str) -> tuple[dict[str, Any], ...]:
             "a": _terms_block(e.get("a"), f"{w}.a"),
             "b": _terms_block(e.get("b"), f"{w}.b"),
         }
+        _check_variables(item["a"], ("alpha",), f"{w}.a")
+        _check_variables(item["b"], ("alpha",), f"{w}.b")
         if "cq" in e:
             item["cq"] = _terms_block(e["cq"], f"{w}.cq")
+            _check_variables(item["cq"], EFFECT_VARIABLES, f"{w}.cq")
         out.append(item)
     return tuple(out)
 
