@@ -325,3 +325,30 @@ def test_coloured_noise_on_dynamic_runs_flags_nothing(seed):
     df = pd.concat(frames, ignore_index=True)
     d = diagnose(df, fit_terms(df, "CL", ["1", "alpha", "alpha^2"]))
     assert d.at_noise_floor, d.summary()
+
+
+def test_elevator_saturation_is_found_as_a_control_break():
+    """Cm linear in de up to +-15 deg and flat beyond: two breaks in de."""
+    rng = np.random.default_rng(41)
+    A, D = np.meshgrid(np.arange(-4.0, 20.1, 4.0), np.arange(-25.0, 25.1, 5.0), indexing="ij")
+    grid = pd.DataFrame({"alpha": A.ravel(), "de": D.ravel()})
+    df = pd.concat([grid, grid.iloc[::4]], ignore_index=True)
+    sigma = 1e-3
+    df["Cm"] = (
+        0.02 - 0.01 * df.alpha - 0.015 * np.clip(df.de, -15, 15) + rng.normal(0, sigma, len(df))
+    )
+    d, _ = check_found_and_fixed(df, "Cm", ["1", "alpha", "de"], sigma, {"de"})
+    top = d.suggestions[0]
+    assert top.effect.startswith("control break near de =")
+    knots = sorted(f.knot for t in top.terms for f in t.factors if f.is_hinge)
+    assert knots == pytest.approx([-15, 15], abs=2.5)  # de spacing is 5 deg
+
+
+def test_dihedral_change_past_stall_is_a_coupling_break():
+    df, rng = static_matrix(42)
+    sigma = 1e-3
+    a, b = df["alpha"], df["beta"]
+    df["CY"] = -0.02 * b + 1e-3 * b * np.maximum(a - 10.0, 0) + rng.normal(0, sigma, len(df))
+    d, _ = check_found_and_fixed(df, "CY", ["1", "alpha", "beta"], sigma, {"alpha", "beta"})
+    assert d.suggestions[0].kind == "break_coupling"
+    assert abs(d.suggestions[0].knot - 10.0) < 2.0

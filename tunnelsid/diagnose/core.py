@@ -354,7 +354,7 @@ def _rank(frame, model, searcher, results, m, level, sigma_max2) -> list[Suggest
         if key in seen:
             continue
         seen.add(key)
-        pse = r.rss / n + 2.0 * sigma_max2 * (p0 + r.q) / n
+        pse = r.rss / n + 2.0 * sigma_max2 * (p0 + r.q + r.knots) / n
         rows.append((pse, r))
     rows.sort(key=lambda row: row[0])
     accepted: list[Term] = []

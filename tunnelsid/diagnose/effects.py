@@ -173,6 +173,17 @@ def break_in(var: str, knot: float) -> tuple[str, str]:
     )
 
 
+def coupling_break(x: str, z: str, knot: float) -> tuple[str, str]:
+    """The z derivative changes past a break in x (``z*max(x-c,0)``)."""
+    c = format_number(knot)
+    pair = interaction(x, z)[0]
+    return (
+        f"{pair} break near {x} = {c}{_unit_text(x)}",
+        f"the {word(z)} effect changes abruptly near {x} = {c}{_unit_text(x)}"
+        + (" (flow separation changes the derivative)" if x == "alpha" else ""),
+    )
+
+
 def covariate(var: str) -> tuple[str, str]:
     if var in _COVARIATES:
         return _COVARIATES[var]

@@ -43,6 +43,8 @@ from . import derived, effects
 
 #: Columns never used as regressors (they label points or are other measurements).
 NEVER_REGRESSORS = {"point", "replicate", "run_order_set"}
+#: Column roles (tunnelsid.data.variable_role) that never explain a response.
+_NOT_CAUSES = ("response", "spread", "setpoint", "label")
 #: Label columns searched as categorical offsets.
 CATEGORY_NAMES = ("block", "run", "config", "configuration", "entry", "day")
 #: Other measured outputs (never explain one response by another).
@@ -78,6 +80,18 @@ class Result:
     knot_var: str | None = None
     first_terms: list[Term] | None = None  # the group chosen first (what Bonferroni covers)
     p_first: float | None = None  # partial-F p of the first group added to the model alone
+    knots: int = 0  # knots placed by scanning (each counts as a parameter in the PSE)
+
+
+#: Families whose hinge knots are placed by scanning.
+SCANNED = ("break", "break_coupling", "sweep", "covariate")
+
+
+def _knots(family: Family, group: Sequence[Term]) -> int:
+    """Number of scanned knots in a group (hinges of label levels are not scanned)."""
+    if family.kind not in SCANNED:
+        return 0
+    return sum(1 for t in group for f in t.factors if f.is_hinge)
 
 
 # --------------------------------------------------------------------------------------
@@ -115,6 +129,16 @@ def knot_grid(x: np.ndarray, n: int = 40, margin: float = 0.1) -> np.ndarray:
     return np.round(knots[np.asarray(ok, dtype=bool)], 12) if len(knots) else knots
 
 
+def _knot_ok(x: np.ndarray, c: float, margin: float = 0.1) -> bool:
+    """A knot inside the scanned band (``margin`` of the span in from each end) with at
+    least 3 points on each side."""
+    lo, hi = float(np.min(x)), float(np.max(x))
+    band = margin * (hi - lo)
+    if c < lo + band - 1e-9 or c > hi - band + 1e-9:
+        return False
+    return bool(np.sum(x < c) >= 3 and np.sum(x > c) >= 3)
+
+
 def hinge(var: str, knot: float, direction: int = 1, power: int = 1) -> Term:
     return Term((Factor(var, power, float(knot), direction),))
 
@@ -142,7 +166,7 @@ def column_roles(
         skip.add("run_order")
     numeric, sweeps, cats = [], [], []
     for c in cols:
-        if c in skip or c.endswith("_set") or c.endswith("_std") or c.startswith("bridge_"):
+        if c in skip or tsdata.variable_role(frame, c) in _NOT_CAUSES:
             continue
         if not pd.api.types.is_numeric_dtype(frame[c]) or pd.api.types.is_bool_dtype(frame[c]):
             continue
@@ -233,6 +257,18 @@ def build_families(
                         scan.append(g)
         if scan:
             fams.append(Family("break", (x,), scan, max_groups=2))
+        for z in model_vars:  # the z derivative changes past a break in x
+            if z == x:
+                continue
+            zt = parse_term(z)
+            coupled = []
+            for c in knot_grid(xv, knots):
+                for direction in (1, -1):
+                    g = new([zt * hinge(x, c, direction)])
+                    if g:
+                        coupled.append(g)
+            if coupled:
+                fams.append(Family("break_coupling", (x, z), coupled, max_groups=2))
 
     lags = lags or {}
     lag_cols = [c for cols in lags.values() for c in cols]
@@ -377,16 +413,22 @@ class Searcher:
 
         Step 1 uses ``sigma_max2`` (the same for every family); later steps re-estimate the
         noise variance with the chosen terms in (pure error adjusted for them, else the
-        residual mean square), since a covariate effect inflates the first estimate.
+        residual mean square), since a covariate effect inflates the first estimate. A
+        knot placed by scanning counts as one more parameter in the PSE (a hinge term costs
+        two), so a break must beat the smooth terms it could imitate.
         """
         n = self.n
         Q, r = self.Q0, self.r0
-        rss, p = self.rss0, self.p0
+        rss, p, k = self.rss0, self.p0, 0
         chosen: list[tuple[Term, ...]] = []
         for _step in range(family.max_groups):
             extra = [t for g in chosen for t in g]
             s2 = sigma_max2 if not chosen else self.noise_var(extra, rss, p)
-            pse = rss / n + 2.0 * s2 * p / n
+            pse = rss / n + 2.0 * s2 * (p + k) / n
+
+            def pse_with(red, q, g, s2=s2, rss=rss, p=p, k=k) -> float:
+                return (rss - red) / n + 2.0 * s2 * (p + k + q + _knots(family, g)) / n
+
             best = None
             for g in family.groups:
                 if g in chosen:
@@ -394,19 +436,18 @@ class Searcher:
                 red, Zq = self._reduction(Q, r, g)
                 if Zq is None:
                     continue
-                q = Zq.shape[1]
-                new_pse = (rss - red) / n + 2.0 * s2 * (p + q) / n
+                new_pse = pse_with(red, Zq.shape[1], g)
                 if best is None or new_pse < best[0]:
                     best = (new_pse, red, g, Zq)
             if best is None:
                 break
             new_pse, red, g, Zq = best
-            if family.kind in ("break", "sweep", "covariate") and len(g) == 1:
-                g, red, Zq, new_pse = self._refine_knot(Q, r, g, red, Zq, new_pse, rss, p, s2)
+            if family.kind in SCANNED and len(g) == 1:
+                g, red, Zq, _ = self._refine_knot(Q, r, g, red, Zq, new_pse, rss, p, s2)
             if family.kind == "lag":
                 g, red, Zq = self._refine_lag(Q, r, g)
-                new_pse = (rss - red) / n + 2.0 * s2 * (p + Zq.shape[1]) / n
             q = Zq.shape[1]
+            new_pse = pse_with(red, q, g)
             den = self.noise_var(extra + list(g), rss - red, p + q)
             f_crit = self.f_enter
             if chosen:  # later groups must stand out of what is still unexplained, and
@@ -421,11 +462,11 @@ class Searcher:
             chosen.append(g)
             Q = np.column_stack([Q, Zq])
             r = r - Zq @ (Zq.T @ r)
-            rss, p = float(r @ r), p + q
+            rss, p, k = float(r @ r), p + q, k + _knots(family, g)
         if not chosen:
             return None
         first = list(chosen[0])
-        if family.kind in ("break", "sweep", "covariate"):
+        if family.kind in SCANNED:
             chosen = self._polish(chosen)
         if family.kind == "lag":
             chosen = self._polish_lags(chosen)
@@ -434,6 +475,7 @@ class Searcher:
         result = self.test(family, terms, rss, len(terms))
         result.first_terms = first
         result.p_first = self.conditional_p([], first)
+        result.knots = _knots(family, tuple(terms))
         return result
 
     def _rss(self, extra: Sequence[Term]) -> float:
@@ -563,7 +605,7 @@ class Searcher:
                             * fine
                         )
                     for c in knots:
-                        if np.sum(xv < c) < 3 or np.sum(xv > c) < 3:
+                        if not _knot_ok(xv, float(c)):
                             continue
                         cand = (_with_knot(g[0], float(c)),)
                         if cand in chosen:
@@ -610,15 +652,15 @@ class Searcher:
         best = (new_pse, red, g, Zq)
         for c in np.arange(h.knot - step, h.knot + step + fine / 2, fine):
             c = float(np.round(c / fine) * fine)
-            if np.sum(xv < c) < 3 or np.sum(xv > c) < 3:
+            if not _knot_ok(xv, c):
                 continue
             others = tuple(f for f in term.factors if f is not h)
             cand = (Term(others) * Term((Factor(h.var, h.power, c, h.direction),)),)
             red_c, Zc = self._reduction(Q, r, cand)
-            if Zc is None:
+            if Zc is None or Zc.shape[1] != Zq.shape[1]:
                 continue
-            pse_c = (rss - red_c) / self.n + 2.0 * sigma_max2 * (p + Zc.shape[1]) / self.n
-            if pse_c < best[0] - 1e-15:
+            if red_c > best[1] * (1 + 1e-12):
+                pse_c = (rss - red_c) / self.n + 2.0 * sigma_max2 * (p + Zc.shape[1]) / self.n
                 best = (pse_c, red_c, cand, Zc)
         return best[2], best[1], best[3], best[0]
 
@@ -670,7 +712,7 @@ class Searcher:
         knot, knot_var = None, None
         for t in terms:
             for f in t.factors:
-                if f.is_hinge and family.kind in ("break", "sweep", "covariate"):
+                if f.is_hinge and family.kind in SCANNED:
                     knot, knot_var = f.knot, f.var
                     break
             if knot is not None:
@@ -744,6 +786,9 @@ def describe(result: Result) -> tuple[str, str]:
         return effects.interaction(*fam.variables)
     if fam.kind == "break":
         return effects.break_in(fam.variables[0], result.knot if result.knot is not None else 0)
+    if fam.kind == "break_coupling":
+        x, z = fam.variables
+        return effects.coupling_break(x, z, result.knot if result.knot is not None else 0)
     if fam.kind == "lag":
         lag_ms = [int(m.group(1)) for v in tvars if (m := re.search(r"_lag(\d+)ms$", v))]
         return effects.lag(fam.variables[0], lag_ms)
