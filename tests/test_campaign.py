@@ -539,3 +539,29 @@ def test_live_model_from_sufficient_statistics_finds_the_lift_slope(tmp_path):
     # noise level (2e-4 per point, see the first test), far below the CL spread (~0.5)
     assert "alpha" in model["terms"]
     assert model["rms_fit"] < 2e-3
+
+
+def test_settle_needs_readbacks_in_tolerance_and_bridges_without_drift():
+    import xarray as xr
+
+    from tunnelsid.campaign.runner import settle_problem
+
+    rng = np.random.default_rng(0)
+    t = np.linspace(0.0, 0.3, 16)
+    noise = 4e-4 * rng.normal(size=t.size)  # the rig's bridge noise per sample
+
+    def window(alpha, drift):  # drift: mV/V over the window
+        return xr.Dataset(
+            {
+                "alpha": ("sample", alpha + 0 * t),
+                "bridge_NF": ("sample", 0.1 + noise + drift * t / 0.3),
+            },
+            coords={"time": ("sample", t)},
+        )
+
+    tol = {"alpha": 0.05}
+    assert settle_problem(window(4.0, 0.0), {"alpha": 4.0}, tol, 0.002) is None
+    assert "alpha off" in settle_problem(window(4.1, 0.0), {"alpha": 4.0}, tol, 0.002)
+    # a drift of 0.01 mV/V over the hold is 25 noise sigmas: caught; without the check: settled
+    assert "drifts" in settle_problem(window(4.0, 0.01), {"alpha": 4.0}, tol, 0.002)
+    assert settle_problem(window(4.0, 0.01), {"alpha": 4.0}, tol, 0.0) is None

@@ -33,6 +33,7 @@ import xarray as xr
 from .. import __version__
 from .. import data as tsdata
 from ..errors import BadInput, RigFault
+from ..reduce import BRIDGES
 from .config import CampaignConfig, load_campaign
 from .journal import Journal, Step
 from .live import LiveModel, candidate_points, live_terms, targets_met
@@ -380,36 +381,18 @@ class _Runner:
         return DEFAULT_TOLERANCE.get(name, 0.05 * max(abs(value), 1.0))
 
     def _settle(self, step: Step) -> None:
-        """Wait until every readback stays within tolerance (and the bridges are stable)
-        over a hold window, judged on rig-clock samples; RigFault after settle_timeout."""
+        """Wait until every readback stays within tolerance and the bridges are stable over
+        a hold window of rig-clock samples; RigFault after settle_timeout (rig seconds)."""
         acq = self.cfg.acquisition
         if acq.hold <= 0:
             return
-        rate = max(SETTLE_RATE, 4.0 / acq.hold)
-        waited, previous = 0.0, None
-        bridges = [f"bridge_{c}" for c in ("NF", "AF", "SF", "RM", "PM", "YM")]
+        rate = max(SETTLE_RATE, 8.0 / acq.hold)
+        tolerances = {k: self._tolerance(k, v) for k, v in step.setpoints.items()}
+        waited = 0.0
         while True:
             window = self.rig.acquire(acq.hold, rate)
             waited += acq.hold
-            bad = None
-            for name, target in step.setpoints.items():
-                if name not in window:
-                    continue
-                tol = self._tolerance(name, target)
-                dev = np.nanmax(np.abs(np.asarray(window[name].values, float) - target))
-                if not dev <= tol:
-                    bad = f"{name} off by {dev:.4g} (tolerance {tol:.4g})"
-                    break
-            if bad is None and acq.balance_stability > 0:
-                means = np.array([float(window[b].mean()) for b in bridges if b in window])
-                if previous is None:
-                    bad = "balance stability needs a second window"
-                elif np.max(np.abs(means - previous)) > acq.balance_stability:
-                    bad = (
-                        f"bridges drift by {np.max(np.abs(means - previous)):.3g} mV/V"
-                        f" (stability {acq.balance_stability:g})"
-                    )
-                previous = means
+            bad = settle_problem(window, step.setpoints, tolerances, acq.balance_stability)
             if bad is None:
                 return
             if waited >= acq.settle_timeout:
@@ -601,6 +584,37 @@ def write_points(out: Path, journal: Journal, ctx, units, live=None) -> xr.Datas
 
 
 # --------------------------------------------------------------------------- helpers
+
+
+def settle_problem(
+    window: xr.Dataset,
+    setpoints: dict[str, float],
+    tolerances: dict[str, float],
+    stability: float,
+) -> str | None:
+    """Why a hold window is not settled yet (None when it is).
+
+    Every readback sample must lie within its tolerance of the setpoint; with ``stability``
+    > 0 (mV/V) every bridge's drift over the window, the least-squares slope times the window
+    length, must stay below it (a slope is robust to the per-sample noise, a peak-to-peak is
+    not).
+    """
+    for name, target in setpoints.items():
+        if name in window:
+            dev = float(np.nanmax(np.abs(np.asarray(window[name].values, float) - target)))
+            if not dev <= tolerances[name]:
+                return f"{name} off by {dev:.4g} (tolerance {tolerances[name]:.4g})"
+    if stability > 0 and "time" in window.coords and window.sizes.get("sample", 0) >= 3:
+        t = np.asarray(window["time"].values, dtype=float)
+        t = t - t.mean()
+        span = float(t.max() - t.min())
+        for b in BRIDGES:
+            if b in window and span > 0:
+                y = np.asarray(window[b].values, dtype=float)
+                drift = abs(float(t @ (y - y.mean()) / (t @ t))) * span
+                if drift > stability:
+                    return f"{b} drifts by {drift:.3g} mV/V over the hold (stability {stability:g})"
+    return None
 
 
 def _provenance(meta: dict[str, Any], ctx: ReductionContext) -> dict[str, Any]:
