@@ -111,3 +111,12 @@ def test_named_models():
     assert [str(t) for t in model_terms(["a"], ["1", "a^2"])] == ["1", "a^2"]
     with pytest.raises(BadInput, match="quartic"):
         model_terms(["a"], "quartic")
+
+
+def test_scanned_knots_print_short_and_read_back_as_the_same_term():
+    from tunnelsid.terms import Factor, Term
+
+    t = Term((Factor("alpha", 1, 3.8000000000000003, 1),))
+    assert str(t) == "max(alpha-3.8,0)"
+    assert parse_term(str(t)) == t
+    assert str(Term((Factor("T0", 1, 297.15000000000003, -1),))) == "max(297.15-T0,0)"

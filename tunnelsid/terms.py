@@ -34,7 +34,7 @@ def format_number(x: float) -> str:
     x = float(x)
     if x == int(x) and abs(x) < 1e15:
         return str(int(x))
-    return repr(x)
+    return f"{x:.10g}"
 
 
 @dataclass(frozen=True)
@@ -48,6 +48,12 @@ class Factor:
     power: int = 1
     knot: float | None = None
     direction: int = 1
+
+    def __post_init__(self) -> None:
+        # Knots are kept to 10 significant digits so that a knot found by a scan
+        # (3.8000000000000003) prints short and reads back as the same term.
+        if self.knot is not None:
+            object.__setattr__(self, "knot", float(f"{float(self.knot):.10g}"))
 
     @property
     def is_hinge(self) -> bool:
