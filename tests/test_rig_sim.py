@@ -280,3 +280,15 @@ def test_effects_are_validated_when_the_rig_file_is_read():
     }
     with pytest.raises(BadInput, match="effects\\[0\\].a.terms: variable 'qbar'"):
         base.with_overrides(effects=[lag])
+
+
+def test_faults_from_the_rig_file_are_active_from_the_start(tmp_path):
+    path = tmp_path / "stuck.toml"
+    path.write_text(
+        SIM.read_text().replace("[faults]", '[faults]\nstuck_actuator = { axis = "de" }')
+    )
+    with open_rig(path, truth=linear_truth, speed=200) as r:  # a real-time clock
+        h = r.health()
+        assert not h.ok and "stuck_actuator axis=de" in h.faults[0]
+        with pytest.raises(RigFault, match="de at .* stuck actuator"):
+            r.set({"de": 5.0}).wait(timeout=2.0)

@@ -235,21 +235,22 @@ class SimTunnel:
         self.relays = [_Relay(e) for e in cfg.effects if e["kind"] == "hysteresis"]
         self.lag_x = [0.0] * len(self.lags)
         self.relay_on = [0.0] * len(self.relays)
+        # recorders: samples at fixed times, drained by readers; the first is the rig's
+        self.recorder = Recorder()
+        self.recorders: list[Recorder] = [self.recorder]
         # faults; listeners are called with the fault names after every change (a server
         # drops or restores its connections at once)
         self.faults: dict[str, dict[str, Any]] = {}
         self.fault_listeners: list[Callable[[dict[str, dict[str, Any]]], None]] = []
         for name, params in cfg.faults.items():
             self.inject(name, **params)
-        # recorders: samples at fixed times, drained by readers; the first is the rig's
-        self.recorder = Recorder()
-        self.recorders: list[Recorder] = [self.recorder]
 
     # ------------------------------------------------------------------ faults
     def inject(self, name: str, **params: Any) -> None:
         """Switch a fault on (see ``FAULTS``); parameters as in the rig file's ``[faults]``."""
         if name not in FAULTS:
             raise BadInput(f"fault {name!r}: unknown (expected one of {sorted(FAULTS)})")
+        params = dict(params)
         with self.lock:
             self.sync()
             if name == "stuck_actuator":
@@ -295,10 +296,11 @@ class SimTunnel:
                     self.q_cmd = value
                     continue
                 i = AXES.index(name)
-                if name == "alpha" and value != self.cmd[i]:
-                    self.sweep = 1.0 if value > self.cmd[i] else -1.0
+                if name == "alpha":
+                    self.trajectory = None  # a new alpha command ends a trajectory
+                    if value != self.cmd[i]:
+                        self.sweep = 1.0 if value > self.cmd[i] else -1.0
                 self.cmd[i] = value
-            self.trajectory = None
 
     def command_trajectory(self, times: np.ndarray, alpha: np.ndarray) -> float:
         """Make alpha follow ``alpha(t)`` (sim times relative to now); returns the start time."""
