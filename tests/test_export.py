@@ -405,3 +405,58 @@ def test_cli_export_aircraft_folder_loads_in_jsbsim(tmp_path, wind_db, capsys):
     assert fdm.load_model("wt_model")
     assert fdm["metrics/Sw-sqft"] == pytest.approx(REF["S"] * FT2_PER_M2, rel=1e-12)
     assert fdm["metrics/cbarw-ft"] == pytest.approx(REF["c"] * FT_PER_M, rel=1e-12)
+
+
+def test_nasa_gtm_tables_fly_in_jsbsim_as_three_dimensional_tables(gtm_mat, tmp_path):
+    """Real data: the NASA GTM T-2 static tables plus the rudder increments (alpha x beta x
+    rudder, 32 x 27 x 4) as a body-axis database, exported to JSBSim 3-D tables."""
+    from scipy.io import loadmat
+
+    m = loadmat(gtm_mat, squeeze_me=True, struct_as_record=False)
+    bas, rud = m["C6_bas"], m["dC6_rud"]
+    np.testing.assert_array_equal(rud.alpha, bas.alpha)
+    total = bas.data[:, :, None, :] + rud.data  # (alpha, beta, rudder, [CX CY CZ Cl Cm Cn])
+    names = ["CX", "CY", "CZ", "Cl", "Cm", "Cn"]
+    coords = {
+        "alpha": np.asarray(bas.alpha, float),
+        "beta": np.asarray(bas.beta, float),
+        "dr": np.asarray(rud.rud, float),
+    }
+    db = xr.Dataset(
+        {c: (("alpha", "beta", "dr"), total[..., k], {"units": "1"}) for k, c in enumerate(names)},
+        coords=coords,
+        attrs={"reference_area_m2": 0.5483, "reference_span_m": 2.088, "reference_chord_m": 0.279},
+    )
+    root = write_jsbsim_aircraft(db, tmp_path)
+    S, b, c = 0.5483 * FT2_PER_M2, 2.088 * FT_PER_M, 0.279 * FT_PER_M
+    lengths = {"Cl": b, "Cm": c, "Cn": b}
+    props = {
+        "CX": "forces/fbx-aero-lbs",
+        "CY": "forces/fby-aero-lbs",
+        "CZ": "forces/fbz-aero-lbs",
+        "Cl": "moments/l-aero-lbsft",
+        "Cm": "moments/m-aero-lbsft",
+        "Cn": "moments/n-aero-lbsft",
+    }
+    nodes = [(6, 13, 3), (10, 16, 1), (14, 9, 0), (8, 20, 2)]  # through the stall region
+    for ia, ib, ir in nodes:
+        state = {"alpha": coords["alpha"][ia], "beta": coords["beta"][ib], "de": 0.0}
+        fdm = _fly(root, state)
+        fdm["fcs/rudder-pos-deg"] = coords["dr"][ir]
+        assert fdm.run_ic()
+        assert fdm["aero/alpha-deg"] == pytest.approx(state["alpha"], abs=1e-9)
+        qS = fdm["aero/qbar-psf"] * S
+        for k, name in enumerate(names):
+            want = total[ia, ib, ir, k] * qS * lengths.get(name, 1.0)
+            # relative 1e-6; side/roll/yaw near zero at beta ~ 0 compare at 1e-9 qS absolute
+            assert abs(fdm[props[name]] - want) <= REL * max(abs(want), 1e-3 * qS), (name, ia)
+    # between nodes, JSBSim's trilinear lookup is tunnelsid's interpolation of the database
+    fdm = _fly(root, {"alpha": 11.3, "beta": -3.7, "de": 0.0})
+    fdm["fcs/rudder-pos-deg"] = -17.0
+    assert fdm.run_ic()
+    got = interpolate(
+        db, {"alpha": fdm["aero/alpha-deg"], "beta": fdm["aero/beta-deg"], "dr": -17.0}
+    )
+    qS = fdm["aero/qbar-psf"] * S
+    assert _rel(fdm["forces/fbz-aero-lbs"], float(got["CZ"]) * qS) < REL
+    assert _rel(fdm["moments/n-aero-lbsft"], float(got["Cn"]) * qS * b) < REL
