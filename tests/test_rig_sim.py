@@ -290,5 +290,5 @@ def test_faults_from_the_rig_file_are_active_from_the_start(tmp_path):
     with open_rig(path, truth=linear_truth, speed=200) as r:  # a real-time clock
         h = r.health()
         assert not h.ok and "stuck_actuator axis=de" in h.faults[0]
-        with pytest.raises(RigFault, match="de at .* stuck actuator"):
+        with pytest.raises(RigFault, match="de at .*not moving \\(stuck actuator"):
             r.set({"de": 5.0}).wait(timeout=2.0)
