@@ -324,6 +324,10 @@ def test_rig_fault_gives_exit_3_a_recorded_event_and_a_resumable_folder(
     # the safe sequence ran; with a stuck support it cannot reach the safe attitude and says so
     safe = faults[0]["detail"]["safe_sequence"]
     assert safe == "done" if fault != "stuck_actuator" else safe.startswith("failed")
+    # the rig's own record of the trip and its safe sequence is campaign data too
+    assert any(e["kind"] == "rig-safe" for e in events)
+    if fault == "balance_overload":
+        assert any(e["kind"] == "rig-trip" for e in events)
     partial = ts.load(out)  # the folder of a faulted run is readable
     assert 0 < partial.sizes["point"] < len(MATRIX)
     # cleared (a healthy rig), resumed: every point exactly once, none taken twice

@@ -134,6 +134,8 @@ class _Runner:
         self._owns_rig = False
         self._last_write = time.monotonic()
         self._fit_text = "no fit yet"
+        self._closed = False
+        self._step_id: int | None = None
 
     # -- the folder ---------------------------------------------------------------------
     def _open_folder(self, resume: bool) -> Journal:
@@ -232,6 +234,7 @@ class _Runner:
                 events=self.journal.events(),
             )
         finally:
+            self._closed = True
             if self.rig is not None and self._owns_rig:
                 _quiet_close(self.rig)
             self.journal.close()
@@ -246,7 +249,16 @@ class _Runner:
             source = self._rig_arg if self._rig_arg is not None else self.out / "rig.toml"
             rig = open_rig(source, **self._overrides)
         rig.connect()
+        if hasattr(rig, "on_event"):  # the rig's own warnings, trips and safe sequences
+            rig.on_event(self._rig_event)
         return rig
+
+    def _rig_event(self, ev: dict[str, Any]) -> None:
+        """Record a rig event (balance warning, trip, safe sequence) as campaign data."""
+        if self._closed or ev.get("kind") not in ("warn", "trip", "safe", "fault"):
+            return
+        detail = {k: v for k, v in ev.items() if k not in ("kind", "message")}
+        self._event(f"rig-{ev['kind']}", str(ev.get("message", "")), self._step_id, detail)
 
     def _channel_units(self) -> dict[str, str]:
         try:
@@ -313,6 +325,7 @@ class _Runner:
 
     # -- one step -----------------------------------------------------------------------
     def _do_step(self, step: Step) -> None:
+        self._step_id = step.id
         if step.state != "acquired":
             try:
                 self._take(step)
