@@ -2,6 +2,22 @@
 
 ``fit(data, response=..., factors=[...], max_order=...)`` selects terms by MOF with PSE;
 ``fit(data, response=..., terms=[...])`` fits the given terms by least squares.
+
+Public API:
+
+- :class:`Model` (``linear``): coefficients, covariance, statistics, ``predict``,
+  ``interval(data, level, kind, coloured=False)``, ``diagnostics(data)``, JSON round trip.
+- :func:`fit_terms` (``linear``): the one least-squares fit; every fitter ends in it.
+- :func:`fit_mof` (``mof``): MOF with PSE stopping; options in its docstring.
+- :class:`SufficientStatistics` (``sufficient``): the Gram matrix / R of [X z] accumulated
+  chunk by chunk (``update(chunk)``, ``merge(other)``) or point by point, and
+  ``select()`` / ``fit()`` from it alone: data larger than memory, the campaign's live model.
+- :func:`fit_stepwise` (``stepwise``): F-to-enter / F-to-remove.
+- :func:`spline_terms`, :func:`spline_candidates` (``splines``): hinge terms at knots.
+- :func:`fit_mixed` (``mixed``): mixed estimation with prior information (Eq. 28).
+- :class:`PartitionedModel`, :func:`fit_partitioned` (``partitioned``): models over boxes of
+  the factor space with a continuity check at the shared faces.
+- ``stats``: coloured-residual covariance, collinearity, influence, PRESS.
 """
 
 from __future__ import annotations
@@ -51,4 +67,6 @@ def fit(
         return fit_terms(data, response, terms, **options)
     if not factors:
         raise BadInput("fit: give the factors to select terms from, or explicit terms")
+    if isinstance(factors, str):
+        factors = [f.strip() for f in factors.split(",") if f.strip()]
     return fit_mof(data, response, list(factors), max_order=max_order or 3, **options)
