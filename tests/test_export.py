@@ -460,3 +460,15 @@ def test_nasa_gtm_tables_fly_in_jsbsim_as_three_dimensional_tables(gtm_mat, tmp_
     qS = fdm["aero/qbar-psf"] * S
     assert _rel(fdm["forces/fbz-aero-lbs"], float(got["CZ"]) * qS) < REL
     assert _rel(fdm["moments/n-aero-lbsft"], float(got["Cn"]) * qS * b) < REL
+
+
+def test_csv_of_a_database_on_disk_is_written_slab_by_slab(tmp_path, wind_db):
+    from tunnelsid.database import open_database, write_tidy_csv
+
+    nc = export(wind_db, "netcdf", tmp_path / "db.nc")
+    lazy = open_database(nc)
+    assert lazy.CL.chunks is not None  # dask-backed, not loaded
+    write_tidy_csv(lazy, tmp_path / "slabs.csv", max_cells=16)  # 7 slabs of 15 cells
+    whole = pd.read_csv(export(wind_db, "csv", tmp_path / "whole.csv"))
+    pd.testing.assert_frame_equal(pd.read_csv(tmp_path / "slabs.csv"), whole)
+    lazy.close()

@@ -23,6 +23,7 @@ _API = {
     "open_database": "exports",
     "interpolate": "exports",
     "tidy_frame": "exports",
+    "write_tidy_csv": "exports",
     "jsbsim_aerodynamics_xml": "jsbsim",
     "write_jsbsim_aero": "jsbsim",
     "write_jsbsim_aircraft": "jsbsim",

@@ -27,7 +27,8 @@ SUFFIXES = {".nc": "netcdf", ".zarr": "zarr", ".csv": "csv", ".dml": "daveml", "
 
 
 def open_database(source: Any) -> xr.Dataset:
-    """A database from a Dataset, a ``.nc`` file or a ``.zarr`` store (loaded lazily)."""
+    """A database from a Dataset, a ``.nc`` file or a ``.zarr`` store (opened lazily, on dask
+    chunks: call ``.load()`` for an in-memory copy)."""
     if isinstance(source, xr.Dataset):
         return source
     path = Path(source)
@@ -36,7 +37,8 @@ def open_database(source: Any) -> xr.Dataset:
     try:
         if path.is_dir() or path.suffix.lower() == ".zarr":
             return xr.open_zarr(path, consolidated=None)
-        return xr.open_dataset(path, engine="netcdf4")
+        # dask-backed on the file's own chunks: exports stream instead of loading it whole
+        return xr.open_dataset(path, engine="netcdf4", chunks={})
     except (OSError, ValueError, KeyError) as exc:
         raise BadInput(f"database {path}: not a readable netCDF/zarr database ({exc})") from None
 
@@ -83,9 +85,7 @@ def export(
         with atomic_dir(path) as tmp:
             out.to_zarr(tmp, mode="w", zarr_format=2, consolidated=True)
     elif fmt == "csv":
-        frame = tidy_frame(ds)
-        with tsdata.atomic_path(path) as tmp:
-            frame.to_csv(tmp, index=False)
+        write_tidy_csv(ds, path)
     elif fmt == "daveml":
         try:
             from .daveml import write_database_daveml
@@ -131,14 +131,36 @@ def _numeric_list(v: Any) -> bool:
     )
 
 
-def tidy_frame(ds: xr.Dataset):
-    """One row per grid cell: breakpoint columns, then every variable on all the grid dims."""
-    dims = list(ds["extrapolated"].dims) if "extrapolated" in ds else list(ds.dims)
+def _tidy_layout(ds: xr.Dataset) -> tuple[list[str], list[str]]:
+    dims = [str(d) for d in (ds["extrapolated"].dims if "extrapolated" in ds else ds.dims)]
     names = [str(n) for n, v in ds.data_vars.items() if set(v.dims) == set(dims)]
     if not names:
         raise BadInput("export csv: the database has no variable on its grid")
+    return dims, names
+
+
+def tidy_frame(ds: xr.Dataset):
+    """One row per grid cell: breakpoint columns, then every variable on all the grid dims."""
+    dims, names = _tidy_layout(ds)
     frame = ds[names].transpose(*dims).to_dataframe().reset_index()
     return frame[dims + names]
+
+
+def write_tidy_csv(ds: xr.Dataset, path: str | os.PathLike, *, max_cells: int = 1_000_000) -> Path:
+    """The tidy CSV, written slab by slab along the first dimension (atomically), so a
+    database opened lazily from disk is never held in memory whole."""
+    dims, names = _tidy_layout(ds)
+    ds = ds[names].transpose(*dims)
+    lead = dims[0]
+    per_row = max(1, int(np.prod([ds.sizes[d] for d in dims[1:]])))
+    step = max(1, max_cells // per_row)
+    with tsdata.atomic_path(path) as tmp:
+        with open(tmp, "w", encoding="utf-8", newline="") as fh:
+            for i, start in enumerate(range(0, ds.sizes[lead], step)):
+                part = ds.isel({lead: slice(start, start + step)}).load()
+                frame = part.to_dataframe().reset_index()[dims + names]
+                frame.to_csv(fh, index=False, header=i == 0)
+    return Path(path)
 
 
 def interpolate(
