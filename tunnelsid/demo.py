@@ -101,15 +101,23 @@ def _log(progress: bool, text: str) -> None:
         sys.stderr.flush()
 
 
-def demo_grid(factors: list[str], ranges: dict[str, tuple[float, float]]) -> dict[str, Any]:
-    """The demo's breakpoint grid: each factor's tested range at the GRID_STEP spacing."""
+def demo_grid(factors: list[str], models: list[Any], ds: Any) -> dict[str, Any]:
+    """The demo's breakpoint grid: each factor's tested range at the GRID_STEP spacing.
+
+    Model variables that are not factors (covariates a diagnosis added: time, temperatures,
+    the sweep direction) are fixed at their campaign mean, ``sweep`` at 0 (no approach
+    direction: the mean of the up and down branches), so the database describes the
+    aircraft, not the day of the test.
+    """
     grid: dict[str, Any] = {}
     for f in factors:
-        lo, hi = ranges[f]
+        lo, hi = float(ds[f].min()), float(ds[f].max())
         step = GRID_STEP.get(f, (hi - lo) / 10.0)
-        values = np.arange(np.ceil(lo / step) * step, hi + 1e-9, step)
+        values = np.arange(np.ceil(lo / step - 1e-9) * step, hi + 1e-9, step)
         grid[f] = {"values": [float(v) for v in values]}
-    return {"grid": grid}
+    covariates = {v for m in models for v in m.variables} - set(factors)
+    fixed = {v: 0.0 if v == "sweep" else float(ds[v].mean()) for v in sorted(covariates)}
+    return {"grid": grid, "fixed": fixed} if fixed else {"grid": grid}
 
 
 def run_demo(out_dir: str | Path = "tunnelsid-demo", *, progress: bool = True) -> DemoResult:
@@ -137,11 +145,16 @@ def run_demo(out_dir: str | Path = "tunnelsid-demo", *, progress: bool = True) -
     sim_file = tsdata.bundled_file("rigs", "sim.toml")
 
     _log(progress, "serving the simulated tunnel over Modbus TCP on 127.0.0.1")
-    server = serve_in_background(sim_file, port=0)
+    speed = campaign.rig_overrides.get("speed")
+    server = serve_in_background(sim_file, port=0, speed=speed)
     try:
-        _log(progress, f"rig on 127.0.0.1:{server.port}; running the campaign")
+        _log(progress, f"rig on 127.0.0.1:{server.port}; running the campaign over Modbus TCP")
         result = run_campaign(
-            campaign, out / "campaign", progress=progress, rig_overrides={"port": server.port}
+            campaign,
+            out / "campaign",
+            progress=progress,
+            rig=tsdata.bundled_file("rigs", "sim-modbus.toml"),
+            rig_overrides={"port": server.port},
         )
     finally:
         server.stop()
@@ -163,8 +176,7 @@ def run_demo(out_dir: str | Path = "tunnelsid-demo", *, progress: bool = True) -
         models[r], diagnoses[r] = model, d
 
     _log(progress, "building the database")
-    ranges = {f: (float(ds[f].min()), float(ds[f].max())) for f in factors}
-    grid = demo_grid(factors, ranges)
+    grid = demo_grid(factors, list(models.values()), ds)
     geometry = load_rig_file(sim_file).model
     grid["reference"] = {k: float(geometry[k]) for k in ("S", "b", "c") if k in geometry}
     provenance = {"campaign": str(out / "campaign"), "campaign_file": str(campaign_file)}
@@ -197,9 +209,36 @@ def run_demo(out_dir: str | Path = "tunnelsid-demo", *, progress: bool = True) -
 
 
 def _write_report(demo: DemoResult, ds: Any) -> Path:
-    from .report import write_report
+    """The demo report: the campaign, then per response its model, history and diagnosis."""
+    import pandas as pd
 
-    return write_report(demo.out_dir / "report.html", demo=demo, data=ds)
+    from .report import (
+        diagnosis_section,
+        history_section,
+        model_section,
+        table_section,
+        text_section,
+        write_report,
+    )
+
+    figures = {k: v for k, v in demo.design_figures.items() if isinstance(v, (int, float))}
+    sections = [
+        text_section("Campaign", demo.summary()),
+        table_section(
+            "Design figures of merit",
+            pd.DataFrame({"figure": list(figures), "value": list(figures.values())}),
+        ),
+    ]
+    for r, model in demo.models.items():
+        sections.append(model_section(model, ds, title=f"Model of {r}"))
+        sections.append(history_section(model, title=f"History of the {r} model"))
+        sections.append(diagnosis_section(demo.diagnoses[r], title=f"Diagnosis of {r}"))
+    return write_report(
+        demo.out_dir / "report.html",
+        title="tunnelsid demo: F-16 on the simulated tunnel",
+        sections=sections,
+        subtitle=f"{demo.n_points} points, factors {', '.join(demo.factors)}",
+    )
 
 
 def _run(args: argparse.Namespace) -> int:
