@@ -31,7 +31,7 @@ import tracemalloc
 import numpy as np
 import pandas as pd
 
-from tunnelsid.model import fit_mof
+from tunnelsid.model import SufficientStatistics, fit_mof
 from tunnelsid.model.sufficient import CandidateBasis
 from tunnelsid.terms import parse_term
 
@@ -122,6 +122,16 @@ def run(args: argparse.Namespace) -> None:
     tracemalloc.stop()
     sel = {str(t) for t in model.terms}
     print(f"MOF fit: {t_fit:.2f} s, {len(model.terms)} terms, {recovered(sel)}")
+    # the selection alone (one pass accumulating the Gram matrix, then MOF from it), the part
+    # comparable with OMP; the rest of the fit is the refit with every statistic
+    t0 = time.perf_counter()
+    acc = SufficientStatistics.for_factors(factors, "CZ", 4, ranges=RANGES)
+    cols = {c: df[c].to_numpy() for c in [*factors, "CZ"]}
+    for start in range(0, args.n, 32768):
+        acc.update({c: v[start : start + 32768] for c, v in cols.items()})
+    acc.select()
+    t_sel = time.perf_counter() - t0
+    print(f"  of which selection from sufficient statistics: {t_sel:.2f} s")
     print(f"  noise bound: {model.info['selection']['noise_bound']}")
 
     # 2. the baseline: one QR of the candidate matrix
@@ -154,7 +164,7 @@ def run(args: argparse.Namespace) -> None:
         t_omp = time.perf_counter() - t0
         got = {names[j] for j in np.flatnonzero(omp.coef_)}
         print(
-            f"sklearn OMP ({label}): {t_omp:.2f} s = {t_omp / t_fit:.2f} x MOF,"
+            f"sklearn OMP ({label}): {t_omp:.2f} s = {t_omp / t_sel:.2f} x MOF selection,"
             f" {recovered(got)}; no standard errors, no noise bound"
         )
     del X
