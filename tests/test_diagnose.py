@@ -44,8 +44,8 @@ def static_matrix(seed: int, reps: int = 2) -> tuple[pd.DataFrame, np.random.Gen
 def check_found_and_fixed(df, response, start_terms, sigma, expected_vars, **kw):
     """The acceptance rule; returns the diagnosis and the improved model for more checks.
 
-    A variable matches an expected one by name, or as a state derived from it
-    (``alpha_dot_lag125ms`` is derived from ``alpha_dot``).
+    Derived states are reported by their data column (``alpha_dot_lag125ms`` as
+    ``alpha_dot``).
     """
     start = fit_terms(df, response, start_terms)
     assert start.rms_fit > 2.0 * sigma, "the case must start more than 2x above the noise"
@@ -54,7 +54,7 @@ def check_found_and_fixed(df, response, start_terms, sigma, expected_vars, **kw)
     assert top.significant, d.summary()
 
     def matches(v, e):
-        return v == e or v.startswith(e + "_lag")
+        return v == e
 
     for e in expected_vars:
         assert any(matches(v, e) for v in top.variables), d.summary()
@@ -228,9 +228,10 @@ def test_unsteady_lag_on_dynamic_runs_is_found():
     d, better = check_found_and_fixed(df, "CL", ["1", "alpha", "alpha^2"], sigma, {"alpha_dot"})
     top = d.suggestions[0]
     assert top.effect.startswith("unsteady lag")
+    assert top.variables == ["alpha_dot"]  # the data column the lag state is built from
     # the lag state z = alpha_dot / (1 + tau s) with tau = 1/b = 125 ms gives C = -(a/b) z
-    # exactly; the scan of tau is log-spaced in steps of about 16 %
-    (lag,) = [v for v in top.variables if v.startswith("alpha_dot_lag")]
+    # exactly; the scan of tau is log-spaced in steps of about 16 %, then refined
+    (lag,) = [str(t) for t in top.terms if str(t).startswith("alpha_dot_lag")]
     tau_ms = int(lag.removeprefix("alpha_dot_lag").removesuffix("ms"))
     assert tau_ms == pytest.approx(125, rel=0.16)
     j = [str(t) for t in better.terms].index(lag)
@@ -288,8 +289,9 @@ def test_unsteady_lag_time_constant_is_identified_from_schroeder_sweeps():
     assert top.effect.startswith("unsteady lag") and top.significant
     rate_only = [s for s in d.suggestions if [str(t) for t in s.terms] == ["alpha_dot"]]
     assert not rate_only or rate_only[0].rms_after > 1.5 * top.rms_after
-    assert len(top.variables) == 1, d.summary()
-    (lag,) = top.variables
+    assert top.variables == ["alpha_dot"], d.summary()
+    assert len(top.terms) == 1, d.summary()
+    lag = str(top.terms[0])
     # the fine scan moves in steps of about 4 % around the coarse grid
     assert int(lag.removeprefix("alpha_dot_lag").removesuffix("ms")) == pytest.approx(200, rel=0.05)
     better = d.add("s1")

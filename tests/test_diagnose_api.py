@@ -151,3 +151,27 @@ def test_cli_diagnose_json_html_and_fit_add(points, start, tmp_path, capsys):
     assert "noise floor" in capsys.readouterr().out
     assert main(["diagnose", str(csv), "--model", str(tmp_path / "missing.json")]) == 2
     assert "missing.json" in capsys.readouterr().err
+
+
+def test_cli_refits_a_lag_suggestion_on_the_derived_states(tmp_path, capsys):
+    """Lag states are derived from the time histories: `diagnose --add` refits them, and
+    the saved model is diagnosed again on the raw data (the state is derived by name)."""
+    from test_diagnose import oscillation_runs
+
+    df, _ = oscillation_runs(18, 2e-3)
+    csv = tmp_path / "dyn.csv"
+    df.to_csv(csv, index=False)
+    start = tmp_path / "start.json"
+    fit_terms(df, "CL", ["1", "alpha", "alpha^2"]).save(start)
+    new = tmp_path / "new.json"
+    args = ["diagnose", str(csv), "--model", str(start), "--add", "s1", "-o", str(new), "--json"]
+    assert main(args) == 0
+    payload = json.loads(capsys.readouterr().out)
+    lag = payload["suggestions"][0]["terms"][0]
+    assert lag.startswith("alpha_dot_lag") and lag in payload["refit"]["terms"]
+    assert payload["refit"]["rms_fit"] < 1.2 * 2e-3
+    assert main(["diagnose", str(csv), "--model", str(new), "--json"]) == 0
+    again = json.loads(capsys.readouterr().out)
+    assert again["at_noise_floor"]
+    # the modelling CLI fits on the raw table, which lacks the state: a clear exit 2
+    assert main(["fit", str(csv), "--response", "CL", "--terms", "1,alpha", "--add", lag]) == 2

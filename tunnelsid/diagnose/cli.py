@@ -39,13 +39,27 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         action="store_true",
         help="exclude rows with NaN or inf in the model's columns instead of failing",
     )
+    p.add_argument(
+        "--add",
+        action="append",
+        default=[],
+        metavar="X",
+        help="refit with a suggestion id (s1), an effect name or terms; repeatable",
+    )
+    p.add_argument(
+        "-o",
+        "--output",
+        metavar="MODEL.json",
+        help="with --add: write the refitted model (its history holds the diagnosed one)",
+    )
     add_json_flag(p)
     p.set_defaults(func=run_diagnose)
 
 
 def run_diagnose(args: argparse.Namespace) -> int:
     from ..cli import emit
-    from . import as_model, diagnose
+    from ..errors import BadInput
+    from . import as_model, diagnose, expand_additions
 
     model = as_model(args.model)
     exclude = [c.strip() for c in args.exclude.split(",") if c.strip()]
@@ -58,6 +72,17 @@ def run_diagnose(args: argparse.Namespace) -> int:
     )
     text = d.summary()
     payload = d.to_json()
+    if args.output and not args.add:
+        raise BadInput("--output needs --add (the model to write is the refit)")
+    if args.add:
+        terms = expand_additions(d.frame, model, args.add, diagnosis=d)
+        label = "+ " + ", ".join(args.add)
+        refit = d.refit(terms, label=label, source=",".join(args.add))
+        payload["refit"] = refit.to_json()
+        text += "\n\n" + refit.summary()
+        if args.output:
+            refit.save(args.output)
+            text += f"\nmodel written to {args.output}"
     if args.html:
         path = d.write_html(args.html)
         payload["html"] = str(path)

@@ -26,7 +26,7 @@ from .. import data as tsdata
 from ..errors import BadInput
 from ..model.linear import Model, fit_terms
 from ..terms import Term, format_number, parse_terms, term_variables
-from .derived import derive_columns
+from .derived import LAG_NAME, derive_columns
 from .search import Searcher, build_families, column_roles, describe, nice_step
 
 
@@ -150,10 +150,15 @@ class Diagnosis:
     def add(self, key: str, *, label: str | None = None) -> Model:
         """The model refit with the suggestion's terms added; its history holds this model."""
         s = self.suggestion(key)
-        new = [t for t in s.terms if t not in self.model.terms]
-        model = refit_with(
-            self.frame, self.model, new, label=label or f"+ {s.id}: {s.effect}", source=s.id
-        )
+        return self.refit(s.terms, label=label or f"+ {s.id}: {s.effect}", source=s.id)
+
+    def refit(
+        self, terms: Sequence[Term | str], *, label: str | None = None, source: str | None = None
+    ) -> Model:
+        """The model refit on this diagnosis's data (derived states included) with ``terms``
+        added; its history ends with the diagnosed model."""
+        new = [t for t in parse_terms(list(terms)) if t not in self.model.terms]
+        model = refit_with(self.frame, self.model, new, label=label, source=source)
         # the base version's noise and lack of fit as this diagnosis measured them (its
         # replicate groups also separate the sweep directions)
         if self.lack_of_fit is not None:
@@ -261,7 +266,8 @@ def diagnose(
     model = as_model(model)
     if not 0 < level < 1:
         raise BadInput(f"level {level!r}: expected a probability between 0 and 1")
-    frame, lags = derive_columns(as_frame(data), model.variables, names=model.variables)
+    raw = as_frame(data)
+    frame, lags = derive_columns(raw, model.variables, names=model.variables)
     resp = model.response
     if resp not in frame.columns:
         raise BadInput(f"data has no column {resp!r} (the model's response)")
@@ -290,7 +296,8 @@ def diagnose(
     m = max(sum(len(f.groups) for f in families), 1)
     results = [r for r in (searcher.search(f, sigma_max2) for f in families) if r is not None]
     frame = searcher.frame  # holds any lag state the search polished
-    suggestions = _rank(frame, model, searcher, results, m, level, sigma_max2)[:max_suggestions]
+    suggestions = _rank(frame, model, searcher, results, m, level, sigma_max2, set(raw.columns))
+    suggestions = suggestions[:max_suggestions]
 
     factors = list(model.variables)
     lag_cols = [c for cols in lags.values() for c in cols]
@@ -344,7 +351,7 @@ def _lack_of_fit(s: Searcher) -> dict[str, Any] | None:
     }
 
 
-def _rank(frame, model, searcher, results, m, level, sigma_max2) -> list[Suggestion]:
+def _rank(frame, model, searcher, results, m, level, sigma_max2, recorded) -> list[Suggestion]:
     """Order by PSE; test each effect given the better-ranked significant ones."""
     n, p0 = searcher.n, searcher.p0
     seen: set[frozenset] = set()
@@ -372,7 +379,7 @@ def _rank(frame, model, searcher, results, m, level, sigma_max2) -> list[Suggest
     out = []
     for i, (not_sig, pse, r, p_single, p_adj) in enumerate(tested, start=1):
         effect, why = describe(r)
-        variables = list(dict.fromkeys(term_variables(r.terms)))
+        variables = list(dict.fromkeys(source_column(v, recorded) for v in term_variables(r.terms)))
         val = _press_rms(frame, model.response, list(model.terms) + r.terms)
         out.append(
             Suggestion(
@@ -396,6 +403,17 @@ def _rank(frame, model, searcher, results, m, level, sigma_max2) -> list[Suggest
             )
         )
     return out
+
+
+def source_column(name: str, recorded: set[str]) -> str:
+    """The data column a derived state comes from: ``alpha_dot_lag200ms`` -> ``alpha_dot``
+    (or ``alpha`` when the rate itself was derived); other names are their own source."""
+    m = LAG_NAME.match(name)
+    if m:
+        name = f"{m.group('x')}_dot"
+    if name not in recorded and name.endswith("_dot") and name[:-4] in recorded:
+        return name[:-4]
+    return name
 
 
 def _press_rms(frame: pd.DataFrame, response: str, terms: list[Term]) -> float | None:
@@ -606,9 +624,8 @@ def expand_additions(
             if derived:
                 raise BadInput(
                     f"--add {item!r}: its terms use {', '.join(derived)}, derived from the time"
-                    " histories and not in the data; add the columns with"
-                    " tunnelsid.diagnose.derive_columns(data, names=[...]) or use"
-                    " Diagnosis.add"
+                    " histories and not in the data; refit with `tunnelsid diagnose DATA"
+                    f" --model MODEL.json --add {item} -o NEW.json` (or Diagnosis.add)"
                 )
         for t in terms:
             if t not in model.terms and t not in out:
