@@ -68,7 +68,7 @@ def test_regenerate_rebuilds_every_campaign_on_a_two_worker_local_cluster(
                 np.testing.assert_allclose(db[name], expected[name], rtol=1e-12, err_msg=name)
             assert db.attrs["campaign"] == c["name"]
             assert db.attrs["data"].startswith("points.nc as recorded")
-        assert c["n_points"] == 60
+        assert c["n_points"] == 60 and not c["blocks_on_all_workers"]  # netCDF: serial
     # each campaign's own truth shows through: CL slope 0.07, 0.08, 0.09
     slopes = []
     for c in summary["campaigns"]:
@@ -241,3 +241,69 @@ def test_regenerate_re_reduces_real_campaign_folders_from_their_raw_samples(tmp_
     ):
         np.testing.assert_allclose(a.CL, direct.CL, rtol=1e-12)  # re-reduction == recorded
         np.testing.assert_allclose(b.CL, a.CL / 1.01**2, rtol=1e-9)
+
+
+def test_a_zarr_database_is_filled_by_the_cluster_workers_in_parallel(tmp_path):
+    from distributed import Client, LocalCluster
+
+    from tunnelsid.database import write_database
+
+    df = make_campaign(tmp_path / "c", 0, 0.08)
+    models = [fit_terms(df, "CL", MODELS["CL"]), fit_terms(df, "Cm", ["1", "alpha", "de"])]
+    grid = {
+        "grid": {
+            "alpha": {"start": -4, "stop": 20, "num": 25},
+            "de": {"start": -10, "stop": 10, "num": 21},
+        },
+        "evaluation": {"chunk_cells": 42},
+    }  # 25 blocks of 2 x 21 cells (one short)
+    seen = []
+    with (
+        LocalCluster(
+            n_workers=2, threads_per_worker=1, processes=False, dashboard_address=None
+        ) as cluster,
+        Client(cluster) as client,
+    ):
+        path = write_database(
+            models,
+            grid,
+            tmp_path / "db.zarr",
+            client=client,
+            support=df,
+            progress=lambda done, total: seen.append((done, total)),
+        )
+    serial = build_database(models, grid, support=df)
+    with xr.open_zarr(path) as db:
+        for name in serial.data_vars:
+            np.testing.assert_array_equal(db[name].values, serial[name].values, err_msg=name)
+    assert seen[-1] == (525, 525) and len(seen) > 1
+    with pytest.raises(BadInput, match="need a .zarr store"):
+        write_database(models, grid, tmp_path / "db.nc", client=object())
+
+
+def test_regenerate_shares_a_big_zarr_grid_among_the_workers(tmp_path, campaigns):
+    root, frames = campaigns
+    grid = {
+        "grid": {
+            "alpha": {"start": -4, "stop": 20, "num": 30},
+            "de": {"start": -10, "stop": 10, "num": 10},
+        },
+        "evaluation": {"chunk_cells": 20},
+    }  # 15 blocks per campaign: fanned out
+    summary = regenerate(
+        root,
+        tmp_path / "out",
+        models={"CL": ["1", "alpha", "de"]},
+        grid=grid,
+        n_workers=2,
+        processes=False,
+        progress=False,
+        db_format="zarr",
+    )
+    for c in summary["campaigns"]:
+        assert c["blocks_on_all_workers"]
+        df = frames[c["name"]]
+        expected = build_database([fit_terms(df, "CL", ["1", "alpha", "de"])], grid, support=df)
+        with xr.open_zarr(c["database"]) as db:
+            np.testing.assert_allclose(db.CL, expected.CL, rtol=1e-12)
+            np.testing.assert_array_equal(db.extrapolated, expected.extrapolated)

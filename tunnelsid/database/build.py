@@ -775,20 +775,25 @@ def write_database(
     provenance: Mapping[str, Any] | None = None,
     support: Any = None,
     progress: Callable[[int, int], None] | None = None,
+    client: Any = None,
 ) -> Path:
     """Evaluate ``models`` on ``grid`` block by block straight into a netCDF or zarr store.
 
     Memory stays at one block (``[evaluation] chunk_cells`` cells) whatever the grid size.
     The store appears complete or not at all (written beside, then renamed). ``progress``
-    is called with (cells done, cells total) after each block.
+    is called with (cells done, cells total) after each block (or group of blocks).
+    ``client``: a ``distributed.Client``; a zarr store is then filled by the cluster's
+    workers in parallel (each writes whole chunks; the workers must see ``path``).
     """
     plan = plan_database(models, grid, level=level, provenance=provenance, support=support)
     path = Path(path)
     fmt = format or ("zarr" if path.suffix.lower() == ".zarr" else "netcdf")
     if fmt == "netcdf":
+        if client is not None:
+            raise BadInput(f"database output {path}: parallel writes need a .zarr store")
         _stream_netcdf(plan, path, progress)
     elif fmt == "zarr":
-        _stream_zarr(plan, path, progress)
+        _stream_zarr(plan, path, progress, client)
     else:
         raise BadInput(f"database output {path}: format {fmt!r}, expected netcdf or zarr")
     return path
@@ -868,12 +873,12 @@ def _stream_netcdf(plan: DatabasePlan, path: Path, progress) -> None:
                 nc.close()
 
 
-def _stream_zarr(plan: DatabasePlan, path: Path, progress) -> None:
+def _zarr_template(plan: DatabasePlan, blocks: list[tuple[slice, ...]]) -> xr.Dataset:
+    """The store's layout, lazily zero: zarr chunks are the evaluation blocks' shape, so
+    every block write (from any worker) fills whole chunks of its own."""
     import dask.array as da
 
     grid = plan.grid
-    blocks = grid.blocks()
-    # zarr chunks must tile the blocks: take the first block's shape as the chunk shape
     chunk = tuple(s.stop - s.start for s in blocks[0])
     vattrs = plan.variable_attrs()
     template = {
@@ -885,18 +890,57 @@ def _stream_zarr(plan: DatabasePlan, path: Path, progress) -> None:
         for n in plan.names
     }
     coords = {k: (d, v, a) for k, (d, v, a) in plan.coords().items()}
-    ds = xr.Dataset(template, coords=coords, attrs=dict(plan.attrs))
+    return xr.Dataset(template, coords=coords, attrs=dict(plan.attrs))
+
+
+def write_zarr_blocks(plan: DatabasePlan, store: str, blocks: list[tuple[slice, ...]]) -> int:
+    """Evaluate ``blocks`` and write them into their regions of an existing zarr ``store``;
+    returns the number of cells written (the dask task of a parallel build)."""
+    names = plan.grid.names
+    cells = 0
+    for block in blocks:
+        values = plan.evaluate_block(block)
+        region = {d: s for d, s in zip(names, block, strict=True)}
+        part = xr.Dataset({n: (names, v) for n, v in values.items()})
+        part.to_zarr(store, region=region, zarr_format=2, consolidated=False)
+        cells += next(iter(values.values())).size
+    return cells
+
+
+def _stream_zarr(plan: DatabasePlan, path: Path, progress, client: Any = None) -> None:
+    grid = plan.grid
+    blocks = grid.blocks()
     total, done = grid.n_cells, 0
     with atomic_dir(path) as tmp:
-        ds.to_zarr(tmp, compute=False, mode="w", zarr_format=2, consolidated=True)
-        for block in blocks:
-            values = plan.evaluate_block(block)
-            region = {d: s for d, s in zip(grid.names, block, strict=True)}
-            part = xr.Dataset({n: (grid.names, v) for n, v in values.items()})
-            part.to_zarr(tmp, region=region, zarr_format=2, consolidated=True)
-            done += next(iter(values.values())).size
+        # metadata (consolidated) first; the region writes below only fill chunks
+        _zarr_template(plan, blocks).to_zarr(
+            tmp, compute=False, mode="w", zarr_format=2, consolidated=True
+        )
+        if client is None:
+            for block in blocks:
+                done += write_zarr_blocks(plan, str(tmp), [block])
+                if progress is not None:
+                    progress(done, total)
+            return
+        from distributed import as_completed
+
+        n_tasks = max(1, min(len(blocks), 4 * _n_workers(client)))
+        groups = [blocks[k::n_tasks] for k in range(n_tasks)]
+        shared = client.scatter(plan, broadcast=True)
+        futures = [
+            client.submit(write_zarr_blocks, shared, str(tmp), g, pure=False) for g in groups
+        ]
+        for fut in as_completed(futures):
+            done += fut.result()
             if progress is not None:
                 progress(done, total)
+
+
+def _n_workers(client: Any) -> int:
+    try:
+        return max(1, len(client.scheduler_info().get("workers", {})))
+    except Exception:  # noqa: BLE001 - any client that cannot say: one task per block group
+        return 1
 
 
 def share_permissions(path: Path) -> None:
@@ -945,4 +989,5 @@ __all__ = [
     "load_model",
     "plan_database",
     "write_database",
+    "write_zarr_blocks",
 ]

@@ -186,15 +186,22 @@ def regenerate_campaign(
     model_paths = []
     for m in fitted:
         model_paths.append(str(m.save(out / f"model_{m.response}.json")))
-    db_path = write_database(
-        fitted,
-        grid,
-        out / ("database.zarr" if db_format == "zarr" else "database.nc"),
+    args = dict(
         format=db_format,
         level=level,
         support=data,
         provenance={"campaign": folder.name, "campaign_path": str(folder), "data": source},
     )
+    path = out / ("database.zarr" if db_format == "zarr" else "database.nc")
+    fan_out = _fan_out(grid, db_format)
+    if fan_out:
+        from distributed import worker_client
+
+        # the task leaves its worker slot while the block tasks fill the store (no deadlock)
+        with worker_client() as client:
+            db_path = write_database(fitted, grid, path, client=client, **args)
+    else:
+        db_path = write_database(fitted, grid, path, **args)
     return {
         "name": folder.name,
         "source": source,
@@ -202,8 +209,23 @@ def regenerate_campaign(
         "models": model_paths,
         "n_points": int(tsdata.to_frame(data).shape[0]),
         "rms_fit": {m.response: float(m.rms_fit) for m in fitted},
+        "blocks_on_all_workers": fan_out,
         "seconds": time.perf_counter() - t0,
     }
+
+
+def _fan_out(grid: Any, db_format: str) -> bool:
+    """True inside a dask task when a zarr database is big enough (over 4 evaluation blocks)
+    to share its blocks among the cluster's workers."""
+    if db_format != "zarr" or len(load_grid(grid).blocks()) <= 4:
+        return False
+    try:
+        from distributed import get_worker
+
+        get_worker()  # raises outside a worker
+    except (ImportError, ValueError):
+        return False
+    return True
 
 
 def regenerate(
