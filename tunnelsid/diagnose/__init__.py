@@ -2,9 +2,23 @@
 
 ``diagnose(data, model) -> Diagnosis`` compares the model with the measurements (residuals,
 noise from replicates, lack of fit against pure error, the worst regions of the factor space)
-and ranks the missing effects found by the search in :mod:`tunnelsid.diagnose.search`.
-``Diagnosis.add("s1")`` refits with a suggestion; ``expand_additions`` resolves the items of
-``tunnelsid fit --add``.
+and ranks the missing effects found by the search in :mod:`tunnelsid.diagnose.search`:
+
+- higher orders of each model factor; interactions of two and three factors;
+- breaks: hinge terms ``max(x-c,0)^k`` / ``max(c-x,0)^k`` with the knot c scanned over each
+  factor's range and refined; a factor's derivative changing past a break in another
+  (``beta*max(alpha-c,0)``);
+- every other numeric column (qbar, mach, time, temperatures, any covariate) alone, squared,
+  with its own breaks and multiplying each model term;
+- the sweep direction as an offset, multiplying each model term and past a break;
+- labels (block, run, configuration, any integer column of 3-12 levels) as offsets and
+  level-dependent slopes, in the term syntax via ``v, max(v-l_2,0), ...`` (see search);
+- time histories (a ``time`` column, runs by ``run``): the rate ``<x>_dot`` and first-order
+  lag states ``<x>_dot_lag<N>ms`` with the time constant scanned and refined
+  (:mod:`tunnelsid.diagnose.derived`).
+
+``Diagnosis.add("s1")`` refits with a suggestion (history extended); ``expand_additions``
+resolves the items of ``tunnelsid fit --add``; ``Diagnosis.write_html`` writes the report.
 """
 
 from __future__ import annotations
@@ -21,12 +35,14 @@ from .core import (
     version_entry,
     worst_regions,
 )
+from .derived import derive_columns
 
 __all__ = [
     "Diagnosis",
     "Suggestion",
     "as_frame",
     "as_model",
+    "derive_columns",
     "diagnose",
     "expand_additions",
     "history_rows",

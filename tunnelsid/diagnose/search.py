@@ -55,7 +55,7 @@ OUTPUT_NAMES = set(tsdata.COEFFICIENTS) | {"NF", "AF", "SF", "RM", "PM", "YM", "
 class Family:
     """One physical effect and the candidate groups of terms that could represent it."""
 
-    kind: str  # order | interaction | break | covariate | sweep | category
+    kind: str  # order | interaction | break | break_coupling | covariate | sweep | category | lag
     variables: tuple[str, ...]
     groups: list[tuple[Term, ...]]
     max_groups: int = 4
