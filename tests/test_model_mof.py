@@ -266,3 +266,21 @@ def test_two_level_factor_gets_its_linear_term_not_an_equal_higher_power():
     df["Cm"] += rng.normal(0, 1e-3, 80)
     model = fit_mof(df, "Cm", ["alpha", "de"], max_order=4)
     assert {str(t) for t in model.terms} == {"1", "de", "alpha^2", "alpha*de"}
+
+
+def test_a_known_noise_sigma_replaces_the_weak_bound_of_a_small_unreplicated_test():
+    # 26 points, 20 cubic candidates: no replicates and only 6 residual dof, so the bound falls
+    # back to Morelli's response-variance bound (loses terms); the balance's known repeatability
+    # restores the recovery
+    found_default = found_known = 0
+    for seed in range(10):
+        rng = np.random.default_rng(seed)
+        df = _design(rng, 26)
+        df["CL"] = _truth(df) + rng.normal(0, 0.002, len(df))
+        default = fit_mof(df, "CL", ["alpha", "beta", "de"], max_order=3)
+        known = fit_mof(df, "CL", ["alpha", "beta", "de"], max_order=3, noise_sigma=0.002)
+        assert default.info["selection"]["noise_bound"]["source"] == "response variance"
+        assert known.info["selection"]["noise_bound"]["source"] == "given noise sigma"
+        found_default += _recovery(default, TRUTH) == (0, 0)
+        found_known += _recovery(known, TRUTH)[0] == 0 and _recovery(known, TRUTH)[1] <= 1
+    assert found_known >= 9 and found_default <= 2

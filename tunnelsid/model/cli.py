@@ -47,6 +47,12 @@ def register(subparsers: Any) -> None:
     )
     p.add_argument("--sigma-max2", type=float, default=None, help="give the PSE bound directly")
     p.add_argument(
+        "--noise-sigma",
+        type=float,
+        default=None,
+        help="known noise standard deviation of the response (data without replicates)",
+    )
+    p.add_argument(
         "--method",
         choices=("mof", "stepwise"),
         default="mof",
@@ -219,6 +225,7 @@ def run_fit(args: argparse.Namespace) -> int:
                 max_order=args.max_order,
                 per_factor=_per_factor(args.per_factor),
                 sigma_max2=args.sigma_max2,
+                noise_sigma=args.noise_sigma,
                 noise_bound=args.noise_bound,
                 candidates=splines,
                 **options,

@@ -45,6 +45,7 @@ def fit_mof(
     sigma_max2: float | None = None,
     exclude_nonfinite: bool = False,
     *,
+    noise_sigma: float | None = None,
     noise_bound: str = "bonferroni",
     alpha: float = 0.05,
     force: Sequence[str | Term] = ("1",),
@@ -58,6 +59,9 @@ def fit_mof(
     """Select and fit a polynomial model of ``response`` in ``factors`` by MOF with PSE.
 
     ``per_factor`` caps each factor's own power; ``sigma_max2`` overrides the PSE bound;
+    ``noise_sigma`` gives a known noise standard deviation (balance repeatability) for data
+    without replicates, used instead of the full-model residual (which holds model error when
+    the truth is no polynomial of ``max_order``);
     ``noise_bound`` picks the rule when it is derived from a noise estimate (``bonferroni``:
     a noise candidate enters with family-wise probability <= ``alpha``; ``5sigma``: Morelli's
     25 sigma^2; ``sigma``: sigma^2). ``force`` lists terms always kept (the constant by
@@ -109,7 +113,12 @@ def fit_mof(
     # the model's factors always split groups, even where their values rarely repeat
     noise_var = noise_dof = None
     group_vars = list(dict.fromkeys([*factors, *tsdata.design_factors(frame, factors)]))
-    if group_vars:
+    source = "replicates"
+    if noise_sigma is not None:
+        if not np.isfinite(noise_sigma) or noise_sigma <= 0:
+            raise BadInput(f"noise_sigma {noise_sigma}: must be a positive number")
+        noise_var, source = float(noise_sigma) ** 2, "given noise sigma"
+    elif group_vars:
         groups = tsdata.replicate_groups(frame, group_vars)
         ss_pe, df_pe = tsdata.pure_error(z, groups)
         if df_pe > 0 and ss_pe > 0:
@@ -118,7 +127,7 @@ def fit_mof(
         sigma_max2=sigma_max2,
         noise_var=noise_var,
         noise_dof=noise_dof,
-        noise_source="replicates",
+        noise_source=source,
         noise_bound=noise_bound,
         alpha=alpha,
         force=force,
