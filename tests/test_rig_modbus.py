@@ -292,3 +292,14 @@ def test_little_endian_word_order_end_to_end(tmp_path):
         assert c.convert_from_registers(words, c.DATATYPE.FLOAT32, word_order="little") == 7.5
         c.close()
         rig.close()
+
+
+def test_samples_lost_in_an_overrun_ring_are_counted_and_keep_the_time_base():
+    with serve_in_background(RIG, port=0, truth=linear_truth, speed=50, buffer=300) as h:
+        rig = open_rig(RIG, port=h.port, timeout=1.0)
+        ds = rig.acquire(2.0, 1000.0)  # 50 000 samples/s of wall time: more than a link reads
+        lost = int(ds.attrs["dropped"])
+        assert ds.sizes["sample"] == 2000 and lost > 0
+        assert int(np.isnan(ds["bridge_NF"].values).sum()) == lost
+        assert np.allclose(np.diff(ds["time"].values), 1e-3)
+        rig.close()

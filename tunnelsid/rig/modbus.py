@@ -181,8 +181,9 @@ class ModbusRig(BaseRig):
         except Exception:  # noqa: BLE001 - a failed reconnect is retried or reported
             return False
 
-    def _call(self, what: str, fn: Callable[[Any], Any]) -> Any:
-        """One request with retries, backoff and reconnect; RigFault when it cannot be done."""
+    def _call(self, what: str, fn: Callable[[Any], Any], allow: tuple[int, ...] = ()) -> Any:
+        """One request with retries, backoff and reconnect; RigFault when it cannot be done.
+        Exception replies with a code in ``allow`` are returned to the caller instead."""
         from pymodbus.exceptions import ModbusException
         from pymodbus.pdu import ExceptionResponse
 
@@ -204,6 +205,8 @@ class ModbusRig(BaseRig):
                 continue
             if isinstance(resp, ExceptionResponse) or (hasattr(resp, "isError") and resp.isError()):
                 code = int(getattr(resp, "exception_code", 0))
+                if code in allow:
+                    return resp
                 if code == 6 and attempt + 1 < attempts:  # busy: worth another try
                     _time.sleep(delay)
                     delay *= 2
@@ -315,6 +318,15 @@ class ModbusRig(BaseRig):
         r = self.inputs[name]
         return decode(self._read_input_words(r.address, r.width), r, self.word_order)
 
+    def _read_input_values(self, *names: str) -> list[float]:
+        """Several input registers in as few requests as their addresses allow."""
+        out: dict[str, float] = {}
+        for start, count, members in blocks([self.inputs[n] for n in names]):
+            words = self._read_input_words(start, count)
+            for r in members:
+                out[r.name] = decode(words[r.address - start :], r, self.word_order)
+        return [out[n] for n in names]
+
     def _read(self) -> dict[str, float]:
         out: dict[str, float] = {}
         for start, count, members in self._read_blocks:
@@ -382,9 +394,8 @@ class ModbusRig(BaseRig):
 
     def _collect(self, n: int, layout: int, dynamic: bool = False) -> dict[str, np.ndarray]:
         """Read ``n`` samples of the current acquisition through the sample window."""
-        first = int(self._read_input_value("acq_first"))
-        t0 = self._read_input_value("acq_t0")
-        rate = self._read_input_value("acq_rate")
+        first, t0, rate = self._read_input_values("acq_first", "acq_t0", "acq_rate")
+        first = int(first)
         chans = LAYOUTS[layout]
         s = stride(layout)
         per_read = 120 // s
@@ -395,10 +406,10 @@ class ModbusRig(BaseRig):
         idle_since = _time.monotonic()
         dropped = 0
         while have < n:
-            done = int(self._read_input_value("acq_done"))
-            oldest = int(self._read_input_value("buf_oldest"))
+            done, oldest = (int(v) for v in self._read_input_values("acq_done", "buf_oldest"))
             if first + have < oldest:  # the ring overwrote samples we had not read
-                lost = oldest - (first + have)
+                lost = min(oldest - (first + have), n - have)
+                got.append(np.full((lost, len(chans)), np.nan))  # keep the time base
                 dropped += lost
                 have += lost
                 continue
@@ -417,8 +428,17 @@ class ModbusRig(BaseRig):
                     win = seq
                     self._write_values({"win_start": win}, verify=False)
                 k = min(per_read, avail)
-                words = self._read_input_words(WINDOW_BASE + (seq - win) * s, k * s)
-                got.append(words_to_float32_block(words, len(chans), self.word_order))
+                address = WINDOW_BASE + (seq - win) * s
+                resp = self._call(
+                    f"reading samples {seq}..{seq + k - 1} (input registers from {address})",
+                    lambda c, a=address, m=k * s: c.read_input_registers(
+                        a, count=m, device_id=self.device_id
+                    ),
+                    allow=(2,),  # overwritten between the poll and the read: poll again
+                )
+                if resp.isError():
+                    break
+                got.append(words_to_float32_block(resp.registers, len(chans), self.word_order))
                 have += k
                 avail -= k
         block = np.concatenate(got)[:n] if got else np.zeros((0, len(chans)))
