@@ -354,3 +354,35 @@ def test_dihedral_change_past_stall_is_a_coupling_break():
     d, _ = check_found_and_fixed(df, "CY", ["1", "alpha", "beta"], sigma, {"alpha", "beta"})
     assert d.suggestions[0].kind == "break_coupling"
     assert abs(d.suggestions[0].knot - 10.0) < 2.0
+
+
+def test_engineers_loop_on_the_gtm_table_finds_its_stall_break():
+    """Another aircraft: the NASA GTM T-2 normal-force table (packaged, interpolated) breaks
+    near alpha 14-16 deg. From a cubic MOF model, the loop diagnose -> add s1 -> ... names
+    the stall break first and ends at the noise floor."""
+    from tunnelsid import fit
+    from tunnelsid.rig.truth import load_truth
+
+    rng = np.random.default_rng(43)
+    A, B = np.meshgrid(np.arange(-4.0, 24.1, 1.0), [-8.0, -4.0, 0.0, 4.0, 8.0], indexing="ij")
+    df = pd.DataFrame({"alpha": A.ravel(), "beta": B.ravel()})
+    df = pd.concat([df, df.iloc[::3]], ignore_index=True)
+    sigma = 2e-3
+    truth = load_truth({"kind": "gtm"})
+    df["CZ"] = truth({"alpha": df.alpha.to_numpy(), "beta": df.beta.to_numpy()})["CZ"]
+    df["CZ"] += rng.normal(0, sigma, len(df))
+    model = fit(df, "CZ", factors=["alpha", "beta"], max_order=3)
+    assert model.rms_fit > 5 * sigma
+    d = diagnose(df, model)
+    top = d.suggestions[0]
+    assert top.kind == "break" and 13.0 <= top.knot <= 17.0, d.summary()
+    assert d.add("s1").rms_fit < model.rms_fit / 5
+    for _ in range(5):
+        if d.at_noise_floor:
+            break
+        d = diagnose(df, d.add("s1"))
+    assert d.at_noise_floor, d.summary()
+    # the table is piecewise linear between 1-5 deg breakpoints: a few hinges leave a
+    # little interpolation misfit, well under the factor 2 a missing effect would show
+    assert d.rms_residual < 1.5 * sigma
+    assert len(d.history) >= 3
