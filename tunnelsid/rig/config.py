@@ -9,6 +9,9 @@ every section but ``[transport]`` has defaults.
 Sections
 --------
 
+Overrides (``open_rig(path, port=..., speed=...)``, ``RigConfig.with_overrides``) replace
+transport keys, ``[sim]`` keys, ``truth``, ``faults``, ``effects`` or ``unsteady``.
+
 ``[transport]`` (CONVENTIONS, "Rig file")
     ``kind``: ``simulated`` (in-process simulated tunnel, no sockets) | ``modbus-tcp`` |
     ``modbus-rtu`` | ``serial-line``. ``host``, ``port``, ``device_id``, ``word_order``
@@ -27,13 +30,15 @@ Sections
     (the one ``tunnelsid rig serve`` exposes).
 
 ``[model]``
-    ``name``; reference geometry ``S`` (m^2), ``c`` (m), ``b`` (m); ``mrc`` = position of the
-    moment reference centre relative to the balance moment centre in body axes (x forward,
-    y right, z down), m. Reduction: ``M_mrc = M_bmc - mrc x F``.
+    ``name``, ``scale`` (informational, e.g. 0.0667); reference geometry ``S`` (m^2), ``c``
+    (m), ``b`` (m); ``mrc`` = position of the moment reference centre relative to the balance
+    moment centre in body axes (x forward, y right, z down), m. Reduction:
+    ``M_mrc = M_bmc - mrc x F``.
 
 ``[balance]``
     Components in the order NF, AF, SF, RM, PM, YM (NF = -Z, AF = -X, SF = Y; RM, PM, YM about
-    x, y, z at the balance moment centre). ``capacity`` (6; N, N*m), ``C1`` (6x6, mV/V per N or
+    x, y, z at the balance moment centre); ``components`` may say so (and must, if given, in
+    that order). ``capacity`` (6; N, N*m), ``C1`` (6x6, mV/V per N or
     N*m), ``C2`` (6x21 on h(F) = [F_i F_j for i <= j], row-major), bridge output
     ``R = zero + C1 F + C2 h(F)`` (mV/V). ``zero`` (6, mV/V, wind-off zeros at ``T_ref``),
     ``zero_drift`` (6, mV/V per K of T_balance - T_ref), ``T_ref`` (K), ``noise`` (6, mV/V rms
