@@ -67,7 +67,7 @@ def test_regenerate_rebuilds_every_campaign_on_a_two_worker_local_cluster(
             for name in expected.data_vars:
                 np.testing.assert_allclose(db[name], expected[name], rtol=1e-12, err_msg=name)
             assert db.attrs["campaign"] == c["name"]
-            assert db.attrs["data"].startswith("points.nc as recorded")
+            assert db.attrs["data"].startswith("recorded point table")
         assert c["n_points"] == 60 and not c["blocks_on_all_workers"]  # netCDF: serial
     # each campaign's own truth shows through: CL slope 0.07, 0.08, 0.09
     slopes = []

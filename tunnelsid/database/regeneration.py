@@ -128,13 +128,13 @@ def default_reducer(
     except ImportError:
         if reduction:
             raise BadInput("regenerate: [reduction] settings need tunnelsid.campaign") from None
-        return tsdata.load(folder), "points.nc as recorded (no re-reduction available)"
+        return tsdata.load(folder), "recorded point table (no re-reduction available)"
     try:
         ds = reduce_campaign(folder, reduction=dict(reduction) if reduction else None)
     except BadInput as exc:
         if reduction:
             raise
-        return tsdata.load(folder), f"points.nc as recorded (not re-reduced: {exc})"
+        return tsdata.load(folder), f"recorded point table (not re-reduced: {exc})"
     how = "re-reduced from the raw samples"
     if reduction:
         how += " with " + ", ".join(f"{k}={v}" for k, v in reduction.items())
