@@ -7,7 +7,7 @@ import pandas as pd
 import pytest
 
 from tunnelsid.errors import BadInput
-from tunnelsid.model import Model, fit_terms
+from tunnelsid.model import Model, fit_mof, fit_terms
 
 TERMS = ["1", "alpha", "alpha^2", "alpha*beta"]
 
@@ -160,3 +160,18 @@ def test_collinear_and_constant_columns_are_bad_input():
         fit_terms(df, "CL", ["1", "alpha", "two_alpha"])
     with pytest.raises(BadInput, match="constant over the data"):
         fit_terms(df, "CL", ["1", "alpha", "flat"])
+
+
+def test_hysteresis_between_sweep_directions_is_lack_of_fit_not_noise():
+    rng = np.random.default_rng(12)
+    alpha = np.tile(np.linspace(0, 20, 11), 4)
+    sweep = np.repeat([1, -1, 1, -1], 11)
+    # the up and down sweeps differ by 0.02 past alpha = 10; noise 0.002
+    y = 0.08 * alpha + 0.01 * sweep * (alpha > 10) + rng.normal(0, 0.002, alpha.size)
+    df = pd.DataFrame({"alpha": alpha, "sweep": sweep, "CL": y})
+    m = fit_terms(df, "CL", ["1", "alpha"])
+    assert "sweep" in m.info["replicate_factors"]
+    assert m.noise_sigma == pytest.approx(0.002, rel=0.5)  # within a direction only
+    assert m.lack_of_fit["p"] < 1e-6
+    mof = fit_mof(df, "CL", ["alpha"], max_order=2)
+    assert mof.info["selection"]["noise_bound"]["noise_var"] ** 0.5 == pytest.approx(0.002, rel=0.5)

@@ -475,8 +475,9 @@ def assemble(
 
     # noise from replicates; terms in non-grouping covariates are removed from y first, so
     # a drift term does not inflate the pure error.
-    if replicate_factors is None:
-        group_vars = tsdata.design_factors(frame, variables)
+    if replicate_factors is None:  # sweep directions are different conditions (hysteresis)
+        sweep = ["sweep"] if "sweep" in frame.columns else []
+        group_vars = tsdata.design_factors(frame, [*variables, *sweep])
     else:
         group_vars = [v for v in replicate_factors if v in frame.columns]
     sigma_pe, lof = None, None

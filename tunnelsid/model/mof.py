@@ -110,9 +110,13 @@ def fit_mof(
         ss.update({v: c[start : start + step] for v, c in cols.items()})
 
     # noise from replicates: groups over the design factors (commanded values where present);
-    # the model's factors always split groups, even where their values rarely repeat
+    # the model's factors always split groups, even where their values rarely repeat, and so
+    # does the sweep direction (hysteresis is lack of fit, not noise)
     noise_var = noise_dof = None
-    group_vars = list(dict.fromkeys([*factors, *tsdata.design_factors(frame, factors)]))
+    sweep = ["sweep"] if "sweep" in frame.columns else []
+    group_vars = list(
+        dict.fromkeys([*factors, *sweep, *tsdata.design_factors(frame, [*factors, *sweep])])
+    )
     source = "replicates"
     if noise_sigma is not None:
         if not np.isfinite(noise_sigma) or noise_sigma <= 0:
