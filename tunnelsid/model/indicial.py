@@ -174,6 +174,8 @@ def _time_of(ds: xr.Dataset, what: str) -> np.ndarray:
     if "time" not in ds.variables:
         raise BadInput(f"{what}: no 'time' (s) in the dynamic data")
     t = ds["time"].values
+    if np.issubdtype(t.dtype, np.datetime64):
+        t = t - t.min()
     if np.issubdtype(t.dtype, np.timedelta64):
         t = t / np.timedelta64(1, "s")
     return np.asarray(t, dtype=float)
