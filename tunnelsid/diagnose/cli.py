@@ -26,6 +26,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--model", "-m", required=True, metavar="MODEL.json", help="fitted model")
     p.add_argument("--html", metavar="REPORT.html", help="write the HTML report here")
     p.add_argument(
+        "--slice",
+        default="",
+        metavar="X[,Z]",
+        help="factors of the model-surface slice in the report (others at their usual value)",
+    )
+    p.add_argument(
         "--level",
         type=float,
         default=0.01,
@@ -84,7 +90,8 @@ def run_diagnose(args: argparse.Namespace) -> int:
             refit.save(args.output)
             text += f"\nmodel written to {args.output}"
     if args.html:
-        path = d.write_html(args.html)
+        slice_vars = [c.strip() for c in args.slice.split(",") if c.strip()] or None
+        path = d.write_html(args.html, slice_vars=slice_vars)
         payload["html"] = str(path)
         text += f"\nreport written to {path}"
     emit(args, payload, text)

@@ -78,6 +78,7 @@ class Suggestion:
             "df": [int(self.df[0]), int(self.df[1])],
             "test_against": self.test_against,
             "explained": _f(self.explained),
+            "knot": _f(self.knot),
         }
 
 
@@ -228,11 +229,18 @@ class Diagnosis:
     def __str__(self) -> str:
         return self.summary()
 
-    def write_html(self, path: str | os.PathLike, *, title: str | None = None) -> Path:
+    def write_html(
+        self,
+        path: str | os.PathLike,
+        *,
+        title: str | None = None,
+        slice_vars: Sequence[str] | None = None,
+        fixed: dict[str, float] | None = None,
+    ) -> Path:
         """The self-contained HTML report of this diagnosis (see tunnelsid.report)."""
         from ..report import diagnosis_section, history_section, write_report
 
-        sections = [diagnosis_section(self)]
+        sections = [diagnosis_section(self, slice_vars=slice_vars, fixed=fixed)]
         if len(self.history) > 1:
             sections.append(history_section(self.history, noise_sigma=self.noise_sigma))
         return write_report(

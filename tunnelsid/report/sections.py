@@ -71,9 +71,17 @@ def _pairs(diagnosis: Any, limit: int = 3) -> list[tuple[str, str]]:
     return list(dict.fromkeys(pairs))[:limit]
 
 
-def diagnosis_section(diagnosis: Any, *, title: str | None = None) -> Section:
+def diagnosis_section(
+    diagnosis: Any,
+    *,
+    title: str | None = None,
+    slice_vars: Sequence[str] | None = None,
+    fixed: Mapping[str, float] | None = None,
+) -> Section:
     """Everything of a diagnosis: statement, statistics, worst regions, the suggestion table,
-    measured vs predicted, residuals vs each variable, residual maps, the model slice."""
+    measured vs predicted, residuals vs each variable, residual maps, and the model over a
+    slice (``slice_vars``: one or two factors, default the two with most levels; ``fixed``:
+    values of the other variables, default their most common level or median)."""
     d = diagnosis
     s = Section(title or f"Diagnosis of {d.response}", anchor="diagnosis")
     s.add_html(f'<p class="statement">{esc(d.statement)}</p>')
@@ -124,11 +132,24 @@ def diagnosis_section(diagnosis: Any, *, title: str | None = None) -> Section:
     for x, z in _pairs(d):
         s.add_figure(figures.residual_map(d.frame, d.residuals, x, z, d.worst, response=d.response))
     if d.factors:
-        s.add_figure(_slice(d.model, d.frame))
+        s.add_figure(_slice(d.model, d.frame, fixed, slice_vars))
     return s
 
 
-def _slice(model: Any, frame: pd.DataFrame, fixed: Mapping[str, float] | None = None):
+def _slice(
+    model: Any,
+    frame: pd.DataFrame,
+    fixed: Mapping[str, float] | None = None,
+    slice_vars: Sequence[str] | None = None,
+):
+    if slice_vars:
+        missing = [v for v in slice_vars if v not in frame.columns]
+        if missing or not 1 <= len(slice_vars) <= 2:
+            from ..errors import BadInput
+
+            raise BadInput(f"slice {list(slice_vars)!r}: expected one or two data columns")
+        x, z = slice_vars[0], (slice_vars[1] if len(slice_vars) > 1 else None)
+        return figures.model_slice(model, frame, x, z, fixed)
     factors = [v for v in model.variables if v in frame.columns]
     spread = sorted(factors, key=lambda v: -np.unique(frame[v].to_numpy()).size)
     x = spread[0]
@@ -142,9 +163,10 @@ def model_section(
     *,
     title: str | None = None,
     fixed: Mapping[str, float] | None = None,
+    slice_vars: Sequence[str] | None = None,
 ) -> Section:
     """A model's coefficient table and statistics; with data, the model over a slice with
-    the points on it and measured vs predicted."""
+    the points on it (see :func:`diagnosis_section`) and measured vs predicted."""
     s = Section(title or f"Model of {model.response}")
     coef = pd.DataFrame(
         {
@@ -164,7 +186,7 @@ def model_section(
         frame = to_frame(data) if not isinstance(data, pd.DataFrame) else data
         missing = [v for v in [model.response, *model.variables] if v not in frame.columns]
         if not missing:
-            s.add_figure(_slice(model, frame, fixed))
+            s.add_figure(_slice(model, frame, fixed, slice_vars))
             s.add_figure(
                 figures.measured_vs_predicted(
                     frame[model.response].to_numpy(dtype=float),
