@@ -293,17 +293,19 @@ class IndicialModel:
     def has_lag(self) -> bool:
         return bool(self.a.terms)
 
+    def covariance_of(self, part: str, white: bool = False) -> np.ndarray | None:
+        """Covariance of a part's coefficients (None where they were not identified)."""
+        labels = [f"{part}:{t}" for t in self.part(part).terms]
+        if not all(label in self.parameters for label in labels):
+            return None
+        idx = [self.parameters.index(label) for label in labels]
+        cov = self.white_covariance if white else self.covariance
+        return cov[np.ix_(idx, idx)]
+
     def std_errors(self, part: str, white: bool = False) -> np.ndarray | None:
         """Standard errors of a part's coefficients (None where they were not identified)."""
-        cov = self.white_covariance if white else self.covariance
-        idx = [
-            self.parameters.index(f"{part}:{t}")
-            for t in self.part(part).terms
-            if f"{part}:{t}" in self.parameters
-        ]
-        if len(idx) != len(self.part(part).terms):
-            return None
-        return np.sqrt(np.clip(np.diag(cov)[idx], 0.0, None))
+        cov = self.covariance_of(part, white)
+        return None if cov is None else np.sqrt(np.clip(np.diag(cov), 0.0, None))
 
     # -- evaluation ---------------------------------------------------------------------
     def simulate_run(self, run: DynamicRun, *, l_over_V: float | None = None) -> np.ndarray:
@@ -351,7 +353,6 @@ class IndicialModel:
         if missing:
             raise BadInput(f"to_xarray: give a value for {missing[0]!r} (a model term needs it)")
         R = self.response
-        names = {"a": "a", "b": "b", "q": "q", "static": "static"}
         units = {"a": "1/deg", "b": "1/s", "q": "1/deg", "static": "1"}
         long = {
             "a": "indicial amplitude a(alpha)",
@@ -360,22 +361,18 @@ class IndicialModel:
             "static": "static response C_static(alpha)",
         }
         out = {}
-        for part, key in names.items():
+        for part in PARTS:
             p = self.part(part)
             X = design_matrix(p.terms, cols) if p.terms else np.zeros((alpha.size, 0))
-            value = X @ p.coefficients if p.terms else np.zeros(alpha.size)
-            idx = [
-                self.parameters.index(f"{part}:{t}")
-                for t in p.terms
-                if f"{part}:{t}" in self.parameters
-            ]
-            if p.terms and len(idx) == len(p.terms):
-                C = self.covariance[np.ix_(idx, idx)]
-                std = np.sqrt(np.clip(np.einsum("ij,jk,ik->i", X, C, X), 0.0, None))
-            else:
-                std = np.zeros(alpha.size)
-            out[f"{R}_{key}"] = ("alpha", value, {"units": units[part], "long_name": long[part]})
-            out[f"{R}_{key}_std"] = (
+            value = X @ p.coefficients
+            C = self.covariance_of(part)
+            std = (
+                np.sqrt(np.clip(np.einsum("ij,jk,ik->i", X, C, X), 0.0, None))
+                if p.terms and C is not None
+                else np.zeros(alpha.size)
+            )
+            out[f"{R}_{part}"] = ("alpha", value, {"units": units[part], "long_name": long[part]})
+            out[f"{R}_{part}_std"] = (
                 "alpha",
                 std,
                 {"units": units[part], "long_name": f"standard error of {long[part]}"},
