@@ -303,3 +303,31 @@ def test_samples_lost_in_an_overrun_ring_are_counted_and_keep_the_time_base():
         assert int(np.isnan(ds["bridge_NF"].values).sum()) == lost
         assert np.allclose(np.diff(ds["time"].values), 1e-3)
         rig.close()
+
+
+def test_a_custom_register_map_with_scaled_int16_readbacks_and_bits(tmp_path):
+    text = RIG.read_text()
+    old = 'name = "alpha"\ntable = "input"\naddress = 0\ntype = "float32"\n'
+    assert old in text
+    path = tmp_path / "int16.toml"
+    path.write_text(
+        text.replace(
+            old, 'name = "alpha"\ntable = "input"\naddress = 60\ntype = "int16"\nscale = 0.01\n'
+        )
+    )
+    with serve_in_background(path, port=0, truth=linear_truth, speed=50) as h:
+        rig = open_rig(path, port=h.port)
+        rig.set({"alpha": -3.21, "qbar": 400.0})
+        assert rig.read_bits()["moving"] is True
+        rig.set({"alpha": -3.21, "qbar": 400.0}).wait()
+        assert abs(rig.read()["alpha"] + 3.21) <= 0.01 + 0.01  # int16 counts of 0.01 deg
+        from pymodbus.client import ModbusTcpClient
+
+        c = ModbusTcpClient("127.0.0.1", port=h.port)
+        c.connect()
+        raw = c.read_input_registers(60, count=1, device_id=1).registers[0]
+        assert abs(c.convert_from_registers([raw], c.DATATYPE.INT16) + 321) <= 2
+        c.close()
+        rig.safe().wait()  # through the safe coil
+        assert rig.read()["qbar"] < 6.0 and rig.read_bits()["safe"] is False
+        rig.close()

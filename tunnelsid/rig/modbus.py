@@ -376,9 +376,40 @@ class ModbusRig(BaseRig):
         st["fault_text"] = text
         return st
 
+    def read_bits(self) -> dict[str, bool]:
+        """The coils and discrete inputs of the register map (e.g. moving, flow_fault)."""
+        out: dict[str, bool] = {}
+        for table, regs in (("coil", self.coils), ("discrete", self.discretes)):
+            for start, count, members in blocks(list(regs.values()), max_count=2000):
+                if table == "coil":
+                    fn = lambda c, s=start, n=count: c.read_coils(  # noqa: E731
+                        s, count=n, device_id=self.device_id
+                    )
+                else:
+                    fn = lambda c, s=start, n=count: c.read_discrete_inputs(  # noqa: E731
+                        s, count=n, device_id=self.device_id
+                    )
+                bits = self._call(f"reading {table}s {start}..{start + count - 1}", fn).bits
+                for r in members:
+                    out[r.name] = bool(bits[r.address - start])
+        return out
+
     def safe(self):
+        """The safe sequence, by the tunnel's own ``safe`` coil when the map has one (else the
+        command word): stop, safe attitude, qbar down."""
         self._event("safe", "safe sequence: stop, safe attitude, qbar down")
-        self._command("safe")
+        if "safe" in self.coils:
+            ack0 = self._read_input_value("cmd_ack")
+            addr = self.coils["safe"].address
+            self._call(
+                f"writing coil {addr} (safe)",
+                lambda c: c.write_coil(addr, True, device_id=self.device_id),
+            )
+            self._cmd_cache = None
+            if self._read_input_value("cmd_ack") == ack0:
+                raise RigFault(f"the rig at {self.where} did not acknowledge the safe coil")
+        else:
+            self._command("safe")
         cfg = self.config
         targets = {**{a: cfg.axes[a].safe for a in AXES}, "qbar": 0.0}
         self.commanded.update(targets)
