@@ -271,7 +271,7 @@ class Model:
         se_c = self.std_errors_coloured
         vif = (col or {}).get("vif", {})
         lines.append(
-            f"  {'term':<28}{'coefficient':>14}{'std error':>12}{'coloured':>11}{'t':>9}{'VIF':>8}"
+            f"  {'term':<28}{'coefficient':>14}{'std error':>12}{'coloured':>11}{'t':>9}{'VIF':>10}"
         )
         for j, (t, c, s) in enumerate(
             zip(self.terms, self.coefficients, self.std_errors, strict=True)
@@ -279,7 +279,7 @@ class Model:
             tval = c / s if s > 0 else np.inf
             sc = f"{se_c[j]:>11.3g}" if se_c is not None and j < len(se_c) else f"{'-':>11}"
             v = vif.get(str(t))
-            vs = f"{v:>8.3g}" if v is not None else f"{'':>8}"
+            vs = f"{v:>10.3g}" if v is not None else f"{'':>10}"
             lines.append(f"  {str(t):<28}{c:>14.6g}{s:>12.3g}{sc}{tval:>9.1f}{vs}")
         return "\n".join(lines)
 
