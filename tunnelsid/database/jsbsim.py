@@ -9,10 +9,11 @@ axis, in JSBSim's units (qbar in psf, areas in ft^2, lengths in ft, forces in lb
     damping: C_q_hat(table) x qbar x S x c x ci2vel x q-aero-rad_sec  (ci2vel = c/2V, s)
 
 Tables look up JSBSim properties (``aero/alpha-deg``, ``aero/beta-deg``,
-``fcs/elevator-pos-deg``, ...) with ``lookup="row"|"column"|"table"`` in the database's
-dimension order; JSBSim interpolates linearly and clamps at the ends. Body-axis databases
-(CX, CY, CZ) go on the X, Y, Z axes, wind-axis ones (CD, CY, CL) on DRAG, SIDE, LIFT;
-Cl, Cm, Cn on ROLL, PITCH, YAW. The aircraft file supplies S, b and c through its
+``fcs/elevator-pos-deg``, ...; ``da`` on ``fcs/left-aileron-pos-deg``, ``d_<name>`` on
+``fcs/<name>-pos-deg``, all overridable) with ``lookup="row"|"column"|"table"`` in the
+database's dimension order; JSBSim interpolates linearly and clamps at the ends. Body-axis
+databases (CX, CY, CZ; chosen when the database has both CX and CZ) go on the X, Y, Z axes,
+wind-axis ones (CD, CY, CL) on DRAG, SIDE, LIFT; Cl, Cm, Cn on ROLL, PITCH, YAW. The aircraft file supplies S, b and c through its
 ``<metrics>`` (``metrics/Sw-sqft`` ...), and places AERORP at the moment reference centre:
 :func:`write_jsbsim_aircraft` writes such an aircraft from the database's reference geometry.
 
