@@ -794,13 +794,14 @@ def identify(
     info.update(oe)
     resid, Ss = _split_rows(v, runs), _split_rows(S, runs)
     R = float(v @ v / v.size)
-    try:
-        info_inv = np.linalg.inv(S.T @ S)
-    except np.linalg.LinAlgError:
+    norm = np.linalg.norm(S, axis=0)
+    scaled = (S.T @ S) / np.outer(norm, norm) if np.all(norm > 0) else None
+    if scaled is None or np.linalg.cond(scaled) > 1e12:
         raise BadInput(
             "indicial: the parameters are not identifiable from these runs (singular"
             " information matrix); add runs at other frequencies or give fewer terms"
-        ) from None
+        )
+    info_inv = np.linalg.inv(scaled) / np.outer(norm, norm)
     r_oe, K_oe = eng.residual_autocovariance(resid)
     info["lag_window"] = K_oe
     info["residual_autocorrelation_lag1"] = (
