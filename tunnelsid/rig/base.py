@@ -73,7 +73,7 @@ class SettleStatus:
             now = values.get("time", rig._now())
             if first is None:
                 first = dict(values)
-            plc = rig._plc_status()
+            plc = rig._plc_status_from(values)
             if plc.get("flow_fault") and self.targets.get("qbar", 0) > 0:
                 rig._fault(
                     "loss of dynamic pressure: the tunnel reports a fan trip; qbar "
@@ -147,6 +147,10 @@ class BaseRig:
 
     def _plc_status(self) -> dict[str, Any]:
         return {}
+
+    def _plc_status_from(self, values: Mapping[str, float]) -> dict[str, Any]:
+        """The tunnel's status, from values just read when they hold it (saves a request)."""
+        return self._plc_status()
 
     def _read_readbacks(self) -> dict[str, float]:
         """At least the setpoint channels' readbacks and ``time`` (settling polls this)."""

@@ -112,7 +112,6 @@ class ModbusRig(BaseRig):
         self.reconnects = 0
         self.requests = 0
         self.dropped = 0
-        self._plc_cache: dict[str, Any] = {}
         self._fc23 = True
         self._cmd_cache: dict[str, float] | None = None  # commands as last verified
 
@@ -333,8 +332,6 @@ class ModbusRig(BaseRig):
             words = self._read_input_words(start, count)
             for r in members:
                 out[r.name] = decode(words[r.address - start :], r, self.word_order)
-        status = int(out.get("status", 0))
-        self._plc_cache = {k: bool(status >> bit & 1) for k, bit in STATUS_BITS.items()}
         return out
 
     def read(self) -> dict[str, float]:
@@ -366,8 +363,16 @@ class ModbusRig(BaseRig):
         return out
 
     def _plc_status(self) -> dict[str, Any]:
-        status = int(self._read_input_value("status"))
-        st = {k: bool(status >> bit & 1) for k, bit in STATUS_BITS.items()}
+        return self._status_bits(int(self._read_input_value("status")))
+
+    def _plc_status_from(self, values: Mapping[str, float]) -> dict[str, Any]:
+        if "status" in values:
+            return self._status_bits(int(values["status"]))
+        return self._plc_status()
+
+    @staticmethod
+    def _status_bits(status: int) -> dict[str, Any]:
+        st: dict[str, Any] = {k: bool(status >> bit & 1) for k, bit in STATUS_BITS.items()}
         text = {}
         if st["flow_fault"]:
             text["flow"] = "the tunnel reports a fan trip (loss of dynamic pressure)"
