@@ -321,3 +321,16 @@ def test_cli_database_bad_grid_exits_2_with_one_line(tmp_path, models, capsys):
     err = capsys.readouterr().err.strip()
     assert code == 2 and len(err.splitlines()) == 1 and "GRID.toml" in err
     assert not (tmp_path / "db.nc").exists()
+
+
+def test_support_in_many_inputs_falls_back_to_the_data_box():
+    rng = np.random.default_rng(9)
+    names = [f"d_{k}" for k in range(8)]
+    df = pd.DataFrame(rng.uniform(-1, 1, (120, 8)), columns=names)
+    df["CL"] = df.sum(axis=1) + rng.normal(0, 1e-3, 120)
+    m = fit_terms(df, "CL", ["1", *names])
+    lo = float(df.d_0.min())
+    grid = {"grid": {"d_0": {"values": [lo - 0.01, 0.0]}}, "fixed": {n: 0.0 for n in names[1:]}}
+    db = build_database([m], grid, support=df)
+    assert db.extrapolated.values.tolist() == [1, 0]
+    assert "no convex hull" in db.extrapolated.attrs["extrapolation"]

@@ -53,6 +53,8 @@ from .grid import Grid, load_grid
 
 #: Non-dimensional rates tabulated as derivatives when they are not breakpoints.
 RATES = ("p_hat", "q_hat", "r_hat")
+#: Above this many model inputs the support is the data's box, not its convex hull.
+MAX_HULL_INPUTS = 7
 
 
 # --------------------------------------------------------------------------------------
@@ -692,6 +694,16 @@ def _make_support(models, inputs: set[str], support: Any) -> _Support:
     pts = pts[np.all(np.isfinite(pts), axis=1)]
     if len(pts) == 0:
         raise BadInput("database: the support data has no finite rows")
+    if len(names) > MAX_HULL_INPUTS:
+        # facet counts grow like N^(d/2): past a handful of inputs the hull is not worth it
+        lo, hi = pts.min(axis=0), pts.max(axis=0)
+        data_box = {v: (float(a), float(b)) for v, a, b in zip(names, lo, hi, strict=True)}
+        return _Support(
+            boxes + [[data_box]],
+            None,
+            f"outside the box of the {len(pts)} tunnel points in ({', '.join(names)}; more"
+            f" than {MAX_HULL_INPUTS} inputs, so no convex hull) or of the models' ranges",
+        )
     hull = _Hull(np.unique(pts, axis=0), names)
     return _Support(
         boxes,
