@@ -442,6 +442,8 @@ class Searcher:
             if best is None:
                 break
             new_pse, red, g, Zq = best
+            if not chosen:
+                scanned = g  # the group as scanned: what the Bonferroni count m covers
             if family.kind in SCANNED and len(g) == 1:
                 g, red, Zq, _ = self._refine_knot(Q, r, g, red, Zq, new_pse, rss, p, s2)
             if family.kind == "lag":
@@ -465,7 +467,7 @@ class Searcher:
             rss, p, k = float(r @ r), p + q, k + _knots(family, g)
         if not chosen:
             return None
-        first = list(chosen[0])
+        first = list(scanned)
         if family.kind in SCANNED:
             chosen = self._polish(chosen)
         if family.kind == "lag":
