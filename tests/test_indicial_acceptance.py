@@ -9,6 +9,7 @@ from test_indicial_support import HELD_OUT, LV, MOMENT_TRUTH, TERMS, TRUTH, data
 
 from tunnelsid.model.indicial import identify, quasi_steady
 from tunnelsid.model.indicial_reduce import (
+    components_figure,
     fit_transfer_function,
     loops_figure,
     oscillation_components,
@@ -136,3 +137,5 @@ def test_in_phase_and_out_of_phase_components_match_the_truth_frequency_response
     # the damping column is (C_q + lag contribution) per deg of q l/V
     tol = (4 * comp["out_of_phase_std"] + 5e-4) / comp["k"]
     assert np.all(np.abs(comp["damping"] - H.imag / comp["k"]) < tol)
+    fig = components_figure(comp, "CL")  # one alpha0: an in-phase and an out-of-phase trace
+    assert len(fig.data) == 2 and list(fig.data[0].x) == list(comp["k"])
