@@ -422,7 +422,7 @@ class ModbusRig(BaseRig):
 
         return SettleStatus(self, targets)
 
-    def _record(self, duration: float, rate: float, layout: int = 0) -> dict[str, np.ndarray]:
+    def _record(self, duration: float, rate: float, layout: int = 2) -> dict[str, np.ndarray]:
         n = max(1, int(round(duration * rate)))
         self._write_values({"acq_rate": rate, "acq_count": n, "acq_layout": layout})
         self._command("acquire")
@@ -481,12 +481,10 @@ class ModbusRig(BaseRig):
         out = {"time": t0 + np.arange(len(block)) / rate}
         for j, c in enumerate(chans):
             out[c] = block[:, j]
-        if layout == 0:
+        if "alpha" in chans:
             out["sweep"] = np.full(len(block), self._read_input_value("sweep"))
-            if dynamic:
-                out["q"] = out["alpha_dot"]  # pure pitch
-            else:
-                out.pop("alpha_dot")
+        if dynamic:
+            out["q"] = out["alpha_dot"]  # pure pitch
         self.dropped += dropped
         out["_dropped"] = dropped
         return out

@@ -13,7 +13,8 @@ Holding registers (commands)::
                      (+ acquisition), 5 stop acquisition; executed on write, then reads 0
     22 acq_rate      float32 Hz
     24 acq_count     uint32 samples (0: continuous until stopped)
-    26 acq_layout    uint16: 0 full (16 channels), 1 bridges only (6 channels)
+    26 acq_layout    uint16: 0 dynamic (16 channels, with alpha_dot), 1 bridges only (6),
+                     2 static (15 channels)
     28 win_start     uint32: sequence number of the first sample of the sample window
     30 traj_dt       float32 s between trajectory points
     32 traj_n        uint32 points
@@ -28,7 +29,7 @@ Input registers (readbacks)::
     40 acq_first (uint32), 42 acq_done (uint32), 44 buf_oldest (uint32), 46 buf_next (uint32),
     48 acq_t0 (float64), 52 acq_rate (float32), 54 acq_layout (uint16)
     1000..           the sample window: sample ``win_start + k`` at 1000 + k * stride
-                     (stride 32 full, 12 bridges), float32 channels in LAYOUTS order
+                     (stride 32, 12 or 30 by layout), float32 channels in LAYOUTS order
 
 Coils: 0 safe (write 1: the safe sequence). Discrete inputs: 0 moving, 1 flow_fault,
 2 actuator_fault.
@@ -46,8 +47,9 @@ from .config import AXES, COMPONENTS, REGISTER_TYPES, Register
 SETPOINT_CHANNELS = (*AXES, "qbar")
 BRIDGES = tuple(f"bridge_{c}" for c in COMPONENTS)
 LAYOUTS = {
-    0: (*SETPOINT_CHANNELS, *BRIDGES, "T_balance", "T0", "p0", "alpha_dot"),
-    1: BRIDGES,
+    0: (*SETPOINT_CHANNELS, *BRIDGES, "T_balance", "T0", "p0", "alpha_dot"),  # dynamic
+    1: BRIDGES,  # fast balance samples
+    2: (*SETPOINT_CHANNELS, *BRIDGES, "T_balance", "T0", "p0"),  # static: 4 samples a read
 }
 WINDOW_BASE = 1000
 WINDOW_END = 65000
