@@ -225,10 +225,10 @@ class BaseRig:
         if q_cmd > 0 and len(data.get("qbar", ())) and self._plc_status().get("flow_fault"):
             self._fault(
                 f"loss of dynamic pressure during acquisition: the tunnel reports a fan trip; "
-                f"qbar {float(np.mean(data['qbar'])):.1f} Pa, commanded {q_cmd:g} Pa"
+                f"qbar {float(np.nanmean(data['qbar'])):.1f} Pa, commanded {q_cmd:g} Pa"
             )
-        if q_cmd > 0 and len(data.get("qbar", ())):
-            low = float(np.min(data["qbar"]))
+        if q_cmd > 0 and np.any(np.isfinite(data.get("qbar", ()))):
+            low = float(np.nanmin(data["qbar"]))
             if low < self.config.flow["loss_threshold"] * q_cmd:
                 self._fault(
                     f"loss of dynamic pressure during acquisition: qbar fell to {low:.1f} Pa, "

@@ -134,6 +134,7 @@ class Safety:
     def assess(self, samples: Mapping[str, np.ndarray]) -> tuple[str, str, dict[str, float]]:
         """("ok" | "warn" | "abort", message, peak % of capacity per component and combined)."""
         pct = np.abs(self.loads(samples)) / self.capacity * 100.0
+        pct = pct[np.all(np.isfinite(pct), axis=1)]  # samples lost on the link are NaN rows
         if pct.size == 0:
             return "ok", "", {}
         peak = pct.max(axis=0)
