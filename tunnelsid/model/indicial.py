@@ -794,8 +794,9 @@ def identify(
     info.update(oe)
     resid, Ss = _split_rows(v, runs), _split_rows(S, runs)
     R = float(v @ v / v.size)
-    norm = np.linalg.norm(S, axis=0)
-    scaled = (S.T @ S) / np.outer(norm, norm) if np.all(norm > 0) else None
+    StS = S.T @ S
+    norm = np.sqrt(np.diag(StS))
+    scaled = StS / np.outer(norm, norm) if np.all(norm > 0) else None
     if scaled is None or np.linalg.cond(scaled) > 1e12:
         raise BadInput(
             "indicial: the parameters are not identifiable from these runs (singular"
@@ -979,17 +980,17 @@ def _stack_ee(rts: Sequence[_RunTerms], b0: float) -> tuple[np.ndarray, np.ndarr
 
 
 def _lsq(A: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Least squares by the normal equations on unit-norm columns (Cholesky), falling back
-    to the SVD solution when they are ill-conditioned. Tall, thin systems only."""
+    """Least squares by the normal equations, equilibrated (unit diagonal) and solved by
+    Cholesky; the SVD solution when they are ill-conditioned. Tall, thin systems only."""
     if A.shape[1] == 0:
         return np.zeros(0)
-    norm = np.linalg.norm(A, axis=0)
-    norm = np.where(norm > 0, norm, 1.0)
-    As = A / norm
-    G = As.T @ As
+    G = A.T @ A
+    d = np.sqrt(np.diag(G))
+    d = np.where(d > 0, d, 1.0)
+    Gs = G / np.outer(d, d)
     try:
-        if np.linalg.cond(G) < 1e10:
-            return scipy.linalg.cho_solve(scipy.linalg.cho_factor(G), As.T @ y) / norm
+        if np.linalg.cond(Gs) < 1e10:
+            return scipy.linalg.cho_solve(scipy.linalg.cho_factor(Gs), (A.T @ y) / d) / d
     except np.linalg.LinAlgError:
         pass
     return np.linalg.lstsq(A, y, rcond=None)[0]
