@@ -67,8 +67,11 @@ def run_dynamic(
     alphas = list(tare_alphas) if tare_alphas is not None else list(np.linspace(lo, hi, 5))
     out_path = None if out is None else Path(out) / "dynamic.nc"
 
-    # wind-off zeros at alpha 0, then the wind-off tare polar (gravity on the metric part)
-    rig.set({"alpha": 0.0, "qbar": 0.0}).wait()
+    # wind-off zeros at the safe attitude, then the wind-off tare polar (gravity on the
+    # metric part) referred to it
+    axes = getattr(rig.config, "axes", {})
+    alpha_zero = float(axes["alpha"].safe) if "alpha" in axes else 0.0
+    rig.set({"alpha": alpha_zero, "qbar": 0.0}).wait()
     zero = rig.acquire(zero_duration, sample_rate_static)
     zeros = np.array([float(zero[b].mean()) for b in BRIDGES])
     tare_loads, tare_att = [], []
@@ -78,7 +81,7 @@ def run_dynamic(
         loads = bridge_loads(_as_points(raw, per_sample=False), config, zeros)
         tare_loads.append(np.nanmean(loads[0], axis=0))
         tare_att.append(float(raw["alpha"].mean()))
-    tare = fit_weight_tare(np.array(tare_loads), np.array(tare_att), alpha0=0.0)
+    tare = fit_weight_tare(np.array(tare_loads), np.array(tare_att), alpha0=alpha_zero)
 
     rig.set({"alpha": float(trajectories[0]["alpha"].values[0]), "qbar": float(qbar)}).wait()
     runs: list[xr.Dataset] = []
