@@ -48,30 +48,33 @@ def points(n: int) -> list[dict[str, float]]:
     ]
 
 
-def bench_overhead(port: int, n: int) -> tuple[float, float]:
+def bench_overhead(port: int, n: int, rounds: int = 7) -> tuple[float, float]:
+    """Best of ``rounds`` interleaved runs of each loop (the machine's load drifts)."""
     from pymodbus.client import ModbusTcpClient
 
     regs = {r.name: r for r in DEFAULT_MAP if r.table == "holding"}
     pts = points(n)
     c = ModbusTcpClient("127.0.0.1", port=port, timeout=1.0)
     c.connect()
-    t0 = time.perf_counter()
-    for p in pts:
-        words = []
-        for name in ("alpha", "beta", "de", "da", "dr", "qbar"):
-            words += encode(p[name], regs[name])
-        c.write_registers(0, words, device_id=1)
-        c.read_input_registers(0, count=56, device_id=1)
-    bare = (time.perf_counter() - t0) / n
-    c.close()
     rig = open_rig(RIG, port=port)
-    t0 = time.perf_counter()
-    for p in pts:
-        rig.set(p)
-        rig.read()
-    ours = (time.perf_counter() - t0) / n
+    bare, ours = [], []
+    for _ in range(rounds):
+        t0 = time.perf_counter()
+        for p in pts:
+            words = []
+            for name in ("alpha", "beta", "de", "da", "dr", "qbar"):
+                words += encode(p[name], regs[name])
+            c.write_registers(0, words, device_id=1)
+            c.read_input_registers(0, count=56, device_id=1)
+        bare.append((time.perf_counter() - t0) / n)
+        t0 = time.perf_counter()
+        for p in pts:
+            rig.set(p)
+            rig.read()
+        ours.append((time.perf_counter() - t0) / n)
+    c.close()
     rig.close()
-    return bare, ours
+    return min(bare), min(ours)
 
 
 def bench_tcp_stream(port: int, seconds: float, rate: float) -> tuple[float, int, int]:
