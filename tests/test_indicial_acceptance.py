@@ -51,8 +51,9 @@ def test_parameters_lie_within_two_standard_errors_in_ninety_percent_of_seeds():
 def test_coloured_noise_widens_the_bounds_and_they_stay_honest():
     # AR(1) noise with coefficient 0.8 at the sample rate: the variance of a mean grows by
     # (1 + 0.8) / (1 - 0.8) = 9, so coloured standard errors are about 3x the white ones.
-    # The Bartlett lag window biases the coloured variance low by ~10 % here (an s.e. 5 %
-    # low: 2 s.e. covers 94 % instead of 95 %), so the pooled line is kept at 0.88.
+    # The lag window and residuals (not the noise itself) put the coloured s.e. a few %
+    # low: a true coverage near 0.93, whose 5 % binomial quantile over 160 pairs is about
+    # 0.90; the pooled line is kept at 0.88.
     models = [
         identify(dataset(seed=200 + s, sigma=SIGMA, ar=0.8), "CL", **GIVEN) for s in range(20)
     ]
