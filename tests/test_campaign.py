@@ -397,7 +397,10 @@ def _campaign_child(campaign: str, out: str, rig: str, resume: bool) -> None:
     """The runner in a forked child (the parent's imports are already there: no start-up)."""
     try:
         run_campaign(campaign, out, resume=resume, rig=rig, progress=False)
-    except BaseException:  # noqa: BLE001 - the exit code says it
+    except BaseException:  # noqa: BLE001 - the exit code says it, the log says why
+        import traceback
+
+        Path(campaign).with_name("child-error.txt").write_text(traceback.format_exc())
         os._exit(1)
     os._exit(0)
 
@@ -427,7 +430,8 @@ def test_sigkill_at_a_random_instant_then_resume_loses_and_repeats_nothing(tmp_p
                 os.kill(proc.pid, signal.SIGKILL)
                 kills += 1
         proc.join(timeout=120)
-        assert proc.exitcode in (0, -signal.SIGKILL)
+        error = tmp_path / "child-error.txt"
+        assert proc.exitcode in (0, -signal.SIGKILL), error.exists() and error.read_text()
         if (out / "points.nc").exists():
             ts.load(out)  # the folder of a crashed run is readable
         if proc.exitcode == 0 and attempt >= 2:

@@ -109,8 +109,8 @@ class Journal:
         self.db = sqlite3.connect(self.path, isolation_level=None, timeout=30.0)
         self.db.execute("PRAGMA journal_mode=WAL")
         self.db.execute("PRAGMA synchronous=FULL")
-        if create:
-            self.db.executescript(_SCHEMA)
+        # idempotent: a journal killed between its creation and its schema gets the schema
+        self.db.executescript(_SCHEMA)
 
     def close(self) -> None:
         self.db.close()

@@ -162,7 +162,12 @@ class _Runner:
         if jpath.exists():
             raise BadInput(f"--out {out}: already holds a campaign (use --resume to continue it)")
         if out.exists() and any(out.iterdir()):
-            raise BadInput(f"--out {out}: exists and is not empty")
+            hint = (
+                " (a run killed while creating it: use --resume)"
+                if _only_creation_files(out)
+                else ""
+            )
+            raise BadInput(f"--out {out}: exists and is not empty{hint}")
         return self._create(out)
 
     def _create(self, out: Path) -> Journal:
@@ -326,22 +331,24 @@ class _Runner:
     # -- one step -----------------------------------------------------------------------
     def _do_step(self, step: Step) -> None:
         self._step_id = step.id
-        if step.state != "acquired":
+        if step.state == "acquired":  # taken before a crash: its samples are on disk
+            raw = self._load_raw(step)
+        else:
             try:
-                self._take(step)
+                raw = self._take(step)
             except RigFault as exc:
                 self._fault(step, exc)
             except KeyboardInterrupt:
                 self._safe(step, "interrupted by the operator")
                 raise
             step = self.journal.step(step.id)
-        raw = self._load_raw(step)
         row = run_step_reduction(self.ctx, step, raw)
         self.journal.reduced(step.id, row)
         if step.kind == "data":
             self.live.add(row)
 
-    def _take(self, step: Step) -> None:
+    def _take(self, step: Step) -> xr.Dataset:
+        """Command, settle and acquire one step; returns the raw record written to disk."""
         rig, acq = self.rig, self.cfg.acquisition
         health = rig.health()
         if not health.ok:
@@ -361,6 +368,7 @@ class _Runner:
         _write_raw(raw, self.out / name)
         self.journal.acquired(step.id, name)
         self.taken += 1
+        return raw
 
     def _campaign_time_offset(self, samples: xr.Dataset) -> float:
         """Offset turning rig-clock sample times into seconds since the campaign started."""

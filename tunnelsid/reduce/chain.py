@@ -125,6 +125,10 @@ def stack_samples(raw: xr.Dataset | Sequence[xr.Dataset]) -> xr.Dataset:
     items = list(raw)
     if not items:
         raise BadInput("reduce: no points to reduce")
+    if len(items) == 1:  # one point (the live run): no concatenation needed
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # a scalar label named "point"
+            return items[0].expand_dims("point")
     cleaned = []
     for ds in items:
         if "time" in ds.coords and "sample" in ds.dims:
@@ -141,7 +145,7 @@ def _samples(ds: xr.Dataset, name: str, default: float | np.ndarray | None = Non
     n_p = ds.sizes["point"]
     n_s = ds.sizes.get("sample", 1)
     if name in ds.variables:
-        v = ds[name]
+        v = ds.variables[name]  # the Variable: no DataArray construction (hot path)
         arr = np.asarray(v.transpose(*[d for d in ("point", "sample") if d in v.dims]).values)
         arr = arr.astype(float)
         if v.dims == ("point",):
@@ -272,16 +276,17 @@ def reduce_points(
             columns[name] = ("point", np.nanmean(arr, axis=1))
             if name != "time":
                 columns[f"{name}_std"] = ("point", np.nanstd(arr, axis=1, ddof=ddof))
-    out = tsdata.annotate(xr.Dataset(columns))
-    for name in list(out.data_vars):
+    out = xr.Dataset(columns)
+    for name, var in out.variables.items():
         n = str(name)
         base = n[:-4] if n.endswith("_std") else n
-        u = out[base].attrs.get("units") if base in out else None
-        u = u or units.get(base) or _channel_units(raw, base)
+        u = units.get(base) or tsdata.units_of(base) or _channel_units(raw, base)
         if u:
-            out[n].attrs["units"] = u
+            var.attrs["units"] = u
         if n != base:
-            out[n].attrs["long_name"] = f"standard deviation over the {n_s} samples of {base}"
+            var.attrs["long_name"] = f"standard deviation over the {n_s} samples of {base}"
+        elif base in tsdata.VARIABLES:
+            var.attrs["long_name"] = tsdata.VARIABLES[base][1]
     out.attrs.update(reduction_attrs(config, tare_info))
     return out
 
@@ -289,7 +294,7 @@ def reduce_points(
 def _channel_units(raw: xr.Dataset, name: str) -> str | None:
     """Units a raw channel carries in its attrs (the rig's), if any."""
     if name in raw.variables:
-        return raw[name].attrs.get("units")
+        return raw.variables[name].attrs.get("units")
     return None
 
 
