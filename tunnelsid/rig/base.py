@@ -273,11 +273,16 @@ class BaseRig:
     def on_event(self, callback: Callable[[dict[str, Any]], None]) -> None:
         self._listeners.append(callback)
 
-    def _event(self, kind: str, message: str, **data: Any) -> dict[str, Any]:
-        try:
-            now = self._now()
-        except Exception:  # noqa: BLE001 - an event must be recorded even with a dead link
-            now = float("nan")
+    def _event(
+        self, kind: str, message: str, *, at: float | None = None, **data: Any
+    ) -> dict[str, Any]:
+        """Record an event at rig time ``at`` (default: ask the rig; NaN if it cannot say)."""
+        now = at
+        if now is None:
+            try:
+                now = self._now()
+            except Exception:  # noqa: BLE001 - an event must be recorded even with a dead link
+                now = float("nan")
         ev = {
             "time": now,
             "utc": datetime.now(UTC).isoformat(timespec="milliseconds"),

@@ -210,15 +210,20 @@ class ModbusRig(BaseRig):
                     _time.sleep(delay)
                     delay *= 2
                     continue
-                raise RigFault(
+                self._link_fault(
                     f"Modbus exception {code} ({EXCEPTION_TEXT.get(code, 'unknown')}) from the rig "
                     f"at {self.where} on {what}"
                 )
             return resp
-        raise RigFault(
+        self._link_fault(
             f"no answer from the rig at {self.where} on {what} after {attempts} tries "
             f"(timeout {self.timeout:g} s each; silent peer or link down): {last}"
         )
+
+    def _link_fault(self, message: str) -> None:
+        """Record a link fault as an event (no request: the link is what failed) and raise."""
+        self._event("fault", message, at=float("nan"))
+        raise RigFault(message)
 
     # ------------------------------------------------------------ register access
     def _read_holding_words(self, address: int, count: int) -> list[int]:
