@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 import xarray as xr
 
+from tunnelsid.database import interpolate
 from tunnelsid.model import Model, fit_terms
 from tunnelsid.reduce.steps import wind_axes
 from tunnelsid.rig.truth import load_truth
@@ -66,32 +67,43 @@ def test_demo_campaign_ran_every_point_over_modbus_tcp(demo):
 
 
 def _truth_on(db: xr.Dataset) -> dict[str, np.ndarray]:
-    """The simulator's F-16 truth at every database cell, in the reduction's axes."""
+    """The simulator's F-16 truth at every database cell."""
     grids = np.meshgrid(*[db[d].values for d in ("alpha", "beta", "de")], indexing="ij")
-    state = {"alpha": grids[0].ravel(), "beta": grids[1].ravel(), "de": grids[2].ravel()}
+    return _truth_at({"alpha": grids[0].ravel(), "beta": grids[1].ravel(), "de": grids[2].ravel()})
+
+
+def _truth_at(state: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The simulator's F-16 truth at the given states, in the reduction's axes."""
     body = load_truth({"kind": "f16"})(state)
     force = np.stack([body["CX"], body["CY"], body["CZ"]], axis=-1)
     wind = wind_axes(force, state["alpha"], state["beta"])
     return {"CL": wind[:, 0], "CD": wind[:, 1], "CY": wind[:, 2], "Cm": body["Cm"]}
 
 
-def test_database_agrees_with_the_simulator_truth(demo):
-    """Inside the tested region the database is within its own error budget of the truth.
+def test_reduced_coefficients_and_database_agree_with_the_simulator_truth(demo):
+    """The tunnel measured the truth, and the database reproduces what was measured.
 
-    The budget per response is 3 x sqrt(noise^2 + rms_fit^2): the replicate noise plus the
-    model's own fit error (the model-form error of a global polynomial on the F-16 tables,
-    which are piecewise linear), at three sigma.
+    1. Reduction: rms(measured - truth) <= 3 noise_sigma. The replicate noise sees only the
+       random part; the reduction's systematic errors (weight-tare fit, zero drift between
+       wind-off zeros) repeat at replicates and are allowed up to twice that again.
+    2. Database: database - truth = (database - measured) + (measured - truth), so by the
+       triangle inequality rms(database - truth) <= rms_fit + rms(measured - truth) at the
+       tested points; 25 % slack covers the interpolation in the breakpoint grid. Covariates
+       fixed in the database (a spurious sweep or qbar term) break this bound.
+    A wrong sign, unit or axis anywhere fails both by orders of magnitude.
     """
     out, summary = demo
     db = xr.open_dataset(summary["database"]).load()
-    truth = _truth_on(db)
-    inside = db["extrapolated"].values.ravel() == 0
-    assert inside.mean() > 0.5, "most of the grid lies inside the tested region"
+    points = xr.open_dataset(Path(summary["campaign"]) / "points.nc").load()
+    state = {d: points[d].values for d in ("alpha", "beta", "de")}
+    truth = _truth_at(state)
+    values = interpolate(db, state, list(CHECKED))
     for r in CHECKED:
         model = Model.from_json(out / "models" / f"{r}.json")
-        budget = 3.0 * np.hypot(model.noise_sigma, model.rms_fit)
-        err = db[r].values.ravel()[inside] - truth[r][inside]
-        rms = float(np.sqrt(np.mean(err**2)))
+        measured = float(np.sqrt(np.mean((points[r].values - truth[r]) ** 2)))
+        assert measured < 3.0 * model.noise_sigma, f"{r}: reduction error {measured:.2e}"
+        rms = float(np.sqrt(np.mean((values[r] - truth[r]) ** 2)))
+        budget = 1.25 * (model.rms_fit + measured)
         assert rms < budget, f"{r}: rms error against the truth {rms:.2e} > {budget:.2e}"
 
 

@@ -125,13 +125,13 @@ def run_demo(out_dir: str | Path = "tunnelsid-demo", *, progress: bool = True) -
     from . import data as tsdata
     from .campaign import load_campaign, run_campaign
     from .campaign.plan import design_matrix
-    from .database import build_database, export
+    from .database import build_database, export, write_jsbsim_aircraft
     from .diagnose import diagnose
     from .model import fit
     from .rig import load_rig_file, serve_in_background
 
     start = time.monotonic()
-    out = Path(out_dir)
+    out = Path(out_dir).resolve()
     if out.exists():
         if not (out / "demo.json").exists() and any(out.iterdir()):
             raise BadInput(f"--out {out}: folder exists and is not an earlier demo's; pick another")
@@ -168,9 +168,10 @@ def run_demo(out_dir: str | Path = "tunnelsid-demo", *, progress: bool = True) -
         model = fit(ds, response=r, factors=factors, max_order=3)
         d = diagnose(ds, model)
         for _ in range(MAX_ADDITIONS):
-            if d.at_noise_floor or not d.suggestions:
+            pick = _next_effect(d, model)
+            if pick is None:
                 break
-            model = d.add(d.suggestions[0].id)
+            model = d.add(pick.id)
             d = diagnose(ds, model)
         model.save(out / "models" / f"{r}.json")
         models[r], diagnoses[r] = model, d
@@ -180,13 +181,16 @@ def run_demo(out_dir: str | Path = "tunnelsid-demo", *, progress: bool = True) -
     geometry = load_rig_file(sim_file).model
     grid["reference"] = {k: float(geometry[k]) for k in ("S", "b", "c") if k in geometry}
     provenance = {"campaign": str(out / "campaign"), "campaign_file": str(campaign_file)}
-    db = build_database(list(models.values()), grid, provenance=provenance)
+    db = build_database(list(models.values()), grid, provenance=provenance, support=ds)
     db_path = export(db, "netcdf", out / "database.nc")
 
     exports: dict[str, Path] = {}
+    check_points = tsdata.to_frame(ds).iloc[:: max(1, int(ds.sizes["point"]) // 8)]
     for kind, name in (("csv", "database.csv"), ("daveml", "aero.dml"), ("jsbsim", "aero.xml")):
         _log(progress, f"exporting {kind}")
-        exports[kind] = Path(export(db, kind, out / "exports" / name))
+        extra = {"check_points": check_points} if kind == "daveml" else {}
+        exports[kind] = Path(export(db, kind, out / "exports" / name, **extra))
+    exports["jsbsim-aircraft"] = write_jsbsim_aircraft(db, out / "exports" / "jsbsim", "f16_tunnel")
 
     demo = DemoResult(
         out_dir=out,
@@ -200,12 +204,27 @@ def run_demo(out_dir: str | Path = "tunnelsid-demo", *, progress: bool = True) -
         exports=exports,
     )
     _log(progress, "writing the report")
+    demo.seconds = time.monotonic() - start
     demo.report = _write_report(demo, ds)
     demo.seconds = time.monotonic() - start
     import json
 
     tsdata.write_text(out / "demo.json", json.dumps(demo.to_json(), indent=2) + "\n")
     return demo
+
+
+def _next_effect(diagnosis: Any, model: Any) -> Any:
+    """The best-ranked significant suggestion that also lowers the validation error.
+
+    Validation is the leave-one-out (PRESS) rms: an effect that fits the points but not the
+    points left out is the start of overfitting, and a database must predict, not recite.
+    """
+    current = np.sqrt(model.press / model.n_points) if model.press else np.inf
+    for s in diagnosis.suggestions:
+        val = s.validation_rms_after
+        if s.significant and val is not None and val < current:
+            return s
+    return None
 
 
 def _write_report(demo: DemoResult, ds: Any) -> Path:
@@ -222,12 +241,45 @@ def _write_report(demo: DemoResult, ds: Any) -> Path:
     )
 
     figures = {k: v for k, v in demo.design_figures.items() if isinstance(v, (int, float))}
+    models = pd.DataFrame(
+        [
+            {
+                "response": r,
+                "terms": len(m.terms),
+                "versions": len(m.history) + 1,
+                "rms fit": m.rms_fit,
+                "noise sigma": m.noise_sigma,
+                "status": "at the noise floor"
+                if demo.diagnoses[r].at_noise_floor
+                else "significant effects remain",
+            }
+            for r, m in demo.models.items()
+        ]
+    )
+    outputs = pd.DataFrame(
+        {
+            "output": ["campaign folder", "models", "database", *demo.exports],
+            "path": [
+                str(demo.campaign_dir),
+                str(demo.out_dir / "models"),
+                str(demo.database),
+                *map(str, demo.exports.values()),
+            ],
+        }
+    )
     sections = [
-        text_section("Campaign", demo.summary()),
+        text_section(
+            "Campaign",
+            f"{demo.n_points} points over {', '.join(demo.factors)}, run on the simulated"
+            f" tunnel through the Modbus TCP driver on 127.0.0.1, reduced from the balance"
+            f" bridges to coefficients; the whole demo took {demo.seconds:.0f} s.",
+        ),
+        table_section("Models", models),
         table_section(
             "Design figures of merit",
             pd.DataFrame({"figure": list(figures), "value": list(figures.values())}),
         ),
+        table_section("Outputs", outputs),
     ]
     for r, model in demo.models.items():
         sections.append(model_section(model, ds, title=f"Model of {r}"))
