@@ -6,8 +6,9 @@ Prints, for static point tables of growing size and for dynamic time histories:
 - the whole diagnosis time over one least-squares fit of the model (fit_terms), and
 - the projection-based candidate screening against refitting every candidate group of the
   first greedy step with fit_terms (the naive way), on the same candidates.
-Targets: the diagnosis of 10,000 points within 100 fits' time; screening at least 10x
-faster than naive refits.
+Targets: the whole diagnosis (greedy steps, knot refinement, tests, PRESS) faster than one
+naive refit per candidate group searched (ratio < 1); screening at least 10x faster than
+naive refits.
 """
 
 from __future__ import annotations
@@ -107,7 +108,8 @@ def main() -> None:
         t_diag = time.perf_counter() - t0
         print(
             f"  N = {n:>7}: diagnosis {t_diag:7.3f} s = {t_diag / t_fit:7.1f} fits"
-            f" ({d.n_candidates} candidate groups; top: {d.suggestions[0].effect})"
+            f" ({d.n_candidates} candidate groups: {t_diag / t_fit / d.n_candidates:.2f} of one"
+            f" refit per candidate, target < 1; top: {d.suggestions[0].effect})"
         )
     df = static_points(2_000)
     t_screen, t_naive, m = screening_vs_naive(df, "Cm", terms)

@@ -388,7 +388,7 @@ def _rank(frame, model, searcher, results, m, level, sigma_max2, recorded) -> li
     for i, (not_sig, pse, r, p_single, p_adj) in enumerate(tested, start=1):
         effect, why = describe(r)
         variables = list(dict.fromkeys(source_column(v, recorded) for v in term_variables(r.terms)))
-        val = _press_rms(frame, model.response, list(model.terms) + r.terms)
+        val = searcher.press_rms(r.terms)
         out.append(
             Suggestion(
                 id=f"s{i}",
@@ -422,22 +422,6 @@ def source_column(name: str, recorded: set[str]) -> str:
     if name not in recorded and name.endswith("_dot") and name[:-4] in recorded:
         return name[:-4]
     return name
-
-
-def _press_rms(frame: pd.DataFrame, response: str, terms: list[Term]) -> float | None:
-    """Leave-one-out (PRESS) rms of the refit: sqrt(sum (e_i / (1 - h_ii))^2 / N)."""
-    from ..terms import design_matrix
-
-    X = design_matrix(terms, frame)
-    y = frame[response].to_numpy(dtype=float)
-    Q, R = np.linalg.qr(X)
-    if np.any(np.abs(np.diag(R)) < 1e-12 * np.sqrt(np.sum(X * X, axis=0)).clip(1e-300)):
-        return None
-    e = y - Q @ (Q.T @ y)
-    h = np.einsum("ij,ij->i", Q, Q)
-    if np.any(h > 1 - 1e-10):
-        return None
-    return float(np.sqrt(np.mean((e / (1 - h)) ** 2)))
 
 
 # --------------------------------------------------------------------------------------

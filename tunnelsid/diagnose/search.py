@@ -344,10 +344,11 @@ class Searcher:
         self.slices = derived.run_slices(frame)
         self._cols: dict[Term, np.ndarray] = {}
         self._groups: dict[tuple[str, ...], tuple[tuple[str, ...], np.ndarray]] = {}
+        self._bases: dict[tuple[Term, ...], tuple[np.ndarray, int, np.ndarray]] = {}
         X0 = self.columns(self.base)
-        self.Q0, _ = np.linalg.qr(X0)
-        self.p0 = X0.shape[1]
+        self.Q0, self.p0 = _orth(X0)  # rank of the model's terms on this data
         self.r0 = self.y - self.Q0 @ (self.Q0.T @ self.y)
+        self._h0 = np.sum(self.Q0 * self.Q0, axis=1)  # leverage of the model's terms
         self.rss0 = float(self.r0 @ self.r0)
         ss, df = self.pure_error(self.base, [])
         self.df_pe0 = df
@@ -430,18 +431,17 @@ class Searcher:
                 return (rss - red) / n + 2.0 * s2 * (p + k + q + _knots(family, g)) / n
 
             best = None
-            for g in family.groups:
-                if g in chosen:
-                    continue
-                red, Zq = self._reduction(Q, r, g)
-                if Zq is None:
-                    continue
-                new_pse = pse_with(red, Zq.shape[1], g)
+            for red, q, g in self._screen(Q, r, [g for g in family.groups if g not in chosen]):
+                new_pse = pse_with(red, q, g)
                 if best is None or new_pse < best[0]:
-                    best = (new_pse, red, g, Zq)
+                    best = (new_pse, g)
             if best is None:
                 break
-            new_pse, red, g, Zq = best
+            g = best[1]
+            red, Zq = self._reduction(Q, r, g)
+            if Zq is None:
+                break
+            new_pse = pse_with(red, Zq.shape[1], g)
             if not chosen:
                 scanned = g  # the group as scanned: what the Bonferroni count m covers
             if family.kind in SCANNED and len(g) == 1:
@@ -487,6 +487,19 @@ class Searcher:
     def _resid(self, extra: Sequence[Term]) -> np.ndarray:
         Qb, _ = _orth(self.columns(list(self.base) + list(extra)))
         return self.y - Qb @ (Qb.T @ self.y)
+
+    def press_rms(self, extra: Sequence[Term]) -> float | None:
+        """Leave-one-out (PRESS) rms of the model's terms plus ``extra``:
+        sqrt(mean((e_i / (1 - h_ii))^2)), the leverage h from the base QR and the added
+        orthonormal columns."""
+        red, Zq = self._reduction(self.Q0, self.r0, [t for t in extra if t not in self.base])
+        e, h = self.r0, self._h0
+        if Zq is not None:
+            e = self.r0 - Zq @ (Zq.T @ self.r0)
+            h = h + np.sum(Zq * Zq, axis=1)
+        if np.any(h > 1 - 1e-10):
+            return None
+        return float(np.sqrt(np.mean((e / (1.0 - h)) ** 2)))
 
     def colour(self, e: np.ndarray) -> float:
         """Variance inflation of a regression on smooth regressors by coloured residuals.
@@ -606,14 +619,10 @@ class Searcher:
                             )
                             * fine
                         )
-                    for c in knots:
-                        if not _knot_ok(xv, float(c)):
-                            continue
-                        cand = (_with_knot(g[0], float(c)),)
-                        if cand in chosen:
-                            continue
-                        red, Zq = self._reduction(Qb, rb, cand)
-                        if Zq is not None and red > best_red * (1 + 1e-9) + 1e-300:
+                    cands = [(_with_knot(g[0], float(c)),) for c in knots if _knot_ok(xv, float(c))]
+                    cands = [c for c in cands if c not in chosen]
+                    for red, _, cand in self._screen(Qb, rb, cands):
+                        if red > best_red * (1 + 1e-9) + 1e-300:
                             best_red, best = red, cand
                 if best != g:
                     chosen[i] = best
@@ -629,6 +638,32 @@ class Searcher:
         if df >= self.min_df_pe and ss > 0:
             return ss / df
         return rss / max(self.n - p, 1)
+
+    def _screen(
+        self, Q: np.ndarray, r: np.ndarray, groups: Sequence[tuple[Term, ...]]
+    ) -> list[tuple[float, int, tuple[Term, ...]]]:
+        """(reduction of RSS, rank, group) for each group that adds to span(Q).
+
+        One-term groups are screened together: one product Q'Z for all of them, reduction
+        (z_p'r)^2 / z_p'z_p with z_p = z - Q Q'z; larger groups one by one.
+        """
+        out = []
+        singles = [g for g in groups if len(g) == 1]
+        if singles:
+            Z = self.columns([g[0] for g in singles])
+            Zp = Z - Q @ (Q.T @ Z)
+            nz = np.sum(Zp * Zp, axis=0)
+            ref = np.sum(Z * Z, axis=0)
+            proj = Zp.T @ r
+            for j, g in enumerate(singles):
+                if nz[j] > 1e-16 * max(ref[j], 1e-300):
+                    out.append((float(proj[j] ** 2 / nz[j]), 1, g))
+        for g in groups:
+            if len(g) > 1:
+                red, Zq = self._reduction(Q, r, g)
+                if Zq is not None:
+                    out.append((red, Zq.shape[1], g))
+        return out
 
     def _reduction(
         self, Q: np.ndarray, r: np.ndarray, group: Sequence[Term]
@@ -652,18 +687,17 @@ class Searcher:
         step = nice_step(float(np.ptp(xv)), 40)
         fine = nice_step(float(np.ptp(xv)), 200)
         best = (new_pse, red, g, Zq)
-        for c in np.arange(h.knot - step, h.knot + step + fine / 2, fine):
-            c = float(np.round(c / fine) * fine)
-            if not _knot_ok(xv, c):
-                continue
-            others = tuple(f for f in term.factors if f is not h)
-            cand = (Term(others) * Term((Factor(h.var, h.power, c, h.direction),)),)
-            red_c, Zc = self._reduction(Q, r, cand)
-            if Zc is None or Zc.shape[1] != Zq.shape[1]:
-                continue
-            if red_c > best[1] * (1 + 1e-12):
+        knots = [
+            float(np.round(c / fine) * fine)
+            for c in np.arange(h.knot - step, h.knot + step + fine / 2, fine)
+        ]
+        cands = [(_with_knot(term, c),) for c in knots if _knot_ok(xv, c)]
+        top = max(self._screen(Q, r, cands), key=lambda t: t[0], default=None)
+        if top is not None and top[0] > red * (1 + 1e-12):
+            red_c, Zc = self._reduction(Q, r, top[2])
+            if Zc is not None and Zc.shape[1] == Zq.shape[1]:
                 pse_c = (rss - red_c) / self.n + 2.0 * sigma_max2 * (p + Zc.shape[1]) / self.n
-                best = (pse_c, red_c, cand, Zc)
+                best = (pse_c, red_c, top[2], Zc)
         return best[2], best[1], best[3], best[0]
 
     def conditional_p(self, given: Sequence[Term], terms: Sequence[Term]) -> float:
@@ -676,8 +710,11 @@ class Searcher:
         new = [t for t in terms if t not in base]
         if not new:
             return 1.0
-        Qb, rank_b = _orth(self.columns(base))
-        rb = self.y - Qb @ (Qb.T @ self.y)
+        key = tuple(base)
+        if key not in self._bases:
+            Qb, rank_b = _orth(self.columns(base))
+            self._bases[key] = (Qb, rank_b, self.y - Qb @ (Qb.T @ self.y))
+        Qb, rank_b, rb = self._bases[key]
         red, Zq = self._reduction(Qb, rb, new)
         if Zq is None:
             return 1.0
