@@ -69,6 +69,7 @@ class CampaignResult:
     taken: int
     live: list[dict[str, Any]] = field(default_factory=list)
     events: list[dict[str, Any]] = field(default_factory=list)
+    design_figures: dict[str, Any] = field(default_factory=dict)
 
     def to_json(self) -> dict[str, Any]:
         last = self.live[-1] if self.live else None
@@ -80,6 +81,7 @@ class CampaignResult:
             "taken_this_run": self.taken,
             "points": str(self.out_dir / "points.nc"),
             "live_model": last,
+            "design_figures": self.design_figures,
             "events": [e for e in self.events if e["kind"] != "session"],
         }
 
@@ -203,6 +205,7 @@ class _Runner:
                 "candidates": candidates[factors].to_numpy().tolist(),
                 "terms": [str(t) for t in live_terms(cfg.live.model, factors, design_obj)],
                 "n_design": int(len(matrix)),
+                "design_figures": _plain(getattr(design_obj, "figures", None) or {}),
                 "augment_rounds": 0,
                 "tare_groups": _groups(steps),
                 "created": time.time(),
@@ -237,6 +240,7 @@ class _Runner:
                 taken=self.taken,
                 live=self.live_reports,
                 events=self.journal.events(),
+                design_figures=self.journal.meta().get("design_figures") or {},
             )
         finally:
             self._closed = True
@@ -673,6 +677,13 @@ def _ranges(design_obj: Any, matrix: pd.DataFrame, factors: list[str]) -> dict[s
         f: [float(x) for x in space_ranges.get(f, (matrix[f].min(), matrix[f].max()))]
         for f in factors
     }
+
+
+def _plain(obj: Any) -> Any:
+    """Plain JSON types (numpy scalars and arrays converted) for the journal's meta."""
+    from ..reduce.chain import _json_default
+
+    return json.loads(json.dumps(obj, default=_json_default))
 
 
 def _remove_partial_writes(out: Path) -> None:
