@@ -458,9 +458,16 @@ def build(spec: Any) -> Design:
         if n_center and not space.feasible(fixed[:1])[0]:
             raise BadInput("design.center_points: the centre of the region violates a constraint")
         if space.hard_to_change:
-            n_wp = _int(table, "whole_plots", max(2, n // 4), low=1)
+            htc = set(space.hard_to_change)
+            whole_terms = [str(t) for t in terms if set(t.variables) <= htc]
+            n_wp = _int(table, "whole_plots", min(n, max(len(whole_terms) + 1, -(-n // 4))), low=1)
             if n_wp > n:
                 raise BadInput(f"design.whole_plots = {n_wp}: more whole plots than runs")
+            if n_wp < len(whole_terms):
+                raise BadInput(
+                    f"design.whole_plots = {n_wp}: fewer whole plots than the "
+                    f"{len(whole_terms)} whole-plot terms ({', '.join(whole_terms)})"
+                )
             whole_plot = np.arange(n) * n_wp // n
         W = region(model, space, seed).moments if criterion == "i" else None
         res = coordinate_exchange(

@@ -314,6 +314,10 @@ def coordinate_exchange(
                 if not changed:
                     break
             ex.refresh()
+            if passes >= 2 and not np.isfinite(
+                criterion_value(ex.F.T @ ex.F + fixed_M, criterion, W)
+            ):
+                break  # still singular after two passes: this start cannot estimate the model
         M = ex.F.T @ ex.F + fixed_M
         value = criterion_value(M, criterion, W)
         if best is None or value < best.value:
