@@ -125,6 +125,8 @@ def test_bad_input_names_the_problem(points, start):
         diagnose(points, start, level=1.5)
     with pytest.raises(BadInput, match="model"):
         diagnose(points, 42)
+    with pytest.raises(BadInput, match="exclude: data has no column 'tempp'"):
+        diagnose(points, start, exclude=["tempp"])
 
 
 def test_cli_diagnose_json_html_and_fit_add(points, start, tmp_path, capsys):

@@ -279,6 +279,9 @@ def diagnose(
     resp = model.response
     if resp not in frame.columns:
         raise BadInput(f"data has no column {resp!r} (the model's response)")
+    unknown = [c for c in exclude if c not in frame.columns]
+    if unknown:
+        raise BadInput(f"exclude: data has no column {unknown[0]!r}")
     needed = [resp, *model.variables]
     from ..model.linear import finite_rows
 
@@ -308,7 +311,7 @@ def diagnose(
     suggestions = suggestions[:max_suggestions]
 
     factors = list(model.variables)
-    lag_cols = [c for cols in lags.values() for c in cols]
+    lag_cols = [c for c in frame.columns if isinstance(c, str) and LAG_NAME.match(c)]
     roles = column_roles(frame, resp, factors, list(exclude) + lag_cols)
     covariates = list(dict.fromkeys(roles["numeric"] + roles["sweep"] + roles["category"]))
     worst = worst_regions(
