@@ -137,3 +137,17 @@ def test_report_names_every_model_term(demo):
         for term in info["terms"]:
             escaped = term.replace("&", "&amp;").replace("<", "&lt;").replace(">", "&gt;")
             assert term in html or escaped in html, f"{r}: term {term} not in the report"
+
+
+def test_unsteady_models_predict_held_out_motions_better_than_quasi_steady(demo):
+    """Indicial models identified on forced oscillations predict the held-out ramps and
+    Schroeder sweep within 1.5x the noise rms (issue 8's acceptance), and the quasi-steady
+    model of the same data is worse on the same runs."""
+    out, summary = demo
+    assert summary["unsteady"], "the demo identifies unsteady models"
+    for r, v in summary["unsteady"].items():
+        assert Path(v["path"]).exists()
+        assert v["validation_rms"] < 1.5 * v["noise_sigma"], r
+        assert v["quasi_steady_rms"] > v["validation_rms"], r
+    db = xr.open_dataset(summary["database"])
+    assert "Cm_a" in db and "Cm_b" in db, "the indicial tables are part of the database"

@@ -27,6 +27,12 @@ RESPONSES = ("CL", "CD", "Cm", "CY", "Cl", "Cn")
 GRID_STEP = {"alpha": 1.0, "beta": 2.0, "de": 5.0, "da": 5.0, "dr": 5.0}
 #: At most this many missing effects are added per model (each one a diagnosis round).
 MAX_ADDITIONS = 4
+#: Responses given an indicial (unsteady) model from the dynamic runs.
+UNSTEADY = ("CZ", "Cm")
+#: Dynamic test: forced oscillations (alpha_0 x amplitude x reduced frequency) to identify,
+#: and a pitch-up ramp, a pitch-down ramp and a Schroeder sweep held out to validate.
+OSCILLATION = {"alpha0s": [6.0, 12.0], "amplitudes": [2.0], "ks": [0.02, 0.05, 0.09]}
+DYNAMIC_QBAR = 1000.0  # Pa
 
 
 @dataclass
@@ -40,6 +46,10 @@ class DemoResult:
     design_figures: dict[str, Any]
     models: dict[str, Any] = field(default_factory=dict)
     diagnoses: dict[str, Any] = field(default_factory=dict)
+    unsteady: dict[str, Any] = field(default_factory=dict)
+    quasi_steady: dict[str, Any] = field(default_factory=dict)
+    validation: dict[str, dict[str, Any]] = field(default_factory=dict)
+    dynamic: Any = None
     database: Path | None = None
     exports: dict[str, Path] = field(default_factory=dict)
     report: Path | None = None
@@ -63,6 +73,15 @@ class DemoResult:
                 }
                 for r, m in self.models.items()
             },
+            "unsteady": {
+                r: {
+                    "path": str(self.out_dir / "models" / f"{r}_indicial.json"),
+                    "validation_rms": v["rms"],
+                    "noise_sigma": v["noise_sigma"],
+                    "quasi_steady_rms": v.get("rms_reference"),
+                }
+                for r, v in self.validation.items()
+            },
             "database": str(self.database) if self.database else None,
             "exports": {k: str(v) for k, v in self.exports.items()},
             "report": str(self.report) if self.report else None,
@@ -83,6 +102,11 @@ class DemoResult:
             lines.append(
                 f"    {r:<3} {len(m.terms):>2} terms, {len(m.history) + 1} versions, rms fit"
                 f" {m.rms_fit:.2e} vs noise {noise} ({status})"
+            )
+        for r, v in self.validation.items():
+            lines.append(
+                f"    {r:<3} indicial model: held-out rms {v['rms']:.2e} vs noise"
+                f" {v['noise_sigma']:.2e} (quasi-steady {v.get('rms_reference', float('nan')):.2e})"
             )
         lines.append(f"  campaign folder: {self.campaign_dir}")
         lines.append(f"  models:          {self.out_dir / 'models'}")
@@ -156,6 +180,8 @@ def run_demo(out_dir: str | Path = "tunnelsid-demo", *, progress: bool = True) -
             rig=tsdata.bundled_file("rigs", "sim-modbus.toml"),
             rig_overrides={"port": server.port},
         )
+        _log(progress, "dynamic runs: forced oscillations, ramps and a Schroeder sweep")
+        dynamic = _dynamic_runs(server.port, out / "dynamic")
     finally:
         server.stop()
     ds = result.dataset
@@ -176,12 +202,16 @@ def run_demo(out_dir: str | Path = "tunnelsid-demo", *, progress: bool = True) -
         model.save(out / "models" / f"{r}.json")
         models[r], diagnoses[r] = model, d
 
+    unsteady, references, validation = _unsteady_models(dynamic, out, progress)
+
     _log(progress, "building the database")
     grid = demo_grid(factors, list(models.values()), ds)
     geometry = load_rig_file(sim_file).model
     grid["reference"] = {k: float(geometry[k]) for k in ("S", "b", "c") if k in geometry}
     provenance = {"campaign": str(out / "campaign"), "campaign_file": str(campaign_file)}
-    db = build_database(list(models.values()), grid, provenance=provenance, support=ds)
+    db = build_database(
+        [*models.values(), *unsteady.values()], grid, provenance=provenance, support=ds
+    )
     db_path = export(db, "netcdf", out / "database.nc")
 
     exports: dict[str, Path] = {}
@@ -200,6 +230,10 @@ def run_demo(out_dir: str | Path = "tunnelsid-demo", *, progress: bool = True) -
         design_figures=figures,
         models=models,
         diagnoses=diagnoses,
+        unsteady=unsteady,
+        quasi_steady=references,
+        validation=validation,
+        dynamic=dynamic,
         database=Path(db_path),
         exports=exports,
     )
@@ -211,6 +245,49 @@ def run_demo(out_dir: str | Path = "tunnelsid-demo", *, progress: bool = True) -
 
     tsdata.write_text(out / "demo.json", json.dumps(demo.to_json(), indent=2) + "\n")
     return demo
+
+
+def _dynamic_runs(port: int, out: Path) -> Any:
+    """Forced oscillations and held-out ramps and sweep on the served rig's dynamic mode."""
+    from . import data as tsdata
+    from .campaign.dynamic import run_dynamic, trajectories_of
+    from .design.dynamic import oscillation_schedule, ramp, schroeder_sweep
+    from .rig import load_rig_file, open_rig
+
+    geometry = load_rig_file(tsdata.bundled_file("rigs", "sim.toml")).model
+    l = float(geometry.get("c", 0.23)) / 2.0
+    V = float(np.sqrt(2.0 * DYNAMIC_QBAR / 1.225))
+    schedule = oscillation_schedule(
+        OSCILLATION["alpha0s"], OSCILLATION["amplitudes"], OSCILLATION["ks"], l=l, V=V, cycles=3
+    )
+    held_out = [ramp(4, 14, 20, hold=0.3), ramp(14, 4, 20, hold=0.3)]
+    held_out.append(schroeder_sweep(9, 2.5, 0.5, 5, 3.0))
+    rig = open_rig(tsdata.bundled_file("rigs", "sim-modbus.toml"), port=port)
+    rig.connect()
+    try:
+        runs = run_dynamic(rig, [*trajectories_of(schedule), *held_out], qbar=DYNAMIC_QBAR, out=out)
+    finally:
+        rig.close()
+    runs.attrs["n_identify"] = int(runs.sizes["run"]) - len(held_out)
+    return runs
+
+
+def _unsteady_models(dynamic: Any, out: Path, progress: bool) -> tuple[dict, dict, dict]:
+    """Indicial models identified on the oscillations, validated on the held-out runs
+    against the quasi-steady model of the same data."""
+    from .model.indicial import identify, quasi_steady
+    from .model.indicial_reduce import validate
+
+    n = int(dynamic.attrs["n_identify"])
+    train = dynamic.isel(run=range(n))
+    test = dynamic.isel(run=range(n, int(dynamic.sizes["run"])))
+    models, references, validation = {}, {}, {}
+    for r in UNSTEADY:
+        _log(progress, f"indicial model of {r}")
+        models[r], references[r] = identify(train, r), quasi_steady(train, r)
+        validation[r] = validate(models[r], test, reference=references[r])
+        models[r].save(out / "models" / f"{r}_indicial.json")
+    return models, references, validation
 
 
 def _next_effect(diagnosis: Any, model: Any) -> Any:
@@ -281,6 +358,21 @@ def _write_report(demo: DemoResult, ds: Any) -> Path:
         ),
         table_section("Outputs", outputs),
     ]
+    if demo.validation:
+        from .model.indicial_reduce import loops_figure
+
+        n = int(demo.dynamic.attrs["n_identify"])
+        held = demo.dynamic.isel(run=range(n, int(demo.dynamic.sizes["run"])))
+        for r, model in demo.unsteady.items():
+            v = demo.validation[r]
+            s = text_section(f"Unsteady model of {r}", model.summary())
+            s.add_text(
+                f"Held out (ramps and a Schroeder sweep): rms {v['rms']:.3g} against the"
+                f" noise {v['noise_sigma']:.3g}; the quasi-steady model gives"
+                f" {v.get('rms_reference', float('nan')):.3g}."
+            )
+            s.add_figure(loops_figure(model, held, reference=demo.quasi_steady[r]))
+            sections.append(s)
     for r, model in demo.models.items():
         sections.append(model_section(model, ds, title=f"Model of {r}"))
         sections.append(history_section(model, title=f"History of the {r} model"))
