@@ -573,3 +573,18 @@ def test_settle_needs_readbacks_in_tolerance_and_bridges_without_drift():
     # a drift of 0.01 mV/V over the hold is 25 noise sigmas: caught; without the check: settled
     assert "drifts" in settle_problem(window(4.0, 0.01), {"alpha": 4.0}, tol, 0.002)
     assert settle_problem(window(4.0, 0.01), {"alpha": 4.0}, tol, 0.0) is None
+
+
+def test_a_raw_link_error_from_a_driver_is_a_rig_fault_with_a_resumable_folder(campaign, tmp_path):
+    class DeadLink:  # the driver's socket dies: an OSError, not a RigFault
+        def inject(self, name, **params):
+            raise ConnectionResetError("connection reset by peer")
+
+    out = tmp_path / "out"
+    with pytest.raises(RigFault, match="rig link error: ConnectionResetError"):
+        run_campaign(
+            campaign, out, rig=FaultAfter(fast_rig(), 2, "-", tunnel=DeadLink()), progress=False
+        )
+    result = run_campaign(campaign, out, resume=True, rig=fast_rig(), progress=False)
+    assert result.status == "complete"
+    assert sorted(ts.load(out).run_order.values.tolist()) == MATRIX.run_order.tolist()

@@ -86,7 +86,6 @@ def wind_off_steps(config: CampaignConfig, tare_group: int | None, origin: str) 
                     "setpoints": {**config.zeros.attitude, "alpha": float(a), "qbar": 0.0},
                 }
             )
-        # the polar ends back at the zero attitude, so the next zero is not disturbed
     return out
 
 

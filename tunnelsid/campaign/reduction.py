@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Mapping, Sequence
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -154,7 +155,7 @@ class ReductionContext:
         if self.zero is None and cfg.zeros:
             raise BadInput(f"reduce: step {step.id} has no wind-off zero before it")
         if step.kind == "tare":
-            tare_cfg = _replace(cfg, tares="off")
+            tare_cfg = replace(cfg, tares="off")
             out = reduce_points([raw], tare_cfg, zeros=self.zero)
             row = _row(out)
             row["alpha0"], row["beta0"] = self.att0
@@ -169,12 +170,6 @@ class ReductionContext:
         out = reduction_attrs(self.config, self.tare_info)
         out["tare_fits"] = json.dumps(self.tare_fits)
         return out
-
-
-def _replace(cfg: ReductionConfig, **changes: Any) -> ReductionConfig:
-    from dataclasses import replace
-
-    return replace(cfg, **changes)
 
 
 def _means(raw: xr.Dataset) -> dict[str, Any]:

@@ -342,8 +342,15 @@ class _Runner:
                 raw = self._take(step)
             except RigFault as exc:
                 self._fault(step, exc)
-            except KeyboardInterrupt:
-                self._safe(step, "interrupted by the operator")
+            except (OSError, TimeoutError) as exc:  # a driver's raw link error is a rig fault
+                self._fault(step, RigFault(f"rig link error: {type(exc).__name__}: {exc}"))
+            except BaseException as exc:  # operator interrupt or a bug: make safe, record
+                why = (
+                    "interrupted by the operator"
+                    if isinstance(exc, KeyboardInterrupt)
+                    else (f"internal error: {type(exc).__name__}: {exc}")
+                )
+                self._event("stop", f"step {step.id}: {why}", step.id, self._safe(step, why))
                 raise
             step = self.journal.step(step.id)
         row = run_step_reduction(self.ctx, step, raw)
