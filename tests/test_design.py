@@ -305,6 +305,8 @@ def test_matrix_saves_as_csv_and_netcdf(tmp_path):
         ({"design": {"kind": "d-optimal", "constraints": ["alpha >= 30"]}}, "no setting"),
         ({"design": {"kind": "d-optimal", "centre_point": 1}}, "unknown key"),
         ({"design": {"kind": "d-optimal", "model": "alpha,gamma"}}, "not a factor"),
+        ({"design": {"kind": "ccd", "runs": 20}}, "this ccd design has 14 runs"),
+        ({"design": {"kind": "d-optimal", "power": {"effect": 0.1}}}, "power.sigma"),
     ],
 )
 def test_bad_specs_raise_one_line_bad_input(change, message):

@@ -486,6 +486,12 @@ def build(spec: Any) -> Design:
             # centre runs join the whole plot whose settings they share, else their own
             whole_plot = np.r_[whole_plot, np.full(n_center, whole_plot.max() + 1)]
         info.update({"criterion": criterion, "starts": res.starts})
+    if kind in ("full-factorial", "ccd", "box-behnken", "ofat") and "runs" in table:
+        if table["runs"] != len(U):
+            raise BadInput(
+                f"design.runs = {table['runs']!r}: this {kind} design has {len(U)} runs "
+                "(its size follows from the factors, levels and centre points); drop runs"
+            )
     if kind != "ofat" and len(U) * (replicates + 1) < p:
         raise BadInput(
             f"design: {len(U) * (replicates + 1)} runs are fewer than the {p} model parameters"
