@@ -423,3 +423,20 @@ def test_i_augmentation_lowers_the_average_prediction_variance():
 
     assert avg_var(both) < avg_var(d.coded)
     assert avg_var(both) < d.figures["i_criterion"] * 11 / 14 * 1.05
+
+
+def test_assess_scores_a_legacy_polar_set_against_the_optimal_matrix():
+    from tunnelsid.design import assess
+
+    f = {"alpha": {"range": [-4.0, 20.0]}, "beta": {"range": [-10.0, 10.0]}}
+    polars = design(
+        spec("ofat", f, polar="alpha", points_per_sweep=7, model="quadratic")
+    ).matrix  # beta sweeps at 7 values: 49 runs
+    opt = design(spec("d-optimal", f, runs=len(polars), model="quadratic"))
+    legacy = assess(polars[["alpha", "beta"]], opt)
+    assert legacy["n_runs"] == 49 and legacy["n_outside_region"] == 0
+    assert legacy["d_efficiency"] < opt.figures["d_efficiency"]
+    # same matrix, same figures as the design that made it
+    again = assess(opt.matrix, opt)
+    assert again["d_efficiency"] == pytest.approx(opt.figures["d_efficiency"], rel=1e-9)
+    assert again["i_criterion"] == pytest.approx(opt.figures["i_criterion"], rel=1e-9)

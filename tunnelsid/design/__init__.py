@@ -20,7 +20,7 @@ from .coded import CodedModel, compile_terms
 from .core import KINDS, Design, build, load_spec
 from .space import FactorSpace, space_from_spec
 
-__all__ = ["KINDS", "Design", "FactorSpace", "augment", "design", "load_spec"]
+__all__ = ["KINDS", "Design", "FactorSpace", "assess", "augment", "design", "load_spec"]
 
 
 def design(spec: Any, **overrides: Any) -> Design:
@@ -48,6 +48,42 @@ def _space_model(spec_or_design: Any) -> tuple[FactorSpace, CodedModel]:
     )
     terms = model_terms(space.names, table.get("model", "quadratic"))
     return space, compile_terms(terms, space)
+
+
+def _coded_runs(existing: Any, space: FactorSpace, what: str) -> tuple[pd.DataFrame, np.ndarray]:
+    """The factor settings of ``existing`` runs in coded units (``<name>_set`` preferred)."""
+    if not isinstance(existing, pd.DataFrame):
+        from ..data import to_frame
+
+        existing = to_frame(existing)
+    cols = []
+    for name in space.names:
+        col = f"{name}_set" if f"{name}_set" in existing.columns else name
+        if col not in existing.columns:
+            raise BadInput(f"{what}: the runs have no column {name!r}")
+        cols.append(col)
+    X = existing[cols].to_numpy(dtype=float)
+    if not np.all(np.isfinite(X)):
+        raise BadInput(f"{what}: the runs hold missing or non-finite factor values")
+    return existing, (space.code(X) if len(X) else np.empty((0, space.k)))
+
+
+def assess(matrix: Any, spec_or_design: Any, power: dict | None = None) -> dict[str, Any]:
+    """Figures of merit of an existing test matrix (a legacy polar set, a hand-made matrix).
+
+    ``matrix``: a DataFrame, Dataset or CSV/netCDF path with the factor columns; the model
+    and region come from the spec or Design. ``power``: ``{"effect", "sigma"[, "alpha",
+    "target"]}``. Returns the same figures as ``Design.figures``.
+    """
+    from .core import _jsonable, _power
+    from .figures import figures
+
+    space, model = _space_model(spec_or_design)
+    _, U = _coded_runs(matrix, space, "assess")
+    outside = ~(space.in_box(U, limits=True) & space.feasible(U))
+    figs = figures(model, space, U, power=_power(power))
+    figs["n_outside_region"] = int(outside.sum())
+    return _jsonable(figs)
 
 
 def augment(
@@ -79,20 +115,7 @@ def augment(
     if criterion not in ("d", "i"):
         raise BadInput(f"augment: criterion {criterion!r}: expected 'd' or 'i'")
     space, model = _space_model(spec_or_design)
-    if not isinstance(existing, pd.DataFrame):
-        from ..data import to_frame
-
-        existing = to_frame(existing)
-    cols = []
-    for name in space.names:
-        col = f"{name}_set" if f"{name}_set" in existing.columns else name
-        if col not in existing.columns:
-            raise BadInput(f"augment: the existing runs have no column {name!r}")
-        cols.append(col)
-    X = existing[cols].to_numpy(dtype=float)
-    if not np.all(np.isfinite(X)):
-        raise BadInput("augment: the existing runs hold missing or non-finite factor values")
-    U_old = space.code(X) if len(X) else np.empty((0, space.k))
+    existing, U_old = _coded_runs(existing, space, "augment")
     rng = np.random.default_rng(seed)
     W = region(model, space, seed).moments if criterion == "i" else None
     res = coordinate_exchange(
