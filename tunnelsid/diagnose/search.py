@@ -644,19 +644,21 @@ class Searcher:
     ) -> list[tuple[float, int, tuple[Term, ...]]]:
         """(reduction of RSS, rank, group) for each group that adds to span(Q).
 
-        One-term groups are screened together: one product Q'Z for all of them, reduction
-        (z_p'r)^2 / z_p'z_p with z_p = z - Q Q'z; larger groups one by one.
+        One-term groups are screened together: with r orthogonal to Q, the reduction of
+        adding z is (z'r)^2 / (z'z - |Q'z|^2), one product Q'Z for all of them (z_p = z - QQ'z
+        is never formed); larger groups one by one. Columns within 1e-6 (relative norm) of
+        span(Q) are skipped.
         """
         out = []
         singles = [g for g in groups if len(g) == 1]
         if singles:
             Z = self.columns([g[0] for g in singles])
-            Zp = Z - Q @ (Q.T @ Z)
-            nz = np.sum(Zp * Zp, axis=0)
+            G = Q.T @ Z
             ref = np.sum(Z * Z, axis=0)
-            proj = Zp.T @ r
+            nz = ref - np.sum(G * G, axis=0)
+            proj = Z.T @ r
             for j, g in enumerate(singles):
-                if nz[j] > 1e-16 * max(ref[j], 1e-300):
+                if nz[j] > 1e-12 * max(ref[j], 1e-300):
                     out.append((float(proj[j] ** 2 / nz[j]), 1, g))
         for g in groups:
             if len(g) > 1:
