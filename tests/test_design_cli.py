@@ -50,3 +50,17 @@ def test_bad_spec_exits_2_with_one_line(tmp_path, capsys):
     path.write_text("[design\nkind=")
     assert main(["design", str(path)]) == 2
     assert "not valid TOML" in capsys.readouterr().err
+
+
+def test_assess_reports_the_figures_of_an_existing_matrix(tmp_path, capsys):
+    path = tmp_path / "d.toml"
+    path.write_text(SPEC)
+    legacy = tmp_path / "legacy.csv"
+    pd.DataFrame(
+        {"alpha": [-4.0, 8.0, 20.0] * 3, "beta": [-10.0] * 3 + [0.0] * 3 + [10.0] * 3}
+    ).to_csv(legacy, index=False)
+    assert main(["design", str(path), "--assess", str(legacy), "--json"]) == 0
+    payload = json.loads(capsys.readouterr().out)
+    # the 3^2 factorial for a quadratic in 2 factors: 9 distinct runs, 6 terms
+    assert payload["n_runs"] == 9 and payload["df_lack_of_fit"] == 3
+    assert 0.9 < payload["d_efficiency"] < 1.0

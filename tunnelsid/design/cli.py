@@ -17,6 +17,12 @@ def register(subparsers) -> None:
     )
     p.add_argument("spec", metavar="SPEC.toml", help="the design spec (TOML)")
     p.add_argument("-o", "--output", metavar="MATRIX", help="write the matrix (.csv or .nc)")
+    p.add_argument(
+        "--assess",
+        metavar="MATRIX",
+        help="instead of building a matrix, report the figures of an existing one (.csv/.nc) "
+        "for the spec's factors, model and region",
+    )
     add_json_flag(p)
     p.set_defaults(func=run_design)
 
@@ -33,6 +39,31 @@ def run_design(args: argparse.Namespace) -> int:
     spec = Path(args.spec)
     if not spec.exists():
         raise BadInput(f"SPEC: no such file {spec}")
+    if args.assess:
+        from . import assess, load_spec
+
+        spec_dict = load_spec(spec)
+        figs = assess(args.assess, spec_dict, power=(spec_dict.get("design") or {}).get("power"))
+        lines = [
+            f"{args.assess}: {figs['n_runs']} runs ({figs['n_outside_region']} outside the region)"
+        ]
+        for key in (
+            "d_efficiency",
+            "g_efficiency",
+            "i_criterion",
+            "a_criterion",
+            "max_vif",
+            "condition_number",
+            "df_pure_error",
+            "df_lack_of_fit",
+        ):
+            lines.append(
+                f"  {key} {figs[key]:.4g}"
+                if isinstance(figs[key], float)
+                else f"  {key} {figs[key]}"
+            )
+        emit(args, figs, "\n".join(lines))
+        return 0
     d = design(spec)
     if args.output:
         d.save(args.output)
