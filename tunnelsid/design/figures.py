@@ -15,6 +15,12 @@ matrix of the runs and M = X'X / N:
 - condition number of X with unit-length columns (Belsley scaling).
 - degrees of freedom: pure error N - n_distinct, lack of fit n_distinct - p.
 - power of the t test of each coefficient for an effect of given size and noise.
+
+The region is the box of the ranges cut by the constraints; a factor with discrete levels
+contributes only its levels (so the D-efficiency of a design on levels is relative to the
+best continuous design on those levels). For named models (linear, interaction, quadratic,
+cubic) every figure except the VIFs is the same in coded and natural units; an explicit term
+list is taken in coded units. Check-standard runs count as runs: they are data.
 """
 
 from __future__ import annotations
