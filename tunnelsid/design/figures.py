@@ -19,8 +19,10 @@ matrix of the runs and M = X'X / N:
 The region is the box of the ranges cut by the constraints; a factor with discrete levels
 contributes only its levels (so the D-efficiency of a design on levels is relative to the
 best continuous design on those levels). For named models (linear, interaction, quadratic,
-cubic) every figure except the VIFs is the same in coded and natural units; an explicit term
-list is taken in coded units. Check-standard runs count as runs: they are data.
+cubic) D- and G-efficiency, the I criterion and the degrees of freedom are the same in coded
+and natural units; the A criterion, VIFs, condition number and power are those of the coded
+model's coefficients (the MDOE convention). An explicit term list is taken in coded units.
+Check-standard runs count as runs: they are data.
 """
 
 from __future__ import annotations
