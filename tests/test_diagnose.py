@@ -222,13 +222,18 @@ def oscillation_runs(seed: int, sigma: float) -> tuple[pd.DataFrame, float]:
     return pd.concat(frames, ignore_index=True), a_lag / b
 
 
-def test_unsteady_lag_on_dynamic_runs_is_found():
+@pytest.mark.parametrize("rate_recorded", [True, False])
+def test_unsteady_lag_on_dynamic_runs_is_found(rate_recorded):
+    """With alpha_dot recorded, or derived from alpha(t) when the data lacks it."""
     sigma = 2e-3
     df, gain = oscillation_runs(18, sigma)
-    d, better = check_found_and_fixed(df, "CL", ["1", "alpha", "alpha^2"], sigma, {"alpha_dot"})
+    source = "alpha_dot" if rate_recorded else "alpha"
+    if not rate_recorded:
+        df = df.drop(columns="alpha_dot")
+    d, better = check_found_and_fixed(df, "CL", ["1", "alpha", "alpha^2"], sigma, {source})
     top = d.suggestions[0]
     assert top.effect.startswith("unsteady lag")
-    assert top.variables == ["alpha_dot"]  # the data column the lag state is built from
+    assert top.variables == [source]  # the data column the lag state is built from
     # the lag state z = alpha_dot / (1 + tau s) with tau = 1/b = 125 ms gives C = -(a/b) z
     # exactly; the scan of tau is log-spaced in steps of about 16 %, then refined
     (lag,) = [str(t) for t in top.terms if str(t).startswith("alpha_dot_lag")]
