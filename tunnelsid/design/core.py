@@ -363,6 +363,8 @@ def build(spec: Any) -> Design:
             f"design: unknown key {sorted(unknown)[0]!r} (known: {', '.join(sorted(_DESIGN_KEYS))})"
         )
     kind = table.get("kind")
+    if kind is None:
+        raise BadInput(f"design.kind: missing (one of {', '.join(KINDS)})")
     if kind not in KINDS:
         raise BadInput(f"design.kind = {kind!r}: unknown kind (expected one of {', '.join(KINDS)})")
     constraints = table.get("constraints", spec.get("constraints"))
