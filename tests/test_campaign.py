@@ -8,12 +8,14 @@ known in closed form.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import random
 import re
 import signal
 import sqlite3
+import time
 import tomllib
 from pathlib import Path
 
@@ -133,7 +135,7 @@ def finished(tmp_path_factory):
 
 
 def steps_table(out: Path) -> pd.DataFrame:
-    with sqlite3.connect(out / "journal.sqlite") as db:
+    with contextlib.closing(sqlite3.connect(out / "journal.sqlite")) as db:
         return pd.read_sql_query("SELECT * FROM steps ORDER BY id", db)
 
 
@@ -174,7 +176,7 @@ def test_campaign_takes_every_design_point_once_and_recovers_the_truth(finished)
         ["zero", "tare", "tare", "tare", "data", "data", "data", "zero"]
         + ["data", "data", "data", "zero"]
     )
-    with sqlite3.connect(out / "journal.sqlite") as db:
+    with contextlib.closing(sqlite3.connect(out / "journal.sqlite")) as db:
         assert db.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
     csv = pd.read_csv(out / "points.csv")
     np.testing.assert_allclose(csv.CL.values, ds.CL.values)
@@ -405,6 +407,28 @@ def _campaign_child(campaign: str, out: str, rig: str, resume: bool) -> None:
     os._exit(0)
 
 
+def _wait_for_progress(out: Path, changes: int, proc, timeout: float = 60.0) -> None:
+    """Until the journal holds ``changes`` more committed state changes than now (or the
+    process ends): commanded, settled, acquired and reduced each count one."""
+
+    def count() -> int:
+        try:
+            uri = f"file:{out / 'journal.sqlite'}?mode=ro"
+            # closed at once: a forked child must not inherit an open WAL mapping
+            with contextlib.closing(sqlite3.connect(uri, uri=True)) as db:
+                row = db.execute(
+                    "SELECT SUM(CASE state WHEN 'commanded' THEN 1 WHEN 'settled' THEN 2"
+                    " WHEN 'acquired' THEN 3 WHEN 'reduced' THEN 4 ELSE 0 END) FROM steps"
+                ).fetchone()
+            return int(row[0] or 0)
+        except sqlite3.Error:
+            return 0
+
+    start, t0 = count(), time.monotonic()
+    while proc.is_alive() and count() < start + changes and time.monotonic() - t0 < timeout:
+        time.sleep(0.005)
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("seed", [1, 2, 3])
 def test_sigkill_at_a_random_instant_then_resume_loses_and_repeats_nothing(tmp_path, seed):
@@ -425,7 +449,10 @@ def test_sigkill_at_a_random_instant_then_resume_loses_and_repeats_nothing(tmp_p
         )
         proc.start()
         if attempt < 2:
-            proc.join(timeout=rng.uniform(0.05, 1.5))  # a random instant of the campaign
+            # a random instant inside the campaign: after a random number of committed
+            # state changes, plus a random fraction of a step
+            _wait_for_progress(out, rng.randint(1, 30), proc)
+            time.sleep(rng.uniform(0.0, 0.08))
             if proc.is_alive():
                 os.kill(proc.pid, signal.SIGKILL)
                 kills += 1
