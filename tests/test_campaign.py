@@ -163,6 +163,12 @@ def test_campaign_takes_every_design_point_once_and_recovers_the_truth(finished)
     assert ds.CL.attrs["units"] == "1" and ds.alpha.attrs["units"] == "deg"
     assert ds.T0.attrs["units"] == "K" and ds.NF.attrs["units"] == "N"
     assert ds.attrs["reduction_tares"] == "on" and ds.attrs["reduction_blockage"] == "off"
+    # every column says what it is, so no stage explains one response by another
+    roles = {name: ds[name].attrs["role"] for name in ds.variables}
+    assert roles["alpha"] == roles["beta"] == "factor"
+    assert roles["qbar"] == roles["T0"] == roles["time"] == "covariate"  # qbar held, measured
+    assert roles["CL"] == roles["NF"] == roles["bridge_NF"] == "response"
+    assert roles["alpha_set"] == "setpoint" and roles["CL_std"] == "spread"
     tare = json.loads(ds.attrs["tare_fits"])[0]
     assert tare["W"] == pytest.approx(58.9, rel=0.01)  # the rig file's metric weight
     # the folder

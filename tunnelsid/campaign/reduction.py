@@ -208,13 +208,29 @@ def replay(ctx: ReductionContext, steps: Sequence[Step]) -> None:
             ctx.observe(s, s.reduced)
 
 
+#: Columns the reduction derives from the measured loads: outputs, never causes.
+DERIVED = ("d_alpha", "eps_blockage", "qbar_corrected", "alpha_uncorrected")
+
+
+def _role(ds: xr.Dataset, name: str, factors: Sequence[str]) -> str:
+    """``attrs["role"]`` of a campaign column (see ``tunnelsid.data.variable_role``)."""
+    if name in factors:
+        return "factor"
+    if name in DERIVED:
+        return "response"
+    role = tsdata.variable_role(ds, name)
+    # a conventional factor the design did not vary (qbar held, da at 0) is a covariate
+    return "covariate" if role == "factor" else role
+
+
 def points_dataset(
     rows: Sequence[Mapping[str, Any]],
     factors: Sequence[str],
     units: Mapping[str, str],
     attrs: Mapping[str, Any],
 ) -> xr.Dataset:
-    """The campaign dataset (dimension point) from reduced data rows, with units."""
+    """The campaign dataset (dimension point) from reduced data rows, with units and each
+    column's role (factor, setpoint, covariate, category, label, response, spread)."""
     if rows:
         df = pd.DataFrame(list(rows))
     else:
@@ -233,6 +249,8 @@ def points_dataset(
             ds[n].attrs["long_name"] = f"commanded {base}"
             if base in units:
                 ds[n].attrs["units"] = units[base]
+    for name, var in ds.variables.items():
+        var.attrs["role"] = _role(ds, str(name), factors)
     ds.attrs.update({k: v for k, v in attrs.items() if v is not None})
     ds.attrs.setdefault("software", f"tunnelsid {__version__}")
     ds.attrs["factors"] = ",".join(factors)
