@@ -362,6 +362,35 @@ def _lack_of_fit(s: Searcher) -> dict[str, Any] | None:
     }
 
 
+#: Effects in the model's own factor space.
+FACTOR_KINDS = ("order", "interaction", "break", "break_coupling")
+#: Effects of other recorded columns (sweep direction, time, temperatures, blocks). In a
+#: randomised run order these correlate with the factors (a point at high alpha is mostly
+#: approached from below, so the sweep direction is a step function of alpha), so they can
+#: stand in for missing factor-space structure; they are tested given the significant
+#: factor-space effects and flagged only for what those cannot explain.
+COVARIATE_KINDS = ("covariate", "sweep", "category")
+
+
+def _factor_space_terms(rows, m: int, level: float, n_free: int) -> list[Term]:
+    """Terms of every factor-space effect significant on its own, best PSE first, while
+    at least 10 residual degrees of freedom remain (``n_free`` = points - model terms).
+
+    Covariate effects are tested given all of them: a covariate that correlates with the
+    factors must not be credited with structure the factors themselves explain.
+    """
+    terms: list[Term] = []
+    for _, r in rows:
+        p = r.p_first if r.p_first is not None else r.p_single
+        if r.family.kind not in FACTOR_KINDS or p * m >= level:
+            continue
+        new = [t for t in r.terms if t not in terms]
+        if len(terms) + len(new) > n_free - 10:
+            break
+        terms += new
+    return terms
+
+
 def _rank(frame, model, searcher, results, m, level, sigma_max2, recorded) -> list[Suggestion]:
     """Order by PSE; test each effect given the better-ranked significant ones."""
     n, p0 = searcher.n, searcher.p0
@@ -375,12 +404,16 @@ def _rank(frame, model, searcher, results, m, level, sigma_max2, recorded) -> li
         pse = r.rss / n + 2.0 * sigma_max2 * (p0 + r.q + r.knots) / n
         rows.append((pse, r))
     rows.sort(key=lambda row: row[0])
+    factor_terms = _factor_space_terms(rows, m, level, n - p0)
     accepted: list[Term] = []
     tested = []
     for pse, r in rows:
         first = r.first_terms or r.terms
         p_first = r.p_first if r.p_first is not None else r.p_single
-        p_single = p_first if not accepted else searcher.conditional_p(accepted, first)
+        given = list(accepted)
+        if r.family.kind in COVARIATE_KINDS:
+            given += [t for t in factor_terms if t not in given]
+        p_single = p_first if not given else searcher.conditional_p(given, first)
         p_adj = min(1.0, p_single * m)
         significant = p_adj < level
         if significant:
