@@ -621,3 +621,17 @@ def test_a_raw_link_error_from_a_driver_is_a_rig_fault_with_a_resumable_folder(c
     result = run_campaign(campaign, out, resume=True, rig=fast_rig(), progress=False)
     assert result.status == "complete"
     assert sorted(ts.load(out).run_order.values.tolist()) == MATRIX.run_order.tolist()
+
+
+@pytest.mark.network
+def test_a_rig_that_cannot_be_reached_leaves_no_campaign_folder(campaign, tmp_path, capsys):
+    import socket
+
+    with socket.socket() as sock:  # a free port with nobody listening
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    rig = REPO / "rigs" / "sim-modbus.toml"
+    out = tmp_path / "out"
+    code = main(["run", str(campaign), "--out", str(out), "--rig", str(rig), "--port", str(port)])
+    assert code == 3, capsys.readouterr().err
+    assert not out.exists()

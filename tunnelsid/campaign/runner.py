@@ -55,6 +55,8 @@ SETTLE_RATE = 50.0  # Hz of the settle windows
 #: points.nc/csv are regenerated from the journal at most this often while running (wall s),
 #: and always at a live refit, a fault and the end (the journal holds every point anyway).
 POINTS_EVERY = 2.0
+#: Rig event kinds recorded in the campaign's journal and event log.
+RIG_EVENTS = ("warn", "trip", "safe", "fault")
 
 
 @dataclass
@@ -126,10 +128,6 @@ class _Runner:
             self.rig_file = Path(cfg.rig)
         self.rig_config = load_rig_file(self.rig_file)
         self.reduction = reduction_config(cfg.reduction, self.rig_config, cfg.tares.mode)
-        self.journal = self._open_folder(resume)
-        meta = self.journal.meta()
-        self.factors: list[str] = meta["factors"]
-        self.candidates = pd.DataFrame(meta["candidates"], columns=self.factors)
         self._rig_arg = rig
         self._overrides = {**cfg.rig_overrides, **(overrides or {})}
         self.rig: Any = None
@@ -138,6 +136,19 @@ class _Runner:
         self._fit_text = "no fit yet"
         self._closed = False
         self._step_id: int | None = None
+        self.journal: Journal | None = None
+        try:
+            self.journal = self._open_folder(resume)
+        except BaseException:
+            self._close_rig()
+            raise
+        meta = self.journal.meta()
+        self.factors: list[str] = meta["factors"]
+        self.candidates = pd.DataFrame(meta["candidates"], columns=self.factors)
+
+    def _close_rig(self) -> None:
+        if self.rig is not None and self._owns_rig:
+            _quiet_close(self.rig)
 
     # -- the folder ---------------------------------------------------------------------
     def _open_folder(self, resume: bool) -> Journal:
@@ -178,6 +189,7 @@ class _Runner:
         matrix, factors, design_obj = design_matrix(cfg)
         steps = plan_steps(cfg, matrix, factors)
         self._check_envelope_dicts(steps)  # a bad matrix is refused before anything exists
+        self.rig = self._open_rig()  # and a rig that cannot be reached leaves no folder
         out.mkdir(parents=True, exist_ok=True)
         (out / "raw").mkdir(exist_ok=True)
         tsdata.write_text(out / "campaign.toml", cfg.text or cfg.source.read_text("utf-8"))
@@ -220,7 +232,8 @@ class _Runner:
             _remove_partial_writes(self.out)
             steps = self.journal.steps()
             self._check_envelope(steps)
-            self.rig = self._open_rig()
+            if self.rig is None:
+                self.rig = self._open_rig()
             self._event("session", "campaign session started", detail={"resume": self.taken})
             self.units = self.journal.meta().get("units") or self._channel_units()
             self.journal.set_meta({"units": self.units})
@@ -244,8 +257,7 @@ class _Runner:
             )
         finally:
             self._closed = True
-            if self.rig is not None and self._owns_rig:
-                _quiet_close(self.rig)
+            self._close_rig()
             self.journal.close()
 
     def _open_rig(self) -> Any:
@@ -264,7 +276,7 @@ class _Runner:
 
     def _rig_event(self, ev: dict[str, Any]) -> None:
         """Record a rig event (balance warning, trip, safe sequence) as campaign data."""
-        if self._closed or ev.get("kind") not in ("warn", "trip", "safe", "fault"):
+        if self._closed or self.journal is None or ev.get("kind") not in RIG_EVENTS:
             return
         detail = {k: v for k, v in ev.items() if k not in ("kind", "message")}
         self._event(f"rig-{ev['kind']}", str(ev.get("message", "")), self._step_id, detail)
