@@ -339,6 +339,34 @@ def write_table(data: Any, path: str | os.PathLike) -> Path:
     return path
 
 
+def read_json_object(source: Any, what: str) -> tuple[dict[str, Any], str]:
+    """A JSON object from a dict, JSON text or a file path; ``what`` names it in errors.
+
+    Returns the object and the name to use in later messages (with the path when read from
+    a file). Bad JSON, a missing file or a non-object is a one-line :class:`BadInput`.
+    """
+    import json
+
+    obj = source
+    if isinstance(source, (str, os.PathLike)) and not str(source).lstrip().startswith("{"):
+        path = Path(source)
+        what = f"{what} {path}"
+        if not path.exists():
+            raise BadInput(f"{what}: no such file")
+        try:
+            obj = json.loads(path.read_text(encoding="utf-8"))
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise BadInput(f"{what}: not valid JSON ({_first_line(exc)})") from None
+    elif isinstance(source, str):
+        try:
+            obj = json.loads(source)
+        except json.JSONDecodeError as exc:
+            raise BadInput(f"{what}: not valid JSON ({_first_line(exc)})") from None
+    if not isinstance(obj, dict):
+        raise BadInput(f"{what}: expected a JSON object")
+    return obj, what
+
+
 def bundled_file(folder: str, name: str) -> Path:
     """A file of the repository's ``rigs/`` or ``designs/`` folder, shipped with the package.
 

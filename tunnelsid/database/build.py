@@ -70,22 +70,7 @@ def load_model(source: Any) -> Any:
         return source
     from ..model import Model
 
-    obj = source
-    if isinstance(source, (str, os.PathLike)) and not str(source).lstrip().startswith("{"):
-        path = Path(source)
-        if not path.exists():
-            raise BadInput(f"model {path}: no such file")
-        try:
-            obj = json.loads(path.read_text(encoding="utf-8"))
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise BadInput(f"model {path}: not valid JSON ({exc})") from None
-    elif isinstance(source, str):
-        try:
-            obj = json.loads(source)
-        except json.JSONDecodeError as exc:
-            raise BadInput(f"model: not valid JSON ({exc})") from None
-    if not isinstance(obj, dict):
-        raise BadInput(f"model {source!r}: expected a JSON object")
+    obj, _ = tsdata.read_json_object(source, "model")
     kind = obj.get("kind")
     if kind == "increment":
         from .prior import IncrementModel

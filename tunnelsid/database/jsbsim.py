@@ -13,7 +13,8 @@ Tables look up JSBSim properties (``aero/alpha-deg``, ``aero/beta-deg``,
 ``fcs/<name>-pos-deg``, all overridable) with ``lookup="row"|"column"|"table"`` in the
 database's dimension order; JSBSim interpolates linearly and clamps at the ends. Body-axis
 databases (CX, CY, CZ; chosen when the database has both CX and CZ) go on the X, Y, Z axes,
-wind-axis ones (CD, CY, CL) on DRAG, SIDE, LIFT; Cl, Cm, Cn on ROLL, PITCH, YAW. The aircraft file supplies S, b and c through its
+wind-axis ones (CD, CY, CL) on DRAG, SIDE, LIFT; Cl, Cm, Cn on ROLL, PITCH, YAW. The
+aircraft file supplies S, b and c through its
 ``<metrics>`` (``metrics/Sw-sqft`` ...), and places AERORP at the moment reference centre:
 :func:`write_jsbsim_aircraft` writes such an aircraft from the database's reference geometry.
 

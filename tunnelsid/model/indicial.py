@@ -519,23 +519,7 @@ def _list_or_none(x: np.ndarray | None) -> list[float] | None:
 
 
 def _read_json(obj: Any, what: str) -> tuple[dict, str]:
-    if isinstance(obj, (str, os.PathLike)) and not str(obj).lstrip().startswith("{"):
-        path = Path(obj)
-        what = f"{what} {path}"
-        if not path.exists():
-            raise BadInput(f"{what}: no such file")
-        try:
-            obj = json.loads(path.read_text(encoding="utf-8"))
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise BadInput(f"{what}: not valid JSON ({exc})") from None
-    elif isinstance(obj, str):
-        try:
-            obj = json.loads(obj)
-        except json.JSONDecodeError as exc:
-            raise BadInput(f"{what}: not valid JSON ({exc})") from None
-    if not isinstance(obj, dict):
-        raise BadInput(f"{what}: expected a JSON object")
-    return obj, what
+    return tsdata.read_json_object(obj, what)
 
 
 def _part_from_json(obj: Any, what: str) -> Part:

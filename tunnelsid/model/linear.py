@@ -169,23 +169,7 @@ class Model:
     @classmethod
     def from_json(cls, obj: dict[str, Any] | str | os.PathLike) -> Model:
         """Rebuild a model from ``to_json()`` output, a JSON string or a file path."""
-        what = "model"
-        if isinstance(obj, (str, os.PathLike)) and not str(obj).lstrip().startswith("{"):
-            path = Path(obj)
-            what = f"model {path}"
-            if not path.exists():
-                raise BadInput(f"{what}: no such file")
-            try:
-                obj = json.loads(path.read_text(encoding="utf-8"))
-            except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-                raise BadInput(f"{what}: not valid JSON ({exc})") from None
-        elif isinstance(obj, str):
-            try:
-                obj = json.loads(obj)
-            except json.JSONDecodeError as exc:
-                raise BadInput(f"{what}: not valid JSON ({exc})") from None
-        if not isinstance(obj, dict):
-            raise BadInput(f"{what}: expected a JSON object")
+        obj, what = tsdata.read_json_object(obj, "model")
         for key in ("response", "terms", "coefficients"):
             if key not in obj:
                 raise BadInput(f"{what}: missing key {key!r}")
