@@ -23,10 +23,11 @@ Sections
 
 ``[acquisition]``
     ``samples`` per point and ``rate`` (Hz): the acquisition lasts samples / rate s.
-    ``hold`` (s): the readbacks must stay within ``tolerance`` (a table per channel, in its
-    units; default the rig's) for this long; ``balance_stability`` (mV/V): every bridge
-    must also stay within this band over the hold (0 switches the check off);
-    ``settle_timeout`` (s): longer is a rig fault (a stuck actuator); ``poll`` (s) between reads.
+    ``hold`` (s): every readback sample of a hold window must lie within ``tolerance`` (a
+    table per channel, in its units; default 2.5 x the rig's axis tolerance, qbar 3 % + 2 Pa);
+    ``balance_stability`` (mV/V): no bridge may drift by more than this over the window
+    (least-squares slope x window length; 0 switches the check off); ``settle_timeout``
+    (s, rig clock): longer is a rig fault (a stuck actuator).
 
 ``[zeros]``
     Wind-off zeros at the start, after every ``every`` data points (0: start and end only) and
@@ -90,7 +91,6 @@ class Acquisition:
     tolerance: dict[str, float] = field(default_factory=dict)
     balance_stability: float = 0.0
     settle_timeout: float = 60.0
-    poll: float = 0.01
 
     @property
     def duration(self) -> float:
@@ -192,7 +192,7 @@ def campaign_from_dict(raw: Mapping[str, Any], source: Path, text: str = "") -> 
     w = f"{where}: acquisition"
     _known(
         a,
-        {"samples", "rate", "hold", "tolerance", "balance_stability", "settle_timeout", "poll"},
+        {"samples", "rate", "hold", "tolerance", "balance_stability", "settle_timeout"},
         where,
         "acquisition",
     )
@@ -208,7 +208,6 @@ def campaign_from_dict(raw: Mapping[str, Any], source: Path, text: str = "") -> 
             a.get("balance_stability", 0.0), f"{w}.balance_stability", nonneg=True
         ),
         settle_timeout=_num(a.get("settle_timeout", 60.0), f"{w}.settle_timeout", positive=True),
-        poll=_num(a.get("poll", 0.01), f"{w}.poll", nonneg=True),
     )
 
     z = _table(raw, "zeros", where)
