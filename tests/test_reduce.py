@@ -173,12 +173,40 @@ def test_weight_tare_fit_recovers_w_and_cg_and_is_removed():
     assert fit.W == pytest.approx(W)
     np.testing.assert_allclose(fit.cg, cg, atol=1e-12)
     assert fit.rms == pytest.approx(0.0, abs=1e-10)
-    # a data point at alpha 10 with NF 100 N of lift plus the tare: the tare goes away
-    meas = np.array([100.0, 0, 0, 0, 0, 0]) + fit.loads(10.0)
+    # bridges referred to no load (zeros off) at alpha 10: 100 N of lift plus the weight
+    meas = np.array([100.0, 0, 0, 0, 0, 0]) + fit.weight(10.0)
     out = reduce_points(raw_from_loads(meas, alpha=10.0), config(tares="fit"), tare=fit)
     assert out.NF.item() == pytest.approx(100.0)
     assert out.PM.item() == pytest.approx(0.0, abs=1e-12)
     assert out.attrs["reduction_tares"] == "on"
+
+
+def test_weight_at_the_zeros_is_kept_through_a_nonlinear_calibration():
+    # R = F + 0.001 F^2 on NF. W = 50 N, CG at the BMC: at alpha 0 the weight is NF = -50.
+    # Zeros at alpha 0 read R0 = -50 + 2.5 = -47.5; a point at alpha 0 with 100 N of lift
+    # carries NF = +50 in total and reads R = 50 + 2.5 = 52.5, so R - R0 = 100.
+    # Relative loads solve F + 0.001 F^2 = 100: F = 91.61 N, 8.4 N short of the air load.
+    # Referred to no load, R_e = R0 - (-50 + 2.5) = 0: total NF = 50, minus the weight -50 = 100.
+    C2 = np.zeros((6, 21))
+    C2[0, 0] = 1e-3
+    cal = Calibration(C1=np.eye(6), C2=C2, capacity=np.full(6, 200.0))
+    weight = steps.WeightTare(W=50.0, cg=(0.0, 0.0, 0.0))
+    zero = cal.bridges(weight.weight(0.0))
+    raw = raw_from_loads([50.0, 0, 0, 0, 0, 0], alpha=0.0, cal=cal)
+    relative, _ = loads_from_bridges(np.array([100.0, 0, 0, 0, 0, 0]), cal)  # R - R0
+    assert relative[0] == pytest.approx(91.608, abs=1e-3)  # the relative way falls short
+    out = reduce_points(
+        raw, config(calibration=cal, zeros=True, tares="fit"), zeros=zero, tare=weight
+    )
+    assert out.NF.item() == pytest.approx(100.0, abs=1e-5 * 200)
+    assert out.CL.item() == pytest.approx(1.0, abs=1e-5 * 2)
+
+
+def test_weight_tare_fit_from_total_loads():
+    W, cg = 30.0, (0.01, 0.0, 0.02)
+    alphas = np.array([-4.0, 4.0, 12.0, 20.0])
+    fit = fit_weight_tare(steps.weight_loads(W, cg, alphas), alphas, absolute=True)
+    assert fit.W == pytest.approx(W) and np.allclose(fit.cg, cg)
 
 
 def test_weight_tare_needs_two_attitudes():

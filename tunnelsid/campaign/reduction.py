@@ -27,6 +27,7 @@ from ..reduce import (
     ReductionConfig,
     TarePolar,
     fit_weight_tare,
+    loads_from_bridges,
     reduce_points,
 )
 from ..reduce.chain import reduction_attrs
@@ -133,12 +134,7 @@ class ReductionContext:
             alpha = np.array([p["alpha"] for p in pts])
             loads = np.array([[p[c] for c in COMPONENTS] for p in pts])
             if self.config.tares == "fit":
-                self.tare = fit_weight_tare(
-                    loads,
-                    alpha,
-                    alpha0=float(pts[0].get("alpha0", 0.0)),
-                    beta0=float(pts[0].get("beta0", 0.0)),
-                )
+                self.tare = self._fit_weight(pts, alpha, loads)
             else:
                 self.tare = TarePolar(alpha=alpha, loads_table=loads)
             self._tare_key = key
@@ -146,6 +142,22 @@ class ReductionContext:
             self.tare_fits.append(info)
             self.tare_info = info
         return self.tare
+
+    def _fit_weight(self, pts: list[dict[str, Any]], alpha: np.ndarray, loads: np.ndarray):
+        """W and CG from a tare polar, then refined on total loads: with the weight at the
+        zeros known, the polar's bridges are referred to no load and refitted (the
+        calibration's cross terms of the weight with itself go away; three passes)."""
+        a0, b0 = float(pts[0].get("alpha0", 0.0)), float(pts[0].get("beta0", 0.0))
+        fit = fit_weight_tare(loads, alpha, alpha0=a0, beta0=b0)
+        if not self.config.zeros or "zero_bridges" not in pts[0]:
+            return fit
+        cal = self.config.calibration
+        R = np.array([[p[b] for b in BRIDGES] for p in pts])
+        R0 = np.array(pts[0]["zero_bridges"], dtype=float)
+        for _ in range(3):
+            total, _n = loads_from_bridges(R - (R0 - cal.bridges(fit.zero_loads())), cal)
+            fit = replace(fit_weight_tare(total, alpha, absolute=True), alpha0=a0, beta0=b0)
+        return fit
 
     def reduce(self, step: Step, raw: xr.Dataset) -> dict[str, Any]:
         """One step's reduced row (plain floats and ints, for the journal)."""
@@ -159,6 +171,7 @@ class ReductionContext:
             out = reduce_points([raw], tare_cfg, zeros=self.zero)
             row = _row(out)
             row["alpha0"], row["beta0"] = self.att0
+            row["zero_bridges"] = [float(z) for z in self.zero] if self.zero is not None else None
             return row
         tare = self._tare_model()
         out = reduce_points([raw], cfg, zeros=self.zero, tare=tare)

@@ -167,13 +167,24 @@ def _zero_array(zeros: Any, n_points: int) -> np.ndarray:
     return z
 
 
-def bridge_loads(raw: xr.Dataset, config: ReductionConfig, zeros: Any = None) -> np.ndarray:
-    """Steps 1-2: per-sample balance loads ``(point, sample, 6)`` from the bridges."""
+def bridge_loads(
+    raw: xr.Dataset, config: ReductionConfig, zeros: Any = None, zero_loads: Any = None
+) -> np.ndarray:
+    """Steps 1-2: per-sample balance loads ``(point, sample, 6)`` from the bridges.
+
+    ``zero_loads``: the loads on the balance when the zeros were read (the weight at the
+    zero attitude), when known. Then the zeros are referred to no load,
+    ``R_e = R_0 - (C1 F_0 + C2 h(F_0))``, and the loads are total loads; without it they are
+    loads relative to the zero condition (exact only for a linear calibration).
+    """
     R = np.stack([_samples(raw, b) for b in BRIDGES], axis=-1)
     if config.zeros:
         if zeros is None:
             raise BadInput("reduce: the zeros step is on but no wind-off zeros were given")
-        R = steps.subtract_zeros(R, _zero_array(zeros, R.shape[0])[:, None, :])
+        R0 = _zero_array(zeros, R.shape[0])
+        if zero_loads is not None:
+            R0 = R0 - config.calibration.bridges(np.asarray(zero_loads, dtype=float))
+        R = steps.subtract_zeros(R, R0[:, None, :])
     ok = np.all(np.isfinite(R), axis=-1)
     F = np.full(R.shape, np.nan)
     if ok.any():
@@ -198,16 +209,23 @@ def reduce_points(
     """
     raw = stack_samples(raw)
     n_s = raw.sizes.get("sample", 1)
-    loads = bridge_loads(raw, config, zeros)
     alpha = _samples(raw, "alpha", _pointwise(raw, "alpha_set", 0.0))
     beta = _samples(raw, "beta", _pointwise(raw, "beta_set", 0.0))
     q = _samples(raw, "qbar", _pointwise(raw, "qbar_set", None))
 
     tare_info: dict[str, Any] = {"mode": "off"}
-    if config.tares != "off":
-        if tare is None:
-            raise BadInput("reduce: the tares step is on but no tare model was given")
-        loads = steps.remove_tares(loads, tare, alpha, beta)
+    if config.tares == "off":
+        loads = bridge_loads(raw, config, zeros)
+    elif tare is None:
+        raise BadInput("reduce: the tares step is on but no tare model was given")
+    elif isinstance(tare, steps.WeightTare):
+        # a weight model knows the load at the zeros: total loads minus the weight (exact
+        # with a nonlinear calibration, where the cross terms of weight and air load matter)
+        loads = bridge_loads(raw, config, zeros, zero_loads=tare.zero_loads())
+        loads = loads - tare.weight(alpha, beta)
+        tare_info = tare.describe()
+    else:
+        loads = steps.remove_tares(bridge_loads(raw, config, zeros), tare, alpha, beta)
         tare_info = tare.describe()
 
     F, M = steps.balance_to_body(loads)

@@ -170,11 +170,17 @@ class WeightTare:
     rms: float | None = None
     n_points: int = 0
 
+    def weight(self, alpha: np.ndarray, beta=None) -> np.ndarray:
+        """Balance loads of the weight at the attitude: ``F_g(att)``."""
+        return weight_loads(self.W, np.asarray(self.cg), alpha, beta)
+
+    def zero_loads(self) -> np.ndarray:
+        """The weight's balance loads at the zero attitude, ``F_g(att0)``."""
+        return self.weight(self.alpha0, self.beta0)
+
     def loads(self, alpha: np.ndarray, beta=None) -> np.ndarray:
-        beta0 = None if beta is None else self.beta0
-        return weight_loads(self.W, np.asarray(self.cg), alpha, beta) - weight_loads(
-            self.W, np.asarray(self.cg), self.alpha0, beta0
-        )
+        """The tare relative to the zeros: ``F_g(att) - F_g(att0)``."""
+        return self.weight(alpha, beta) - self.zero_loads()
 
     def describe(self) -> dict[str, Any]:
         return {
@@ -216,18 +222,20 @@ def fit_weight_tare(
     *,
     alpha0: float = 0.0,
     beta0: float = 0.0,
+    absolute: bool = False,
 ) -> WeightTare:
     """Fit W and the CG to wind-off tare loads (zeros taken at ``alpha0, beta0`` removed).
 
     The model ``tare = F_g(att) - F_g(att0)`` is linear in ``p = [W, W x, W y, W z]``:
     force = W dg, moment = (W cg) x dg with dg = g(att) - g(att0). Least squares on all six
-    components; needs at least two distinct attitudes.
+    components; needs at least two distinct attitudes. ``absolute``: the loads are total
+    loads (zeros referred to no load), ``tare = F_g(att)`` and dg = g(att).
     """
     T = np.atleast_2d(np.asarray(tare_loads, dtype=float))
     alpha = np.atleast_1d(np.asarray(alpha, dtype=float))
     if T.shape != (alpha.size, 6):
         raise BadInput(f"tares: {alpha.size} attitudes but loads of shape {T.shape}")
-    dg = gravity_direction(alpha) - gravity_direction(alpha0)  # (n, 3)
+    dg = gravity_direction(alpha) - (0.0 if absolute else gravity_direction(alpha0))  # (n, 3)
     if np.ptp(alpha) == 0 or not np.any(np.abs(dg) > 1e-9):
         raise BadInput("tares: the wind-off tare points need at least two distinct alphas")
     n = alpha.size
