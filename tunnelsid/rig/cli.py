@@ -71,6 +71,13 @@ def run_serve(args: argparse.Namespace) -> int:
         text += f"; balance stream on {handle.stream_pty}"
     emit(args, payload, text)
     sys.stderr.write("press Ctrl-C to stop\n")
+
+    def _terminate(signum, frame):  # SIGTERM stops as cleanly as Ctrl-C
+        raise KeyboardInterrupt
+
+    import signal
+
+    signal.signal(signal.SIGTERM, _terminate)
     try:
         t_end = None if args.duration is None else time.monotonic() + args.duration
         while t_end is None or time.monotonic() < t_end:
