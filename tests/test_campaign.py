@@ -635,3 +635,33 @@ def test_a_rig_that_cannot_be_reached_leaves_no_campaign_folder(campaign, tmp_pa
     code = main(["run", str(campaign), "--out", str(out), "--rig", str(rig), "--port", str(port)])
     assert code == 3, capsys.readouterr().err
     assert not out.exists()
+
+
+def test_reduction_recovers_the_simulated_tunnels_own_f16_truth(tmp_path):
+    """End to end against an independent implementation: the rig simulates balance loads from
+    its truth (transfer to the BMC, weight, C1/C2 bridges, noise); the chain must give back
+    the truth's body-axis coefficients at the measured attitudes."""
+    from tunnelsid.rig import open_rig
+    from tunnelsid.rig.truth import load_truth
+
+    matrix = pd.DataFrame(
+        {
+            "alpha": [-4.0, 4.0, 12.0, 20.0, 8.0, 16.0],
+            "beta": [0.0, 6.0, -6.0, 3.0, -3.0, 0.0],
+            "de": [5.0, -5.0, 0.0, 10.0, -10.0, 0.0],
+            "run_order": [1, 2, 3, 4, 5, 6],
+        }
+    )
+    path = write_campaign(tmp_path, matrix, tares="alpha = [-4.0, 4.0, 12.0, 20.0]")
+    raw = tomllib.loads(fast_rig_text())
+    result = run_campaign(path, tmp_path / "out", rig=open_rig(raw), progress=False)
+    ds = result.dataset
+    truth_of = load_truth(load_rig_file(SIM_RIG).truth)
+    state = {k: ds[k].values for k in ("alpha", "beta", "de", "da", "dr")}
+    expected_body = truth_of(state)
+    n = 50  # samples per point
+    for name in ("CX", "CZ", "Cm", "Cl", "Cn"):
+        err = ds[name].values - np.asarray(expected_body[name])
+        sigma = ds[f"{name}_std"].values / np.sqrt(n)  # noise of the point mean
+        # 6 sigma of the mean, plus 2e-4 for the weight-tare fit and the sim's settling lag
+        assert np.all(np.abs(err) < 6 * sigma + 2e-4), (name, err, sigma)
