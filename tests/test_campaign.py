@@ -665,3 +665,13 @@ def test_reduction_recovers_the_simulated_tunnels_own_f16_truth(tmp_path):
         sigma = ds[f"{name}_std"].values / np.sqrt(n)  # noise of the point mean
         # 6 sigma of the mean, plus 2e-4 for the weight-tare fit and the sim's settling lag
         assert np.all(np.abs(err) < 6 * sigma + 2e-4), (name, err, sigma)
+
+
+def test_max_points_is_a_hard_cap(tmp_path):
+    path = write_campaign(tmp_path, stop="max_points = 2")
+    result = run_campaign(path, tmp_path / "out", rig=fast_rig(), progress=False)
+    assert result.status == "stopped: max_points 2 reached"
+    assert ts.load(tmp_path / "out").sizes["point"] == 2
+    # the wind-off zero at the end is still taken: the balance ends the campaign zeroed
+    steps = steps_table(tmp_path / "out")
+    assert steps.kind.iloc[-1] == "zero" and steps.state.iloc[-1] == "reduced"

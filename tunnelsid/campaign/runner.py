@@ -137,6 +137,7 @@ class _Runner:
         self._closed = False
         self._step_id: int | None = None
         self.journal: Journal | None = None
+        self._session_t0: float | None = None  # rig clock at this session's first sample
         try:
             self.journal = self._open_folder(resume)
         except BaseException:
@@ -290,10 +291,10 @@ class _Runner:
             return {}
 
     def _time_offset(self, steps: list[Step]) -> float:
-        """Campaign time continues across sessions from the last time recorded."""
+        """Campaign time continues across sessions from the last time recorded (plus 1 s,
+        so a resumed session never repeats a time); the rig clock may restart at zero."""
         last = [s.reduced.get("time") for s in steps if s.reduced and "time" in s.reduced]
         finite = [t for t in last if t is not None and math.isfinite(t)]
-        self._session_t0: float | None = None
         return max(finite) + 1.0 if finite else 0.0
 
     def _loop(self) -> str:
@@ -313,7 +314,7 @@ class _Runner:
                 self._do_step(step)
                 if step.kind == "data":
                     bar.update(1)
-                    stop = self._after_data_point(bar)
+                    stop = self._after_data_point()
                     if time.monotonic() - self._last_write >= POINTS_EVERY:
                         self.write_points()
                     if stop:
@@ -384,7 +385,9 @@ class _Runner:
         status.wait(timeout=acq.settle_timeout)
         self._settle(step)
         self.journal.settled(step.id)
-        samples = step.kind == "zero" and self.cfg.zeros.samples or acq.samples
+        samples = acq.samples
+        if step.kind == "zero" and self.cfg.zeros.samples:
+            samples = self.cfg.zeros.samples
         data = rig.acquire(samples / acq.rate, acq.rate)
         raw = step_raw(data, step, self._campaign_time_offset(data))
         name = f"raw/step_{step.id:05d}.nc"
@@ -490,7 +493,7 @@ class _Runner:
         return ev
 
     # -- live model and stop rules ------------------------------------------------------
-    def _after_data_point(self, bar) -> str | None:
+    def _after_data_point(self) -> str | None:
         live, stop = self.cfg.live, self.cfg.stop
         n = len(self.live.rows)
         if stop.max_points is not None and n >= stop.max_points:
