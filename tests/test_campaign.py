@@ -382,11 +382,13 @@ def test_stop_rule_ends_the_campaign_when_the_pse_target_is_met(tmp_path):
 
 
 def test_run_json_prints_one_object_and_no_progress(tmp_path, capsys):
-    # in-process rig from a rig file: the rig's own (F-16) truth
-    campaign = write_campaign(tmp_path, MATRIX.head(2), tares="mode = 'off'")
+    # the campaign's own rig file (no --rig): in-process, the rig's own (F-16) truth
     rig = tmp_path / "fast.toml"
     rig.write_text(fast_rig_text(), encoding="utf-8")
-    code = main(["run", str(campaign), "--out", str(tmp_path / "out"), "--rig", str(rig), "--json"])
+    campaign = write_campaign(
+        tmp_path, MATRIX.head(2), tares="mode = 'off'", campaign=f'name = "test"\nrig = "{rig}"'
+    )
+    code = main(["run", str(campaign), "--out", str(tmp_path / "out"), "--json"])
     captured = capsys.readouterr()
     if code == 2 and "truth" in captured.err:
         pytest.skip("the rig's built-in truth is not available in this checkout")

@@ -268,7 +268,7 @@ class _Runner:
         if not self._owns_rig:
             rig = self._rig_arg
         else:
-            source = self._rig_arg if self._rig_arg is not None else self.out / "rig.toml"
+            source = self._rig_arg if self._rig_arg is not None else self.rig_file
             rig = open_rig(source, **self._overrides)
         rig.connect()
         if hasattr(rig, "on_event"):  # the rig's own warnings, trips and safe sequences
