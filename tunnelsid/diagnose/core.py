@@ -391,6 +391,33 @@ def _factor_space_terms(rows, m: int, level: float, n_free: int) -> list[Term]:
     return terms
 
 
+def _flexible_factor_basis(frame: pd.DataFrame, model: Model) -> list[Term]:
+    """A smooth-function basis in the model's design factors, beyond the model's terms.
+
+    Per factor: the next power of the factor and slope breaks at its quartiles. A covariate
+    effect is credited only with what this basis cannot explain, i.e. with a dependence on
+    the covariate at the same factor values, not with the factors' own missing shape.
+    """
+    from .search import hinge
+
+    out: list[Term] = []
+    set_factors = set(tsdata.design_factors(frame, model.variables))
+    factors = [
+        v
+        for v in model.variables
+        if v in set_factors or tsdata.variable_role(frame, v) == "factor"
+    ]
+    for f in factors:
+        x = frame[f].to_numpy(dtype=float)
+        if np.unique(x).size < 5:
+            continue
+        order = max((t.power_of(f) for t in model.terms), default=0)
+        out.append(parse_terms(f"{f}^{order + 1}")[0])
+        for q in np.quantile(x, [0.25, 0.5, 0.75]):
+            out.append(hinge(f, float(q), +1, 1))
+    return out
+
+
 def _rank(frame, model, searcher, results, m, level, sigma_max2, recorded) -> list[Suggestion]:
     """Order by PSE; test each effect given the better-ranked significant ones."""
     n, p0 = searcher.n, searcher.p0
@@ -405,6 +432,11 @@ def _rank(frame, model, searcher, results, m, level, sigma_max2, recorded) -> li
         rows.append((pse, r))
     rows.sort(key=lambda row: row[0])
     factor_terms = _factor_space_terms(rows, m, level, n - p0)
+    factor_terms += [
+        t
+        for t in _flexible_factor_basis(frame, model)
+        if t not in factor_terms and t not in model.terms
+    ][: max(0, n - p0 - len(factor_terms) - 15)]
     accepted: list[Term] = []
     tested = []
     for pse, r in rows:
