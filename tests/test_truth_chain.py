@@ -138,12 +138,6 @@ def test_chain_recovers_the_truth_with_a_linear_calibration():
     assert_within(chain_errors(quiet_rig_table(linear_calibration=True)))
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="the wind-off zero holds the weight preload, which the C2 iteration treats as zero "
-    "load (CL error ~8e-4 at alpha 20, alpha-correlated); owner: tunnelsid/reduce + "
-    "tunnelsid/campaign/reduction.py",
-)
 def test_chain_recovers_the_truth_with_the_rigs_calibration_interactions():
     assert_within(chain_errors(quiet_rig_table(linear_calibration=False)))
 

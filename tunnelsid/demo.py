@@ -148,7 +148,6 @@ def run_demo(out_dir: str | Path = "tunnelsid-demo", *, progress: bool = True) -
     """Run the whole main job into ``out_dir`` (replaced if it holds an earlier demo)."""
     from . import data as tsdata
     from .campaign import load_campaign, run_campaign
-    from .campaign.plan import design_matrix
     from .database import build_database, export, write_jsbsim_aircraft
     from .diagnose import diagnose
     from .model import fit
@@ -164,8 +163,7 @@ def run_demo(out_dir: str | Path = "tunnelsid-demo", *, progress: bool = True) -
 
     campaign_file = tsdata.bundled_file("designs", "demo.toml")
     campaign = load_campaign(campaign_file)
-    _, factors, design_obj = design_matrix(campaign)
-    figures = dict(design_obj.figures) if design_obj is not None else {}
+    factors = list(campaign.design["spec"]["factors"])
     sim_file = tsdata.bundled_file("rigs", "sim.toml")
 
     _log(progress, "serving the simulated tunnel over Modbus TCP on 127.0.0.1")
@@ -227,7 +225,7 @@ def run_demo(out_dir: str | Path = "tunnelsid-demo", *, progress: bool = True) -
         campaign_dir=out / "campaign",
         n_points=int(ds.sizes["point"]),
         factors=factors,
-        design_figures=figures,
+        design_figures=dict(result.design_figures or {}),
         models=models,
         diagnoses=diagnoses,
         unsteady=unsteady,
