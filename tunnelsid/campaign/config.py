@@ -60,7 +60,6 @@ Sections
 from __future__ import annotations
 
 import hashlib
-import math
 import os
 import tomllib
 from collections.abc import Mapping
@@ -69,6 +68,8 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import BadInput
+from ..validate import integer as _int
+from ..validate import number as _num
 
 _SECTIONS = {
     "campaign",
@@ -407,24 +408,3 @@ def _known(section: Mapping[str, Any], allowed: set[str], where: str, prefix: st
         if k not in allowed:
             name = f"{prefix}.{k}" if prefix else k
             raise BadInput(f"{where}: {name}: unknown field (expected one of {sorted(allowed)})")
-
-
-def _num(v: Any, where: str, *, positive: bool = False, nonneg: bool = False) -> float:
-    if isinstance(v, bool) or not isinstance(v, (int, float)):
-        raise BadInput(f"{where}: expected a number, got {v!r}")
-    x = float(v)
-    if not math.isfinite(x):
-        raise BadInput(f"{where}: expected a finite number, got {v!r}")
-    if positive and x <= 0:
-        raise BadInput(f"{where}: must be > 0, got {v!r}")
-    if nonneg and x < 0:
-        raise BadInput(f"{where}: must be >= 0, got {v!r}")
-    return x
-
-
-def _int(v: Any, where: str, *, minimum: int | None = None) -> int:
-    if isinstance(v, bool) or not isinstance(v, int):
-        raise BadInput(f"{where}: expected an integer, got {v!r}")
-    if minimum is not None and v < minimum:
-        raise BadInput(f"{where}: must be >= {minimum}, got {v}")
-    return int(v)

@@ -403,9 +403,7 @@ def _flexible_factor_basis(frame: pd.DataFrame, model: Model) -> list[Term]:
     out: list[Term] = []
     set_factors = set(tsdata.design_factors(frame, model.variables))
     factors = [
-        v
-        for v in model.variables
-        if v in set_factors or tsdata.variable_role(frame, v) == "factor"
+        v for v in model.variables if v in set_factors or tsdata.variable_role(frame, v) == "factor"
     ]
     for f in factors:
         x = frame[f].to_numpy(dtype=float)

@@ -115,7 +115,6 @@ transport keys, ``[sim]`` keys, ``truth``, ``faults``, ``effects`` or ``unsteady
 from __future__ import annotations
 
 import copy
-import math
 import os
 import tomllib
 from collections.abc import Mapping
@@ -124,6 +123,7 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import BadInput
+from ..validate import number as _num
 
 COMPONENTS = ("NF", "AF", "SF", "RM", "PM", "YM")
 AXES = ("alpha", "beta", "de", "da", "dr")
@@ -286,19 +286,6 @@ def default_rig_path(name: str = "sim.toml") -> Path:
 
 
 # --------------------------------------------------------------------------- validation
-
-
-def _num(v: Any, where: str, *, positive: bool = False, nonneg: bool = False) -> float:
-    if isinstance(v, bool) or not isinstance(v, int | float):
-        raise BadInput(f"{where}: expected a number, got {v!r}")
-    x = float(v)
-    if not math.isfinite(x):
-        raise BadInput(f"{where}: expected a finite number, got {v!r}")
-    if positive and x <= 0:
-        raise BadInput(f"{where}: must be > 0, got {v!r}")
-    if nonneg and x < 0:
-        raise BadInput(f"{where}: must be >= 0, got {v!r}")
-    return x
 
 
 def _vec(v: Any, n: int, where: str) -> tuple[float, ...]:
