@@ -15,7 +15,6 @@ import numpy as np
 import pytest
 import xarray as xr
 
-from tunnelsid.database import interpolate
 from tunnelsid.model import Model, fit_terms
 from tunnelsid.reduce.steps import wind_axes
 from tunnelsid.rig.truth import load_truth
@@ -81,30 +80,63 @@ def _truth_at(state: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
 
 
 def test_reduced_coefficients_and_database_agree_with_the_simulator_truth(demo):
-    """The tunnel measured the truth, and the database reproduces what was measured.
+    """The tunnel measured the truth, and the database holds what was measured.
 
     1. Reduction: rms(measured - truth) <= 3 noise_sigma. The replicate noise sees only the
        random part; the reduction's systematic errors (weight-tare fit, zero drift between
        wind-off zeros) repeat at replicates and are allowed up to twice that again.
-    2. Database: database - truth = (database - measured) + (measured - truth), so by the
-       triangle inequality rms(database - truth) <= rms_fit + rms(measured - truth) at the
-       tested points; 25 % slack covers the interpolation in the breakpoint grid. Covariates
-       fixed in the database (a spurious sweep or qbar term) break this bound.
-    A wrong sign, unit or axis anywhere fails both by orders of magnitude.
+    2. Database: its model, with every covariate at the value the database fixes it to
+       (``fixed_*`` attrs: sweep 0, the campaign's mean of the others), evaluated at the
+       tested points. database - truth = (database - measured) + (measured - truth), so by
+       Minkowski's inequality rms(database - truth) <= rms_fit + rms(measured - truth),
+       exactly when the model has no covariate terms; 5 % slack for those that do. A
+       spurious covariate term (a sweep or qbar effect fixed in the database) breaks it.
+    3. The database's grid holds that model at its nodes.
+    A wrong sign, unit or axis anywhere fails these by orders of magnitude.
     """
     out, summary = demo
     db = xr.open_dataset(summary["database"]).load()
-    points = xr.open_dataset(Path(summary["campaign"]) / "points.nc").load()
-    state = {d: points[d].values for d in ("alpha", "beta", "de")}
+    points = xr.open_dataset(summary["points"]).load()
+    factors = ("alpha", "beta", "de")
+    state = {d: points[d].values for d in factors}
     truth = _truth_at(state)
-    values = interpolate(db, state, list(CHECKED))
+    fixed = {k[len("fixed_") :]: float(v) for k, v in db.attrs.items() if k.startswith("fixed_")}
     for r in CHECKED:
         model = Model.from_json(out / "models" / f"{r}.json")
         measured = float(np.sqrt(np.mean((points[r].values - truth[r]) ** 2)))
         assert measured < 3.0 * model.noise_sigma, f"{r}: reduction error {measured:.2e}"
-        rms = float(np.sqrt(np.mean((values[r] - truth[r]) ** 2)))
-        budget = 1.25 * (model.rms_fit + measured)
+        at_points = {
+            v: (state[v] if v in state else np.full(len(state["alpha"]), fixed[v]))
+            for v in model.variables
+        }
+        rms = float(np.sqrt(np.mean((model.predict(at_points) - truth[r]) ** 2)))
+        budget = 1.05 * (model.rms_fit + measured)
         assert rms < budget, f"{r}: rms error against the truth {rms:.2e} > {budget:.2e}"
+        grids = np.meshgrid(*[db[d].values for d in factors], indexing="ij")
+        nodes = {d: g.ravel() for d, g in zip(factors, grids, strict=True)}
+        nodes.update({v: np.full(grids[0].size, fixed[v]) for v in model.variables if v in fixed})
+        np.testing.assert_allclose(
+            db[r].values.ravel(), model.predict(nodes), rtol=1e-9, atol=1e-12
+        )
+
+
+def test_re_reduction_with_interpolated_zeros_is_closer_to_the_truth_than_live(demo):
+    """The live reduction uses the zero before each point; the demo's models use the
+    re-reduction with zeros interpolated in time, which removes the balance's thermal drift
+    between zeros: its error against the truth is smaller. (Lift and pitching moment, where
+    the drift is many times the point noise; drag is noise-dominated at this q.)"""
+    out, summary = demo
+    live = xr.open_dataset(Path(summary["campaign"]) / "points.nc").load()
+    after = xr.open_dataset(summary["points"]).load()
+    assert live.sizes["point"] == after.sizes["point"]
+    for ds in (live, after):
+        ds.attrs["truth"] = _truth_at({d: ds[d].values for d in ("alpha", "beta", "de")})
+    for r in CHECKED:
+        rms = [
+            float(np.sqrt(np.mean((ds[r].values - ds.attrs["truth"][r]) ** 2)))
+            for ds in (live, after)
+        ]
+        assert rms[1] < rms[0], f"{r}: live {rms[0]:.2e}, interpolated zeros {rms[1]:.2e}"
 
 
 def test_each_added_effect_brought_the_model_closer_to_the_truth(demo):
@@ -113,7 +145,7 @@ def test_each_added_effect_brought_the_model_closer_to_the_truth(demo):
     (5 % slack: two estimates of one error from the same noisy points.)"""
     out, summary = demo
     db = xr.open_dataset(summary["database"]).load()
-    points = xr.open_dataset(Path(summary["campaign"]) / "points.nc").load()
+    points = xr.open_dataset(summary["points"]).load()
     truth = _truth_on(db)
     grids = np.meshgrid(*[db[d].values for d in ("alpha", "beta", "de")], indexing="ij")
     cells = {d: g.ravel() for d, g in zip(("alpha", "beta", "de"), grids, strict=True)}

@@ -59,6 +59,7 @@ class DemoResult:
         return {
             "out_dir": str(self.out_dir),
             "campaign": str(self.campaign_dir),
+            "points": str(self.out_dir / "points.nc"),
             "n_points": self.n_points,
             "factors": self.factors,
             "design": self.design_figures,
@@ -109,6 +110,7 @@ class DemoResult:
                 f" {v['noise_sigma']:.2e} (quasi-steady {v.get('rms_reference', float('nan')):.2e})"
             )
         lines.append(f"  campaign folder: {self.campaign_dir}")
+        lines.append(f"  points (zeros interpolated): {self.out_dir / 'points.nc'}")
         lines.append(f"  models:          {self.out_dir / 'models'}")
         if self.database:
             lines.append(f"  database:        {self.database}")
@@ -147,7 +149,7 @@ def demo_grid(factors: list[str], models: list[Any], ds: Any) -> dict[str, Any]:
 def run_demo(out_dir: str | Path = "tunnelsid-demo", *, progress: bool = True) -> DemoResult:
     """Run the whole main job into ``out_dir`` (replaced if it holds an earlier demo)."""
     from . import data as tsdata
-    from .campaign import load_campaign, run_campaign
+    from .campaign import load_campaign, reduce_campaign, run_campaign
     from .database import build_database, export, write_jsbsim_aircraft
     from .diagnose import diagnose
     from .model import fit
@@ -182,7 +184,9 @@ def run_demo(out_dir: str | Path = "tunnelsid-demo", *, progress: bool = True) -
         dynamic = _dynamic_runs(server.port, out / "dynamic")
     finally:
         server.stop()
-    ds = result.dataset
+    _log(progress, "re-reducing with the wind-off zeros interpolated between the bracketing zeros")
+    ds = reduce_campaign(out / "campaign", zeros="interpolate")
+    tsdata.write_table(ds, out / "points.nc")
 
     responses = [r for r in RESPONSES if r in ds.data_vars]
     models: dict[str, Any] = {}

@@ -32,6 +32,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     r.add_argument("dir", metavar="DIR", help="a campaign folder written by tunnelsid run")
     r.add_argument("-o", "--output", metavar="OUT.nc|OUT.csv", help="write the point table here")
+    r.add_argument(
+        "--zeros",
+        choices=("previous", "interpolate"),
+        default="previous",
+        help="wind-off zero of each point: the one before it (as live, default) or"
+        " interpolated in time between the bracketing zeros (removes thermal drift)",
+    )
     add_json_flag(r)
     r.set_defaults(func=run_reduce)
 
@@ -63,8 +70,12 @@ def run_reduce(args: argparse.Namespace) -> int:
     from .. import data as tsdata
     from .runner import reduce_campaign
 
-    ds = reduce_campaign(args.dir)
-    payload: dict = {"dir": args.dir, "n_points": int(ds.sizes.get("point", 0))}
+    ds = reduce_campaign(args.dir, zeros=args.zeros)
+    payload: dict = {
+        "dir": args.dir,
+        "n_points": int(ds.sizes.get("point", 0)),
+        "zeros": args.zeros,
+    }
     if args.output:
         tsdata.write_table(ds, args.output)
         payload["output"] = args.output

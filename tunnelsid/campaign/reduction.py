@@ -101,8 +101,15 @@ def step_raw(samples: xr.Dataset, step: Step, time_offset: float) -> xr.Dataset:
 class ReductionContext:
     """Zeros and tares seen so far, in step order; ``reduce(step, raw)`` gives a row."""
 
-    def __init__(self, config: ReductionConfig) -> None:
+    def __init__(
+        self, config: ReductionConfig, zero_track: tuple[np.ndarray, np.ndarray] | None = None
+    ) -> None:
         self.config = config
+        # (times (s), bridges (n, 6) mV/V) of every wind-off zero of the campaign: when
+        # given (re-reduction after the run), a point's zero is interpolated linearly in time
+        # between the zeros that bracket it, which removes the balance's thermal drift
+        # between zeros; live reduction can only use the zero before the point.
+        self.zero_track = zero_track
         self.zero: np.ndarray | None = None
         self.zero_step: int | None = None
         self.att0 = (0.0, 0.0)  # attitude of the last zero (alpha, beta), deg
@@ -166,21 +173,31 @@ class ReductionContext:
             return _means(raw) | {"step": step.id}
         if self.zero is None and cfg.zeros:
             raise BadInput(f"reduce: step {step.id} has no wind-off zero before it")
+        zero = self._zero_for(raw)
         if step.kind == "tare":
             tare_cfg = replace(cfg, tares="off")
-            out = reduce_points([raw], tare_cfg, zeros=self.zero)
+            out = reduce_points([raw], tare_cfg, zeros=zero)
             row = _row(out)
             row["alpha0"], row["beta0"] = self.att0
-            row["zero_bridges"] = [float(z) for z in self.zero] if self.zero is not None else None
+            row["zero_bridges"] = [float(z) for z in zero] if zero is not None else None
             return row
         tare = self._tare_model()
-        out = reduce_points([raw], cfg, zeros=self.zero, tare=tare)
+        out = reduce_points([raw], cfg, zeros=zero, tare=tare)
         row = _row(out)
         row["zero_step"] = self.zero_step
         return row
 
+    def _zero_for(self, raw: xr.Dataset) -> np.ndarray | None:
+        """The zero of a point: the last one, or interpolated in time along the track."""
+        if self.zero_track is None or self.zero is None or "time" not in raw.coords:
+            return self.zero
+        times, bridges = self.zero_track
+        t = float(np.nanmean(raw["time"].values))
+        return np.array([np.interp(t, times, bridges[:, j]) for j in range(bridges.shape[1])])
+
     def attrs(self) -> dict[str, Any]:
         out = reduction_attrs(self.config, self.tare_info)
+        out["zeros_between"] = "interpolated in time" if self.zero_track else "previous zero"
         out["tare_fits"] = json.dumps(self.tare_fits)
         return out
 

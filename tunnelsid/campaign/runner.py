@@ -22,6 +22,7 @@ import math
 import os
 import sys
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -797,16 +798,38 @@ def _quiet_close(rig: Any) -> None:
         pass
 
 
+def _zero_track(folder: Path, steps: Sequence[Any]) -> tuple[np.ndarray, np.ndarray] | None:
+    """Times (s) and mean bridge outputs (mV/V) of every wind-off zero, in time order."""
+    track = []
+    for step in steps:
+        if step.kind == "zero":
+            raw = load_raw(folder / step.raw)
+            bridges = [float(np.nanmean(raw[b].values)) for b in BRIDGES]
+            track.append((float(np.nanmean(raw["time"].values)), bridges))
+    if len(track) < 2:
+        return None
+    track.sort()
+    return np.array([t for t, _ in track]), np.array([b for _, b in track])
+
+
 def reduce_campaign(
-    campaign_dir: str | os.PathLike, *, reduction: dict[str, Any] | None = None
+    campaign_dir: str | os.PathLike,
+    *,
+    reduction: dict[str, Any] | None = None,
+    zeros: str = "previous",
 ) -> xr.Dataset:
     """Re-reduce a campaign folder from its raw samples, without the tunnel.
 
     Runs every recorded step through the same causal chain as the live run (zeros, tare
     polars, data points in step order). With the folder's own settings the result equals
     its points.nc; ``reduction`` (a ``[reduction]`` table, optionally with ``tares_mode``)
-    re-reduces with other settings, e.g. the wall corrections switched on.
+    re-reduces with other settings, e.g. the wall corrections switched on. ``zeros``:
+    "previous" (as live: the last wind-off zero before each point) or "interpolate"
+    (linear in time between the zeros that bracket each point: the balance's thermal drift
+    between zeros removed, what only a reduction after the run can do).
     """
+    if zeros not in ("previous", "interpolate"):
+        raise BadInput(f"reduce: zeros {zeros!r}: expected previous or interpolate")
     import tomllib
 
     from ..rig import load_rig_file
@@ -822,11 +845,12 @@ def reduce_campaign(
         tares_mode = reduction.pop("tares_mode", tares_mode)
         settings.update(reduction)
     cfg = reduction_config(settings, load_rig_file(folder / "rig.toml"), tares_mode)
-    ctx = ReductionContext(cfg)
     rows = []
     with Journal(folder / Journal.FILE) as journal:
         meta = journal.meta()
-        for step in journal.steps("WHERE state IN ('acquired', 'reduced') AND raw IS NOT NULL"):
+        steps = list(journal.steps("WHERE state IN ('acquired', 'reduced') AND raw IS NOT NULL"))
+        ctx = ReductionContext(cfg, _zero_track(folder, steps) if zeros == "interpolate" else None)
+        for step in steps:
             row = run_step_reduction(ctx, step, load_raw(folder / step.raw))
             if step.kind == "data":
                 rows.append(row)
