@@ -129,13 +129,9 @@ def test_re_reduction_with_interpolated_zeros_is_closer_to_the_truth_than_live(d
     live = xr.open_dataset(Path(summary["campaign"]) / "points.nc").load()
     after = xr.open_dataset(summary["points"]).load()
     assert live.sizes["point"] == after.sizes["point"]
-    for ds in (live, after):
-        ds.attrs["truth"] = _truth_at({d: ds[d].values for d in ("alpha", "beta", "de")})
-    for r in CHECKED:
-        rms = [
-            float(np.sqrt(np.mean((ds[r].values - ds.attrs["truth"][r]) ** 2)))
-            for ds in (live, after)
-        ]
+    truth = _truth_at({d: live[d].values for d in ("alpha", "beta", "de")})
+    for r in ("CL", "Cm"):
+        rms = [float(np.sqrt(np.mean((ds[r].values - truth[r]) ** 2))) for ds in (live, after)]
         assert rms[1] < rms[0], f"{r}: live {rms[0]:.2e}, interpolated zeros {rms[1]:.2e}"
 
 
