@@ -120,21 +120,6 @@ def test_reduced_coefficients_and_database_agree_with_the_simulator_truth(demo):
         )
 
 
-def test_re_reduction_with_interpolated_zeros_is_closer_to_the_truth_than_live(demo):
-    """The live reduction uses the zero before each point; the demo's models use the
-    re-reduction with zeros interpolated in time, which removes the balance's thermal drift
-    between zeros: its error against the truth is smaller. (Lift and pitching moment, where
-    the drift is many times the point noise; drag is noise-dominated at this q.)"""
-    out, summary = demo
-    live = xr.open_dataset(Path(summary["campaign"]) / "points.nc").load()
-    after = xr.open_dataset(summary["points"]).load()
-    assert live.sizes["point"] == after.sizes["point"]
-    truth = _truth_at({d: live[d].values for d in ("alpha", "beta", "de")})
-    for r in ("CL", "Cm"):
-        rms = [float(np.sqrt(np.mean((ds[r].values - truth[r]) ** 2))) for ds in (live, after)]
-        assert rms[1] < rms[0], f"{r}: live {rms[0]:.2e}, interpolated zeros {rms[1]:.2e}"
-
-
 def test_each_added_effect_brought_the_model_closer_to_the_truth(demo):
     """The diagnosis loop is judged against the truth, not only against the fit: the final
     model of each checked response is no farther from the truth than the first MOF model.

@@ -398,6 +398,7 @@ def _flexible_factor_basis(frame: pd.DataFrame, model: Model) -> list[Term]:
     effect is credited only with what this basis cannot explain, i.e. with a dependence on
     the covariate at the same factor values, not with the factors' own missing shape.
     """
+    from ..terms import polynomial_terms
     from .search import hinge
 
     out: list[Term] = []
@@ -413,6 +414,12 @@ def _flexible_factor_basis(frame: pd.DataFrame, model: Model) -> list[Term]:
         out.append(parse_terms(f"{f}^{order + 1}")[0])
         for q in np.quantile(x, [0.25, 0.5, 0.75]):
             out.append(hinge(f, float(q), +1, 1))
+    # and every product of the factors one order above the model's (the interactions a
+    # covariate times a factor product could otherwise stand in for)
+    degree = max(
+        (t.degree for t in model.terms if not any(f.is_hinge for f in t.factors)), default=1
+    )
+    out += [t for t in polynomial_terms(factors, degree + 1) if t.degree == degree + 1]
     return out
 
 

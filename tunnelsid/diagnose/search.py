@@ -151,6 +151,21 @@ def level_basis(var: str, levels: Sequence[float]) -> tuple[Term, ...]:
     return tuple(out)
 
 
+def _only_noise(frame: pd.DataFrame, name: str, x: np.ndarray) -> bool:
+    """True when a column's spread over the points is within its own measurement noise.
+
+    A readback held at one setting (a rudder at 0, qbar at its set value) varies from point
+    to point only by the noise of its point mean, which is far below the spread of its
+    samples inside a point (``<name>_std``); such a column carries no information a
+    response could depend on, and knots scanned over it fit the noise.
+    """
+    spread = frame.get(f"{name}_std")
+    if spread is None:
+        return False
+    within = float(np.nanmean(spread.to_numpy(dtype=float)))
+    return bool(within > 0 and np.nanstd(x) < 3.0 * within)
+
+
 def column_roles(
     frame: pd.DataFrame, response: str, model_vars: Sequence[str], exclude: Sequence[str] = ()
 ) -> dict[str, list[str]]:
@@ -175,6 +190,8 @@ def column_roles(
             continue
         levels = _distinct(x)
         if levels.size < 2:
+            continue
+        if _only_noise(frame, c, x):
             continue
         if c == "sweep":
             sweeps.append(c)
