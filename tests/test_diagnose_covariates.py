@@ -76,3 +76,27 @@ def test_a_real_hysteresis_is_found_by_the_engineers_loop_beside_a_missing_stall
         model = d.add(d.suggestions[0].id)
     assert any("sweep" in s.variables for s in added), [s.effect for s in added]
     assert model.rms_fit < 2.0 * SIGMA
+
+
+def test_a_drift_names_the_covariates_it_cannot_be_told_apart_from():
+    """Time and a temperature that rises with it explain a drift equally well: the
+    suggestion takes one and names the other as an alias, in the JSON and the sentence."""
+    rng = np.random.default_rng(3)
+    n = 60
+    alpha = rng.permutation(np.repeat(np.linspace(-4.0, 16.0, 6), n // 6))
+    time = np.arange(n) * 15.0
+    data = pd.DataFrame(
+        {
+            "alpha": alpha,
+            "time": time,
+            "T0": 293.0 + 0.004 * time + rng.normal(0.0, 0.01, n),
+            "Cm": 0.02 - 0.01 * alpha + 3e-6 * time + rng.normal(0.0, SIGMA / 4, n),
+        }
+    )
+    model = ts.fit(data, response="Cm", terms="1,alpha")
+    top = diagnose(data, model).suggestions[0]
+    assert top.significant
+    own, alias = set(top.variables) - {"alpha"}, set(top.aliases)
+    assert own | alias == {"time", "T0"} and not own & alias, (top.variables, top.aliases)
+    assert "cannot be told apart" in top.explanation
+    assert top.to_json()["aliases"] == top.aliases

@@ -59,6 +59,8 @@ class Suggestion:
     explained: float  # fraction of the residual sum of squares the terms remove
     validation_rms_after: float | None = None
     knot: float | None = None
+    #: recorded columns almost collinear with the effect's covariates (|r| > 0.95)
+    aliases: list[str] = field(default_factory=list)
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -79,6 +81,7 @@ class Suggestion:
             "test_against": self.test_against,
             "explained": _f(self.explained),
             "knot": _f(self.knot),
+            "aliases": list(self.aliases),
         }
 
 
@@ -423,6 +426,33 @@ def _flexible_factor_basis(frame: pd.DataFrame, model: Model) -> list[Term]:
     return out
 
 
+def _aliases(
+    frame: pd.DataFrame, variables: Sequence[str], skip: set[str], threshold: float = 0.95
+) -> list[tuple[str, float]]:
+    """Recorded covariates almost collinear (|r| > threshold) with a suggestion's covariates.
+
+    Time, temperatures and run order all rise together through a test: a drift found in one
+    may be any of them, and the suggestion says so instead of picking one silently.
+    """
+    roles = column_roles(frame, "", [], [])
+    candidates = [c for c in roles["numeric"] if c not in skip and c not in variables]
+    out: list[tuple[str, float]] = []
+    for v in variables:
+        if v in skip or v not in frame.columns:
+            continue
+        x = frame[v].to_numpy(dtype=float)
+        if np.ptp(x) == 0:
+            continue
+        for c in candidates:
+            y = frame[c].to_numpy(dtype=float)
+            if np.ptp(y) == 0:
+                continue
+            rho = float(np.corrcoef(x, y)[0, 1])
+            if abs(rho) > threshold and c not in (a for a, _ in out):
+                out.append((c, rho))
+    return out
+
+
 def _rank(frame, model, searcher, results, m, level, sigma_max2, recorded) -> list[Suggestion]:
     """Order by PSE; test each effect given the better-ranked significant ones."""
     n, p0 = searcher.n, searcher.p0
@@ -461,6 +491,12 @@ def _rank(frame, model, searcher, results, m, level, sigma_max2, recorded) -> li
     for i, (not_sig, pse, r, p_single, p_adj) in enumerate(tested, start=1):
         effect, why = describe(r)
         variables = list(dict.fromkeys(source_column(v, recorded) for v in term_variables(r.terms)))
+        aliases: list[tuple[str, float]] = []
+        if r.family.kind in COVARIATE_KINDS:
+            aliases = _aliases(frame, variables, set(model.variables) | {model.response})
+            if aliases:
+                names = ", ".join(f"{c} (r = {rho:+.2f})" for c, rho in aliases)
+                why = f"{why}; in this test it cannot be told apart from {names}"
         val = searcher.press_rms(r.terms)
         out.append(
             Suggestion(
@@ -481,6 +517,7 @@ def _rank(frame, model, searcher, results, m, level, sigma_max2, recorded) -> li
                 explained=float(1.0 - r.rss / searcher.rss0) if searcher.rss0 > 0 else 0.0,
                 validation_rms_after=val,
                 knot=r.knot,
+                aliases=[c for c, _ in aliases],
             )
         )
     return out
