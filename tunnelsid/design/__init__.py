@@ -8,13 +8,12 @@ Schroeder-sweep and multisine inputs.
 
 from __future__ import annotations
 
-import sys
-import types
 from typing import Any
 
 import numpy as np
 import pandas as pd
 
+from .._stage import make_callable
 from ..errors import BadInput
 from .coded import CodedModel, compile_terms
 from .core import KINDS, Design, build, load_spec
@@ -176,16 +175,4 @@ def augment(
     return pd.DataFrame(out)
 
 
-class _CallableModule(types.ModuleType):
-    """``tunnelsid.design`` is both this package and the ``ts.design(spec)`` function.
-
-    Importing the subpackage rebinds the attribute ``tunnelsid.design`` to the module, which
-    would shadow the function of the same name in ``tunnelsid/__init__.py``; calling the
-    module builds a design, so ``ts.design(spec)`` works whichever was bound last.
-    """
-
-    def __call__(self, spec: Any, **overrides: Any) -> Design:
-        return design(spec, **overrides)
-
-
-sys.modules[__name__].__class__ = _CallableModule
+make_callable(__name__, design)  # ts.design(spec) works after `import tunnelsid.design`

@@ -23,6 +23,7 @@ resolves the items of ``tunnelsid fit --add``; ``Diagnosis.write_html`` writes t
 
 from __future__ import annotations
 
+from .._stage import make_callable
 from .core import (
     Diagnosis,
     Suggestion,
@@ -50,3 +51,5 @@ __all__ = [
     "version_entry",
     "worst_regions",
 ]
+
+make_callable(__name__, diagnose)  # ts.diagnose(data, model) after `import tunnelsid.diagnose`
