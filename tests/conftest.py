@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import shutil
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
@@ -32,3 +34,62 @@ def gtm_mat(shared_data: Path) -> Path:
     if not path.exists():
         pytest.skip(f"{path} is absent")
     return path
+
+
+CHROMIUM = Path("/usr/bin/chromium")
+CHROMEDRIVER = Path("/usr/bin/chromedriver")
+
+
+@dataclass
+class RenderedPage:
+    """What headless Chromium made of a page: plotly figures, those with an SVG, errors."""
+
+    n_plots: int
+    n_rendered: int
+    n_scatter_points: int
+    errors: list
+
+
+def render_in_chromium(path: Path, profile: Path, n_figures: int) -> RenderedPage:
+    """Open ``path`` in Debian's headless Chromium (selenium + chromedriver), wait until
+    ``n_figures`` plotly figures have drawn, and collect the SEVERE console messages.
+    Skips the test where chromium or chromedriver is not installed."""
+    if not (CHROMIUM.exists() and (CHROMEDRIVER.exists() or shutil.which("chromedriver"))):
+        pytest.skip("Debian chromium and chromium-driver are not installed")
+    from selenium import webdriver
+    from selenium.webdriver.chrome.service import Service
+    from selenium.webdriver.common.by import By
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    opts = webdriver.ChromeOptions()
+    for arg in (
+        "--headless=new",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--disable-background-networking",
+        "--disable-component-update",
+        "--disable-sync",
+        "--no-first-run",
+        f"--user-data-dir={profile}",
+    ):
+        opts.add_argument(arg)
+    opts.binary_location = str(CHROMIUM)
+    opts.set_capability("goog:loggingPrefs", {"browser": "ALL"})
+    driver_path = str(CHROMEDRIVER) if CHROMEDRIVER.exists() else shutil.which("chromedriver")
+    driver = webdriver.Chrome(service=Service(driver_path), options=opts)
+    try:
+        driver.set_page_load_timeout(60)
+        driver.get(Path(path).resolve().as_uri())
+        WebDriverWait(driver, 60).until(
+            lambda drv: (
+                len(drv.find_elements(By.CSS_SELECTOR, ".js-plotly-plot .main-svg")) >= n_figures
+            )
+        )
+        plots = driver.find_elements(By.CSS_SELECTOR, ".js-plotly-plot")
+        rendered = [p for p in plots if p.find_elements(By.CSS_SELECTOR, "svg.main-svg")]
+        points = driver.find_elements(By.CSS_SELECTOR, ".scatterlayer .point")
+        logs = driver.get_log("browser")
+    finally:
+        driver.quit()
+    errors = [e for e in logs if e.get("level") == "SEVERE"]
+    return RenderedPage(len(plots), len(rendered), len(points), errors)

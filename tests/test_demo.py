@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import xarray as xr
+from conftest import render_in_chromium
 
 from tunnelsid.model import Model, fit_terms
 from tunnelsid.reduce.steps import wind_axes
@@ -174,3 +175,14 @@ def test_unsteady_models_predict_held_out_motions_better_than_quasi_steady(demo)
         assert v["quasi_steady_rms"] > v["validation_rms"], r
     db = xr.open_dataset(summary["database"])
     assert "Cm_a" in db and "Cm_b" in db, "the indicial tables are part of the database"
+
+
+@pytest.mark.browser
+def test_demo_report_renders_every_figure_in_headless_chromium(demo, tmp_path):
+    out, summary = demo
+    html = Path(summary["report"]).read_text(encoding="utf-8")
+    n_figures = html.count('class="figure"')
+    assert n_figures >= 3 * len(summary["models"]), "figures per model: slice, fit, history"
+    page = render_in_chromium(Path(summary["report"]), tmp_path / "profile", n_figures)
+    assert page.n_plots == page.n_rendered == n_figures
+    assert page.errors == [], page.errors

@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 import json
-import shutil
-from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import plotly.graph_objects as go
 import pytest
+from conftest import render_in_chromium
 
 from tunnelsid.diagnose import diagnose
 from tunnelsid.errors import BadInput
@@ -25,9 +24,6 @@ from tunnelsid.report import (
     text_section,
     write_report,
 )
-
-CHROMIUM = Path("/usr/bin/chromium")
-CHROMEDRIVER = Path("/usr/bin/chromedriver")
 
 
 def two_step_campaign(seed: int = 5):
@@ -90,13 +86,6 @@ def test_report_rejects_bad_arguments(tmp_path):
 
 @pytest.mark.browser
 def test_report_renders_in_headless_chromium_without_console_errors(tmp_path):
-    if not (CHROMIUM.exists() and CHROMEDRIVER.exists()) and not shutil.which("chromedriver"):
-        pytest.skip("Debian chromium and chromium-driver are not installed")
-    from selenium import webdriver
-    from selenium.webdriver.chrome.service import Service
-    from selenium.webdriver.common.by import By
-    from selenium.webdriver.support.ui import WebDriverWait
-
     df, d1, d2 = two_step_campaign()
     fig = go.Figure(go.Bar(x=["a", "b"], y=[1, 2]))
     sections = [
@@ -107,38 +96,7 @@ def test_report_renders_in_headless_chromium_without_console_errors(tmp_path):
     ]
     path = write_report(tmp_path / "report.html", title="Diagnosis", sections=sections)
     n_figures = sum(1 for s in sections for kind, _ in s.blocks if kind == "figure")
-
-    opts = webdriver.ChromeOptions()
-    for arg in (
-        "--headless=new",
-        "--no-sandbox",
-        "--disable-gpu",
-        "--disable-background-networking",
-        "--disable-component-update",
-        "--disable-sync",
-        "--no-first-run",
-        f"--user-data-dir={tmp_path / 'profile'}",
-    ):
-        opts.add_argument(arg)
-    opts.binary_location = str(CHROMIUM)
-    opts.set_capability("goog:loggingPrefs", {"browser": "ALL"})
-    driver = webdriver.Chrome(service=Service(str(CHROMEDRIVER)), options=opts)
-    try:
-        driver.set_page_load_timeout(60)
-        driver.get(path.resolve().as_uri())
-        WebDriverWait(driver, 60).until(
-            lambda drv: (
-                len(drv.find_elements(By.CSS_SELECTOR, ".js-plotly-plot .main-svg")) >= n_figures
-            )
-        )
-        plots = driver.find_elements(By.CSS_SELECTOR, ".js-plotly-plot")
-        assert len(plots) == n_figures
-        for plot in plots:
-            assert plot.find_elements(By.CSS_SELECTOR, "svg.main-svg"), plot.get_attribute("id")
-        # every scatter figure drew its points
-        assert driver.find_elements(By.CSS_SELECTOR, ".scatterlayer .point")
-        logs = driver.get_log("browser")
-    finally:
-        driver.quit()
-    errors = [e for e in logs if e.get("level") == "SEVERE"]
-    assert errors == [], errors
+    page = render_in_chromium(path, tmp_path / "profile", n_figures)
+    assert page.n_plots == page.n_rendered == n_figures
+    assert page.n_scatter_points > 0, "every scatter figure drew its points"
+    assert page.errors == [], page.errors
