@@ -93,8 +93,9 @@ class DemoResult:
         lines = [
             f"tunnelsid demo: {self.n_points} points run on the simulated tunnel over Modbus TCP"
             f" in {self.seconds:.0f} s (factors {', '.join(self.factors)})",
-            f"  design: D-efficiency {self.design_figures.get('d_efficiency', float('nan')):.3f},"
-            f" {self.design_figures.get('n_runs', '?')} runs",
+            f"  design: {self.design_figures.get('n_runs', '?')} runs, I criterion (average"
+            f" prediction variance) {self.design_figures.get('i_criterion', float('nan')):.3f},"
+            f" D-efficiency {self.design_figures.get('d_efficiency', float('nan')):.3f}",
             "  models (rms fit against noise sigma from replicates):",
         ]
         for r, m in self.models.items():
