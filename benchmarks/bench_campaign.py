@@ -13,7 +13,6 @@
 from __future__ import annotations
 
 import argparse
-import re
 import sys
 import tempfile
 import time
@@ -24,27 +23,14 @@ import pandas as pd
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "tests"))  # the fast simulated rig the tests use
+
+from conftest import SIM_RIG as SIM  # noqa: E402
+from conftest import fast_rig_text  # noqa: E402
 
 from tunnelsid.campaign import Journal, run_campaign  # noqa: E402
 from tunnelsid.reduce import BRIDGES, Calibration, ReductionConfig, reduce_points  # noqa: E402
 from tunnelsid.rig import load_rig_file, open_rig  # noqa: E402
-
-SIM = REPO / "rigs" / "sim.toml"
-FAST = {("flow", "rate"): "20000.0", ("flow", "tau"): "0.05", ("axes", "rate"): "200.0"}
-FAST |= {("axes", "wn"): "40.0", ("sim", "speed"): "0.0"}
-
-
-def fast_rig_text() -> str:
-    out, section = [], ""
-    for line in SIM.read_text(encoding="utf-8").splitlines():
-        head = re.match(r"^\s*\[+\s*([\w.]+)\s*\]+", line)
-        if head:
-            section = head.group(1).split(".")[0]
-        key = re.match(r"^\s*(\w+)\s*=", line)
-        if key and (section, key.group(1)) in FAST:
-            line = f"{key.group(1)} = {FAST[(section, key.group(1))]}"
-        out.append(line)
-    return "\n".join(out) + "\n"
 
 
 def matrix(n: int) -> pd.DataFrame:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
@@ -34,6 +35,34 @@ def gtm_mat(shared_data: Path) -> Path:
     if not path.exists():
         pytest.skip(f"{path} is absent")
     return path
+
+
+SIM_RIG = REPO / "rigs" / "sim.toml"
+
+#: (section, key) -> value: fast servos and fan on a virtual clock, so tests do not wait
+FAST = {
+    ("flow", "rate"): "20000.0",
+    ("flow", "tau"): "0.05",
+    ("axes", "rate"): "200.0",
+    ("axes", "wn"): "40.0",
+    ("sim", "speed"): "0.0",
+}
+
+
+def fast_rig_text(extra_faults: str = "") -> str:
+    """rigs/sim.toml with the FAST values (same balance, model and envelope)."""
+    out, section = [], ""
+    for line in SIM_RIG.read_text(encoding="utf-8").splitlines():
+        head = re.match(r"^\s*\[+\s*([\w.]+)\s*\]+", line)
+        if head:
+            section = head.group(1).split(".")[0]
+        key = re.match(r"^\s*(\w+)\s*=", line)
+        if key and (section, key.group(1)) in FAST:
+            line = f"{key.group(1)} = {FAST[(section, key.group(1))]}"
+        out.append(line)
+        if head and section == "faults" and extra_faults:
+            out.append(extra_faults)
+    return "\n".join(out) + "\n"
 
 
 CHROMIUM = Path("/usr/bin/chromium")

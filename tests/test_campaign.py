@@ -12,7 +12,6 @@ import contextlib
 import json
 import os
 import random
-import re
 import signal
 import sqlite3
 import time
@@ -22,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+from conftest import SIM_RIG, fast_rig_text
 
 import tunnelsid as ts
 from tunnelsid.campaign import load_campaign, reduce_campaign, run_campaign
@@ -30,7 +30,6 @@ from tunnelsid.errors import BadInput, RigFault
 from tunnelsid.rig import load_rig_file
 
 REPO = Path(__file__).resolve().parents[1]
-SIM_RIG = REPO / "rigs" / "sim.toml"
 
 
 def truth(state):
@@ -56,32 +55,6 @@ def expected(alpha_deg, beta_deg=0.0):
     CL, CDs = 0.1 + 4.0 * a, 0.02 + 0.5 * a**2
     CY = -0.01 * beta_deg
     return CL, CDs * np.cos(b) - CY * np.sin(b), -0.02 - 0.5 * a
-
-
-#: (section, key) -> value: fast servos and fan on a virtual clock, so tests do not wait
-FAST = {
-    ("flow", "rate"): "20000.0",
-    ("flow", "tau"): "0.05",
-    ("axes", "rate"): "200.0",
-    ("axes", "wn"): "40.0",
-    ("sim", "speed"): "0.0",
-}
-
-
-def fast_rig_text(extra_faults: str = "") -> str:
-    """rigs/sim.toml with the FAST values (same balance, model and envelope)."""
-    out, section = [], ""
-    for line in SIM_RIG.read_text(encoding="utf-8").splitlines():
-        head = re.match(r"^\s*\[+\s*([\w.]+)\s*\]+", line)
-        if head:
-            section = head.group(1).split(".")[0]
-        key = re.match(r"^\s*(\w+)\s*=", line)
-        if key and (section, key.group(1)) in FAST:
-            line = f"{key.group(1)} = {FAST[(section, key.group(1))]}"
-        out.append(line)
-        if head and section == "faults" and extra_faults:
-            out.append(extra_faults)
-    return "\n".join(out) + "\n"
 
 
 def fast_rig(**faults):
