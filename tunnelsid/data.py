@@ -8,6 +8,7 @@ the file appears complete or not at all.
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import re
 import tempfile
@@ -345,8 +346,6 @@ def read_json_object(source: Any, what: str) -> tuple[dict[str, Any], str]:
     Returns the object and the name to use in later messages (with the path when read from
     a file). Bad JSON, a missing file or a non-object is a one-line :class:`BadInput`.
     """
-    import json
-
     obj = source
     if isinstance(source, (str, os.PathLike)) and not str(source).lstrip().startswith("{"):
         path = Path(source)

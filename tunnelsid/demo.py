@@ -33,6 +33,8 @@ UNSTEADY = ("CZ", "Cm")
 #: and a pitch-up ramp, a pitch-down ramp and a Schroeder sweep held out to validate.
 OSCILLATION = {"alpha0s": [6.0, 12.0], "amplitudes": [2.0], "ks": [0.02, 0.05, 0.09]}
 DYNAMIC_QBAR = 1000.0  # Pa
+#: Air density for the dynamic runs' airspeed V = sqrt(2 qbar / rho), kg/m^3 (sea level, ISA)
+AIR_DENSITY = 1.225
 
 
 @dataclass
@@ -259,7 +261,7 @@ def _dynamic_runs(port: int, out: Path) -> Any:
 
     geometry = load_rig_file(tsdata.bundled_file("rigs", "sim.toml")).model
     l = float(geometry.get("c", 0.23)) / 2.0
-    V = float(np.sqrt(2.0 * DYNAMIC_QBAR / 1.225))
+    V = float(np.sqrt(2.0 * DYNAMIC_QBAR / AIR_DENSITY))
     schedule = oscillation_schedule(
         OSCILLATION["alpha0s"], OSCILLATION["amplitudes"], OSCILLATION["ks"], l=l, V=V, cycles=3
     )
