@@ -2,15 +2,11 @@
 
 Conventions, frozen by the hand-computed vectors in tests/test_reduce.py:
 
-- balance components in the order NF, AF, SF, RM, PM, YM (N, N*m) at the balance moment
-  centre (BMC), in model body axes (x forward, y right, z down): NF = -Z (up positive),
-  AF = -X (aft positive), SF = Y, RM, PM, YM about x, y, z (right-hand rule);
-- bridge outputs ``R = C1 F + C2 h(F)`` in mV/V, ``h(F) = [F_i F_j for i <= j]`` row-major;
+- the balance physics (components NF..YM in body axes at the balance moment centre, the
+  calibration ``R = C1 F + C2 h(F)`` and its inverse, gravity and weight loads) is
+  :mod:`tunnelsid.balance`, shared with the safety layer and the simulated tunnel; its names
+  are re-exported here as reduction steps;
 - angles in degrees at every boundary, radians only inside a function;
-- gravity in body axes for a model pitched by alpha on the sting and yawed by beta about the
-  tunnel vertical: ``g_b = g [-sin a, 0, cos a]`` (a yaw about the vertical does not change
-  the gravity direction in body axes). The metric part weighs ``W`` N with its CG at ``cg``
-  (m, body axes, from the BMC);
 - moment transfer ``M_mrc = M_bmc - r x F`` with ``r`` the MRC position minus the BMC
   position (m, body axes);
 - wind axes: ``L = N cos a - A sin a``, ``D = (A cos a + N sin a) cos b - Y sin b``,
@@ -22,141 +18,28 @@ Every array argument broadcasts: a trailing axis of 6 (or 3) holds the component
 
 from __future__ import annotations
 
-from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
+from ..balance import (  # noqa: F401  (the balance physics, re-exported as reduction steps)
+    BRIDGES,
+    COMPONENTS,
+    Calibration,
+    balance_to_body,
+    body_to_balance,
+    gravity_direction,
+    h_terms,
+    loads_from_bridges,
+    weight_loads,
+)
 from ..errors import BadInput
-
-COMPONENTS = ("NF", "AF", "SF", "RM", "PM", "YM")
-BRIDGES = tuple(f"bridge_{c}" for c in COMPONENTS)
-_IU = np.triu_indices(6)  # row-major i <= j: (0,0), (0,1), ..., (0,5), (1,1), ...
-
-
-def h_terms(F: np.ndarray) -> np.ndarray:
-    """The 21 second-order products ``F_i F_j`` (i <= j, row-major) of loads ``(..., 6)``."""
-    F = np.asarray(F, dtype=float)
-    return F[..., _IU[0]] * F[..., _IU[1]]
-
-
-@dataclass(frozen=True)
-class Calibration:
-    """A six-component balance calibration: ``R = C1 F + C2 h(F)`` (mV/V)."""
-
-    C1: np.ndarray
-    C2: np.ndarray
-    capacity: np.ndarray
-
-    @classmethod
-    def from_mapping(cls, table: Mapping[str, Any], what: str = "balance") -> Calibration:
-        """Build from the rig file's ``[balance]`` table (or a campaign's calibration)."""
-        if not isinstance(table, Mapping):
-            raise BadInput(f"{what}: expected a table with C1, C2 and capacity")
-
-        def arr(key: str, shape: tuple[int, ...], default: Any = None) -> np.ndarray:
-            if key not in table:
-                if default is not None:
-                    return np.asarray(default, dtype=float)
-                raise BadInput(f"{what}.{key}: missing")
-            try:
-                a = np.asarray(table[key], dtype=float)
-            except (TypeError, ValueError):
-                raise BadInput(f"{what}.{key}: expected numbers") from None
-            if a.shape != shape:
-                raise BadInput(f"{what}.{key}: expected shape {shape}, got {a.shape}")
-            if not np.all(np.isfinite(a)):
-                raise BadInput(f"{what}.{key}: holds NaN or inf")
-            return a
-
-        C1 = arr("C1", (6, 6))
-        C2 = arr("C2", (6, 21), np.zeros((6, 21)))
-        cap = arr("capacity", (6,))
-        if np.any(cap <= 0):
-            raise BadInput(f"{what}.capacity: every component must be > 0")
-        if np.linalg.cond(C1) > 1e12:
-            raise BadInput(f"{what}.C1: singular (the six bridges do not resolve six loads)")
-        return cls(C1=C1, C2=C2, capacity=cap)
-
-    def bridges(self, F: np.ndarray) -> np.ndarray:
-        """Bridge outputs (mV/V) of loads ``F (..., 6)``: the forward calibration."""
-        F = np.asarray(F, dtype=float)
-        return F @ self.C1.T + h_terms(F) @ self.C2.T
-
-    def to_dict(self) -> dict[str, Any]:
-        return {
-            "C1": self.C1.tolist(),
-            "C2": self.C2.tolist(),
-            "capacity": self.capacity.tolist(),
-        }
 
 
 def subtract_zeros(R: np.ndarray, R0: np.ndarray) -> np.ndarray:
     """Step 1: bridge outputs minus the wind-off zeros (both mV/V, trailing axis 6)."""
     return np.asarray(R, dtype=float) - np.asarray(R0, dtype=float)
-
-
-def loads_from_bridges(
-    dR: np.ndarray, cal: Calibration, *, rel_tol: float = 1e-5, max_iter: int = 50
-) -> tuple[np.ndarray, int]:
-    """Step 2: loads from bridge outputs by ``F(k+1) = C1^-1 [dR - C2 h(F(k))]``.
-
-    Iterates until every component changes by less than ``rel_tol`` of its capacity.
-    Returns ``(F, iterations)``; raises BadInput when the iteration does not converge
-    (loads far beyond the calibrated range).
-    """
-    dR = np.asarray(dR, dtype=float)
-    C1inv_T = np.linalg.inv(cal.C1).T
-    F = dR @ C1inv_T
-    if not np.any(cal.C2):
-        return F, 1
-    tol = rel_tol * cal.capacity
-    for k in range(2, max_iter + 1):
-        F_new = (dR - h_terms(F) @ cal.C2.T) @ C1inv_T
-        change = np.abs(F_new - F)
-        F = F_new
-        if not np.all(np.isfinite(F)):
-            break
-        if np.all(change < tol):
-            return F, k
-    raise BadInput(
-        "balance loads: the calibration iteration did not converge "
-        "(bridge outputs far outside the calibrated range?)"
-    )
-
-
-def gravity_direction(alpha: np.ndarray, beta: np.ndarray | None = None) -> np.ndarray:
-    """Unit gravity vector in body axes at the model attitude (deg): ``[-sin a, 0, cos a]``.
-
-    ``beta`` is a yaw about the tunnel vertical and leaves it unchanged (accepted so a
-    different support kinematics can replace this one function).
-    """
-    a = np.radians(np.asarray(alpha, dtype=float))
-    if beta is not None:
-        a = a + 0.0 * np.asarray(beta, dtype=float)
-    return np.stack([-np.sin(a), np.zeros_like(a), np.cos(a)], axis=-1)
-
-
-def body_to_balance(F: np.ndarray, M: np.ndarray) -> np.ndarray:
-    """Body-axis force (X, Y, Z) and moment (l, m, n) at the BMC as NF, AF, SF, RM, PM, YM."""
-    F = np.asarray(F, dtype=float)
-    M = np.asarray(M, dtype=float)
-    return np.concatenate([-F[..., 2:3], -F[..., 0:1], F[..., 1:2], M], axis=-1)
-
-
-def balance_to_body(loads: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """NF, AF, SF, RM, PM, YM as body-axis force (X, Y, Z) and moment (l, m, n) at the BMC."""
-    loads = np.asarray(loads, dtype=float)
-    F = np.stack([-loads[..., 1], loads[..., 2], -loads[..., 0]], axis=-1)
-    return F, loads[..., 3:6].copy()
-
-
-def weight_loads(W: float, cg: np.ndarray, alpha: np.ndarray, beta=None) -> np.ndarray:
-    """Balance loads (NF..YM) of the metric part's weight ``W`` (N) with its CG at ``cg``."""
-    Fg = W * gravity_direction(alpha, beta)
-    Mg = np.cross(np.asarray(cg, dtype=float), Fg)
-    return body_to_balance(Fg, Mg)
 
 
 @dataclass(frozen=True)

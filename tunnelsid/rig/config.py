@@ -122,10 +122,10 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+from ..balance import COMPONENTS
 from ..errors import BadInput
 from ..validate import number as _num
 
-COMPONENTS = ("NF", "AF", "SF", "RM", "PM", "YM")
 AXES = ("alpha", "beta", "de", "da", "dr")
 TRANSPORTS = ("simulated", "modbus-tcp", "modbus-rtu", "serial-line")
 COEFFICIENTS = ("CX", "CY", "CZ", "Cl", "Cm", "Cn")

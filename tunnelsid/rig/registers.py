@@ -42,10 +42,10 @@ from collections.abc import Iterable, Sequence
 
 import numpy as np
 
-from .config import AXES, COMPONENTS, REGISTER_TYPES, Register
+from ..balance import BRIDGES
+from .config import AXES, REGISTER_TYPES, Register
 
 SETPOINT_CHANNELS = (*AXES, "qbar")
-BRIDGES = tuple(f"bridge_{c}" for c in COMPONENTS)
 LAYOUTS = {
     0: (*SETPOINT_CHANNELS, *BRIDGES, "T_balance", "T0", "p0", "alpha_dot"),  # dynamic
     1: BRIDGES,  # fast balance samples

@@ -15,8 +15,9 @@ from typing import Any
 
 import numpy as np
 
+from ..balance import BRIDGES, COMPONENTS, Calibration, bridge_zeros, invert_bridges
 from ..errors import BadInput, SafetyAbort
-from .config import AXES, COMPONENTS, RigConfig
+from .config import AXES, RigConfig
 
 SETPOINTS = (*AXES, "qbar")
 
@@ -24,14 +25,8 @@ SETPOINTS = (*AXES, "qbar")
 class Safety:
     def __init__(self, config: RigConfig) -> None:
         self.config = config
-        b = config.balance
-        self.C1 = np.asarray(b["C1"], dtype=float)
-        self.C1_inv = np.linalg.inv(self.C1)
-        self.C2 = np.asarray(b["C2"], dtype=float)
-        self.capacity = np.asarray(b["capacity"], dtype=float)
-        self.zero = np.asarray(b["zero"], dtype=float)
-        self.zero_drift = np.asarray(b["zero_drift"], dtype=float)
-        self.iu = np.triu_indices(6)
+        self.calibration = Calibration.from_mapping(config.balance, "balance")
+        self.capacity = self.calibration.capacity
 
     def limits(self, name: str) -> tuple[float, float]:
         if name == "qbar":
@@ -118,25 +113,30 @@ class Safety:
     # ------------------------------------------------------------------ balance loads
     def loads(self, samples: Mapping[str, np.ndarray]) -> np.ndarray:
         """Balance loads (n, 6) in N and N*m from raw bridge samples, with the rig file's zeros
-        (corrected to T_balance) and calibration: F = C1^-1 [dR - C2 h(F)], a few iterations."""
-        R = np.stack([np.asarray(samples[f"bridge_{c}"], dtype=float) for c in COMPONENTS], 1)
-        zero = self.zero
-        if "T_balance" in samples:
-            Tb = np.asarray(samples["T_balance"], dtype=float)
-            zero = zero + self.zero_drift * (Tb - self.config.balance["T_ref"])[:, None]
-        dR = R - zero
-        F = dR @ self.C1_inv.T
-        for _ in range(6):
-            h = (F[:, :, None] * F[:, None, :])[:, self.iu[0], self.iu[1]]
-            F = (dR - h @ self.C2.T) @ self.C1_inv.T
+        at the sample's T_balance and the calibration inverted as the reduction inverts it
+        (:func:`tunnelsid.balance.invert_bridges`). A sample whose inversion diverges (bridge
+        outputs far beyond the calibrated range) is an overload: its loads are +inf."""
+        R = np.stack([np.asarray(samples[name], dtype=float) for name in BRIDGES], 1)
+        b = self.config.balance
+        T = samples["T_balance"] if "T_balance" in samples else b["T_ref"]
+        dR = R - bridge_zeros(b["zero"], b["zero_drift"], b["T_ref"], np.broadcast_to(T, len(R)))
+        F, converged, _ = invert_bridges(dR, self.calibration)
+        F[~converged] = np.inf
         return F
 
     def assess(self, samples: Mapping[str, np.ndarray]) -> tuple[str, str, dict[str, float]]:
         """("ok" | "warn" | "abort", message, peak % of capacity per component and combined)."""
         pct = np.abs(self.loads(samples)) / self.capacity * 100.0
-        pct = pct[np.all(np.isfinite(pct), axis=1)]  # samples lost on the link are NaN rows
+        pct = pct[~np.any(np.isnan(pct), axis=1)]  # samples lost on the link are NaN rows
         if pct.size == 0:
             return "ok", "", {}
+        if np.isinf(pct).any():
+            return (
+                "abort",
+                "balance overload: bridge outputs beyond the calibrated range "
+                "(the calibration inversion diverged) on raw samples",
+                {},
+            )
         peak = pct.max(axis=0)
         combined = float(pct.sum(axis=1).max())
         info = {c: float(p) for c, p in zip(COMPONENTS, peak, strict=True)}

@@ -37,9 +37,10 @@ from typing import Any
 
 import numpy as np
 
+from ..balance import BRIDGES, COMPONENTS, Calibration, body_to_balance, bridge_zeros, weight_loads
 from ..errors import BadInput
 from ..terms import parse_terms
-from .config import AXES, COEFFICIENTS, COMPONENTS, FAULT_NAMES, RigConfig, load_rig_file
+from .config import AXES, COEFFICIENTS, FAULT_NAMES, RigConfig, load_rig_file
 
 #: Fault names and what they do.
 FAULTS = {
@@ -218,13 +219,9 @@ class SimTunnel:
         self.p0 = fl["p0"]
         # balance
         b = cfg.balance
-        self.C1 = np.asarray(b["C1"], dtype=float)
-        self.C2 = np.asarray(b["C2"], dtype=float)
-        self.capacity = np.asarray(b["capacity"], dtype=float)
-        self.zero = np.asarray(b["zero"], dtype=float)
-        self.zero_drift = np.asarray(b["zero_drift"], dtype=float)
+        self.calibration = Calibration.from_mapping(b, "balance")
+        self.capacity = self.calibration.capacity
         self.bridge_noise = np.asarray(b["noise"], dtype=float)
-        self.iu = np.triu_indices(6)
         # effects
         self.term_effects = [
             (e["coefficient"], _Poly(e)) for e in cfg.effects if e["kind"] == "terms"
@@ -634,26 +631,24 @@ class SimTunnel:
             axis=1,
         )
         M = M + np.cross(np.asarray(model["mrc"]), F)
-        a = np.radians(pos["alpha"])
-        W = cfg.weight["W"]
-        Fg = W * np.stack([-np.sin(a), np.zeros(n), np.cos(a)], axis=1)
-        F = F + Fg
-        M = M + np.cross(np.asarray(cfg.weight["cg"]), Fg)
-        loads = np.stack([-F[:, 2], -F[:, 0], F[:, 1], M[:, 0], M[:, 1], M[:, 2]], axis=1)
+        loads = body_to_balance(F, M) + weight_loads(
+            cfg.weight["W"], np.asarray(cfg.weight["cg"]), pos["alpha"]
+        )
         ov = self.faults.get("balance_overload")
         if ov:
             j = COMPONENTS.index(ov["component"])
             loads[:, j] += float(ov["pct"]) / 100.0 * self.capacity[j]
-        h = (loads[:, :, None] * loads[:, None, :])[:, self.iu[0], self.iu[1]]
-        R = loads @ self.C1.T + h @ self.C2.T
-        R += self.zero + self.zero_drift * (Tb - cfg.balance["T_ref"])[:, None]
+        b = cfg.balance
+        R = self.calibration.bridges(loads) + bridge_zeros(
+            b["zero"], b["zero_drift"], b["T_ref"], Tb
+        )
         R += self.rng.standard_normal((n, 6)) * self.bridge_noise
         out: dict[str, np.ndarray] = {"time": t}
         for ax in self._axes:
             out[ax.name] = pos[ax.name] + self.rng.standard_normal(n) * ax.noise
         out["qbar"] = qbar + self.rng.standard_normal(n) * 0.2
-        for j, c in enumerate(COMPONENTS):
-            out[f"bridge_{c}"] = R[:, j]
+        for j, name in enumerate(BRIDGES):
+            out[name] = R[:, j]
         fl = cfg.flow
         out["T_balance"] = Tb + self.rng.standard_normal(n) * fl["noise_T"]
         out["T0"] = T0 + self.rng.standard_normal(n) * fl["noise_T"]
