@@ -22,9 +22,10 @@ import pandas as pd
 from distributed import Client, LocalCluster
 
 from tunnelsid import data as tsdata
-from tunnelsid.database import build_database, regenerate, write_database
+from tunnelsid.database import build_database, write_database
 from tunnelsid.model import fit_terms
 from tunnelsid.terms import polynomial_terms
+from tunnelsid.workflows.regeneration import regenerate
 
 
 def synthetic(n: int = 400, seed: int = 0) -> pd.DataFrame:

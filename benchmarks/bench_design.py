@@ -22,7 +22,7 @@ import numpy as np
 from tunnelsid.design import design
 from tunnelsid.design.coded import compile_terms
 from tunnelsid.design.core import _default_starts
-from tunnelsid.design.figures import d_optimum
+from tunnelsid.design.merit import d_optimum
 from tunnelsid.design.optimal import coordinate_exchange
 from tunnelsid.design.space import space_from_spec
 from tunnelsid.terms import model_terms

@@ -11,10 +11,10 @@ import xarray as xr
 
 from tunnelsid import data as tsdata
 from tunnelsid.cli import main
-from tunnelsid.database import build_database, regenerate
-from tunnelsid.database.regeneration import campaign_folders, load_spec
+from tunnelsid.database import build_database
 from tunnelsid.errors import BadInput
 from tunnelsid.model import fit_terms
+from tunnelsid.workflows.regeneration import campaign_folders, load_spec, regenerate
 
 pytest.importorskip("distributed")
 

@@ -61,7 +61,7 @@ def test_continuous_quadratic_d_optimum_matches_the_certified_values(k, certifie
     # modeling.md: det(M*)^(1/p) for the full quadratic on [-1,1]^k, given to 4 decimals,
     # so agreement to 1e-4 (plus the algorithm's certified gap, < 1e-4) is the test.
     from tunnelsid.design.coded import compile_terms
-    from tunnelsid.design.figures import d_optimum
+    from tunnelsid.design.merit import d_optimum
     from tunnelsid.design.space import space_from_spec
     from tunnelsid.terms import model_terms
 
@@ -409,7 +409,7 @@ def test_hinge_terms_in_an_explicit_model_get_runs_on_both_sides_of_the_knot():
 def test_i_augmentation_lowers_the_average_prediction_variance():
     from tunnelsid.design import augment
     from tunnelsid.design.coded import compile_terms
-    from tunnelsid.design.figures import region
+    from tunnelsid.design.merit import region
 
     d = design(spec("d-optimal", runs=11, model="quadratic"))
     new = augment(d.matrix, d, 3, criterion="i")

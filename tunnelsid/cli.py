@@ -1,8 +1,9 @@
 """The ``tunnelsid`` command: a thin layer over the Python API (CONVENTIONS, "Command line").
 
-Each stage registers its subcommands from its own ``cli`` module; heavy imports happen inside
-the command functions so ``tunnelsid --help`` stays fast. Exit codes: 0 ok, 2 bad input,
-3 rig fault or safety abort, 1 anything else.
+Each stage registers its subcommands from its own ``cli`` module, and the commands that chain
+stages (demo, fit --add, diagnose --html, regenerate) from ``tunnelsid.workflows``; heavy
+imports happen inside the command functions so ``tunnelsid --help`` stays fast.
+Exit codes: 0 ok, 2 bad input, 3 rig fault or safety abort, 1 anything else.
 """
 
 from __future__ import annotations
@@ -20,14 +21,15 @@ from .errors import TunnelsidError
 #: Modules that define ``register(subparsers)``; each adds its subcommands with
 #: ``set_defaults(func=...)``, where ``func(args) -> int``.
 COMMAND_MODULES = (
-    "tunnelsid.demo",
+    "tunnelsid.workflows.demo",
     "tunnelsid.design.cli",
     "tunnelsid.rig.cli",
     "tunnelsid.campaign.cli",
-    "tunnelsid.model.cli",
-    "tunnelsid.diagnose.cli",
+    "tunnelsid.workflows.fit_cli",
+    "tunnelsid.workflows.diagnose_cli",
     "tunnelsid.model.indicial_cli",
     "tunnelsid.database.cli",
+    "tunnelsid.workflows.regeneration",
 )
 
 
@@ -73,13 +75,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"tunnelsid {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     for name in COMMAND_MODULES:
-        try:
-            module = importlib.import_module(name)
-        except ModuleNotFoundError as exc:
-            if exc.name == name:
-                continue  # a stage not built yet registers nothing
-            raise
-        module.register(sub)
+        importlib.import_module(name).register(sub)
     return parser
 
 

@@ -1,4 +1,4 @@
-"""Aerodynamic databases: breakpoint grids, build, exports, readers, priors, regeneration.
+"""Aerodynamic databases: breakpoint grids, build, exports, readers, priors.
 
     from tunnelsid.database import build_database, export
     db = build_database([model_CL, model_Cm], "GRID.toml")
@@ -33,9 +33,6 @@ _API = {
     "IncrementModel": "prior",
     "load_prior": "prior",
     "fit_increment": "prior",
-    "regenerate": "regeneration",
-    "regenerate_campaign": "regeneration",
-    "load_spec": "regeneration",
 }
 
 __all__ = sorted(_API)

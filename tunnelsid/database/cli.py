@@ -1,4 +1,4 @@
-"""``tunnelsid database``, ``tunnelsid export`` and ``tunnelsid regenerate``."""
+"""``tunnelsid database`` and ``tunnelsid export``."""
 
 from __future__ import annotations
 
@@ -58,30 +58,6 @@ def register(sub: Any) -> None:
     )
     add_json_flag(p)
     p.set_defaults(func=run_export)
-
-    p = sub.add_parser(
-        "regenerate",
-        help="re-reduce, re-model and rebuild the databases of a folder of campaigns on dask",
-        description="Regenerate the databases of campaign folders (re-reduction when the"
-        " campaign stage provides it, else the folders' points.nc), on a dask cluster.",
-    )
-    p.add_argument(
-        "campaigns", nargs="+", metavar="DIR", help="campaign folders or a folder of them"
-    )
-    p.add_argument("--spec", required=True, metavar="REGEN.toml", help="models and grid")
-    p.add_argument("--out", required=True, metavar="OUT", help="output folder")
-    p.add_argument("--scheduler", help="dask.distributed scheduler address (default: local)")
-    p.add_argument(
-        "--format", choices=("netcdf", "zarr"), default="netcdf", help="database store format"
-    )
-    p.add_argument("--workers", type=int, default=1, help="local workers without --scheduler")
-    p.add_argument(
-        "--in-process",
-        action="store_true",
-        help="run the local workers as threads of this process (small jobs, tests)",
-    )
-    add_json_flag(p)
-    p.set_defaults(func=run_regenerate)
 
 
 def _progress_bar(args: argparse.Namespace, total: int, unit: str):
@@ -171,28 +147,4 @@ def run_export(args: argparse.Namespace) -> int:
         angles=args.angles,
     )
     emit(args, {"path": str(path), "format": fmt}, f"wrote {path} ({fmt})")
-    return 0
-
-
-def run_regenerate(args: argparse.Namespace) -> int:
-    from .regeneration import load_spec, regenerate
-
-    spec = load_spec(args.spec)
-    result = regenerate(
-        args.campaigns,
-        args.out,
-        scheduler=args.scheduler,
-        n_workers=args.workers,
-        processes=not args.in_process,
-        db_format=args.format,
-        reduction=spec.get("reduction"),
-        models=spec["models"],
-        grid=spec["grid"],
-        level=spec.get("level", 0.95),
-        progress=not args.json,
-    )
-    lines = [f"regenerated {len(result['campaigns'])} campaign(s) into {result['out']}"]
-    for c in result["campaigns"]:
-        lines.append(f"  {c['name']}: {c['database']} ({c['source']})")
-    emit(args, result, "\n".join(lines))
     return 0

@@ -75,12 +75,12 @@ def assess(matrix: Any, spec_or_design: Any, power: dict | None = None) -> dict[
     "target"]}``. Returns the same figures as ``Design.figures``.
     """
     from .core import _jsonable, _power
-    from .figures import figures
+    from .merit import figures_of_merit
 
     space, model = _space_model(spec_or_design)
     _, U = _coded_runs(matrix, space, "assess")
     outside = ~(space.in_box(U, limits=True) & space.feasible(U))
-    figs = figures(model, space, U, power=_power(power))
+    figs = figures_of_merit(model, space, U, power=_power(power))
     figs["n_outside_region"] = int(outside.sum())
     return _jsonable(figs)
 
@@ -105,7 +105,7 @@ def augment(
     an existing point), ``check_standard`` (0) and ``variance_before`` (f'(X'X)^-1 f at the
     new run under the existing matrix, in units of sigma^2; null where it was singular).
     """
-    from .figures import region
+    from .merit import region
     from .optimal import coordinate_exchange
 
     if isinstance(n_new, bool) or not isinstance(n_new, (int, np.integer)) or n_new < 1:

@@ -39,8 +39,7 @@ from ..errors import BadInput
 from ..terms import Term, model_terms, polynomial_terms
 from . import classic, spacefill
 from .coded import compile_terms
-from .figures import figures as compute_figures
-from .figures import region
+from .merit import figures_of_merit, region
 from .optimal import coordinate_exchange
 from .order import arrange
 from .space import FactorSpace, space_from_spec
@@ -515,7 +514,7 @@ def build(spec: Any) -> Design:
             "design.check_standard: in some configuration the check standard violates a constraint"
         )
     info["order"] = ordered.info
-    figs = compute_figures(model, space, ordered.U, power=power, seed=seed)
+    figs = figures_of_merit(model, space, ordered.U, power=power, seed=seed)
     figs["n_check_standard"] = int(ordered.check_standard.sum())
     if ordered.whole_plot is not None:
         # split plot: whole-plot terms (only hard-to-change factors, and the constant) are

@@ -343,7 +343,7 @@ def _tidy(U: np.ndarray) -> np.ndarray:
 def default_candidates(model: CodedModel, space: FactorSpace, limit: int = 5000) -> np.ndarray:
     """Candidate list for point exchange: the product of Lobatto points and 0 (levels for
     discrete factors) inside the constraints, plus the vertices of the cut box."""
-    from .figures import factor_points
+    from .merit import factor_points
 
     per = [
         p if f.is_discrete else np.unique(np.r_[p, 0.0])

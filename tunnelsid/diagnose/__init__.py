@@ -1,4 +1,4 @@
-"""Diagnosis: where the model fails, which physical effect is missing, and the model history.
+"""Diagnosis: where the model fails and which physical effect is missing.
 
 ``diagnose(data, model) -> Diagnosis`` compares the model with the measurements (residuals,
 noise from replicates, lack of fit against pure error, the worst regions of the factor space)
@@ -17,8 +17,9 @@ and ranks the missing effects found by the search in :mod:`tunnelsid.diagnose.se
   lag states ``<x>_dot_lag<N>ms`` with the time constant scanned and refined
   (:mod:`tunnelsid.diagnose.derived`).
 
-``Diagnosis.add("s1")`` refits with a suggestion (history extended); ``expand_additions``
-resolves the items of ``tunnelsid fit --add``; ``Diagnosis.write_html`` writes the report.
+``Diagnosis.add("s1")`` refits with a suggestion (the model's history extended, see
+:mod:`tunnelsid.model.history`); ``expand_additions`` resolves the items of
+``tunnelsid fit --add``; ``tunnelsid.report.write_diagnosis(d, path)`` writes its report.
 """
 
 from __future__ import annotations
@@ -31,9 +32,6 @@ from .core import (
     as_model,
     diagnose,
     expand_additions,
-    history_rows,
-    refit_with,
-    version_entry,
     worst_regions,
 )
 from .derived import derive_columns
@@ -46,9 +44,6 @@ __all__ = [
     "derive_columns",
     "diagnose",
     "expand_additions",
-    "history_rows",
-    "refit_with",
-    "version_entry",
     "worst_regions",
 ]
 

@@ -14,7 +14,6 @@ import os
 import re
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -24,7 +23,8 @@ from scipy import stats
 
 from .. import data as tsdata
 from ..errors import BadInput
-from ..model.linear import Model, fit_terms
+from ..model.history import history_rows, refit_with
+from ..model.linear import Model
 from ..terms import Term, format_number, parse_terms, term_variables
 from .derived import LAG_NAME, derive_columns
 from .search import Searcher, build_families, column_roles, describe, nice_step
@@ -231,24 +231,6 @@ class Diagnosis:
 
     def __str__(self) -> str:
         return self.summary()
-
-    def write_html(
-        self,
-        path: str | os.PathLike,
-        *,
-        title: str | None = None,
-        slice_vars: Sequence[str] | None = None,
-        fixed: dict[str, float] | None = None,
-    ) -> Path:
-        """The self-contained HTML report of this diagnosis (see tunnelsid.report)."""
-        from ..report import diagnosis_section, history_section, write_report
-
-        sections = [diagnosis_section(self, slice_vars=slice_vars, fixed=fixed)]
-        if len(self.history) > 1:
-            sections.append(history_section(self.history, noise_sigma=self.noise_sigma))
-        return write_report(
-            path, title=title or f"tunnelsid diagnosis of {self.response}", sections=sections
-        )
 
 
 # --------------------------------------------------------------------------------------
@@ -629,57 +611,6 @@ def _in(v: np.ndarray, a: float, b: float, edges: np.ndarray) -> np.ndarray:
 
 def region_text(where: dict[str, Sequence[float]]) -> str:
     return ", ".join(f"{k} {format_number(a)} .. {format_number(b)}" for k, (a, b) in where.items())
-
-
-# --------------------------------------------------------------------------------------
-# model versions
-
-
-def version_entry(model: Model, label: str | None = None) -> dict[str, Any]:
-    """One row of the model history: label, terms, rms_fit, PSE, validation rms, LOF p."""
-    press_rms = None
-    if model.press is not None and model.n_points > 0:
-        press_rms = float(math.sqrt(model.press / model.n_points))
-    lof = model.lack_of_fit or {}
-    if label is None:
-        label = model.info.get("label") or ("start" if not model.history else None)
-        label = label or f"v{len(model.history) + 1}"
-    return {
-        "label": str(label),
-        "terms": [str(t) for t in model.terms],
-        "n_terms": len(model.terms),
-        "rms_fit": _f(model.rms_fit),
-        "pse": _f(model.pse),
-        "press_rms": press_rms,
-        "validation_rms": press_rms,
-        "lack_of_fit_p": _f(lof.get("p")),
-        "noise_sigma": _f(model.noise_sigma),
-    }
-
-
-def history_rows(model: Model) -> list[dict[str, Any]]:
-    """``model.history`` followed by the model's own entry (oldest first)."""
-    return [dict(h) for h in model.history] + [version_entry(model)]
-
-
-def refit_with(
-    data: Any,
-    base: Model,
-    additions: Sequence[Term],
-    *,
-    label: str | None = None,
-    source: str | None = None,
-) -> Model:
-    """Least squares on ``base.terms + additions``; the result's history ends with ``base``."""
-    terms = list(base.terms) + [t for t in additions if t not in base.terms]
-    new = fit_terms(data, base.response, terms)
-    new.history = history_rows(base)
-    added = [str(t) for t in additions if t not in base.terms]
-    new.info["label"] = label or ("+ " + ", ".join(added) if added else "refit")
-    new.info["added_terms"] = added
-    if source:
-        new.info["added_from"] = source
-    return new
 
 
 # --------------------------------------------------------------------------------------

@@ -1,6 +1,7 @@
 """The self-contained HTML report (plotly, with plotly.js embedded so it works offline).
 
-Build a report from sections and write it atomically:
+``write_diagnosis(d, "report.html")`` writes the report of one diagnosis. Build a report from
+sections and write it atomically:
 
     from tunnelsid.report import write_report, diagnosis_section, history_section
     write_report("report.html", title="CL", sections=[diagnosis_section(d),
@@ -23,7 +24,13 @@ from .html import (
     text_section,
     write_report,
 )
-from .sections import diagnosis_section, history_section, model_section, suggestions_table
+from .sections import (
+    diagnosis_section,
+    history_section,
+    model_section,
+    suggestions_table,
+    write_diagnosis,
+)
 
 __all__ = [
     "Section",
@@ -36,5 +43,6 @@ __all__ = [
     "suggestions_table",
     "table_section",
     "text_section",
+    "write_diagnosis",
     "write_report",
 ]

@@ -2,14 +2,16 @@
 
 from __future__ import annotations
 
+import os
 from collections.abc import Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pandas as pd
 
 from . import figures
-from .html import Section, esc, fmt
+from .html import Section, esc, fmt, write_report
 
 
 def suggestions_table(diagnosis: Any) -> pd.DataFrame:
@@ -203,7 +205,7 @@ def history_section(
 ) -> Section:
     """The error-history chart and table over model versions (a Model or its history rows)."""
     if hasattr(history, "terms") and hasattr(history, "history"):
-        from ..diagnose import history_rows
+        from ..model.history import history_rows
 
         if noise_sigma is None:
             noise_sigma = history.noise_sigma
@@ -227,3 +229,22 @@ def history_section(
     )
     s.add_table(table)
     return s
+
+
+def write_diagnosis(
+    diagnosis: Any,
+    path: str | os.PathLike,
+    *,
+    title: str | None = None,
+    slice_vars: Sequence[str] | None = None,
+    fixed: dict[str, float] | None = None,
+) -> Path:
+    """The self-contained HTML report of one ``Diagnosis``: its section, and the model
+    history when the model has earlier versions. ``slice_vars``/``fixed``: the model-surface
+    slice (see :func:`diagnosis_section`)."""
+    sections = [diagnosis_section(diagnosis, slice_vars=slice_vars, fixed=fixed)]
+    if len(diagnosis.history) > 1:
+        sections.append(history_section(diagnosis.history, noise_sigma=diagnosis.noise_sigma))
+    return write_report(
+        path, title=title or f"tunnelsid diagnosis of {diagnosis.response}", sections=sections
+    )

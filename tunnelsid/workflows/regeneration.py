@@ -1,8 +1,8 @@
 """Offline regeneration: re-reduce, re-model and rebuild the databases of many campaigns on dask.
 
 One dask task per campaign folder: reduce (``reducer(folder) -> point table``; by default the
-campaign stage's re-reduction from the raw samples when it provides one, else the folder's
-``points.nc``), fit every response's model, and stream the database to
+campaign stage's re-reduction from the raw samples where the folder has them, else the
+folder's ``points.nc``), fit every response's model, and stream the database to
 ``OUT/<campaign>/database.nc`` block by block, so that grids of 10^7 cells and more never sit
 in memory. Works on a :class:`distributed.LocalCluster` (default) or on any
 ``dask.distributed`` scheduler address; progress goes to stderr.
@@ -25,6 +25,7 @@ The regeneration spec (REGEN.toml) holds the models and the grid::
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import sys
@@ -35,8 +36,9 @@ from pathlib import Path
 from typing import Any
 
 from .. import data as tsdata
+from ..cli import add_json_flag, emit
+from ..database.grid import Grid, load_grid
 from ..errors import BadInput
-from .grid import Grid, load_grid
 
 
 def load_spec(path: str | os.PathLike) -> dict[str, Any]:
@@ -116,19 +118,15 @@ def _is_campaign(p: Path) -> bool:
 def default_reducer(
     folder: str | os.PathLike, reduction: Mapping[str, Any] | None = None
 ) -> tuple[Any, str]:
-    """Re-reduce ``folder`` from its raw samples (``tunnelsid.campaign.runner.reduce_campaign``,
+    """Re-reduce ``folder`` from its raw samples (``tunnelsid.campaign.reduce_campaign``,
     with ``reduction`` settings overriding the folder's own), else read its points.nc.
 
     A folder that cannot be re-reduced (no journal or raw samples, e.g. an imported point
     table) keeps its recorded reduction, unless new ``reduction`` settings were asked for.
     Returns (point table, description of the source).
     """
-    try:
-        from ..campaign.runner import reduce_campaign
-    except ImportError:
-        if reduction:
-            raise BadInput("regenerate: [reduction] settings need tunnelsid.campaign") from None
-        return tsdata.load(folder), "recorded point table (no re-reduction available)"
+    from ..campaign import reduce_campaign
+
     try:
         ds = reduce_campaign(folder, reduction=dict(reduction) if reduction else None)
     except BadInput as exc:
@@ -174,7 +172,7 @@ def regenerate_campaign(
     reduction: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Reduce, model and rebuild one campaign; the dask task (plain, picklable arguments)."""
-    from .build import NETCDF_IO_LOCK, write_database
+    from ..database.build import NETCDF_IO_LOCK, write_database
 
     folder = Path(folder)
     t0 = time.perf_counter()
@@ -330,3 +328,55 @@ def _bar(total: int, progress: bool):
     from tqdm import tqdm
 
     return tqdm(total=total, unit="campaign", file=sys.stderr, disable=not progress, leave=False)
+
+
+# --------------------------------------------------------------------------------------
+# `tunnelsid regenerate`
+
+
+def register(sub: Any) -> None:
+    p = sub.add_parser(
+        "regenerate",
+        help="re-reduce, re-model and rebuild the databases of a folder of campaigns on dask",
+        description="Regenerate the databases of campaign folders (re-reduced from their raw"
+        " samples where they have them, else their points.nc), on a dask cluster.",
+    )
+    p.add_argument(
+        "campaigns", nargs="+", metavar="DIR", help="campaign folders or a folder of them"
+    )
+    p.add_argument("--spec", required=True, metavar="REGEN.toml", help="models and grid")
+    p.add_argument("--out", required=True, metavar="OUT", help="output folder")
+    p.add_argument("--scheduler", help="dask.distributed scheduler address (default: local)")
+    p.add_argument(
+        "--format", choices=("netcdf", "zarr"), default="netcdf", help="database store format"
+    )
+    p.add_argument("--workers", type=int, default=1, help="local workers without --scheduler")
+    p.add_argument(
+        "--in-process",
+        action="store_true",
+        help="run the local workers as threads of this process (small jobs, tests)",
+    )
+    add_json_flag(p)
+    p.set_defaults(func=run_regenerate)
+
+
+def run_regenerate(args: argparse.Namespace) -> int:
+    spec = load_spec(args.spec)
+    result = regenerate(
+        args.campaigns,
+        args.out,
+        scheduler=args.scheduler,
+        n_workers=args.workers,
+        processes=not args.in_process,
+        db_format=args.format,
+        reduction=spec.get("reduction"),
+        models=spec["models"],
+        grid=spec["grid"],
+        level=spec.get("level", 0.95),
+        progress=not args.json,
+    )
+    lines = [f"regenerated {len(result['campaigns'])} campaign(s) into {result['out']}"]
+    for c in result["campaigns"]:
+        lines.append(f"  {c['name']}: {c['database']} ({c['source']})")
+    emit(args, result, "\n".join(lines))
+    return 0

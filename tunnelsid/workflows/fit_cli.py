@@ -1,5 +1,9 @@
 """``tunnelsid fit``: MOF selection over factors, or least squares on terms, plus additions.
 
+A workflow: ``--add`` items that are suggestion ids or effect names diagnose the fitted
+model (:func:`tunnelsid.diagnose.expand_additions`); the refit is
+:func:`tunnelsid.model.history.refit_with`.
+
 tunnelsid fit DATA --response CL --factors alpha,beta [--max-order 3] [-o MODEL.json]
 tunnelsid fit DATA --response CL --terms 1,alpha,alpha^2 --add s1 --add alpha*beta
 """
@@ -110,7 +114,7 @@ def _per_factor(text: str | None) -> dict[str, int] | None:
 
 
 def _knots(items: Sequence[str], order: int) -> list:
-    from .splines import spline_terms
+    from ..model.splines import spline_terms
 
     out: list = []
     for item in items:
@@ -125,77 +129,12 @@ def _knots(items: Sequence[str], order: int) -> list:
     return out
 
 
-def resolve_additions(data: Any, base: Any, items: Sequence[str]) -> list:
-    """Terms for ``--add`` items: ``tunnelsid.diagnose.expand_additions`` when present (ids,
-    effect names, terms), else the items parsed as terms."""
-    from ..terms import parse_terms
-
-    try:
-        from ..diagnose import expand_additions
-    except ImportError:
-        expand_additions = None
-    if expand_additions is not None:
-        return list(expand_additions(data, base, list(items)))
-    out = []
-    for item in items:
-        try:
-            terms = parse_terms(item)
-        except BadInput as exc:
-            raise BadInput(
-                f"--add {item!r}: not terms ({exc}); suggestion ids and effect names need"
-                " tunnelsid.diagnose"
-            ) from None
-        out += [t for t in terms if t not in out and t not in base.terms]
-    return out
-
-
-def history_entry(model: Any, label: str) -> dict[str, Any]:
-    """The statistics of a model that ``model.history`` keeps when it is refitted."""
-    lof = model.lack_of_fit or {}
-    return {
-        "label": label,
-        "terms": [str(t) for t in model.terms],
-        "rms_fit": float(model.rms_fit),
-        "pse": float(model.pse),
-        "press_rms": model.info.get("press_rms"),
-        "lack_of_fit_p": lof.get("p"),
-        "noise_sigma": model.noise_sigma,
-    }
-
-
-def fit_with_additions(
-    data: Any, base: Any, additions: Sequence[Any], *, exclude_nonfinite: bool = False
-):
-    """Refit ``base`` on its terms plus ``additions``; the base's statistics go to history."""
-    from .linear import fit_terms
-
-    if not additions:
-        return base
-    terms = list(base.terms) + [t for t in additions if t not in base.terms]
-    model = fit_terms(
-        data,
-        base.response,
-        terms,
-        exclude_nonfinite=exclude_nonfinite,
-        # keep a noise bound (replicates, MOF); a bound from the base's own residual is not one
-        sigma_max2=(
-            base.info.get("sigma_max2")
-            if base.info.get("sigma_max2_source") not in (None, "residual")
-            else None
-        ),
-        method="least squares (base + additions)",
-        replicate_factors=base.info.get("replicate_factors"),
-    )
-    label = base.info.get("label") or base.info.get("method", "base")
-    model.history = [*base.history, history_entry(base, str(label))]
-    model.info["added_terms"] = [str(t) for t in additions]
-    return model
-
-
 def run_fit(args: argparse.Namespace) -> int:
     from ..cli import emit
     from ..data import load
-    from . import fit
+    from ..diagnose import expand_additions
+    from ..model import fit
+    from ..model.history import refit_with
 
     data = load(args.data)
     options: dict[str, Any] = {"exclude_nonfinite": args.drop_nonfinite}
@@ -205,8 +144,8 @@ def run_fit(args: argparse.Namespace) -> int:
             raise BadInput(f"--max-order {args.max_order}: must be at least 1")
         splines = _knots(args.knots, args.spline_order)
         if args.method == "stepwise":
+            from ..model.stepwise import fit_stepwise
             from ..terms import polynomial_terms
-            from .stepwise import fit_stepwise
 
             cand = polynomial_terms(factors, args.max_order, _per_factor(args.per_factor))
             model = fit_stepwise(
@@ -235,12 +174,13 @@ def run_fit(args: argparse.Namespace) -> int:
     if args.add:
         if args.drop_nonfinite:  # the rows the base model used, for diagnosis and the refit
             from ..data import from_frame, to_frame
-            from .linear import finite_rows
+            from ..model.linear import finite_rows
 
             used = [model.response, *model.variables]
             data = from_frame(to_frame(data).loc[finite_rows(data, used, exclude_nonfinite=True)])
-        additions = resolve_additions(data, model, args.add)
-        model = fit_with_additions(data, model, additions, **options)
+        additions = expand_additions(data, model, args.add)
+        if additions:
+            model = refit_with(data, model, additions, **options)
     n_out = int(model.info.get("n_excluded") or 0)
     if n_out:
         sys.stderr.write(f"tunnelsid fit: excluded {n_out} rows with NaN or inf\n")

@@ -18,8 +18,8 @@ from typing import Any
 
 import numpy as np
 
-from .cli import add_json_flag, emit
-from .errors import BadInput
+from ..cli import add_json_flag, emit
+from ..errors import BadInput
 
 #: Responses the demo models, in the order they are reported.
 RESPONSES = ("CL", "CD", "Cm", "CY", "Cl", "Cn")
@@ -151,12 +151,12 @@ def demo_grid(factors: list[str], models: list[Any], ds: Any) -> dict[str, Any]:
 
 def run_demo(out_dir: str | Path = "tunnelsid-demo", *, progress: bool = True) -> DemoResult:
     """Run the whole main job into ``out_dir`` (replaced if it holds an earlier demo)."""
-    from . import data as tsdata
-    from .campaign import load_campaign, reduce_campaign, run_campaign
-    from .database import build_database, export, write_jsbsim_aircraft
-    from .diagnose import diagnose
-    from .model import fit
-    from .rig import load_rig_file, serve_in_background
+    from .. import data as tsdata
+    from ..campaign import load_campaign, reduce_campaign, run_campaign
+    from ..database import build_database, export, write_jsbsim_aircraft
+    from ..diagnose import diagnose
+    from ..model import fit
+    from ..rig import load_rig_file, serve_in_background
 
     start = time.monotonic()
     out = Path(out_dir).resolve()
@@ -254,10 +254,10 @@ def run_demo(out_dir: str | Path = "tunnelsid-demo", *, progress: bool = True) -
 
 def _dynamic_runs(port: int, out: Path) -> Any:
     """Forced oscillations and held-out ramps and sweep on the served rig's dynamic mode."""
-    from . import data as tsdata
-    from .campaign.dynamic import run_dynamic, trajectories_of
-    from .design.dynamic import oscillation_schedule, ramp, schroeder_sweep
-    from .rig import load_rig_file, open_rig
+    from .. import data as tsdata
+    from ..campaign.dynamic import run_dynamic, trajectories_of
+    from ..design.dynamic import oscillation_schedule, ramp, schroeder_sweep
+    from ..rig import load_rig_file, open_rig
 
     geometry = load_rig_file(tsdata.bundled_file("rigs", "sim.toml")).model
     l = float(geometry.get("c", 0.23)) / 2.0
@@ -280,8 +280,8 @@ def _dynamic_runs(port: int, out: Path) -> Any:
 def _unsteady_models(dynamic: Any, out: Path, progress: bool) -> tuple[dict, dict, dict]:
     """Indicial models identified on the oscillations, validated on the held-out runs
     against the quasi-steady model of the same data."""
-    from .model.indicial import identify, quasi_steady
-    from .model.indicial_reduce import validate
+    from ..model.indicial import identify, quasi_steady
+    from ..model.indicial_reduce import validate
 
     n = int(dynamic.attrs["n_identify"])
     train = dynamic.isel(run=range(n))
@@ -313,7 +313,7 @@ def _write_report(demo: DemoResult, ds: Any) -> Path:
     """The demo report: the campaign, then per response its model, history and diagnosis."""
     import pandas as pd
 
-    from .report import (
+    from ..report import (
         diagnosis_section,
         history_section,
         model_section,
@@ -364,7 +364,7 @@ def _write_report(demo: DemoResult, ds: Any) -> Path:
         table_section("Outputs", outputs),
     ]
     if demo.validation:
-        from .model.indicial_reduce import loops_figure
+        from ..model.indicial_reduce import loops_figure
 
         n = int(demo.dynamic.attrs["n_identify"])
         held = demo.dynamic.isel(run=range(n, int(demo.dynamic.sizes["run"])))

@@ -475,7 +475,7 @@ def power_table(
     }
 
 
-def figures(
+def figures_of_merit(
     model: CodedModel,
     space: FactorSpace,
     U: np.ndarray,

@@ -64,8 +64,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run_diagnose(args: argparse.Namespace) -> int:
     from ..cli import emit
+    from ..diagnose import as_model, diagnose, expand_additions
     from ..errors import BadInput
-    from . import as_model, diagnose, expand_additions
+    from ..report import write_diagnosis
 
     model = as_model(args.model)
     exclude = [c.strip() for c in args.exclude.split(",") if c.strip()]
@@ -91,7 +92,7 @@ def run_diagnose(args: argparse.Namespace) -> int:
             text += f"\nmodel written to {args.output}"
     if args.html:
         slice_vars = [c.strip() for c in args.slice.split(",") if c.strip()] or None
-        path = d.write_html(args.html, slice_vars=slice_vars)
+        path = write_diagnosis(d, args.html, slice_vars=slice_vars)
         payload["html"] = str(path)
         text += f"\nreport written to {path}"
     emit(args, payload, text)
