@@ -69,7 +69,18 @@ LOADS = ("NF", "AF", "SF", "RM", "PM", "YM")
 #: Roles a point-table column can have (attrs["role"] in a campaign dataset).
 ROLES = ("factor", "setpoint", "covariate", "category", "label", "response", "spread")
 _RESPONSE_RE = re.compile(r"^(C[LDYXZlmnNAC]|CN|CA|CC)(_[A-Za-z0-9_]+)?$")
-_ID_LABELS = ("point", "replicate", "check_standard", "step", "zero_step", "tare_step")
+_ID_LABELS = (
+    "point",
+    "replicate",
+    "check_standard",
+    "step",
+    "zero_step",
+    "tare_step",
+    "confirmation",
+)
+#: The column that marks confirmation points: 1 = held out of every fit (the model is
+#: judged on it between the tested points), 0 = a point the models are fitted to.
+CONFIRMATION = "confirmation"
 _CATEGORIES = ("block", "run", "config", "configuration", "entry", "day")
 
 
@@ -199,6 +210,60 @@ def numeric_columns(ds: xr.Dataset, dim: str = "point") -> list[str]:
 
 #: Conventional factor names that a test matrix sets (besides ``d_<name>`` effectors).
 FACTOR_NAMES = ("alpha", "beta", "de", "da", "dr", "mach", "qbar", "V", "p_hat", "q_hat", "r_hat")
+
+
+def confirmation_mask(data: Any) -> np.ndarray:
+    """True for the rows of a point table that are confirmation points.
+
+    The ``confirmation`` column (1 = held out, 0 = fitted; booleans too) marks them; a table
+    without it has none. Any other value is a :class:`BadInput` naming the column.
+    """
+    df = to_frame(data)
+    if CONFIRMATION not in df.columns:
+        return np.zeros(len(df), dtype=bool)
+    x = pd.to_numeric(df[CONFIRMATION], errors="coerce").to_numpy(dtype=float)
+    bad = ~np.isin(x, (0.0, 1.0))
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise BadInput(
+            f"column {CONFIRMATION!r} row {i + 1}: {str(df[CONFIRMATION].iloc[i])!r}"
+            " (expected 1 for a confirmation point, 0 for a fitted one)"
+        )
+    return x == 1.0
+
+
+def split_confirmation(data: Any, confirm: Any = None) -> tuple[Any, pd.DataFrame | None]:
+    """The one rule that keeps confirmation points out of every fit: (fit rows, held out).
+
+    ``data``: a point table (DataFrame, Dataset with dimension point, or path); its rows
+    marked in the ``confirmation`` column are held out. ``confirm``: a user's own
+    confirmation table (any point table; every row of it is held out), added to those.
+    Returns the fit rows in the type given (a path is loaded as a Dataset; data without
+    confirmation points is returned as is) and the held-out rows as one DataFrame, or None
+    when there are none. Time histories (no point dimension) have no confirmation points.
+    """
+    if isinstance(data, (str, os.PathLike)):
+        data = load(data)
+    held: list[pd.DataFrame] = []
+    fit = data
+    if not (isinstance(data, xr.Dataset) and "point" not in data.dims):
+        mask = confirmation_mask(data)
+        if mask.any():
+            if isinstance(data, xr.Dataset):
+                fit = data.isel(point=np.flatnonzero(~mask))
+                held.append(to_frame(data).loc[mask])
+            else:
+                frame = to_frame(data)
+                fit = frame.loc[~mask].reset_index(drop=True)
+                held.append(frame.loc[mask])
+    if confirm is not None:
+        table = to_frame(load(confirm, what="confirmation table"))
+        if table.empty:
+            raise BadInput("confirmation table: it has no rows")
+        held.append(table.assign(**{CONFIRMATION: 1}))
+    if not held:
+        return fit, None
+    return fit, pd.concat(held, ignore_index=True)
 
 
 def design_factors(data: Any, variables: Sequence[str] = ()) -> list[str]:

@@ -50,6 +50,13 @@ Sections
     terms, a named model or a term list) or ``mof`` (MOF term selection up to ``max_order``
     from sufficient statistics accumulated point by point).
 
+``[confirmation]``
+    Confirmation points held out of every fit: ``points`` (a count) or ``fraction`` (of the
+    design's runs, rounded, at least 1), ``seed`` (default 1). They are the first points of
+    a scrambled Sobol sequence inside the design's region (its constraints honoured; the
+    box of the matrix for a CSV matrix), randomised into the run order, journalled with
+    origin ``confirmation`` and marked 1 in the dataset's ``confirmation`` column.
+
 ``[stop]``
     ``pse_target`` (table response -> PSE: stop when every listed response meets it),
     ``min_points`` (never stop before), ``augment`` (points to add per round when the design
@@ -81,6 +88,7 @@ _SECTIONS = {
     "reduction",
     "live",
     "stop",
+    "confirmation",
 }
 
 
@@ -132,6 +140,24 @@ class StopRules:
 
 
 @dataclass(frozen=True)
+class ConfirmationPlan:
+    """``[confirmation]``: how many points to hold out (``points``, or ``fraction`` of the
+    design's runs) and the seed of their Sobol sequence."""
+
+    points: int = 0
+    fraction: float = 0.0
+    seed: int = 1
+
+    def count(self, n_design: int) -> int:
+        """Confirmation points for a design of ``n_design`` runs (0: none)."""
+        if self.points:
+            return self.points
+        if self.fraction:
+            return max(1, int(round(self.fraction * n_design)))
+        return 0
+
+
+@dataclass(frozen=True)
 class CampaignConfig:
     """A validated campaign file. ``text`` is the file as read (copied into the folder)."""
 
@@ -148,6 +174,7 @@ class CampaignConfig:
     reduction: dict[str, Any]
     live: LiveSettings
     stop: StopRules
+    confirmation: ConfirmationPlan = field(default_factory=ConfirmationPlan)
 
     @property
     def sha256(self) -> str:
@@ -339,6 +366,21 @@ def campaign_from_dict(raw: Mapping[str, Any], source: Path, text: str = "") -> 
             f"{where}: stop.augment: augmentation needs the design spec (factor ranges), "
             "not a bare matrix"
         )
+    c = _table(raw, "confirmation", where)
+    w = f"{where}: confirmation"
+    _known(c, {"points", "fraction", "seed"}, where, "confirmation")
+    if "points" in c and "fraction" in c:
+        raise BadInput(f"{w}: give points or fraction, not both")
+    fraction = 0.0
+    if "fraction" in c:
+        fraction = _num(c["fraction"], f"{w}.fraction", positive=True)
+        if fraction >= 1.0:
+            raise BadInput(f"{w}.fraction: {fraction!r}: expected a fraction below 1")
+    confirmation = ConfirmationPlan(
+        points=_int(c.get("points", 0), f"{w}.points", minimum=0),
+        fraction=fraction,
+        seed=_int(c.get("seed", 1), f"{w}.seed", minimum=0),
+    )
     return CampaignConfig(
         source=source,
         text=text,
@@ -353,6 +395,7 @@ def campaign_from_dict(raw: Mapping[str, Any], source: Path, text: str = "") -> 
         reduction=reduction,
         live=live,
         stop=stop,
+        confirmation=confirmation,
     )
 
 

@@ -16,7 +16,9 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from .. import data as tsdata
 from ..errors import BadInput
+from ..model.confirmation import confirmation_statistics
 from ..terms import Term, design_matrix, model_terms
 
 
@@ -95,8 +97,11 @@ class LiveModel:
             }
 
     def add(self, row: Mapping[str, Any]) -> None:
-        """Take in one reduced data point (a row of the campaign dataset)."""
+        """Take in one reduced data point (a row of the campaign dataset); a confirmation
+        point is kept for the confirmation statistics and never enters a fit."""
         self.rows.append(dict(row))
+        if int(row.get(tsdata.CONFIRMATION) or 0) == 1:
+            return
         for r, acc in self.stats.items():
             if r in row and row[r] is not None and np.isfinite(row[r]):
                 acc.update({k: [v] for k, v in row.items() if isinstance(v, (int, float))})
@@ -104,15 +109,20 @@ class LiveModel:
     def report(self) -> dict[str, Any]:
         """Fit every response on the points so far; where the prediction variance peaks.
 
-        ``{"n_points", "method", "models": {response: {pse, rms_fit, noise_sigma, r2,
-        n_points, terms}}, "max_variance": {"response", "where": {factor: value}, "v",
-        "v_mean", "std"}}``; a response that cannot be fitted yet carries ``{"error": ...}``.
+        ``{"n_points", "n_confirmation", "method", "models": {response: {pse, rms_fit,
+        noise_sigma, r2, n_points, terms, confirmation}}, "max_variance": {"response",
+        "where": {factor: value}, "v", "v_mean", "std"}}``; ``confirmation`` is null or
+        ``{n, rms, expected_rms, coverage_95, p_value, p_coverage, fails_between_points}`` on
+        the confirmation points taken so far; a response that cannot be fitted yet carries
+        ``{"error": ...}``.
         ``v = x' (X'X)^-1 x`` of the response's model over the candidate points (the design
         region); ``std = sigma sqrt(v)`` at its maximum.
         """
         frame = pd.DataFrame(self.rows)
+        fit_frame, held_out = tsdata.split_confirmation(frame)
         out: dict[str, Any] = {
             "n_points": len(self.rows),
+            "n_confirmation": 0 if held_out is None else len(held_out),
             "method": self.method,
             "models": {},
             "max_variance": None,
@@ -120,7 +130,12 @@ class LiveModel:
         models = {}
         for r in self.responses:
             try:
-                m = self._fit(frame, r)
+                m = self._fit(fit_frame, r)
+                conf = None
+                if held_out is not None and r in held_out.columns:
+                    c = confirmation_statistics(m, held_out)
+                    keys = ("n", "rms", "expected_rms", "coverage_95", "p_value", "p_coverage")
+                    conf = {k: c[k] for k in (*keys, "fails_between_points")}
             except BadInput as exc:
                 out["models"][r] = {"error": str(exc)}
                 continue
@@ -132,9 +147,10 @@ class LiveModel:
                 "r2": float(m.r2),
                 "n_points": int(m.n_points),
                 "terms": [str(t) for t in m.terms],
+                "confirmation": conf,
             }
         for r, m in models.items():  # the first response with a model
-            v = self._scaled_variance(m, frame)
+            v = self._scaled_variance(m, fit_frame)
             if v is None:
                 continue
             i = int(np.argmax(v))

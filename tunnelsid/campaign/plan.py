@@ -16,13 +16,25 @@ from ..errors import BadInput
 from .config import CampaignConfig
 
 #: Matrix columns that label a run rather than set the tunnel.
-MATRIX_LABELS = ("run_order", "block", "replicate", "point", "check_standard", "run")
+MATRIX_LABELS = (
+    "run_order",
+    "block",
+    "replicate",
+    "point",
+    "check_standard",
+    "run",
+    "confirmation",
+)
+#: Journal origin of a confirmation point (held out of every fit).
+CONFIRMATION = "confirmation"
 
 
 def design_matrix(config: CampaignConfig) -> tuple[pd.DataFrame, list[str], Any]:
     """The test matrix in run order, its factor names, and the Design (None for a CSV).
 
-    Guarantees columns run_order, block, replicate, point and check_standard.
+    Guarantees columns run_order, block, replicate, point, check_standard and confirmation
+    (1 for a point held out of every fit: a CSV matrix may mark its own; the campaign's
+    ``[confirmation]`` adds more, see :func:`with_confirmation`).
     """
     d = config.design
     design_obj = None
@@ -56,6 +68,7 @@ def design_matrix(config: CampaignConfig) -> tuple[pd.DataFrame, list[str], Any]
         "block": np.ones(n, dtype=int),
         "replicate": np.zeros(n, dtype=int),
         "check_standard": np.zeros(n, dtype=int),
+        "confirmation": np.zeros(n, dtype=int),
     }
     for k, v in defaults.items():
         if k not in matrix.columns:
@@ -63,13 +76,71 @@ def design_matrix(config: CampaignConfig) -> tuple[pd.DataFrame, list[str], Any]
     if "point" not in matrix.columns:
         keys = matrix[factors].round(9).astype(str).agg("|".join, axis=1)
         matrix["point"] = pd.factorize(keys)[0]
-    for k in ("run_order", "block", "replicate", "point", "check_standard"):
+    for k in ("run_order", "block", "replicate", "point", "check_standard", "confirmation"):
         col = pd.to_numeric(matrix[k], errors="coerce")
         if col.isna().any():
             raise BadInput(f"{where}: column {k!r} must hold integers")
         matrix[k] = col.astype(int)
+    if not matrix["confirmation"].isin([0, 1]).all():
+        raise BadInput(f"{where}: column 'confirmation' must hold 0 or 1")
     matrix = matrix.sort_values("run_order", kind="stable").reset_index(drop=True)
     return matrix, factors, design_obj
+
+
+def with_confirmation(
+    matrix: pd.DataFrame, factors: Sequence[str], design_obj: Any, n: int, seed: int
+) -> pd.DataFrame:
+    """The matrix with ``n`` confirmation points spread over the region and randomised into
+    its run order (``tunnelsid.design.confirmation_points``, seeded: the same campaign file
+    always plans the same set).
+
+    The region is the Design's factor space (constraints honoured), else the box of the
+    matrix. Each point is inserted at a random place in the run order (uniform over the
+    sequence, from the same seed) and takes the block of the run it follows; it gets a new
+    point id, replicate 0 and ``confirmation`` 1. Run orders are renumbered 1..N.
+    """
+    if n <= 0:
+        return matrix
+    from ..design import confirmation_points
+    from ..design.space import space_from_spec
+
+    space = getattr(design_obj, "factors", None)
+    fixed: dict[str, float] = {}
+    if space is None or list(getattr(space, "names", [])) != list(factors):
+        spans = {f: (float(matrix[f].min()), float(matrix[f].max())) for f in factors}
+        fixed = {f: lo for f, (lo, hi) in spans.items() if not hi > lo}
+        varied = {f: {"range": [lo, hi]} for f, (lo, hi) in spans.items() if f not in fixed}
+        space = space_from_spec(varied) if varied else None
+    if space is None:
+        raise BadInput("confirmation: every factor of the matrix is constant; no region to test")
+    X = space.decode(confirmation_points(space, n, seed))
+    conf = pd.DataFrame(X, columns=list(space.names))
+    for f, v in fixed.items():
+        conf[f] = v
+    conf = conf[list(factors)].round(10)
+    rng = np.random.default_rng([int(seed), 20260101])
+    total = len(matrix) + n
+    slots = np.sort(rng.choice(total, size=n, replace=False))  # positions in the new order
+    rows: list[dict[str, Any]] = []
+    design_rows = iter(matrix.to_dict("records"))
+    next_point = int(matrix["point"].max()) + 1 if len(matrix) else 0
+    conf_rows = iter(conf.to_dict("records"))
+    slot_set = set(int(k) for k in slots)
+    block = int(matrix["block"].iloc[0]) if len(matrix) else 1
+    for k in range(total):
+        if k in slot_set:
+            row = {**next(conf_rows), "block": block, "replicate": 0, "check_standard": 0}
+            row.update(point=next_point, confirmation=1)
+            next_point += 1
+        else:
+            row = next(design_rows)
+            block = int(row["block"])
+        rows.append(row)
+    out = pd.DataFrame(rows, columns=list(matrix.columns))
+    out["run_order"] = np.arange(1, total + 1)
+    for k in ("block", "replicate", "point", "check_standard", "confirmation"):
+        out[k] = out[k].astype(int)
+    return out
 
 
 def wind_off_steps(config: CampaignConfig, tare_group: int | None, origin: str) -> list[dict]:
@@ -135,6 +206,7 @@ def plan_steps(
             if tare_due or zero_due:
                 steps += wind_off_steps(config, group if tare_due else None, origin)
                 group += int(tare_due)
-        steps.append(data_step(row, factors, config.conditions, origin))
+        role = CONFIRMATION if int(row.get("confirmation", 0)) == 1 else origin
+        steps.append(data_step(row, factors, config.conditions, role))
     steps += wind_off_steps(config, None, origin)
     return steps

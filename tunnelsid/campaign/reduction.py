@@ -32,6 +32,7 @@ from ..reduce import (
 )
 from ..reduce.chain import reduction_attrs
 from .journal import Step
+from .plan import CONFIRMATION
 
 #: Per-step labels copied into every reduced row.
 STEP_LABELS = ("point", "run_order", "block", "replicate", "check_standard", "sweep")
@@ -228,6 +229,8 @@ def run_step_reduction(ctx: ReductionContext, step: Step, raw: xr.Dataset) -> di
     """Reduce a step and let the context observe it (zero and tare rows feed later steps)."""
     row = ctx.reduce(step, raw)
     ctx.observe(step, row)
+    if step.kind == "data":  # the point's role: held out of every fit, or fitted
+        row[tsdata.CONFIRMATION] = int(step.origin == CONFIRMATION)
     return row
 
 
@@ -281,6 +284,12 @@ def points_dataset(
                 ds[n].attrs["units"] = units[base]
     for name, var in ds.variables.items():
         var.attrs["role"] = _role(ds, str(name), factors)
+    if tsdata.CONFIRMATION in ds:
+        ds[tsdata.CONFIRMATION].attrs.update(
+            long_name="confirmation point: 1 = held out of every fit, 0 = fitted",
+            flag_values=np.array([0, 1], dtype=np.int8),
+            flag_meanings="fitted confirmation",
+        )
     ds.attrs.update({k: v for k, v in attrs.items() if v is not None})
     ds.attrs.setdefault("software", f"tunnelsid {__version__}")
     ds.attrs["factors"] = ",".join(factors)

@@ -38,7 +38,7 @@ from ..reduce import BRIDGES
 from .config import CampaignConfig, load_campaign
 from .journal import Journal, Step
 from .live import LiveModel, candidate_points, live_terms, targets_met
-from .plan import design_matrix, plan_steps
+from .plan import design_matrix, plan_steps, with_confirmation
 from .reduction import (
     ReductionContext,
     points_dataset,
@@ -189,6 +189,9 @@ class _Runner:
         """Plan the campaign, check it against the envelope, then create the folder."""
         cfg = self.cfg
         matrix, factors, design_obj = design_matrix(cfg)
+        n_design = int((matrix["confirmation"] == 0).sum())
+        n_conf = cfg.confirmation.count(n_design)
+        matrix = with_confirmation(matrix, factors, design_obj, n_conf, cfg.confirmation.seed)
         steps = plan_steps(cfg, matrix, factors)
         self._check_envelope_dicts(steps)  # a bad matrix is refused before anything exists
         self.rig = self._open_rig()  # and a rig that cannot be reached leaves no folder
@@ -218,7 +221,14 @@ class _Runner:
                 "ranges": ranges,
                 "candidates": candidates[factors].to_numpy().tolist(),
                 "terms": [str(t) for t in live_terms(cfg.live.model, factors, design_obj)],
-                "n_design": int(len(matrix)),
+                "n_design": n_design,
+                "confirmation": {
+                    "n": int(matrix["confirmation"].sum()),
+                    "seed": cfg.confirmation.seed,
+                    "points": [int(p) for p in matrix.loc[matrix.confirmation == 1, "point"]],
+                    "rule": "scrambled Sobol points inside the design region, randomised"
+                    " into the run order; held out of every fit",
+                },
                 "design_figures": _plain(getattr(design_obj, "figures", None) or {}),
                 "augment_rounds": 0,
                 "tare_groups": _groups(steps),
@@ -544,7 +554,7 @@ class _Runner:
             return 0
         from ..design import augment
 
-        done = pd.DataFrame(rows)
+        done, _ = tsdata.split_confirmation(pd.DataFrame(rows))  # held-out points inform no design
         cols = self.factors + [f"{f}_set" for f in self.factors if f"{f}_set" in done] + ["point"]
         existing = done[[c for c in cols if c in done]]
         new = augment(existing, self.cfg.design["spec"], stop.augment, stop.criterion)
@@ -784,6 +794,12 @@ def _postfix(report: dict[str, Any]) -> str:
     for r, m in report.get("models", {}).items():
         if "pse" in m:
             parts.append(f"{r} PSE {m['pse']:.2g}")
+        c = m.get("confirmation")
+        if c and c.get("n"):
+            parts.append(
+                f"{r} confirmation rms {c['rms']:.2g} ({100 * c['coverage_95']:.0f} % of"
+                f" {c['n']} in the 95 % intervals)"
+            )
     mv = report.get("max_variance")
     if mv:
         where = ",".join(f"{k}={v:.3g}" for k, v in mv["where"].items())

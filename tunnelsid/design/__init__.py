@@ -18,8 +18,18 @@ from ..errors import BadInput
 from .coded import CodedModel, compile_terms
 from .core import KINDS, Design, build, load_spec
 from .space import FactorSpace, space_from_spec
+from .spacefill import confirmation_points
 
-__all__ = ["KINDS", "Design", "FactorSpace", "assess", "augment", "design", "load_spec"]
+__all__ = [
+    "KINDS",
+    "Design",
+    "FactorSpace",
+    "assess",
+    "augment",
+    "confirmation_points",
+    "design",
+    "load_spec",
+]
 
 
 def design(spec: Any, **overrides: Any) -> Design:

@@ -78,3 +78,12 @@ def low_discrepancy(space: FactorSpace, n: int, kind: str, rng: np.random.Genera
         frac = max(len(U) / m, 1e-3)
         m = int(np.ceil(1.2 * n / frac))
     raise BadInput(f"design.kind = {kind!r}: the constrained region holds too few points")
+
+
+def confirmation_points(space: FactorSpace, n: int, seed: int = 1) -> np.ndarray:
+    """``n`` confirmation points spread over the region (coded units): the first ``n``
+    points of a scrambled Sobol sequence inside the constraints, discrete factors at their
+    levels, continuous ones anywhere in their range (between a design's levels)."""
+    if n < 1:
+        raise BadInput(f"confirmation points: n = {n!r}: expected at least 1")
+    return low_discrepancy(space, int(n), "sobol", np.random.default_rng(seed))

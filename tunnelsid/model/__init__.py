@@ -58,15 +58,32 @@ def fit(
     factors: Sequence[str] | None = None,
     max_order: int | None = None,
     terms: Sequence[str | Term] | str | None = None,
+    *,
+    confirm: Any = None,
     **options: Any,
 ) -> Model:
-    """Fit a model of ``response``: MOF selection over ``factors`` or least squares on ``terms``."""
+    """Fit a model of ``response``: MOF selection over ``factors`` or least squares on ``terms``.
+
+    Confirmation points of ``data`` (its ``confirmation`` column) and every row of
+    ``confirm`` (a user's own confirmation table: DataFrame, Dataset or path) are held out
+    of the fit; ``model.confirmation`` states how the model predicts them
+    (:mod:`tunnelsid.model.confirmation`).
+    """
     if terms is not None:
         if factors is not None:
             raise BadInput("fit: give either factors (MOF selection) or terms, not both")
-        return fit_terms(data, response, terms, **options)
-    if not factors:
-        raise BadInput("fit: give the factors to select terms from, or explicit terms")
-    if isinstance(factors, str):
-        factors = [f.strip() for f in factors.split(",") if f.strip()]
-    return fit_mof(data, response, list(factors), max_order=max_order or 3, **options)
+        model = fit_terms(data, response, terms, **options)
+    else:
+        if not factors:
+            raise BadInput("fit: give the factors to select terms from, or explicit terms")
+        if isinstance(factors, str):
+            factors = [f.strip() for f in factors.split(",") if f.strip()]
+        model = fit_mof(data, response, list(factors), max_order=max_order or 3, **options)
+    if confirm is not None:
+        from .. import data as tsdata
+        from .confirmation import attach_confirmation
+
+        _, held_out = tsdata.split_confirmation(data, confirm)
+        source = "table" if model.confirmation is None else "campaign+table"
+        attach_confirmation(model, held_out, source=source)
+    return model

@@ -48,6 +48,8 @@ class Model:
     ranges: dict[str, list[float]] = field(default_factory=dict)
     info: dict[str, Any] = field(default_factory=dict)
     history: list[dict[str, Any]] = field(default_factory=list)
+    #: statistics on held-out confirmation points (tunnelsid.model.confirmation), or None
+    confirmation: dict[str, Any] | None = None
 
     # -- evaluation -------------------------------------------------------------------
     @property
@@ -164,6 +166,7 @@ class Model:
             "ranges": {k: [float(a), float(b)] for k, (a, b) in self.ranges.items()},
             "info": _jsonable(self.info),
             "history": _jsonable(self.history),
+            "confirmation": _jsonable(self.confirmation),
         }
 
     @classmethod
@@ -201,6 +204,7 @@ class Model:
             ranges={k: list(v) for k, v in (obj.get("ranges") or {}).items()},
             info=dict(obj.get("info") or {}),
             history=list(obj.get("history") or []),
+            confirmation=obj.get("confirmation"),
         )
 
     def save(self, path: str | os.PathLike) -> Path:
@@ -231,6 +235,8 @@ class Model:
         if self.lack_of_fit:
             lof = self.lack_of_fit
             lines.append(f"  lack of fit: F = {lof['F']:.3g}, p = {lof['p']:.3g}")
+        if self.confirmation:
+            lines.append("  " + confirmation_line(self.confirmation))
         rc = info.get("residual_correlation")
         if rc:
             lines.append(
@@ -269,6 +275,22 @@ class Model:
 
     def __str__(self) -> str:
         return self.summary()
+
+
+def confirmation_line(c: dict[str, Any]) -> str:
+    """One line stating a model's confirmation statistics (``Model.confirmation``)."""
+    if not c.get("n"):
+        return "confirmation: no usable confirmation points"
+    text = (
+        f"confirmation ({c['n']} held-out points): rms {c['rms']:.4g} (the intervals claim"
+        f" {c['expected_rms']:.4g}), {100 * c['coverage_95']:.0f} % inside the 95 %"
+        " prediction intervals"
+    )
+    if c.get("p_value") is not None:
+        text += f"; joint test p = {c['p_value']:.2g}, coverage test p = {c['p_coverage']:.2g}"
+    if c.get("fails_between_points"):
+        text += ": the model FAILS between the tested points"
+    return text
 
 
 def _jsonable(obj: Any) -> Any:
@@ -393,15 +415,18 @@ def fit_terms(
 
     theta = R^-1 Q'y from the QR of X; covariance s^2 (X'X)^-1 (Eq. 23). ``model.info`` holds
     the coloured-residual standard errors (Eq. 25), collinearity diagnostics, outliers and
-    leverage summary (see :mod:`tunnelsid.model.stats`).
+    leverage summary (see :mod:`tunnelsid.model.stats`). Confirmation points in ``data``
+    (``tunnelsid.data.split_confirmation``) are not fitted: ``model.confirmation`` holds how
+    the model predicts them.
     """
+    data, held_out = tsdata.split_confirmation(_table(data))
     frame, mask, terms, X, y = prepare(data, response, terms, exclude_nonfinite=exclude_nonfinite)
     Q, R = _qr_checked(X, terms)
     theta = np.linalg.solve(R, Q.T @ y)
     p = X.shape[1]
     Rinv = np.linalg.solve(R, np.eye(p))
     xtx_inv = Rinv @ Rinv.T
-    return assemble(
+    model = assemble(
         frame,
         mask,
         response,
@@ -416,6 +441,9 @@ def fit_terms(
         R=R,
         replicate_factors=replicate_factors,
     )
+    from .confirmation import attach_confirmation
+
+    return attach_confirmation(model, held_out)
 
 
 def assemble(

@@ -18,9 +18,10 @@ from typing import Any
 
 import numpy as np
 
+from .. import data as tsdata
 from ..errors import BadInput
 from ..terms import Term, parse_term
-from .linear import Model, assemble, prepare
+from .linear import Model, _table, assemble, prepare
 
 
 def prior_system(
@@ -65,6 +66,7 @@ def fit_mixed(
     ``A`` (q, p), ``d`` (q,), ``prior_cov`` (q, q). ``model.info['mixed']`` records the prior
     and each coefficient's variance relative to the data-only fit.
     """
+    data, held_out = tsdata.split_confirmation(_table(data))
     frame, mask, terms, X, y = prepare(data, response, terms, exclude_nonfinite=exclude_nonfinite)
     n, p = X.shape
     if priors:
@@ -120,4 +122,6 @@ def fit_mixed(
         # Var(mixed) / Var(data alone): 1 = the prior adds nothing, 0 = the prior decides
         "variance_ratio": [float(v) for v in np.diag(cov) / var_ols],
     }
-    return model
+    from .confirmation import attach_confirmation
+
+    return attach_confirmation(model, held_out)

@@ -69,7 +69,7 @@ def fit_mof(
     covariates) to the polynomial ones. ``model.info['selection']`` records the bound used,
     the orthogonal functions chosen, the PSE path and the physical terms pruned.
     """
-    table = _table(data)
+    table, held_out = tsdata.split_confirmation(_table(data))
     frame = tsdata.to_frame(table)
     if isinstance(factors, str):
         factors = [f.strip() for f in factors.split(",")]
@@ -155,4 +155,6 @@ def fit_mof(
         "per_factor": dict(per_factor or {}),
     }
     model.info["selection"] = sel.info()
-    return model
+    from .confirmation import attach_confirmation
+
+    return attach_confirmation(model, held_out)

@@ -117,7 +117,7 @@ def fit_stepwise(
     for t in forced_terms:
         if t not in cand:
             cand.insert(0, t)
-    table = _table(data)
+    table, held_out = tsdata.split_confirmation(_table(data))
     variables = list(dict.fromkeys(v for t in cand for v in t.variables))
     mask = finite_rows(table, [response, *variables], exclude_nonfinite=exclude_nonfinite)
     frame = tsdata.to_frame(table).loc[mask].reset_index(drop=True)
@@ -148,4 +148,6 @@ def fit_stepwise(
             for s in steps
         ],
     }
-    return model
+    from .confirmation import attach_confirmation
+
+    return attach_confirmation(model, held_out)
