@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from .errors import BadInput
+from .terms import Term, design_matrix, parse_terms
 
 COMPONENTS = ("NF", "AF", "SF", "RM", "PM", "YM")
 BRIDGES = tuple(f"bridge_{c}" for c in COMPONENTS)
@@ -38,13 +39,25 @@ def h_terms(F: np.ndarray) -> np.ndarray:
     return F[..., _IU[0]] * F[..., _IU[1]]
 
 
+def _load_columns(F: np.ndarray) -> dict[str, np.ndarray]:
+    F2 = np.atleast_2d(F)
+    return {c: F2[:, i] for i, c in enumerate(COMPONENTS)}
+
+
 @dataclass(frozen=True)
 class Calibration:
-    """A six-component balance calibration: ``R = C1 F + C2 h(F)`` (mV/V)."""
+    """A six-component balance calibration: ``R = C1 F + C2 h(F) + C3 x(F)`` (mV/V).
+
+    ``x(F)`` are optional higher-order terms (``extra_terms``, in the term syntax over the
+    component names, e.g. ``NF^3``, ``NF^2*PM``) with their coefficients ``C3`` (6 x k); a
+    rig file's ``[balance]`` without them is the classic ``C1``/``C2`` form.
+    """
 
     C1: np.ndarray
     C2: np.ndarray
     capacity: np.ndarray
+    extra_terms: tuple[Term, ...] = ()
+    C3: np.ndarray | None = None
 
     @classmethod
     def from_mapping(cls, table: Mapping[str, Any], what: str = "balance") -> Calibration:
@@ -74,25 +87,59 @@ class Calibration:
             raise BadInput(f"{what}.capacity: every component must be > 0")
         if np.linalg.cond(C1) > 1e12:
             raise BadInput(f"{what}.C1: singular (the six bridges do not resolve six loads)")
-        return cls(C1=C1, C2=C2, capacity=cap)
+        extra: tuple[Term, ...] = ()
+        C3 = None
+        if "extra_terms" in table:
+            raw = table["extra_terms"]
+            if not isinstance(raw, list) or not all(isinstance(t, str) for t in raw):
+                raise BadInput(f"{what}.extra_terms: expected a list of term strings")
+            extra = tuple(parse_terms(raw))
+            unknown = sorted({v for t in extra for v in t.variables} - set(COMPONENTS))
+            if unknown:
+                raise BadInput(f"{what}.extra_terms: {unknown[0]!r} is not a balance component")
+            bad = [str(t) for t in extra if t.degree < 3]
+            if bad:
+                raise BadInput(
+                    f"{what}.extra_terms: {bad[0]!r} is of order < 3 (it belongs in C1 or C2)"
+                )
+            C3 = arr("C3", (6, len(extra)))
+        return cls(C1=C1, C2=C2, capacity=cap, extra_terms=extra, C3=C3)
+
+    def nonlinear(self, F: np.ndarray) -> np.ndarray:
+        """The bridge outputs of the nonlinear terms alone, ``C2 h(F) + C3 x(F)`` (mV/V)."""
+        F = np.asarray(F, dtype=float)
+        out = h_terms(F) @ self.C2.T
+        if self.extra_terms:
+            X = design_matrix(list(self.extra_terms), _load_columns(F.reshape(-1, 6)))
+            out = out + (X @ self.C3.T).reshape(out.shape)
+        return out
 
     def bridges(self, F: np.ndarray) -> np.ndarray:
         """Bridge outputs (mV/V) of loads ``F (..., 6)``: the forward calibration."""
         F = np.asarray(F, dtype=float)
-        return F @ self.C1.T + h_terms(F) @ self.C2.T
+        return F @ self.C1.T + self.nonlinear(F)
+
+    @property
+    def is_linear(self) -> bool:
+        return not np.any(self.C2) and not (self.extra_terms and np.any(self.C3))
 
     def to_dict(self) -> dict[str, Any]:
-        return {
+        out: dict[str, Any] = {
             "C1": self.C1.tolist(),
             "C2": self.C2.tolist(),
             "capacity": self.capacity.tolist(),
         }
+        if self.extra_terms:
+            out["extra_terms"] = [str(t) for t in self.extra_terms]
+            out["C3"] = np.asarray(self.C3).tolist()
+        return out
 
 
 def invert_bridges(
     dR: np.ndarray, cal: Calibration, *, rel_tol: float = 1e-5, max_iter: int = 50
 ) -> tuple[np.ndarray, np.ndarray, int]:
-    """Loads from bridge outputs (zeros removed) by ``F(k+1) = C1^-1 [dR - C2 h(F(k))]``.
+    """Loads from bridge outputs (zeros removed) by ``F(k+1) = C1^-1 [dR - N(F(k))]``, with
+    ``N(F) = C2 h(F) + C3 x(F)`` the nonlinear terms (:meth:`Calibration.nonlinear`).
 
     Each row iterates until every component changes by less than ``rel_tol`` of its
     capacity. Returns ``(F, converged, iterations)``: ``converged`` is a boolean per row
@@ -103,13 +150,13 @@ def invert_bridges(
     C1inv_T = np.linalg.inv(cal.C1).T
     F = dR @ C1inv_T
     finite = np.all(np.isfinite(dR), axis=-1)
-    if not np.any(cal.C2):
+    if cal.is_linear:
         return F, np.ones(finite.shape, dtype=bool), 1
     tol = rel_tol * cal.capacity
     done = ~finite
     with np.errstate(over="ignore", invalid="ignore"):
         for k in range(2, max_iter + 1):
-            F_new = (dR - h_terms(F) @ cal.C2.T) @ C1inv_T
+            F_new = (dR - cal.nonlinear(F)) @ C1inv_T
             settled = np.all(np.abs(F_new - F) < tol, axis=-1)
             F = np.where(done[..., None], F, F_new)
             done = done | settled

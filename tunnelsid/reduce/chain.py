@@ -77,7 +77,7 @@ class ReductionConfig:
                 "on": True,
                 "what": "F(k+1) = C1^-1 [dR - C2 h(F(k))]",
                 "rel_tol": self.rel_tol,
-                "nonlinear": bool(np.any(self.calibration.C2)),
+                "nonlinear": not self.calibration.is_linear,
             },
             {"step": "tares", "on": self.tares != "off", "mode": self.tares},
             {

@@ -42,7 +42,10 @@ transport keys, ``[sim]`` keys, ``truth``, ``faults``, ``effects`` or ``unsteady
     N*m), ``C2`` (6x21 on h(F) = [F_i F_j for i <= j], row-major), bridge output
     ``R = zero + C1 F + C2 h(F)`` (mV/V). ``zero`` (6, mV/V, wind-off zeros at ``T_ref``),
     ``zero_drift`` (6, mV/V per K of T_balance - T_ref), ``T_ref`` (K), ``noise`` (6, mV/V rms
-    per raw sample).
+    per raw sample). Optional, as ``tunnelsid calibrate`` writes them: ``extra_terms`` (terms
+    of order 3 in NF..YM) with ``C3`` (6 x k), ``uncertainty`` (6; N, N*m: 1-sigma load
+    uncertainty of the calibration, carried into the coefficients' error budget) and a
+    ``provenance`` table.
 
 ``[weight]``
     The metric part: ``W`` (N) and ``cg`` (3, m, relative to the balance moment centre, body
@@ -122,10 +125,24 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from ..balance import COMPONENTS
+from ..balance import COMPONENTS, Calibration
 from ..errors import BadInput
 from ..validate import number as _num
 
+#: keys of a rig file's [balance] table; the calibration stage writes the same table
+BALANCE_KEYS = (
+    "capacity",
+    "C1",
+    "C2",
+    "extra_terms",
+    "C3",
+    "zero",
+    "zero_drift",
+    "T_ref",
+    "noise",
+    "uncertainty",
+    "provenance",
+)
 AXES = ("alpha", "beta", "de", "da", "dr")
 TRANSPORTS = ("simulated", "modbus-tcp", "modbus-rtu", "serial-line")
 COEFFICIENTS = ("CX", "CY", "CZ", "Cl", "Cm", "Cn")
@@ -622,7 +639,7 @@ def rig_config_from_dict(raw: Mapping[str, Any], source: str = "<rig>") -> RigCo
     # balance
     bal = {**_default_balance(), **_table(raw, "balance", source)}
     w = f"{source}: balance"
-    _known(bal, {"capacity", "C1", "C2", "zero", "zero_drift", "T_ref", "noise", "components"}, w)
+    _known(bal, {*BALANCE_KEYS, "components"}, w)
     if "components" in bal and list(bal["components"]) != list(COMPONENTS):
         raise BadInput(f"{w}.components: must be {list(COMPONENTS)} in this order")
     balance = {
@@ -645,6 +662,19 @@ def rig_config_from_dict(raw: Mapping[str, Any], source: str = "<rig>") -> RigCo
         raise BadInput(f"{w}.C1: singular (the loads cannot be recovered)")
     if any(n < 0 for n in balance["noise"]):
         raise BadInput(f"{w}.noise: must be >= 0")
+    if "extra_terms" in bal:
+        balance["extra_terms"] = bal["extra_terms"]
+        balance["C3"] = bal.get("C3")
+        Calibration.from_mapping(balance, w)  # the one rule for a calibration's terms
+        balance["C3"] = np.asarray(balance["C3"], dtype=float).tolist()
+    if "uncertainty" in bal:
+        balance["uncertainty"] = _vec(bal["uncertainty"], 6, f"{w}.uncertainty")
+        if any(u < 0 for u in balance["uncertainty"]):
+            raise BadInput(f"{w}.uncertainty: must be >= 0")
+    if "provenance" in bal:
+        if not isinstance(bal["provenance"], Mapping):
+            raise BadInput(f"{w}.provenance: expected a table")
+        balance["provenance"] = dict(bal["provenance"])
 
     wt = _table(raw, "weight", source)
     w = f"{source}: weight"

@@ -222,6 +222,9 @@ class SimTunnel:
         self.calibration = Calibration.from_mapping(b, "balance")
         self.capacity = self.calibration.capacity
         self.bridge_noise = np.asarray(b["noise"], dtype=float)
+        #: calibration mode: loads (NF..YM, N and N*m) applied to the balance on its
+        #: calibration stand, replacing air loads and weight; None in the tunnel
+        self.stand_loads: np.ndarray | None = None
         # effects
         self.term_effects = [
             (e["coefficient"], _Poly(e)) for e in cfg.effects if e["kind"] == "terms"
@@ -634,6 +637,8 @@ class SimTunnel:
         loads = body_to_balance(F, M) + weight_loads(
             cfg.weight["W"], np.asarray(cfg.weight["cg"]), pos["alpha"]
         )
+        if self.stand_loads is not None:
+            loads = np.broadcast_to(self.stand_loads, (n, 6)).copy()
         ov = self.faults.get("balance_overload")
         if ov:
             j = COMPONENTS.index(ov["component"])
