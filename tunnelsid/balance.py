@@ -58,6 +58,8 @@ class Calibration:
     capacity: np.ndarray
     extra_terms: tuple[Term, ...] = ()
     C3: np.ndarray | None = None
+    #: 1-sigma uncertainty of the loads this calibration gives (6; N, N*m), or None
+    uncertainty: np.ndarray | None = None
 
     @classmethod
     def from_mapping(cls, table: Mapping[str, Any], what: str = "balance") -> Calibration:
@@ -103,7 +105,10 @@ class Calibration:
                     f"{what}.extra_terms: {bad[0]!r} is of order < 3 (it belongs in C1 or C2)"
                 )
             C3 = arr("C3", (6, len(extra)))
-        return cls(C1=C1, C2=C2, capacity=cap, extra_terms=extra, C3=C3)
+        unc = arr("uncertainty", (6,)) if "uncertainty" in table else None
+        if unc is not None and np.any(unc < 0):
+            raise BadInput(f"{what}.uncertainty: every component must be >= 0")
+        return cls(C1=C1, C2=C2, capacity=cap, extra_terms=extra, C3=C3, uncertainty=unc)
 
     def nonlinear(self, F: np.ndarray) -> np.ndarray:
         """The bridge outputs of the nonlinear terms alone, ``C2 h(F) + C3 x(F)`` (mV/V)."""
@@ -132,6 +137,8 @@ class Calibration:
         if self.extra_terms:
             out["extra_terms"] = [str(t) for t in self.extra_terms]
             out["C3"] = np.asarray(self.C3).tolist()
+        if self.uncertainty is not None:
+            out["uncertainty"] = np.asarray(self.uncertainty).tolist()
         return out
 
 

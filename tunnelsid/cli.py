@@ -27,6 +27,7 @@ COMMAND_MODULES = (
     "tunnelsid.campaign.cli",
     "tunnelsid.workflows.fit_cli",
     "tunnelsid.workflows.diagnose_cli",
+    "tunnelsid.workflows.calibrate_cli",
     "tunnelsid.model.indicial_cli",
     "tunnelsid.database.cli",
     "tunnelsid.workflows.regeneration",

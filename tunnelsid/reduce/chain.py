@@ -228,11 +228,15 @@ def reduce_points(
         loads = steps.remove_tares(bridge_loads(raw, config, zeros), tare, alpha, beta)
         tare_info = tare.describe()
 
-    F, M = steps.balance_to_body(loads)
-    if config.moment_transfer:
-        M = steps.transfer_moments(F, M, np.asarray(config.mrc, dtype=float))
+    def body_loads(loads: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        F, M = steps.balance_to_body(loads)
+        if config.moment_transfer:
+            M = steps.transfer_moments(F, M, np.asarray(config.mrc, dtype=float))
+        return F, M
 
-    def coefficients(q_eff: np.ndarray, a: np.ndarray) -> dict[str, np.ndarray]:
+    F, M = body_loads(loads)
+
+    def coefficients(q_eff: np.ndarray, a: np.ndarray, F=F, M=M) -> dict[str, np.ndarray]:
         with np.errstate(divide="ignore", invalid="ignore"):
             qs = np.where(q_eff >= config.q_min, q_eff * config.S, np.nan)
             LDY = steps.wind_axes(F, a, beta)
@@ -270,6 +274,9 @@ def reduce_points(
     if config.blockage or config.lift_interference:
         coef = coefficients(q_c, alpha_c)
 
+    cal_std = _calibration_std(
+        config, loads, body_loads, coef, lambda F, M: coefficients(q_c, alpha_c, F, M)
+    )
     columns: dict[str, tuple[str, np.ndarray]] = {}
     per_sample: dict[str, np.ndarray] = {}
     for name, v in raw.variables.items():
@@ -294,6 +301,10 @@ def reduce_points(
             columns[name] = ("point", np.nanmean(arr, axis=1))
             if name != "time":
                 columns[f"{name}_std"] = ("point", np.nanstd(arr, axis=1, ddof=ddof))
+    for name, std in cal_std.items():
+        with np.errstate(invalid="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            columns[f"{name}_cal_std"] = ("point", np.nanmean(std, axis=1))
     out = xr.Dataset(columns)
     for name, var in out.variables.items():
         n = str(name)
@@ -340,3 +351,21 @@ def _json_default(obj: Any) -> Any:
     if isinstance(obj, np.ndarray):
         return obj.tolist()
     return str(obj)
+
+
+def _calibration_std(config, loads, body_loads, coef, coefficients) -> dict[str, np.ndarray]:
+    """Per-sample 1-sigma of each coefficient from the calibration's load uncertainty
+    ``u`` (6; N, N*m; components independent): ``sigma_C = sqrt(sum_j (dC/dF_j u_j)^2)``,
+    the coefficients being linear in the loads at fixed attitude and qbar (empty when the
+    calibration states no uncertainty)."""
+    u = config.calibration.uncertainty
+    if u is None:
+        return {}
+    var = {name: np.zeros_like(v) for name, v in coef.items()}
+    for j in range(6):
+        shifted = loads.copy()
+        shifted[..., j] += u[j]
+        moved = coefficients(*body_loads(shifted))
+        for name in var:
+            var[name] += (moved[name] - coef[name]) ** 2
+    return {name: np.sqrt(v) for name, v in var.items()}

@@ -1,0 +1,272 @@
+"""Balance calibration: the schedule, the stand run through the journal, the fit in both
+forms, the check loads, and the reduction with the fitted calibration.
+
+The simulated balance is the repository's rigs/sim.toml: its own C1/C2, zeros and bridge
+noise (4e-4 mV/V per raw sample), so every recovered number has a known truth.
+"""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+from conftest import SIM_RIG
+
+from tunnelsid.balance import BRIDGES, COMPONENTS, Calibration
+from tunnelsid.calibrate import build_schedule, calibrate, fit_calibration, schedule_from_dict
+from tunnelsid.cli import main
+from tunnelsid.errors import BadInput, SafetyAbort
+from tunnelsid.rig.config import load_rig_file
+from tunnelsid.rig.stand import SimStand
+
+#: a small classic schedule: 24 one-component, 60 two-component, 12 combined loadings
+SMALL = """
+[calibration]
+name = "test calibration"
+rig = "{rig}"
+[schedule]
+kind = "classic"
+max_pct = 80.0
+two_component = true
+levels = 2
+combined = 12
+repeats = 4
+zero_every = 12
+seed = 2
+[check]
+loads = 8
+tolerance_pct = 0.1
+[acquisition]
+duration = 0.25
+rate = 200.0
+hold = 0.2
+[fit]
+model = "quadratic"
+"""
+
+
+def write_schedule(
+    tmp_path: Path, text: str = SMALL, *, linear: bool = False, **replace: str
+) -> Path:
+    """The schedule file; ``linear``: one-component and combined loadings, linear model."""
+    body = text.format(rig=SIM_RIG)
+    if linear:
+        body = body.replace("two_component = true", "two_component = false")
+        body = body.replace('model = "quadratic"', 'model = "linear"')
+    for old, new in replace.items():
+        body = body.replace(old, new)
+    path = tmp_path / "schedule.toml"
+    path.write_text(body, encoding="utf-8")
+    return path
+
+
+@pytest.fixture(scope="module")
+def calibrated(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("cal")
+    result = calibrate(write_schedule(tmp), tmp / "out", seed=5)
+    return result, load_rig_file(SIM_RIG)
+
+
+def test_the_classic_schedule_loads_each_component_both_ways_and_holds_out_check_loads():
+    spec = schedule_from_dict(tomllib.loads(SMALL.format(rig=SIM_RIG)))
+    cap = np.array(load_rig_file(SIM_RIG).balance["capacity"])
+    table = build_schedule(spec, cap)
+    data = table[table.role == "calibration"]
+    F = data[list(COMPONENTS)].to_numpy()
+    # one-component series reach +-max on every component, negative loads included
+    for i in range(6):
+        alone = F[(np.count_nonzero(F, axis=1) == 1) & (F[:, i] != 0), i]
+        assert np.isclose(alone.max(), 0.8 * cap[i]) and np.isclose(alone.min(), -0.8 * cap[i])
+    assert (table.role == "check").sum() == 8
+    assert table.role.iloc[0] == "zero" and table.role.iloc[-1] == "zero"
+    # every load within max_pct of capacity and the combined limit
+    pct = np.abs(table[list(COMPONENTS)].to_numpy()) / cap * 100
+    assert pct.max() <= 80.0 + 1e-9 and pct.sum(axis=1).max() <= 160.0 + 1e-9
+    # repeats: loadings taken twice
+    assert data.round(9).duplicated(subset=list(COMPONENTS)).sum() >= 4
+
+
+def test_the_stand_applies_known_loads_through_the_rig_protocol_and_refuses_overloads():
+    cfg = load_rig_file(SIM_RIG)
+    cal = Calibration.from_mapping(cfg.balance)
+    with SimStand(cfg, seed=1, hold=0.1, max_pct=90) as stand:
+        F = 0.5 * cal.capacity * np.array([1, -1, 0.5, 0, -0.3, 0.2])
+        stand.set(dict(zip(COMPONENTS, F, strict=True))).wait()
+        ds = stand.acquire(1.0, 400.0)
+        R = np.array([float(ds[b].mean()) for b in BRIDGES]) - np.array(cfg.balance["zero"])
+        # 400 samples of 4e-4 mV/V noise: the mean within 4 sigma of the forward model
+        assert np.all(np.abs(R - cal.bridges(F)) < 4 * 4e-4 / np.sqrt(400))
+        with pytest.raises(SafetyAbort, match="NF"):
+            stand.set({"NF": 0.95 * cal.capacity[0]})
+        assert np.allclose(stand.applied, F)  # the refused loading changed nothing
+        stand.safe()
+        assert not np.any(stand.applied)
+
+
+def test_the_calibration_recovers_the_rigs_matrices_within_their_standard_errors(calibrated):
+    result, cfg = calibrated
+    fit = result.fit
+    C1, C2 = np.array(cfg.balance["C1"]), np.array(cfg.balance["C2"])
+    true = np.concatenate([C1.ravel(), C2.ravel()])
+    got = np.concatenate([fit.calibration.C1.ravel(), fit.calibration.C2.ravel()])
+    se = np.concatenate([fit.C1_std.ravel(), fit.C2_std.ravel()])
+    real = true != 0
+    assert np.all(se[real] > 0), "every term of the true calibration is selected"
+    # the 36 C1 entries (the primary terms are always fitted) and the 8 true C2 terms
+    judged = np.concatenate([np.ones(36, bool), real[36:]])
+    z = (got[judged] - true[judged]) / se[judged]
+    # 44 coefficients: with honest standard errors P(any |z| > 4) ~ 0.3 %, and about 95 %
+    # fall within 2 (binomial: fewer than 80 % has probability < 1e-3)
+    assert np.max(np.abs(z)) < 4.0
+    assert np.mean(np.abs(z) < 2.0) >= 0.8
+    # term selection keeps the spurious second-order terms few (118 zero C2 entries)
+    assert np.sum((se[36:] > 0) & ~real[36:]) <= 4
+
+
+def test_check_loads_are_within_a_tenth_of_a_percent_of_capacity(calibrated):
+    result, _ = calibrated
+    check = result.fit.check
+    assert check.n == 8 and check.passed
+    mx = check.max_error_pct
+    assert max(mx.values()) < 0.1
+    # and the stated 1-sigma load uncertainty is honest: check errors within 4 of it
+    unc_pct = result.fit.residual_pct["uncertainty_pct"]
+    for c in COMPONENTS:
+        assert mx[c] < 4.5 * unc_pct[c]
+
+
+def test_balance_toml_is_a_rig_file_balance_section_the_reduction_reads(calibrated, tmp_path):
+    result, cfg = calibrated
+    table = tomllib.loads(result.balance_file.read_text(encoding="utf-8"))["balance"]
+    assert table["components"] == list(COMPONENTS)
+    assert np.array(table["C1"]).shape == (6, 6) and np.array(table["C2"]).shape == (6, 21)
+    rig = tomllib.loads(SIM_RIG.read_text(encoding="utf-8"))
+    rig["balance"] = {**rig["balance"], **table}
+    again = load_rig_file(rig)  # the rig file reader takes the section unchanged
+    cal = Calibration.from_mapping(again.balance)
+    assert np.allclose(cal.C1, result.fit.calibration.C1)
+    assert np.allclose(cal.uncertainty, result.fit.calibration.uncertainty)
+
+
+def test_a_campaign_reduced_with_the_fitted_calibration_matches_the_true_one(calibrated, tmp_path):
+    from test_campaign import fast_rig, write_campaign
+
+    from tunnelsid.campaign import reduce_campaign, run_campaign
+
+    result, _ = calibrated
+    out = tmp_path / "camp"
+    run_campaign(write_campaign(tmp_path), out, rig=fast_rig(), progress=False)
+    truth = reduce_campaign(out)
+    table = tomllib.loads(result.balance_file.read_text(encoding="utf-8"))["balance"]
+    fitted = reduce_campaign(out, reduction={"calibration": table})
+    for c in ("CL", "CD", "Cm"):
+        diff = fitted[c].values - truth[c].values
+        # the calibration's own error budget bounds the difference (4 sigma), and it is
+        # below the point noise of the campaign
+        assert np.all(np.abs(diff) <= 4 * fitted[f"{c}_cal_std"].values), c
+        assert np.sqrt(np.mean(diff**2)) < np.median(truth[f"{c}_std"].values), c
+
+
+def test_calibrate_cli_prints_the_json_and_fails_a_model_that_misses_the_balance(tmp_path, capsys):
+    # a linear model of a balance with second-order terms: the check loads show it
+    schedule = write_schedule(tmp_path, linear=True)  # 24 one-component + 12 combined
+    code = main(["calibrate", str(schedule), "--out", str(tmp_path / "o"), "--seed", "3", "--json"])
+    out = json.loads(capsys.readouterr().out)
+    assert code == 1 and out["check_loads"]["passed"] is False
+    assert out["check_loads"]["n"] == 8
+    worst = out["check_loads"]["max_error_pct_capacity"]
+    assert set(worst) == set(COMPONENTS) and max(worst.values()) > 0.1
+    assert set(out["terms"]) == set(BRIDGES)
+    assert all(set(COMPONENTS) <= set(t) for t in out["terms"].values())
+    assert (tmp_path / "o" / "calibration.html").stat().st_size > 10000
+    assert (tmp_path / "o" / "balance.toml").is_file()
+    with sqlite3.connect(tmp_path / "o" / "journal.sqlite") as db:
+        states = {s for (s,) in db.execute("SELECT DISTINCT state FROM steps")}
+    assert states == {"reduced"}
+
+
+def test_a_killed_calibration_resumes_without_retaking_a_loading(tmp_path):
+    from tunnelsid.calibrate import load_schedule, run_schedule
+
+    spec = load_schedule(write_schedule(tmp_path, linear=True))
+    cfg = load_rig_file(SIM_RIG)
+
+    class Dies(SimStand):
+        taken = 0
+
+        def acquire(self, duration, rate):
+            if Dies.taken == 30:
+                raise KeyboardInterrupt("killed")
+            Dies.taken += 1
+            return super().acquire(duration, rate)
+
+    with pytest.raises(KeyboardInterrupt), Dies(cfg, seed=1, hold=0.1) as stand:
+        run_schedule(spec, tmp_path / "o", stand)
+    with SimStand(cfg, seed=2, hold=0.1) as stand:
+        loadings = run_schedule(spec, tmp_path / "o", stand, resume=True)
+    schedule = pd.read_csv(tmp_path / "o" / "schedule.csv")
+    assert len(loadings) == (schedule.role != "zero").sum()
+    with sqlite3.connect(tmp_path / "o" / "journal.sqlite") as db:
+        attempts = [a for (a,) in db.execute("SELECT attempts FROM steps")]
+    # only the loading the kill interrupted is taken a second time
+    assert sorted(attempts)[-1] == 2 and attempts.count(2) == 1 and min(attempts) == 1
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        ({'kind = "classic"': 'kind = "clasic"'}, "schedule.kind"),
+        ({"max_pct = 80.0": "max_pct = 180.0"}, "beyond the balance's capacity"),
+        ({"levels = 2": "levels = 0"}, "schedule.levels"),
+        ({"duration = 0.25": 'duration = "long"'}, "acquisition.duration"),
+        ({"[fit]": "[fit]\nsmoothing = 3"}, "fit.smoothing: unknown key"),
+    ],
+)
+def test_bad_schedule_files_get_one_line_errors(tmp_path, capsys, change, message):
+    path = write_schedule(tmp_path, **change)
+    code = main(["calibrate", str(path), "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and message in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "o").exists()
+
+
+def test_a_singular_schedule_is_refused_before_fitting(tmp_path):
+    # one-component loadings alone cannot tell the cross products F_i F_j apart
+    spec = schedule_from_dict(
+        tomllib.loads(
+            SMALL.format(rig=SIM_RIG)
+            .replace("combined = 12", "combined = 0")
+            .replace("two_component = true", "two_component = false")
+            .replace("loads = 8", "loads = 0")
+            .replace("levels = 2", "levels = 6")
+        )
+    )
+    cap = np.array(load_rig_file(SIM_RIG).balance["capacity"])
+    table = build_schedule(spec, cap)
+    cal = Calibration.from_mapping(load_rig_file(SIM_RIG).balance)
+    rows = table[table.role != "zero"].copy()
+    bridges = cal.bridges(rows[list(COMPONENTS)].to_numpy())
+    for j, b in enumerate(BRIDGES):
+        rows[b] = bridges[:, j]
+    with pytest.raises(BadInput, match="singular"):
+        fit_calibration(rows, cap)
+
+
+@pytest.mark.browser
+def test_the_calibration_report_draws_its_check_loads_in_a_real_browser(calibrated, tmp_path):
+    from conftest import render_in_chromium
+
+    from tunnelsid.report.calibration import calibration_report
+
+    result, _ = calibrated
+    path = calibration_report(result.fit, result.loadings, tmp_path / "cal.html")
+    text = path.read_text(encoding="utf-8")
+    assert "Check loads" in text and "pass" in text
+    page = render_in_chromium(path, tmp_path / "profile", 2)
+    assert page.n_plots == page.n_rendered == 2
+    assert page.errors == [], page.errors

@@ -1,0 +1,47 @@
+"""``tunnelsid calibrate SCHEDULE.toml --out DIR [--resume] [--json]``: a workflow (the
+calibration stage, then its report)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from ..cli import add_json_flag, emit
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "calibrate",
+        help="calibrate the balance: loading schedule, stand run, fit, check loads",
+        description="Run a loading schedule on the rig's balance calibration stand, fit the"
+        " calibration per bridge with term selection, check it on held-out loads and write"
+        " DIR/balance.toml (the rig file's [balance] section), DIR/calibration.json and"
+        " DIR/calibration.html.",
+    )
+    p.add_argument("schedule", metavar="SCHEDULE.toml", help="the loading schedule file")
+    p.add_argument("--out", required=True, metavar="DIR", help="the calibration folder")
+    p.add_argument("--resume", action="store_true", help="continue the run in DIR")
+    p.add_argument("--seed", type=int, help="the simulated balance's noise seed")
+    add_json_flag(p)
+    p.set_defaults(func=run_calibrate)
+
+
+def run_calibrate(args: argparse.Namespace) -> int:
+    from ..calibrate import calibrate
+    from ..report.calibration import calibration_report
+
+    def progress(done: int, total: int) -> None:
+        if not args.json:
+            sys.stderr.write(f"\rcalibration: {done} / {total} steps")
+            if done == total:
+                sys.stderr.write("\n")
+
+    result = calibrate(
+        args.schedule, args.out, resume=args.resume, seed=args.seed, progress=progress
+    )
+    report = calibration_report(result.fit, result.loadings, result.out_dir / "calibration.html")
+    payload = {**result.to_json(), "report": str(report)}
+    check = result.fit.check
+    ok = check is None or check.passed
+    emit(args, payload, result.fit.summary() + f"\nwrote {result.balance_file} and {report}")
+    return 0 if ok else 1
