@@ -59,13 +59,7 @@ class SimRig(BaseRig):
 
     def _record(self, duration: float, rate: float, dynamic: bool = False) -> dict[str, np.ndarray]:
         self._check_open()
-        n = max(1, int(round(duration * rate)))
-        tun = self.tunnel
-        tun.start_recording(rate, n)
-        tun.sleep((n - 1) / rate)
-        while tun.recording:
-            tun.sleep(0.5 / rate)
-        return tun.take_samples(dynamic=dynamic)
+        return self.tunnel.record(duration, rate, dynamic=dynamic)
 
     def _plc_status(self) -> dict[str, Any]:
         st = self.tunnel.status()

@@ -542,6 +542,16 @@ class SimTunnel:
     def pending(self, recorder: Recorder | None = None) -> int:
         return len((recorder or self.recorder).rows)
 
+    def record(self, duration: float, rate: float, dynamic: bool = False) -> dict[str, np.ndarray]:
+        """Record ``round(duration * rate)`` samples (at least one) at ``rate`` Hz from now,
+        waiting on the sim clock until they are taken; the channels as ``take_samples``."""
+        n = max(1, int(round(duration * rate)))
+        self.start_recording(rate, n)
+        self.sleep((n - 1) / rate)
+        while self.recording:
+            self.sleep(0.5 / rate)
+        return self.take_samples(dynamic=dynamic)
+
     def take_samples(
         self, dynamic: bool = False, recorder: Recorder | None = None
     ) -> dict[str, np.ndarray]:

@@ -155,13 +155,7 @@ class SimStand:
         self._check_open()
         if not (duration > 0 and rate > 0):
             raise BadInput(f"acquire: duration {duration!r} s and rate {rate!r} Hz must be > 0")
-        n = max(1, int(round(duration * rate)))
-        tun = self.tunnel
-        tun.start_recording(rate, n)
-        tun.sleep((n - 1) / rate)
-        while tun.recording:
-            tun.sleep(0.5 / rate)
-        data = self._measured(tun.take_samples())
+        data = self._measured(self.tunnel.record(duration, rate))
         ds = samples_to_dataset(data, {"rate": float(rate), "source": "calibration stand"})
         for i, c in enumerate(COMPONENTS):
             ds[c].attrs.update(units="N" if i < 3 else "N*m", long_name=f"applied {c}")
