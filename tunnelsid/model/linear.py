@@ -232,6 +232,18 @@ class Model:
                 f" {nb['source']}); {sel['n_orthogonal_functions']} orthogonal functions"
                 + (f", pruned {', '.join(sel['pruned_terms'])}" if sel["pruned_terms"] else "")
             )
+            if sel.get("unsupported_candidates"):
+                lv = ", ".join(f"{f} {n}" for f, n in sel.get("distinct_levels", {}).items())
+                lines.append(
+                    f"  {len(sel['unsupported_candidates'])} candidates left out: more powers"
+                    f" than the distinct levels support ({lv} levels)"
+                )
+            for a in sel.get("aliases", [])[:6]:
+                lines.append(
+                    f"  aliased by the design: {a['term']} ~ {', '.join(a['aliases'][:4])}"
+                    f" (|r| >= {min(abs(r) for r in a['correlation'][:4]):.3f}; the data cannot"
+                    " tell them apart)"
+                )
         if self.lack_of_fit:
             lof = self.lack_of_fit
             lines.append(f"  lack of fit: F = {lof['F']:.3g}, p = {lof['p']:.3g}")

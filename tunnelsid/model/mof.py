@@ -29,6 +29,7 @@ from .. import data as tsdata
 from ..errors import BadInput
 from ..terms import Term, parse_terms
 from .linear import Model, _table, finite_rows, fit_terms
+from .splines import MAX_KNOTS, data_knots, local_basis
 from .sufficient import SufficientStatistics
 
 #: Rows per chunk when accumulating the Gram matrix (bounds the working memory to
@@ -55,6 +56,8 @@ def fit_mof(
     refine: bool = True,
     method: str = "gram",
     chunk_rows: int = CHUNK_ROWS,
+    splines: Mapping[str, int] | None = None,
+    n_knots: int = MAX_KNOTS,
 ) -> Model:
     """Select and fit a polynomial model of ``response`` in ``factors`` by MOF with PSE.
 
@@ -68,6 +71,16 @@ def fit_mof(
     default); ``candidates`` adds further terms (spline hinges ``max(alpha-12,0)^2``,
     covariates) to the polynomial ones. ``model.info['selection']`` records the bound used,
     the orthogonal functions chosen, the PSE path and the physical terms pruned.
+
+    ``splines`` {factor: order} adds a local smooth basis in those factors
+    (:func:`~tunnelsid.model.splines.local_basis`: truncated powers up to ``order`` at up to
+    ``n_knots`` knots chosen from the factor's distinct levels, alone and times each other
+    factor), selected by the same PSE: a stall is a few hinge terms. Every candidate must
+    be supported by the distinct levels of its factors (commanded ``<f>_set`` values where
+    the data has them): a power p needs p + 1 levels, so ``max_order`` 4 over a 3-level
+    factor fits at most its square. ``info['selection']`` lists the candidates left out
+    (``unsupported_candidates``) and those the design cannot tell apart from a chosen term
+    (``aliases``).
     """
     table, held_out = tsdata.split_confirmation(_table(data))
     frame = tsdata.to_frame(table)
@@ -75,6 +88,12 @@ def fit_mof(
         factors = [f.strip() for f in factors.split(",")]
     factors = list(factors)
     extra = parse_terms(list(candidates)) if candidates else []
+    splines = dict(splines or {})
+    for f, k in splines.items():
+        if f not in factors:
+            raise BadInput(f"splines: {f!r} is not one of the factors {factors}")
+        if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or not 1 <= k <= 3:
+            raise BadInput(f"splines.{f} = {k!r}: the spline order must be 1, 2 or 3")
     needed = list(dict.fromkeys([response, *factors, *(v for t in extra for v in t.variables)]))
     for name in needed:
         if name not in frame.columns:
@@ -84,6 +103,12 @@ def fit_mof(
     n = len(frame)
     if n < 2:
         raise BadInput(f"{n} usable points: MOF needs at least 2")
+    levels = factor_levels(frame, factors)
+    spline_info = {}
+    for f, k in splines.items():
+        local = local_basis(f, levels[f], int(k), others=factors, n_knots=n_knots)
+        extra += [t for t in local if t not in extra]
+        spline_info[f] = {"order": int(k), "knots": data_knots(levels[f], int(k), n_knots)}
     cols = {v: frame[v].to_numpy(dtype=float) for v in needed}
     ranges = {f: (float(cols[f].min()), float(cols[f].max())) for f in factors}
     extra_scale = None
@@ -138,6 +163,7 @@ def fit_mof(
         max_terms=max_terms,
         prune=prune,
         refine=refine,
+        levels=levels,
     )
     model = fit_terms(
         frame,
@@ -153,8 +179,23 @@ def fit_mof(
         **ss.basis.to_json(),
         "max_order": int(max_order),
         "per_factor": dict(per_factor or {}),
+        "splines": spline_info,
     }
     model.info["selection"] = sel.info()
     from .confirmation import attach_confirmation
 
     return attach_confirmation(model, held_out)
+
+
+def factor_levels(frame: Any, factors: Sequence[str]) -> dict[str, np.ndarray]:
+    """Distinct levels of each factor: one per replicate group of that factor alone
+    (:func:`tunnelsid.data.replicate_groups`, commanded ``<f>_set`` values where present),
+    valued at the group's mean commanded setting."""
+    out = {}
+    for f in factors:
+        labels = tsdata.replicate_groups(frame, [f])
+        col = f"{f}_set" if f"{f}_set" in frame.columns else f
+        x = np.asarray(frame[col], dtype=float)
+        _, inv = np.unique(labels, return_inverse=True)
+        out[f] = np.bincount(inv, weights=x) / np.bincount(inv)
+    return out

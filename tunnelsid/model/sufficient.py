@@ -45,6 +45,11 @@ MORELLI_MULTIPLIER = 25.0
 
 NOISE_BOUNDS = ("bonferroni", "5sigma", "sigma")
 
+#: Two candidates whose parts not explained by the rest of the model correlate at least this
+#: much are aliased by the design: the distinct part of one is under sqrt(1 - r^2) = 14 % of
+#: its spread, so the data cannot tell which of them is at work.
+ALIAS_CORRELATION = 0.99
+
 
 def expand_affine(
     exponents: Sequence[int], offset: Sequence[float], slope: Sequence[float]
@@ -149,6 +154,31 @@ class CandidateBasis:
         for t in self.extra:
             out += [v for v in t.variables if v not in out]
         return out
+
+    def supported(self, levels: Mapping[str, Sequence[float]]) -> np.ndarray:
+        """Mask of the candidates the factors' distinct ``levels`` support.
+
+        A power p of a factor needs at least p + 1 distinct levels (with p the fit through
+        p + 1 levels is exact and a higher power only fits the noise of the measured values
+        between them); a hinge ``max(x - c, 0)^k`` needs k + 1 distinct levels above its
+        knot (``max(c - x, 0)^k`` below). Factors without levels given are not restricted.
+        """
+        lv = {f: np.unique(np.asarray(v, dtype=float)) for f, v in levels.items()}
+        ok = np.ones(self.n_candidates, dtype=bool)
+        for j in range(self.n_candidates):
+            for f in self.physical_term(j).factors:
+                x = lv.get(f.var)
+                if x is None:
+                    continue
+                if f.knot is None:
+                    n = x.size
+                elif f.direction > 0:
+                    n = int(np.sum(x > f.knot + 1e-9 * max(abs(f.knot), 1.0)))
+                else:
+                    n = int(np.sum(x < f.knot - 1e-9 * max(abs(f.knot), 1.0)))
+                if f.power > n - 1:
+                    ok[j] = False
+        return ok
 
     def physical_term(self, j: int) -> Term:
         """Candidate j as an ordinary term in physical units."""
@@ -349,10 +379,16 @@ class Selection:
     pse: float
     refinement: list[dict[str, Any]] = field(default_factory=list)
     start: str = "orthogonal functions"
+    aliases: list[dict[str, Any]] = field(default_factory=list)
+    unsupported: list[str] = field(default_factory=list)
+    levels: dict[str, int] = field(default_factory=dict)
 
     def info(self) -> dict[str, Any]:
         """What ``Model.info['selection']`` records."""
         return {
+            "aliases": self.aliases,
+            "unsupported_candidates": self.unsupported,
+            "distinct_levels": self.levels,
             "noise_bound": self.bound.to_json(),
             "n_orthogonal_functions": self.n_scaled,
             "orthogonal_functions": self.scaled_terms,
@@ -578,6 +614,19 @@ class SufficientStatistics:
         w = np.clip(w, 0.0, None)
         return (np.sqrt(w)[:, None] * V.T) * d[None, :]
 
+    def levels(self) -> dict[str, np.ndarray]:
+        """Distinct levels (physical units) of each factor among the replicate groups' keys
+        (commanded values); empty without replicate factors."""
+        if not self._groups:
+            return {}
+        K = np.array(list(self._groups), dtype=float)
+        out = {}
+        for i, f in enumerate(self.basis.factors):
+            if i < K.shape[1]:
+                s = np.unique(K[:, i]) / 1e6
+                out[f] = self.basis.centre[i] + self.basis.half_range[i] * s
+        return out
+
     def pure_error(self) -> tuple[float, int]:
         """Pure-error sum of squares and degrees of freedom from the accumulated groups."""
         if not self._groups:
@@ -605,6 +654,7 @@ class SufficientStatistics:
         max_terms: int | None = None,
         prune: bool = True,
         refine: bool = True,
+        levels: Mapping[str, Sequence[float]] | None = None,
     ) -> Selection:
         """MOF selection with PSE stopping from the accumulated statistics.
 
@@ -612,9 +662,12 @@ class SufficientStatistics:
         given (e.g. pure error computed from the data); pure error of the accumulated
         replicate groups; the residual variance of the full candidate model (when it leaves
         at least 10 degrees of freedom); else Morelli's response-variance bound.
+        ``levels``: distinct levels per factor (default: those of the replicate groups, when
+        accumulated) restricting the candidates (:meth:`CandidateBasis.supported`).
         """
         return select_terms(
             self,
+            levels=levels,
             sigma_max2=sigma_max2,
             noise_var=noise_var,
             noise_dof=noise_dof,
@@ -893,11 +946,17 @@ def select_terms(
     max_terms: int | None = None,
     prune: bool = True,
     refine: bool = True,
+    levels: Mapping[str, Sequence[float]] | None = None,
 ) -> Selection:
     """MOF: greedy orthogonal-function selection in scaled factors, PSE stop at the global
     minimum of the path, exact expansion to physical monomials, PSE pruning with refit, then
     (``refine``) a PSE local search over all physical monomials from that model and from the
-    greedy path over the physical monomials; the lower PSE wins (``search_start``)."""
+    greedy path over the physical monomials; the lower PSE wins (``search_start``).
+
+    Only candidates the factors' distinct ``levels`` support take part
+    (:meth:`CandidateBasis.supported`; default the levels of the replicate groups); the
+    candidates left out are listed in ``unsupported``, and candidates the design cannot tell
+    apart from a chosen term (:func:`alias_groups`) in ``aliases``."""
     basis = ss.basis
     n = ss.n
     M = basis.n_candidates
@@ -911,6 +970,11 @@ def select_terms(
             raise BadInput(f"forced term {str(t)!r} is not a candidate")
         forced.append(index[t])
     B = ss.virtual_data()
+    lv = ss.levels() if levels is None else dict(levels)
+    supported = basis.supported(lv) if lv else np.ones(M, dtype=bool)
+    supported[forced] = True
+    B[:, :-1][:, ~supported] = 0.0  # an unsupported candidate never enters
+    allowed = [j for j in range(M) if supported[j]]
     const_forced = any(physical[j].is_constant for j in forced)
     if not const_forced and ss.z_shift:
         # without the constant in the model the shift must come back before selection
@@ -946,7 +1010,7 @@ def select_terms(
             noise_source,
             noise_bound,
             alpha,
-            max(M - len(forced), 1),
+            max(len(allowed) - len(forced), 1),
             tss,
             n,
         )
@@ -979,6 +1043,7 @@ def select_terms(
     if const_forced:
         expanded[closure.index(_constant_index(basis))] += ss.z_shift or 0.0
     Bp = B[:, :-1] @ P  # virtual data of the physical monomials
+    Bp[:, ~supported] = 0.0
     keep = set(forced)
     moves: list[dict[str, Any]] = []
     start = "orthogonal functions"
@@ -987,7 +1052,7 @@ def select_terms(
         kept, removed = backward_prune(Bp, closure, z, keep, threshold)
         if refine:
             Bz = np.column_stack([Bp, z])
-            every = list(range(M))
+            every = allowed
             kept, moves = refine_physical(Bz, kept, z, keep, threshold, every, max_terms=limit)
             # a second start: the greedy path over the physical monomials themselves
             p_order, p_rss, _ = forward_path(Bz, forced, limit)
@@ -1011,7 +1076,11 @@ def select_terms(
     terms = [physical[j] for j in kept]
     if const_forced:  # the response was shifted: the shift goes into the constant
         theta[[i for i, t in enumerate(terms) if t.is_constant][0]] += ss.z_shift or 0.0
+    aliases = alias_groups(B, kept, allowed, basis)
     return Selection(
+        aliases=aliases,
+        unsupported=[str(physical[j]) for j in range(M) if not supported[j]],
+        levels={f: int(np.unique(v).size) for f, v in lv.items()},
         terms=terms,
         coefficients=theta,
         covariance=cov,
@@ -1034,6 +1103,56 @@ def select_terms(
         pse=float(rss_final / n + 2.0 * bound.sigma_max2 * len(kept) / n),
         start=start,
     )
+
+
+def alias_groups(
+    B: np.ndarray,
+    kept: Sequence[int],
+    allowed: Sequence[int],
+    basis: CandidateBasis,
+    limit: float = ALIAS_CORRELATION,
+) -> list[dict[str, Any]]:
+    """Candidates the design cannot tell apart from a chosen term, given the rest of the model.
+
+    For each chosen term i (not the constant) the candidates j outside the model whose parts
+    orthogonal to the other chosen terms correlate with i's part at |r| >= ``limit``: either
+    would fit the same; the selection kept i (the larger error reduction or, at a tie, the
+    lower order) and reports j instead of choosing between them silently. Computed on the
+    virtual data ``B`` of the scaled candidates (B'B = G), so O(M^2 p^2) without the data.
+    """
+    X = B[:, :-1]
+    out: list[dict[str, Any]] = []
+    others = [j for j in allowed if j not in set(kept)]
+    if not others:
+        return out
+    for i in kept:
+        if basis.physical_term(i).is_constant:
+            continue
+        rest = [k for k in kept if k != i]
+        cols = [i, *others]
+        R = X[:, cols].copy()
+        if rest:
+            Q, _ = np.linalg.qr(X[:, rest])
+            for _ in range(2):
+                R -= Q @ (Q.T @ R)
+        norm = np.linalg.norm(R, axis=0)
+        scale = np.linalg.norm(X[:, cols], axis=0)
+        if norm[0] <= COLLINEAR_TOL * max(scale[0], 1e-300):
+            continue
+        live = norm[1:] > COLLINEAR_TOL * np.where(scale[1:] > 0, scale[1:], 1.0)
+        r = np.zeros(len(others))
+        r[live] = (R[:, 1:][:, live].T @ R[:, 0]) / (norm[1:][live] * norm[0])
+        hits = np.flatnonzero(np.abs(r) >= limit)
+        if hits.size:
+            hits = hits[np.argsort(-np.abs(r[hits]))]
+            out.append(
+                {
+                    "term": str(basis.physical_term(i)),
+                    "aliases": [str(basis.physical_term(others[h])) for h in hits],
+                    "correlation": [float(r[h]) for h in hits],
+                }
+            )
+    return out
 
 
 def _constant_index(basis: CandidateBasis) -> int:

@@ -73,6 +73,13 @@ def register(subparsers: Any) -> None:
     )
     p.add_argument("--spline-order", type=int, default=1, help="order k of the spline terms")
     p.add_argument(
+        "--local",
+        default=None,
+        metavar="VAR=K,...",
+        help="a local smooth basis (hinges up to order K at knots chosen from VAR's levels,"
+        " alone and times the other factors) among the MOF candidates, e.g. alpha=3",
+    )
+    p.add_argument(
         "--add",
         action="append",
         default=[],
@@ -98,18 +105,18 @@ def _split(text: str, what: str) -> list[str]:
     return items
 
 
-def _per_factor(text: str | None) -> dict[str, int] | None:
+def _per_factor(text: str | None, option: str = "--per-factor") -> dict[str, int] | None:
     if not text:
         return None
     out: dict[str, int] = {}
-    for item in _split(text, "--per-factor"):
+    for item in _split(text, option):
         name, sep, value = item.partition("=")
         try:
             if not sep:
                 raise ValueError
             out[name.strip()] = int(value)
         except ValueError:
-            raise BadInput(f"--per-factor {item!r}: expected name=order, e.g. alpha=3") from None
+            raise BadInput(f"{option} {item!r}: expected name=order, e.g. alpha=3") from None
     return out
 
 
@@ -167,6 +174,7 @@ def run_fit(args: argparse.Namespace) -> int:
                 noise_sigma=args.noise_sigma,
                 noise_bound=args.noise_bound,
                 candidates=splines,
+                splines=_per_factor(args.local, "--local"),
                 **options,
             )
     else:
