@@ -60,6 +60,17 @@ def run_run(args: argparse.Namespace) -> int:
         f"campaign {result.status}: {result.n_data} points of {result.n_planned} planned"
         f" ({result.taken} steps taken in this run) -> {Path(args.out) / 'points.nc'}"
     )
+    occ = result.occupancy or {}
+    if occ.get("measured") and occ.get("predicted"):
+        text += (
+            f"\n  tunnel time {occ['measured']['span_s']:.0f} s (wind on"
+            f" {occ['measured']['wind_on_s']:.0f} s); predicted {occ['predicted']['span_s']:.0f} s"
+            + (
+                f", at design {occ['predicted_at_design']['span_s']:.0f} s"
+                if occ.get("predicted_at_design")
+                else ""
+            )
+        )
     emit(args, payload, text)
     return 0
 

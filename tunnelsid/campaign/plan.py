@@ -29,12 +29,16 @@ MATRIX_LABELS = (
 CONFIRMATION = "confirmation"
 
 
-def design_matrix(config: CampaignConfig) -> tuple[pd.DataFrame, list[str], Any]:
+def design_matrix(
+    config: CampaignConfig, rig_config: Any = None
+) -> tuple[pd.DataFrame, list[str], Any]:
     """The test matrix in run order, its factor names, and the Design (None for a CSV).
 
     Guarantees columns run_order, block, replicate, point, check_standard and confirmation
     (1 for a point held out of every fit: a CSV matrix may mark its own; the campaign's
     ``[confirmation]`` adds more, see :func:`with_confirmation`).
+    With the ``rig_config`` a spec ordered by travel (``order = "travel"``) weighs each
+    factor's travel by the rig's axis rate (:func:`rig_travel_spec`).
     """
     d = config.design
     design_obj = None
@@ -48,7 +52,8 @@ def design_matrix(config: CampaignConfig) -> tuple[pd.DataFrame, list[str], Any]
     else:
         from ..design import design
 
-        design_obj = design(d["spec"])
+        spec = d["spec"] if rig_config is None else rig_travel_spec(d["spec"], rig_config)
+        design_obj = design(spec)
         matrix = design_obj.matrix.copy()
         where = f"design {d.get('spec_source', '')}".strip()
     if matrix.empty:
@@ -141,6 +146,30 @@ def with_confirmation(
     for k in ("block", "replicate", "point", "check_standard", "confirmation"):
         out[k] = out[k].astype(int)
     return out
+
+
+def rig_travel_spec(spec: Mapping[str, Any], rig_config: Any) -> dict[str, Any]:
+    """The design spec with each factor's ``travel_cost`` (s per coded unit: half its range
+    over the rig's axis rate, :func:`tunnelsid.campaign.timing.travel_costs`) where the
+    spec orders by travel and does not set it: a block is then ordered to cut the time the
+    slow axes (alpha at 8 deg/s against the elevator at 40) spend moving."""
+    from .timing import travel_costs
+
+    spec = {k: (dict(v) if isinstance(v, Mapping) else v) for k, v in spec.items()}
+    table = spec.get("design", {})
+    if not isinstance(table, Mapping) or table.get("order") != "travel":
+        return spec
+    holder = spec if isinstance(spec.get("factors"), Mapping) else table
+    factors = {k: dict(v) for k, v in holder.get("factors", {}).items()}
+    ranges = {
+        k: v["range"]
+        for k, v in factors.items()
+        if isinstance(v, Mapping) and isinstance(v.get("range"), list) and len(v["range"]) == 2
+    }
+    for k, c in travel_costs(rig_config, ranges).items():
+        factors[k].setdefault("travel_cost", c)
+    holder["factors"] = factors
+    return spec
 
 
 def wind_off_steps(config: CampaignConfig, tare_group: int | None, origin: str) -> list[dict]:

@@ -73,6 +73,7 @@ class CampaignResult:
     live: list[dict[str, Any]] = field(default_factory=list)
     events: list[dict[str, Any]] = field(default_factory=list)
     design_figures: dict[str, Any] = field(default_factory=dict)
+    occupancy: dict[str, Any] = field(default_factory=dict)
 
     def to_json(self) -> dict[str, Any]:
         last = self.live[-1] if self.live else None
@@ -85,6 +86,7 @@ class CampaignResult:
             "points": str(self.out_dir / "points.nc"),
             "live_model": last,
             "design_figures": self.design_figures,
+            "occupancy": self.occupancy,
             "events": [e for e in self.events if e["kind"] != "session"],
         }
 
@@ -188,7 +190,7 @@ class _Runner:
     def _create(self, out: Path) -> Journal:
         """Plan the campaign, check it against the envelope, then create the folder."""
         cfg = self.cfg
-        matrix, factors, design_obj = design_matrix(cfg)
+        matrix, factors, design_obj = design_matrix(cfg, self.rig_config)
         n_design = int((matrix["confirmation"] == 0).sum())
         n_conf = cfg.confirmation.count(n_design)
         matrix = with_confirmation(matrix, factors, design_obj, n_conf, cfg.confirmation.seed)
@@ -230,6 +232,7 @@ class _Runner:
                     " into the run order; held out of every fit",
                 },
                 "design_figures": _plain(getattr(design_obj, "figures", None) or {}),
+                "occupancy_predicted": self._predict(steps),
                 "augment_rounds": 0,
                 "tare_groups": _groups(steps),
                 "created": time.time(),
@@ -254,6 +257,8 @@ class _Runner:
             self.live = self._live_model(steps)
             self.t_offset = self._time_offset(steps)
             status = self._loop()
+            occupancy = self.occupancy()
+            self.journal.set_meta({"occupancy": occupancy})
             ds = self.write_points()
             self._event("session", f"campaign session ended: {status}")
             return CampaignResult(
@@ -266,11 +271,38 @@ class _Runner:
                 live=self.live_reports,
                 events=self.journal.events(),
                 design_figures=self.journal.meta().get("design_figures") or {},
+                occupancy=occupancy,
             )
         finally:
             self._closed = True
             self._close_rig()
             self.journal.close()
+
+    def _predict(self, steps: Sequence[Any]) -> dict[str, Any]:
+        """Tunnel time of ``steps`` from the rig file (:mod:`tunnelsid.campaign.timing`)."""
+        from .timing import predict_occupancy
+
+        p = predict_occupancy(
+            steps,
+            self.rig_config,
+            self.cfg.acquisition,
+            zero_samples=self.cfg.zeros.samples,
+            tolerance=self._tolerance,
+        )
+        p.pop("per_step_s")
+        return p
+
+    def occupancy(self) -> dict[str, Any]:
+        """Tunnel time: predicted when the campaign was planned, predicted for the steps
+        taken (augmentations included), and measured on the campaign clock (s)."""
+        from .timing import measured_occupancy
+
+        done = [s for s in self.journal.steps() if s.state == "reduced"]
+        return {
+            "predicted_at_design": self.journal.meta().get("occupancy_predicted"),
+            "predicted": self._predict(done) if done else None,
+            "measured": measured_occupancy(done),
+        }
 
     def _open_rig(self) -> Any:
         from ..rig import open_rig
