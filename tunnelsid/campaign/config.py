@@ -48,7 +48,9 @@ Sections
     ``every`` (refit after this many data points, 0 = off), ``responses`` (coefficients),
     ``method``: ``terms`` (least squares on ``model``: ``"design"`` for the design's model
     terms, a named model or a term list) or ``mof`` (MOF term selection up to ``max_order``
-    from sufficient statistics accumulated point by point).
+    from sufficient statistics accumulated point by point); ``splines`` (table factor ->
+    order 1..3: the local smooth basis the sequential strategy's models search, e.g.
+    ``{alpha = 3}``).
 
 ``[confirmation]``
     Confirmation points held out of every fit: ``points`` (a count) or ``fraction`` (of the
@@ -61,7 +63,14 @@ Sections
     ``pse_target`` (table response -> PSE: stop when every listed response meets it),
     ``min_points`` (never stop before), ``augment`` (points to add per round when the design
     is exhausted and a target is not met, 0 = never), ``augment_rounds``, ``criterion``
-    (``d`` | ``i``), ``max_points`` (data points, hard cap).
+    (``d`` | ``i`` | ``live``), ``max_points`` (data points, hard cap: the point budget).
+    ``criterion = "live"`` is the sequential database strategy
+    (:mod:`tunnelsid.campaign.sequential`): after the planned points, each round fits the
+    competing models, stops when every target of ``confirmation_rms`` (table response ->
+    rms error on the confirmation points) and ``interval_target`` (table response -> largest
+    95 % prediction half width over the region) is met, else adds ``augment`` points where
+    the prediction variance and the models' disagreement are highest, ordered for travel,
+    until ``augment_rounds`` or ``max_points`` is spent.
 """
 
 from __future__ import annotations
@@ -127,6 +136,7 @@ class LiveSettings:
     model: Any = "design"
     method: str = "terms"
     max_order: int = 3
+    splines: dict[str, int] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -137,6 +147,8 @@ class StopRules:
     augment_rounds: int = 1
     criterion: str = "i"
     max_points: int | None = None
+    confirmation_rms: dict[str, float] = field(default_factory=dict)
+    interval_target: dict[str, float] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -302,7 +314,7 @@ def campaign_from_dict(raw: Mapping[str, Any], source: Path, text: str = "") -> 
 
     lv = _table(raw, "live", where)
     w = f"{where}: live"
-    _known(lv, {"every", "responses", "model", "method", "max_order"}, where, "live")
+    _known(lv, {"every", "responses", "model", "method", "max_order", "splines"}, where, "live")
     responses = lv.get("responses", list(LiveSettings.responses))
     if not isinstance(responses, list) or not all(isinstance(x, str) for x in responses):
         raise BadInput(f"{w}.responses: expected a list of coefficient names")
@@ -331,13 +343,23 @@ def campaign_from_dict(raw: Mapping[str, Any], source: Path, text: str = "") -> 
         model=model,
         method=method,
         max_order=_int(lv.get("max_order", 3), f"{w}.max_order", minimum=1),
+        splines=_splines(lv.get("splines", {}), f"{w}.splines"),
     )
 
     s = _table(raw, "stop", where)
     w = f"{where}: stop"
     _known(
         s,
-        {"pse_target", "min_points", "augment", "augment_rounds", "criterion", "max_points"},
+        {
+            "pse_target",
+            "min_points",
+            "augment",
+            "augment_rounds",
+            "criterion",
+            "max_points",
+            "confirmation_rms",
+            "interval_target",
+        },
         where,
         "stop",
     )
@@ -345,8 +367,16 @@ def campaign_from_dict(raw: Mapping[str, Any], source: Path, text: str = "") -> 
     if not isinstance(pse, Mapping):
         raise BadInput(f"{w}.pse_target: expected a table response -> PSE")
     crit = s.get("criterion", "i")
-    if crit not in ("d", "i"):
-        raise BadInput(f"{w}.criterion: {crit!r}: expected d or i")
+    if crit not in ("d", "i", "live"):
+        raise BadInput(f"{w}.criterion: {crit!r}: expected d, i or live")
+    targets = {}
+    for key in ("confirmation_rms", "interval_target"):
+        t = s.get(key, {})
+        if not isinstance(t, Mapping):
+            raise BadInput(f"{w}.{key}: expected a table response -> target")
+        targets[key] = {str(k): _num(v, f"{w}.{key}.{k}", positive=True) for k, v in t.items()}
+        if targets[key] and crit != "live":
+            raise BadInput(f'{w}.{key}: a target of the sequential strategy (criterion = "live")')
     stop = StopRules(
         pse_target={str(k): _num(v, f"{w}.pse_target.{k}", positive=True) for k, v in pse.items()},
         min_points=_int(s.get("min_points", 0), f"{w}.min_points", minimum=0),
@@ -356,7 +386,15 @@ def campaign_from_dict(raw: Mapping[str, Any], source: Path, text: str = "") -> 
         max_points=None
         if "max_points" not in s
         else _int(s["max_points"], f"{w}.max_points", minimum=1),
+        **targets,
     )
+    if stop.criterion == "live" and not (
+        stop.confirmation_rms or stop.interval_target or stop.max_points
+    ):
+        raise BadInput(
+            f'{w}: criterion = "live" needs a target (confirmation_rms, interval_target) or a'
+            " budget (max_points)"
+        )
     if (stop.pse_target or stop.augment) and live.every == 0:
         raise BadInput(
             f"{where}: stop: pse_target and augment need the live model (live.every > 0)"
@@ -397,6 +435,17 @@ def campaign_from_dict(raw: Mapping[str, Any], source: Path, text: str = "") -> 
         stop=stop,
         confirmation=confirmation,
     )
+
+
+def _splines(v: Any, where: str) -> dict[str, int]:
+    if not isinstance(v, Mapping):
+        raise BadInput(f"{where}: expected a table factor -> spline order, e.g. {{alpha = 3}}")
+    out = {}
+    for k, order in v.items():
+        out[str(k)] = _int(order, f"{where}.{k}", minimum=1)
+        if out[str(k)] > 3:
+            raise BadInput(f"{where}.{k}: {order!r}: the spline order must be 1, 2 or 3")
+    return out
 
 
 def _design(d: dict[str, Any], base: Path, where: str) -> dict[str, Any]:

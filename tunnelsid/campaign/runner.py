@@ -74,6 +74,7 @@ class CampaignResult:
     events: list[dict[str, Any]] = field(default_factory=list)
     design_figures: dict[str, Any] = field(default_factory=dict)
     occupancy: dict[str, Any] = field(default_factory=dict)
+    strategy: list[dict[str, Any]] = field(default_factory=list)
 
     def to_json(self) -> dict[str, Any]:
         last = self.live[-1] if self.live else None
@@ -87,6 +88,7 @@ class CampaignResult:
             "live_model": last,
             "design_figures": self.design_figures,
             "occupancy": self.occupancy,
+            "strategy": self.strategy,
             "events": [e for e in self.events if e["kind"] != "session"],
         }
 
@@ -191,6 +193,10 @@ class _Runner:
         """Plan the campaign, check it against the envelope, then create the folder."""
         cfg = self.cfg
         matrix, factors, design_obj = design_matrix(cfg, self.rig_config)
+        if cfg.stop.criterion == "live":
+            from .sequential import check_start
+
+            check_start(matrix, factors, cfg.live.max_order, cfg.live.splines)
         n_design = int((matrix["confirmation"] == 0).sum())
         n_conf = cfg.confirmation.count(n_design)
         matrix = with_confirmation(matrix, factors, design_obj, n_conf, cfg.confirmation.seed)
@@ -272,6 +278,7 @@ class _Runner:
                 events=self.journal.events(),
                 design_figures=self.journal.meta().get("design_figures") or {},
                 occupancy=occupancy,
+                strategy=list(self.journal.meta().get("strategy_rounds") or []),
             )
         finally:
             self._closed = True
@@ -365,6 +372,9 @@ class _Runner:
                         self._skip_rest(stop)
         finally:
             bar.close()
+        verdict = self.journal.meta().get("strategy_status")
+        if status == "complete" and verdict:
+            status = f"complete: {verdict}"
         if status == "complete" and self.cfg.stop.pse_target and self.live_reports:
             if not targets_met(self.live_fit(), self.cfg.stop.pse_target):
                 status = "complete: PSE target not met"
@@ -540,6 +550,10 @@ class _Runner:
         live, stop = self.cfg.live, self.cfg.stop
         n = len(self.live.rows)
         if stop.max_points is not None and n >= stop.max_points:
+            if stop.criterion == "live":  # the last round's verdict on what the budget bought
+                self._sequential_round()
+                if not any(s.kind == "data" and not s.done for s in self.journal.steps()):
+                    return None
             return f"stopped: max_points {stop.max_points} reached"
         if live.every <= 0 or n % live.every:
             return None
@@ -576,6 +590,8 @@ class _Runner:
     def _maybe_augment(self) -> int:
         """Design exhausted: if a PSE target is unmet, add points where variance is highest."""
         stop = self.cfg.stop
+        if stop.criterion == "live":
+            return self._sequential_round()
         meta = self.journal.meta()
         rounds = int(meta.get("augment_rounds", 0))
         if not stop.augment or rounds >= stop.augment_rounds or not stop.pse_target:
@@ -613,6 +629,107 @@ class _Runner:
             detail={"points": new[self.factors].to_dict("records"), "report": report},
         )
         return len(new)
+
+    def _sequential_round(self) -> int:
+        """One round of the sequential strategy (:mod:`tunnelsid.campaign.sequential`):
+        fit the competing models, judge them against the targets, add points or stop."""
+        from .sequential import choose_points, fit_family, judge
+
+        stop, live = self.cfg.stop, self.cfg.live
+        meta = self.journal.meta()
+        if meta.get("strategy_status"):
+            return 0
+        rounds = int(meta.get("augment_rounds", 0))
+        frame = pd.DataFrame(self.live.rows)
+        fit_frame, held_out = tsdata.split_confirmation(frame)
+        families = {
+            r: fit_family(
+                fit_frame, r, self.factors, max_order=live.max_order, splines=live.splines
+            )
+            for r in live.responses
+            if r in fit_frame.columns
+        }
+        families = {r: f for r, f in families.items() if f}
+        verdict = judge(
+            families,
+            held_out,
+            self.candidates,
+            confirmation_rms=stop.confirmation_rms,
+            interval_target=stop.interval_target,
+            n_points=len(frame),
+        )
+        self._fit_text = verdict.text()
+        history = list(meta.get("strategy_rounds") or []) + [_plain(verdict.to_json())]
+        n_done = len(frame)
+        budget = (stop.max_points - n_done) if stop.max_points is not None else stop.augment
+        status = None
+        if verdict.targets_met:
+            status = "targets met"
+        elif rounds >= stop.augment_rounds or budget <= 0 or stop.augment <= 0:
+            status = "budget spent, targets not met: " + ", ".join(verdict.unmet)
+        if status is not None:
+            self.journal.set_meta({"strategy_rounds": history, "strategy_status": status})
+            self._event("stop", f"sequential strategy after {n_done} points: {status}")
+            return 0
+        points, why = choose_points(
+            families, self.candidates, min(stop.augment, budget), self.factors
+        )
+        points = self._travel_ordered(points)
+        done = fit_frame
+        cols = self.factors + [f"{f}_set" for f in self.factors if f"{f}_set" in done] + ["point"]
+        existing = done[[c for c in cols if c in done]]
+        first = 1 + max(s.point for s in self.journal.steps("WHERE kind='data'"))
+        new = _augment_rows(points, self.factors, first, existing)
+        origin = f"augment-{rounds + 1}"
+        groups = int(meta.get("tare_groups") or 0)
+        steps = plan_steps(
+            self.cfg,
+            new,
+            self.factors,
+            origin=origin,
+            tare_group_start=groups,
+            data_done=n_done,
+            initial=False,
+        )
+        self._check_envelope_dicts(steps)
+        self.journal.add_steps(
+            steps,
+            meta={
+                "augment_rounds": rounds + 1,
+                "tare_groups": groups + _groups(steps),
+                "strategy_rounds": history,
+            },
+        )
+        self._event(
+            "augment",
+            f"{len(new)} points added where the models' prediction variance and disagreement"
+            f" are highest ({self._fit_text})",
+            detail={"points": new[self.factors].to_dict("records"), "choice": why},
+        )
+        return len(new)
+
+    def _travel_ordered(self, points: pd.DataFrame) -> pd.DataFrame:
+        """New points in a travel-minimising order from where the rig stands, each factor
+        weighed by its axis rate (:func:`tunnelsid.design.order.travel_order`)."""
+        from ..design.order import travel_order
+        from .timing import travel_costs
+
+        ranges = self.journal.meta()["ranges"]
+        lo = np.array([ranges[f][0] for f in self.factors], dtype=float)
+        hi = np.array([ranges[f][1] for f in self.factors], dtype=float)
+        half = np.where(hi > lo, 0.5 * (hi - lo), 1.0)
+        mid = 0.5 * (hi + lo)
+        costs = travel_costs(self.rig_config, ranges)
+        cost = np.array([costs[f] for f in self.factors])
+        U = (points[self.factors].to_numpy(dtype=float) - mid) / half
+        last = self.journal.steps("WHERE kind='data'", last=True, limit=1)
+        start = None
+        if last:
+            sp = last[0].setpoints
+            start = (
+                np.array([sp.get(f, m) for f, m in zip(self.factors, mid, strict=True)]) - mid
+            ) / half
+        return points.iloc[travel_order(U, cost, start)].reset_index(drop=True)
 
     def _skip_rest(self, reason: str) -> None:
         pending = [s.id for s in self.journal.steps() if s.kind == "data" and not s.done]
