@@ -193,8 +193,10 @@ def main() -> int:
     key = "measured_s" if args.real_rates else "predicted_real_rates_s"
     n_ofat, n_seq = len(ofat), len(seq)
     print(f"bench_tunnel_time: smooth-stall truth, {args.test_points} random test points")
-    print(f"  rig: {'rigs/sim.toml rates' if args.real_rates else 'fast servos (tests)'},"
-          f" virtual clock; wall {t_ofat:.0f} s (OFAT) and {t_seq:.0f} s (sequential)")
+    print(
+        f"  rig: {'rigs/sim.toml rates' if args.real_rates else 'fast servos (tests)'},"
+        f" virtual clock; wall {t_ofat:.0f} s (OFAT) and {t_seq:.0f} s (sequential)"
+    )
     print(f"  sequential: {seq_json['status']}; rounds:")
     for rd in seq_json.get("strategy", []):
         parts = ", ".join(
@@ -204,14 +206,20 @@ def main() -> int:
         print(f"    {rd['n_points']} points: {parts}")
     with pd.option_context("display.width", 200, "display.float_format", "{:.3g}".format):
         print(table.to_string(index=False))
-    print(f"  points: OFAT {n_ofat}, sequential {n_seq} ({held is not None and len(held) or 0}"
-          f" confirmation) -> ratio {n_seq / n_ofat:.3f} (target <= 0.333)")
+    print(
+        f"  points: OFAT {n_ofat}, sequential {n_seq} ({held is not None and len(held) or 0}"
+        f" confirmation) -> ratio {n_seq / n_ofat:.3f} (target <= 0.333)"
+    )
     for label, occ in (("OFAT", occ_ofat), ("sequential", occ_seq)):
-        print(f"  tunnel time {label}: measured on the run's rig {occ['measured_s']:.0f} s,"
-              f" predicted for rigs/sim.toml {occ['predicted_real_rates_s']:.0f} s")
+        print(
+            f"  tunnel time {label}: measured on the run's rig {occ['measured_s']:.0f} s,"
+            f" predicted for rigs/sim.toml {occ['predicted_real_rates_s']:.0f} s"
+        )
     ratio = occ_seq[key] / occ_ofat[key]
-    print(f"  tunnel time ratio ({'measured' if args.real_rates else 'predicted, real rates'})"
-          f" {ratio:.3f} (target <= 0.5)")
+    print(
+        f"  tunnel time ratio ({'measured' if args.real_rates else 'predicted, real rates'})"
+        f" {ratio:.3f} (target <= 0.5)"
+    )
     ok = (
         n_seq <= n_ofat / 3
         and bool((table["error ratio"] <= 1.0).all())
