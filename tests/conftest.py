@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import re
 import shutil
 from dataclasses import dataclass
@@ -79,16 +80,14 @@ class RenderedPage:
     errors: list
 
 
-def render_in_chromium(path: Path, profile: Path, n_figures: int) -> RenderedPage:
-    """Open ``path`` in Debian's headless Chromium (selenium + chromedriver), wait until
-    ``n_figures`` plotly figures have drawn, and collect the SEVERE console messages.
+@contextlib.contextmanager
+def chromium(profile: Path):
+    """A headless Debian Chromium driven by selenium (chromedriver), closed on exit.
     Skips the test where chromium or chromedriver is not installed."""
     if not (CHROMIUM.exists() and (CHROMEDRIVER.exists() or shutil.which("chromedriver"))):
         pytest.skip("Debian chromium and chromium-driver are not installed")
     from selenium import webdriver
     from selenium.webdriver.chrome.service import Service
-    from selenium.webdriver.common.by import By
-    from selenium.webdriver.support.ui import WebDriverWait
 
     opts = webdriver.ChromeOptions()
     for arg in (
@@ -108,6 +107,19 @@ def render_in_chromium(path: Path, profile: Path, n_figures: int) -> RenderedPag
     driver = webdriver.Chrome(service=Service(driver_path), options=opts)
     try:
         driver.set_page_load_timeout(60)
+        yield driver
+    finally:
+        driver.quit()
+
+
+def render_in_chromium(path: Path, profile: Path, n_figures: int) -> RenderedPage:
+    """Open ``path`` in Debian's headless Chromium (selenium + chromedriver), wait until
+    ``n_figures`` plotly figures have drawn, and collect the SEVERE console messages.
+    Skips the test where chromium or chromedriver is not installed."""
+    from selenium.webdriver.common.by import By
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    with chromium(profile) as driver:
         driver.get(Path(path).resolve().as_uri())
         WebDriverWait(driver, 60).until(
             lambda drv: (
@@ -118,7 +130,5 @@ def render_in_chromium(path: Path, profile: Path, n_figures: int) -> RenderedPag
         rendered = [p for p in plots if p.find_elements(By.CSS_SELECTOR, "svg.main-svg")]
         points = driver.find_elements(By.CSS_SELECTOR, ".scatterlayer .point")
         logs = driver.get_log("browser")
-    finally:
-        driver.quit()
     errors = [e for e in logs if e.get("level") == "SEVERE"]
     return RenderedPage(len(plots), len(rendered), len(points), errors)

@@ -21,6 +21,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--rig", metavar="RIG.toml", help="use this rig file instead of the campaign's")
     p.add_argument("--host", help="override the rig's network host")
     p.add_argument("--port", type=int, help="override the rig's network port")
+    p.add_argument(
+        "--live",
+        nargs="?",
+        const=0,
+        type=int,
+        metavar="PORT",
+        help="serve a live page of the campaign on 127.0.0.1:PORT (no PORT or 0: a free port;"
+        " the address is printed on stderr); it only reads the campaign folder",
+    )
     add_json_flag(p)
     p.set_defaults(func=run_run)
 
@@ -44,17 +53,35 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run_run(args: argparse.Namespace) -> int:
+    from .config import load_campaign
     from .runner import run_campaign
 
     overrides = {k: v for k, v in (("host", args.host), ("port", args.port)) if v is not None}
-    result = run_campaign(
-        args.campaign,
-        args.out,
-        resume=args.resume,
-        rig=args.rig,
-        progress=not args.json,
-        rig_overrides=overrides,
-    )
+    cfg = load_campaign(args.campaign)
+    page = None
+    if args.live is not None:
+        from .watch import start_live_page
+
+        live = cfg.live
+        page = start_live_page(
+            args.out,
+            responses=live.responses,
+            method=live.method,
+            max_order=live.max_order,
+            port=args.live,
+        )
+    try:
+        result = run_campaign(
+            cfg,
+            args.out,
+            resume=args.resume,
+            rig=args.rig,
+            progress=not args.json,
+            rig_overrides=overrides,
+        )
+    finally:
+        if page is not None:
+            page.close()
     payload = result.to_json()
     text = (
         f"campaign {result.status}: {result.n_data} points of {result.n_planned} planned"

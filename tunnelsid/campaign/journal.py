@@ -142,7 +142,7 @@ class Journal:
         )
 
     def meta(self) -> dict[str, Any]:
-        return {k: json.loads(v) for k, v in self.db.execute("SELECT key, value FROM meta")}
+        return read_meta(self.db)
 
     # -- steps --------------------------------------------------------------------------
     def add_steps(self, steps: Iterable[Mapping[str, Any]], meta: Mapping[str, Any] | None = None):
@@ -179,10 +179,7 @@ class Journal:
     ) -> list[Step]:
         """Steps matching ``where`` (an SQL condition on the columns) in step order
         (``last``: newest first), at most ``limit``."""
-        sql = f"SELECT {_COLUMNS} FROM steps {where} ORDER BY id {'DESC' if last else 'ASC'}"
-        if limit is not None:
-            sql += f" LIMIT {int(limit)}"
-        return [_step(r) for r in self.db.execute(sql, params)]
+        return read_steps(self.db, where, params, last=last, limit=limit)
 
     def step(self, step_id: int) -> Step:
         return self.steps("WHERE id = ?", (step_id,))[0]
@@ -253,17 +250,49 @@ class Journal:
         return {"t": t, "step": step, "kind": kind, "message": message, "detail": detail}
 
     def events(self) -> list[dict[str, Any]]:
-        out = []
-        for t, step, kind, message, detail in self.db.execute(
-            "SELECT t, step, kind, message, detail FROM events ORDER BY id"
-        ):
-            out.append(
-                {
-                    "t": t,
-                    "step": step,
-                    "kind": kind,
-                    "message": message,
-                    "detail": json.loads(detail) if detail else None,
-                }
-            )
-        return out
+        return read_events(self.db)
+
+
+# -- reading, also on a read-only connection (the live page) ---------------------------------
+
+
+def open_read_only(path: str | Path) -> sqlite3.Connection:
+    """A read-only connection to a journal (``mode=ro``: it can never write)."""
+    return sqlite3.connect(f"file:{Path(path)}?mode=ro", uri=True, check_same_thread=False)
+
+
+def read_meta(db: sqlite3.Connection) -> dict[str, Any]:
+    return {k: json.loads(v) for k, v in db.execute("SELECT key, value FROM meta")}
+
+
+def read_steps(
+    db: sqlite3.Connection,
+    where: str = "",
+    params: tuple = (),
+    *,
+    last: bool = False,
+    limit: int | None = None,
+) -> list[Step]:
+    """Steps matching ``where`` (an SQL condition on the columns) in step order
+    (``last``: newest first), at most ``limit``."""
+    sql = f"SELECT {_COLUMNS} FROM steps {where} ORDER BY id {'DESC' if last else 'ASC'}"
+    if limit is not None:
+        sql += f" LIMIT {int(limit)}"
+    return [_step(r) for r in db.execute(sql, params)]
+
+
+def read_events(db: sqlite3.Connection) -> list[dict[str, Any]]:
+    out = []
+    for t, step, kind, message, detail in db.execute(
+        "SELECT t, step, kind, message, detail FROM events ORDER BY id"
+    ):
+        out.append(
+            {
+                "t": t,
+                "step": step,
+                "kind": kind,
+                "message": message,
+                "detail": json.loads(detail) if detail else None,
+            }
+        )
+    return out
