@@ -18,7 +18,8 @@ import time
 import numpy as np
 import xarray as xr
 
-from tunnelsid.model.indicial import IndicialModel, Part, identify, simulate
+from tunnelsid.model.indicial import IndicialModel, Part, simulate
+from tunnelsid.model.indicial_identify import identify
 from tunnelsid.terms import parse_terms
 
 TARGET_S = 10.0

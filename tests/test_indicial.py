@@ -10,15 +10,9 @@ from scipy.integrate import solve_ivp
 from test_indicial_support import HELD_OUT, LV, TERMS, TRAIN, TRUTH, clean_response, dataset
 
 from tunnelsid import BadInput
-from tunnelsid.model import indicial_engine as eng
-from tunnelsid.model.indicial import (
-    IndicialModel,
-    Part,
-    dynamic_runs,
-    identify,
-    quasi_steady,
-    simulate,
-)
+from tunnelsid.model import indicial_lag as eng
+from tunnelsid.model.indicial import IndicialModel, Part, dynamic_runs, simulate
+from tunnelsid.model.indicial_identify import identify, quasi_steady
 from tunnelsid.terms import parse_terms
 
 SIGMA = 0.004

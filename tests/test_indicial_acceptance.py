@@ -7,15 +7,14 @@ import numpy as np
 import pytest
 from test_indicial_support import HELD_OUT, LV, MOMENT_TRUTH, TERMS, TRUTH, dataset
 
-from tunnelsid.model.indicial import identify, quasi_steady
-from tunnelsid.model.indicial_reduce import (
-    components_figure,
+from tunnelsid.model.indicial import validate
+from tunnelsid.model.indicial_frequency import (
     fit_transfer_function,
-    loops_figure,
     oscillation_components,
     transfer_function,
-    validate,
 )
+from tunnelsid.model.indicial_identify import identify, quasi_steady
+from tunnelsid.report.indicial import components_figure, loops_figure
 
 SIGMA = 0.004
 GIVEN = {

@@ -95,8 +95,8 @@ def test_top_level_api_identifies_from_a_dataset():
 def test_dynamic_runs_on_the_simulated_tunnel_recover_its_unsteady_truth(tmp_path):
     from tunnelsid.campaign.dynamic import run_dynamic, trajectories_of
     from tunnelsid.design.dynamic import oscillation_schedule, ramp, schroeder_sweep
-    from tunnelsid.model.indicial import identify, quasi_steady
-    from tunnelsid.model.indicial_reduce import validate
+    from tunnelsid.model.indicial import validate
+    from tunnelsid.model.indicial_identify import identify, quasi_steady
     from tunnelsid.rig import open_rig
 
     # rigs/sim.toml's truth: CZ lag a = -0.012 - 0.0008 alpha (1/deg), b = 60 - alpha (1/s).

@@ -45,6 +45,6 @@ def diagnose(data: Any, model: Any, **options: Any):
 
 def indicial(data: Any, response: str, **options: Any):
     """Identify an indicial-function unsteady model. See tunnelsid.model.indicial."""
-    from .model.indicial import identify
+    from .model.indicial_identify import identify
 
     return identify(data, response=response, **options)

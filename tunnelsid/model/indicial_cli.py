@@ -62,8 +62,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run_indicial(args: argparse.Namespace) -> int:
     from ..cli import emit
     from ..errors import BadInput
-    from .indicial import identify, quasi_steady
-    from .indicial_reduce import oscillation_components, validate
+    from .indicial import validate
+    from .indicial_frequency import oscillation_components
+    from .indicial_identify import identify, quasi_steady
     from .linear import Model
 
     for name in ("max_order", "static_order"):
@@ -106,7 +107,7 @@ def run_indicial(args: argparse.Namespace) -> int:
         text.append(comp.to_string(index=False) if not comp.empty else "  (no oscillation runs)")
     if args.figure:
         from ..data import write_text
-        from .indicial_reduce import loops_figure
+        from ..report.indicial import loops_figure
 
         reference = None if args.quasi_steady else quasi_steady(args.data, args.response, **options)
         fig = loops_figure(model, args.validate or args.data, reference=reference)

@@ -2,9 +2,11 @@
 
 Pure functions on the regressor matrix ``X`` (N, p), the response and the residuals:
 
-- :func:`coloured_covariance`: coefficient covariance for coloured residuals (Eq. 25),
-  ``(X'X)^-1 X' R_vv X (X'X)^-1`` with R_vv the Toeplitz matrix of the residual
-  autocovariance in acquisition order;
+- the one coloured-residual (HAC) covariance: :func:`residual_autocovariance` (pooled
+  over runs, Parzen lag window), :func:`coloured_middle` ``sum S' R_vv S`` and
+  :func:`sandwich`; :func:`coloured_covariance` (Eq. 25) ``(X'X)^-1 X' R_vv X (X'X)^-1``
+  for a least-squares fit with rows in acquisition order; the indicial models use the same
+  pieces on their output sensitivities (Eq. 16-17);
 - :func:`collinearity`: VIFs from the correlation matrix of the centred regressors (the
   constant handled by centring), condition indices and variance-decomposition proportions
   (Belsley) of the unit-length-scaled X;
@@ -19,6 +21,7 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
+from scipy import signal
 
 #: Externally studentised residuals beyond this are reported as outliers (sigma units).
 OUTLIER_SIGMA = 3.0
@@ -38,35 +41,72 @@ def acquisition_order(frame: Any) -> tuple[np.ndarray, str]:
     return np.arange(len(frame)), "row"
 
 
-def autocovariance(v: np.ndarray, max_lag: int) -> np.ndarray:
-    """Sample autocovariance r_k = (1/N) sum_i v_i v_{i+k}, k = 0..max_lag (by FFT)."""
-    n = v.size
-    max_lag = int(min(max_lag, n - 1))
-    if max_lag < 64:
-        return np.array([float(v[: n - k] @ v[k:]) / n for k in range(max_lag + 1)])
-    size = 1 << int(np.ceil(np.log2(2 * n)))
-    f = np.fft.rfft(v, size)
-    return np.fft.irfft(f * np.conj(f), size)[: max_lag + 1] / n
+def residual_autocovariance(
+    residuals: Sequence[np.ndarray], max_lag: int | None = None
+) -> tuple[np.ndarray, int]:
+    """Pooled autocovariance r(k) of per-run residuals and the lag window K used.
 
-
-def correlation_lags(v: np.ndarray, max_lag: int | None = None) -> int:
-    """Lags of the residual autocorrelation to keep: up to the last lag before rho_k first
-    falls inside the white-noise band |rho| < 2/sqrt(N); at most ``max_lag`` (N/4, <= 500)."""
-    n = v.size
-    if max_lag is None:
-        max_lag = int(min(max(n // 4, 1), 500))
-    max_lag = max(0, min(max_lag, n - 1))
-    if max_lag == 0:
-        return 0
-    r = autocovariance(v, min(max_lag, 8))  # usually enough; the FFT only when it is not
-    if r.size - 1 < max_lag and np.all(np.abs(r[1:] / r[0]) >= 2.0 / np.sqrt(n)):
-        r = autocovariance(v, max_lag)
+    r(k) = sum_runs sum_i v_i v_{i+k} / N (runs never correlate with each other). K is five
+    times the last lag before |r(k)/r(0)| first falls inside the white-noise band 2/sqrt(N)
+    (0, the white covariance, when lag 1 is already inside), capped at a quarter of the
+    shortest run (or ``max_lag``); the returned r holds the Parzen-weighted
+    r(k) w(k/(K+1)) for k = 0..K (w = 1 - 6x^2 + 6x^3 to x = 1/2, then 2(1-x)^3), whose
+    non-negative spectral window keeps the Toeplitz matrix positive semi-definite. For AR(1)
+    residuals this recovers the long-run variance to within 2-3 % (Bartlett at 3x: 9 %).
+    """
+    runs = [np.asarray(v, dtype=float) for v in residuals if np.size(v)]
+    n_total = sum(v.size for v in runs)
+    shortest = min(v.size for v in runs)
+    cap = max(1, shortest // 4) if max_lag is None else max(1, min(max_lag, shortest - 1))
+    r = np.zeros(cap + 1)
+    for v in runs:
+        nfft = 1 << int(np.ceil(np.log2(2 * v.size)))
+        f = np.fft.rfft(v, nfft)
+        r += np.fft.irfft(f * np.conj(f), nfft)[: cap + 1]
+    r /= n_total
     if r[0] <= 0:
-        return 0
+        return r[:1], 0
     rho = r / r[0]
-    band = 2.0 / np.sqrt(n)
+    band = 2.0 / np.sqrt(n_total)
     inside = np.flatnonzero(np.abs(rho[1:]) < band)
-    return int(inside[0]) if inside.size else int(r.size - 1)
+    first = int(inside[0]) + 1 if inside.size else cap
+    K = int(min(cap, 5 * (first - 1)))
+    x = np.arange(K + 1) / (K + 1.0)
+    weights = np.where(x <= 0.5, 1.0 - 6.0 * x**2 + 6.0 * x**3, 2.0 * (1.0 - x) ** 3)
+    return r[: K + 1] * weights, K
+
+
+def toeplitz_product(r: np.ndarray, X: np.ndarray) -> np.ndarray:
+    """``R_vv X`` for the symmetric Toeplitz R_vv with first row r (r[0..K]), X of shape (n, p)."""
+    if r.size == 1:
+        return r[0] * X
+    kernel = np.concatenate((r[:0:-1], r))
+    return signal.fftconvolve(X, kernel[:, None], mode="same", axes=0)
+
+
+def coloured_middle(r: np.ndarray, blocks: Sequence[np.ndarray]) -> np.ndarray:
+    """``sum_runs S_run' R_vv S_run`` for the per-run sensitivity/regressor blocks.
+
+    Short lag windows use the lagged products ``r_0 S'S + sum_k r_k (S_k' S + S' S_k)``
+    directly; long ones the FFT convolution."""
+    p = blocks[0].shape[1]
+    G = np.zeros((p, p))
+    K = r.size - 1
+    for S in blocks:
+        if K <= 32:
+            G += r[0] * (S.T @ S)
+            for k in range(1, min(K, S.shape[0] - 1) + 1):
+                C = S[k:].T @ S[:-k]
+                G += r[k] * (C + C.T)
+        else:
+            G += S.T @ toeplitz_product(r, S)
+    return 0.5 * (G + G.T)
+
+
+def sandwich(info_inv: np.ndarray, middle: np.ndarray) -> np.ndarray:
+    """``A^-1 G A^-1``, symmetrised."""
+    cov = info_inv @ middle @ info_inv
+    return 0.5 * (cov + cov.T)
 
 
 def coloured_covariance(
@@ -78,30 +118,17 @@ def coloured_covariance(
 ) -> tuple[np.ndarray, dict[str, Any]]:
     """Eq. 25: Cov = (X'X)^-1 X' R_vv X (X'X)^-1, rows of X and resid in acquisition order.
 
-    R_vv[i, j] = r_|i-j|, the residual autocovariance, kept (untapered, as in Eq. 25) up to the
-    lag where the autocorrelation becomes indistinguishable from white (see
-    :func:`correlation_lags`); summing all N lags would cancel, since X'v = 0 for least-squares
-    residuals. If the truncated matrix is not positive semi-definite the Bartlett taper
-    1 - k/(L+1) is applied instead. The autocovariance is scaled by N/(N-p), so that with
-    L = 0 this is exactly the white-residual covariance s^2 (X'X)^-1 of Eq. 23.
+    R_vv is the Toeplitz matrix of the Parzen-windowed residual autocovariance of
+    :func:`residual_autocovariance` (the one coloured-residual rule, shared with the indicial
+    models), scaled by N/(N-p) so that white residuals (lag window 0) give exactly the
+    white-residual covariance s^2 (X'X)^-1 of Eq. 23.
     """
     n, p = X.shape
-    L = correlation_lags(resid, max_lag)
-    r = autocovariance(resid, L) * (n / max(n - p, 1))
-    base = r[0] * (X.T @ X)
-    lagged = [X[: n - k].T @ X[k:] for k in range(1, L + 1)]
-    taper = "none"
-    middle = base + sum((r[k] * (C + C.T) for k, C in enumerate(lagged, 1)), np.zeros((p, p)))
-    if L and np.linalg.eigvalsh(0.5 * (middle + middle.T))[0] < 0:
-        taper = "bartlett"
-        middle = base + sum(
-            ((1.0 - k / (L + 1.0)) * r[k] * (C + C.T) for k, C in enumerate(lagged, 1)),
-            np.zeros((p, p)),
-        )
-    cov = xtx_inv @ middle @ xtx_inv
-    cov = 0.5 * (cov + cov.T)
-    rho1 = float(r[1] / r[0]) if L >= 1 and r[0] > 0 else _lag1(resid)
-    return cov, {"lags": int(L), "rho1": rho1, "taper": taper}
+    r, K = residual_autocovariance([resid], max_lag)
+    r = r * (n / max(n - p, 1))
+    cov = sandwich(xtx_inv, coloured_middle(r, [X]))
+    rho1 = _lag1(resid)
+    return cov, {"lags": int(K), "rho1": rho1, "window": "parzen"}
 
 
 def _lag1(v: np.ndarray) -> float:

@@ -280,8 +280,8 @@ def _dynamic_runs(port: int, out: Path) -> Any:
 def _unsteady_models(dynamic: Any, out: Path, progress: bool) -> tuple[dict, dict, dict]:
     """Indicial models identified on the oscillations, validated on the held-out runs
     against the quasi-steady model of the same data."""
-    from ..model.indicial import identify, quasi_steady
-    from ..model.indicial_reduce import validate
+    from ..model.indicial import validate
+    from ..model.indicial_identify import identify, quasi_steady
 
     n = int(dynamic.attrs["n_identify"])
     train = dynamic.isel(run=range(n))
@@ -364,7 +364,7 @@ def _write_report(demo: DemoResult, ds: Any) -> Path:
         table_section("Outputs", outputs),
     ]
     if demo.validation:
-        from ..model.indicial_reduce import loops_figure
+        from ..report.indicial import loops_figure
 
         n = int(demo.dynamic.attrs["n_identify"])
         held = demo.dynamic.isel(run=range(n, int(demo.dynamic.sizes["run"])))
