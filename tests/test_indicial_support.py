@@ -37,7 +37,16 @@ MOMENT_TRUTH = {
     "a": {"terms": ["1", "alpha^2"], "coefficients": [-0.004, -3e-5]},
     "b": {"terms": ["1", "alpha^2"], "coefficients": [12.0, -0.02]},
 }
-TRUTHS = {"lift": TRUTH, "moment": MOMENT_TRUTH}
+#: A linear truth (constant a, b, C_q; linear static part): its transfer function is exact
+#: at every alpha0, C(s)/alpha(s) = (p1 s^2 + p2 s + p3) / (s + p4) with LINEAR_TF below.
+LINEAR_TRUTH = {
+    "static": {"terms": ["1", "alpha"], "coefficients": [0.1, 0.08]},
+    "q": {"terms": ["1"], "coefficients": [0.09]},
+    "a": {"terms": ["1"], "coefficients": [0.015]},
+    "b": {"terms": ["1"], "coefficients": [8.0]},
+}
+LINEAR_INDICIAL = {"a": 0.015, "b": 8.0, "C_alpha": 0.08, "C_q": 0.09}
+TRUTHS = {"lift": TRUTH, "moment": MOMENT_TRUTH, "linear": LINEAR_TRUTH}
 
 
 def _poly(part, alpha, truth="lift"):
@@ -95,10 +104,31 @@ def ramp(alpha_start, alpha_end, rate, blend=0.1, hold=1.0):
     return alpha, duration, kind
 
 
+def sweep(alpha0, amplitude, f_min, f_max, duration):
+    """A Schroeder sweep of the harmonics of 1/duration in [f_min, f_max] (one period, the
+    same phases as tunnelsid.design.dynamic.schroeder_sweep), as analytic functions of t."""
+    f0 = 1.0 / duration
+    h = np.arange(int(np.ceil(f_min / f0 - 1e-9)), int(np.floor(f_max / f0 + 1e-9)) + 1)
+    phi = -np.pi * np.arange(1, h.size + 1) ** 2 / h.size
+    grid = np.linspace(0, duration, 4001)
+    peak = np.max(np.abs(np.cos(2 * np.pi * f0 * np.outer(grid, h) + phi).sum(axis=1)))
+    c = amplitude / peak
+
+    def alpha(t):
+        arg = 2 * np.pi * f0 * np.multiply.outer(np.asarray(t, dtype=float), h) + phi
+        return (
+            alpha0 + c * np.cos(arg).sum(axis=-1),
+            -c * (2 * np.pi * f0 * h * np.sin(arg)).sum(axis=-1),
+        )
+
+    attrs = {"kind": "schroeder_sweep", "alpha0": alpha0, "f0": f0, "f_min": f_min}
+    return alpha, duration, {**attrs, "f_max": f_max}
+
+
 @functools.lru_cache(maxsize=64)
 def _clean(spec, truth="lift"):
     maker, args = spec
-    alpha_fn, duration, attrs = {"osc": oscillation, "ramp": ramp}[maker](*args)
+    alpha_fn, duration, attrs = {"osc": oscillation, "ramp": ramp, "sweep": sweep}[maker](*args)
     t = np.arange(0.0, duration, 1.0 / RATE)
 
     def rhs(tt, x):
@@ -154,6 +184,9 @@ def dataset(specs=TRAIN, sigma=0.004, seed=0, ar=0.0, truth="lift"):
         attrs={"l": L_REF, "V": V_REF},
     )
     ds["kind"] = ("run", [r[4]["kind"] for r in runs])
+    for key in ("f0", "f_min", "f_max"):  # a sweep's spectrum, as the tunnel's runs record it
+        if any(key in r[4] for r in runs):
+            ds[key] = ("run", [float(r[4].get(key, np.nan)) for r in runs])
     return ds
 
 

@@ -11,10 +11,18 @@ s from each run's start, variables alpha, alpha_dot, q, qbar, V and the coeffici
 trajectory's numeric attrs as (run,) variables, and attrs ``l`` (m) and ``V`` (m/s), ready
 for ``tunnelsid indicial``. With ``out`` it is written to ``DIR/dynamic.nc`` atomically after
 every run, so a fault loses at most the run in progress.
+
+With ``realtime=["CZ", ...]`` every run's reduced samples are also fed, one at a time, to the
+real-time frequency-domain estimators (``tunnelsid.model.indicial_frequency``: a sweep's
+indicial parameters, an oscillation's in-phase and out-of-phase components, after every
+cycle) and the estimates land in ``DIR/realtime.json`` (atomically, after every run), where
+the live page (``tunnelsid.campaign.watch``) shows them. The rig's dynamic mode hands the
+samples over when the run ends; the estimators are causal and keep no history.
 """
 
 from __future__ import annotations
 
+import json
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -26,6 +34,7 @@ import xarray as xr
 
 from .. import data as tsdata
 from ..errors import BadInput, RigFault
+from ..model.linear import _jsonable
 from ..reduce import BRIDGES, fit_weight_tare, reduce_points
 from ..reduce.chain import bridge_loads
 from .reduction import reduction_config
@@ -48,13 +57,15 @@ def run_dynamic(
     zero_duration: float = 1.0,
     tare_duration: float = 0.5,
     sample_rate_static: float = 200.0,
+    realtime: Sequence[str] = (),
 ) -> xr.Dataset:
     """Run ``schedule`` (see :func:`trajectories_of`) on ``rig`` at ``qbar`` (Pa).
 
     ``reduction``: the campaign's ``[reduction]`` settings (geometry defaults to the rig
     file's ``[model]``, calibration to its ``[balance]``); ``tare_alphas``: wind-off tare
     attitudes (default 5 over the schedule's alpha range); ``rate``: sample rate of the
-    dynamic mode (Hz, default the rig's). Returns the (run, time) Dataset.
+    dynamic mode (Hz, default the rig's); ``realtime``: responses estimated in real time
+    (see the module docstring). Returns the (run, time) Dataset.
     """
     if not hasattr(rig, "move"):
         raise BadInput("dynamic runs: this rig has no dynamic mode (no move(trajectory) method)")
@@ -85,14 +96,23 @@ def run_dynamic(
 
     rig.set({"alpha": float(trajectories[0]["alpha"].values[0]), "qbar": float(qbar)}).wait()
     runs: list[xr.Dataset] = []
+    estimates: list[dict[str, Any]] = []
     result = None
     try:
         for i, traj in enumerate(trajectories):
             samples = rig.move(traj, rate) if rate else rig.move(traj)
             runs.append(reduce_run(samples, config, zeros, tare, run=i, trajectory=traj))
-            result = stack_reduced_runs(runs, l=float(samples.attrs.get("l", np.nan)))
+            l_ref = float(samples.attrs.get("l", np.nan))
+            result = stack_reduced_runs(runs, l=l_ref)
             if out_path is not None:
                 write_dynamic(result, out_path)
+            if realtime:
+                estimates += realtime_run(stack_reduced_runs(runs[-1:], l=l_ref), realtime)
+                if out is not None:
+                    tsdata.write_text(
+                        Path(out) / "realtime.json",
+                        json.dumps(_jsonable({"runs": estimates}), allow_nan=False) + "\n",
+                    )
     finally:
         try:
             rig.set({"qbar": 0.0})
@@ -100,6 +120,22 @@ def run_dynamic(
             pass
     assert result is not None
     return result
+
+
+def realtime_run(run: xr.Dataset, responses: Sequence[str]) -> list[dict[str, Any]]:
+    """The real-time estimates of one reduced run (a one-run (run, time) Dataset) for each
+    response; a run with no estimator (a ramp) gives none."""
+    from ..model.indicial import dynamic_runs
+    from ..model.indicial_frequency import realtime_estimates
+
+    out = []
+    for response in responses:
+        (one,) = dynamic_runs(run, [response])
+        est = realtime_estimates(one, response)
+        if est is not None:
+            est["input"] = str(run["input"].values[0]) if "input" in run else est["kind"]
+            out.append(est)
+    return out
 
 
 def trajectories_of(schedule: Any) -> list[xr.Dataset]:

@@ -101,8 +101,14 @@ class CampaignView:
         with self._lock:
             try:
                 db = self._connect()
-                if db is None:
-                    return {"status": "waiting", "folder": str(self.folder), "time": time.time()}
+                if db is None:  # no campaign (yet): dynamic runs only, or nothing
+                    rt = _read_realtime(self.folder)
+                    return {
+                        "status": "running" if rt else "waiting",
+                        "folder": str(self.folder),
+                        "time": time.time(),
+                        "realtime": rt,
+                    }
                 version = self._journal_version(db)
                 if version != self._version:
                     self._snapshot = self._build(db)

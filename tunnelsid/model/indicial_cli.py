@@ -51,6 +51,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="also report in-phase/out-of-phase components of the oscillation runs",
     )
     p.add_argument(
+        "--frequency-domain",
+        action="store_true",
+        help="cross-check: refit the model by output error in the frequency domain (the runs'"
+        " excited frequencies, high-accuracy Fourier transforms) and compare parameter by"
+        " parameter",
+    )
+    p.add_argument(
         "--figure",
         metavar="LOOPS.html",
         help="write the measured and predicted hysteresis loops (held-out runs if given)",
@@ -100,6 +107,22 @@ def run_indicial(args: argparse.Namespace) -> int:
             f"held-out runs ({args.validate}): rms {val['rms']:.4g}"
             + ("" if ratio is None else f" = {ratio:.2f} x the fit's noise sigma")
         )
+    if args.frequency_domain:
+        from .indicial_identify import compare_models, frequency_domain_output_error
+
+        fd = frequency_domain_output_error(model, args.data)
+        rows = compare_models(model, fd)
+        payload["frequency_domain"] = {**fd.to_json(), "comparison": rows}
+        worst = max((abs(r["z"]) for r in rows if r["z"] is not None), default=0.0)
+        text.append(
+            f"frequency-domain output error ({fd.info['n_equations']} equations): the largest"
+            f" difference from the time-domain estimate is {worst:.2f} of its standard errors"
+        )
+        text += [
+            f"  {r['parameter']:<18}{r['time_domain']:>14.6g}{r['frequency_domain']:>14.6g}"
+            f" +- {r['frequency_domain_std']:.3g}"
+            for r in rows
+        ]
     if args.components:
         comp = oscillation_components(args.data, args.response, l=args.l, V=args.V)
         payload["components"] = comp.to_dict(orient="records")

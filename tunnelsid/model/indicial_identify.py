@@ -508,6 +508,156 @@ def quasi_steady(data: Any, response: str, **options: Any) -> IndicialModel:
     return model
 
 
+# -- frequency-domain output error -----------------------------------------------------------
+
+
+def frequency_domain_output_error(
+    model: IndicialModel,
+    data: Any,
+    *,
+    max_iterations: int = 50,
+    tolerance: float = 1e-10,
+) -> IndicialModel:
+    """``model``'s structure refitted by output error in the frequency domain.
+
+    For every run the frequencies it excites (``indicial_frequency.run_frequencies``: a
+    sweep's harmonics, an oscillation's frequency, a ramp's strong harmonics) and w = 0 (the
+    mean) are kept. The residuals v = C - C_model(theta) and the output sensitivities S of
+    the time-domain model are transformed there by the high-accuracy finite Fourier
+    transform (divided by sqrt(T) so every run's noise counts alike); Gauss-Newton
+    minimises ``sum |V(w)|^2`` (real and imaginary parts) from the time-domain estimate,
+    with step halving. Error bounds are residual-based, ``s^2 (J'J)^-1`` with J the
+    transformed sensitivities and ``s^2 = |V|^2 / (n_equations - p)``: noise off the
+    excited frequencies does not enter, and frequencies a record spans apart are nearly
+    uncorrelated even when the noise is coloured. A fixed static part stays fixed.
+    """
+    from .indicial_frequency import fourier_transform, run_frequencies
+
+    response = model.response
+    runs = model.runs_of(data, [response])
+    fixed = model.static_fixed
+    terms = {p: ([] if p == "static" and fixed else list(model.part(p).terms)) for p in PARTS}
+
+    def fixed_static(run: DynamicRun) -> np.ndarray:
+        return model.static.evaluate(run.columns, run.n)
+
+    rts = [
+        _run_terms(r, response, *(terms[p] for p in PARTS), fixed_static if fixed else None)
+        for r in runs
+    ]
+    sizes = tuple(len(terms[p]) for p in PARTS)
+    theta = np.concatenate([model.part(p).coefficients for p in PARTS if terms[p]])
+    freqs = [np.concatenate([[0.0], run_frequencies(r)[1]]) for r in runs]
+
+    def evaluate(th: np.ndarray):
+        res, jac, vs = [], [], []
+        for rt, run, w in zip(rts, runs, freqs, strict=True):
+            yh, S = _response_and_sensitivities(rt, th, sizes)
+            v = rt.y - yh
+            T = float(run.time[-1] - run.time[0])
+            F = fourier_transform(run.time, np.vstack([v, S.T]), w) / np.sqrt(T)
+            pos = w > 0
+            res.append(np.concatenate([F[0].real, F[0].imag[pos]]))
+            jac.append(np.hstack([F[1:].real, F[1:].imag[:, pos]]).T)
+            vs.append(v)
+        r = np.concatenate(res)
+        return float(r @ r), r, np.vstack(jac), np.concatenate(vs)
+
+    cost, r, J, v = evaluate(theta)
+    it, converged = 0, False
+    while it < max_iterations:
+        it += 1
+        step = np.linalg.lstsq(J, r, rcond=None)[0]
+        lam = 1.0
+        while lam > 1e-6:
+            trial = theta + lam * step
+            c_t, r_t, J_t, v_t = evaluate(trial)
+            if np.isfinite(c_t) and c_t <= cost:
+                break
+            lam *= 0.5
+        else:
+            converged = True  # no descent along the Gauss-Newton direction: at the minimum
+            break
+        done = cost - c_t <= tolerance * max(cost, 1e-300)
+        theta, cost, r, J, v = trial, c_t, r_t, J_t, v_t
+        if done:
+            converged = True
+            break
+    n_eq, p = J.shape
+    if n_eq <= p:
+        raise BadInput(
+            f"frequency-domain fit: {n_eq} equations for {p} parameters; add runs or frequencies"
+        )
+    norm = np.sqrt(np.einsum("ij,ij->j", J, J))
+    if np.any(norm == 0) or np.linalg.cond(J / norm) > 1e10:
+        raise BadInput(
+            "frequency-domain fit: the parameters are not identifiable at the runs' excited"
+            " frequencies; add runs at other frequencies or give fewer terms"
+        )
+    cov = cost / (n_eq - p) * np.linalg.inv(J.T @ J)
+    cov = 0.5 * (cov + cov.T)
+    values = dict(zip(PARTS, np.split(theta, np.cumsum(sizes)[:-1]), strict=True))
+    parts = {
+        p: model.static if (p == "static" and fixed) else Part(terms[p], values[p]) for p in PARTS
+    }
+    R = float(v @ v / v.size)
+    return IndicialModel(
+        response=response,
+        l=model.l,
+        V=model.V,
+        static=parts["static"],
+        q=parts["q"],
+        a=parts["a"],
+        b=parts["b"],
+        parameters=[f"{p}:{t}" for p in PARTS for t in terms[p]],
+        covariance=cov,
+        white_covariance=cov,
+        static_fixed=fixed,
+        rms_fit=float(np.sqrt(R)),
+        noise_sigma=float(np.sqrt(R)),
+        n_runs=len(runs),
+        n_samples=int(v.size),
+        ranges=dict(model.ranges),
+        info={
+            "method": "frequency-domain output error (excited frequencies and the mean)",
+            "iterations": it,
+            "converged": converged,
+            "n_equations": int(n_eq),
+            "frequencies_hz": {
+                str(run.run): [float(x / (2 * np.pi)) for x in w]
+                for run, w in zip(runs, freqs, strict=True)
+            },
+        },
+    )
+
+
+def compare_models(reference: IndicialModel, other: IndicialModel) -> list[dict[str, Any]]:
+    """Parameter by parameter: both estimates, both standard errors and
+    ``z = (other - reference) / se_other`` (the cross-check's distance)."""
+    rows = []
+    for part in PARTS:
+        se_r, se_o = reference.std_errors(part), other.std_errors(part)
+        if se_o is None:
+            continue
+        for j, t in enumerate(other.part(part).terms):
+            ref = reference.part(part)
+            if t not in ref.terms:
+                continue
+            i = ref.terms.index(t)
+            diff = float(other.part(part).coefficients[j] - ref.coefficients[i])
+            rows.append(
+                {
+                    "parameter": f"{part}:{t}",
+                    "time_domain": float(ref.coefficients[i]),
+                    "time_domain_std": None if se_r is None else float(se_r[i]),
+                    "frequency_domain": float(other.part(part).coefficients[j]),
+                    "frequency_domain_std": float(se_o[j]),
+                    "z": diff / float(se_o[j]) if se_o[j] > 0 else None,
+                }
+            )
+    return rows
+
+
 # -- stepwise regression with coloured partial F ---------------------------------------------
 
 

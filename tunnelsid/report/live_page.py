@@ -181,16 +181,28 @@ function renderRealtime(s) {
   const rt = s.realtime; if (!rt) return;
   const sec = section("realtime", "Dynamic runs: real-time frequency-domain estimates");
   const text = child(sec, "realtime-text", "p");
-  text.textContent = rt.runs.length + " run(s); estimates after every cycle, bars 2 s.e.";
+  text.textContent = rt.runs.length + " run estimate(s); after every cycle, bars 2 s.e.;" +
+    " each parameter relative to its latest value";
+  const grid = child(sec, "realtime-grid", "div", "grid");
   rt.runs.forEach((run, i) => {
     const est = run.estimates || [];
     if (!est.length) return;
-    const names = Object.keys(est[est.length - 1].parameters);
-    const traces = names.map(n => ({x: est.map(e => e.time), y: est.map(e => e.parameters[n]),
-      name: n, mode: "lines+markers",
-      error_y: {type: "data", array: est.map(e => 2 * (e.std_errors[n] || 0))}}));
-    plot(child(sec, "fig-rt-" + i, "div", "fig"), traces,
-         {title: "run " + run.run + " (" + run.kind + ")", xaxis: {title: "time (s)"}});
+    const last = est[est.length - 1];
+    const names = Object.keys(last.parameters).filter(n => n !== "C0");
+    const card = child(grid, "rt-card-" + i, "div", "card");
+    const line = child(card, "rt-text-" + i, "p", "mono");
+    line.textContent = "run " + run.run + " " + run.response + " (" + run.input + "): " +
+      names.map(n => n + " " + fmt(last.parameters[n]) + " +- " +
+                     fmt(last.std_errors[n], 2)).join(", ");
+    const traces = names.map(n => {
+      const ref = last.parameters[n] || 1;
+      return {x: est.map(e => e.time), y: est.map(e => e.parameters[n] / ref), name: n,
+        mode: "lines+markers",
+        error_y: {type: "data", array: est.map(e => 2 * (e.std_errors[n] || 0) / Math.abs(ref))}};
+    });
+    plot(child(card, "fig-rt-" + i, "div", "fig"), traces,
+         {title: "run " + run.run + " " + run.response, xaxis: {title: "time in run (s)"},
+          yaxis: {title: "estimate / latest"}});
   });
 }
 
@@ -201,8 +213,13 @@ function render(s) {
                                 return; }
   st.textContent = "live: updated " + new Date(s.time * 1000).toLocaleTimeString();
   st.className = "";
-  renderHeader(s); renderJournal(s); renderResponses(s); renderChecks(s);
-  renderVariance(s); renderRealtime(s);
+  if (s.journal) {
+    renderHeader(s); renderJournal(s); renderResponses(s); renderChecks(s); renderVariance(s);
+  } else {
+    document.getElementById("progress").textContent = "dynamic runs: " +
+      (s.realtime ? s.realtime.runs.length : 0) + " estimated";
+  }
+  renderRealtime(s);
   if (created) {
     document.querySelectorAll(".js-plotly-plot").forEach(d => Plotly.Plots.resize(d));
     created = false;
