@@ -129,7 +129,8 @@ def assert_page_equals_journal(driver, out: Path) -> dict:
         shown = [p["y"] for p in s["responses"][r]["points"]]
         np.testing.assert_array_equal(shown, [row[r] for row in rows])
         cell = driver.find_element("id", f"model-{r}").text
-        assert cell.startswith(f"{r} = 1 + alpha + beta") or len(rows) < 3
+        n_fit = sum(1 for row in rows if row.get("confirmation") != 1)
+        assert cell.startswith(f"{r} = 1 + alpha + beta" if n_fit >= 3 else f"{r}: ")
     # the control chart: mean and 3-sigma limits of the journal's check standards
     checks = [row["CL"] for row in rows if row.get("check_standard")]
     chart = s["check_standards"]["CL"]
@@ -143,7 +144,9 @@ def assert_page_equals_journal(driver, out: Path) -> dict:
 
 @pytest.mark.slow
 def test_live_page_follows_a_campaign_in_chromium_across_a_fault_and_a_resume(tmp_path):
-    path = write_campaign(tmp_path, MATRIX, live=LIVE, zeros="every = 4")
+    path = write_campaign(
+        tmp_path, MATRIX, live=LIVE, zeros="every = 4", confirmation="points = 2\nseed = 1"
+    )
     out = tmp_path / "out"
     page = start_live_page(out, responses=("CL", "Cm"), port=0, announce=False)
     port = page.port
@@ -187,9 +190,16 @@ def test_live_page_follows_a_campaign_in_chromium_across_a_fault_and_a_resume(tm
         runner.join()
         assert not errors, errors
         s = assert_page_equals_journal(driver, out)
-        assert s["progress"]["done"] == s["progress"]["planned"] == len(MATRIX)
+        assert s["progress"]["done"] == s["progress"]["planned"] == len(MATRIX) + 2
         assert s["journal"]["sessions"] == 2
         assert s["check_standards"]["CL"]["n"] == 3
+        # the confirmation points: held out of the live model, its error on them shown
+        rows, _ = journal_rows(out)
+        held = [row for row in rows if row.get("confirmation") == 1]
+        assert len(held) == 2
+        conf = s["responses"]["CL"]["confirmation"]
+        assert conf["n"] == 2 and s["responses"]["CL"]["model"]["n_points"] == len(MATRIX)
+        assert "confirmation points: 2" in driver.find_element("id", "confirm-CL").text
         # every figure drew, and the browser logged no error
         figs = driver.find_elements("css selector", ".js-plotly-plot .main-svg")
         assert len(figs) >= 5

@@ -12,10 +12,10 @@ that snapshot, never an exception in the campaign's thread. A snapshot holds:
 - ``progress``: data points reduced ``done`` of ``planned`` (not skipped), ``text``
   ``"N / M points"``; ``current``: the step being taken (or next);
 - ``journal``: steps per kind and state, faults and stops, the last events;
-- ``responses``: per response the live model (``LiveModel.report``: terms, PSE, rms) with
-  the confirmation points' error when the journal has any, and every data point's
-  residual against the 99 % prediction interval of the live model's terms fitted to the
-  points *before* it (``suspect`` when it falls outside);
+- ``responses``: per response the live model (``LiveModel.report``: terms, PSE, rms, and
+  its confirmation statistics when the campaign has confirmation points), and every data
+  point's residual against the 99 % prediction interval of the live model's terms fitted
+  to the (non-confirmation) points *before* it (``suspect`` when it falls outside);
 - ``check_standards``: per response the check-standard values in time order, their mean,
   3-sigma limits (sample standard deviation) and the drift (least-squares slope in time,
   per hour, with its t and two-sided p; ``drifting`` when p < 0.01);
@@ -42,6 +42,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from .. import data as tsdata
 from ..errors import BadInput
 from .journal import DONE, Journal, Step, open_read_only, read_events, read_meta, read_steps
 
@@ -168,8 +169,7 @@ class CampaignView:
             ranges=meta.get("ranges") or {},
         )
         for row in rows:
-            if _role(row) != "confirmation":
-                model.add(row)
+            model.add(row)  # the live model keeps confirmation points out of its fits
         return model.report() if model.rows else {"n_points": 0, "models": {}}
 
     def _responses(self, rows, live, meta) -> dict[str, Any]:
@@ -188,7 +188,7 @@ class CampaignView:
                 "model": m,
                 "points": done,
                 "n_suspect": sum(1 for p in done if p.get("suspect")),
-                "confirmation": confirmation_error(rows, r, parse_terms(terms)),
+                "confirmation": m.get("confirmation"),
             }
         return out
 
@@ -210,10 +210,8 @@ class CampaignView:
         m = (live.get("models") or {}).get(response or "") or {}
         if not response or not m.get("terms") or cands.empty:
             return out
-        fitting = [row for row in rows if _role(row) != "confirmation"]
-        model = fit_terms(
-            pd.DataFrame(fitting), response, parse_terms(m["terms"]), exclude_nonfinite=True
-        )
+        fitting, _ = tsdata.split_confirmation(pd.DataFrame(rows))
+        model = fit_terms(fitting, response, parse_terms(m["terms"]), exclude_nonfinite=True)
         lo, hi = model.interval(cands, 0.95, "confidence")
         out.update(
             response=response,
@@ -297,11 +295,13 @@ def point_residual(
         "residual": None,
         "suspect": False,
     }
-    fitting = [r for r in before if _role(r) != "confirmation"]
-    if y is None or not np.isfinite(y) or len(fitting) < len(terms) + 2:
+    if y is None or not np.isfinite(y) or len(before) < len(terms) + 2:
         return out
     try:
-        model = fit_terms(pd.DataFrame(fitting), response, terms, exclude_nonfinite=True)
+        fitting, _ = tsdata.split_confirmation(pd.DataFrame(before))
+        if len(fitting) < len(terms) + 2:
+            return out
+        model = fit_terms(fitting, response, terms, exclude_nonfinite=True)
         one = pd.DataFrame([row])
         lo, hi = model.interval(one, SUSPECT_LEVEL, "prediction")
         pred = float(model.predict(one)[0])
@@ -317,30 +317,6 @@ def point_residual(
         suspect=bool(y < lo[0] or y > hi[0]),
     )
     return out
-
-
-def confirmation_error(rows: Sequence[Mapping[str, Any]], response: str, terms) -> Any:
-    """Rms error of the live model (fitted without them) on the confirmation points, with
-    how many fall outside its 95 % prediction interval; None without confirmation points."""
-    from ..model import fit_terms
-
-    conf = [r for r in rows if _role(r) == "confirmation" and np.isfinite(r.get(response, np.nan))]
-    fitting = [r for r in rows if _role(r) != "confirmation"]
-    if not conf or len(fitting) < len(terms) + 2:
-        return None
-    try:
-        model = fit_terms(pd.DataFrame(fitting), response, terms, exclude_nonfinite=True)
-        df = pd.DataFrame(conf)
-        pred = model.predict(df)
-        lo, hi = model.interval(df, 0.95, "prediction")
-    except (BadInput, np.linalg.LinAlgError, KeyError, ValueError):
-        return None
-    y = df[response].to_numpy(dtype=float)
-    return {
-        "n": len(conf),
-        "rms": float(np.sqrt(np.mean((y - pred) ** 2))),
-        "outside_95": int(np.sum((y < lo) | (y > hi))),
-    }
 
 
 def check_standard_chart(rows: Sequence[Mapping[str, Any]], response: str) -> dict[str, Any]:
@@ -398,12 +374,8 @@ def check_standard_chart(rows: Sequence[Mapping[str, Any]], response: str) -> di
 
 
 def _role(row: Mapping[str, Any]) -> str:
-    """A data point's role: ``confirmation`` (held out of the live model) or ``design``."""
-    role = row.get("role")
-    if isinstance(role, str) and role:
-        return role
-    origin = str(row.get("_origin", ""))
-    return "confirmation" if origin.startswith("confirm") else "design"
+    """``confirmation`` for a confirmation point (held out of every fit), else ``design``."""
+    return "confirmation" if int(row.get(tsdata.CONFIRMATION) or 0) == 1 else "design"
 
 
 def _read_realtime(folder: Path) -> Any:

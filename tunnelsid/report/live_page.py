@@ -108,9 +108,10 @@ function renderResponses(s) {
       head.dataset.pse = m.pse;
     } else head.textContent = r + ": no model yet";
     const conf = child(card, "confirm-" + r, "p");
-    conf.textContent = info.confirmation ? "confirmation points: " + info.confirmation.n +
-      ", rms error " + fmt(info.confirmation.rms) + ", outside 95 % PI " +
-      info.confirmation.outside_95 : "";
+    const cf = info.confirmation;
+    conf.textContent = cf && cf.n ? "confirmation points: " + cf.n + ", rms error " +
+      fmt(cf.rms) + " (the model claims " + fmt(cf.expected_rms) + "), inside 95 % PI " +
+      fmt(100 * cf.coverage_95, 3) + " %, p " + fmt(cf.p_value, 2) : "";
     const sus = child(card, "suspect-" + r, "p");
     sus.textContent = info.n_suspect + " suspect point(s) (outside the 99 % prediction interval)";
     sus.className = info.n_suspect ? "suspect" : "";
