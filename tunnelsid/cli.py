@@ -28,7 +28,7 @@ COMMAND_MODULES = (
     "tunnelsid.workflows.fit_cli",
     "tunnelsid.workflows.diagnose_cli",
     "tunnelsid.workflows.calibrate_cli",
-    "tunnelsid.model.indicial_cli",
+    "tunnelsid.workflows.indicial_cli",
     "tunnelsid.database.cli",
     "tunnelsid.workflows.regeneration",
 )

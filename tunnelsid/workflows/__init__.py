@@ -6,7 +6,9 @@
   rebuild many campaigns on dask (``tunnelsid regenerate``);
 - :mod:`~tunnelsid.workflows.fit_cli`: ``tunnelsid fit`` (``--add s1`` diagnoses and refits);
 - :mod:`~tunnelsid.workflows.diagnose_cli`: ``tunnelsid diagnose`` (``--html`` writes the
-  report, ``--add`` refits).
+  report, ``--add`` refits);
+- :mod:`~tunnelsid.workflows.indicial_cli`: ``tunnelsid indicial`` (``--figure`` draws the
+  loops with the report's figures, ``--frequency-domain`` cross-checks the model).
 
 Workflows import stages; no stage imports a workflow (``tests/test_structure.py``).
 """

@@ -69,10 +69,10 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run_indicial(args: argparse.Namespace) -> int:
     from ..cli import emit
     from ..errors import BadInput
-    from .indicial import validate
-    from .indicial_frequency import oscillation_components
-    from .indicial_identify import identify, quasi_steady
-    from .linear import Model
+    from ..model.indicial import validate
+    from ..model.indicial_frequency import oscillation_components
+    from ..model.indicial_identify import identify, quasi_steady
+    from ..model.linear import Model
 
     for name in ("max_order", "static_order"):
         if getattr(args, name) < 0:
@@ -108,7 +108,7 @@ def run_indicial(args: argparse.Namespace) -> int:
             + ("" if ratio is None else f" = {ratio:.2f} x the fit's noise sigma")
         )
     if args.frequency_domain:
-        from .indicial_identify import compare_models, frequency_domain_output_error
+        from ..model.indicial_identify import compare_models, frequency_domain_output_error
 
         fd = frequency_domain_output_error(model, args.data)
         rows = compare_models(model, fd)
