@@ -12,7 +12,7 @@ import json
 import os
 import re
 import tempfile
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -266,83 +266,327 @@ def split_confirmation(data: Any, confirm: Any = None) -> tuple[Any, pd.DataFram
     return fit, pd.concat(held, ignore_index=True)
 
 
-def design_factors(data: Any, variables: Sequence[str] = ()) -> list[str]:
-    """The columns that define replicate groups: the factors the test matrix set.
+def design_factors(
+    data: Any, variables: Sequence[str] = (), factors: Sequence[str] = ()
+) -> list[str]:
+    """The columns that define replicate groups for a model in ``variables``.
 
-    Candidates are ``variables``, the conventional factor columns present and every column
-    with a commanded ``<name>_set`` twin. A candidate counts when it has the ``_set`` twin or
-    when its values repeat (fewer distinct values than 80 % of the points), so covariates
-    that never repeat (time, measured temperatures, a fluctuating qbar) do not split groups.
+    The one rule (used by the model, the diagnosis and the live model): of ``variables``
+    (the variables the model's terms use), every *factor* (role ``factor`` by
+    :func:`variable_role`, or with a commanded ``<name>_set`` twin) and every other column
+    whose values repeat exactly (fewer distinct values than 80 % of the points: labels,
+    blocks, discrete settings); then the sweep direction when the table records one (points
+    approached from opposite sides are different conditions: hysteresis is lack of fit, not
+    noise) and every other commanded factor (``<name>_set`` twin: points at different
+    commanded settings are never replicates). Covariates that never repeat (time, measured
+    temperatures) are left out; fits regress them out within the groups instead
+    (:func:`pure_error` with ``covariates``). ``factors`` always count (the factors a MOF
+    fit searched, whatever their names).
     """
     df = to_frame(data)
     cols = set(df.columns)
-    candidates = list(variables) + [
-        c for c in df.columns if c in FACTOR_NAMES or c.startswith("d_")
-    ]
-    candidates += [c[:-4] for c in df.columns if c.endswith("_set") and c[:-4] in cols]
-    out: list[str] = []
-    for v in dict.fromkeys(candidates):
-        if v not in cols or v in out:
+    out: list[str] = [f for f in factors if f in cols]
+    for v in dict.fromkeys(variables):
+        if v not in cols:
             continue
-        if f"{v}_set" in cols:
+        if f"{v}_set" in cols or variable_role(data, v) == "factor":
             out.append(v)
             continue
         x = pd.to_numeric(df[v], errors="coerce").to_numpy(dtype=float)
         if x.size and np.unique(np.round(x[np.isfinite(x)], 9)).size <= 0.8 * x.size:
             out.append(v)
+    extra = ["sweep"] if "sweep" in cols else []
+    extra += [c[:-4] for c in df.columns if isinstance(c, str) and c.endswith("_set")]
+    return list(dict.fromkeys(out + [c for c in extra if c in cols]))
+
+
+#: Measured factor values within this fraction of the factor's range (max - min over the
+#: table) of each other are one setting, when the table records no readback spread.
+REPLICATE_FRACTION = 0.005
+#: With a readback spread ``<factor>_std`` (standard deviation of the samples within a
+#: point), values within this many median spreads of each other are one setting.
+READBACK_SIGMAS = 3.0
+#: Commanded values (``<factor>_set``) and integer-valued columns (labels, the sweep
+#: direction, blocks) group when equal to this fraction of their range.
+EXACT_FRACTION = 1e-6
+
+
+def _grouping_column(df: pd.DataFrame, f: str) -> tuple[np.ndarray, bool]:
+    """(values, exact) of a grouping factor: commanded values where the table has them
+    (exact), else the recorded values (exact for integer-valued columns that are no factor:
+    labels, the sweep direction, blocks)."""
+    if f"{f}_set" in df.columns:
+        return pd.to_numeric(df[f"{f}_set"], errors="coerce").to_numpy(dtype=float), True
+    if f not in df.columns:
+        raise BadInput(f"data has no column {f!r}")
+    x = pd.to_numeric(df[f], errors="coerce").to_numpy(dtype=float)
+    if variable_role(df, f) == "factor":
+        return x, False
+    finite = x[np.isfinite(x)]
+    return x, bool(finite.size and np.all(finite == np.round(finite)))
+
+
+def parse_tolerance(text: str, what: str = "--replicate-tolerance") -> float | dict[str, float]:
+    """A replicate tolerance from user text: ``0.01`` (a fraction of each factor's range) or
+    ``alpha=0.1,beta=0.05`` (per factor, in the factor's units)."""
+    text = str(text).strip()
+    if "=" not in text:
+        try:
+            value = float(text)
+        except ValueError:
+            raise BadInput(
+                f"{what} {text!r}: expected a fraction of the range (0.01) or NAME=VALUE,..."
+            ) from None
+        if not np.isfinite(value) or value <= 0:
+            raise BadInput(f"{what} {text!r}: must be a positive number")
+        return value
+    out: dict[str, float] = {}
+    for item in text.split(","):
+        name, sep, value = item.partition("=")
+        try:
+            if not sep or not name.strip():
+                raise ValueError
+            v = float(value)
+        except ValueError:
+            raise BadInput(f"{what} {item!r}: expected NAME=VALUE, e.g. alpha=0.1") from None
+        if not np.isfinite(v) or v <= 0:
+            raise BadInput(f"{what} {item!r}: the tolerance must be a positive number")
+        out[name.strip()] = v
     return out
 
 
-def replicate_groups(data: Any, factors: Sequence[str]) -> np.ndarray:
-    """Integer labels grouping the points taken at the same nominal factor setting.
+def replicate_tolerance(
+    data: Any, factors: Sequence[str], tolerance: float | Mapping[str, float] | None = None
+) -> dict[str, float]:
+    """Per-factor tolerance (in the factor's units) within which points are one setting.
 
-    Uses the commanded ``<factor>_set`` columns where the data has them (the campaign dataset
-    records both), else the factor values themselves rounded to 1e-6 of each factor's range.
-    Points whose label occurs once are their own group.
+    Commanded (``<factor>_set``) and integer-valued non-factor columns (labels, sweep,
+    blocks): ``EXACT_FRACTION`` of the range (equal values). Measured factors: ``tolerance[f]`` when ``tolerance`` is a mapping naming
+    ``f``; ``tolerance * range`` when it is a number; else ``READBACK_SIGMAS`` times the median
+    readback spread ``<f>_std`` where the table has it, else ``REPLICATE_FRACTION`` of the
+    factor's range. A factor with no spread gets a tolerance of 1e-12.
     """
     df = to_frame(data)
-    keys = []
+    if isinstance(tolerance, Mapping):
+        unknown = [k for k in tolerance if k not in factors]
+        if unknown:
+            raise BadInput(
+                f"replicate_tolerance: {unknown[0]!r} is not a grouping factor"
+                f" (have {', '.join(factors) or 'none'})"
+            )
+    elif tolerance is not None and (not np.isfinite(tolerance) or tolerance <= 0):
+        raise BadInput(f"replicate_tolerance {tolerance!r}: must be a positive number")
+    out: dict[str, float] = {}
     for f in factors:
-        col = f"{f}_set" if f"{f}_set" in df.columns else f
-        if col not in df.columns:
-            raise BadInput(f"data has no column {f!r}")
-        x = df[col].to_numpy(dtype=float)
-        span = float(np.nanmax(x) - np.nanmin(x)) if x.size else 0.0
-        scale = span * 1e-6 if span > 0 else 1e-9
-        keys.append(np.round(x / scale).astype(np.int64))
-    if not keys:
-        return np.zeros(len(df), dtype=int)
-    # labels in lexicographic key order, as np.unique(axis=0) would give, built one column at
-    # a time (1-D sorts; stops once every point is its own group)
-    _, code = np.unique(keys[0], return_inverse=True)
-    code = code.ravel()
-    for k in keys[1:]:
-        if code.size == 0 or code.max() + 1 == code.size:
-            break
-        _, r = np.unique(k, return_inverse=True)
-        r = r.ravel()
-        _, code = np.unique(code * (int(r.max()) + 1) + r, return_inverse=True)
-        code = code.ravel()
-    return code
+        x, exact = _grouping_column(df, f)
+        finite = x[np.isfinite(x)]
+        span = float(np.ptp(finite)) if finite.size else 0.0
+        if exact:
+            tol = EXACT_FRACTION * span
+        elif isinstance(tolerance, Mapping) and f in tolerance:
+            tol = float(tolerance[f])
+        elif tolerance is not None and not isinstance(tolerance, Mapping):
+            tol = float(tolerance) * span
+        elif f"{f}_std" in df.columns:
+            spread = pd.to_numeric(df[f"{f}_std"], errors="coerce").to_numpy(dtype=float)
+            spread = spread[np.isfinite(spread)]
+            tol = READBACK_SIGMAS * float(np.median(spread)) if spread.size else 0.0
+            if tol <= 0:
+                tol = REPLICATE_FRACTION * span
+        else:
+            tol = REPLICATE_FRACTION * span
+        out[f] = tol if tol > 0 else 1e-12
+    return out
 
 
-def pure_error(y: np.ndarray, groups: np.ndarray) -> tuple[float, int]:
+def replicate_groups(
+    data: Any,
+    factors: Sequence[str],
+    tolerance: float | Mapping[str, float] | None = None,
+) -> np.ndarray:
+    """Integer group labels (0 .. G-1, one per point) of the points at one factor setting.
+
+    Two points are replicates when their values of every factor in ``factors`` lie within
+    that factor's tolerance of each other (:func:`replicate_tolerance`; commanded
+    ``<factor>_set`` values are used where the table has them). Linear in N: each point is
+    hashed to a cell of width one tolerance per factor, and occupied cells that touch (in
+    every measured factor the same or the next cell) are merged, so points straddling a cell
+    edge still group; groups are these connected cells. Points within a tolerance always
+    share a group, points in touching cells may be up to two tolerances apart; a merged
+    group spreading over more than two tolerances in a factor (a chain of closely spaced
+    settings, as a dense sweep gives) is no replicate group: its points stand alone. When
+    some factor never repeats (no two points in the same or touching cells) every point is
+    its own group, found from that factor alone. Rows with a non-finite factor value are
+    their own group. No factors: one group.
+    """
+    df = to_frame(data)
+    n = len(df)
+    if not factors:
+        return np.zeros(n, dtype=np.int64)
+    tol = replicate_tolerance(df, factors, tolerance)
+    singletons = np.arange(n, dtype=np.int64)
+    coords, linked = [], []
+    finite = np.ones(n, dtype=bool)
+    for f in factors:
+        x, exact = _grouping_column(df, f)
+        finite &= np.isfinite(x)
+        coords.append((f, x, exact))
+    if n < 2 or finite.sum() < 2:
+        return singletons
+    cells = np.zeros((n, len(factors)), dtype=np.int64)
+    for d, (f, x, exact) in enumerate(coords):
+        lo = float(np.min(x[finite]))
+        scaled = (np.where(finite, x, lo) - lo) / tol[f]
+        c = np.round(scaled) if exact else np.floor(scaled)
+        cells[:, d] = c.astype(np.int64)
+        cd = cells[finite, d]
+        uniq = pd.unique(cd)
+        repeats = uniq.size < cd.size or (not exact and bool(pd.Index(uniq).isin(uniq + 1).any()))
+        if not repeats:  # this factor never repeats within its tolerance
+            return singletons
+        linked.append(not exact)
+    key, offsets = _cell_keys(cells[finite], np.asarray(linked))
+    cell_of, uniq = pd.factorize(key)
+    m = uniq.size
+    labels = cell_of.astype(np.int64)
+    if offsets is not None and m > 1:
+        index = pd.Index(uniq)
+        rows, cols = [], []
+        for off in offsets:
+            j = index.get_indexer(uniq + off)
+            hit = np.flatnonzero(j >= 0)
+            rows.append(hit)
+            cols.append(j[hit])
+        r = np.concatenate(rows)
+        if r.size:
+            from scipy.sparse import coo_matrix
+            from scipy.sparse.csgraph import connected_components
+
+            graph = coo_matrix((np.ones(r.size), (r, np.concatenate(cols))), shape=(m, m))
+            _, comp = connected_components(graph, directed=False)
+            labels = comp[cell_of].astype(np.int64)
+            labels = _split_chains(labels, linked, tol, coords, finite)
+    out = singletons.copy()
+    fin_idx = np.flatnonzero(finite)
+    codes, _ = pd.factorize(labels)
+    out[fin_idx] = codes
+    out[~finite] = codes.max() + 1 + np.arange(int((~finite).sum()))
+    return out
+
+
+def _cell_keys(cells: np.ndarray, linked: np.ndarray) -> tuple[np.ndarray, Any]:
+    """One int64 key per cell, and the key offsets of the touching cells (half of them:
+    the graph is undirected), or None when no factor is measured."""
+    span = cells.max(axis=0) + 2  # room for the +1 neighbour
+    if float(np.prod(span.astype(float))) >= 2.0**62:  # keys would overflow: compress
+        # coordinates far apart never touch; a cell whose neighbour is absent keeps its own
+        # code, so ranks of (c, c + 1) pairs keep adjacency
+        comp = np.empty_like(cells)
+        for d in range(cells.shape[1]):
+            u = np.unique(cells[:, d])
+            gap = np.diff(u) > 1 if linked[d] else np.ones(max(u.size - 1, 0), dtype=bool)
+            rank = np.concatenate([[0], np.cumsum(np.where(gap, 2, 1))])
+            comp[:, d] = rank[np.searchsorted(u, cells[:, d])]
+        cells = comp
+        span = cells.max(axis=0) + 2
+        if float(np.prod(span.astype(float))) >= 2.0**62:
+            raise BadInput(
+                "replicate groups: too many distinct settings for the tolerance (make"
+                " --replicate-tolerance larger or name fewer replicate factors)"
+            )
+    strides = np.ones(cells.shape[1], dtype=np.int64)
+    for d in range(cells.shape[1] - 2, -1, -1):
+        strides[d] = strides[d + 1] * span[d + 1]
+    key = cells @ strides
+    dims = np.flatnonzero(linked)
+    if dims.size == 0:
+        return key, None
+    import itertools
+
+    offsets = []
+    for steps in itertools.product((-1, 0, 1), repeat=dims.size):
+        if any(steps) and next(s for s in steps if s) > 0:  # the first non-zero step is +1
+            offsets.append(int(np.dot(steps, strides[dims])))
+    return key, offsets
+
+
+def _split_chains(labels, linked, tol, coords, finite) -> np.ndarray:
+    """Points of merged groups spreading over more than two tolerances in a measured factor
+    become their own groups (a chain of settings closer than the tolerance, as a dense sweep
+    gives, is a continuum, not repeated settings)."""
+    bad = np.zeros(labels.max() + 1, dtype=bool)
+    for d, (f, x, _exact) in enumerate(coords):
+        if not linked[d]:
+            continue
+        v = pd.Series(x[finite])
+        g = v.groupby(labels)
+        spread = (g.max() - g.min()).to_numpy()
+        bad[g.max().index.to_numpy()[spread > 2.0 * tol[f] * (1 + 1e-9)]] = True
+    if not bad.any():
+        return labels
+    out = labels.copy()
+    chained = bad[labels]
+    out[chained] = labels.max() + 1 + np.arange(int(chained.sum()))
+    return out
+
+
+def pure_error(
+    y: np.ndarray,
+    groups: np.ndarray,
+    covariates: np.ndarray | None = None,
+    weights: np.ndarray | None = None,
+) -> tuple[float, int]:
     """Pure-error sum of squares and its degrees of freedom from replicate groups.
 
-    SS_pe = sum over groups of sum (y_i - ybar_g)^2; df_pe = N - number of groups.
+    The one pure-error rule. SS_pe = sum_g sum_i w_i (y_i - ybar_g)^2 with ybar_g the
+    (weighted) group mean; df_pe = N - G. ``covariates`` (N x q, e.g. the columns of a
+    model's terms in variables that do not define the groups: time, temperature) are
+    regressed out within the groups first (Frisch-Waugh: the residual of the demeaned y on
+    the demeaned covariates), and df_pe falls by their rank, so a drift does not count as
+    noise. ``weights`` (w_i > 0, 1 / relative variance) make it a weighted sum.
     """
     y = np.asarray(y, dtype=float)
-    _, inv, counts = np.unique(groups, return_inverse=True, return_counts=True)
-    sums = np.bincount(inv, weights=y)
-    means = sums / counts
-    ss = float(np.sum((y - means[inv]) ** 2))
-    return ss, int(y.size - counts.size)
+    n = y.size
+    if n == 0:
+        return 0.0, 0
+    inv, uniq = pd.factorize(np.asarray(groups))
+    w = np.ones(n) if weights is None else np.asarray(weights, dtype=float)
+    if w.shape != (n,) or not np.all(w > 0):
+        raise BadInput("pure_error: weights must be positive, one per point")
+    sw = np.sqrt(w)
+    wsum = np.bincount(inv, weights=w)
+
+    def demean(v: np.ndarray) -> np.ndarray:
+        means = np.bincount(inv, weights=w * v) / wsum
+        return sw * (v - means[inv])
+
+    df = n - uniq.size
+    yd = demean(y)
+    if covariates is not None and np.size(covariates) and df > 0:
+        C = np.asarray(covariates, dtype=float).reshape(n, -1)
+        Cd = np.column_stack([demean(C[:, j]) for j in range(C.shape[1])])
+        ref = np.sqrt(np.sum((sw[:, None] * C) ** 2, axis=0))
+        Q, R = np.linalg.qr(Cd)
+        keep = np.abs(np.diag(R)) > 1e-8 * np.where(ref > 0, ref, 1.0)
+        if keep.any():
+            Qk, Rk = np.linalg.qr(Cd[:, keep])
+            good = np.abs(np.diag(Rk)) > 1e-8 * np.where(ref[keep] > 0, ref[keep], 1.0)
+            Qk = Qk[:, good]
+            yd = yd - Qk @ (Qk.T @ yd)
+            df -= int(good.sum())
+    if df <= 0:
+        return 0.0, 0
+    return float(yd @ yd), int(df)
 
 
 def noise_sigma(y: np.ndarray, groups: np.ndarray) -> float | None:
     """Noise standard deviation from replicates, sqrt(SS_pe / df_pe); None without replicates."""
     ss, df = pure_error(y, groups)
     return float(np.sqrt(ss / df)) if df > 0 else None
+
+
+#: What every stage says when the data has no replicated points.
+NO_REPLICATES = "noise unknown: no replicated points; tests use the residual"
 
 
 @contextlib.contextmanager

@@ -57,9 +57,10 @@ class LiveModel:
 
     ``method="terms"``: least squares (``tunnelsid.model.fit_terms``) on ``terms`` over the
     points so far. ``method="mof"``: one ``tunnelsid.model.SufficientStatistics`` accumulator
-    per response (candidates up to ``max_order`` in the factors, scaled by ``ranges``, pure
-    error from the commanded settings), updated point by point and refitted from the
-    accumulated statistics alone (MOF selection with PSE).
+    per response (candidates up to ``max_order`` in the factors, scaled by ``ranges``),
+    updated point by point and refitted from the accumulated statistics (MOF selection with
+    PSE). Both take the noise from the one replicate rule (``tunnelsid.data.design_factors``,
+    ``replicate_groups``, ``pure_error``) on the points so far.
     """
 
     def __init__(
@@ -91,7 +92,6 @@ class LiveModel:
                     r,
                     max_order,
                     ranges=dict(ranges or {}),
-                    replicate_factors=self.factors,
                 )
                 for r in self.responses
             }
@@ -176,17 +176,45 @@ class LiveModel:
         v = np.einsum("ij,jk,ik->i", Xc, xtx_inv, Xc)
         return v if np.all(np.isfinite(v)) else None
 
+    def _fit_mof(self, acc: Any, frame: pd.DataFrame, response: str):
+        """MOF from the accumulator, with the noise bound, noise and lack of fit from the
+        replicates of the points so far."""
+        from ..model.linear import lack_of_fit
+
+        ss_pe, df_pe = _live_pure_error(frame, response, self.factors)
+        options = {}
+        if df_pe > 0 and ss_pe > 0:
+            options = {"noise_var": ss_pe / df_pe, "noise_dof": df_pe, "noise_source": "replicates"}
+        m = acc.fit(**options)
+        rss = m.rms_fit**2 * m.n_points
+        m.noise_sigma, m.lack_of_fit = lack_of_fit(rss, m.dof, ss_pe, df_pe)
+        return m
+
     def _fit(self, frame: pd.DataFrame, response: str):
         if self.method == "mof":
             acc = self.stats[response]
             if acc.n < 3:
                 raise BadInput(f"{acc.n} points: too few for a model yet")
-            return acc.fit()
+            return self._fit_mof(acc, frame, response)
         from ..model import fit_terms
 
         if response not in frame.columns:
             raise BadInput(f"no column {response!r}")
         return fit_terms(frame, response, self.terms, exclude_nonfinite=True)
+
+
+def _live_pure_error(frame: pd.DataFrame, response: str, factors: Sequence[str]):
+    """Pure-error SS and df of the points so far (the one rule of tunnelsid.data)."""
+    from .. import data as tsdata
+
+    cols = [response, *factors]
+    if any(c not in frame.columns for c in cols):
+        return 0.0, 0
+    ok = np.all(np.isfinite(frame[cols].to_numpy(dtype=float)), axis=1)
+    rows = frame.loc[ok].reset_index(drop=True)
+    gv = tsdata.design_factors(rows, factors, factors)
+    groups = tsdata.replicate_groups(rows, gv)
+    return tsdata.pure_error(rows[response].to_numpy(dtype=float), groups)
 
 
 def targets_met(report: Mapping[str, Any], targets: Mapping[str, float]) -> bool:

@@ -115,7 +115,14 @@ class Diagnosis:
     @property
     def statement(self) -> str:
         """One plain sentence: what is missing, or that the model is at the noise floor."""
-        noise = "no replicates" if self.noise_sigma is None else f"noise {self.noise_sigma:.3g}"
+        sigma = self.noise_sigma
+        noise = tsdata.NO_REPLICATES if sigma is None else f"noise {sigma:.3g}"
+        if self.at_noise_floor and self.noise_sigma is None:
+            return (
+                f"No candidate effect is significant at the {self.level:g} family-wise level"
+                f" ({self.n_candidates} candidate groups searched; rms {self.rms_residual:.3g};"
+                f" {noise})."
+            )
         if self.at_noise_floor:
             text = (
                 f"The model is at the noise floor: no candidate effect is significant at the"
@@ -183,6 +190,8 @@ class Diagnosis:
             "model_terms": [str(t) for t in self.model.terms],
             "rms_residual": _f(self.rms_residual),
             "noise_sigma": _f(self.noise_sigma),
+            "noise": "replicates" if self.noise_sigma is not None else tsdata.NO_REPLICATES,
+            "replicate_factors": list(self.options.get("replicate_groups_by") or []),
             "lack_of_fit": lof,
             "suggestions": [s.to_json() for s in self.suggestions],
             "worst": [_jsonable(w) for w in self.worst],
@@ -198,8 +207,12 @@ class Diagnosis:
         lines = [
             f"Diagnosis of {self.response}: model of {len(self.model.terms)} terms on"
             f" {self.frame.shape[0]} points",
-            f"  rms residual {self.rms_residual:.4g}   noise sigma from replicates "
-            + ("none (no replicates)" if self.noise_sigma is None else f"{self.noise_sigma:.4g}"),
+            f"  rms residual {self.rms_residual:.4g}   "
+            + (
+                tsdata.NO_REPLICATES
+                if self.noise_sigma is None
+                else f"noise sigma from replicates {self.noise_sigma:.4g}"
+            ),
         ]
         lof = self.lack_of_fit
         if lof:
@@ -247,6 +260,8 @@ def diagnose(
     knots: int = 40,
     f_enter: float = 4.0,
     exclude_nonfinite: bool = False,
+    replicate_factors: Sequence[str] | None = None,
+    replicate_tolerance: float | dict[str, float] | None = None,
 ) -> Diagnosis:
     """Compare ``model`` with ``data`` and rank the missing effects.
 
@@ -254,7 +269,12 @@ def diagnose(
     ``model``: a Model, its JSON dict or a path. ``level``: family-wise significance level of
     the suggestions (Bonferroni over the candidate groups searched). ``exclude``: columns not
     to search. ``knots``: about how many knot positions to scan per factor.
-    The search is described in :mod:`tunnelsid.diagnose.search`.
+    Replicate groups (noise, lack of fit, the tests' denominators) follow the one rule of
+    :func:`tunnelsid.data.replicate_groups`: over ``replicate_factors`` when named, else the
+    design factors of the terms tested (and the factors a MOF fit searched), within
+    ``replicate_tolerance`` (a fraction of each factor's range or factor -> tolerance; by
+    default what the model was fitted with). The search is described in
+    :mod:`tunnelsid.diagnose.search`.
     """
     model = as_model(model)
     if not 0 < level < 1:
@@ -280,7 +300,8 @@ def diagnose(
     residuals = y - predicted
     rms = float(np.sqrt(np.mean(residuals**2)))
 
-    searcher = Searcher(frame, resp, model.terms, f_enter=f_enter)
+    replicate = replicate_options(model, replicate_factors, replicate_tolerance)
+    searcher = Searcher(frame, resp, model.terms, f_enter=f_enter, **replicate)
     p0 = searcher.p0
     noise2 = searcher.s2_pe0
     noise = math.sqrt(noise2) if noise2 is not None else None
@@ -324,8 +345,35 @@ def diagnose(
         factors=factors,
         covariates=covariates,
         rms_refit=float(np.sqrt(searcher.rss0 / n)),
-        options={"exclude": list(exclude), "knots": knots, "f_enter": f_enter},
+        options={
+            "exclude": list(exclude),
+            "knots": knots,
+            "f_enter": f_enter,
+            **replicate,
+            "replicate_groups_by": list(searcher.groups_for(searcher.base_vars)[0]),
+        },
     )
+
+
+def replicate_options(
+    model: Model,
+    replicate_factors: Sequence[str] | None = None,
+    replicate_tolerance: float | dict[str, float] | None = None,
+) -> dict[str, Any]:
+    """The replicate-group settings of a diagnosis: the user's, else those the model was
+    fitted with (``model.info``: factors named, factors a MOF fit searched, tolerance)."""
+    info = model.info or {}
+    named = replicate_factors
+    if named is None and info.get("replicate_factors_named") is not None:
+        named = list(info["replicate_factors_named"])
+    tol = replicate_tolerance
+    if tol is None:
+        tol = info.get("replicate_tolerance")
+    return {
+        "replicate_factors": None if named is None else list(named),
+        "replicate_forced": list(info.get("replicate_forced") or []),
+        "replicate_tolerance": tol,
+    }
 
 
 def _lack_of_fit(s: Searcher) -> dict[str, Any] | None:

@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import math
 import re
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -348,6 +348,9 @@ class Searcher:
         *,
         f_enter: float = 4.0,
         min_df_pe: int = 3,
+        replicate_factors: Sequence[str] | None = None,
+        replicate_forced: Sequence[str] = (),
+        replicate_tolerance: float | Mapping[str, float] | None = None,
     ) -> None:
         self.frame = frame.copy()  # lag states polished during the search are added here
         self.response = response
@@ -357,6 +360,9 @@ class Searcher:
         self.n = self.y.size
         self.f_enter = f_enter
         self.min_df_pe = min_df_pe
+        self.replicate_factors = None if replicate_factors is None else list(replicate_factors)
+        self.replicate_forced = list(replicate_forced)
+        self.replicate_tolerance = replicate_tolerance
         #: runs of time histories (None for point tables): tests allow for coloured residuals
         self.slices = derived.run_slices(frame)
         self._cols: dict[Term, np.ndarray] = {}
@@ -384,46 +390,32 @@ class Searcher:
         return out
 
     def groups_for(self, variables: Sequence[str]) -> tuple[tuple[str, ...], np.ndarray]:
-        """Replicate groups: the design factors of ``variables`` (tunnelsid.data), and the
-        sweep direction when the data records one (points approached from opposite sides
-        are different test conditions, so hysteresis is lack of fit, not noise)."""
+        """Replicate groups for a model in ``variables``: the one rule of tunnelsid.data
+        (``design_factors``, or the factors the user named; ``replicate_groups`` within the
+        tolerance)."""
         key = tuple(dict.fromkeys(variables))
         if key not in self._groups:
-            extra = ["sweep"] if "sweep" in self.frame.columns else []
-            gv = tuple(tsdata.design_factors(self.frame, list(key) + extra))
-            labels = tsdata.replicate_groups(self.frame, gv) if gv else np.arange(self.n)
+            if self.replicate_factors is not None:
+                gv = tuple(self.replicate_factors)
+            else:
+                gv = tuple(tsdata.design_factors(self.frame, list(key), self.replicate_forced))
+            labels = (
+                tsdata.replicate_groups(self.frame, gv, self.replicate_tolerance)
+                if gv
+                else np.arange(self.n)
+            )
             self._groups[key] = (gv, labels)
         return self._groups[key]
 
     def pure_error(self, base: Sequence[Term], extra: Sequence[Term]) -> tuple[float, int]:
-        """Pure-error SS and df with covariates: within-group residual of y on covariates.
-
-        Groups are the replicate groups of the design factors of all the terms; the terms
-        in other variables (time, temperatures, ...) are regressed out within groups
-        (Frisch-Waugh), so a drift does not count as noise.
-        """
+        """Pure-error SS and df of the model's terms plus ``extra``
+        (:func:`tunnelsid.data.pure_error`): groups of the design factors of all the terms,
+        the terms in other variables (time, temperatures, ...) regressed out within groups,
+        so a drift does not count as noise."""
         terms = list(base) + list(extra)
         gv, labels = self.groups_for(term_variables(terms))
         cov = [t for t in terms if set(t.variables) - set(gv)]
-        _, inv, counts = np.unique(labels, return_inverse=True, return_counts=True)
-        df = self.n - counts.size
-        if df <= 0:
-            return 0.0, 0
-
-        def demean(v: np.ndarray) -> np.ndarray:
-            means = np.bincount(inv, weights=v) / counts
-            return v - means[inv]
-
-        yd = demean(self.y)
-        if cov:
-            C = self.columns(cov)
-            Cd = np.column_stack([demean(C[:, j]) for j in range(C.shape[1])])
-            Qc, rank = _orth(Cd)
-            yd = yd - Qc @ (Qc.T @ yd)
-            df -= rank
-        if df <= 0:
-            return 0.0, 0
-        return float(yd @ yd), int(df)
+        return tsdata.pure_error(self.y, labels, self.columns(cov) if cov else None)
 
     # greedy family search ----------------------------------------------------------------
     def search(self, family: Family, sigma_max2: float) -> Result | None:

@@ -59,8 +59,10 @@ def refit_with(
 ) -> Model:
     """Least squares on ``base.terms + additions``; the result's history ends with ``base``.
 
-    The refit keeps the base's replicate factors and its noise bound on PSE when that came
-    from the noise (replicates, a given sigma), not from the base's own residual.
+    The refit keeps the base's replicate rule (the factors named or searched, the
+    tolerance; groups follow the terms, so an added factor splits them) and its noise
+    bound on PSE when that came from the noise (replicates, a given sigma), not from the
+    base's own residual.
     ``info["label"]`` is ``label`` or ``+ <added terms>``; ``info["added_terms"]`` lists
     them and ``info["added_from"]`` holds ``source`` (e.g. the suggestion id).
     """
@@ -73,7 +75,9 @@ def refit_with(
         exclude_nonfinite=exclude_nonfinite,
         sigma_max2=base.info.get("sigma_max2") if keep_bound else None,
         method="least squares (base + additions)",
-        replicate_factors=base.info.get("replicate_factors"),
+        replicate_factors=base.info.get("replicate_factors_named"),
+        replicate_tolerance=base.info.get("replicate_tolerance"),
+        replicate_forced=base.info.get("replicate_forced") or (),
     )
     new.history = history_rows(base)
     names = [str(t) for t in added]

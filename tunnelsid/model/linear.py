@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -219,8 +219,12 @@ class Model:
             f" ({info.get('method', 'least squares')})",
             f"  rms fit {self.rms_fit:.4g}   PSE {self.pse:.4g}   R^2 {self.r2:.5f}"
             f"   adj R^2 {self.r2_adj:.5f}",
-            "  noise sigma from replicates: "
-            + ("none (no replicates)" if self.noise_sigma is None else f"{self.noise_sigma:.4g}"),
+            (
+                f"  {tsdata.NO_REPLICATES}"
+                if self.noise_sigma is None
+                else f"  noise sigma from replicates: {self.noise_sigma:.4g}"
+                f" ({info.get('df_pure_error', '?')} pure-error dof)"
+            ),
         ]
         if info.get("press_rms") is not None:
             lines.append(f"  PRESS rms (leave-one-out) {info['press_rms']:.4g}")
@@ -358,6 +362,59 @@ def finite_rows(
     return ok
 
 
+def replicate_pure_error(
+    frame: Any,
+    y: np.ndarray,
+    X: np.ndarray,
+    terms: Sequence[Term],
+    group_vars: Sequence[str],
+    tolerance: float | Mapping[str, float] | None = None,
+    weights: np.ndarray | None = None,
+) -> tuple[float, int]:
+    """Pure-error SS and df of a model's terms on ``frame``: replicate groups over
+    ``group_vars`` within ``tolerance`` (:func:`tunnelsid.data.replicate_groups`), the
+    columns of ``X`` whose terms use other variables (covariates) regressed out within the
+    groups (:func:`tunnelsid.data.pure_error`). (0, 0) without replicates."""
+    if not group_vars:
+        return 0.0, 0
+    groups = tsdata.replicate_groups(frame, group_vars, tolerance)
+    covar = [j for j, t in enumerate(terms) if set(t.variables) - set(group_vars)]
+    return tsdata.pure_error(y, groups, X[:, covar] if covar else None, weights)
+
+
+def lack_of_fit(
+    rss: float, dof: int, ss_pe: float, df_pe: int
+) -> tuple[float | None, dict[str, Any] | None]:
+    """(noise sigma, lack-of-fit test) from a model's residual SS with ``dof`` degrees of
+    freedom and the pure error: sigma = sqrt(SS_pe / df_pe); F = (SS_lof / df_lof) /
+    (SS_pe / df_pe) with SS_lof = RSS - SS_pe, df_lof = dof - df_pe. (None, None) without
+    replicates; no test when df_lof <= 0."""
+    if df_pe <= 0 or ss_pe <= 0:
+        return None, None
+    sigma_pe = float(np.sqrt(ss_pe / df_pe))
+    df_lof = dof - df_pe
+    if df_lof <= 0:
+        return sigma_pe, None
+    ss_lof = max(rss - ss_pe, 0.0)
+    F = (ss_lof / df_lof) / (ss_pe / df_pe)
+    return sigma_pe, {
+        "F": float(F),
+        "p": float(stats.f.sf(F, df_lof, df_pe)),
+        "df_lof": int(df_lof),
+        "df_pe": int(df_pe),
+        "ss_lof": float(ss_lof),
+        "ss_pe": float(ss_pe),
+    }
+
+
+def _tolerance_json(tolerance: Any) -> Any:
+    if tolerance is None:
+        return None
+    if isinstance(tolerance, Mapping):
+        return {str(k): float(v) for k, v in tolerance.items()}
+    return float(tolerance)
+
+
 def predicted_squared_error(rss: float, n: int, p: int, sigma_max2: float) -> float:
     """PSE = rss/N + 2 sigma_max^2 p / N (Morelli 1995)."""
     return rss / n + 2.0 * sigma_max2 * p / n
@@ -419,11 +476,16 @@ def fit_terms(
     sigma_max2: float | None = None,
     method: str = "least squares",
     replicate_factors: Sequence[str] | None = None,
+    replicate_tolerance: float | Mapping[str, float] | None = None,
+    replicate_forced: Sequence[str] = (),
 ) -> Model:
     """Ordinary least squares on explicit terms, with the statistics every fit carries.
 
     Replicate groups (pure error, lack of fit, ``noise_sigma``) are formed over
-    ``replicate_factors`` when given, else over ``data.design_factors`` of the term variables.
+    ``replicate_factors`` when given, else over ``data.design_factors`` of the term
+    variables (``replicate_forced`` always among them), within ``replicate_tolerance``
+    (see :func:`tunnelsid.data.replicate_groups`: a fraction of each factor's range, or a
+    mapping factor -> tolerance in its units).
 
     theta = R^-1 Q'y from the QR of X; covariance s^2 (X'X)^-1 (Eq. 23). ``model.info`` holds
     the coloured-residual standard errors (Eq. 25), collinearity diagnostics, outliers and
@@ -452,6 +514,8 @@ def fit_terms(
         method=method,
         R=R,
         replicate_factors=replicate_factors,
+        replicate_tolerance=replicate_tolerance,
+        replicate_forced=replicate_forced,
     )
     from .confirmation import attach_confirmation
 
@@ -474,6 +538,8 @@ def assemble(
     covariance: np.ndarray | None = None,
     R: np.ndarray | None = None,
     replicate_factors: Sequence[str] | None = None,
+    replicate_tolerance: float | Mapping[str, float] | None = None,
+    replicate_forced: Sequence[str] = (),
 ) -> Model:
     """The :class:`Model` of coefficients ``theta`` on ``X``, with every statistic.
 
@@ -497,33 +563,17 @@ def assemble(
     infl = mstats.influence(Q, resid, dof)
     press = mstats.press(resid, infl["leverage"])
 
-    # noise from replicates; terms in non-grouping covariates are removed from y first, so
-    # a drift term does not inflate the pure error.
-    if replicate_factors is None:  # sweep directions are different conditions (hysteresis)
-        sweep = ["sweep"] if "sweep" in frame.columns else []
-        group_vars = tsdata.design_factors(frame, [*variables, *sweep])
+    # noise from replicates (the one rule: tunnelsid.data.design_factors, replicate_groups
+    # within tolerance, pure_error with the covariate terms regressed out within groups)
+    if replicate_factors is None:
+        group_vars = tsdata.design_factors(frame, variables, replicate_forced)
     else:
-        group_vars = [v for v in replicate_factors if v in frame.columns]
-    sigma_pe, lof = None, None
-    if group_vars:
-        groups = tsdata.replicate_groups(frame, group_vars)
-        covar_terms = [j for j, t in enumerate(terms) if set(t.variables) - set(group_vars)]
-        y_pe = y - X[:, covar_terms] @ theta[covar_terms] if covar_terms else y
-        ss_pe, df_pe = tsdata.pure_error(y_pe, groups)
-        if df_pe > 0:
-            sigma_pe = float(np.sqrt(ss_pe / df_pe))
-            df_lof = dof - df_pe
-            if df_lof > 0 and ss_pe > 0:
-                ss_lof = max(rss - ss_pe, 0.0)
-                F = (ss_lof / df_lof) / (ss_pe / df_pe)
-                lof = {
-                    "F": float(F),
-                    "p": float(stats.f.sf(F, df_lof, df_pe)),
-                    "df_lof": int(df_lof),
-                    "df_pe": int(df_pe),
-                    "ss_lof": ss_lof,
-                    "ss_pe": ss_pe,
-                }
+        missing = [v for v in replicate_factors if v not in frame.columns]
+        if missing:
+            raise BadInput(f"replicate_factors: data has no column {missing[0]!r}")
+        group_vars = list(dict.fromkeys(replicate_factors))
+    ss_pe, df_pe = replicate_pure_error(frame, y, X, terms, group_vars, replicate_tolerance)
+    sigma_pe, lof = lack_of_fit(rss, dof, ss_pe, df_pe)
     if sigma_max2 is None:
         sigma_max2, bound = (
             (sigma_pe**2, "replicates") if sigma_pe is not None else (float(s2), "residual")
@@ -540,6 +590,11 @@ def assemble(
         "sigma_max2_source": bound,
         "n_excluded": int((~mask).sum()),
         "replicate_factors": group_vars,
+        "replicate_factors_named": None if replicate_factors is None else group_vars,
+        "replicate_forced": [f for f in replicate_forced if f in group_vars],
+        "replicate_tolerance": _tolerance_json(replicate_tolerance),
+        "df_pure_error": int(df_pe),
+        "noise": "replicates" if sigma_pe is not None else tsdata.NO_REPLICATES,
         "press_rms": None if press is None else float(np.sqrt(press / n)),
         "max_leverage": float(np.max(infl["leverage"])) if n else None,
         **mstats.outliers(infl["external"]),

@@ -27,8 +27,8 @@ import numpy as np
 
 from .. import data as tsdata
 from ..errors import BadInput
-from ..terms import Term, parse_terms
-from .linear import Model, _table, finite_rows, fit_terms
+from ..terms import Term, design_matrix, parse_terms
+from .linear import Model, _table, finite_rows, fit_terms, replicate_pure_error
 from .splines import MAX_KNOTS, data_knots, local_basis
 from .sufficient import SufficientStatistics
 
@@ -58,6 +58,8 @@ def fit_mof(
     chunk_rows: int = CHUNK_ROWS,
     splines: Mapping[str, int] | None = None,
     n_knots: int = MAX_KNOTS,
+    replicate_factors: Sequence[str] | None = None,
+    replicate_tolerance: float | Mapping[str, float] | None = None,
 ) -> Model:
     """Select and fit a polynomial model of ``response`` in ``factors`` by MOF with PSE.
 
@@ -81,6 +83,9 @@ def fit_mof(
     factor fits at most its square. ``info['selection']`` lists the candidates left out
     (``unsupported_candidates``) and those the design cannot tell apart from a chosen term
     (``aliases``).
+    Replicate groups (the noise bound, pure error, lack of fit) are formed over
+    ``replicate_factors`` (default ``tunnelsid.data.design_factors`` of ``factors``) within
+    ``replicate_tolerance`` (see :func:`tunnelsid.data.replicate_groups`).
     """
     table, held_out = tsdata.split_confirmation(_table(data))
     frame = tsdata.to_frame(table)
@@ -134,22 +139,31 @@ def fit_mof(
     for start in range(0, n, step):
         ss.update({v: c[start : start + step] for v, c in cols.items()})
 
-    # noise from replicates: groups over the design factors (commanded values where present);
-    # the model's factors always split groups, even where their values rarely repeat, and so
-    # does the sweep direction (hysteresis is lack of fit, not noise)
+    # noise from replicates: the one rule (tunnelsid.data.design_factors of the factors,
+    # replicate groups within tolerance, candidate covariates regressed out within groups)
     noise_var = noise_dof = None
-    sweep = ["sweep"] if "sweep" in frame.columns else []
-    group_vars = list(
-        dict.fromkeys([*factors, *sweep, *tsdata.design_factors(frame, [*factors, *sweep])])
-    )
+    if replicate_factors is None:  # the factors searched always split groups
+        group_vars = tsdata.design_factors(frame, factors, factors)
+    else:
+        group_vars = list(dict.fromkeys(replicate_factors))
+        missing = [v for v in group_vars if v not in frame.columns]
+        if missing:
+            raise BadInput(f"replicate_factors: data has no column {missing[0]!r}")
     source = "replicates"
     if noise_sigma is not None:
         if not np.isfinite(noise_sigma) or noise_sigma <= 0:
             raise BadInput(f"noise_sigma {noise_sigma}: must be a positive number")
         noise_var, source = float(noise_sigma) ** 2, "given noise sigma"
     elif group_vars:
-        groups = tsdata.replicate_groups(frame, group_vars)
-        ss_pe, df_pe = tsdata.pure_error(z, groups)
+        covar = [t for t in extra if set(t.variables) - set(group_vars)]
+        ss_pe, df_pe = replicate_pure_error(
+            frame,
+            z,
+            design_matrix(covar, frame) if covar else np.zeros((n, 0)),
+            covar,
+            group_vars,
+            replicate_tolerance,
+        )
         if df_pe > 0 and ss_pe > 0:
             noise_var, noise_dof = ss_pe / df_pe, df_pe
     sel = ss.select(
@@ -172,7 +186,9 @@ def fit_mof(
         sigma_max2=sel.bound.sigma_max2,
         method="MOF",
         replicate_factors=group_vars,
+        replicate_tolerance=replicate_tolerance,
     )
+    model.info["replicate_factors_named"] = None if replicate_factors is None else list(group_vars)
     model.info["sigma_max2_source"] = sel.bound.source
     model.info["n_excluded"] = int((~mask).sum())
     model.info["candidates"] = {

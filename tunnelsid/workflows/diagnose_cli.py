@@ -58,6 +58,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         metavar="MODEL.json",
         help="with --add: write the refitted model (its history holds the diagnosed one)",
     )
+    from .fit_cli import add_replicate_options
+
+    add_replicate_options(p)
     add_json_flag(p)
     p.set_defaults(func=run_diagnose)
 
@@ -67,6 +70,7 @@ def run_diagnose(args: argparse.Namespace) -> int:
     from ..diagnose import as_model, diagnose, expand_additions
     from ..errors import BadInput
     from ..report import write_diagnosis
+    from .fit_cli import replicate_kwargs
 
     model = as_model(args.model)
     exclude = [c.strip() for c in args.exclude.split(",") if c.strip()]
@@ -76,6 +80,7 @@ def run_diagnose(args: argparse.Namespace) -> int:
         level=args.level,
         exclude=exclude,
         exclude_nonfinite=args.drop_nonfinite,
+        **replicate_kwargs(args),
     )
     text = d.summary()
     payload = d.to_json()

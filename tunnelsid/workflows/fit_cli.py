@@ -87,6 +87,7 @@ def register(subparsers: Any) -> None:
         help="suggestion id (s1...), effect name or terms to add; repeatable",
     )
     p.add_argument("-o", "--output", metavar="MODEL.json", help="write the model as JSON")
+    add_replicate_options(p)
     p.add_argument(
         "--drop-nonfinite",
         action="store_true",
@@ -94,6 +95,38 @@ def register(subparsers: Any) -> None:
     )
     add_json_flag(p)
     p.set_defaults(func=run_fit)
+
+
+def add_replicate_options(p: argparse.ArgumentParser) -> None:
+    """``--replicate-factors`` and ``--replicate-tolerance`` (fit and diagnose)."""
+    p.add_argument(
+        "--replicate-factors",
+        default=None,
+        metavar="A,B",
+        help="columns whose settings define replicate groups (default: the model's factors)",
+    )
+    p.add_argument(
+        "--replicate-tolerance",
+        default=None,
+        metavar="FRAC|A=TOL,...",
+        help=(
+            "points within this of each other are one setting: a fraction of each factor's"
+            " range (0.01) or per factor in its units (alpha=0.1,beta=0.05); default 3 median"
+            " readback spreads (<factor>_std) or 0.5 %% of the range"
+        ),
+    )
+
+
+def replicate_kwargs(args: argparse.Namespace) -> dict[str, Any]:
+    """The replicate options of ``args`` as keyword arguments of fit / diagnose."""
+    from ..data import parse_tolerance
+
+    out: dict[str, Any] = {}
+    if getattr(args, "replicate_factors", None):
+        out["replicate_factors"] = _split(args.replicate_factors, "--replicate-factors")
+    if getattr(args, "replicate_tolerance", None):
+        out["replicate_tolerance"] = parse_tolerance(args.replicate_tolerance)
+    return out
 
 
 def _split(text: str, what: str) -> list[str]:
@@ -145,6 +178,7 @@ def run_fit(args: argparse.Namespace) -> int:
 
     data = load(args.data)
     options: dict[str, Any] = {"exclude_nonfinite": args.drop_nonfinite}
+    replicate = replicate_kwargs(args)
     if args.factors:
         factors = _split(args.factors, "--factors")
         if args.max_order < 1:
@@ -176,9 +210,17 @@ def run_fit(args: argparse.Namespace) -> int:
                 candidates=splines,
                 splines=_per_factor(args.local, "--local"),
                 **options,
+                **replicate,
             )
     else:
-        model = fit(data, args.response, terms=args.terms, sigma_max2=args.sigma_max2, **options)
+        model = fit(
+            data,
+            args.response,
+            terms=args.terms,
+            sigma_max2=args.sigma_max2,
+            **options,
+            **replicate,
+        )
     if args.add:
         if args.drop_nonfinite:  # the rows the base model used, for diagnosis and the refit
             from ..data import from_frame, to_frame

@@ -1,0 +1,171 @@
+"""Replicate groups by tolerance and the one pure-error rule (model, diagnosis, live model).
+
+Tables are generated here the way another facility's CSV arrives: measured factor values
+(no ``<factor>_set`` columns), replicated points jittered by the rig's positioning error,
+randomised order. Noise bounds are the two-sided 99.9 % chi-square interval of the pure
+error's degrees of freedom: s^2 df / sigma^2 ~ chi2(df).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+from scipy import stats
+
+import tunnelsid as ts
+from tunnelsid import data as tsdata
+from tunnelsid.errors import BadInput
+
+SIGMA = 0.002  # true noise of the response
+JITTER = 0.01  # deg: positioning repeatability of the measured factors
+
+
+def chi2_bounds(df: int, sigma: float = SIGMA, level: float = 1e-3) -> tuple[float, float]:
+    """Two-sided interval of an estimated sigma with ``df`` degrees of freedom."""
+    lo = sigma * np.sqrt(stats.chi2.ppf(level / 2, df) / df)
+    hi = sigma * np.sqrt(stats.chi2.isf(level / 2, df) / df)
+    return lo, hi
+
+
+def truth(alpha, beta, de):
+    a = np.radians(alpha)
+    return 0.1 + 4.5 * a - 2.0 * a**2 + 0.01 * beta * a + 0.012 * de
+
+
+def foreign_table(seed: int = 1, n_unique: int = 60, repeats=(4, 4, 3, 3)) -> pd.DataFrame:
+    """Randomised points with 4 replicated settings (14 extra points), measured factors."""
+    rng = np.random.default_rng(seed)
+    nominal = rng.uniform([-4.0, -8.0, -15.0], [18.0, 8.0, 15.0], (n_unique, 3))
+    rows = [nominal]
+    for i, k in enumerate(repeats):
+        rows.append(np.repeat(nominal[i : i + 1], k, axis=0))
+    nom = np.vstack(rows)
+    meas = nom + rng.normal(0.0, JITTER, nom.shape)
+    df = pd.DataFrame(meas, columns=["alpha", "beta", "de"])
+    df["CL"] = truth(df.alpha, df.beta, df.de) + rng.normal(0.0, SIGMA, len(df))
+    df["point"] = np.arange(1, len(df) + 1)
+    order = rng.permutation(len(df))
+    return df.iloc[order].reset_index(drop=True), nom[order]
+
+
+def test_measured_replicates_group_within_the_tolerance_and_others_stand_alone():
+    df, nom = foreign_table()
+    labels = tsdata.replicate_groups(df, ["alpha", "beta", "de"])
+    truth_labels = pd.factorize(pd.Series([tuple(r) for r in nom]))[0]
+    # same partition as the nominal settings
+    pairs = pd.crosstab(labels, truth_labels)
+    assert (pairs.gt(0).sum(axis=1) == 1).all() and (pairs.gt(0).sum(axis=0) == 1).all()
+    assert len(np.unique(labels)) == 60
+
+
+def test_points_straddling_a_cell_edge_still_group():
+    tol = tsdata.REPLICATE_FRACTION * 10.0  # of the range 0 .. 10 below
+    edge = 100 * tol  # a cell boundary of the hash grid (cells start at the minimum, 0)
+    x = np.array([0.0, edge - 0.2 * tol, edge + 0.2 * tol, 10.0])
+    labels = tsdata.replicate_groups(pd.DataFrame({"alpha": x}), ["alpha"])
+    assert labels[1] == labels[2] and len(np.unique(labels)) == 3
+
+
+def test_a_dense_sweep_is_no_replicate_group_and_a_unique_factor_gives_none():
+    sweep = pd.DataFrame({"alpha": np.linspace(0.0, 10.0, 2001)})  # 0.005 deg apart
+    assert len(np.unique(tsdata.replicate_groups(sweep, ["alpha"]))) == 2001
+    df, _ = foreign_table()
+    df["T"] = np.linspace(290.0, 300.0, len(df))  # never repeats within 0.5 % of its range
+    labels = tsdata.replicate_groups(df, ["alpha", "T"], {"T": 0.001})
+    assert len(np.unique(labels)) == len(df)
+
+
+def test_tolerance_from_readback_spread_fraction_and_per_factor_values():
+    df = pd.DataFrame({"alpha": [0.0, 5.0, 10.0], "alpha_std": [0.02, 0.03, 0.04]})
+    df["beta"], df["beta_set"] = [0.1, 0.0, 0.0], [0.0, 0.0, 0.0]
+    tol = tsdata.replicate_tolerance(df, ["alpha"])
+    assert tol["alpha"] == pytest.approx(tsdata.READBACK_SIGMAS * 0.03)
+    assert tsdata.replicate_tolerance(df, ["alpha"], 0.01)["alpha"] == pytest.approx(0.1)
+    assert tsdata.replicate_tolerance(df, ["alpha"], {"alpha": 0.2})["alpha"] == 0.2
+    # commanded values group exactly, whatever the tolerance
+    assert len(np.unique(tsdata.replicate_groups(df, ["beta"], 0.5))) == 1
+    assert tsdata.parse_tolerance("alpha=0.1,beta=0.05") == {"alpha": 0.1, "beta": 0.05}
+    for bad in ("-1", "alpha=", "x=nan", "many"):
+        with pytest.raises(BadInput, match="replicate-tolerance"):
+            tsdata.parse_tolerance(bad)
+    with pytest.raises(BadInput, match="'mach' is not a grouping factor"):
+        tsdata.replicate_tolerance(df, ["alpha"], {"mach": 0.01})
+
+
+def test_pure_error_regresses_covariates_out_within_groups():
+    rng = np.random.default_rng(3)
+    groups = np.repeat(np.arange(10), 4)
+    time = np.arange(40.0)
+    y = groups * 1.0 + 0.05 * time + rng.normal(0, SIGMA, 40)
+    ss, df = tsdata.pure_error(y, groups, covariates=time[:, None])
+    assert df == 40 - 10 - 1
+    lo, hi = chi2_bounds(df)
+    assert lo < np.sqrt(ss / df) < hi
+    ss_raw, _ = tsdata.pure_error(y, groups)
+    assert np.sqrt(ss_raw / 30) > 10 * SIGMA  # the drift counted as noise without it
+
+
+def test_fit_on_a_foreign_table_reports_the_noise_from_its_replicates():
+    df, _ = foreign_table()
+    model = ts.fit(df, response="CL", factors=["alpha", "beta", "de"], max_order=2)
+    df_pe = model.info["df_pure_error"]
+    assert df_pe == 14 - 4 + 4 - 4 + 4  # 4 groups of 5, 5, 4, 4 points: 14 dof
+    lo, hi = chi2_bounds(df_pe)
+    assert lo < model.noise_sigma < hi
+    assert model.info["replicate_factors"] == ["alpha", "beta", "de"]
+    d = ts.diagnose(df, model)
+    assert d.noise_sigma == pytest.approx(model.noise_sigma, rel=1e-9)
+    assert d.lack_of_fit is not None and d.lack_of_fit["df_pe"] == df_pe
+    assert d.at_noise_floor, d.summary()
+
+
+def test_no_replicates_says_so_and_prints_no_noise_floor():
+    rng = np.random.default_rng(5)
+    df = pd.DataFrame({"alpha": rng.uniform(-4, 18, 50), "beta": rng.uniform(-8, 8, 50)})
+    df["CL"] = truth(df.alpha, df.beta, 0.0) + rng.normal(0, SIGMA, 50)
+    model = ts.fit(df, response="CL", terms="1,alpha,alpha^2,beta,alpha*beta")
+    assert model.noise_sigma is None and model.lack_of_fit is None
+    assert tsdata.NO_REPLICATES in model.summary()
+    d = ts.diagnose(df, model)
+    out = d.to_json()
+    assert out["noise_sigma"] is None and out["noise"] == tsdata.NO_REPLICATES
+    assert "noise floor" not in d.statement and tsdata.NO_REPLICATES in d.statement
+    assert "noise floor" not in d.summary()
+
+
+def test_user_named_factors_and_tolerance_reach_the_fit_and_the_diagnosis():
+    df, _ = foreign_table()
+    df["alpha"] = df.alpha + np.random.default_rng(9).normal(0, 0.3, len(df))  # sloppier rig
+    model = ts.fit(df, response="CL", factors=["alpha", "beta", "de"], max_order=2)
+    few = model.info["df_pure_error"]
+    model = ts.fit(
+        df,
+        response="CL",
+        factors=["alpha", "beta", "de"],
+        max_order=2,
+        replicate_tolerance={"alpha": 1.5},
+    )
+    assert model.info["df_pure_error"] == 14 > few
+    d = ts.diagnose(df, model)  # the model's tolerance by default
+    assert d.lack_of_fit["df_pe"] == 14
+    d = ts.diagnose(df, model, replicate_factors=["beta", "de"], replicate_tolerance=0.01)
+    assert d.to_json()["replicate_factors"] == ["beta", "de"]
+
+
+def test_the_live_model_takes_the_noise_from_the_same_rule():
+    from tunnelsid.campaign.live import LiveModel, candidate_points
+    from tunnelsid.terms import parse_terms
+
+    df, _ = foreign_table()
+    ranges = {f: [float(df[f].min()), float(df[f].max())] for f in ("alpha", "beta", "de")}
+    terms = parse_terms("1,alpha,alpha^2,beta,de,alpha*beta")
+    ref = ts.fit(df, response="CL", terms=terms)
+    for method in ("terms", "mof"):
+        live = LiveModel(
+            ["CL"], list(ranges), terms, candidate_points(ranges), method=method, ranges=ranges
+        )
+        for row in df.to_dict("records"):
+            live.add(row)
+        got = live.report()["models"]["CL"]
+        assert got["noise_sigma"] == pytest.approx(ref.noise_sigma, rel=1e-9), method
