@@ -361,10 +361,11 @@ def replicate_tolerance(
     """Per-factor tolerance (in the factor's units) within which points are one setting.
 
     Commanded (``<factor>_set``) and integer-valued non-factor columns (labels, sweep,
-    blocks): ``EXACT_FRACTION`` of the range (equal values). Measured factors: ``tolerance[f]`` when ``tolerance`` is a mapping naming
-    ``f``; ``tolerance * range`` when it is a number; else ``READBACK_SIGMAS`` times the median
-    readback spread ``<f>_std`` where the table has it, else ``REPLICATE_FRACTION`` of the
-    factor's range. A factor with no spread gets a tolerance of 1e-12.
+    blocks): ``EXACT_FRACTION`` of the range (equal values). Measured factors:
+    ``tolerance[f]`` when ``tolerance`` is a mapping naming ``f``; ``tolerance * range`` when
+    it is a number; else ``READBACK_SIGMAS`` times the median readback spread ``<f>_std``
+    where the table has it, else ``REPLICATE_FRACTION`` of the factor's range. A factor with
+    no spread gets a tolerance of 1e-12.
     """
     df = to_frame(data)
     if isinstance(tolerance, Mapping):
