@@ -44,7 +44,7 @@ def test_press_and_deleted_residuals_equal_brute_force_leave_one_out():
     assert m.press == pytest.approx(np.sum(np.square(loo)), rel=1e-9)
     d = m.diagnostics(df)
     np.testing.assert_allclose(d["studentised_external"], t_ext, rtol=1e-8)
-    assert m.info["n_outliers"] >= 1 and m.info["outliers"][0]["index"] == 7
+    assert m.info["n_outliers"] >= 1 and m.info["outliers"][0]["row"] == 7
     assert bool(d["outlier"].iloc[7])
 
 

@@ -586,6 +586,24 @@ def noise_sigma(y: np.ndarray, groups: np.ndarray) -> float | None:
     return float(np.sqrt(ss / df)) if df > 0 else None
 
 
+#: Columns that label a point in a table, in order of preference (outlier reports).
+POINT_LABELS = ("point", "step")
+
+
+def point_labels(data: Any, rows: Sequence[int]) -> list[Any]:
+    """The table's own label (``point``, else ``step``) of each row, None where it has none."""
+    df = to_frame(data)
+    col = next((c for c in POINT_LABELS if c in df.columns), None)
+    if col is None:
+        return [None] * len(rows)
+    values = df[col].to_numpy()
+    out = []
+    for r in rows:
+        v = values[int(r)]
+        out.append(v.item() if hasattr(v, "item") else v)
+    return out
+
+
 #: What every stage says when the data has no replicated points.
 NO_REPLICATES = "noise unknown: no replicated points; tests use the residual"
 

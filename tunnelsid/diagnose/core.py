@@ -105,6 +105,8 @@ class Diagnosis:
     covariates: list[str]
     rms_refit: float
     options: dict[str, Any] = field(default_factory=dict)
+    #: bad points (see :func:`find_outliers`), set aside in the noise, tests and regions
+    outliers: list[dict[str, Any]] = field(default_factory=list)
 
     # -- queries -------------------------------------------------------------------------
     @property
@@ -114,7 +116,19 @@ class Diagnosis:
 
     @property
     def statement(self) -> str:
-        """One plain sentence: what is missing, or that the model is at the noise floor."""
+        """Plain sentences: what is missing, or that the model is at the noise floor; and
+        the outlying points set aside in the tests."""
+        text = self._statement()
+        if self.outliers:
+            k = len(self.outliers)
+            text += (
+                f" {k} outlying point{'s' if k > 1 else ''} ({outlier_text(self.outliers)})"
+                f" set aside in these tests (externally studentised residuals, Bonferroni over"
+                f" the {self.frame.shape[0]} points)."
+            )
+        return text
+
+    def _statement(self) -> str:
         sigma = self.noise_sigma
         noise = tsdata.NO_REPLICATES if sigma is None else f"noise {sigma:.3g}"
         if self.at_noise_floor and self.noise_sigma is None:
@@ -190,6 +204,10 @@ class Diagnosis:
             "model_terms": [str(t) for t in self.model.terms],
             "rms_residual": _f(self.rms_residual),
             "noise_sigma": _f(self.noise_sigma),
+            "outliers": [
+                {k: _jsonable(o[k]) for k in ("point", "row", "residual", "studentised", "p_value")}
+                for o in self.outliers
+            ],
             "noise": "replicates" if self.noise_sigma is not None else tsdata.NO_REPLICATES,
             "replicate_factors": list(self.options.get("replicate_groups_by") or []),
             "lack_of_fit": lof,
@@ -214,6 +232,16 @@ class Diagnosis:
                 else f"noise sigma from replicates {self.noise_sigma:.4g}"
             ),
         ]
+        if self.outliers:
+            lines.append(
+                f"  outliers (externally studentised, Bonferroni over the {self.frame.shape[0]}"
+                f" points at {self.level:g}); set aside in the noise, the tests and the regions:"
+            )
+            for o in self.outliers:
+                lines.append(
+                    f"    {outlier_text([o])}: residual {o['residual']:+.4g},"
+                    f" studentised {o['studentised']:+.1f}, p {o['p_value']:.2g}"
+                )
         lof = self.lack_of_fit
         if lof:
             lines.append(
@@ -300,13 +328,22 @@ def diagnose(
     residuals = y - predicted
     rms = float(np.sqrt(np.mean(residuals**2)))
 
+    # bad points (point tables): named, then set aside in every test below
+    outliers = find_outliers(frame, model, level, np.flatnonzero(mask), residuals)
+    keep = np.ones(n, dtype=bool)
+    keep[[o["index"] for o in outliers]] = False
+    full = frame
+    if outliers:
+        frame = frame.loc[keep].reset_index(drop=True)
+    n_kept = int(keep.sum())
+
     replicate = replicate_options(model, replicate_factors, replicate_tolerance)
     searcher = Searcher(frame, resp, model.terms, f_enter=f_enter, **replicate)
     p0 = searcher.p0
     noise2 = searcher.s2_pe0
     noise = math.sqrt(noise2) if noise2 is not None else None
     lof = _lack_of_fit(searcher)
-    resid_var = searcher.rss0 / (n - p0) if n > p0 else float(np.var(y))
+    resid_var = searcher.rss0 / (n_kept - p0) if n_kept > p0 else float(np.var(y))
     sigma_max2 = noise2 if noise2 is not None else resid_var
 
     families = build_families(frame, resp, model.terms, exclude=exclude, knots=knots, lags=lags)
@@ -322,13 +359,15 @@ def diagnose(
     covariates = list(dict.fromkeys(roles["numeric"] + roles["sweep"] + roles["category"]))
     worst = worst_regions(
         frame,
-        residuals,
+        residuals[keep],
         factors,
         noise if noise is not None else math.sqrt(resid_var),
         level,
-        sigma_df=searcher.df_pe0 if noise is not None else n - p0,
-        colour=searcher.colour(residuals),
+        sigma_df=searcher.df_pe0 if noise is not None else n_kept - p0,
+        colour=searcher.colour(residuals[keep]),
     )
+    if outliers:
+        frame = full  # the report shows every point, the outliers marked
     return Diagnosis(
         response=resp,
         model=model,
@@ -344,7 +383,8 @@ def diagnose(
         level=level,
         factors=factors,
         covariates=covariates,
-        rms_refit=float(np.sqrt(searcher.rss0 / n)),
+        rms_refit=float(np.sqrt(searcher.rss0 / n_kept)),
+        outliers=outliers,
         options={
             "exclude": list(exclude),
             "knots": knots,
@@ -352,6 +392,49 @@ def diagnose(
             **replicate,
             "replicate_groups_by": list(searcher.groups_for(searcher.base_vars)[0]),
         },
+    )
+
+
+def find_outliers(
+    frame: pd.DataFrame,
+    model: Model,
+    level: float,
+    data_rows: np.ndarray,
+    residuals: np.ndarray,
+) -> list[dict[str, Any]]:
+    """Bad points of a point table: :func:`tunnelsid.model.stats.outlier_test` on the
+    model's terms refitted to ``frame`` (externally studentised residuals, Bonferroni over
+    the points at ``level``). Each: ``point`` (the table's point/step label or None),
+    ``row`` (row of the data as given), ``residual`` (of the diagnosed model),
+    ``studentised``, ``p_value``, and ``index`` (row of ``frame``). Time histories (runs of
+    correlated samples) are not tested: [] for them."""
+    from ..model import stats as mstats
+    from .derived import run_slices
+
+    if run_slices(frame) is not None:
+        return []
+    X = model.design_matrix(frame)
+    y = frame[model.response].to_numpy(dtype=float)
+    flagged = mstats.outlier_test(X, y, level=level)
+    labels = tsdata.point_labels(frame, [f["row"] for f in flagged])
+    return [
+        {
+            "point": lab,
+            "row": int(data_rows[f["row"]]),
+            "residual": float(residuals[f["row"]]),
+            "studentised": f["studentised"],
+            "p_value": f["p_value"],
+            "index": int(f["row"]),
+        }
+        for f, lab in zip(flagged, labels, strict=True)
+    ]
+
+
+def outlier_text(outliers: Sequence[dict[str, Any]]) -> str:
+    """``point 17 (row 16)`` ... for sentences."""
+    return ", ".join(
+        f"point {o['point']} (row {o['row']})" if o.get("point") is not None else f"row {o['row']}"
+        for o in outliers
     )
 
 
@@ -584,8 +667,9 @@ def worst_regions(
     box with n_b >= 3 points is flagged when sum(e^2)/sigma^2 > chi2_{n_b} at ``level``
     Bonferroni-corrected over all boxes (with an estimated sigma of ``sigma_df`` degrees of
     freedom, (sum(e^2)/n_b)/sigma^2 > F_{n_b, sigma_df} instead; ``colour`` > 1, the
-    long-run variance ratio of coloured residuals, divides the degrees of freedom n_b).
-    Returns the flagged
+    long-run variance ratio of coloured residuals, divides the degrees of freedom n_b). A box
+    stays flagged only when it also is with its largest residual left out (no region is
+    named for one point: bad points are the outlier test's). Returns the flagged
     boxes, worst rms first:
     ``[{"where": {"alpha": [12, 16]}, "rms": ..., "ratio": rms/sigma, "n_points": ...}]``.
     """
@@ -615,16 +699,21 @@ def worst_regions(
     boxes = [(w, m) for w, m in boxes if m.sum() >= 3]
     if not boxes:
         return []
+
+    def box_p(ss: float, nb: int) -> float:
+        nb_eff = max(nb / colour, 1.0)  # coloured residuals: sum(e^2)/sigma^2 ~ c chi2(n/c)
+        if sigma_df:
+            return float(stats.f.sf(ss / nb / sigma**2, nb_eff, sigma_df)) * len(boxes)
+        return float(stats.chi2.sf(ss / sigma**2 / colour, nb_eff)) * len(boxes)
+
     out = []
     for where, m in boxes:
         nb = int(m.sum())
-        ss = float(np.sum(e[m] ** 2))
-        nb_eff = max(nb / colour, 1.0)  # coloured residuals: sum(e^2)/sigma^2 ~ c chi2(n/c)
-        if sigma_df:
-            p = float(stats.f.sf(ss / nb / sigma**2, nb_eff, sigma_df)) * len(boxes)
-        else:
-            p = float(stats.chi2.sf(ss / sigma**2 / colour, nb_eff)) * len(boxes)
-        if p < level:
+        e2 = e[m] ** 2
+        ss = float(np.sum(e2))
+        p = box_p(ss, nb)
+        # not driven by one point: still flagged with its largest residual left out
+        if p < level and box_p(ss - float(np.max(e2)), nb - 1) < level:
             r = math.sqrt(ss / nb)
             out.append(
                 {

@@ -25,6 +25,8 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
+import numpy as np
+
 from ..errors import BadInput
 from ..terms import Term
 from .linear import Model, fit_terms
@@ -60,6 +62,7 @@ def fit(
     terms: Sequence[str | Term] | str | None = None,
     *,
     confirm: Any = None,
+    exclude_outliers: bool = False,
     **options: Any,
 ) -> Model:
     """Fit a model of ``response``: MOF selection over ``factors`` or least squares on ``terms``.
@@ -68,7 +71,39 @@ def fit(
     ``confirm`` (a user's own confirmation table: DataFrame, Dataset or path) are held out
     of the fit; ``model.confirmation`` states how the model predicts them
     (:mod:`tunnelsid.model.confirmation`).
+
+    ``exclude_outliers``: when the fit flags bad points (``model.info['outliers']``,
+    :func:`tunnelsid.model.stats.outlier_test`), fit again in the same way without them;
+    the result's history holds the fit on all points and ``info['excluded_outliers']`` the
+    points set aside (``row`` of ``data``, ``point`` label, ``residual``, ``studentised``,
+    ``p_value``).
     """
+    model = _fit_once(data, response, factors, max_order, terms, confirm, **options)
+    if not exclude_outliers or not model.info.get("n_outliers"):
+        return model
+    from .. import data as tsdata
+    from .history import version_entry
+
+    frame = tsdata.to_frame(data)
+    fitted = np.flatnonzero(~tsdata.confirmation_mask(frame))  # data rows of the fit rows
+    rows = [int(fitted[r]) for r in model.info["outlier_rows"]]
+    labels = tsdata.point_labels(frame, rows)
+    excluded = [
+        {**o, "row": r, "point": lab}
+        for o, r, lab in zip(model.info["outliers"], rows, labels, strict=False)
+    ]
+    kept = frame.drop(index=frame.index[rows]).reset_index(drop=True)
+    new = _fit_once(kept, response, factors, max_order, terms, confirm, **options)
+    new.history = [*model.history, version_entry(model, "all points")]
+    new.info["excluded_outliers"] = excluded
+    shown = ", ".join(
+        f"point {e['point']}" if e["point"] is not None else f"row {e['row']}" for e in excluded
+    )
+    new.info["label"] = f"excluding {len(rows)} outliers ({shown})"
+    return new
+
+
+def _fit_once(data, response, factors, max_order, terms, confirm, **options) -> Model:
     if terms is not None:
         if factors is not None:
             raise BadInput("fit: give either factors (MOF selection) or terms, not both")

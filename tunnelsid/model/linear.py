@@ -112,7 +112,8 @@ class Model:
 
         Columns: ``fitted``, ``residual``, ``leverage`` h = x'(X'X)^-1 x (the hat-matrix
         diagonal on the fitting data), ``studentised`` e/(s sqrt(1-h)), ``studentised_external``
-        (s with the point deleted), ``cooks``, ``outlier`` (|external| > 3).
+        (s with the point deleted), ``cooks``, ``outlier`` (flagged by
+        :func:`tunnelsid.model.stats.outlier_test`: Bonferroni over the points).
         """
         import pandas as pd
 
@@ -141,7 +142,9 @@ class Model:
                 "studentised": r,
                 "studentised_external": t,
                 "cooks": cooks,
-                "outlier": np.abs(np.nan_to_num(t)) > mstats.OUTLIER_SIGMA,
+                "outlier": np.isin(
+                    np.arange(len(frame)), [o["row"] for o in mstats.outlier_test(X, y)]
+                ),
             }
         )
 
@@ -271,9 +274,15 @@ class Model:
                 )
         if info.get("n_outliers"):
             shown = ", ".join(
-                f"#{o['index']} ({o['t']:+.1f})" for o in info.get("outliers", [])[:8]
+                f"row {o['row']} (t {o['studentised']:+.1f}, p {o['p_value']:.2g})"
+                for o in info.get("outliers", [])[:8]
             )
-            lines.append(f"  {info['n_outliers']} points over 3 sigma: {shown}")
+            lines.append(
+                f"  {info['n_outliers']} outliers (externally studentised, Bonferroni over the"
+                f" points at {mstats.OUTLIER_LEVEL:g}): {shown}"
+            )
+        if info.get("excluded_outliers"):
+            lines.append(f"  fitted {info.get('label', 'without outliers')}, set aside as outliers")
         se_c = self.std_errors_coloured
         vif = (col or {}).get("vif", {})
         lines.append(
@@ -405,6 +414,16 @@ def lack_of_fit(
         "ss_lof": float(ss_lof),
         "ss_pe": float(ss_pe),
     }
+
+
+def _flag_outliers(X: np.ndarray, y: np.ndarray, external: np.ndarray, dof: int) -> list:
+    """:func:`tunnelsid.model.stats.outlier_test`, run only when the fit's own externally
+    studentised residuals already flag a point (no second QR for clean data)."""
+    t = np.abs(np.nan_to_num(np.asarray(external, dtype=float)))
+    if t.size == 0 or dof < 4:
+        return []
+    p = y.size * 2.0 * float(stats.t.sf(float(t.max()), dof - 1))
+    return mstats.outlier_test(X, y) if p < mstats.OUTLIER_LEVEL else []
 
 
 def _tolerance_json(tolerance: Any) -> Any:
@@ -597,7 +616,7 @@ def assemble(
         "noise": "replicates" if sigma_pe is not None else tsdata.NO_REPLICATES,
         "press_rms": None if press is None else float(np.sqrt(press / n)),
         "max_leverage": float(np.max(infl["leverage"])) if n else None,
-        **mstats.outliers(infl["external"]),
+        **mstats.outliers(_flag_outliers(X, y, infl["external"], dof), np.flatnonzero(mask)),
     }
     if dof > 0:
         cov_c, cinfo = mstats.coloured_covariance(X[order], resid[order], xtx_inv)

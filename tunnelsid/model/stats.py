@@ -11,7 +11,8 @@ Pure functions on the regressor matrix ``X`` (N, p), the response and the residu
   constant handled by centring), condition indices and variance-decomposition proportions
   (Belsley) of the unit-length-scaled X;
 - :func:`influence`: leverage (hat-matrix diagonal), internally and externally studentised
-  residuals, Cook's distance, points over 3 sigma;
+  residuals, Cook's distance;
+- :func:`outlier_test`: bad points by externally studentised residuals, Bonferroni bound;
 - :func:`press`: PRESS = sum (e_i / (1 - h_ii))^2, leave-one-out from the hat matrix.
 """
 
@@ -23,8 +24,8 @@ from typing import Any
 import numpy as np
 from scipy import signal
 
-#: Externally studentised residuals beyond this are reported as outliers (sigma units).
-OUTLIER_SIGMA = 3.0
+#: Family-wise level of the outlier test (Bonferroni over the points; see outlier_test).
+OUTLIER_LEVEL = 0.01
 #: Condition index above which a near-dependency is reported (Belsley: 30).
 CONDITION_LIMIT = 30.0
 #: At most this many outliers are listed in Model.info (all are in point diagnostics).
@@ -228,13 +229,71 @@ def press(resid: np.ndarray, leverage: np.ndarray) -> float | None:
     return float(np.sum((resid / (1.0 - leverage)) ** 2))
 
 
-def outliers(external: np.ndarray, index: np.ndarray | None = None) -> dict[str, Any]:
-    """Points whose externally studentised residual exceeds 3 in magnitude."""
-    t = np.nan_to_num(external, nan=0.0)
-    bad = np.flatnonzero(np.abs(t) > OUTLIER_SIGMA)
-    bad = bad[np.argsort(-np.abs(t[bad]))]
-    idx = np.arange(t.size) if index is None else np.asarray(index)
-    return {
-        "n_outliers": int(bad.size),
-        "outliers": [{"index": int(idx[i]), "t": float(t[i])} for i in bad[:MAX_LISTED]],
-    }
+def outlier_test(
+    X: np.ndarray,
+    y: np.ndarray,
+    *,
+    level: float = OUTLIER_LEVEL,
+    max_outliers: int | None = None,
+    weights: np.ndarray | None = None,
+) -> list[dict[str, Any]]:
+    """Bad points: externally studentised residuals with a Bonferroni bound over the points.
+
+    t_i = e_i / (s_(i) sqrt(1 - h_ii)), s_(i)^2 = (RSS - e_i^2 / (1 - h_ii)) / (N - p - 1),
+    is Student-t with N - p - 1 dof for a point of the model's noise; the largest |t_i| is
+    flagged when N * 2 P(T > |t_i|) < ``level`` (family-wise over the N points), then the
+    test is repeated on the points left (so one spike does not mask another), at most
+    ``max_outliers`` times (default N // 10) and while N - p - 1 >= 3. ``weights`` (1 /
+    relative variance) studentise in the weighted fit. Returns one dict per flagged point,
+    worst first: ``row`` (index into ``y``), ``residual`` (y - fit of the points left),
+    ``studentised`` t_i, ``p_value`` (Bonferroni-adjusted).
+    """
+    from scipy import stats as sstats
+
+    X = np.asarray(X, dtype=float)
+    y = np.asarray(y, dtype=float)
+    n = y.size
+    sw = np.ones(n) if weights is None else np.sqrt(np.asarray(weights, dtype=float))
+    limit = max(n // 10, 1) if max_outliers is None else int(max_outliers)
+    keep = np.ones(n, dtype=bool)
+    out: list[dict[str, Any]] = []
+    while len(out) < limit:
+        idx = np.flatnonzero(keep)
+        Xw, yw = X[idx] * sw[idx, None], y[idx] * sw[idx]
+        Q, R = np.linalg.qr(Xw)
+        rank = int(np.sum(np.abs(np.diag(R)) > 1e-10 * max(np.abs(np.diag(R)).max(), 1e-300)))
+        dof = idx.size - rank
+        if dof - 1 < 3:
+            break
+        ew = yw - Q @ (Q.T @ yw)
+        h = np.sum(Q * Q, axis=1)
+        one_h = 1.0 - h
+        ok = one_h > 1e-10
+        rss = float(ew @ ew)
+        s2_del = np.clip((rss - ew**2 / np.where(ok, one_h, 1.0)) / (dof - 1), 1e-300, None)
+        t = np.where(ok, ew / np.sqrt(s2_del * np.where(ok, one_h, 1.0)), 0.0)
+        j = int(np.argmax(np.abs(t)))
+        p = min(1.0, n * 2.0 * float(sstats.t.sf(abs(t[j]), dof - 1)))
+        if not p < level:
+            break
+        row = int(idx[j])
+        out.append(
+            {
+                "row": row,
+                "residual": float(ew[j] / sw[row]),
+                "studentised": float(t[j]),
+                "p_value": p,
+            }
+        )
+        keep[row] = False
+    return out
+
+
+def outliers(flagged: Sequence[dict[str, Any]], index: np.ndarray | None = None) -> dict[str, Any]:
+    """``Model.info`` entries of :func:`outlier_test`'s points (rows mapped by ``index``)."""
+    idx = None if index is None else np.asarray(index)
+    rows = [
+        {**f, "row": int(f["row"] if idx is None else idx[f["row"]])} for f in flagged[:MAX_LISTED]
+    ]
+    every = [int(f["row"] if idx is None else idx[f["row"]]) for f in flagged]
+    return {"n_outliers": len(flagged), "outliers": rows, "outlier_rows": every}

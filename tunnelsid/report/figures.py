@@ -30,17 +30,45 @@ def _label(var: str) -> str:
     return _t(f"{var} ({u})" if u and u not in ("1",) else var)
 
 
+#: How outlying points (set aside in the diagnosis's tests) are drawn.
+OUTLIER_MARKER = {"symbol": "x", "size": 11, "color": "crimson", "line": {"width": 2}}
+
+
+def _outlier_mask(n: int, outliers: Sequence[int]) -> np.ndarray:
+    mask = np.zeros(n, dtype=bool)
+    mask[[int(i) for i in outliers]] = True
+    return mask
+
+
 def measured_vs_predicted(
-    measured: np.ndarray, predicted: np.ndarray, response: str, sigma: float | None = None
+    measured: np.ndarray,
+    predicted: np.ndarray,
+    response: str,
+    sigma: float | None = None,
+    outliers: Sequence[int] = (),
 ) -> go.Figure:
-    """Measured against predicted with the 1:1 line (and +-2 sigma lines when known)."""
+    """Measured against predicted with the 1:1 line (and +-2 sigma lines when known);
+    ``outliers`` (row indices) are marked with a red cross."""
     y = np.asarray(measured, dtype=float)
     yh = np.asarray(predicted, dtype=float)
     lo, hi = float(min(y.min(), yh.min())), float(max(y.max(), yh.max()))
+    bad = _outlier_mask(y.size, outliers)
     fig = go.Figure()
     fig.add_trace(
-        go.Scatter(x=yh, y=y, mode="markers", name="points", marker={"size": 6, "opacity": 0.7})
+        go.Scatter(
+            x=yh[~bad], y=y[~bad], mode="markers", name="points", marker={"size": 6, "opacity": 0.7}
+        )
     )
+    if bad.any():
+        fig.add_trace(
+            go.Scatter(
+                x=yh[bad],
+                y=y[bad],
+                mode="markers",
+                name="outlier (set aside)",
+                marker=OUTLIER_MARKER,
+            )
+        )
     fig.add_trace(go.Scatter(x=[lo, hi], y=[lo, hi], mode="lines", name="1:1"))
     if sigma:
         for s, name in ((2 * sigma, "+2 sigma"), (-2 * sigma, "-2 sigma")):
@@ -71,8 +99,10 @@ def residuals_vs(
     *,
     response: str = "",
     color: str | None = None,
+    outliers: Sequence[int] = (),
 ) -> go.Figure:
-    """Residuals against each variable, one panel each, with +-2 sigma lines."""
+    """Residuals against each variable, one panel each, with +-2 sigma lines; ``outliers``
+    (row indices) are marked with a red cross."""
     variables = [v for v in variables if v in frame.columns][:12]
     if not variables:
         variables = ["_index"]
@@ -81,6 +111,7 @@ def residuals_vs(
     rows = int(np.ceil(len(variables) / cols))
     fig = make_subplots(rows=rows, cols=cols, subplot_titles=[_t(v) for v in variables])
     e = np.asarray(residuals, dtype=float)
+    bad = _outlier_mask(e.size, outliers)
     marker: dict[str, Any] = {"size": 5, "opacity": 0.75}
     if color and color in frame.columns:
         marker.update(color=frame[color].to_numpy(dtype=float), colorscale="Viridis")
@@ -92,6 +123,19 @@ def residuals_vs(
             row=r,
             col=c,
         )
+        if bad.any():
+            fig.add_trace(
+                go.Scatter(
+                    x=x[bad],
+                    y=e[bad],
+                    mode="markers",
+                    marker=OUTLIER_MARKER,
+                    name="outlier (set aside)",
+                    showlegend=k == 0,
+                ),
+                row=r,
+                col=c,
+            )
         if sigma:
             xs = [float(np.min(x)), float(np.max(x))]
             for s in (2 * sigma, -2 * sigma):

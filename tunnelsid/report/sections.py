@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from ..data import NO_REPLICATES
 from . import figures
 from .html import Section, esc, fmt, write_report
 
@@ -93,7 +94,11 @@ def diagnosis_section(
             ("points", d.frame.shape[0]),
             ("model terms", ", ".join(str(t) for t in d.model.terms)),
             ("rms residual", d.rms_residual),
-            ("noise sigma (replicates)", d.noise_sigma),
+            (
+                "noise sigma (replicates)",
+                d.noise_sigma if d.noise_sigma is not None else NO_REPLICATES,
+            ),
+            ("outliers set aside", len(d.outliers)),
             ("lack of fit F", lof.get("F")),
             ("lack of fit p", lof.get("p")),
             ("candidate groups searched", d.n_candidates),
@@ -125,11 +130,32 @@ def diagnosis_section(
         s.add_table(worst)
     else:
         s.add_text("No region of the factor space has an error above the noise.")
+    if d.outliers:
+        s.add_html("<h3>Outliers (set aside in the tests; red crosses in the figures)</h3>")
+        s.add_table(
+            pd.DataFrame(
+                [
+                    {
+                        "point": o.get("point"),
+                        "row": o["row"],
+                        "residual": o["residual"],
+                        "studentised": o["studentised"],
+                        "p (Bonferroni)": o["p_value"],
+                    }
+                    for o in d.outliers
+                ]
+            )
+        )
+    bad = [o["index"] for o in d.outliers]
     y = d.frame[d.response].to_numpy(dtype=float)
-    s.add_figure(figures.measured_vs_predicted(y, d.predicted, d.response, d.noise_sigma))
+    s.add_figure(
+        figures.measured_vs_predicted(y, d.predicted, d.response, d.noise_sigma, outliers=bad)
+    )
     variables = list(dict.fromkeys(list(d.factors) + list(d.covariates)))
     s.add_figure(
-        figures.residuals_vs(d.frame, d.residuals, variables, d.noise_sigma, response=d.response)
+        figures.residuals_vs(
+            d.frame, d.residuals, variables, d.noise_sigma, response=d.response, outliers=bad
+        )
     )
     for x, z in _pairs(d):
         s.add_figure(figures.residual_map(d.frame, d.residuals, x, z, d.worst, response=d.response))

@@ -89,6 +89,14 @@ def register(subparsers: Any) -> None:
     p.add_argument("-o", "--output", metavar="MODEL.json", help="write the model as JSON")
     add_replicate_options(p)
     p.add_argument(
+        "--exclude-outliers",
+        action="store_true",
+        help=(
+            "refit without the points flagged as outliers (externally studentised residuals,"
+            " Bonferroni over the points); the model's history keeps the fit on all points"
+        ),
+    )
+    p.add_argument(
         "--drop-nonfinite",
         action="store_true",
         help="exclude rows with NaN or inf in the columns used (reported), instead of failing",
@@ -179,6 +187,10 @@ def run_fit(args: argparse.Namespace) -> int:
     data = load(args.data)
     options: dict[str, Any] = {"exclude_nonfinite": args.drop_nonfinite}
     replicate = replicate_kwargs(args)
+    if args.exclude_outliers:
+        if args.method == "stepwise" and args.factors:
+            raise BadInput("--exclude-outliers: not available with --method stepwise")
+        replicate["exclude_outliers"] = True
     if args.factors:
         factors = _split(args.factors, "--factors")
         if args.max_order < 1:
