@@ -107,6 +107,8 @@ class Diagnosis:
     options: dict[str, Any] = field(default_factory=dict)
     #: bad points (see :func:`find_outliers`), set aside in the noise, tests and regions
     outliers: list[dict[str, Any]] = field(default_factory=list)
+    #: the weights used (tunnelsid.model.weights: source, test, p-value)
+    weights: dict[str, Any] = field(default_factory=dict)
 
     # -- queries -------------------------------------------------------------------------
     @property
@@ -209,6 +211,7 @@ class Diagnosis:
                 for o in self.outliers
             ],
             "noise": "replicates" if self.noise_sigma is not None else tsdata.NO_REPLICATES,
+            "weights": _jsonable(self.weights),
             "replicate_factors": list(self.options.get("replicate_groups_by") or []),
             "lack_of_fit": lof,
             "suggestions": [s.to_json() for s in self.suggestions],
@@ -232,6 +235,10 @@ class Diagnosis:
                 else f"noise sigma from replicates {self.noise_sigma:.4g}"
             ),
         ]
+        if self.weights:
+            from ..model.weights import weights_text
+
+            lines.append(f"  {weights_text(self.weights)}")
         if self.outliers:
             lines.append(
                 f"  outliers (externally studentised, Bonferroni over the {self.frame.shape[0]}"
@@ -290,6 +297,7 @@ def diagnose(
     exclude_nonfinite: bool = False,
     replicate_factors: Sequence[str] | None = None,
     replicate_tolerance: float | dict[str, float] | None = None,
+    weights: str | np.ndarray | None = "auto",
 ) -> Diagnosis:
     """Compare ``model`` with ``data`` and rank the missing effects.
 
@@ -301,8 +309,11 @@ def diagnose(
     :func:`tunnelsid.data.replicate_groups`: over ``replicate_factors`` when named, else the
     design factors of the terms tested (and the factors a MOF fit searched), within
     ``replicate_tolerance`` (a fraction of each factor's range or factor -> tolerance; by
-    default what the model was fitted with). The search is described in
-    :mod:`tunnelsid.diagnose.search`.
+    default what the model was fitted with). ``weights``: as in
+    :func:`tunnelsid.model.fit_terms` (default the rule of :mod:`tunnelsid.model.weights`);
+    with unequal weights the refits, noise, tests and regions are weighted. Bad points
+    (:func:`find_outliers`) are named and set aside in all of them. The search is described
+    in :mod:`tunnelsid.diagnose.search`.
     """
     model = as_model(model)
     if not 0 < level < 1:
@@ -328,17 +339,23 @@ def diagnose(
     residuals = y - predicted
     rms = float(np.sqrt(np.mean(residuals**2)))
 
-    # bad points (point tables): named, then set aside in every test below
-    outliers = find_outliers(frame, model, level, np.flatnonzero(mask), residuals)
+    # weights (unequal noise) and bad points (point tables): the outliers are named, then
+    # set aside in every test below, and the weights decided again without them
+    replicate = replicate_options(model, replicate_factors, replicate_tolerance)
+    w, winfo = _weights(frame, model, replicate, weights, mask)
+    outliers = find_outliers(frame, model, level, np.flatnonzero(mask), residuals, w)
     keep = np.ones(n, dtype=bool)
     keep[[o["index"] for o in outliers]] = False
     full = frame
     if outliers:
         frame = frame.loc[keep].reset_index(drop=True)
+        kept_rows = mask.copy()
+        kept_rows[np.flatnonzero(mask)[~keep]] = False
+        w, winfo = _weights(frame, model, replicate, weights, kept_rows)
     n_kept = int(keep.sum())
+    sw = np.ones(n_kept) if w is None else np.sqrt(w)
 
-    replicate = replicate_options(model, replicate_factors, replicate_tolerance)
-    searcher = Searcher(frame, resp, model.terms, f_enter=f_enter, **replicate)
+    searcher = Searcher(frame, resp, model.terms, f_enter=f_enter, weights=w, **replicate)
     p0 = searcher.p0
     noise2 = searcher.s2_pe0
     noise = math.sqrt(noise2) if noise2 is not None else None
@@ -359,12 +376,12 @@ def diagnose(
     covariates = list(dict.fromkeys(roles["numeric"] + roles["sweep"] + roles["category"]))
     worst = worst_regions(
         frame,
-        residuals[keep],
+        residuals[keep] * sw,  # standardised to a point of average weight
         factors,
         noise if noise is not None else math.sqrt(resid_var),
         level,
         sigma_df=searcher.df_pe0 if noise is not None else n_kept - p0,
-        colour=searcher.colour(residuals[keep]),
+        colour=searcher.colour(residuals[keep] * sw),
     )
     if outliers:
         frame = full  # the report shows every point, the outliers marked
@@ -385,6 +402,7 @@ def diagnose(
         covariates=covariates,
         rms_refit=float(np.sqrt(searcher.rss0 / n_kept)),
         outliers=outliers,
+        weights=winfo,
         options={
             "exclude": list(exclude),
             "knots": knots,
@@ -395,12 +413,25 @@ def diagnose(
     )
 
 
+def _weights(frame, model, replicate, weights, data_mask):
+    """Weights of the diagnosis's points by the rule of tunnelsid.model.weights, from the
+    replicate groups of the model's terms."""
+    from ..model.linear import replicate_group_vars, resolve_weights
+
+    gv = replicate_group_vars(
+        frame, model.terms, replicate["replicate_factors"], replicate["replicate_forced"]
+    )
+    groups = tsdata.replicate_groups(frame, gv, replicate["replicate_tolerance"]) if gv else None
+    return resolve_weights(frame, model.response, weights, groups, data_mask)
+
+
 def find_outliers(
     frame: pd.DataFrame,
     model: Model,
     level: float,
     data_rows: np.ndarray,
     residuals: np.ndarray,
+    weights: np.ndarray | None = None,
 ) -> list[dict[str, Any]]:
     """Bad points of a point table: :func:`tunnelsid.model.stats.outlier_test` on the
     model's terms refitted to ``frame`` (externally studentised residuals, Bonferroni over
@@ -415,7 +446,7 @@ def find_outliers(
         return []
     X = model.design_matrix(frame)
     y = frame[model.response].to_numpy(dtype=float)
-    flagged = mstats.outlier_test(X, y, level=level)
+    flagged = mstats.outlier_test(X, y, level=level, weights=weights)
     labels = tsdata.point_labels(frame, [f["row"] for f in flagged])
     return [
         {

@@ -351,12 +351,18 @@ class Searcher:
         replicate_factors: Sequence[str] | None = None,
         replicate_forced: Sequence[str] = (),
         replicate_tolerance: float | Mapping[str, float] | None = None,
+        weights: np.ndarray | None = None,
     ) -> None:
         self.frame = frame.copy()  # lag states polished during the search are added here
         self.response = response
         self.base = list(base_terms)
         self.base_vars = term_variables(self.base)
-        self.y = frame[response].to_numpy(dtype=float)
+        y = frame[response].to_numpy(dtype=float)
+        #: weights (1 / relative variance, mean 1): every fit and test works on sqrt(w) rows
+        self.weights = None if weights is None else np.asarray(weights, dtype=float)
+        self.sw = np.ones(y.size) if weights is None else np.sqrt(self.weights)
+        self.y_raw = y
+        self.y = y * self.sw
         self.n = self.y.size
         self.f_enter = f_enter
         self.min_df_pe = min_df_pe
@@ -380,11 +386,12 @@ class Searcher:
 
     # columns ---------------------------------------------------------------------------
     def columns(self, terms: Sequence[Term]) -> np.ndarray:
+        """The terms' columns at the points, scaled by sqrt(w) in a weighted search."""
         out = np.empty((self.n, len(terms)))
         for j, t in enumerate(terms):
             col = self._cols.get(t)
             if col is None:
-                col = design_matrix([t], self.frame)[:, 0]
+                col = design_matrix([t], self.frame)[:, 0] * self.sw
                 self._cols[t] = col
             out[:, j] = col
         return out
@@ -415,7 +422,8 @@ class Searcher:
         terms = list(base) + list(extra)
         gv, labels = self.groups_for(term_variables(terms))
         cov = [t for t in terms if set(t.variables) - set(gv)]
-        return tsdata.pure_error(self.y, labels, self.columns(cov) if cov else None)
+        C = self.columns(cov) / self.sw[:, None] if cov else None
+        return tsdata.pure_error(self.y_raw, labels, C, self.weights)
 
     # greedy family search ----------------------------------------------------------------
     def search(self, family: Family, sigma_max2: float) -> Result | None:

@@ -231,6 +231,10 @@ class Model:
         ]
         if info.get("press_rms") is not None:
             lines.append(f"  PRESS rms (leave-one-out) {info['press_rms']:.4g}")
+        if info.get("weights"):
+            from .weights import weights_text
+
+            lines.append(f"  {weights_text(info['weights'])}")
         sel = info.get("selection")
         if sel:
             nb = sel["noise_bound"]
@@ -379,14 +383,18 @@ def replicate_pure_error(
     group_vars: Sequence[str],
     tolerance: float | Mapping[str, float] | None = None,
     weights: np.ndarray | None = None,
+    *,
+    groups: np.ndarray | None = None,
 ) -> tuple[float, int]:
     """Pure-error SS and df of a model's terms on ``frame``: replicate groups over
     ``group_vars`` within ``tolerance`` (:func:`tunnelsid.data.replicate_groups`), the
     columns of ``X`` whose terms use other variables (covariates) regressed out within the
-    groups (:func:`tunnelsid.data.pure_error`). (0, 0) without replicates."""
+    groups (:func:`tunnelsid.data.pure_error`), weighted by ``weights``; ``groups``: the
+    labels when already formed. (0, 0) without replicates."""
     if not group_vars:
         return 0.0, 0
-    groups = tsdata.replicate_groups(frame, group_vars, tolerance)
+    if groups is None:
+        groups = tsdata.replicate_groups(frame, group_vars, tolerance)
     covar = [j for j, t in enumerate(terms) if set(t.variables) - set(group_vars)]
     return tsdata.pure_error(y, groups, X[:, covar] if covar else None, weights)
 
@@ -416,14 +424,16 @@ def lack_of_fit(
     }
 
 
-def _flag_outliers(X: np.ndarray, y: np.ndarray, external: np.ndarray, dof: int) -> list:
+def _flag_outliers(
+    X: np.ndarray, y: np.ndarray, external: np.ndarray, dof: int, weights: np.ndarray | None
+) -> list:
     """:func:`tunnelsid.model.stats.outlier_test`, run only when the fit's own externally
     studentised residuals already flag a point (no second QR for clean data)."""
     t = np.abs(np.nan_to_num(np.asarray(external, dtype=float)))
     if t.size == 0 or dof < 4:
         return []
     p = y.size * 2.0 * float(stats.t.sf(float(t.max()), dof - 1))
-    return mstats.outlier_test(X, y) if p < mstats.OUTLIER_LEVEL else []
+    return mstats.outlier_test(X, y, weights=weights) if p < mstats.OUTLIER_LEVEL else []
 
 
 def _tolerance_json(tolerance: Any) -> Any:
@@ -497,14 +507,22 @@ def fit_terms(
     replicate_factors: Sequence[str] | None = None,
     replicate_tolerance: float | Mapping[str, float] | None = None,
     replicate_forced: Sequence[str] = (),
+    weights: str | np.ndarray | None = "auto",
 ) -> Model:
-    """Ordinary least squares on explicit terms, with the statistics every fit carries.
+    """Least squares on explicit terms, with the statistics every fit carries.
 
     Replicate groups (pure error, lack of fit, ``noise_sigma``) are formed over
     ``replicate_factors`` when given, else over ``data.design_factors`` of the term
     variables (``replicate_forced`` always among them), within ``replicate_tolerance``
     (see :func:`tunnelsid.data.replicate_groups`: a fraction of each factor's range, or a
     mapping factor -> tolerance in its units).
+
+    ``weights``: ``"auto"`` (the rule of :mod:`tunnelsid.model.weights`: standard errors of
+    the point means, else a variance model in qbar when the replicate groups show unequal
+    noise, else equal), None (equal), a column name or an array (1 / relative variance, one
+    per row of ``data``). Weighted fits work on sqrt(w) X, sqrt(w) y (weights of mean 1):
+    residual statistics, pure error, tests and ``sigma`` are those of a point of average
+    weight; ``model.info['weights']`` says which weights and which test decided.
 
     theta = R^-1 Q'y from the QR of X; covariance s^2 (X'X)^-1 (Eq. 23). ``model.info`` holds
     the coloured-residual standard errors (Eq. 25), collinearity diagnostics, outliers and
@@ -514,8 +532,12 @@ def fit_terms(
     """
     data, held_out = tsdata.split_confirmation(_table(data))
     frame, mask, terms, X, y = prepare(data, response, terms, exclude_nonfinite=exclude_nonfinite)
-    Q, R = _qr_checked(X, terms)
-    theta = np.linalg.solve(R, Q.T @ y)
+    group_vars = replicate_group_vars(frame, terms, replicate_factors, replicate_forced)
+    groups = tsdata.replicate_groups(frame, group_vars, replicate_tolerance) if group_vars else None
+    w, winfo = resolve_weights(frame, response, weights, groups, mask)
+    sw = np.ones(len(y)) if w is None else np.sqrt(w)
+    Q, R = _qr_checked(X * sw[:, None], terms)
+    theta = np.linalg.solve(R, Q.T @ (y * sw))
     p = X.shape[1]
     Rinv = np.linalg.solve(R, np.eye(p))
     xtx_inv = Rinv @ Rinv.T
@@ -535,10 +557,61 @@ def fit_terms(
         replicate_factors=replicate_factors,
         replicate_tolerance=replicate_tolerance,
         replicate_forced=replicate_forced,
+        groups=groups,
+        weights=w,
+        weights_info=winfo,
     )
     from .confirmation import attach_confirmation
 
     return attach_confirmation(model, held_out)
+
+
+def replicate_group_vars(
+    frame: Any,
+    terms: Sequence[Term],
+    replicate_factors: Sequence[str] | None = None,
+    replicate_forced: Sequence[str] = (),
+) -> list[str]:
+    """The columns whose settings group replicates for a model on ``terms``: the named
+    ``replicate_factors``, else :func:`tunnelsid.data.design_factors` of the terms'
+    variables (``replicate_forced`` always among them)."""
+    if replicate_factors is None:
+        return tsdata.design_factors(frame, term_variables(terms), replicate_forced)
+    missing = [v for v in replicate_factors if v not in frame.columns]
+    if missing:
+        raise BadInput(f"replicate_factors: data has no column {missing[0]!r}")
+    return list(dict.fromkeys(replicate_factors))
+
+
+def resolve_weights(
+    frame: Any,
+    response: str,
+    weights: str | np.ndarray | None,
+    groups: np.ndarray | None,
+    mask: np.ndarray,
+) -> tuple[np.ndarray | None, dict[str, Any]]:
+    """Weights (mean 1) of the fitted rows and their ``info`` (see :func:`fit_terms`)."""
+    from .weights import noise_weights
+
+    if weights is None or weights is False:
+        return None, {"source": "equal", "test": None, "reason": "weights off"}
+    if isinstance(weights, str) and weights == "auto":
+        return noise_weights(frame, response, groups)
+    if isinstance(weights, str):
+        if weights not in frame.columns:
+            raise BadInput(f"weights: data has no column {weights!r}")
+        w, info = frame[weights].to_numpy(dtype=float), {"source": "given", "column": weights}
+    else:
+        w = np.asarray(weights, dtype=float).ravel()
+        if w.size == mask.size:
+            w = w[mask]
+        info = {"source": "given"}
+        if w.size != len(frame):
+            raise BadInput(f"weights: {w.size} values for {len(frame)} rows")
+    if not (np.all(np.isfinite(w)) and np.all(w > 0)):
+        bad = w[~(np.isfinite(w) & (w > 0))][0]
+        raise BadInput(f"weights: must be positive and finite (got {bad!r})")
+    return w / w.mean(), {**info, "test": None}
 
 
 def assemble(
@@ -559,39 +632,43 @@ def assemble(
     replicate_factors: Sequence[str] | None = None,
     replicate_tolerance: float | Mapping[str, float] | None = None,
     replicate_forced: Sequence[str] = (),
+    groups: np.ndarray | None = None,
+    weights: np.ndarray | None = None,
+    weights_info: dict[str, Any] | None = None,
 ) -> Model:
     """The :class:`Model` of coefficients ``theta`` on ``X``, with every statistic.
 
     The one place statistics are computed: rms, PSE, R^2, adjusted R^2, PRESS, pure error and
     lack of fit, coloured standard errors, collinearity, studentised residuals. ``covariance``
-    replaces s^2 (X'X)^-1 (mixed estimation); ``Q`` (thin Q of X) gives the hat matrix.
+    replaces s^2 (X'X)^-1 (mixed estimation); ``Q`` (thin Q of sqrt(w) X) gives the hat
+    matrix; ``groups`` the replicate groups when already formed; ``weights`` (mean 1) make
+    every statistic that of the weighted residuals sqrt(w) e.
     """
     n, p = X.shape
     variables = term_variables(terms)
-    resid = y - X @ theta
+    sw = np.ones(n) if weights is None else np.sqrt(np.asarray(weights, dtype=float))
+    Xw, yw = X * sw[:, None], y * sw
+    resid = yw - Xw @ theta
     rss = float(resid @ resid)
     dof = n - p
     s2 = rss / dof if dof > 0 else np.nan
     cov = (s2 if np.isfinite(s2) else 0.0) * xtx_inv if covariance is None else covariance
     has_const = any(t.is_constant for t in terms)
-    tss = float(np.sum((y - y.mean()) ** 2)) if has_const else float(y @ y)
+    ybar = float(np.sum(sw**2 * y) / np.sum(sw**2))
+    tss = float(np.sum(sw**2 * (y - ybar) ** 2)) if has_const else float(yw @ yw)
     r2 = 1.0 - rss / tss if tss > 0 else 1.0
     r2_adj = 1.0 - (1.0 - r2) * (n - int(has_const)) / dof if dof > 0 else np.nan
     if Q is None:
-        Q, R = np.linalg.qr(X)
+        Q, R = np.linalg.qr(Xw)
     infl = mstats.influence(Q, resid, dof)
     press = mstats.press(resid, infl["leverage"])
 
     # noise from replicates (the one rule: tunnelsid.data.design_factors, replicate_groups
     # within tolerance, pure_error with the covariate terms regressed out within groups)
-    if replicate_factors is None:
-        group_vars = tsdata.design_factors(frame, variables, replicate_forced)
-    else:
-        missing = [v for v in replicate_factors if v not in frame.columns]
-        if missing:
-            raise BadInput(f"replicate_factors: data has no column {missing[0]!r}")
-        group_vars = list(dict.fromkeys(replicate_factors))
-    ss_pe, df_pe = replicate_pure_error(frame, y, X, terms, group_vars, replicate_tolerance)
+    group_vars = replicate_group_vars(frame, terms, replicate_factors, replicate_forced)
+    ss_pe, df_pe = replicate_pure_error(
+        frame, y, X, terms, group_vars, replicate_tolerance, weights, groups=groups
+    )
     sigma_pe, lof = lack_of_fit(rss, dof, ss_pe, df_pe)
     if sigma_max2 is None:
         sigma_max2, bound = (
@@ -616,10 +693,13 @@ def assemble(
         "noise": "replicates" if sigma_pe is not None else tsdata.NO_REPLICATES,
         "press_rms": None if press is None else float(np.sqrt(press / n)),
         "max_leverage": float(np.max(infl["leverage"])) if n else None,
-        **mstats.outliers(_flag_outliers(X, y, infl["external"], dof), np.flatnonzero(mask)),
+        **mstats.outliers(
+            _flag_outliers(X, y, infl["external"], dof, weights), np.flatnonzero(mask)
+        ),
+        "weights": dict(weights_info or {"source": "equal", "test": None}),
     }
     if dof > 0:
-        cov_c, cinfo = mstats.coloured_covariance(X[order], resid[order], xtx_inv)
+        cov_c, cinfo = mstats.coloured_covariance(Xw[order], resid[order], xtx_inv)
         if covariance is not None:  # keep the prior's information: scale by the ratio
             ratio = np.sqrt(
                 np.clip(np.diag(cov_c), 0, None) / np.clip(np.diag(s2 * xtx_inv), 1e-300, None)
@@ -628,7 +708,7 @@ def assemble(
         info["std_errors_coloured"] = [float(x) for x in np.sqrt(np.clip(np.diag(cov_c), 0, None))]
         info["covariance_coloured"] = cov_c
         info["residual_correlation"] = {**cinfo, "order": order_by}
-    info["collinearity"] = mstats.collinearity(X, terms, R)
+    info["collinearity"] = mstats.collinearity(Xw, terms, R)
     return Model(
         response=response,
         terms=list(terms),

@@ -28,7 +28,14 @@ import numpy as np
 from .. import data as tsdata
 from ..errors import BadInput
 from ..terms import Term, design_matrix, parse_terms
-from .linear import Model, _table, finite_rows, fit_terms, replicate_pure_error
+from .linear import (
+    Model,
+    _table,
+    finite_rows,
+    fit_terms,
+    replicate_pure_error,
+    resolve_weights,
+)
 from .splines import MAX_KNOTS, data_knots, local_basis
 from .sufficient import SufficientStatistics
 
@@ -60,6 +67,7 @@ def fit_mof(
     n_knots: int = MAX_KNOTS,
     replicate_factors: Sequence[str] | None = None,
     replicate_tolerance: float | Mapping[str, float] | None = None,
+    weights: str | np.ndarray | None = "auto",
 ) -> Model:
     """Select and fit a polynomial model of ``response`` in ``factors`` by MOF with PSE.
 
@@ -85,7 +93,9 @@ def fit_mof(
     (``aliases``).
     Replicate groups (the noise bound, pure error, lack of fit) are formed over
     ``replicate_factors`` (default ``tunnelsid.data.design_factors`` of ``factors``) within
-    ``replicate_tolerance`` (see :func:`tunnelsid.data.replicate_groups`).
+    ``replicate_tolerance`` (see :func:`tunnelsid.data.replicate_groups`). ``weights`` as
+    in :func:`tunnelsid.model.fit_terms` (default the rule of :mod:`tunnelsid.model.weights`);
+    a weighted selection works on sqrt(w)-scaled rows.
     """
     table, held_out = tsdata.split_confirmation(_table(data))
     frame = tsdata.to_frame(table)
@@ -124,6 +134,19 @@ def fit_mof(
                 raise BadInput(f"candidate {str(t)!r} is zero at every point")
         extra_scale = rms
     z = cols[response]
+
+    # replicate groups (the one rule: tunnelsid.data.design_factors of the factors, groups
+    # within tolerance) and the weights they or the points' standard errors call for
+    if replicate_factors is None:  # the factors searched always split groups
+        group_vars = tsdata.design_factors(frame, factors, factors)
+    else:
+        group_vars = list(dict.fromkeys(replicate_factors))
+        missing = [v for v in group_vars if v not in frame.columns]
+        if missing:
+            raise BadInput(f"replicate_factors: data has no column {missing[0]!r}")
+    groups = tsdata.replicate_groups(frame, group_vars, replicate_tolerance) if group_vars else None
+    w, winfo = resolve_weights(frame, response, weights, groups, mask)
+
     ss = SufficientStatistics.for_factors(
         factors,
         response,
@@ -133,22 +156,19 @@ def fit_mof(
         extra=extra,
         extra_scale=extra_scale,
         method=method,
-        z_shift=float(np.mean(z)),
+        z_shift=float(np.mean(z)) if w is None else 0.0,
     )
     step = max(int(chunk_rows), 1)
     for start in range(0, n, step):
-        ss.update({v: c[start : start + step] for v, c in cols.items()})
+        chunk = {v: c[start : start + step] for v, c in cols.items()}
+        if w is None:
+            ss.update(chunk)
+        else:  # weighted: rows scaled by sqrt(w) (the constant becomes sqrt(w))
+            sw = np.sqrt(w[start : start + step])
+            ss.update_matrix(ss.basis.evaluate(chunk) * sw[:, None], chunk[response] * sw)
 
-    # noise from replicates: the one rule (tunnelsid.data.design_factors of the factors,
-    # replicate groups within tolerance, candidate covariates regressed out within groups)
+    # noise from replicates, the candidate covariates regressed out within groups
     noise_var = noise_dof = None
-    if replicate_factors is None:  # the factors searched always split groups
-        group_vars = tsdata.design_factors(frame, factors, factors)
-    else:
-        group_vars = list(dict.fromkeys(replicate_factors))
-        missing = [v for v in group_vars if v not in frame.columns]
-        if missing:
-            raise BadInput(f"replicate_factors: data has no column {missing[0]!r}")
     source = "replicates"
     if noise_sigma is not None:
         if not np.isfinite(noise_sigma) or noise_sigma <= 0:
@@ -163,6 +183,8 @@ def fit_mof(
             covar,
             group_vars,
             replicate_tolerance,
+            w,
+            groups=groups,
         )
         if df_pe > 0 and ss_pe > 0:
             noise_var, noise_dof = ss_pe / df_pe, df_pe
@@ -187,8 +209,11 @@ def fit_mof(
         method="MOF",
         replicate_factors=group_vars,
         replicate_tolerance=replicate_tolerance,
+        weights=w if w is not None else None,
     )
+    model.info["weights"] = winfo
     model.info["replicate_factors_named"] = None if replicate_factors is None else list(group_vars)
+    model.info["replicate_forced"] = list(factors)  # a diagnosis groups by them too
     model.info["sigma_max2_source"] = sel.bound.source
     model.info["n_excluded"] = int((~mask).sum())
     model.info["candidates"] = {

@@ -1,0 +1,112 @@
+"""Unequal noise: coefficient noise that grows as qbar falls (force noise over qbar).
+
+Tables as in tests/test_replicates.py (measured factors, jittered replicates, no ``_set``
+columns), with qbar varied over the test and sigma_i = SIGMA * Q_REF / qbar_i.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+from test_replicates import JITTER, SIGMA, chi2_bounds, truth
+
+import tunnelsid as ts
+from tunnelsid.model.weights import bartlett, brown_forsythe
+
+Q_REF = 2000.0  # Pa: where the noise is SIGMA
+FACTORS = ["alpha", "beta", "de"]
+TERMS = "1,alpha,alpha^2,beta,de,alpha*beta"
+
+
+def qbar_table(seed: int = 13, samples: bool = False) -> tuple[pd.DataFrame, np.ndarray]:
+    """60 settings at qbar 600 .. 6000 Pa, 4 of them repeated (at low and high qbar)."""
+    rng = np.random.default_rng(seed)
+    n_unique = 60
+    nominal = rng.uniform([-4.0, -8.0, -15.0], [18.0, 8.0, 15.0], (n_unique, 3))
+    qbar = rng.choice([600.0, 1500.0, 3000.0, 6000.0], n_unique)
+    qbar[:4] = [600.0, 600.0, 6000.0, 6000.0]
+    idx = np.concatenate([np.arange(n_unique), np.repeat(np.arange(4), [4, 4, 3, 3])])
+    meas = nominal[idx] + rng.normal(0.0, JITTER, (idx.size, 3))
+    df = pd.DataFrame(meas, columns=FACTORS)
+    df["qbar"] = qbar[idx] * (1 + rng.normal(0, 1e-3, idx.size))
+    sigma = SIGMA * Q_REF / qbar[idx]
+    df["CL"] = truth(df.alpha, df.beta, df.de) + rng.normal(0.0, 1.0, idx.size) * sigma
+    if samples:  # per-point spread of 50 samples whose mean is the point
+        n_s = 50
+        df["CL_std"] = sigma * np.sqrt(n_s) * np.sqrt(rng.chisquare(n_s - 1, idx.size) / (n_s - 1))
+        df["n_samples"] = n_s
+    return df, sigma
+
+
+def test_bartlett_and_brown_forsythe_match_scipy():
+    from scipy import stats
+
+    rng = np.random.default_rng(0)
+    groups = [rng.normal(0, s, k) for s, k in ((1, 5), (2, 6), (1.5, 4), (3, 7))]
+    T, p = bartlett(
+        np.array([np.var(g, ddof=1) for g in groups]), np.array([len(g) - 1 for g in groups])
+    )
+    ref = stats.bartlett(*groups)
+    assert T == pytest.approx(ref.statistic) and p == pytest.approx(ref.pvalue)
+    labels = np.concatenate([np.full(len(g), i) for i, g in enumerate(groups)])
+    F, p, G = brown_forsythe(np.concatenate(groups), labels)
+    ref = stats.levene(*groups, center="median")
+    assert (F, p, G) == (pytest.approx(ref.statistic), pytest.approx(ref.pvalue), 4)
+
+
+def test_replicate_groups_show_the_qbar_noise_and_the_fit_is_weighted():
+    df, sigma = qbar_table()
+    model = ts.fit(df, response="CL", terms=TERMS)
+    w = model.info["weights"]
+    assert w["source"] == "variance model in qbar" and w["test"].startswith("likelihood ratio")
+    assert w["p_value"] < 0.01 and -2.0 < w["exponent"] < -0.5
+    assert "weighted least squares" in model.summary()
+    # the noise of a point of average weight, from the weighted pure error: its truth is
+    # sum_g (n_g - 1) w_g sigma_g^2 / df for the weights used
+    weights = df.qbar.to_numpy() ** (-2 * w["exponent"])
+    weights /= weights.mean()
+    groups = ts.data.replicate_groups(df, FACTORS)
+    df_pe = model.info["df_pure_error"]
+    n_g = np.bincount(groups)[groups]  # group size of each point
+    # a group of n_g points at one qbar adds (n_g - 1) w sigma^2 to the expected SS_pe
+    true_var = float(np.sum(((n_g - 1) / n_g * weights * sigma**2)[n_g > 1])) / df_pe
+    lo, hi = chi2_bounds(df_pe, np.sqrt(true_var))
+    assert lo < model.noise_sigma < hi
+    # the weighted fit is closer to the truth than equal weights over the test region
+    plain = ts.fit(df, response="CL", terms=TERMS, weights=None)
+    grid = pd.DataFrame(
+        np.random.default_rng(1).uniform([-4, -8, -15], [18, 8, 15], (400, 3)), columns=FACTORS
+    )
+    err = lambda m: np.sqrt(np.mean((m.predict(grid) - truth(grid.alpha, grid.beta, grid.de)) ** 2))  # noqa: E731
+    assert err(model) < err(plain)
+
+
+def test_the_diagnosis_tests_weighted_and_credits_nothing_to_the_low_qbar_noise():
+    df, _ = qbar_table()
+    model = ts.fit(df, response="CL", factors=FACTORS, max_order=2)
+    assert model.info["weights"]["source"] == "variance model in qbar"
+    d = ts.diagnose(df, model)
+    assert d.weights["source"] == "variance model in qbar"
+    assert d.outliers == [] and d.worst == []
+    assert d.at_noise_floor, d.summary()
+    assert "likelihood ratio" in d.summary()
+    assert d.to_json()["weights"]["source"] == "variance model in qbar"
+
+
+def test_standard_errors_of_the_point_means_weight_the_fit_where_recorded():
+    df, sigma = qbar_table(samples=True)
+    model = ts.fit(df, response="CL", terms=TERMS)
+    w = model.info["weights"]
+    assert w["source"] == "standard errors of the point means" and w["test"] == "Bartlett"
+    assert w["count"] == "n_samples"
+
+
+def test_equal_noise_keeps_equal_weights():
+    from test_replicates import foreign_table
+
+    df, _ = foreign_table(2)
+    df["qbar"] = np.random.default_rng(2).choice([800.0, 3000.0], len(df))
+    model = ts.fit(df, response="CL", terms=TERMS)
+    assert model.info["weights"]["source"] == "equal"
+    assert model.info["weights"]["test"].startswith("likelihood ratio")
