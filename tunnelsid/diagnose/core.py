@@ -25,7 +25,7 @@ from .. import data as tsdata
 from ..errors import BadInput
 from ..model.history import history_rows, refit_with
 from ..model.linear import Model
-from ..terms import Term, format_number, parse_terms, term_variables
+from ..terms import Term, design_matrix, format_number, parse_terms, term_variables
 from .derived import LAG_NAME, derive_columns
 from .search import Searcher, build_families, column_roles, describe, nice_step
 
@@ -340,69 +340,43 @@ def diagnose(
     rms = float(np.sqrt(np.mean(residuals**2)))
 
     # weights (unequal noise) and bad points (point tables): the outliers are named, then
-    # set aside in every test below, and the weights decided again without them
+    # set aside in every test, and the weights decided again without them. A point is an
+    # outlier of the model with its significant missing effects in: when those effects
+    # explain a flagged point (a hysteresis branch, a stall the model lacks) it is put back
+    # and the search run again on the new set.
     replicate = replicate_options(model, replicate_factors, replicate_tolerance)
-    w, winfo = _weights(frame, model, replicate, weights, mask)
-    outliers = find_outliers(frame, model, level, np.flatnonzero(mask), residuals, w)
-    keep = np.ones(n, dtype=bool)
-    keep[[o["index"] for o in outliers]] = False
-    full = frame
+    w, _ = _weights(frame, model, replicate, weights, mask)
+    data_rows = np.flatnonzero(mask)
+    outliers = find_outliers(frame, model, level, data_rows, residuals, w)
+    search_args = (raw, resp, model, exclude, knots, lags, level, f_enter, replicate, weights)
+    result = _search(frame, mask, outliers, search_args)
     if outliers:
-        frame = frame.loc[keep].reset_index(drop=True)
-        kept_rows = mask.copy()
-        kept_rows[np.flatnonzero(mask)[~keep]] = False
-        w, winfo = _weights(frame, model, replicate, weights, kept_rows)
-    n_kept = int(keep.sum())
-    sw = np.ones(n_kept) if w is None else np.sqrt(w)
-
-    searcher = Searcher(frame, resp, model.terms, f_enter=f_enter, weights=w, **replicate)
-    p0 = searcher.p0
-    noise2 = searcher.s2_pe0
-    noise = math.sqrt(noise2) if noise2 is not None else None
-    lof = _lack_of_fit(searcher)
-    resid_var = searcher.rss0 / (n_kept - p0) if n_kept > p0 else float(np.var(y))
-    sigma_max2 = noise2 if noise2 is not None else resid_var
-
-    families = build_families(frame, resp, model.terms, exclude=exclude, knots=knots, lags=lags)
-    m = max(sum(len(f.groups) for f in families), 1)
-    results = [r for r in (searcher.search(f, sigma_max2) for f in families) if r is not None]
-    frame = searcher.frame  # holds any lag state the search polished
-    suggestions = _rank(frame, model, searcher, results, m, level, sigma_max2, set(raw.columns))
-    suggestions = suggestions[:max_suggestions]
-
-    factors = list(model.variables)
-    lag_cols = [c for c in frame.columns if isinstance(c, str) and LAG_NAME.match(c)]
-    roles = column_roles(frame, resp, factors, list(exclude) + lag_cols)
-    covariates = list(dict.fromkeys(roles["numeric"] + roles["sweep"] + roles["category"]))
-    worst = worst_regions(
-        frame,
-        residuals[keep] * sw,  # standardised to a point of average weight
-        factors,
-        noise if noise is not None else math.sqrt(resid_var),
-        level,
-        sigma_df=searcher.df_pe0 if noise is not None else n_kept - p0,
-        colour=searcher.colour(residuals[keep] * sw),
-    )
-    if outliers:
-        frame = full  # the report shows every point, the outliers marked
+        found = [t for sg in result["suggestions"] if sg.significant for t in sg.terms]
+        if found:
+            again = find_outliers(frame, model, level, data_rows, residuals, w, extra=found)
+            if [o["row"] for o in again] != [o["row"] for o in outliers]:
+                outliers = again
+                result = _search(frame, mask, outliers, search_args)
+    searcher = result["searcher"]
+    noise = result["noise"]
     return Diagnosis(
         response=resp,
         model=model,
-        frame=frame,
+        frame=result["frame"] if not outliers else frame,  # every point, outliers marked
         predicted=predicted,
         residuals=residuals,
         rms_residual=rms,
         noise_sigma=noise,
-        lack_of_fit=lof,
-        suggestions=suggestions,
-        worst=worst,
-        n_candidates=m,
+        lack_of_fit=_lack_of_fit(searcher),
+        suggestions=result["suggestions"][:max_suggestions],
+        worst=result["worst"],
+        n_candidates=result["m"],
         level=level,
-        factors=factors,
-        covariates=covariates,
-        rms_refit=float(np.sqrt(searcher.rss0 / n_kept)),
+        factors=list(model.variables),
+        covariates=result["covariates"],
+        rms_refit=float(np.sqrt(searcher.rss0 / searcher.n)),
         outliers=outliers,
-        weights=winfo,
+        weights=result["weights"],
         options={
             "exclude": list(exclude),
             "knots": knots,
@@ -411,6 +385,62 @@ def diagnose(
             "replicate_groups_by": list(searcher.groups_for(searcher.base_vars)[0]),
         },
     )
+
+
+def _search(
+    frame: pd.DataFrame, mask: np.ndarray, outliers: list[dict[str, Any]], args: tuple
+) -> dict[str, Any]:
+    """Noise, missing-effect search and worst regions on the points of ``frame`` that are
+    not ``outliers`` (the weights decided on those points)."""
+    raw, resp, model, exclude, knots, lags, level, f_enter, replicate, weights = args
+    n = frame.shape[0]
+    keep = np.ones(n, dtype=bool)
+    keep[[o["index"] for o in outliers]] = False
+    kept_rows = mask.copy()
+    kept_rows[np.flatnonzero(mask)[~keep]] = False
+    if outliers:
+        frame = frame.loc[keep].reset_index(drop=True)
+    w, winfo = _weights(frame, model, replicate, weights, kept_rows)
+    n_kept = int(keep.sum())
+    sw = np.ones(n_kept) if w is None else np.sqrt(w)
+    residuals = frame[resp].to_numpy(dtype=float) - model.predict(frame)
+
+    searcher = Searcher(frame, resp, model.terms, f_enter=f_enter, weights=w, **replicate)
+    p0 = searcher.p0
+    noise2 = searcher.s2_pe0
+    noise = math.sqrt(noise2) if noise2 is not None else None
+    resid_var = searcher.rss0 / (n_kept - p0) if n_kept > p0 else float(np.var(searcher.y))
+    sigma_max2 = noise2 if noise2 is not None else resid_var
+
+    families = build_families(frame, resp, model.terms, exclude=exclude, knots=knots, lags=lags)
+    m = max(sum(len(f.groups) for f in families), 1)
+    results = [r for r in (searcher.search(f, sigma_max2) for f in families) if r is not None]
+    frame = searcher.frame  # holds any lag state the search polished
+    suggestions = _rank(frame, model, searcher, results, m, level, sigma_max2, set(raw.columns))
+
+    factors = list(model.variables)
+    lag_cols = [c for c in frame.columns if isinstance(c, str) and LAG_NAME.match(c)]
+    roles = column_roles(frame, resp, factors, list(exclude) + lag_cols)
+    covariates = list(dict.fromkeys(roles["numeric"] + roles["sweep"] + roles["category"]))
+    worst = worst_regions(
+        frame,
+        residuals * sw,  # standardised to a point of average weight
+        factors,
+        noise if noise is not None else math.sqrt(resid_var),
+        level,
+        sigma_df=searcher.df_pe0 if noise is not None else n_kept - p0,
+        colour=searcher.colour(residuals * sw),
+    )
+    return {
+        "frame": frame,
+        "searcher": searcher,
+        "noise": noise,
+        "suggestions": suggestions,
+        "worst": worst,
+        "m": m,
+        "covariates": covariates,
+        "weights": winfo,
+    }
 
 
 def _weights(frame, model, replicate, weights, data_mask):
@@ -432,19 +462,23 @@ def find_outliers(
     data_rows: np.ndarray,
     residuals: np.ndarray,
     weights: np.ndarray | None = None,
+    *,
+    extra: Sequence[Term] = (),
 ) -> list[dict[str, Any]]:
     """Bad points of a point table: :func:`tunnelsid.model.stats.outlier_test` on the
     model's terms refitted to ``frame`` (externally studentised residuals, Bonferroni over
     the points at ``level``). Each: ``point`` (the table's point/step label or None),
     ``row`` (row of the data as given), ``residual`` (of the diagnosed model),
-    ``studentised``, ``p_value``, and ``index`` (row of ``frame``). Time histories (runs of
+    ``studentised``, ``p_value``, and ``index`` (row of ``frame``); ``extra`` terms (the
+    significant missing effects) join the model's in the refit. Time histories (runs of
     correlated samples) are not tested: [] for them."""
     from ..model import stats as mstats
     from .derived import run_slices
 
     if run_slices(frame) is not None:
         return []
-    X = model.design_matrix(frame)
+    terms = list(model.terms) + [t for t in extra if t not in model.terms]
+    X = design_matrix(terms, frame)
     y = frame[model.response].to_numpy(dtype=float)
     flagged = mstats.outlier_test(X, y, level=level, weights=weights)
     labels = tsdata.point_labels(frame, [f["row"] for f in flagged])
