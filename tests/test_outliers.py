@@ -105,5 +105,8 @@ def test_fit_exclude_outliers_refits_without_them_and_the_history_records_it(tmp
 def test_the_report_marks_the_outliers(tmp_path):
     df, row = spiked()
     model = ts.fit(df, response="CL", terms="1,alpha,alpha^2,beta,de,alpha*beta")
-    html = ts.diagnose(df, model).write_html(tmp_path / "r.html").read_text(encoding="utf-8")
+    from tunnelsid.report import write_diagnosis
+
+    path = write_diagnosis(ts.diagnose(df, model), tmp_path / "r.html")
+    html = path.read_text(encoding="utf-8")
     assert "outlier (set aside)" in html and "Outliers (set aside in the tests" in html

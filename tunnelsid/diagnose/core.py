@@ -341,19 +341,27 @@ def diagnose(
 
     # weights (unequal noise) and bad points (point tables): the outliers are named, then
     # set aside in every test, and the weights decided again without them. A point is an
-    # outlier of the model with its significant missing effects in: when those effects
-    # explain a flagged point (a hysteresis branch, a stall the model lacks) it is put back
-    # and the search run again on the new set.
+    # outlier of the model with its significant missing effects in: a point the model
+    # misses because it lacks an effect (a hysteresis branch, a stall) is no outlier, so
+    # candidates of the model's own terms are tested again given the effects the search
+    # finds on all the points; after a search without the flagged points, once more given
+    # the effects found then.
     replicate = replicate_options(model, replicate_factors, replicate_tolerance)
     w, _ = _weights(frame, model, replicate, weights, mask)
     data_rows = np.flatnonzero(mask)
-    outliers = find_outliers(frame, model, level, data_rows, residuals, w)
+
+    def flag(result: dict[str, Any] | None) -> list[dict[str, Any]]:
+        found = [] if result is None else _significant_terms(result["suggestions"])
+        return find_outliers(frame, model, level, data_rows, residuals, w, extra=found)
+
     search_args = (raw, resp, model, exclude, knots, lags, level, f_enter, replicate, weights)
-    result = _search(frame, mask, outliers, search_args)
+    outliers = flag(None)
+    result = _search(frame, mask, [], search_args)
     if outliers:
-        found = [t for sg in result["suggestions"] if sg.significant for t in sg.terms]
-        if found:
-            again = find_outliers(frame, model, level, data_rows, residuals, w, extra=found)
+        outliers = flag(result)
+        if outliers:
+            result = _search(frame, mask, outliers, search_args)
+            again = flag(result)
             if [o["row"] for o in again] != [o["row"] for o in outliers]:
                 outliers = again
                 result = _search(frame, mask, outliers, search_args)
@@ -385,6 +393,15 @@ def diagnose(
             "replicate_groups_by": list(searcher.groups_for(searcher.base_vars)[0]),
         },
     )
+
+
+def _significant_terms(suggestions: Sequence[Suggestion]) -> list[Term]:
+    """The terms of the significant suggestions, in order, each once."""
+    out: list[Term] = []
+    for sg in suggestions:
+        if sg.significant:
+            out += [t for t in sg.terms if t not in out]
+    return out
 
 
 def _search(
