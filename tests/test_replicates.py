@@ -89,7 +89,7 @@ def test_tolerance_from_readback_spread_fraction_and_per_factor_values():
     for bad in ("-1", "alpha=", "x=nan", "many"):
         with pytest.raises(BadInput, match="replicate-tolerance"):
             tsdata.parse_tolerance(bad)
-    with pytest.raises(BadInput, match="'mach' is not a grouping factor"):
+    with pytest.raises(BadInput, match="data has no column 'mach'"):
         tsdata.replicate_tolerance(df, ["alpha"], {"mach": 0.01})
 
 

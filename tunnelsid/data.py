@@ -368,13 +368,10 @@ def replicate_tolerance(
     no spread gets a tolerance of 1e-12.
     """
     df = to_frame(data)
-    if isinstance(tolerance, Mapping):
-        unknown = [k for k in tolerance if k not in factors]
+    if isinstance(tolerance, Mapping):  # names of other columns are kept for other models
+        unknown = [k for k in tolerance if k not in df.columns]
         if unknown:
-            raise BadInput(
-                f"replicate_tolerance: {unknown[0]!r} is not a grouping factor"
-                f" (have {', '.join(factors) or 'none'})"
-            )
+            raise BadInput(f"replicate_tolerance: data has no column {unknown[0]!r}")
     elif tolerance is not None and (not np.isfinite(tolerance) or tolerance <= 0):
         raise BadInput(f"replicate_tolerance {tolerance!r}: must be a positive number")
     out: dict[str, float] = {}
