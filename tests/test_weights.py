@@ -110,3 +110,17 @@ def test_equal_noise_keeps_equal_weights():
     model = ts.fit(df, response="CL", terms=TERMS)
     assert model.info["weights"]["source"] == "equal"
     assert model.info["weights"]["test"].startswith("likelihood ratio")
+
+
+def test_a_spike_on_a_qbar_noise_table_is_named_and_the_rest_weighted():
+    """Everything at once, as another facility's table arrives: measured factors with
+    jittered replicates, force noise over qbar and one 12-sigma balance glitch at a
+    high-qbar point (where it is 12 of that point's own sigmas)."""
+    df, sigma = qbar_table()
+    row = int(np.flatnonzero(df.qbar.to_numpy() > 5000)[5])
+    df.loc[row, "CL"] += 12 * sigma[row]
+    model = ts.fit(df, response="CL", factors=FACTORS, max_order=2)
+    d = ts.diagnose(df, model)
+    assert [o["row"] for o in d.outliers] == [row]
+    assert d.weights["source"] == "variance model in qbar"
+    assert not any(s.significant for s in d.suggestions) and d.worst == []

@@ -341,30 +341,26 @@ def diagnose(
 
     # weights (unequal noise) and bad points (point tables): the outliers are named, then
     # set aside in every test, and the weights decided again without them. A point is an
-    # outlier of the model with its significant missing effects in: a point the model
-    # misses because it lacks an effect (a hysteresis branch, a stall) is no outlier, so
-    # candidates of the model's own terms are tested again given the effects the search
-    # finds on all the points; after a search without the flagged points, once more given
-    # the effects found then.
+    # outlier of the model with its significant missing effects in, when those effects do
+    # not hang on one flagged point: candidates of the model's own terms are tested again
+    # given the effects the search finds on all the points that stay significant with any
+    # one candidate left out (a hysteresis branch is no outlier, a spike fitted by a
+    # spurious break is).
     replicate = replicate_options(model, replicate_factors, replicate_tolerance)
     w, _ = _weights(frame, model, replicate, weights, mask)
     data_rows = np.flatnonzero(mask)
 
-    def flag(result: dict[str, Any] | None) -> list[dict[str, Any]]:
-        found = [] if result is None else _significant_terms(result["suggestions"])
-        return find_outliers(frame, model, level, data_rows, residuals, w, extra=found)
+    def flag(extra: Sequence[Term] = ()) -> list[dict[str, Any]]:
+        return find_outliers(frame, model, level, data_rows, residuals, w, extra=extra)
 
     search_args = (raw, resp, model, exclude, knots, lags, level, f_enter, replicate, weights)
-    outliers = flag(None)
+    outliers = flag()
     result = _search(frame, mask, [], search_args)
     if outliers:
-        outliers = flag(result)
+        credited = _robust_terms(result, frame, outliers, w, replicate, f_enter, level)
+        outliers = flag(credited)
         if outliers:
             result = _search(frame, mask, outliers, search_args)
-            again = flag(result)
-            if [o["row"] for o in again] != [o["row"] for o in outliers]:
-                outliers = again
-                result = _search(frame, mask, outliers, search_args)
     searcher = result["searcher"]
     noise = result["noise"]
     return Diagnosis(
@@ -395,12 +391,38 @@ def diagnose(
     )
 
 
-def _significant_terms(suggestions: Sequence[Suggestion]) -> list[Term]:
-    """The terms of the significant suggestions, in order, each once."""
+def _robust_terms(
+    result: dict[str, Any],
+    frame: pd.DataFrame,
+    candidates: list[dict[str, Any]],
+    weights: np.ndarray | None,
+    replicate: dict[str, Any],
+    f_enter: float,
+    level: float,
+) -> list[Term]:
+    """Terms of the significant suggestions of ``result`` (a search on all points) that stay
+    significant (partial F of their terms added to the model's, Bonferroni over the same
+    candidate groups) with each outlier candidate left out in turn: effects that do not
+    hang on one point."""
+    significant = [sg for sg in result["suggestions"] if sg.significant]
+    if not significant:
+        return []
+    model_terms = result["searcher"].base
+    resp = result["searcher"].response
+    m = result["m"]
+    alive = list(significant)
+    for c in candidates:
+        keep = np.ones(frame.shape[0], dtype=bool)
+        keep[c["index"]] = False
+        sub = frame.loc[keep].reset_index(drop=True)
+        sw = None if weights is None else weights[keep] / np.mean(weights[keep])
+        searcher = Searcher(sub, resp, model_terms, f_enter=f_enter, weights=sw, **replicate)
+        alive = [sg for sg in alive if searcher.conditional_p([], sg.terms) * m < level]
+        if not alive:
+            break
     out: list[Term] = []
-    for sg in suggestions:
-        if sg.significant:
-            out += [t for t in sg.terms if t not in out]
+    for sg in alive:
+        out += [t for t in sg.terms if t not in out]
     return out
 
 
