@@ -133,7 +133,7 @@ def test_campaign_takes_every_design_point_once_and_recovers_the_truth(finished)
         assert name in ds, name
     assert np.all(np.diff(ds.time.values) > 0)
     assert ds.sweep.values.tolist()[:3] == [-1, 1, 1]  # 0 after the 20 deg tare; then up, up
-    assert ds.CL.attrs["units"] == "1" and ds.alpha.attrs["units"] == "deg"
+    assert ds.CL.attrs["units"] == "1" and ds.alpha.attrs["units"] == "degree"
     assert ds.T0.attrs["units"] == "K" and ds.NF.attrs["units"] == "N"
     assert ds.attrs["reduction_tares"] == "on" and ds.attrs["reduction_blockage"] == "off"
     # every column says what it is, so no stage explains one response by another

@@ -29,7 +29,7 @@ def test_csv_and_netcdf_round_trip_with_units(tmp_path):
     for ds in (a, b):
         assert ds.sizes["point"] == len(df)
         np.testing.assert_allclose(ds["CL"].values, df["CL"].values)
-        assert ds["alpha"].attrs["units"] == "deg"
+        assert ds["alpha"].attrs["units"] == "degree"
         assert ds["time"].attrs["units"] == "s"
     assert not list(tmp_path.glob(".*")), "no temporary files are left behind"
 

@@ -66,7 +66,7 @@ def test_grid_start_stop_step_includes_stop_and_keeps_dimension_order():
     assert g.names == ("alpha", "beta", "de")
     assert g.shape == (9, 3, 5)
     np.testing.assert_array_equal(g.dim("alpha").values, np.arange(-8.0, 24.1, 4.0))
-    assert g.dim("alpha").units == "deg"
+    assert g.dim("alpha").units == "degree"
 
 
 def test_grid_toml_text_with_fixed_values_and_chunking(tmp_path):
@@ -86,7 +86,7 @@ def test_grid_toml_text_with_fixed_values_and_chunking(tmp_path):
     [
         ({"grid": {"alpha": {"start": 0, "stop": 10, "step": 3}}}, "stop 10.0 is not start"),
         ({"grid": {"alpha": {"values": [0, 2, 1]}}}, "strictly increasing"),
-        ({"grid": {"alpha": {"values": [0, 1], "units": "rad"}}}, "tunnelsid uses 'deg'"),
+        ({"grid": {"alpha": {"values": [0, 1], "units": "rad"}}}, "tunnelsid uses 'degree'"),
         ({"grid": {"alpha": {"values": [0, 1]}}, "fixed": {"alpha": 1}}, "both a grid"),
         ({"grid": {"alpha": {"value": [0, 1]}}}, "unknown key"),
         ({"grid": {}}, "at least one [grid"),
@@ -130,7 +130,7 @@ def test_database_holds_model_predictions_and_prediction_intervals_at_every_cell
         assert db[m.response].dims == ("alpha", "beta", "de")
         assert db[m.response].attrs["model_terms"] == ", ".join(str(t) for t in m.terms)
     assert db["CL"].attrs["units"] == "1" and "lift" in db["CL"].attrs["long_name"]
-    assert db.alpha.attrs["units"] == "deg"
+    assert db.alpha.attrs["units"] == "degree"
     assert db.attrs["tunnelsid_version"] and db.attrs["created"]
     assert db.attrs["reference_area_m2"] == 0.5
 

@@ -291,7 +291,7 @@ def test_matrix_saves_as_csv_and_netcdf(tmp_path):
     nc = load(tmp_path / "m.nc")
     assert np.allclose(csv["alpha"].values, d.matrix.alpha)
     assert np.allclose(nc["alpha"].values, d.matrix.alpha)
-    assert nc["alpha"].attrs["units"] == "deg"
+    assert nc["alpha"].attrs["units"] == "degree"
     cols = list(d.matrix.columns)
     assert cols[:6] == ["alpha", "beta", "de", "run_order", "block", "replicate"]
 

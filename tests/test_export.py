@@ -282,6 +282,11 @@ def test_jsbsim_export_refuses_four_dimensional_tables(tmp_path, wind_models):
 def test_netcdf_and_zarr_exports_read_back_identical(tmp_path, wind_db, fmt, name):
     path = export(wind_db, fmt, tmp_path / name)
     back = xr.open_zarr(path) if fmt == "zarr" else xr.open_dataset(path)
+    if fmt == "netcdf":  # the file's history says it was exported, one line more
+        history = back.attrs.pop("history").splitlines()
+        assert history[:-1] == wind_db.attrs["history"].splitlines()
+        assert history[-1].endswith("exported as netCDF")
+        back.attrs["history"] = wind_db.attrs["history"]
     xr.testing.assert_identical(back.load(), wind_db)
     back.close()
     export(wind_db.isel(alpha=slice(0, 2)), fmt, tmp_path / name)  # overwrite in place

@@ -8,6 +8,7 @@ the file appears complete or not at all.
 from __future__ import annotations
 
 import contextlib
+import datetime as _dt
 import json
 import os
 import re
@@ -24,24 +25,25 @@ from .errors import BadInput
 
 #: name -> (units, long_name), from CONVENTIONS "Variables, names, units".
 VARIABLES: dict[str, tuple[str, str]] = {
-    "alpha": ("deg", "angle of attack"),
-    "beta": ("deg", "sideslip angle (wind from the right positive)"),
-    "de": ("deg", "elevator deflection (trailing edge down positive)"),
-    "da": ("deg", "aileron deflection"),
-    "dr": ("deg", "rudder deflection"),
+    "alpha": ("degree", "angle of attack"),
+    "beta": ("degree", "sideslip angle (wind from the right positive)"),
+    "de": ("degree", "elevator deflection (trailing edge down positive)"),
+    "da": ("degree", "aileron deflection"),
+    "dr": ("degree", "rudder deflection"),
     "mach": ("1", "Mach number"),
     "qbar": ("Pa", "dynamic pressure"),
     "V": ("m/s", "airspeed"),
     "p_hat": ("1", "non-dimensional roll rate pb/2V"),
     "q_hat": ("1", "non-dimensional pitch rate qc/2V"),
     "r_hat": ("1", "non-dimensional yaw rate rb/2V"),
-    "alpha_dot": ("deg/s", "rate of angle of attack"),
-    "p": ("deg/s", "body roll rate"),
-    "q": ("deg/s", "body pitch rate"),
-    "r": ("deg/s", "body yaw rate"),
+    "alpha_dot": ("degree/s", "rate of angle of attack"),
+    "p": ("degree/s", "body roll rate"),
+    "q": ("degree/s", "body pitch rate"),
+    "r": ("degree/s", "body yaw rate"),
     "time": ("s", "seconds since the campaign started"),
     "run": ("1", "run id"),
-    "point": ("1", "point id in the matrix"),
+    "point": ("1", "acquisition step id (journal step number) of the point"),
+    "matrix_point": ("1", "point id in the test matrix (replicates share it)"),
     "block": ("1", "block id"),
     "replicate": ("1", "replicate index"),
     "sweep": ("1", "approach direction: +1 up, -1 down, 0 none"),
@@ -63,7 +65,7 @@ VARIABLES: dict[str, tuple[str, str]] = {
 
 COEFFICIENTS = ("CL", "CD", "CY", "CX", "CZ", "Cl", "Cm", "Cn")
 #: Columns that label points rather than measure them (never regressors by default).
-LABELS = ("run", "point", "block", "replicate", "run_order")
+LABELS = ("run", "point", "matrix_point", "block", "replicate", "run_order")
 #: Balance loads: measured outputs like the coefficients.
 LOADS = ("NF", "AF", "SF", "RM", "PM", "YM")
 #: Roles a point-table column can have (attrs["role"] in a campaign dataset).
@@ -71,6 +73,7 @@ ROLES = ("factor", "setpoint", "covariate", "category", "label", "response", "sp
 _RESPONSE_RE = re.compile(r"^(C[LDYXZlmnNAC]|CN|CA|CC)(_[A-Za-z0-9_]+)?$")
 _ID_LABELS = (
     "point",
+    "matrix_point",
     "replicate",
     "check_standard",
     "step",
@@ -112,32 +115,154 @@ def variable_role(data: Any, name: str) -> str:
     return "covariate"
 
 
+#: Long names of the other columns tunnelsid writes (the table above has the conventional ones).
+LONG_NAMES: dict[str, str] = {
+    "step": "journal step number",
+    "zero_step": "journal step of the wind-off zero the point was reduced with",
+    "tare_step": "journal step of the tare polar the point was reduced with",
+    "run_order": "run order in the test matrix",
+    "check_standard": "check-standard flag (1: a repeat of the check-standard point)",
+    "T_balance": "balance temperature",
+    "T0": "tunnel air temperature",
+    "p0": "tunnel air pressure",
+    "Cl_s": "rolling moment coefficient (stability axes)",
+    "Cn_s": "yawing moment coefficient (stability axes)",
+    "CY_body": "side force coefficient (body axes)",
+    "d_alpha": "angle of attack correction for lift interference",
+    "alpha_uncorrected": "angle of attack before the lift-interference correction",
+    "eps_blockage": "blockage factor",
+    "qbar_corrected": "dynamic pressure corrected for blockage",
+}
+#: Old unit spellings (files written before tunnelsid followed CF-1.8) -> UDUNITS spelling.
+_UNIT_ALIASES = {
+    "-": "1",
+    "nd": "1",
+    "1/deg": "degree-1",
+    "1/degree": "degree-1",
+    "per deg": "degree-1",
+    "deg_s": "degree/s",
+    "deg_s2": "degree/s2",
+    "deg/s^2": "degree/s2",
+    "rad_s": "rad/s",
+}
+_DEG = re.compile(r"(?<![A-Za-z])deg(?:rees?)?(?![A-Za-z])")
+#: The ``Conventions`` attribute of every netCDF file tunnelsid writes.
+CONVENTIONS = "CF-1.8"
+#: The matrix point id of a point table; its index (dimension ``point``) is the journal step.
+MATRIX_POINT = "matrix_point"
+
+
+def normalise_units(units: Any) -> Any:
+    """The UDUNITS spelling of a units string, as every file tunnelsid writes holds it.
+
+    ``deg`` -> ``degree``, ``1/deg`` -> ``degree-1``, ``deg/s`` -> ``degree/s`` (also
+    ``deg_s``, ``degrees``), ``-`` -> ``1``: the old spellings read back. Any other text is
+    returned unchanged (stripped); a non-string as is.
+    """
+    if not isinstance(units, str):
+        return units
+    u = units.strip()
+    u = _UNIT_ALIASES.get(u, u)
+    return _DEG.sub("degree", u)
+
+
 def units_of(name: str) -> str | None:
-    """Units of a conventional variable (``d_<name>`` effectors are deg), else None."""
+    """Units of a conventional variable (``d_<name>`` effectors are degree), else None."""
     if name in VARIABLES:
         return VARIABLES[name][0]
     if name.startswith("d_"):
-        return "deg"
+        return "degree"
     return None
 
 
+def long_name_of(name: str) -> str:
+    """A description of a column: the CONVENTIONS meaning, ``<x>_std``, ``<x>_set``,
+    ``<x>_lower``/``<x>_upper``, ``bridge_<X>``, ``d_<name>``; else the name itself."""
+    if name in VARIABLES:
+        return VARIABLES[name][1]
+    if name in LONG_NAMES:
+        return LONG_NAMES[name]
+    for suffix, text in (
+        ("_std", "standard deviation over the samples of {}"),
+        ("_set", "commanded {}"),
+        ("_lower", "lower bound of {}"),
+        ("_upper", "upper bound of {}"),
+    ):
+        if name.endswith(suffix) and len(name) > len(suffix):
+            return text.format(long_name_of(name[: -len(suffix)]))
+    if name.startswith("bridge_"):
+        return f"balance bridge output {name[7:]}"
+    if name.startswith("d_"):
+        return f"deflection of {name[2:]}"
+    return name
+
+
 def annotate(ds: xr.Dataset) -> xr.Dataset:
-    """Add ``units`` and ``long_name`` attrs to the conventional variables that lack them."""
+    """Units in UDUNITS spelling, and ``units``/``long_name`` on the variables that lack them
+    (conventional units only for the conventional names)."""
     for name in list(ds.variables):
-        if name in VARIABLES:
-            units, long_name = VARIABLES[str(name)]
-            ds[name].attrs.setdefault("units", units)
-            ds[name].attrs.setdefault("long_name", long_name)
-        elif str(name).startswith("d_"):
-            ds[name].attrs.setdefault("units", "deg")
+        n = str(name)
+        attrs = ds.variables[name].attrs
+        if "units" in attrs:
+            attrs["units"] = normalise_units(attrs["units"])
+        else:
+            u = units_of(n)
+            if u is not None:
+                attrs["units"] = u
+        attrs.setdefault("long_name", long_name_of(n))
     return ds
 
 
+def point_layout(ds: xr.Dataset) -> xr.Dataset:
+    """A point table whose ``point`` index is unique and increasing (a CF coordinate).
+
+    A campaign table's index is the journal step of each point and the test matrix's point
+    id is the ``matrix_point`` variable. Tables written before tunnelsid followed CF-1.8 used
+    the matrix id as the index (replicates and check standards repeat it) beside a ``step``
+    variable: their ``point`` becomes ``matrix_point`` and ``step`` the index. Any other
+    ``point`` column that is not strictly increasing becomes ``matrix_point`` with the row
+    number as the index. Rows are never reordered.
+    """
+    if "point" not in ds.dims or "point" not in ds.variables:
+        return ds
+    if (
+        MATRIX_POINT not in ds.variables
+        and "step" in ds.variables
+        and ds["step"].dims == ("point",)
+        and _increasing(ds["step"].values)
+    ):
+        out = _matrix_point(ds)
+        step = out["step"]
+        out = out.drop_vars("step").assign_coords(point=("point", step.values, dict(step.attrs)))
+        out["point"].attrs["long_name"] = VARIABLES["point"][1]
+        return out
+    if _increasing(ds["point"].values):
+        return ds
+    out = _matrix_point(ds) if MATRIX_POINT not in ds.variables else ds.drop_vars("point")
+    n = out.sizes["point"]
+    return out.assign_coords(point=("point", np.arange(n), {"long_name": "row number"}))
+
+
+def _matrix_point(ds: xr.Dataset) -> xr.Dataset:
+    """``point`` (index values) as the ``matrix_point`` data variable; no index left."""
+    old = ds["point"]
+    out = ds.drop_vars("point")
+    attrs = {**old.attrs, "long_name": VARIABLES[MATRIX_POINT][1]}
+    out[MATRIX_POINT] = ("point", old.values, attrs)
+    return out
+
+
+def _increasing(values: Any) -> bool:
+    x = np.asarray(values)
+    return bool(np.issubdtype(x.dtype, np.number) and np.all(np.diff(x.astype(float)) > 0))
+
+
 def from_frame(df: pd.DataFrame) -> xr.Dataset:
-    """A point table DataFrame as a Dataset with dimension ``point``."""
+    """A point table DataFrame as a Dataset with dimension ``point`` (see
+    :func:`point_layout`)."""
     df = df.reset_index(drop=True)
     ds = xr.Dataset({str(c): ("point", df[c].to_numpy()) for c in df.columns})
-    return annotate(ds)
+    return annotate(point_layout(ds))
 
 
 def to_frame(data: Any) -> pd.DataFrame:
@@ -186,7 +311,7 @@ def load(source: Any, *, what: str = "DATA") -> xr.Dataset:
     if suffix in (".nc", ".netcdf", ".h5"):
         try:
             with xr.open_dataset(path) as ds:
-                return annotate(ds.load())
+                return annotate(point_layout(ds.load()))
         except (OSError, ValueError) as exc:
             raise BadInput(
                 f"{what}: {path} is not a readable netCDF file ({_first_line(exc)})"
@@ -648,8 +773,11 @@ def write_text(path: str | os.PathLike, text: str) -> Path:
     return Path(path)
 
 
-def write_table(data: Any, path: str | os.PathLike) -> Path:
-    """Write a point table as CSV or netCDF (by suffix), atomically."""
+def write_table(
+    data: Any, path: str | os.PathLike, *, title: str | None = None, history: str | None = None
+) -> Path:
+    """Write a point table as CSV or netCDF (by suffix), atomically; netCDF as
+    :func:`write_netcdf` writes it (``title``, ``history``: see there)."""
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix == ".csv":
@@ -657,12 +785,114 @@ def write_table(data: Any, path: str | os.PathLike) -> Path:
         with atomic_path(path) as tmp:
             df.to_csv(tmp, index=False)
     elif suffix == ".nc":
-        ds = annotate(load(data).copy())
-        with atomic_path(path) as tmp:
-            ds.to_netcdf(tmp, engine="netcdf4")
+        write_netcdf(
+            load(data),
+            path,
+            title=title or "tunnelsid point table",
+            history=history or "point table written",
+        )
     else:
         raise BadInput(f"output {path}: expected a .csv or .nc file name")
     return path
+
+
+def netcdf_attrs(attrs: Mapping[str, Any]) -> dict[str, Any]:
+    """Attribute values netCDF can store: bools as 0/1, lists and dicts of non-numbers as
+    JSON text, None left out; strings, numbers and numeric arrays as they are."""
+    out: dict[str, Any] = {}
+    for k, v in attrs.items():
+        if v is None:
+            continue
+        if isinstance(v, (bool, np.bool_)):
+            out[str(k)] = int(v)
+        elif isinstance(v, (dict, list, tuple)) and not _numeric_list(v):
+            out[str(k)] = json.dumps(v, default=str)
+        else:
+            out[str(k)] = v
+    return out
+
+
+def _numeric_list(v: Any) -> bool:
+    return isinstance(v, (list, tuple)) and all(
+        isinstance(x, (int, float, np.number)) and not isinstance(x, (bool, np.bool_)) for x in v
+    )
+
+
+def cf_attrs(name: str, attrs: Mapping[str, Any]) -> dict[str, Any]:
+    """A variable's attrs as a CF file holds them: units in UDUNITS spelling (conventional
+    units where none are given), a ``long_name`` (:func:`long_name_of` by default), values
+    netCDF can store (:func:`netcdf_attrs`)."""
+    out = dict(attrs)
+    if "units" in out:
+        out["units"] = normalise_units(out["units"])
+        if out["units"] == "":
+            del out["units"]
+    elif units_of(name) is not None:
+        out["units"] = units_of(name)
+    out.setdefault("long_name", long_name_of(name))
+    return netcdf_attrs(out)
+
+
+def history_line(what: str) -> str:
+    """One ``history`` entry: UTC time, the software and what it did (CF 2.6.2)."""
+    now = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
+    return f"{now} tunnelsid {_version()}: {what}"
+
+
+def cf_dataset(ds: xr.Dataset, *, title: str, history: str) -> tuple[xr.Dataset, dict]:
+    """``ds`` as CF-1.8 wants it on disk, and the netCDF encoding to write it with.
+
+    Units in UDUNITS spelling and a ``long_name`` on every variable (:func:`cf_attrs`);
+    integers as 32-bit ``int`` (CF-1.8 has no 64-bit type; values beyond its range become
+    double), booleans as ``byte``; no ``_FillValue`` on coordinates (CF 2.5.1); attrs
+    ``Conventions``, ``title`` (kept when present) and ``history`` (``history`` appended as a
+    new line, CF 2.6.2).
+    """
+    out = ds.copy()
+    encoding: dict[str, dict[str, Any]] = {}
+    for name in list(out.variables):
+        var = out.variables[name]
+        enc: dict[str, Any] = {}
+        kind, size = var.dtype.kind, var.dtype.itemsize
+        if kind == "b":
+            out[name] = var.astype(np.int8)
+        elif kind in "iu" and (size > 4 or (kind == "u" and size == 4)):
+            values = np.asarray(var.values)
+            info = np.iinfo(np.int32)
+            fits = values.size == 0 or (values.min() >= info.min and values.max() <= info.max)
+            enc["dtype"] = "int32" if fits else "float64"
+        elif kind == "u":
+            enc["dtype"] = "int16" if size == 1 else "int32"
+        target = out.variables[name]
+        target.attrs = cf_attrs(str(name), target.attrs)
+        chunks = var.encoding.get("chunksizes")
+        target.encoding = {}
+        if chunks is not None and len(chunks) == target.ndim:
+            enc["chunksizes"] = chunks
+        if name in out.coords:
+            enc["_FillValue"] = None
+        encoding[str(name)] = enc
+    attrs = netcdf_attrs(out.attrs)
+    attrs["Conventions"] = CONVENTIONS
+    attrs.setdefault("title", title)
+    previous = str(attrs.get("history", "")).strip()
+    attrs["history"] = (previous + "\n" if previous else "") + history_line(history)
+    out.attrs = attrs
+    return out, encoding
+
+
+def write_netcdf(ds: xr.Dataset, path: str | os.PathLike, *, title: str, history: str) -> Path:
+    """Write ``ds`` as a CF-1.8 netCDF-4 file (:func:`cf_dataset`), atomically."""
+    out, encoding = cf_dataset(ds, title=title, history=history)
+    with atomic_path(path) as tmp:
+        out.to_netcdf(tmp, engine="netcdf4", encoding=encoding)
+    return Path(path)
+
+
+def _version() -> str:
+    from . import __version__
+
+    return __version__
 
 
 def read_json_object(source: Any, what: str) -> tuple[dict[str, Any], str]:

@@ -115,7 +115,9 @@ def run_reduce(args: argparse.Namespace) -> int:
         "zeros": args.zeros,
     }
     if args.output:
-        tsdata.write_table(ds, args.output)
+        tsdata.write_table(
+            ds, args.output, history=f"re-reduced from {args.dir} (zeros {args.zeros})"
+        )
         payload["output"] = args.output
         text = f"{payload['n_points']} points re-reduced -> {args.output}"
     else:

@@ -43,6 +43,30 @@ R_AIR = 287.05  # J/(kg K)
 #: Per-sample channels kept in the dynamic dataset besides the coefficients.
 KEEP = ("alpha", "alpha_dot", "q", "qbar", "V", "beta", "de", "da", "dr", "T0", "p0", "T_balance")
 COEFFICIENTS = ("CL", "CD", "CY", "CX", "CZ", "Cl", "Cm", "Cn")
+#: (units, long_name) of the trajectories' parameters stored as (run,) variables.
+PARAMETERS = {
+    "alpha0": ("degree", "mean angle of attack of the motion"),
+    "amplitude": ("degree", "amplitude of the angle-of-attack motion"),
+    "k": ("1", "reduced frequency omega l / V"),
+    "l": ("m", "reference length of the reduced frequency"),
+    "V_nominal": ("m/s", "airspeed the reduced frequency was designed for"),
+    "omega": ("rad/s", "angular frequency of the oscillation"),
+    "frequency_hz": ("Hz", "frequency of the oscillation"),
+    "cycles": ("1", "number of oscillation cycles"),
+    "rate": ("Hz", "sample rate of the trajectory"),
+    "alpha_start": ("degree", "angle of attack at the start of the ramp"),
+    "alpha_end": ("degree", "angle of attack at the end of the ramp"),
+    "rate_deg_s": ("degree/s", "pitch rate of the ramp"),
+    "hold": ("s", "hold before and after the ramp"),
+    "ramp_time": ("s", "duration of the ramp"),
+    "f0": ("Hz", "fundamental frequency of the sweep"),
+    "f_min": ("Hz", "lowest frequency of the sweep"),
+    "f_max": ("Hz", "highest frequency of the sweep"),
+    "duration": ("s", "duration of the trajectory"),
+    "relative_peak_factor": ("1", "relative peak factor of the input"),
+    "start_time": ("s", "rig clock time at the start of the run"),
+    "schedule_run": ("1", "row of the oscillation schedule the run comes from"),
+}
 
 
 def run_dynamic(
@@ -244,6 +268,8 @@ def stack_reduced_runs(runs: Sequence[xr.Dataset], *, l: float) -> xr.Dataset:
             ds[k] = ("run", np.array([np.nan if v is None else v for v in values], dtype=float))
         else:
             ds[k] = ("run", np.asarray(["" if v is None else str(v) for v in values]))
+        if k in PARAMETERS:
+            ds[k].attrs.update(units=PARAMETERS[k][0], long_name=PARAMETERS[k][1])
     ds.attrs.update(
         {"l": float(l), "V": float(np.nanmean(ds["V"].values)) if "V" in ds else float("nan")}
     )
@@ -252,7 +278,10 @@ def stack_reduced_runs(runs: Sequence[xr.Dataset], *, l: float) -> xr.Dataset:
 
 
 def write_dynamic(ds: xr.Dataset, path: str | os.PathLike) -> Path:
-    """Write the (run, time) Dataset as netCDF, atomically."""
-    with tsdata.atomic_path(path) as tmp:
-        ds.to_netcdf(tmp, engine="netcdf4")
-    return Path(path)
+    """Write the (run, time) Dataset as CF netCDF, atomically."""
+    return tsdata.write_netcdf(
+        ds,
+        path,
+        title="tunnelsid dynamic runs (forced oscillations, ramps, sweeps)",
+        history=f"{ds.sizes.get('run', 0)} dynamic runs reduced",
+    )

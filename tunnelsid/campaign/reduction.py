@@ -95,6 +95,8 @@ def step_raw(samples: xr.Dataset, step: Step, time_offset: float) -> xr.Dataset:
         value = getattr(step, name)
         if value is not None and name not in ds:  # a rig that tracks sweep itself wins
             ds[name] = ((), int(value))
+    if "point" in ds:  # one step per file: here ``point`` is the test matrix's point id
+        ds["point"].attrs["long_name"] = tsdata.VARIABLES[tsdata.MATRIX_POINT][1]
     ds.attrs.update(kind=step.kind, origin=step.origin, step=int(step.id))
     return ds
 
@@ -262,10 +264,16 @@ def points_dataset(
     units: Mapping[str, str],
     attrs: Mapping[str, Any],
 ) -> xr.Dataset:
-    """The campaign dataset (dimension point) from reduced data rows, with units and each
-    column's role (factor, setpoint, covariate, category, label, response, spread)."""
+    """The campaign dataset from reduced data rows, with units and each column's role
+    (factor, setpoint, covariate, category, label, response, spread).
+
+    Dimension ``point`` indexed by the journal step of each point (unique, increasing); the
+    test matrix's point id is the ``matrix_point`` variable (:func:`tunnelsid.data.point_layout`).
+    """
     if rows:
         df = pd.DataFrame(list(rows))
+        if "step" in df.columns:  # the index: the journal step, in acquisition order
+            df = df.sort_values("step", kind="stable")
     else:
         df = pd.DataFrame({f: pd.Series(dtype=float) for f in factors})
     ds = tsdata.from_frame(df)
@@ -275,13 +283,11 @@ def points_dataset(
         if "units" not in ds[n].attrs:
             u = units.get(base) or tsdata.units_of(base)
             if u:
-                ds[n].attrs["units"] = u
-        if n.endswith("_std") and "long_name" not in ds[n].attrs:
-            ds[n].attrs["long_name"] = f"standard deviation over the samples of {base}"
+                ds[n].attrs["units"] = tsdata.normalise_units(u)
         if n.endswith("_set"):
             ds[n].attrs["long_name"] = f"commanded {base}"
             if base in units:
-                ds[n].attrs["units"] = units[base]
+                ds[n].attrs["units"] = tsdata.normalise_units(units[base])
     for name, var in ds.variables.items():
         var.attrs["role"] = _role(ds, str(name), factors)
     if tsdata.CONFIRMATION in ds:

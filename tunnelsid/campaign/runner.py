@@ -210,7 +210,12 @@ class _Runner:
         tsdata.write_table(matrix, out / "matrix.csv")
         # an empty point table first, so the folder is readable from the first instant
         empty = points_dataset([], factors, {}, {"campaign": cfg.name})
-        tsdata.write_table(empty, out / "points.nc")
+        tsdata.write_table(
+            empty,
+            out / "points.nc",
+            title=f"tunnelsid campaign {cfg.name}: reduced points",
+            history="campaign folder created",
+        )
         tsdata.write_table(empty, out / "points.csv")
         ranges = _ranges(design_obj, matrix, factors)
         candidates = candidate_points(ranges, design_obj)
@@ -785,7 +790,8 @@ def write_points(out: Path, journal: Journal, ctx, units, live=None) -> xr.Datas
     if live:
         attrs["live_model"] = json.dumps(live[-1], default=str)
     ds = points_dataset(rows, meta["factors"], units, attrs)
-    tsdata.write_table(ds, out / "points.nc")
+    title = f"tunnelsid campaign {meta.get('campaign') or out.name}: reduced points"
+    tsdata.write_table(ds, out / "points.nc", title=title, history=f"{len(rows)} points reduced")
     tsdata.write_table(ds, out / "points.csv")
     return ds
 
@@ -839,15 +845,20 @@ def _provenance(meta: dict[str, Any], ctx: ReductionContext) -> dict[str, Any]:
 
 
 def _write_raw(ds: xr.Dataset, path: Path) -> None:
-    with tsdata.atomic_path(path) as tmp:
-        ds.to_netcdf(tmp, engine="netcdf4")
+    step = ds.attrs.get("step", path.stem)
+    tsdata.write_netcdf(
+        ds,
+        path,
+        title=f"tunnelsid raw samples of campaign step {step}",
+        history=f"raw samples of step {step} ({ds.attrs.get('kind', 'data')}) acquired",
+    )
 
 
 def load_raw(path: Path) -> xr.Dataset:
     """One step's raw samples (dimension sample)."""
     try:
         with xr.open_dataset(path, engine="netcdf4") as ds:
-            return ds.load()
+            return tsdata.annotate(ds.load())
     except (OSError, ValueError) as exc:
         raise BadInput(f"raw samples {path}: unreadable ({exc})") from None
 

@@ -448,7 +448,7 @@ class DatabasePlan:
                         "level": float(self.level),
                     }
         for table in self.tables:
-            out[table.name] = dict(table.attrs)
+            out[table.name] = tsdata.cf_attrs(table.name, table.attrs)
         out["extrapolated"] = {
             "units": "1",
             "long_name": "cell outside the data's support (extrapolation)",
@@ -462,7 +462,8 @@ class DatabasePlan:
         out = {}
         for d in self.grid.dims:
             long_name = tsdata.VARIABLES.get(d.name, ("", d.name))[1]
-            out[d.name] = (d.name, d.values, {"units": d.units, "long_name": long_name})
+            attrs = {"units": tsdata.normalise_units(d.units), "long_name": long_name}
+            out[d.name] = (d.name, d.values, attrs)
         return out
 
 
@@ -702,7 +703,11 @@ def _provenance(models, grid: Grid, provenance, level) -> dict[str, Any]:
     prov = dict(provenance or {})
     attrs: dict[str, Any] = {
         "title": "tunnelsid aerodynamic database",
-        "Conventions": "CF-1.8",
+        "Conventions": tsdata.CONVENTIONS,
+        "history": tsdata.history_line(
+            f"database of {len(list(models))} models on a {' x '.join(map(str, grid.shape))}"
+            f" grid ({', '.join(grid.names)})"
+        ),
         "tunnelsid_version": __version__,
         "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
         "campaign": str(prov.pop("campaign", "")),

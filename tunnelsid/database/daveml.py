@@ -36,6 +36,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from ..data import normalise_units
 from ..errors import BadInput
 
 DAVEML_NS = "http://daveml.org/2010/DAVEML"
@@ -985,11 +986,13 @@ def read_daveml(path: str | os.PathLike) -> DaveModel:
 
 
 def daveml_units(units: str | None) -> str:
-    """S-119 units text for a tunnelsid units string: '1'/'-'/'' -> 'nd', 'm/s' -> 'm_s',
-    'deg/s' -> 'deg_s', 'N*m' -> 'N_m'."""
-    u = (units or "").strip()
-    if u in ("", "1", "-", "nd", "none"):
+    """S-119 units text for a tunnelsid units string (either spelling): '1'/'-'/'' -> 'nd',
+    'm/s' -> 'm_s', 'degree'/'deg' -> 'deg', 'degree/s' -> 'deg_s', 'degree-1' -> '1_deg',
+    'N*m' -> 'N_m'."""
+    u = normalise_units((units or "").strip())
+    if u in ("", "1", "none"):
         return "nd"
+    u = u.replace("degree-1", "1/deg").replace("degree", "deg")
     return u.replace("/", "_").replace("*", "_").replace(" ", "")
 
 

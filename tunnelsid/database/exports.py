@@ -9,7 +9,6 @@ of dimensional forces and moments, :mod:`tunnelsid.database.jsbsim`). Every writ
 
 from __future__ import annotations
 
-import json
 import os
 from collections.abc import Mapping
 from pathlib import Path
@@ -74,9 +73,9 @@ def export(
     fmt = format_of(path, format)
     path = Path(path)
     if fmt == "netcdf":
-        out = _encodable(ds)
-        with tsdata.atomic_path(path) as tmp:
-            out.to_netcdf(tmp, engine="netcdf4")
+        tsdata.write_netcdf(
+            ds, path, title="tunnelsid aerodynamic database", history="exported as netCDF"
+        )
     elif fmt == "zarr":
         out = _encodable(ds)
         for v in out.variables.values():
@@ -103,32 +102,12 @@ def export(
 
 
 def _encodable(ds: xr.Dataset) -> xr.Dataset:
-    """attrs netCDF can store: lists and dicts as JSON text, bools as ints."""
+    """The database with CF attrs netCDF and zarr can store (:func:`tunnelsid.data.cf_attrs`)."""
     out = ds.copy()
-
-    def fix(attrs: dict) -> dict:
-        clean = {}
-        for k, v in attrs.items():
-            if isinstance(v, bool):
-                clean[k] = int(v)
-            elif isinstance(v, (dict, list, tuple)) and not _numeric_list(v):
-                clean[k] = json.dumps(v, default=str)
-            elif v is None:
-                clean[k] = "none"
-            else:
-                clean[k] = v
-        return clean
-
-    out.attrs = fix(dict(out.attrs))
+    out.attrs = tsdata.netcdf_attrs(out.attrs)
     for name in out.variables:
-        out[name].attrs = fix(dict(out[name].attrs))
+        out[name].attrs = tsdata.cf_attrs(str(name), out[name].attrs)
     return out
-
-
-def _numeric_list(v: Any) -> bool:
-    return isinstance(v, (list, tuple)) and all(
-        isinstance(x, (int, float)) and not isinstance(x, bool) for x in v
-    )
 
 
 def _tidy_layout(ds: xr.Dataset) -> tuple[list[str], list[str]]:

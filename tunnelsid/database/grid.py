@@ -250,6 +250,7 @@ def _parse(spec: Mapping[str, Any], what: str) -> Grid:
         units = table.get("units", tsdata.units_of(name) or "1")
         if not isinstance(units, str):
             raise BadInput(f"{what}: [grid.{name}].units must be text")
+        units = tsdata.normalise_units(units)
         conventional = tsdata.units_of(name)
         if conventional is not None and units != conventional:
             raise BadInput(

@@ -153,7 +153,8 @@ class _DavemlTables:
         self.scale = {}
         for t, i in self.in_ids.items():
             units = (m.variables[i].units or "").strip().lower()
-            self.scale[t] = np.pi / 180.0 if tsdata.units_of(t) == "deg" and units in _RAD else 1.0
+            degrees = tsdata.units_of(t) == "degree"
+            self.scale[t] = np.pi / 180.0 if degrees and units in _RAD else 1.0
 
     def __call__(self, state: Any) -> dict[str, np.ndarray]:
         get = column_getter(state)

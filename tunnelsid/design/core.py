@@ -164,7 +164,8 @@ class Design:
         """Write the matrix as CSV or netCDF (by suffix), atomically."""
         path = Path(path)
         if path.suffix.lower() == ".nc":
-            ds = tsdata.from_frame(self.matrix)
+            # one row per run; the matrix's point id is ``matrix_point`` as in point tables
+            ds = tsdata.from_frame(self.matrix.rename(columns={"point": tsdata.MATRIX_POINT}))
             for name in self.factors.names:
                 ds[name].attrs["units"] = self.factors.units[name] or ds[name].attrs.get(
                     "units", ""
@@ -178,7 +179,9 @@ class Design:
                     "factors": json.dumps(self.factors.to_json()),
                 }
             )
-            return tsdata.write_table(ds, path)
+            return tsdata.write_table(
+                ds, path, title=f"tunnelsid test matrix ({self.kind})", history="design made"
+            )
         return tsdata.write_table(self.matrix, path)
 
 

@@ -42,7 +42,7 @@ from ..terms import Factor, Term, design_matrix, format_number, parse_term, term
 from . import derived, effects
 
 #: Columns never used as regressors (they label points or are other measurements).
-NEVER_REGRESSORS = {"point", "replicate", "run_order_set"}
+NEVER_REGRESSORS = {"point", "matrix_point", "replicate", "run_order_set"}
 #: Column roles (tunnelsid.data.variable_role) that never explain a response.
 _NOT_CAUSES = ("response", "spread", "setpoint", "label")
 #: Label columns searched as categorical offsets.

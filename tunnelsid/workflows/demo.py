@@ -189,7 +189,9 @@ def run_demo(out_dir: str | Path = "tunnelsid-demo", *, progress: bool = True) -
         server.stop()
     _log(progress, "re-reducing with the wind-off zeros interpolated between the bracketing zeros")
     ds = reduce_campaign(out / "campaign", zeros="interpolate")
-    tsdata.write_table(ds, out / "points.nc")
+    tsdata.write_table(
+        ds, out / "points.nc", history="re-reduced from campaign (zeros interpolated in time)"
+    )
 
     responses = [r for r in RESPONSES if r in ds.data_vars]
     models: dict[str, Any] = {}
