@@ -245,7 +245,7 @@ def test_files_written_before_cf_load_with_the_new_layout(tmp_path):
 
 
 def test_regeneration_reads_a_folder_of_an_old_points_file(tmp_path):
-    from tunnelsid.database.regeneration import regenerate_campaign
+    from tunnelsid.workflows.regeneration import regenerate_campaign
 
     folder = tmp_path / "old"
     folder.mkdir()
