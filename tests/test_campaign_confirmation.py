@@ -148,7 +148,7 @@ def test_a_killed_and_resumed_campaign_keeps_its_confirmation_set(tmp_path):
     taken = taken.sort_values("alpha").reset_index(drop=True)
     expect = planned[["alpha", "beta"]].sort_values("alpha").reset_index(drop=True)
     np.testing.assert_allclose(taken.to_numpy(), expect.to_numpy(), atol=1e-9)
-    assert sorted(ds.point.values[conf].tolist()) == sorted(planned.point.tolist())
+    assert sorted(ds.matrix_point.values[conf].tolist()) == sorted(planned.point.tolist())
     steps = steps_table(out)
     held = steps[(steps.kind == "data") & (steps.origin == "confirmation")]
     assert len(held) == 4 and (held.acquisitions == 1).all()
