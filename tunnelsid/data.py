@@ -183,6 +183,7 @@ def long_name_of(name: str) -> str:
     if name in LONG_NAMES:
         return LONG_NAMES[name]
     for suffix, text in (
+        ("_cal_std", "standard uncertainty of {} from the balance calibration"),
         ("_std", "standard deviation over the samples of {}"),
         ("_set", "commanded {}"),
         ("_lower", "lower bound of {}"),
@@ -865,6 +866,9 @@ def cf_dataset(ds: xr.Dataset, *, title: str, history: str) -> tuple[xr.Dataset,
             enc["dtype"] = "int16" if size == 1 else "int32"
         target = out.variables[name]
         target.attrs = cf_attrs(str(name), target.attrs)
+        if "flag_values" in target.attrs:  # CF 3.5: of the variable's own type
+            dtype = enc.get("dtype", target.dtype)
+            target.attrs["flag_values"] = np.asarray(target.attrs["flag_values"]).astype(dtype)
         chunks = var.encoding.get("chunksizes")
         target.encoding = {}
         if chunks is not None and len(chunks) == target.ndim:
