@@ -175,6 +175,11 @@ def test_unsteady_models_predict_held_out_motions_better_than_quasi_steady(demo)
         assert v["quasi_steady_rms"] > v["validation_rms"], r
     db = xr.open_dataset(summary["database"])
     assert "Cm_a" in db and "Cm_b" in db, "the indicial tables are part of the database"
+    # the real-time frequency-domain estimates of every oscillation and the sweep (issue 14)
+    realtime = json.loads((out / "dynamic" / "realtime.json").read_text())["runs"]
+    kinds = {(r["response"], r["kind"]) for r in realtime}
+    assert {(r, k) for r in summary["unsteady"] for k in ("oscillation", "indicial")} <= kinds
+    assert all(r["estimates"] for r in realtime)
 
 
 @pytest.mark.browser

@@ -219,3 +219,31 @@ def test_the_live_page_shows_the_dynamic_runs_estimates(tmp_path):
     assert snap["realtime"]["runs"][0]["estimates"][-1]["parameters"] == pytest.approx(
         est[0]["estimates"][-1]["parameters"]
     )
+
+
+@pytest.mark.slow
+def test_real_time_bounds_on_the_simulated_tunnel_hold_its_lag_truth_over_20_seeds():
+    """20 seeds of the simulated tunnel (its balance noise, fan turbulence and servo): a
+    Schroeder sweep about 7.5 deg; the real-time 95 % bounds at the end of the run hold the
+    rig's lag truth at 7.5 deg (a = -0.012 - 0.0008 alpha, b = 60 - alpha) in 85-100 % of
+    seeds (17 or more of 20)."""
+    from tunnelsid.campaign.dynamic import run_dynamic
+    from tunnelsid.design.dynamic import schroeder_sweep
+    from tunnelsid.rig import open_rig
+
+    truth = {"a": -0.012 - 0.0008 * 7.5, "b": 60.0 - 7.5}
+    hits = {k: 0 for k in truth}
+    for seed in range(20):
+        rig = open_rig(speed=0.0, seed=seed)
+        rig.connect()
+        try:
+            ds = run_dynamic(
+                rig, [schroeder_sweep(7.5, 2.0, 0.5, 5.0, 6.0)], qbar=1000.0, tare_alphas=[5, 10]
+            )
+        finally:
+            rig.close()
+        (run,) = dynamic_runs(ds, ["CZ"])
+        last = realtime_estimates(run, "CZ")["estimates"][-1]
+        for k, v in truth.items():
+            hits[k] += abs(last["parameters"][k] - v) < Z95 * last["std_errors"][k]
+    assert all(17 <= h <= 20 for h in hits.values()), hits

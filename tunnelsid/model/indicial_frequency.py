@@ -752,7 +752,8 @@ def run_frequencies(run: DynamicRun, max_frequencies: int = 50) -> tuple[str, np
     """What a run excites: ``("sweep", harmonics)`` for a multisine/Schroeder sweep (from its
     f0, f_min, f_max), ``("oscillation", [omega])`` for a single-frequency oscillation, else
     ``("spectrum", w)``: the harmonics of 1/T where |A(w)| is at least 5 % of its largest
-    (at most ``max_frequencies``, the strongest). Frequencies in rad/s."""
+    (at most ``max_frequencies``, the strongest). An oscillation spans two cycles at least
+    (a ramp looks like half a sinusoid). Frequencies in rad/s."""
     cols = run.columns
     if all(k in cols and np.isfinite(cols[k][0]) and cols[k][0] > 0 for k in ("f0", "f_max")):
         f0 = float(cols["f0"][0])
@@ -762,9 +763,9 @@ def run_frequencies(run: DynamicRun, max_frequencies: int = 50) -> tuple[str, np
         )
         return "sweep", 2 * np.pi * f0 * h[:max_frequencies]
     omega = _run_omega(run) or oscillation_frequency(run.time, run["alpha"])
-    if omega > 0 and _is_oscillation(run, omega):
-        return "oscillation", np.array([omega])
     T = float(run.time[-1] - run.time[0])
+    if omega > 0 and omega * T >= 2 * (2 * np.pi) and _is_oscillation(run, omega):
+        return "oscillation", np.array([omega])  # two cycles at least: not a ramp
     dt = float(np.mean(np.diff(run.time)))
     w = 2 * np.pi / T * np.arange(1, int(0.1 / (dt / T)) + 1)  # up to a tenth of the rate
     mag = np.abs(fourier_transform(run.time, run["alpha"] - run["alpha"].mean(), w))
@@ -790,8 +791,10 @@ def realtime_estimates(run: DynamicRun, response: str) -> dict[str, Any] | None:
             est.update(t[k], a[k], C[k])
     else:
         return None
-    if not est.estimates or est.estimates[-1]["n_samples"] < est.ft.n:
+    if est.ft is not None and (not est.estimates or est.estimates[-1]["n_samples"] < est.ft.n):
         est.estimate()  # the end of the run
+    if not est.estimates:
+        return None
     return {
         "run": int(run.run),
         "kind": est.kind,

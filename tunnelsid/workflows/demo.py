@@ -272,7 +272,13 @@ def _dynamic_runs(port: int, out: Path) -> Any:
     rig = open_rig(tsdata.bundled_file("rigs", "sim-modbus.toml"), port=port)
     rig.connect()
     try:
-        runs = run_dynamic(rig, [*trajectories_of(schedule), *held_out], qbar=DYNAMIC_QBAR, out=out)
+        runs = run_dynamic(
+            rig,
+            [*trajectories_of(schedule), *held_out],
+            qbar=DYNAMIC_QBAR,
+            out=out,
+            realtime=UNSTEADY,
+        )
     finally:
         rig.close()
     runs.attrs["n_identify"] = int(runs.sizes["run"]) - len(held_out)
