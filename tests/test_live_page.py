@@ -93,9 +93,15 @@ def step_until_blocked(rig: GatedRig, runner: threading.Thread, n: int = 1) -> N
     for _ in range(n):
         rig.waiting.clear()
         rig.permits.release()
-        t0 = time.monotonic()
-        while runner.is_alive() and not rig.waiting.is_set() and time.monotonic() - t0 < 60:
-            time.sleep(0.01)
+        _wait(rig, runner)
+    if n == 0:
+        _wait(rig, runner)
+
+
+def _wait(rig: GatedRig, runner: threading.Thread) -> None:
+    t0 = time.monotonic()
+    while runner.is_alive() and not rig.waiting.is_set() and time.monotonic() - t0 < 60:
+        time.sleep(0.01)
 
 
 def page_state(driver, counts: dict, timeout: float = 30.0) -> dict:
@@ -269,3 +275,55 @@ def test_control_chart_matches_a_direct_computation():
     assert chart["drift"]["std_error"] == pytest.approx(fit.stderr)
     assert chart["drift"]["p"] == pytest.approx(fit.pvalue)
     assert chart["drift"]["drifting"] == (fit.pvalue < 0.01)
+
+
+def test_the_page_previews_the_augmentation_round_the_runner_then_adds(tmp_path):
+    """A campaign whose PSE target is out of reach augments by D-optimality when its design
+    is done: while the runner takes the design's last steps, the page shows the points the
+    next round would add, and they are the ones the runner then journals."""
+    from tunnelsid.campaign import load_campaign
+
+    design = (
+        'kind = "full-factorial"\nmodel = "linear"\nlevels = 2\ncenter_points = 1\nseed = 3\n'
+        "[design.factors.alpha]\nrange = [-4.0, 16.0]\n[design.factors.beta]\nrange = [-6.0, 6.0]"
+    )
+    path = write_campaign(
+        tmp_path,
+        design=design,
+        zeros="every = 0",
+        live="every = 5\nresponses = ['CD']\nmodel = 'interaction'",
+        stop="pse_target = { CD = 1e-12 }\naugment = 3\naugment_rounds = 1\ncriterion = 'd'",
+    )
+    cfg = load_campaign(path)
+    out = tmp_path / "out"
+    view = CampaignView(out, responses=["CD"], augment=(cfg.design["spec"], 3, "d"))
+    rig = GatedRig(fast_rig())
+    runner = threading.Thread(
+        target=run_campaign, args=(path, out), kwargs={"rig": rig, "progress": False}
+    )
+    runner.start()
+    preview = None
+    try:
+        step_until_blocked(rig, runner, 0)
+        while runner.is_alive():
+            rows, counts = journal_rows(out)
+            snap = view.snapshot()
+            planned = sum(counts["data"].values())
+            if planned == 5 and len(rows) == 5:  # the design done, the round not added yet
+                preview = snap["variance"]["next_augment"]
+            step_until_blocked(rig, runner)
+    finally:
+        while runner.is_alive():
+            rig.permits.release()
+            runner.join(timeout=0.1)
+    view.close()
+    assert preview is not None and len(preview) == 3
+    with contextlib.closing(sqlite3.connect(out / "journal.sqlite")) as db:
+        added = [
+            json.loads(r[0])
+            for r in db.execute(
+                "SELECT setpoints FROM steps WHERE origin = 'augment-1' AND kind = 'data'"
+            )
+        ]
+    key = lambda p: (round(p["alpha"], 6), round(p["beta"], 6))  # noqa: E731
+    assert sorted(map(key, added)) == sorted(map(key, preview))

@@ -62,12 +62,13 @@ def run_run(args: argparse.Namespace) -> int:
     if args.live is not None:
         from .watch import start_live_page
 
-        live = cfg.live
+        live, stop = cfg.live, cfg.stop
         page = start_live_page(
             args.out,
             responses=live.responses,
             method=live.method,
             max_order=live.max_order,
+            augment=(cfg.design.get("spec"), stop.augment, stop.criterion),
             port=args.live,
         )
     try:

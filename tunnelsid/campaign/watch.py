@@ -20,8 +20,9 @@ that snapshot, never an exception in the campaign's thread. A snapshot holds:
   3-sigma limits (sample standard deviation) and the drift (least-squares slope in time,
   per hour, with its t and two-sided p; ``drifting`` when p < 0.01);
 - ``variance``: the 95 % confidence half-width of the live model's mean prediction over the
-  candidate points of the test region (two factors shown), its maximum (where the next
-  augmentation point goes), and the augmentation points already planned;
+  candidate points of the test region (two factors shown), its maximum, the augmentation
+  points already planned and (``next_augment``, for a campaign with D/I augmentation) the
+  points its next round would add were the design to end now;
 - ``realtime``: the dynamic runs' real-time frequency-domain estimates, when present.
 """
 
@@ -66,11 +67,15 @@ class CampaignView:
         responses: Sequence[str] = ("CL", "CD", "Cm"),
         method: str = "terms",
         max_order: int = 3,
+        augment: tuple[Any, int, str] | None = None,
     ) -> None:
         self.folder = Path(folder)
         self.responses = list(responses)
         self.method = method
         self.max_order = max_order
+        #: (design spec, points per round, criterion) of the campaign's D/I augmentation
+        self.augment = augment
+        self._preview: tuple[int, list[dict[str, float]]] = (-1, [])
         self._db: sqlite3.Connection | None = None
         self._lock = threading.Lock()
         self._version: Any = None
@@ -205,6 +210,7 @@ class CampaignView:
                 if s.origin.startswith("augment")
             ],
         }
+        out["next_augment"] = self._next_augment(rows, factors)
         cands = pd.DataFrame(meta.get("candidates") or [], columns=factors)
         response = (live.get("max_variance") or {}).get("response")
         m = (live.get("models") or {}).get(response or "") or {}
@@ -219,6 +225,29 @@ class CampaignView:
             half_width=((hi - lo) / 2).tolist(),
         )
         return out
+
+    def _next_augment(self, rows, factors) -> list[dict[str, float]]:
+        """The points the campaign's D/I augmentation would add were the design to end now:
+        ``design.augment`` on the points so far (confirmation points aside), as the runner
+        calls it; recomputed only when a point arrives."""
+        if self.augment is None or not rows:
+            return []
+        spec, n_new, criterion = self.augment
+        if not spec or n_new < 1 or criterion not in ("d", "i"):
+            return []
+        if self._preview[0] == len(rows):
+            return self._preview[1]
+        from ..design import augment
+
+        done, _ = tsdata.split_confirmation(pd.DataFrame(rows))
+        cols = factors + [f"{f}_set" for f in factors if f"{f}_set" in done] + ["point"]
+        try:
+            new = augment(done[[c for c in cols if c in done]], spec, n_new, criterion)
+        except (BadInput, np.linalg.LinAlgError):
+            return []  # too few points for the design's model yet
+        points = new[factors].to_dict("records")
+        self._preview = (len(rows), points)
+        return points
 
 
 # -- pure pieces of a snapshot ---------------------------------------------------------------
@@ -522,12 +551,16 @@ def start_live_page(
     responses: Sequence[str] = ("CL", "CD", "Cm"),
     method: str = "terms",
     max_order: int = 3,
+    augment: tuple[Any, int, str] | None = None,
     port: int = 0,
     announce: bool = True,
 ) -> LivePage:
     """Serve the live page of the campaign folder ``out_dir`` on 127.0.0.1:``port`` (0: a
-    free port); prints ``http://127.0.0.1:PORT/`` on stderr when ``announce``."""
-    view = CampaignView(out_dir, responses=responses, method=method, max_order=max_order)
+    free port); prints ``http://127.0.0.1:PORT/`` on stderr when ``announce``. ``augment``:
+    (design spec, points per round, criterion) to preview the next augmentation round."""
+    view = CampaignView(
+        out_dir, responses=responses, method=method, max_order=max_order, augment=augment
+    )
     page = LivePage(view, port)
     if announce:
         sys.stderr.write(f"tunnelsid run: live page at {page.url}\n")

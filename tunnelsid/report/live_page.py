@@ -163,7 +163,10 @@ function renderVariance(s) {
   const yOf = p => fy === undefined ? 0 : p[fy];
   text.textContent = v.response + ": 95 % confidence half-width of the mean prediction" +
     (v.max ? "; largest at " + Object.entries(v.max.where).map(([k, x]) => k + "=" +
-    fmt(x)).join(" ") : "") + "; " + v.augment.length + " augmentation point(s) planned";
+    fmt(x)).join(" ") : "") + "; " + v.augment.length + " augmentation point(s) planned" +
+    ((v.next_augment || []).length ? "; next round (if the design ended now): " +
+      v.next_augment.map(p => "(" + Object.values(p).map(x => fmt(x, 3)).join(", ") + ")")
+        .join(" ") : "");
   const traces = [{x: v.points[fx], y: fy === undefined ? v.points[fx].map(() => 0) :
       v.points[fy], mode: "markers", type: "scatter", name: "region",
       marker: {color: v.half_width, colorscale: "Viridis", showscale: true, size: 6,
@@ -174,6 +177,10 @@ function renderVariance(s) {
     mode: "markers", name: "augmentation points",
     marker: {symbol: "x", size: 11, color: v.augment.map(p =>
       p.state === "reduced" ? "#555" : "#ff7f0e")}});
+  const next = v.next_augment || [];
+  if (next.length) traces.push({x: next.map(p => p[fx]), y: next.map(yOf), mode: "markers",
+    name: "next augmentation (if the design ended now)",
+    marker: {symbol: "diamond-open", size: 13, color: "#d62728", line: {width: 2}}});
   plot(child(sec, "fig-variance", "div", "fig"), traces,
        {xaxis: {title: fx}, yaxis: {title: fy || ""}, height: 380});
 }
