@@ -124,3 +124,26 @@ def test_a_spike_on_a_qbar_noise_table_is_named_and_the_rest_weighted():
     assert [o["row"] for o in d.outliers] == [row]
     assert d.weights["source"] == "variance model in qbar"
     assert not any(s.significant for s in d.suggestions) and d.worst == []
+
+
+def test_the_weights_option_of_fit_and_diagnose(tmp_path, capsys):
+    import json
+
+    from tunnelsid.cli import main
+
+    df, _ = qbar_table()
+    path = tmp_path / "points.csv"
+    df.to_csv(path, index=False)
+    common = [str(path), "--response", "CL", "--terms", TERMS, "--json"]
+    assert main(["fit", *common, "-o", str(tmp_path / "m.json")]) == 0
+    auto = json.loads(capsys.readouterr().out)
+    assert auto["info"]["weights"]["source"] == "variance model in qbar"
+    assert main(["fit", *common, "--weights", "none"]) == 0
+    off = json.loads(capsys.readouterr().out)
+    assert off["info"]["weights"]["source"] == "equal"
+    assert off["coefficients"] != auto["coefficients"]
+    assert main(["fit", *common, "--weights", "nope"]) == 2
+    assert "data has no column 'nope'" in capsys.readouterr().err
+    model = str(tmp_path / "m.json")
+    assert main(["diagnose", str(path), "--model", model, "--weights", "none", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["weights"]["source"] == "equal"

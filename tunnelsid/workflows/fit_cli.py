@@ -106,7 +106,18 @@ def register(subparsers: Any) -> None:
 
 
 def add_replicate_options(p: argparse.ArgumentParser) -> None:
-    """``--replicate-factors`` and ``--replicate-tolerance`` (fit and diagnose)."""
+    """``--replicate-factors``, ``--replicate-tolerance`` and ``--weights`` (fit and
+    diagnose)."""
+    p.add_argument(
+        "--weights",
+        default="auto",
+        metavar="auto|none|COLUMN",
+        help=(
+            "point weights: auto (standard errors of the point means, else a variance model"
+            " in qbar when the replicate groups show unequal noise, else equal; the default),"
+            " none, or a column holding 1/variance"
+        ),
+    )
     p.add_argument(
         "--replicate-factors",
         default=None,
@@ -126,10 +137,13 @@ def add_replicate_options(p: argparse.ArgumentParser) -> None:
 
 
 def replicate_kwargs(args: argparse.Namespace) -> dict[str, Any]:
-    """The replicate options of ``args`` as keyword arguments of fit / diagnose."""
+    """The replicate and weight options of ``args`` as keyword arguments of fit / diagnose."""
     from ..data import parse_tolerance
 
     out: dict[str, Any] = {}
+    weights = getattr(args, "weights", "auto")
+    if weights != "auto":
+        out["weights"] = None if weights == "none" else weights
     if getattr(args, "replicate_factors", None):
         out["replicate_factors"] = _split(args.replicate_factors, "--replicate-factors")
     if getattr(args, "replicate_tolerance", None):
@@ -188,9 +202,10 @@ def run_fit(args: argparse.Namespace) -> int:
     options: dict[str, Any] = {"exclude_nonfinite": args.drop_nonfinite}
     replicate = replicate_kwargs(args)
     if args.exclude_outliers:
-        if args.method == "stepwise" and args.factors:
-            raise BadInput("--exclude-outliers: not available with --method stepwise")
         replicate["exclude_outliers"] = True
+    if replicate and args.method == "stepwise" and args.factors:
+        names = ", ".join("--" + k.replace("_", "-") for k in replicate)
+        raise BadInput(f"{names}: not available with --method stepwise")
     if args.factors:
         factors = _split(args.factors, "--factors")
         if args.max_order < 1:
