@@ -169,3 +169,19 @@ def test_the_live_model_takes_the_noise_from_the_same_rule():
             live.add(row)
         got = live.report()["models"]["CL"]
         assert got["noise_sigma"] == pytest.approx(ref.noise_sigma, rel=1e-9), method
+
+
+def test_a_stall_the_model_misses_is_lack_of_fit_not_noise():
+    """The issue's case: the noise from the replicates stays at the truth (not the residual
+    spread) when the model misses a stall, the lack-of-fit test sees it, and the diagnosis
+    names the missing break instead of calling the points outliers."""
+    df, _ = foreign_table()
+    df["CL"] = df.CL - 0.03 * np.maximum(df.alpha - 12.0, 0.0) ** 1.5  # a stall past 12 deg
+    model = ts.fit(df, response="CL", terms="1,alpha,alpha^2,beta,de,alpha*beta")
+    assert model.rms_fit > 3 * SIGMA  # the residual holds the stall
+    lo, hi = chi2_bounds(model.info["df_pure_error"])
+    assert lo < model.noise_sigma < hi
+    assert model.lack_of_fit["p"] < 1e-6
+    d = ts.diagnose(df, model)
+    assert not d.at_noise_floor and d.outliers == []
+    assert "alpha" in d.suggestions[0].variables and d.suggestions[0].significant
