@@ -147,3 +147,16 @@ def test_the_weights_option_of_fit_and_diagnose(tmp_path, capsys):
     model = str(tmp_path / "m.json")
     assert main(["diagnose", str(path), "--model", model, "--weights", "none", "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["weights"]["source"] == "equal"
+
+
+def test_point_diagnostics_of_a_weighted_model_studentise_as_the_fit():
+    df, sigma = qbar_table()
+    model = ts.fit(df, response="CL", terms=TERMS)
+    d = model.diagnostics(df)
+    # weighted studentised residuals have one scale: low- and high-qbar points alike
+    t = d["studentised"].to_numpy()
+    low, high = df.qbar.to_numpy() < 1000, df.qbar.to_numpy() > 5000
+    assert 0.5 < np.std(t[low]) / np.std(t[high]) < 2.0
+    plain = ts.fit(df, response="CL", terms=TERMS, weights=None).diagnostics(df)
+    tp = plain["studentised"].to_numpy()
+    assert np.std(tp[low]) / np.std(tp[high]) > 4.0

@@ -107,13 +107,16 @@ class Model:
         half = t * np.sqrt(np.clip(var, 0.0, None))
         return y - half, y + half
 
-    def diagnostics(self, data: Any) -> Any:
+    def diagnostics(self, data: Any, weights: str | np.ndarray | None = "auto") -> Any:
         """Per-point residual diagnostics on ``data`` (a pandas DataFrame, one row per point).
 
-        Columns: ``fitted``, ``residual``, ``leverage`` h = x'(X'X)^-1 x (the hat-matrix
-        diagonal on the fitting data), ``studentised`` e/(s sqrt(1-h)), ``studentised_external``
-        (s with the point deleted), ``cooks``, ``outlier`` (flagged by
-        :func:`tunnelsid.model.stats.outlier_test`: Bonferroni over the points).
+        Columns: ``fitted``, ``residual``, ``leverage`` h = w x'(X'X)^-1 x (the hat-matrix
+        diagonal on the fitting data), ``studentised`` sqrt(w) e/(s sqrt(1-h)),
+        ``studentised_external`` (s with the point deleted), ``cooks``, ``outlier`` (flagged
+        by :func:`tunnelsid.model.stats.outlier_test`: Bonferroni over the points). With a
+        weighted model, ``weights`` (as in :func:`fit_terms`; ``"auto"`` applies the model's
+        replicate rule and :mod:`tunnelsid.model.weights` to ``data``) studentise as the fit
+        did.
         """
         import pandas as pd
 
@@ -122,18 +125,34 @@ class Model:
             raise BadInput(f"data has no column {self.response!r}")
         X = design_matrix(self.terms, frame)
         y = frame[self.response].to_numpy(dtype=float)
+        w = None
+        if (self.info.get("weights") or {}).get("source", "equal") != "equal":
+            info = self.info
+            gv = replicate_group_vars(
+                frame,
+                self.terms,
+                info.get("replicate_factors_named"),
+                info.get("replicate_forced") or (),
+            )
+            groups = (
+                tsdata.replicate_groups(frame, gv, info.get("replicate_tolerance")) if gv else None
+            )
+            w, _ = resolve_weights(frame, self.response, weights, groups, np.ones(len(y), bool))
+        sw = np.ones(y.size) if w is None else np.sqrt(w)
         fitted = X @ self.coefficients
         e = y - fitted
+        ew, Xw = e * sw, X * sw[:, None]
         s2 = self.sigma**2
         xtx_inv = self.covariance / s2 if s2 > 0 else np.zeros_like(self.covariance)
-        h = np.einsum("ij,jk,ik->i", X, xtx_inv, X)
+        h = np.einsum("ij,jk,ik->i", Xw, xtx_inv, Xw)
         one_h = np.clip(1.0 - h, 1e-300, None)
         dof = self.dof
         with np.errstate(divide="ignore", invalid="ignore"):
-            r = e / np.sqrt(s2 * one_h)
-            s2_del = np.clip((dof * s2 - e**2 / one_h) / max(dof - 1, 1), 0.0, None)
-            t = e / np.sqrt(s2_del * one_h)
+            r = ew / np.sqrt(s2 * one_h)
+            s2_del = np.clip((dof * s2 - ew**2 / one_h) / max(dof - 1, 1), 0.0, None)
+            t = ew / np.sqrt(s2_del * one_h)
             cooks = r**2 * h / (len(self.terms) * one_h)
+        flagged = [o["row"] for o in mstats.outlier_test(X, y, weights=w)]
         return pd.DataFrame(
             {
                 "fitted": fitted,
@@ -142,9 +161,7 @@ class Model:
                 "studentised": r,
                 "studentised_external": t,
                 "cooks": cooks,
-                "outlier": np.isin(
-                    np.arange(len(frame)), [o["row"] for o in mstats.outlier_test(X, y)]
-                ),
+                "outlier": np.isin(np.arange(len(frame)), flagged),
             }
         )
 
