@@ -126,7 +126,10 @@ class Model:
         X = design_matrix(self.terms, frame)
         y = frame[self.response].to_numpy(dtype=float)
         w = None
-        if (self.info.get("weights") or {}).get("source", "equal") != "equal":
+        weighted = (self.info.get("weights") or {}).get("source", "equal") != "equal"
+        if not (isinstance(weights, str) and weights == "auto"):
+            w, _ = resolve_weights(frame, self.response, weights, None, np.ones(len(y), bool))
+        elif weighted:
             info = self.info
             gv = replicate_group_vars(
                 frame,
