@@ -709,14 +709,24 @@ def noise_sigma(y: np.ndarray, groups: np.ndarray) -> float | None:
     return float(np.sqrt(ss / df)) if df > 0 else None
 
 
-#: Columns that label a point in a table, in order of preference (outlier reports).
-POINT_LABELS = ("point", "step")
-
-
 def point_labels(data: Any, rows: Sequence[int]) -> list[Any]:
-    """The table's own label (``point``, else ``step``) of each row, None where it has none."""
-    df = to_frame(data)
-    col = next((c for c in POINT_LABELS if c in df.columns), None)
+    """The table's own label of each row of ``data`` (as given: DataFrame, Dataset or path),
+    None where it has none (outlier reports).
+
+    A DataFrame's ``point`` column, else ``step``, else ``matrix_point``. A Dataset's
+    ``point`` index (the journal step of a campaign table), unless it is only the row
+    number :func:`point_layout` gave a table without one: then ``matrix_point`` (the
+    table's own point ids).
+    """
+    if isinstance(data, pd.DataFrame):
+        order = ("point", "step", MATRIX_POINT)
+        df = data
+    else:
+        ds = load(data)
+        synthetic = ds["point"].attrs.get("long_name") == "row number" if "point" in ds else True
+        order = (MATRIX_POINT, "step") if synthetic else ("point", MATRIX_POINT)
+        df = to_frame(ds)
+    col = next((c for c in order if c in df.columns), None)
     if col is None:
         return [None] * len(rows)
     values = df[col].to_numpy()

@@ -351,7 +351,7 @@ def diagnose(
     data_rows = np.flatnonzero(mask)
 
     def flag(extra: Sequence[Term] = ()) -> list[dict[str, Any]]:
-        return find_outliers(frame, model, level, data_rows, residuals, w, extra=extra)
+        return find_outliers(frame, model, level, data_rows, residuals, w, extra=extra, source=data)
 
     search_args = (raw, resp, model, exclude, knots, lags, level, f_enter, replicate, weights)
     outliers = flag()
@@ -503,13 +503,15 @@ def find_outliers(
     weights: np.ndarray | None = None,
     *,
     extra: Sequence[Term] = (),
+    source: Any = None,
 ) -> list[dict[str, Any]]:
     """Bad points of a point table: :func:`tunnelsid.model.stats.outlier_test` on the
     model's terms refitted to ``frame`` (externally studentised residuals, Bonferroni over
     the points at ``level``). Each: ``point`` (the table's point/step label or None),
     ``row`` (row of the data as given), ``residual`` (of the diagnosed model),
     ``studentised``, ``p_value``, and ``index`` (row of ``frame``); ``extra`` terms (the
-    significant missing effects) join the model's in the refit. Time histories (runs of
+    significant missing effects) join the model's in the refit; ``source``: the data as
+    given, whose labels name the points. Time histories (runs of
     correlated samples) are not tested: [] for them."""
     from ..model import stats as mstats
     from .derived import run_slices
@@ -520,7 +522,11 @@ def find_outliers(
     X = design_matrix(terms, frame)
     y = frame[model.response].to_numpy(dtype=float)
     flagged = mstats.outlier_test(X, y, level=level, weights=weights)
-    labels = tsdata.point_labels(frame, [f["row"] for f in flagged])
+    rows = [int(data_rows[f["row"]]) for f in flagged]
+    labels = tsdata.point_labels(
+        frame if source is None else source,
+        rows if source is not None else [f["row"] for f in flagged],
+    )
     return [
         {
             "point": lab,

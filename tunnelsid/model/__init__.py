@@ -87,7 +87,7 @@ def fit(
     frame = tsdata.to_frame(data)
     fitted = np.flatnonzero(~tsdata.confirmation_mask(frame))  # data rows of the fit rows
     rows = [int(fitted[r]) for r in model.info["outlier_rows"]]
-    labels = tsdata.point_labels(frame, rows)
+    labels = tsdata.point_labels(data, rows)
     excluded = [
         {**o, "row": r, "point": lab}
         for o, r, lab in zip(model.info["outliers"], rows, labels, strict=False)
