@@ -24,6 +24,7 @@ __all__ = [
     "design",
     "diagnose",
     "fit",
+    "improve",
     "indicial",
     "load",
 ]
@@ -41,6 +42,14 @@ def diagnose(data: Any, model: Any, **options: Any):
     from .diagnose import diagnose as _diagnose
 
     return _diagnose(data, model, **options)
+
+
+def improve(data: Any, model: Any, **options: Any):
+    """The diagnosis loop: add significant missing effects while the validation error falls
+    (confirmation error when there are confirmation points). See tunnelsid.diagnose.loop."""
+    from .diagnose import improve as _improve
+
+    return _improve(data, model, **options)
 
 
 def indicial(data: Any, response: str, **options: Any):

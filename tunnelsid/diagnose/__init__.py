@@ -20,6 +20,9 @@ and ranks the missing effects found by the search in :mod:`tunnelsid.diagnose.se
 ``Diagnosis.add("s1")`` refits with a suggestion (the model's history extended, see
 :mod:`tunnelsid.model.history`); ``expand_additions`` resolves the items of
 ``tunnelsid fit --add``; ``tunnelsid.report.write_diagnosis(d, path)`` writes its report.
+``improve(data, model)`` is the diagnosis loop (add the best significant suggestion while
+the validation error falls; ``tunnelsid fit --improve``). Confirmation points (held out of
+every fit) are judged in :mod:`tunnelsid.diagnose.confirmation`.
 """
 
 from __future__ import annotations
@@ -35,15 +38,18 @@ from .core import (
     worst_regions,
 )
 from .derived import derive_columns
+from .loop import Improvement, improve
 
 __all__ = [
     "Diagnosis",
+    "Improvement",
     "Suggestion",
     "as_frame",
     "as_model",
     "derive_columns",
     "diagnose",
     "expand_additions",
+    "improve",
     "worst_regions",
 ]
 

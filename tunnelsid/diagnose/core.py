@@ -61,6 +61,8 @@ class Suggestion:
     knot: float | None = None
     #: recorded columns almost collinear with the effect's covariates (|r| > 0.95)
     aliases: list[str] = field(default_factory=list)
+    #: rms error at the confirmation points of the model refitted with these terms
+    confirmation_rms_after: float | None = None
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -82,6 +84,7 @@ class Suggestion:
             "explained": _f(self.explained),
             "knot": _f(self.knot),
             "aliases": list(self.aliases),
+            "confirmation_rms_after": _f(self.confirmation_rms_after),
         }
 
 
@@ -109,6 +112,10 @@ class Diagnosis:
     outliers: list[dict[str, Any]] = field(default_factory=list)
     #: the weights used (tunnelsid.model.weights: source, test, p-value)
     weights: dict[str, Any] = field(default_factory=dict)
+    #: the model on the held-out confirmation points (tunnelsid.diagnose.confirmation), or None
+    confirmation: dict[str, Any] | None = None
+    #: the held-out confirmation rows (never fitted; a refit is judged on them)
+    held_out: pd.DataFrame | None = None
 
     # -- queries -------------------------------------------------------------------------
     @property
@@ -117,9 +124,24 @@ class Diagnosis:
         return not any(s.significant for s in self.suggestions)
 
     @property
+    def fails_between_points(self) -> bool:
+        """True when the confirmation points show errors the model's intervals do not allow."""
+        return bool(self.confirmation and self.confirmation.get("fails_between_points"))
+
+    @property
     def statement(self) -> str:
-        """Plain sentences: what is missing, or that the model is at the noise floor; and
-        the outlying points set aside in the tests."""
+        """What is missing, or that the model is at the noise floor at the tested points,
+        and the outlying points set aside in the tests; with confirmation points, whether it
+        holds its bounds between them (first when it fails there)."""
+        text = self._fit_statement()
+        if not self.confirmation:
+            return text
+        if self.fails_between_points:
+            tested = text[0].lower() + text[1:]
+            return f"{self.confirmation['statement']} At the tested points: {tested}"
+        return f"{text} {self.confirmation['statement']}"
+
+    def _fit_statement(self) -> str:
         text = self._statement()
         if self.outliers:
             k = len(self.outliers)
@@ -186,6 +208,11 @@ class Diagnosis:
         added; its history ends with the diagnosed model."""
         new = [t for t in parse_terms(list(terms)) if t not in self.model.terms]
         model = refit_with(self.frame, self.model, new, label=label, source=source)
+        if self.held_out is not None:
+            from ..model.confirmation import attach_confirmation
+
+            attach_confirmation(model, self.held_out, source=self.confirmation["source"])
+            model.history[-1]["confirmation_rms"] = self.confirmation.get("rms")
         # the base version's noise and lack of fit as this diagnosis measured them (its
         # replicate groups also separate the sweep directions)
         if self.lack_of_fit is not None:
@@ -221,6 +248,8 @@ class Diagnosis:
             "n_candidates": int(self.n_candidates),
             "level": float(self.level),
             "history": _jsonable(self.history),
+            "confirmation": _jsonable(self.confirmation),
+            "fails_between_points": self.fails_between_points,
         }
 
     def summary(self) -> str:
@@ -255,6 +284,10 @@ class Diagnosis:
                 f"  lack of fit against pure error: F = {lof['F']:.3g}, p = {lof['p']:.3g}"
                 f" (df {lof['df_lof']}, {lof['df_pe']})"
             )
+        if self.confirmation:
+            from ..model.linear import confirmation_line
+
+            lines.append("  " + confirmation_line(self.confirmation))
         if self.worst:
             lines.append("  worst regions (error above the noise):")
             for w in self.worst:
@@ -298,6 +331,7 @@ def diagnose(
     replicate_factors: Sequence[str] | None = None,
     replicate_tolerance: float | dict[str, float] | None = None,
     weights: str | np.ndarray | None = "auto",
+    confirm: Any = None,
 ) -> Diagnosis:
     """Compare ``model`` with ``data`` and rank the missing effects.
 
@@ -314,11 +348,19 @@ def diagnose(
     with unequal weights the refits, noise, tests and regions are weighted. Bad points
     (:func:`find_outliers`) are named and set aside in all of them. The search is described
     in :mod:`tunnelsid.diagnose.search`.
+
+    Confirmation points of ``data`` (its ``confirmation`` column) and the rows of
+    ``confirm`` (a user's own confirmation table) are held out of the residual analysis and
+    of every refit; ``Diagnosis.confirmation`` says whether the model holds its 95 %
+    prediction intervals there, and where and what to do when it does not
+    (:mod:`tunnelsid.diagnose.confirmation`).
     """
     model = as_model(model)
     if not 0 < level < 1:
         raise BadInput(f"level {level!r}: expected a probability between 0 and 1")
     raw = as_frame(data)
+    in_data = bool(tsdata.confirmation_mask(raw).any())
+    raw, held_out = tsdata.split_confirmation(raw, confirm)
     frame, lags = derive_columns(raw, model.variables, names=model.variables)
     resp = model.response
     if resp not in frame.columns:
@@ -363,16 +405,26 @@ def diagnose(
             result = _search(frame, mask, outliers, search_args)
     searcher = result["searcher"]
     noise = result["noise"]
+    diag_frame = result["frame"] if not outliers else frame  # every point, outliers marked
+    suggestions = result["suggestions"][:max_suggestions]
+    confirmation = None
+    if held_out is not None:
+        from .confirmation import assess_confirmation
+
+        source = "campaign+table" if in_data and confirm is not None else "campaign"
+        source = "table" if confirm is not None and not in_data else source
+        confirmation = assess_confirmation(model, held_out, diag_frame, level=level, source=source)
+        _confirmation_after(diag_frame, model, held_out, suggestions)
     return Diagnosis(
         response=resp,
         model=model,
-        frame=result["frame"] if not outliers else frame,  # every point, outliers marked
+        frame=diag_frame,
         predicted=predicted,
         residuals=residuals,
         rms_residual=rms,
         noise_sigma=noise,
         lack_of_fit=_lack_of_fit(searcher),
-        suggestions=result["suggestions"][:max_suggestions],
+        suggestions=suggestions,
         worst=result["worst"],
         n_candidates=result["m"],
         level=level,
@@ -388,6 +440,8 @@ def diagnose(
             **replicate,
             "replicate_groups_by": list(searcher.groups_for(searcher.base_vars)[0]),
         },
+        confirmation=confirmation,
+        held_out=held_out,
     )
 
 
@@ -567,6 +621,29 @@ def replicate_options(
         "replicate_forced": list(info.get("replicate_forced") or []),
         "replicate_tolerance": tol,
     }
+
+
+def _confirmation_after(
+    frame: pd.DataFrame, model: Model, held_out: pd.DataFrame, suggestions: Sequence[Suggestion]
+) -> None:
+    """Each suggestion's ``confirmation_rms_after``: the model refitted on the fitted points
+    with the suggestion's terms, evaluated at the confirmation points (None where they lack
+    a column the terms need, e.g. a lag state derived from time histories); the refit is
+    :meth:`Diagnosis.refit`'s, so adding the suggestion gives exactly this error."""
+    for s in suggestions:
+        terms = list(model.terms) + [t for t in s.terms if t not in model.terms]
+        needed = [model.response, *term_variables(terms)]
+        if any(c not in held_out.columns for c in needed):
+            continue
+        rows = held_out[np.all(np.isfinite(held_out[needed].to_numpy(dtype=float)), axis=1)]
+        if rows.empty:
+            continue
+        try:
+            refit = refit_with(frame, model, s.terms, exclude_nonfinite=True)
+        except BadInput:
+            continue
+        e = rows[model.response].to_numpy(dtype=float) - refit.predict(rows)
+        s.confirmation_rms_after = float(np.sqrt(np.mean(e**2)))
 
 
 def _lack_of_fit(s: Searcher) -> dict[str, Any] | None:

@@ -2,8 +2,9 @@
 
 ``model.history`` lists the earlier versions, oldest first; each row is a
 :func:`version_entry`: ``label, terms, n_terms, rms_fit, pse, press_rms, validation_rms,
-lack_of_fit_p, noise_sigma`` (``press_rms = validation_rms = sqrt(PRESS / N)``, None where
-unknown). :func:`refit_with` is how a model gains terms (``tunnelsid fit --add``,
+lack_of_fit_p, noise_sigma, confirmation_rms`` (``press_rms = validation_rms =
+sqrt(PRESS / N)``; ``confirmation_rms`` the rms error at the held-out confirmation points;
+None where unknown). :func:`refit_with` is how a model gains terms (``tunnelsid fit --add``,
 ``Diagnosis.add``); the report draws :func:`history_rows`.
 """
 
@@ -40,6 +41,7 @@ def version_entry(model: Model, label: str | None = None) -> dict[str, Any]:
         "validation_rms": press_rms,
         "lack_of_fit_p": _finite(lof.get("p")),
         "noise_sigma": _finite(model.noise_sigma),
+        "confirmation_rms": _finite((model.confirmation or {}).get("rms")),
     }
 
 

@@ -26,6 +26,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--model", "-m", required=True, metavar="MODEL.json", help="fitted model")
     p.add_argument("--html", metavar="REPORT.html", help="write the HTML report here")
     p.add_argument(
+        "--confirm",
+        metavar="CONF",
+        help="a confirmation table (.csv, .nc): does the model hold its 95 %% prediction"
+        " intervals there? (the data's own confirmation points are used too)",
+    )
+    p.add_argument(
         "--slice",
         default="",
         metavar="X[,Z]",
@@ -81,6 +87,7 @@ def run_diagnose(args: argparse.Namespace) -> int:
         exclude=exclude,
         exclude_nonfinite=args.drop_nonfinite,
         **replicate_kwargs(args),
+        confirm=args.confirm,
     )
     text = d.summary()
     payload = d.to_json()

@@ -29,7 +29,10 @@ def register(subparsers: Any) -> None:
             "select terms from the factors' polynomial space and stop at the minimum predicted "
             "squared error (noise bound from replicates where the data has them). With "
             "--terms, least squares on those terms. --add refits with more terms: a "
-            "suggestion id from 'tunnelsid diagnose' (s1, s2...), an effect name or terms."
+            "suggestion id from 'tunnelsid diagnose' (s1, s2...), an effect name or terms. "
+            "Confirmation points (the data's confirmation column, and --confirm) are never "
+            "fitted: the model states its rms error and 95 % interval coverage there. "
+            "--improve adds the significant missing effects while the validation error falls."
         ),
     )
     p.add_argument("data", metavar="DATA", help="point table (.csv, .nc) or campaign folder")
@@ -85,6 +88,24 @@ def register(subparsers: Any) -> None:
         default=[],
         metavar="X",
         help="suggestion id (s1...), effect name or terms to add; repeatable",
+    )
+    p.add_argument(
+        "--confirm",
+        metavar="CONF",
+        help="a confirmation table (.csv, .nc): held out of the fit, the model judged on it",
+    )
+    p.add_argument(
+        "--improve",
+        action="store_true",
+        help="then add the best significant suggestion while the validation error falls"
+        " (confirmation rms with confirmation points, else PRESS rms); history records each",
+    )
+    p.add_argument(
+        "--improve-steps",
+        type=int,
+        default=4,
+        metavar="N",
+        help="with --improve: at most N additions (default 4)",
     )
     p.add_argument("-o", "--output", metavar="MODEL.json", help="write the model as JSON")
     add_replicate_options(p)
@@ -258,6 +279,21 @@ def run_fit(args: argparse.Namespace) -> int:
         additions = expand_additions(data, model, args.add)
         if additions:
             model = refit_with(data, model, additions, **options)
+    if args.confirm:
+        from ..data import split_confirmation
+        from ..model.confirmation import attach_confirmation
+
+        _, held_out = split_confirmation(data, args.confirm)
+        source = "table" if model.confirmation is None else "campaign+table"
+        attach_confirmation(model, held_out, source=source)
+    improvement = None
+    if args.improve:
+        from ..diagnose import improve
+
+        if args.improve_steps < 0:
+            raise BadInput(f"--improve-steps {args.improve_steps}: must be >= 0")
+        improvement = improve(data, model, confirm=args.confirm, max_steps=args.improve_steps)
+        model = improvement.model
     n_out = int(model.info.get("n_excluded") or 0)
     if n_out:
         sys.stderr.write(f"tunnelsid fit: excluded {n_out} rows with NaN or inf\n")
@@ -265,6 +301,8 @@ def run_fit(args: argparse.Namespace) -> int:
         model.save(args.output)
     payload = model.to_json()
     text = model.summary()
+    if improvement is not None:
+        text = improvement.summary() + "\n\n" + text
     if args.output:
         text += f"\nmodel written to {args.output}"
     emit(args, payload, text)
