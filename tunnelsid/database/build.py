@@ -16,6 +16,17 @@ For each response R the database holds, on the grid's dimensions:
   ``to_xarray(alpha)`` tables ``R_a`` (1/deg), ``R_b`` (1/s), ``R_q``, ``R_static`` and
   their ``_std``, broadcast over the other dimensions; partitioned models evaluate region
   by region (their support is the union of the regions' boxes);
+- covariates a model uses (time, temperatures, the sweep direction: any input whose
+  ``tunnelsid.data.variable_role`` is not a factor) that are neither breakpoints nor fixed
+  are evaluated at a stated reference value, in the attrs ``reference_<name>`` and
+  ``reference_<name>_source``: the mean of the tunnel points given as ``support``, else the
+  mean over the model's fitted points (``info["means"]``), else its range midpoint;
+  ``sweep`` at 0 (no approach direction: the mean of the up and down branches). A factor
+  that is neither a breakpoint nor fixed is still an error;
+- confirmation statistics of each value's model (attrs ``confirmation_n``,
+  ``confirmation_rms``, ``confirmation_coverage_95``, ``confirmation_p_value``,
+  ``confirmation_fails_between_points`` and a ``confirmation`` sentence; the bounds carry
+  ``confirmation_coverage_95`` too): how often the printed bounds held held-out points;
 - ``extrapolated`` (int8, 1 = outside the data's support): outside the box of every model's
   fitted ``ranges`` or, when the tunnel points are given as ``support``, outside their
   convex hull in the model inputs (the attr ``extrapolation`` says which test was used).
@@ -439,6 +450,8 @@ class DatabasePlan:
             }
             if var.kind == "derivative":
                 out[var.name]["rate"] = str(var.rate)
+            conf = confirmation_attrs(var.models) if var.kind == "value" else {}
+            out[var.name].update(conf)
             if pct is not None:
                 for side in ("lower", "upper"):
                     out[f"{var.name}_{side}"] = {
@@ -447,6 +460,10 @@ class DatabasePlan:
                         "interval": interval,
                         "level": float(self.level),
                     }
+                    if "confirmation_coverage_95" in conf:
+                        out[f"{var.name}_{side}"]["confirmation_coverage_95"] = conf[
+                            "confirmation_coverage_95"
+                        ]
         for table in self.tables:
             out[table.name] = tsdata.cf_attrs(table.name, table.attrs)
         out["extrapolated"] = {
@@ -465,6 +482,30 @@ class DatabasePlan:
             attrs = {"units": tsdata.normalise_units(d.units), "long_name": long_name}
             out[d.name] = (d.name, d.values, attrs)
         return out
+
+
+def confirmation_attrs(models: Sequence[Any]) -> dict[str, Any]:
+    """netCDF attrs stating the confirmation statistics of the first of ``models`` that has
+    them (the model a value's bounds come from); {} when none was confirmed."""
+    c = next((m.confirmation for m in models if getattr(m, "confirmation", None)), None)
+    if not c or not c.get("n"):
+        return {}
+    out: dict[str, Any] = {"confirmation_n": int(c["n"])}
+    for key in ("rms", "expected_rms", "coverage_95", "p_value", "p_coverage"):
+        if c.get(key) is not None:
+            out[f"confirmation_{key}"] = float(c[key])
+    fails = bool(c.get("fails_between_points"))
+    out["confirmation_fails_between_points"] = np.int8(fails)
+    verdict = (
+        "the model fails between the tested points: these bounds do not hold there"
+        if fails
+        else "consistent with the bounds"
+    )
+    out["confirmation"] = (
+        f"{c['n']} held-out confirmation points: rms error {c['rms']:.3g},"
+        f" {100 * c['coverage_95']:.0f} % inside the 95 % prediction intervals; {verdict}"
+    )
+    return out
 
 
 def plan_database(
@@ -488,12 +529,20 @@ def plan_database(
         raise BadInput("database: give at least one model")
     if level is not None and not (0.0 < float(level) < 1.0):
         raise BadInput(f"database: level {level!r} must be between 0 and 1")
-    inputs = grid.inputs()
+    if support is not None:  # confirmation points were fitted by no model: not its support
+        support, _ = tsdata.split_confirmation(tsdata.to_frame(support))
     variables: dict[str, _Variable] = {}
     loaded, indicial = [], []
     for source in models:
         m = load_model(source)
         (indicial if _is_indicial(m) else loaded).append(m)
+    given = grid
+    references = covariate_references(loaded, grid, support)
+    if references:
+        from dataclasses import replace
+
+        grid = replace(grid, fixed={**grid.fixed, **{k: v for k, (v, _) in references.items()}})
+    inputs = grid.inputs()
     for model in loaded:
         response = str(getattr(model, "response", ""))
         if not response:
@@ -514,10 +563,41 @@ def plan_database(
             value.parts.append(_OpaquePart(model, level or 0.95, tuple(rates)))
     tables: list[_Table] = []
     for model in indicial:
-        tables += _indicial_tables(model, grid, variables, level)
-    support_obj = _make_support(loaded + indicial, inputs, support)
-    attrs = _provenance(loaded + indicial, grid, provenance, level)
+        tables += _indicial_tables(model, given, variables, level)
+    support_obj = _make_support(loaded + indicial, inputs - set(references), support)
+    attrs = _provenance(loaded + indicial, given, provenance, level)
+    for k, (v, why) in references.items():
+        attrs[f"reference_{k}"] = float(v)
+        attrs[f"reference_{k}_source"] = why
     return DatabasePlan(grid, list(variables.values()), support_obj, level, attrs, tables)
+
+
+def covariate_references(
+    models: Sequence[Any], grid: Grid, support: Any = None
+) -> dict[str, tuple[float, str]]:
+    """Reference values of the covariates the models use that the grid neither tabulates nor
+    fixes: ``{name: (value, where it comes from)}`` (see the module doc). Rates and factors
+    are left to the caller (a rate becomes a damping derivative; a factor must be given)."""
+    inputs = grid.inputs()
+    frame = None if support is None else tsdata.to_frame(support)
+    out: dict[str, tuple[float, str]] = {}
+    for m in models:
+        for v in _model_variables(m):
+            if v in inputs or v in RATES or v in out:
+                continue
+            if tsdata.variable_role(frame, v) == "factor":
+                continue
+            if v == "sweep":
+                out[v] = (0.0, "no approach direction (the mean of the up and down branches)")
+            elif frame is not None and v in frame.columns and frame[v].notna().any():
+                n = int(frame[v].notna().sum())
+                out[v] = (float(frame[v].mean()), f"mean of the {n} tunnel points")
+            elif v in ((getattr(m, "info", None) or {}).get("means") or {}):
+                out[v] = (float(m.info["means"][v]), "mean over the model's fitted points")
+            elif v in (getattr(m, "ranges", None) or {}):
+                lo, hi = m.ranges[v]
+                out[v] = (0.5 * (float(lo) + float(hi)), "midpoint of the model's fitted range")
+    return out
 
 
 def _is_indicial(model: Any) -> bool:

@@ -698,10 +698,12 @@ def assemble(
         bound = "given"
     pse = predicted_squared_error(rss, n, p, float(sigma_max2) if np.isfinite(sigma_max2) else 0.0)
     ranges = {v: [float(frame[v].min()), float(frame[v].max())] for v in variables}
+    means = {v: float(frame[v].mean()) for v in variables}
 
     order, order_by = mstats.acquisition_order(frame)
     info: dict[str, Any] = {
         "method": method,
+        "means": means,  # of each variable over the fitted points (covariate references)
         "sigma_max2": float(sigma_max2) if np.isfinite(sigma_max2) else None,
         "sigma_max2_source": bound,
         "n_excluded": int((~mask).sum()),

@@ -447,3 +447,43 @@ def history_figure(
         template=_TEMPLATE, title="Model versions: the error falls to the noise floor", height=440
     )
     return fig
+
+
+def confirmation_figure(errors: Any, response: str) -> go.Figure:
+    """Confirmation points: measured against the model with each point's 95 % prediction
+    interval as an error bar (``errors``: ``tunnelsid.model.confirmation.confirmation_errors``);
+    points outside their interval are drawn apart."""
+    fig = go.Figure()
+    inside = errors["inside"].to_numpy(dtype=bool)
+    for mask, name, colour in ((inside, "inside", "#2a7"), (~inside, "outside", "#c33")):
+        if not mask.any():
+            continue
+        rows = errors[mask]
+        yh = rows["predicted"].to_numpy(dtype=float)
+        fig.add_trace(
+            go.Scatter(
+                x=yh,
+                y=rows["observed"].to_numpy(dtype=float),
+                mode="markers",
+                name=f"{name} the 95 % interval ({int(mask.sum())})",
+                marker={"size": 7, "color": colour},
+                error_x={
+                    "type": "data",
+                    "symmetric": False,
+                    "array": rows["upper"].to_numpy(dtype=float) - yh,
+                    "arrayminus": yh - rows["lower"].to_numpy(dtype=float),
+                    "thickness": 1,
+                },
+            )
+        )
+    v = np.concatenate([errors["observed"].to_numpy(float), errors["predicted"].to_numpy(float)])
+    lo, hi = float(v.min()), float(v.max())
+    fig.add_trace(go.Scatter(x=[lo, hi], y=[lo, hi], mode="lines", name="1:1"))
+    fig.update_layout(
+        template=_TEMPLATE,
+        title=_t(f"{response}: confirmation points (never fitted) against the model"),
+        xaxis_title=_t(f"model {response} with its 95 % prediction interval"),
+        yaxis_title=_t(f"measured {response}"),
+        height=460,
+    )
+    return fig

@@ -103,10 +103,13 @@ def diagnosis_section(
             ("lack of fit p", lof.get("p")),
             ("candidate groups searched", d.n_candidates),
             ("family-wise level", d.level),
+            *_confirmation_rows(d.confirmation),
         ],
         columns=["quantity", "value"],
     )
     s.add_table(stats)
+    if d.confirmation and d.held_out is not None:
+        _add_confirmation(s, d.model, d.held_out, d.confirmation)
     s.add_html("<h3>Missing effects, best first</h3>")
     if d.suggestions:
         s.add_html(_suggestions_html(d))
@@ -208,10 +211,16 @@ def model_section(
         f" PSE {fmt(model.pse)}, R^2 {fmt(model.r2, 6)}, noise sigma {fmt(model.noise_sigma)}."
     )
     s.add_table(coef)
+    held_out = None
     if data is not None:
-        from ..data import to_frame
+        from ..data import split_confirmation, to_frame
 
-        frame = to_frame(data) if not isinstance(data, pd.DataFrame) else data
+        frame, held_out = split_confirmation(to_frame(data))
+        if held_out is not None and (model.confirmation or {}).get("source") == "table":
+            held_out = None  # the model was judged on a user's table, not on these
+    if model.confirmation:
+        _add_confirmation(s, model, held_out, model.confirmation)
+    if data is not None:
         missing = [v for v in [model.response, *model.variables] if v not in frame.columns]
         if not missing:
             s.add_figure(_slice(model, frame, fixed, slice_vars))
@@ -249,6 +258,7 @@ def history_section(
                 "validation rms": h.get("press_rms", h.get("validation_rms")),
                 "lack-of-fit p": h.get("lack_of_fit_p"),
                 "noise sigma": h.get("noise_sigma"),
+                "confirmation rms": h.get("confirmation_rms"),
             }
             for h in rows
         ]
@@ -274,3 +284,52 @@ def write_diagnosis(
     return write_report(
         path, title=title or f"tunnelsid diagnosis of {diagnosis.response}", sections=sections
     )
+
+
+def _confirmation_rows(c: Mapping[str, Any] | None) -> list[tuple[str, Any]]:
+    if not c or not c.get("n"):
+        return []
+    return [
+        ("confirmation points (never fitted)", c["n"]),
+        ("confirmation rms error", c["rms"]),
+        ("rms error the 95 % intervals claim", c["expected_rms"]),
+        ("inside their 95 % prediction intervals", f"{100 * c['coverage_95']:.0f} %"),
+        ("joint test p (errors within the intervals)", c["p_value"]),
+        ("coverage test p (binomial)", c["p_coverage"]),
+        ("fails between the tested points", bool(c["fails_between_points"])),
+    ]
+
+
+def _add_confirmation(
+    s: Section, model: Any, held_out: pd.DataFrame | None, c: Mapping[str, Any]
+) -> None:
+    """The confirmation statement, the points outside their intervals and, with the held-out
+    rows, measured vs model with every point's 95 % prediction interval."""
+    from ..model.linear import confirmation_line
+
+    s.add_html("<h3>Between the tested points: confirmation</h3>")
+    s.add_html(f'<p class="statement">{esc(c.get("statement") or confirmation_line(dict(c)))}</p>')
+    if c.get("outside"):
+        s.add_table(
+            pd.DataFrame(
+                [
+                    {
+                        "point": o.get("point"),
+                        "where": ", ".join(f"{k} {fmt(v)}" for k, v in o["where"].items()),
+                        "error": o["error"],
+                        "error / s_pred": o["z"],
+                    }
+                    for o in c["outside"]
+                ]
+            )
+        )
+    if held_out is not None:
+        from ..errors import BadInput
+        from ..model.confirmation import confirmation_errors
+
+        try:
+            errors = confirmation_errors(model, held_out)
+        except BadInput:  # the held-out rows lack a column this model needs: no figure
+            return
+        if len(errors):
+            s.add_figure(figures.confirmation_figure(errors, model.response))

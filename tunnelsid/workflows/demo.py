@@ -73,6 +73,7 @@ class DemoResult:
                     "noise_sigma": m.noise_sigma,
                     "versions": len(m.history) + 1,
                     "at_noise_floor": self.diagnoses[r].at_noise_floor,
+                    "confirmation": m.confirmation,
                 }
                 for r, m in self.models.items()
             },
@@ -154,7 +155,7 @@ def run_demo(out_dir: str | Path = "tunnelsid-demo", *, progress: bool = True) -
     from .. import data as tsdata
     from ..campaign import load_campaign, reduce_campaign, run_campaign
     from ..database import build_database, export, write_jsbsim_aircraft
-    from ..diagnose import diagnose
+    from ..diagnose import improve
     from ..model import fit
     from ..rig import load_rig_file, serve_in_background
 
@@ -199,13 +200,8 @@ def run_demo(out_dir: str | Path = "tunnelsid-demo", *, progress: bool = True) -
     for r in responses:
         _log(progress, f"modelling {r}")
         model = fit(ds, response=r, factors=factors, max_order=3)
-        d = diagnose(ds, model)
-        for _ in range(MAX_ADDITIONS):
-            pick = _next_effect(d, model)
-            if pick is None:
-                break
-            model = d.add(pick.id)
-            d = diagnose(ds, model)
+        improved = improve(ds, model, max_steps=MAX_ADDITIONS)
+        model, d = improved.model, improved.diagnosis
         model.save(out / "models" / f"{r}.json")
         models[r], diagnoses[r] = model, d
 
@@ -301,20 +297,6 @@ def _unsteady_models(dynamic: Any, out: Path, progress: bool) -> tuple[dict, dic
         validation[r] = validate(models[r], test, reference=references[r])
         models[r].save(out / "models" / f"{r}_indicial.json")
     return models, references, validation
-
-
-def _next_effect(diagnosis: Any, model: Any) -> Any:
-    """The best-ranked significant suggestion that also lowers the validation error.
-
-    Validation is the leave-one-out (PRESS) rms: an effect that fits the points but not the
-    points left out is the start of overfitting, and a database must predict, not recite.
-    """
-    current = np.sqrt(model.press / model.n_points) if model.press else np.inf
-    for s in diagnosis.suggestions:
-        val = s.validation_rms_after
-        if s.significant and val is not None and val < current:
-            return s
-    return None
 
 
 def _write_report(demo: DemoResult, ds: Any) -> Path:
