@@ -130,17 +130,31 @@ def test_improve_adds_effects_while_the_confirmation_error_falls(design):
     assert result.diagnosis.model is result.model
 
 
-def test_improve_adds_nothing_that_fits_the_points_but_not_the_points_between(stalled):
-    """On the stall, effects significant at the tested points raise the confirmation error:
-    the loop stops instead of chasing them."""
-    df, model, d = stalled
-    assert any(s.significant for s in d.suggestions)
-    result = ts.improve(df, model, max_steps=3)
-    assert result.steps == []
-    assert result.stopped == "no significant suggestion lowers the confirmation error"
-    assert all(
-        s.confirmation_rms_after >= d.confirmation["rms"] for s in d.suggestions if s.significant
+def test_the_loop_takes_the_best_significant_effect_that_lowers_the_confirmation_error(
+    stalled,
+):
+    """An effect significant at the tested points that raises the error between them is
+    passed over; so is one that lowers it without being significant."""
+    from dataclasses import replace
+
+    from tunnelsid.diagnose.loop import next_effect
+
+    _, _, d = stalled
+    now = d.confirmation["rms"]
+    base = d.suggestions[0]
+    d = replace(
+        d,
+        suggestions=[
+            replace(base, id="s1", significant=True, confirmation_rms_after=1.5 * now),
+            replace(base, id="s2", significant=False, confirmation_rms_after=0.2 * now),
+            replace(base, id="s3", significant=True, confirmation_rms_after=0.6 * now),
+            replace(base, id="s4", significant=True, confirmation_rms_after=0.3 * now),
+        ],
     )
+    pick, after = next_effect(d)
+    assert pick.id == "s3" and after == pytest.approx(0.6 * now)
+    d = replace(d, suggestions=d.suggestions[:2])
+    assert next_effect(d) == (None, now)
 
 
 def test_fit_and_diagnose_take_a_users_confirmation_table(stalled, tmp_path, capsys):

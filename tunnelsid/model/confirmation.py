@@ -60,8 +60,9 @@ def confirmation_errors(model: Any, rows: Any) -> pd.DataFrame:
     with np.errstate(divide="ignore", invalid="ignore"):
         z = np.where(s_pred > 0, e / s_pred, np.inf * np.sign(e))
     out = frame[[v for v in model.variables]].copy()
-    if "point" in frame.columns:
-        out.insert(0, "point", frame["point"].to_numpy())
+    for label in ("matrix_point", "point"):  # the dataset's point id, the test matrix's
+        if label in frame.columns and label not in out.columns:
+            out.insert(0, label, frame[label].to_numpy())
     out["observed"] = y
     out["predicted"] = predicted
     out["error"] = e
@@ -85,7 +86,8 @@ def confirmation_statistics(
     ``chi2`` (sum z_i^2), ``F``, ``df`` ([n, dof]), ``p_value`` (joint test),
     ``p_coverage`` (binomial, too few inside), ``level``, ``fails_between_points``,
     ``outside`` (up to 10 points outside their interval, largest |z| first: ``index``,
-    ``point``, ``where`` {variable: value}, ``error``, ``z``) and ``source``.
+    ``point`` and ``matrix_point`` (the dataset's and the test matrix's ids, where the data
+    has them), ``where`` {variable: value}, ``error``, ``z``) and ``source``.
     """
     errors = confirmation_errors(model, rows)
     n = len(errors)
@@ -139,6 +141,9 @@ def confirmation_statistics(
             {
                 "index": int(i),
                 "point": int(row["point"]) if "point" in errors.columns else None,
+                "matrix_point": (
+                    int(row["matrix_point"]) if "matrix_point" in errors.columns else None
+                ),
                 "where": {v: float(row[v]) for v in model.variables},
                 "error": float(row["error"]),
                 "z": float(row["z"]) if np.isfinite(row["z"]) else None,
