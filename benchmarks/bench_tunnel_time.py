@@ -49,7 +49,7 @@ from tunnelsid import data as tsdata  # noqa: E402
 from tunnelsid.campaign import Journal, run_campaign  # noqa: E402
 from tunnelsid.campaign.config import campaign_from_dict  # noqa: E402
 from tunnelsid.campaign.sequential import best_of, fit_family  # noqa: E402
-from tunnelsid.campaign.timing import predict_occupancy  # noqa: E402
+from tunnelsid.campaign.timing import measured_occupancy, predict_occupancy  # noqa: E402
 from tunnelsid.database.daveml import interpolate_gridded  # noqa: E402
 from tunnelsid.rig import load_rig_file  # noqa: E402
 from tunnelsid.rig.stall import smooth_stall  # noqa: E402
@@ -94,7 +94,13 @@ def base_campaign(rig: Path, name: str) -> dict:
     return raw
 
 
-def run_ofat(tmp: Path, rig: Path) -> tuple[pd.DataFrame, Path]:
+def _run(cfg, folder: Path) -> dict:
+    """Run the campaign into ``folder``, resuming it where a killed benchmark left it."""
+    resume = (folder / Journal.FILE).exists()
+    return run_campaign(cfg, folder, resume=resume, progress=False).to_json()
+
+
+def run_ofat(tmp: Path, rig: Path):
     matrix = ofat_matrix()
     matrix.to_csv(tmp / "ofat.csv", index=False)
     raw = base_campaign(rig, "OFAT polars")
@@ -102,15 +108,15 @@ def run_ofat(tmp: Path, rig: Path) -> tuple[pd.DataFrame, Path]:
     for key in ("confirmation", "live", "stop"):
         raw.pop(key, None)
     cfg = campaign_from_dict(raw, tmp / "ofat.toml", repr(raw))
-    run_campaign(cfg, tmp / "ofat", progress=False)
-    return tsdata.to_frame(tsdata.load(tmp / "ofat")), tmp / "ofat"
+    _run(cfg, tmp / "ofat")
+    return tsdata.to_frame(tsdata.load(tmp / "ofat")), tmp / "ofat", cfg
 
 
-def run_sequential(tmp: Path, rig: Path) -> tuple[pd.DataFrame, Path, dict]:
+def run_sequential(tmp: Path, rig: Path):
     raw = base_campaign(rig, "sequential")
     cfg = campaign_from_dict(raw, tmp / "sequential.toml", repr(raw))
-    result = run_campaign(cfg, tmp / "seq", progress=False)
-    return tsdata.to_frame(tsdata.load(tmp / "seq")), tmp / "seq", result.to_json()
+    result = _run(cfg, tmp / "seq")
+    return tsdata.to_frame(tsdata.load(tmp / "seq")), tmp / "seq", result, cfg
 
 
 def ofat_predict(frame: pd.DataFrame, response: str, at: pd.DataFrame) -> np.ndarray:
@@ -122,14 +128,10 @@ def ofat_predict(frame: pd.DataFrame, response: str, at: pd.DataFrame) -> np.nda
     return interpolate_gridded(axes, table, [at[f].to_numpy(dtype=float) for f in FACTORS])
 
 
-def tunnel_time(folder: Path, rig_real) -> dict:
-    with Journal(folder / "journal.sqlite") as j:
+def tunnel_time(folder: Path, rig_real, cfg) -> dict:
+    with Journal(folder / Journal.FILE) as j:
         steps = [s for s in j.steps() if s.state == "reduced"]
-        import tunnelsid.campaign.timing as timing
-
-        measured = timing.measured_occupancy(steps)
-    cfg_raw = tomllib.loads((folder / "campaign.toml").read_text(encoding="utf-8"))
-    cfg = campaign_from_dict(cfg_raw, folder / "campaign.toml", "")
+    measured = measured_occupancy(steps)
     pred = predict_occupancy(steps, rig_real, cfg.acquisition, zero_samples=cfg.zeros.samples)
     return {"measured_s": measured["span_s"], "predicted_real_rates_s": pred["span_s"]}
 
@@ -153,15 +155,14 @@ def main() -> int:
     true = truth(test)
 
     t0 = time.perf_counter()
-    ofat, ofat_dir = run_ofat(tmp, rig)
+    ofat, ofat_dir, ofat_cfg = run_ofat(tmp, rig)
     t_ofat = time.perf_counter() - t0
     t0 = time.perf_counter()
-    seq, seq_dir, seq_json = run_sequential(tmp, rig)
+    seq, seq_dir, seq_json, seq_cfg = run_sequential(tmp, rig)
     t_seq = time.perf_counter() - t0
 
     fit_rows, held = tsdata.split_confirmation(seq)
-    raw = base_campaign(rig, "x")
-    live = raw["live"]
+    live = {"max_order": seq_cfg.live.max_order, "splines": seq_cfg.live.splines}
     rows = []
     for r in RESPONSES:
         fam = fit_family(
@@ -188,8 +189,8 @@ def main() -> int:
         )
     table = pd.DataFrame(rows)
     table["error ratio"] = table["rms sequential"] / table["rms OFAT"]
-    occ_ofat = tunnel_time(ofat_dir, rig_real)
-    occ_seq = tunnel_time(seq_dir, rig_real)
+    occ_ofat = tunnel_time(ofat_dir, rig_real, ofat_cfg)
+    occ_seq = tunnel_time(seq_dir, rig_real, seq_cfg)
     key = "measured_s" if args.real_rates else "predicted_real_rates_s"
     n_ofat, n_seq = len(ofat), len(seq)
     print(f"bench_tunnel_time: smooth-stall truth, {args.test_points} random test points")

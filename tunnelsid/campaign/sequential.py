@@ -37,6 +37,8 @@ from ..terms import design_matrix
 
 #: Fewest confirmation points a confirmation-rms target is judged on.
 MIN_CONFIRMATION = 5
+#: Largest mean leverage p / N of a member of the model family (p terms, N points).
+MAX_MEAN_LEVERAGE = 0.2
 
 
 @dataclass
@@ -83,9 +85,16 @@ def fit_family(
 ) -> dict[str, Any]:
     """The competing models of ``response``: MOF at ``max_order`` and ``max_order`` - 1,
     each with and without the local basis ``splines`` (:func:`tunnelsid.model.fit_mof`).
-    A member the data cannot support yet (too few points) is left out."""
+    A member the data cannot support yet (too few points) is left out. Each has at most
+    ``MAX_MEAN_LEVERAGE`` x N terms (N fitted points): with lack of fit far above the
+    replicate noise (a truth no candidate family holds, e.g. tabulated data with kinks) PSE
+    would add terms until the model interpolates, and the leave-one-out error that ranks
+    the members means little once points dominate their own fit."""
     from ..model import fit_mof
 
+    fit_rows, _ = tsdata.split_confirmation(frame)
+    n = int(fit_rows.sizes["point"]) if hasattr(fit_rows, "sizes") else len(fit_rows)
+    cap = max(len(factors) + 2, int(n * MAX_MEAN_LEVERAGE))
     orders = sorted({max(1, int(max_order) - 1), int(max_order)})
     variants: list[tuple[str, dict[str, Any]]] = []
     for k in orders:
@@ -98,7 +107,7 @@ def fit_family(
     out = {}
     for name, kw in variants:
         try:
-            out[name] = fit_mof(frame, response, list(factors), **kw)
+            out[name] = fit_mof(frame, response, list(factors), max_terms=cap, **kw)
         except BadInput:
             continue
     return out

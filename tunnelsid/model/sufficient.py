@@ -620,11 +620,11 @@ class SufficientStatistics:
         if not self._groups:
             return {}
         K = np.array(list(self._groups), dtype=float)
+        keyed = [i for i, f in enumerate(self.basis.factors) if f in self.replicate_factors]
         out = {}
-        for i, f in enumerate(self.basis.factors):
-            if i < K.shape[1]:
-                s = np.unique(K[:, i]) / 1e6
-                out[f] = self.basis.centre[i] + self.basis.half_range[i] * s
+        for col, i in enumerate(keyed):  # the group keys: keyed factors first (_add_groups)
+            s = np.unique(K[:, col]) / 1e6
+            out[self.basis.factors[i]] = self.basis.centre[i] + self.basis.half_range[i] * s
         return out
 
     def pure_error(self) -> tuple[float, int]:
