@@ -1,4 +1,5 @@
-"""``tunnelsid run CAMPAIGN.toml --out DIR [--resume]`` and ``tunnelsid reduce DIR``."""
+"""``tunnelsid run CAMPAIGN.toml --out DIR [--resume]``, ``tunnelsid reduce DIR`` and
+``tunnelsid check DIR``."""
 
 from __future__ import annotations
 
@@ -50,6 +51,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     add_json_flag(r)
     r.set_defaults(func=run_reduce)
+
+    c = sub.add_parser(
+        "check",
+        help="report a campaign folder's state: journal integrity, raw files, resumability",
+        description="Check a campaign folder without changing it: the journal's integrity"
+        " (SQLite quick_check, schema version), its agreement with raw/ (every file and its"
+        " SHA-256) and points.nc, the steps by state, the process running in it. Exit 0 when"
+        " consistent, 2 when something disagrees (run --resume refuses such a folder).",
+    )
+    c.add_argument("dir", metavar="DIR", help="a campaign folder written by tunnelsid run")
+    add_json_flag(c)
+    c.set_defaults(func=run_check)
 
 
 def run_run(args: argparse.Namespace) -> int:
@@ -134,4 +147,27 @@ def run_reduce(args: argparse.Namespace) -> int:
             f" from {args.dir}/points.nc: {worst:.3g}"
         )
     emit(args, payload, text)
+    return 0
+
+
+def run_check(args: argparse.Namespace) -> int:
+    import sys
+
+    from .folder import folder_report
+
+    report = folder_report(args.dir)
+    steps = report.get("steps") or {}
+    lines = [f"{args.dir}: {report['status']}"]
+    if steps:
+        lines.append("  steps: " + ", ".join(f"{n} {state}" for state, n in steps.items() if n))
+    lines.append(f"  points.nc: {report.get('points', 0)} points")
+    if report["locked_by"]:
+        lines.append(f"  in use by pid {report['locked_by']}")
+    if report["temporary_files"]:
+        lines.append(f"  {len(report['temporary_files'])} temporary files (removed at --resume)")
+    lines += [f"  problem: {p}" for p in report["problems"]]
+    emit(args, report, "\n".join(lines))
+    if report["status"] == "inconsistent":
+        sys.stderr.write(f"tunnelsid check: error: {args.dir}: {report['problems'][0]}\n")
+        return 2
     return 0

@@ -5,10 +5,18 @@ Every step of the campaign (a wind-off zero, a tare point, a data point) is a ro
 when a stop rule ends the campaign early). A SIGKILL at any instant leaves the last committed
 state: a step found ``acquired`` has its raw samples on disk and is only reduced again; a
 step found ``commanded`` or ``settled`` is taken again; a ``reduced`` step is never touched.
+
+The journal checks itself when opened: an empty (0-byte) file, a file that is not SQLite,
+a failed ``PRAGMA quick_check`` or a schema newer than this code is a :class:`BadInput`
+naming the file. ``meta.schema_version`` records the schema (:data:`SCHEMA_VERSION`; bump
+it with every change of the tables, and add the migration to ``_MIGRATIONS``). Every raw
+file's SHA-256 is recorded with the step that wrote it (``steps.raw_sha256``), so a resume
+can verify the samples it trusts (:mod:`tunnelsid.campaign.folder`).
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import sqlite3
 import time
@@ -19,6 +27,9 @@ from typing import Any
 
 from ..errors import BadInput
 
+#: Version of the tables below, recorded as ``meta.schema_version``: 1 the first journals
+#: (no version row), 2 adds ``steps.raw_sha256``.
+SCHEMA_VERSION = 2
 STATES = ("pending", "commanded", "settled", "acquired", "reduced", "skipped")
 DONE = ("reduced", "skipped")
 
@@ -40,6 +51,7 @@ CREATE TABLE IF NOT EXISTS steps (
     acquisitions INTEGER NOT NULL DEFAULT 0,
     sweep INTEGER,
     raw TEXT,
+    raw_sha256 TEXT,
     reduced TEXT,
     t_commanded REAL,
     t_settled REAL,
@@ -89,6 +101,21 @@ _COLUMNS = (
 )
 
 
+#: schema version -> statements that bring a journal of the version before it up to it
+_MIGRATIONS: dict[int, tuple[str, ...]] = {
+    2: ("ALTER TABLE steps ADD COLUMN raw_sha256 TEXT",),
+}
+
+
+def file_sha256(path: str | Path) -> str:
+    """SHA-256 (hex) of a file's bytes, read in 1 MiB blocks."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
 def _step(row: tuple) -> Step:
     values = list(row)
     values[9] = json.loads(values[9])
@@ -103,16 +130,61 @@ class Journal:
 
     def __init__(self, path: str | Path, *, create: bool = False) -> None:
         self.path = Path(path)
-        if not create and not self.path.exists():
-            raise BadInput(f"{self.path}: no campaign journal here")
+        if not create:
+            check_journal_file(self.path)
         # isolation_level=None: we open every transaction explicitly (BEGIN IMMEDIATE)
         self.db = sqlite3.connect(self.path, isolation_level=None, timeout=30.0)
+        try:
+            self._open(create)
+        except sqlite3.DatabaseError as exc:
+            self.db.close()
+            raise BadInput(f"journal {self.path}: unreadable ({exc})") from None
+        except BaseException:
+            self.db.close()
+            raise
+
+    def _open(self, create: bool) -> None:
         self.db.execute("PRAGMA journal_mode=WAL")
         self.db.execute("PRAGMA synchronous=FULL")
+        if not create:
+            problem = integrity_problem(self.db)
+            if problem:
+                raise BadInput(f"journal {self.path}: {problem}")
         # idempotent: a journal killed between its creation and its schema gets the schema
         self.db.executescript(_SCHEMA)
+        self._migrate()
+
+    def _migrate(self) -> None:
+        """Bring an older journal's tables to :data:`SCHEMA_VERSION`; refuse a newer one."""
+        row = self.db.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()
+        columns = {r[1] for r in self.db.execute("PRAGMA table_info(steps)")}
+        version = int(json.loads(row[0])) if row else (2 if "raw_sha256" in columns else 1)
+        if version > SCHEMA_VERSION:
+            raise BadInput(
+                f"journal {self.path}: schema version {version} is newer than this tunnelsid"
+                f" understands ({SCHEMA_VERSION}); use the version that wrote it"
+            )
+        statements = [
+            (sql, ())
+            for v in range(version + 1, SCHEMA_VERSION + 1)
+            for sql in _MIGRATIONS.get(v, ())
+        ]
+        if statements or row is None:
+            statements.append(
+                (
+                    "INSERT OR REPLACE INTO meta (key, value) VALUES ('schema_version', ?)",
+                    (json.dumps(SCHEMA_VERSION),),
+                )
+            )
+            self._tx(statements)
 
     def close(self) -> None:
+        """Close the journal, checkpointing the WAL into the main file first (so the file
+        alone holds every transaction while no run is open)."""
+        try:
+            self.db.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+        except sqlite3.Error:
+            pass  # a busy or read-only folder: the WAL still holds the transactions
         self.db.close()
 
     def __enter__(self) -> Journal:
@@ -204,16 +276,22 @@ class Journal:
             [("UPDATE steps SET state='settled', t_settled=? WHERE id=?", (time.time(), step_id))]
         )
 
-    def acquired(self, step_id: int, raw: str) -> None:
+    def acquired(self, step_id: int, raw: str, sha256: str | None = None) -> None:
+        """The step's samples are on disk in ``raw`` (relative path) with this SHA-256."""
         self._tx(
             [
                 (
                     "UPDATE steps SET state='acquired', acquisitions=acquisitions+1, raw=?,"
-                    " t_acquired=? WHERE id=? AND state='settled'",
-                    (raw, time.time(), step_id),
+                    " raw_sha256=?, t_acquired=? WHERE id=? AND state='settled'",
+                    (raw, sha256, time.time(), step_id),
                 )
             ]
         )
+
+    def raw_checksums(self) -> dict[int, tuple[str | None, str | None]]:
+        """step id -> (raw file, its SHA-256) for every step with samples recorded."""
+        rows = self.db.execute("SELECT id, raw, raw_sha256 FROM steps WHERE raw IS NOT NULL")
+        return {int(i): (raw, sha) for i, raw, sha in rows}
 
     def reduced(self, step_id: int, row: Mapping[str, Any]) -> None:
         self._tx(
@@ -296,3 +374,27 @@ def read_events(db: sqlite3.Connection) -> list[dict[str, Any]]:
             }
         )
     return out
+
+
+def check_journal_file(path: Path) -> None:
+    """BadInput unless ``path`` is a non-empty SQLite file (checked before SQLite opens it,
+    which would silently turn an empty or missing file into a new, empty journal)."""
+    if not path.exists():
+        raise BadInput(f"{path}: no campaign journal here")
+    if path.is_dir():
+        raise BadInput(f"journal {path}: is a directory, not a journal file")
+    size = path.stat().st_size
+    if size == 0:
+        raise BadInput(f"journal {path}: is empty (0 bytes): the journal was lost")
+    with open(path, "rb") as fh:
+        head = fh.read(16)
+    if head != b"SQLite format 3\x00":
+        raise BadInput(f"journal {path}: not an SQLite journal (starts with {head[:8]!r})")
+
+
+def integrity_problem(db: sqlite3.Connection) -> str | None:
+    """Why an open journal cannot be trusted (None when ``PRAGMA quick_check`` is ok)."""
+    rows = [r[0] for r in db.execute("PRAGMA quick_check")]
+    if rows != ["ok"]:
+        return f"fails SQLite quick_check: {'; '.join(map(str, rows[:3]))}"
+    return None

@@ -11,8 +11,17 @@
 
 A SIGKILL at any instant leaves the journal at its last transaction: resuming reduces a step
 found acquired from its raw file, takes again the one step that was interrupted before its
-samples were recorded, and never touches a reduced step. A rig fault or safety trip runs the
-rig's safe sequence, is recorded as an event, and raises :class:`RigFault` (exit 3).
+samples were recorded, and never touches a reduced step. A resume first verifies the journal
+against ``raw/`` and ``points.nc`` (:func:`tunnelsid.campaign.folder.verify_folder`) and
+refuses a folder where they disagree, rather than take measured points again.
+
+One process per folder: the run holds ``DIR/.tunnelsid.lock`` (``flock``, released by the
+kernel however the process ends). Every way a run can stop after the rig is connected (a rig
+fault or safety trip, SIGTERM, SIGINT, SIGHUP, an OSError writing the folder, an unexpected
+exception) runs the rig's safe sequence, records a ``stop`` or ``fault`` event and leaves
+the folder resumable; rig faults, signals and a folder that cannot be written raise
+:class:`RigFault` (exit 3), bad input :class:`BadInput` (exit 2), anything else propagates
+(exit 1, "internal error").
 """
 
 from __future__ import annotations
@@ -20,7 +29,10 @@ from __future__ import annotations
 import json
 import math
 import os
+import signal
+import sqlite3
 import sys
+import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -36,7 +48,8 @@ from .. import data as tsdata
 from ..errors import BadInput, RigFault
 from ..reduce import BRIDGES
 from .config import CampaignConfig, load_campaign
-from .journal import Journal, Step
+from .folder import LOCK_FILE, FolderLock, measured_data, remove_partial_writes, verify_folder
+from .journal import Journal, Step, file_sha256
 from .live import LiveModel, candidate_points, live_terms, targets_met
 from .plan import design_matrix, plan_steps, with_confirmation
 from .reduction import (
@@ -58,6 +71,20 @@ SETTLE_RATE = 50.0  # Hz of the settle windows
 POINTS_EVERY = 2.0
 #: Rig event kinds recorded in the campaign's journal and event log.
 RIG_EVENTS = ("warn", "trip", "safe", "fault")
+#: Signals that stop a run the safe way (the safe sequence, an event, exit 3).
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)
+
+
+class _Signal(BaseException):
+    """A stop signal arrived (raised by the runner's handler in the main thread)."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+class FolderWriteError(Exception):
+    """Writing the campaign folder failed (disk full, read-only, removed)."""
 
 
 @dataclass
@@ -143,10 +170,14 @@ class _Runner:
         self._step_id: int | None = None
         self.journal: Journal | None = None
         self._session_t0: float | None = None  # rig clock at this session's first sample
+        self._made_safe = False  # the safe sequence ran for the error being raised
+        self._stopping = False  # stopping: further signals wait for the safe sequence
+        self.lock = self._lock_folder(out, resume)
         try:
             self.journal = self._open_folder(resume)
         except BaseException:
             self._close_rig()
+            self._unlock(failed=True)
             raise
         meta = self.journal.meta()
         self.factors: list[str] = meta["factors"]
@@ -156,19 +187,60 @@ class _Runner:
         if self.rig is not None and self._owns_rig:
             _quiet_close(self.rig)
 
+    # -- the lock -----------------------------------------------------------------------
+    def _lock_folder(self, out: Path, resume: bool) -> FolderLock:
+        """Create the folder if needed and lock it (BadInput naming the holder's pid)."""
+        if resume and not out.is_dir():
+            what = "no such campaign folder" if not out.exists() else "not a folder"
+            raise BadInput(f"--resume: {out}: {what}")
+        if out.exists() and not out.is_dir():
+            raise BadInput(f"--out {out}: exists and is not a folder")
+        self._created = not out.exists()
+        out.mkdir(parents=True, exist_ok=True)
+        try:
+            return FolderLock(out).acquire()
+        except BaseException:
+            if self._created:
+                _remove_if_only_lock(out)
+            raise
+
+    def _unlock(self, failed: bool = False) -> None:
+        """Release the lock; a folder this run created and left empty goes too."""
+        self.lock.release()
+        if failed and self._created:
+            _remove_if_only_lock(self.out)
+
     # -- the folder ---------------------------------------------------------------------
     def _open_folder(self, resume: bool) -> Journal:
         out, cfg = self.out, self.cfg
         jpath = out / Journal.FILE
         if resume:
+            refuse = (
+                f"; refusing to resume (points already measured would be taken again):"
+                f" see tunnelsid check {out}"
+            )
             if not jpath.exists():
+                measured = measured_data(out)
+                if measured:
+                    raise BadInput(f"--resume: {jpath} is missing but {measured[0]}{refuse}")
                 if _only_creation_files(out):
                     # never started, or killed while the folder was being created
                     return self._create(out)
                 raise BadInput(f"--resume: {out} holds no campaign journal")
-            journal = Journal(jpath)
+            try:
+                journal = Journal(jpath)
+            except BadInput as exc:
+                if measured_data(out) or jpath.stat().st_size > 0:
+                    raise BadInput(f"--resume: {exc}{refuse}") from None
+                return self._create(out)  # killed between creating the file and its schema
             meta = journal.meta()
             if not meta.get("planned"):
+                measured = measured_data(out)
+                if measured:
+                    journal.close()
+                    raise BadInput(
+                        f"--resume: journal {jpath} holds no plan but {measured[0]}{refuse}"
+                    )
                 journal.close()
                 return self._create(out)
             if meta.get("campaign_sha256") != cfg.sha256:
@@ -177,10 +249,18 @@ class _Runner:
                     f"--resume: {cfg.source} differs from the campaign file this folder was"
                     f" started with ({out / 'campaign.toml'}); resume with that one"
                 )
+            problems = verify_folder(out, journal)
+            if problems:
+                journal.close()
+                more = f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""
+                raise BadInput(
+                    f"--resume: the journal {jpath} disagrees with the folder: {problems[0]}"
+                    f"{more}{refuse}"
+                )
             return journal
         if jpath.exists():
             raise BadInput(f"--out {out}: already holds a campaign (use --resume to continue it)")
-        if out.exists() and any(out.iterdir()):
+        if out.exists() and any(p.name != _LOCK_NAME for p in out.iterdir()):
             hint = (
                 " (a run killed while creating it: use --resume)"
                 if _only_creation_files(out)
@@ -203,7 +283,6 @@ class _Runner:
         steps = plan_steps(cfg, matrix, factors)
         self._check_envelope_dicts(steps)  # a bad matrix is refused before anything exists
         self.rig = self._open_rig()  # and a rig that cannot be reached leaves no folder
-        out.mkdir(parents=True, exist_ok=True)
         (out / "raw").mkdir(exist_ok=True)
         tsdata.write_text(out / "campaign.toml", cfg.text or cfg.source.read_text("utf-8"))
         tsdata.write_text(out / "rig.toml", self.rig_file.read_text(encoding="utf-8"))
@@ -254,41 +333,105 @@ class _Runner:
 
     # -- the run ------------------------------------------------------------------------
     def run(self) -> CampaignResult:
+        previous = self._install_signal_handlers()
         try:
-            _remove_partial_writes(self.out)
-            steps = self.journal.steps()
-            self._check_envelope(steps)
-            if self.rig is None:
-                self.rig = self._open_rig()
-            self._event("session", "campaign session started", detail={"resume": self.taken})
-            self.units = self.journal.meta().get("units") or self._channel_units()
-            self.journal.set_meta({"units": self.units})
-            self.ctx = ReductionContext(self.reduction)
-            replay(self.ctx, steps)
-            self.live = self._live_model(steps)
-            self.t_offset = self._time_offset(steps)
-            status = self._loop()
-            occupancy = self.occupancy()
-            self.journal.set_meta({"occupancy": occupancy})
-            ds = self.write_points()
-            self._event("session", f"campaign session ended: {status}")
-            return CampaignResult(
-                out_dir=self.out,
-                dataset=ds,
-                status=status,
-                n_data=int(ds.sizes.get("point", 0)),
-                n_planned=sum(1 for s in self.journal.steps() if s.kind == "data"),
-                taken=self.taken,
-                live=self.live_reports,
-                events=self.journal.events(),
-                design_figures=self.journal.meta().get("design_figures") or {},
-                occupancy=occupancy,
-                strategy=list(self.journal.meta().get("strategy_rounds") or []),
-            )
+            try:
+                return self._run()
+            except BaseException as exc:
+                stop = self._abort(exc)
+                if stop is exc:
+                    raise
+                raise stop from exc
         finally:
             self._closed = True
+            for signum, handler in previous.items():
+                signal.signal(signum, handler)
             self._close_rig()
             self.journal.close()
+            self._unlock()
+
+    def _install_signal_handlers(self) -> dict[int, Any]:
+        """SIGTERM, SIGINT and SIGHUP stop the run the safe way (main thread only: signal
+        handlers cannot be set elsewhere, and there the default handlers stay)."""
+        if threading.current_thread() is not threading.main_thread():
+            return {}
+
+        def handler(signum: int, frame: Any) -> None:
+            if not self._stopping:  # a second signal must not break the safe sequence
+                raise _Signal(signum)
+
+        return {s: signal.signal(s, handler) for s in STOP_SIGNALS}
+
+    def _abort(self, exc: BaseException) -> BaseException:
+        """The run is stopping on ``exc``: make the tunnel safe (unless done for this very
+        error), record the stop and return the exception to raise."""
+        self._stopping = True
+        if isinstance(exc, _Signal | KeyboardInterrupt):
+            name = exc.args[0] if isinstance(exc, _Signal) else "SIGINT"
+            why = f"stopped by {name}"
+        elif isinstance(exc, FolderWriteError | OSError | sqlite3.OperationalError):
+            why = f"writing the campaign folder failed: {type(exc).__name__}: {exc}"
+        elif isinstance(exc, BadInput | RigFault):
+            why = str(exc)
+        else:
+            why = f"internal error: {type(exc).__name__}: {exc}"
+        if not self._made_safe:
+            detail = self._safe(None, why) if self.rig is not None else {"why": why}
+            self._record_stop(f"step {self._step_id}: {why}", detail)
+        else:
+            detail = {"safe_sequence": "done"}
+        if isinstance(exc, RigFault | BadInput):
+            return exc
+        if isinstance(exc, _Signal | KeyboardInterrupt | FolderWriteError | OSError) or (
+            isinstance(exc, sqlite3.OperationalError)
+        ):
+            return RigFault(
+                f"{why} - safe sequence {detail.get('safe_sequence', 'not needed')}; the"
+                f" campaign folder {self.out} is consistent: resume with --resume"
+            )
+        return exc  # a bug: exit 1 with the original error, the tunnel made safe
+
+    def _record_stop(self, message: str, detail: dict[str, Any]) -> None:
+        """The stop event, as far as the folder can still be written (a full disk may
+        refuse the journal, the event log or both; stderr always gets the line)."""
+        try:
+            self._event("stop", message, self._step_id, detail)
+            return
+        except Exception:  # noqa: BLE001 - best effort: the journal may be unwritable
+            pass
+        sys.stderr.write(f"tunnelsid run: stop: {message}\n")
+
+    def _run(self) -> CampaignResult:
+        remove_partial_writes(self.out)
+        steps = self.journal.steps()
+        self._check_envelope(steps)
+        if self.rig is None:
+            self.rig = self._open_rig()
+        self._event("session", "campaign session started", detail={"resume": self.taken})
+        self.units = self.journal.meta().get("units") or self._channel_units()
+        self.journal.set_meta({"units": self.units})
+        self.ctx = ReductionContext(self.reduction)
+        replay(self.ctx, steps)
+        self.live = self._live_model(steps)
+        self.t_offset = self._time_offset(steps)
+        status = self._loop()
+        occupancy = self.occupancy()
+        self.journal.set_meta({"occupancy": occupancy})
+        ds = self.write_points()
+        self._event("session", f"campaign session ended: {status}")
+        return CampaignResult(
+            out_dir=self.out,
+            dataset=ds,
+            status=status,
+            n_data=int(ds.sizes.get("point", 0)),
+            n_planned=sum(1 for s in self.journal.steps() if s.kind == "data"),
+            taken=self.taken,
+            live=self.live_reports,
+            events=self.journal.events(),
+            design_figures=self.journal.meta().get("design_figures") or {},
+            occupancy=occupancy,
+            strategy=list(self.journal.meta().get("strategy_rounds") or []),
+        )
 
     def _predict(self, steps: Sequence[Any]) -> dict[str, Any]:
         """Tunnel time of ``steps`` from the rig file (:mod:`tunnelsid.campaign.timing`)."""
@@ -415,14 +558,6 @@ class _Runner:
                 self._fault(step, exc)
             except (OSError, TimeoutError) as exc:  # a driver's raw link error is a rig fault
                 self._fault(step, RigFault(f"rig link error: {type(exc).__name__}: {exc}"))
-            except BaseException as exc:  # operator interrupt or a bug: make safe, record
-                why = (
-                    "interrupted by the operator"
-                    if isinstance(exc, KeyboardInterrupt)
-                    else (f"internal error: {type(exc).__name__}: {exc}")
-                )
-                self._event("stop", f"step {step.id}: {why}", step.id, self._safe(step, why))
-                raise
             step = self.journal.step(step.id)
         row = run_step_reduction(self.ctx, step, raw)
         self.journal.reduced(step.id, row)
@@ -449,8 +584,12 @@ class _Runner:
         data = rig.acquire(samples / acq.rate, acq.rate)
         raw = step_raw(data, step, self._campaign_time_offset(data))
         name = f"raw/step_{step.id:05d}.nc"
-        _write_raw(raw, self.out / name)
-        self.journal.acquired(step.id, name)
+        try:
+            _write_raw(raw, self.out / name)
+            sha = file_sha256(self.out / name)
+        except OSError as exc:  # the folder, not the rig: not a link error
+            raise FolderWriteError(f"{self.out / name}: {exc}") from exc
+        self.journal.acquired(step.id, name, sha)
         self.taken += 1
         return raw
 
@@ -513,12 +652,19 @@ class _Runner:
 
     # -- faults -------------------------------------------------------------------------
     def _safe(self, step: Step | None, why: str) -> dict[str, Any]:
+        """Run the rig's safe sequence (once more after reconnecting when the first try
+        fails: a signal may have cut a transaction short); the outcome as event detail."""
         detail: dict[str, Any] = {"why": why}
-        try:
-            self.rig.safe().wait(timeout=self.cfg.acquisition.settle_timeout)
-            detail["safe_sequence"] = "done"
-        except Exception as exc:  # noqa: BLE001 - the trip is recorded whatever happens
-            detail["safe_sequence"] = f"failed: {type(exc).__name__}: {exc}"
+        for attempt in range(2):
+            try:
+                if attempt:
+                    _quiet_close(self.rig)
+                    self.rig.connect()
+                self.rig.safe().wait(timeout=self.cfg.acquisition.settle_timeout)
+                detail["safe_sequence"] = "done"
+                break
+            except Exception as exc:  # noqa: BLE001 - the trip is recorded whatever happens
+                detail["safe_sequence"] = f"failed: {type(exc).__name__}: {exc}"
         try:
             h = self.rig.health()
             detail["health"] = {"ok": h.ok, "state": h.state, "faults": list(h.faults)}
@@ -527,7 +673,9 @@ class _Runner:
         return detail
 
     def _fault(self, step: Step, exc: RigFault) -> None:
+        self._stopping = True
         detail = self._safe(step, str(exc))
+        self._made_safe = True
         detail["exception"] = type(exc).__name__
         self._event("fault", f"step {step.id} ({step.kind}): {exc}", step.id, detail)
         try:
@@ -879,11 +1027,17 @@ def _plain(obj: Any) -> Any:
     return json.loads(json.dumps(obj, default=_json_default))
 
 
-def _remove_partial_writes(out: Path) -> None:
-    """Temporary files of atomic writes a kill interrupted (never the real files)."""
-    for pattern in (".points.*", ".campaign.toml.*", ".rig.toml.*", ".matrix.csv.*", "raw/.step_*"):
-        for p in out.glob(pattern):
-            p.unlink(missing_ok=True)
+_LOCK_NAME = LOCK_FILE
+
+
+def _remove_if_only_lock(out: Path) -> None:
+    """Remove a folder that holds nothing but its lock file (a run that never started)."""
+    try:
+        if {p.name for p in out.iterdir()} <= {_LOCK_NAME}:
+            (out / _LOCK_NAME).unlink(missing_ok=True)
+            out.rmdir()
+    except OSError:
+        pass
 
 
 def _only_creation_files(out: Path) -> bool:

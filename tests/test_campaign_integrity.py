@@ -1,0 +1,379 @@
+"""Nothing lost, ever: the journal is checked against the folder, one process per folder,
+and every way a run can stop leaves the tunnel safe and the folder resumable.
+
+The defects these tests pin: a journal emptied to 0 bytes or rolled back by a lost ``-wal``
+file made ``run --resume`` start over and overwrite measured points; two processes could run
+one folder; SIGTERM, a full disk or a bug left the tunnel at its last attitude with the wind
+on. Stops are tested on the simulated tunnel served over Modbus TCP (loopback).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import json
+import os
+import shutil
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from conftest import fast_rig_text
+from test_campaign import SMALL, fast_rig, steps_table, truth, write_campaign
+
+import tunnelsid as ts
+from tunnelsid.campaign import reduce_campaign, run_campaign
+from tunnelsid.campaign import runner as runner_module
+from tunnelsid.campaign.folder import FolderLock, folder_report
+from tunnelsid.campaign.journal import SCHEMA_VERSION, file_sha256
+from tunnelsid.cli import main
+from tunnelsid.errors import BadInput, RigFault
+
+REPO = Path(__file__).resolve().parents[1]
+CLIENT_RIG = REPO / "rigs" / "sim-modbus.toml"  # same balance and model as rigs/sim.toml
+
+
+class Interrupt:
+    """Raises ``exc`` right after the ``n``-th wind-on set (test double around a rig)."""
+
+    def __init__(self, rig, n, exc=None, before=None):
+        self.rig, self.n, self.exc, self.before, self.count = rig, n, exc, before, 0
+
+    def set(self, setpoints):
+        status = self.rig.set(setpoints)
+        if setpoints.get("qbar", 0) > 0:
+            self.count += 1
+            if self.count == self.n:
+                if self.before:
+                    self.before()
+                if self.exc:
+                    raise self.exc
+        return status
+
+    def __getattr__(self, name):
+        return getattr(self.rig, name)
+
+
+def _digests(out: Path) -> dict[str, str]:
+    return {p.name: file_sha256(p) for p in sorted((out / "raw").iterdir())}
+
+
+def _half_run(tmp_path: Path, before=None) -> tuple[Path, Path]:
+    """A campaign stopped by a rig fault after two of its five points."""
+    campaign = write_campaign(tmp_path, SMALL, tares="alpha = [-4.0, 12.0]")
+    out = tmp_path / "out"
+    with pytest.raises(RigFault):
+        run_campaign(
+            campaign,
+            out,
+            rig=Interrupt(fast_rig(), 3, RigFault("injected"), before=before),
+            progress=False,
+        )
+    assert 0 < ts.load(out).sizes["point"] < len(SMALL)
+    return campaign, out
+
+
+def _resume_cli(campaign: Path, out: Path, capsys) -> tuple[int, str]:
+    rig = campaign.with_name("fast.toml")
+    rig.write_text(fast_rig_text(), encoding="utf-8")
+    code = main(["run", str(campaign), "--out", str(out), "--resume", "--rig", str(rig)])
+    return code, capsys.readouterr().err
+
+
+# ------------------------------------------------------------------ the journal is checked
+
+
+def test_a_journal_emptied_to_zero_bytes_is_refused_and_no_raw_file_is_touched(tmp_path, capsys):
+    campaign, out = _half_run(tmp_path)
+    before = _digests(out)
+    points = file_sha256(out / "points.nc")
+    (out / "journal.sqlite").write_bytes(b"")
+    code, err = _resume_cli(campaign, out, capsys)
+    assert code == 2
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
+    assert "journal.sqlite" in err and "0 bytes" in err
+    assert _digests(out) == before and file_sha256(out / "points.nc") == points
+
+
+def test_a_lost_wal_file_is_refused_naming_what_disagrees(tmp_path, capsys):
+    """The main file alone, copied while the run held its transactions in the WAL, is what
+    a lost -wal file leaves: a journal older than the raw files and points.nc."""
+    snapshot = tmp_path / "main-only.sqlite"
+
+    def copy_main_file():
+        shutil.copyfile(tmp_path / "out" / "journal.sqlite", snapshot)
+
+    campaign, out = _half_run(tmp_path, before=copy_main_file)
+    before = _digests(out)
+    for suffix in ("-wal", "-shm"):
+        (out / f"journal.sqlite{suffix}").unlink(missing_ok=True)
+    shutil.copyfile(snapshot, out / "journal.sqlite")
+    code, err = _resume_cli(campaign, out, capsys)
+    assert code == 2 and "Traceback" not in err
+    assert "raw" in err or "points.nc" in err  # names what the journal disagrees with
+    assert "refusing to resume" in err
+    assert _digests(out) == before
+
+
+def test_a_raw_file_that_differs_from_its_recorded_checksum_is_refused(tmp_path, capsys):
+    campaign, out = _half_run(tmp_path)
+    raws = sorted((out / "raw").iterdir())
+    shutil.copyfile(raws[0], raws[1])  # another step's samples in place of these
+    code, err = _resume_cli(campaign, out, capsys)
+    assert code == 2 and f"raw/{raws[1].name}" in err and "differs" in err
+    report = folder_report(out)
+    assert report["status"] == "inconsistent" and len(report["problems"]) == 1
+
+
+def test_a_missing_raw_file_of_an_acquired_step_is_refused(tmp_path, capsys):
+    campaign, out = _half_run(tmp_path)
+    victim = sorted((out / "raw").iterdir())[2]
+    victim.unlink()
+    code, err = _resume_cli(campaign, out, capsys)
+    assert code == 2 and victim.name in err and "missing" in err
+
+
+def test_a_journal_that_is_not_sqlite_is_refused(tmp_path, capsys):
+    campaign, out = _half_run(tmp_path)
+    (out / "journal.sqlite").write_bytes(b"\x00garbage" * 100)
+    for suffix in ("-wal", "-shm"):
+        (out / f"journal.sqlite{suffix}").unlink(missing_ok=True)
+    code, err = _resume_cli(campaign, out, capsys)
+    assert code == 2 and "not an SQLite journal" in err
+    assert main(["reduce", str(out)]) == 2  # the re-reduction refuses it the same way
+
+
+def test_a_consistent_folder_resumes_and_the_journal_records_every_checksum(tmp_path):
+    campaign, out = _half_run(tmp_path)
+    result = run_campaign(campaign, out, resume=True, rig=fast_rig(), progress=False)
+    assert result.status == "complete"
+    with contextlib.closing(sqlite3.connect(out / "journal.sqlite")) as db:
+        rows = db.execute("SELECT raw, raw_sha256 FROM steps").fetchall()
+        version = json.loads(
+            db.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()[0]
+        )
+    assert version == SCHEMA_VERSION
+    assert all(sha == file_sha256(out / raw) for raw, sha in rows)
+    assert not (out / "journal.sqlite-wal").exists() or (
+        (out / "journal.sqlite-wal").stat().st_size == 0
+    )  # checkpointed at close: the main file alone holds the journal
+
+
+def test_resume_of_a_missing_folder_is_bad_input(tmp_path, capsys):
+    campaign = write_campaign(tmp_path, SMALL)
+    code = main(["run", str(campaign), "--out", str(tmp_path / "nowhere"), "--resume"])
+    err = capsys.readouterr().err
+    assert code == 2 and "no such campaign folder" in err and "nowhere" in err
+    assert not (tmp_path / "nowhere").exists()
+
+
+# ------------------------------------------------------------------ tunnelsid check
+
+
+def test_check_reports_a_complete_folder_as_json(tmp_path, capsys):
+    campaign = write_campaign(tmp_path, SMALL, tares="alpha = [-4.0, 12.0]")
+    run_campaign(campaign, tmp_path / "out", rig=fast_rig(), progress=False)
+    assert main(["check", str(tmp_path / "out"), "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["status"] == "complete" and report["problems"] == []
+    assert report["points"] == len(SMALL) and report["reduced"]["data"] == len(SMALL)
+    assert report["journal"]["schema_version"] == SCHEMA_VERSION
+    assert report["locked_by"] is None
+
+
+def test_check_reports_a_resumable_and_an_inconsistent_folder(tmp_path, capsys):
+    campaign, out = _half_run(tmp_path)
+    (out / "raw" / ".step_00009.nc.tmp").write_bytes(b"partial")  # a kill mid-write
+    assert main(["check", str(out), "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["status"] == "resumable" and report["temporary_files"]
+    (out / "journal.sqlite").write_bytes(b"")
+    assert main(["check", str(out)]) == 2
+    captured = capsys.readouterr()
+    assert "inconsistent" in captured.out and "0 bytes" in captured.err
+    assert main(["check", str(tmp_path / "missing")]) == 2
+
+
+def test_a_resume_removes_temporary_files_a_kill_left(tmp_path):
+    campaign, out = _half_run(tmp_path)
+    leftover = out / "raw" / ".step_00009.nc.tmp"
+    leftover.write_bytes(b"partial")
+    run_campaign(campaign, out, resume=True, rig=fast_rig(), progress=False)
+    assert not leftover.exists()
+
+
+# ------------------------------------------------------------------ one process per folder
+
+
+def test_a_second_process_on_a_locked_folder_gets_exit_2_naming_the_holder(tmp_path):
+    campaign, out = _half_run(tmp_path)
+    with FolderLock(out):
+        proc = subprocess.run(
+            [sys.executable, "-m", "tunnelsid.cli", "run", str(campaign), "--out", str(out)]
+            + ["--resume"],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+        assert proc.returncode == 2, proc.stderr
+        assert f"pid {os.getpid()}" in proc.stderr and len(proc.stderr.splitlines()) == 1
+        assert folder_report(out)["status"] == "running"
+        with pytest.raises(BadInput, match=f"pid {os.getpid()}"):  # in-process too
+            run_campaign(campaign, out, resume=True, rig=fast_rig(), progress=False)
+    steps = steps_table(out)
+    assert (steps.acquisitions <= 1).all()  # the refused runs took nothing
+
+
+def test_the_kernel_releases_the_lock_of_a_killed_process(tmp_path):
+    out = tmp_path / "out"
+    out.mkdir()
+    code = (
+        "import sys, time; from tunnelsid.campaign.folder import FolderLock;"
+        f" FolderLock({str(out)!r}).acquire(); print('locked', flush=True); time.sleep(60)"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "locked"
+        with pytest.raises(BadInput, match=f"pid {proc.pid}"):
+            FolderLock(out).acquire()
+    finally:
+        proc.kill()
+        proc.wait(timeout=30)
+    FolderLock(out).acquire().release()  # free again once the holder is gone
+
+
+# ------------------------------------------------------------------ every stop is safe
+
+
+@contextlib.contextmanager
+def served_tunnel(tmp_path: Path):
+    from tunnelsid.rig import serve_in_background
+
+    served = tmp_path / "served.toml"
+    served.write_text(fast_rig_text(), encoding="utf-8")
+    handle = serve_in_background(served, port=0, truth=truth, speed=50.0)
+    try:
+        yield handle
+    finally:
+        handle.stop()
+
+
+def _modbus_campaign(tmp_path: Path) -> Path:
+    return write_campaign(
+        tmp_path,
+        SMALL,
+        campaign=f'name = "stops"\nrig = "{CLIENT_RIG}"',
+        tares="alpha = [-4.0, 12.0]",
+    )
+
+
+def _link(handle):
+    from tunnelsid.rig import open_rig
+
+    return open_rig(CLIENT_RIG, port=handle.port, timeout=1.0, retries=2, backoff=0.01)
+
+
+def _assert_safe(handle, out: Path, words: str) -> None:
+    """The served tunnel commanded to the safe attitude with the wind off, the stop
+    recorded in the journal and the event log."""
+    commands = handle.tunnel.commands
+    assert commands["qbar"] == 0.0 and commands["alpha"] == 0.0 and commands["beta"] == 0.0
+    events = [json.loads(line) for line in (out / "events.log").read_text().splitlines()]
+    stops = [e for e in events if e["kind"] == "stop"]
+    assert len(stops) == 1 and words in stops[0]["message"], stops
+    assert stops[0]["detail"]["safe_sequence"] == "done"
+
+
+def _finish(campaign: Path, out: Path, handle) -> None:
+    result = run_campaign(campaign, out, resume=True, rig=_link(handle), progress=False)
+    assert result.status == "complete"
+    assert sorted(ts.load(out).run_order.values.tolist()) == SMALL.run_order.tolist()
+    assert (steps_table(out).acquisitions == 1).all()  # nothing taken twice
+
+
+@pytest.mark.network
+@pytest.mark.slow
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT, signal.SIGHUP])
+def test_a_stop_signal_makes_the_served_tunnel_safe_exits_3_and_resumes(tmp_path, signum):
+    campaign = _modbus_campaign(tmp_path)
+    out = tmp_path / "out"
+    with served_tunnel(tmp_path) as handle:
+        cmd = [sys.executable, "-m", "tunnelsid.cli", "run", str(campaign), "--out", str(out)]
+        cmd += ["--port", str(handle.port), "--json"]
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        t0 = time.monotonic()
+        while proc.poll() is None and time.monotonic() - t0 < 60:
+            if handle.tunnel.commands["qbar"] > 0 and _reduced(out) >= 3:
+                break
+            time.sleep(0.005)
+        assert handle.tunnel.commands["qbar"] > 0  # mid-run: wind on
+        proc.send_signal(signum)
+        _, err = proc.communicate(timeout=60)
+        assert proc.returncode == 3, err
+        assert signal.Signals(signum).name in err and "Traceback" not in err
+        _assert_safe(handle, out, f"stopped by {signal.Signals(signum).name}")
+        _finish(campaign, out, handle)
+
+
+def _reduced(out: Path) -> int:
+    """Steps the journal has reduced so far (0 before it exists)."""
+    try:
+        uri = f"file:{out / 'journal.sqlite'}?mode=ro"
+        with contextlib.closing(sqlite3.connect(uri, uri=True)) as db:
+            return db.execute("SELECT COUNT(*) FROM steps WHERE state='reduced'").fetchone()[0]
+    except sqlite3.Error:
+        return 0
+
+
+@pytest.mark.network
+def test_a_full_disk_mid_run_makes_the_served_tunnel_safe_and_exits_3(
+    tmp_path, monkeypatch, capsys
+):
+    campaign = _modbus_campaign(tmp_path)
+    out = tmp_path / "out"
+    real, calls = runner_module._write_raw, []
+
+    def write_raw(ds, path):
+        calls.append(path)
+        if len(calls) == 4:
+            raise OSError(errno.ENOSPC, "No space left on device", str(path))
+        real(ds, path)
+
+    with served_tunnel(tmp_path) as handle:
+        monkeypatch.setattr(runner_module, "_write_raw", write_raw)
+        code = main(["run", str(campaign), "--out", str(out), "--port", str(handle.port)])
+        err = capsys.readouterr().err
+        assert code == 3, err
+        assert "writing the campaign folder failed" in err and "No space left" in err
+        _assert_safe(handle, out, "No space left on device")
+        monkeypatch.setattr(runner_module, "_write_raw", real)
+        _finish(campaign, out, handle)
+
+
+@pytest.mark.network
+def test_an_unexpected_exception_makes_the_served_tunnel_safe_and_exits_1(
+    tmp_path, monkeypatch, capsys
+):
+    campaign = _modbus_campaign(tmp_path)
+    out = tmp_path / "out"
+    real, calls = runner_module.run_step_reduction, []
+
+    def reduction(ctx, step, raw):
+        calls.append(step.id)
+        if len(calls) == 5:
+            raise ZeroDivisionError("a bug in the reduction")
+        return real(ctx, step, raw)
+
+    with served_tunnel(tmp_path) as handle:
+        monkeypatch.setattr(runner_module, "run_step_reduction", reduction)
+        code = main(["run", str(campaign), "--out", str(out), "--port", str(handle.port)])
+        err = capsys.readouterr().err
+        assert code == 1 and "internal error: ZeroDivisionError" in err
+        _assert_safe(handle, out, "internal error: ZeroDivisionError")
+        monkeypatch.setattr(runner_module, "run_step_reduction", real)
+        _finish(campaign, out, handle)
+    assert reduce_campaign(out).sizes["point"] == len(SMALL)

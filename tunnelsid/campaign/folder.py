@@ -1,0 +1,250 @@
+"""The campaign folder's guards: one process at a time, and the journal checked against disk.
+
+- :class:`FolderLock`: an OS-level lock (``fcntl.flock`` on ``DIR/.tunnelsid.lock``) held for
+  the whole run. The kernel releases it when the process ends, however it ends (a SIGKILL
+  too); a second process gets :class:`BadInput` (exit 2) naming the holder's pid.
+- :func:`verify_folder`: the journal is the truth, and it is checked before a resume trusts
+  it. Every step the journal says was acquired has its raw file, with the SHA-256 recorded
+  when it was written; every raw file on disk belongs to a step the journal recorded (only
+  the one step in flight at a kill may have samples the journal has not recorded yet); the
+  point table holds no point the journal does not. Any disagreement (a journal emptied or
+  rolled back by a lost ``-wal`` file, raw files replaced or deleted) is reported, and
+  ``run --resume`` refuses instead of taking measured points again.
+- :func:`folder_report`: the state of a folder for ``tunnelsid check DIR``.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import os
+import re
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+from ..errors import BadInput
+from .journal import STATES, Journal, file_sha256
+
+LOCK_FILE = ".tunnelsid.lock"
+_RAW_RE = re.compile(r"^step_(\d+)\.nc$")
+
+
+class FolderLock:
+    """Exclusive lock of one campaign folder for the life of a run (``with FolderLock(d):``)."""
+
+    def __init__(self, folder: str | os.PathLike) -> None:
+        self.folder = Path(folder)
+        self.path = self.folder / LOCK_FILE
+        self.fd: int | None = None
+
+    def acquire(self) -> FolderLock:
+        """Take the lock or raise BadInput naming the process that holds it."""
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            pid = _read_pid(fd)
+            os.close(fd)
+            raise BadInput(
+                f"--out {self.folder}: in use by another tunnelsid run (pid {pid});"
+                " one process per campaign folder"
+            ) from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode("ascii"), 0)
+        os.fsync(fd)
+        self.fd = fd
+        return self
+
+    def release(self) -> None:
+        """Release the lock (the file stays: removing it would let two processes hold
+        locks on different files of the same name)."""
+        if self.fd is not None:
+            os.close(self.fd)
+            self.fd = None
+
+    def __enter__(self) -> FolderLock:
+        return self.acquire()
+
+    def __exit__(self, *exc: Any) -> None:
+        self.release()
+
+
+def _read_pid(fd: int) -> str:
+    try:
+        text = os.pread(fd, 32, 0).decode("ascii", "replace").strip()
+    except OSError:
+        text = ""
+    return text if text.isdigit() else "unknown"
+
+
+def lock_holder(folder: str | os.PathLike) -> str | None:
+    """The pid (text) of the process running in ``folder``, None when none is."""
+    path = Path(folder) / LOCK_FILE
+    if not path.is_file():
+        return None
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return _read_pid(fd)
+        fcntl.flock(fd, fcntl.LOCK_UN)
+        return None
+    finally:
+        os.close(fd)
+
+
+def raw_files(folder: Path) -> dict[int, Path]:
+    """Step id -> raw sample file found in ``folder/raw``."""
+    raw = folder / "raw"
+    out: dict[int, Path] = {}
+    if raw.is_dir():
+        for p in raw.iterdir():
+            m = _RAW_RE.match(p.name)
+            if m:
+                out[int(m.group(1))] = p
+    return out
+
+
+def stored_points(folder: Path) -> tuple[int, list[int] | None]:
+    """Points in ``folder/points.nc`` and the journal step of each (None without a step
+    column); (0, []) when there is no point table."""
+    path = folder / "points.nc"
+    if not path.exists():
+        return 0, []
+    import xarray as xr
+
+    try:
+        with xr.open_dataset(path, engine="netcdf4") as ds:
+            n = int(ds.sizes.get("point", 0))
+            steps = [int(s) for s in ds["step"].values] if "step" in ds and n else None
+    except (OSError, ValueError, KeyError) as exc:
+        raise BadInput(f"{path}: unreadable point table ({exc})") from None
+    return n, (steps if n else [])
+
+
+def measured_data(folder: Path) -> list[str]:
+    """What in a folder without a usable journal shows that points were measured."""
+    found = []
+    raws = raw_files(folder)
+    if raws:
+        found.append(f"{len(raws)} raw sample files in {folder / 'raw'}")
+    try:
+        n, _ = stored_points(folder)
+    except BadInput:
+        n = 0
+    if n:
+        found.append(f"{n} points in {folder / 'points.nc'}")
+    return found
+
+
+def verify_folder(folder: Path, journal: Journal, *, checksums: bool = True) -> list[str]:
+    """Every way the journal and the files of ``folder`` disagree (empty: they agree)."""
+    problems: list[str] = []
+    steps = {s.id: s for s in journal.steps()}
+    recorded = journal.raw_checksums()
+    in_flight = [s.id for s in steps.values() if s.state in ("commanded", "settled")]
+    for sid, (name, sha) in sorted(recorded.items()):
+        state = steps[sid].state
+        if state not in ("acquired", "reduced"):
+            continue
+        path = folder / name
+        if not path.is_file():
+            problems.append(f"step {sid} is {state} but its raw file {name} is missing")
+        elif checksums and sha and file_sha256(path) != sha:
+            problems.append(f"raw file {name} differs from the one the journal recorded")
+    for sid, path in sorted(raw_files(folder).items()):
+        rel = f"raw/{path.name}"
+        step = steps.get(sid)
+        if step is None:
+            problems.append(f"raw file {rel} belongs to no step of the journal")
+        elif step.state in ("pending", "skipped") or (
+            step.state in ("commanded", "settled") and sid not in in_flight[:1]
+        ):
+            problems.append(
+                f"raw file {rel} exists but the journal says step {sid} is {step.state}"
+            )
+        elif step.state in ("acquired", "reduced") and recorded.get(sid, (None,))[0] != rel:
+            problems.append(f"raw file {rel} is not the file the journal recorded for step {sid}")
+    if len(in_flight) > 1:
+        problems.append(f"steps {in_flight} are all in flight (one process at a time takes one)")
+    reduced = {s.id for s in steps.values() if s.kind == "data" and s.state == "reduced"}
+    n, point_steps = stored_points(folder)
+    if point_steps is not None:
+        unknown = sorted(set(point_steps) - reduced)
+        if unknown:
+            problems.append(
+                f"points.nc holds points of steps {unknown[:5]} that the journal has not reduced"
+            )
+    elif n > len(reduced):
+        problems.append(f"points.nc holds {n} points but the journal only {len(reduced)}")
+    return problems
+
+
+def folder_report(folder: str | os.PathLike, *, checksums: bool = True) -> dict[str, Any]:
+    """The state of a campaign folder: journal integrity, steps by state, agreement of the
+    journal with ``raw/`` and ``points.nc``, the lock holder, leftover temporary files.
+
+    ``status``: "complete", "resumable" (consistent, steps left), "running" (another process
+    holds the lock), "not started" (no plan yet, nothing measured) or "inconsistent"
+    (``problems`` says why; ``run --resume`` refuses such a folder).
+    """
+    folder = Path(folder)
+    if not folder.exists():
+        raise BadInput(f"check: {folder}: no such folder")
+    if not folder.is_dir():
+        raise BadInput(f"check: {folder}: not a folder (expected a campaign folder)")
+    report: dict[str, Any] = {"dir": str(folder), "problems": []}
+    report["locked_by"] = lock_holder(folder)
+    report["temporary_files"] = [str(p.relative_to(folder)) for p in partial_writes(folder)]
+    jpath = folder / Journal.FILE
+    problems = report["problems"]
+    if not jpath.exists() and not (folder / "campaign.toml").exists():
+        raise BadInput(f"check: {folder}: not a campaign folder (no {Journal.FILE})")
+    try:
+        journal = Journal(jpath)
+    except BadInput as exc:
+        problems.append(str(exc))
+        problems.extend(f"the journal is unusable but {m}" for m in measured_data(folder))
+        report.update(status="inconsistent" if measured_data(folder) else "not started")
+        report["journal"] = {"ok": False}
+        return report
+    with journal:
+        meta = journal.meta()
+        counts = Counter(s.state for s in journal.steps())
+        kinds = Counter(s.kind for s in journal.steps() if s.state == "reduced")
+        report["journal"] = {
+            "ok": True,
+            "schema_version": meta.get("schema_version"),
+            "planned": bool(meta.get("planned")),
+            "campaign": meta.get("campaign"),
+        }
+        report["steps"] = {state: counts.get(state, 0) for state in STATES}
+        report["reduced"] = dict(kinds)
+        if not meta.get("planned"):
+            measured = measured_data(folder)
+            problems.extend(f"the journal holds no plan but {m}" for m in measured)
+            report["status"] = "inconsistent" if measured else "not started"
+        else:
+            problems.extend(verify_folder(folder, journal, checksums=checksums))
+            left = sum(n for state, n in counts.items() if state not in ("reduced", "skipped"))
+            report["status"] = "inconsistent" if problems else ("resumable" if left else "complete")
+    if report["locked_by"] and report["status"] != "inconsistent":
+        report["status"] = "running"
+    n, _ = stored_points(folder)
+    report["points"] = n
+    return report
+
+
+def partial_writes(folder: Path) -> list[Path]:
+    """Temporary files of atomic writes that a kill interrupted (never the real files)."""
+    found = []
+    for pattern in (".points.*", ".campaign.toml.*", ".rig.toml.*", ".matrix.csv.*", "raw/.step_*"):
+        found.extend(folder.glob(pattern))
+    return sorted(found)
+
+
+def remove_partial_writes(folder: Path) -> None:
+    """Remove :func:`partial_writes` (call with the folder locked)."""
+    for p in partial_writes(folder):
+        p.unlink(missing_ok=True)
