@@ -13,6 +13,7 @@ import importlib
 import json
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 from . import __version__
@@ -68,6 +69,51 @@ def _json_default(obj: Any) -> Any:
     return str(obj)
 
 
+#: (command, option dest) -> kind written there (None: from the file name's suffix), checked
+#: by :func:`tunnelsid.outputs.check_output` before the command runs: nothing that is not the
+#: kind's earlier output is replaced without ``--force``, no directory where a file goes.
+OUTPUTS: dict[tuple[str, str], str | None] = {
+    ("design", "output"): None,
+    ("fit", "output"): "json",
+    ("diagnose", "output"): "json",
+    ("diagnose", "html"): "html",
+    ("indicial", "output"): "json",
+    ("indicial", "figure"): "html",
+    ("reduce", "output"): None,
+    ("database", "out"): None,
+    ("export", "out"): None,
+}
+_SUFFIX_KINDS = {
+    ".csv": "csv",
+    ".nc": "netcdf",
+    ".zarr": "zarr",
+    ".json": "json",
+    ".html": "html",
+    ".xml": "xml",
+    ".dml": "xml",
+}
+
+
+def _check_outputs(args: argparse.Namespace) -> None:
+    """Refuse output paths that would destroy an input (before any work is done)."""
+    from .outputs import check_output
+
+    for (command, dest), kind in OUTPUTS.items():
+        value = getattr(args, dest, None) if args.command == command else None
+        if not value:
+            continue
+        if command == "export":
+            if getattr(args, "aircraft", None):
+                continue  # a folder written into, checked file by file
+            from .database.exports import OUTPUT_KINDS, format_of
+
+            kind = OUTPUT_KINDS[format_of(value, args.format)]
+        kind = kind or _SUFFIX_KINDS.get(Path(value).suffix.lower())
+        if kind:
+            flag = "--" + dest if dest in ("html", "figure", "out") else "-o"
+            check_output(value, kind, force=bool(getattr(args, "force", False)), what=flag)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog="tunnelsid",
@@ -77,6 +123,14 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     for name in COMMAND_MODULES:
         importlib.import_module(name).register(sub)
+    for command in sorted({c for c, _ in OUTPUTS}):
+        if command in sub.choices:
+            sub.choices[command].add_argument(
+                "--force",
+                action="store_true",
+                help="replace an existing output even if it is not tunnelsid's earlier output"
+                " of that kind",
+            )
     return parser
 
 
@@ -87,6 +141,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.print_help(sys.stderr)
         return 2
     try:
+        _check_outputs(args)
         return int(args.func(args) or 0)
     except TunnelsidError as exc:
         sys.stderr.write(f"tunnelsid {args.command}: error: {_one_line(exc)}\n")

@@ -745,11 +745,19 @@ NO_REPLICATES = "noise unknown: no replicated points; tests use the residual"
 def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; on success it is renamed onto ``path``.
 
-    On any error the temporary file is removed and ``path`` is untouched.
+    On any error the temporary file is removed and ``path`` is untouched; a directory at
+    ``path`` is refused (:class:`BadInput`). What writers killed earlier left is removed
+    first (:func:`tunnelsid.outputs.remove_stale_temps`); what to allow replacing is the
+    caller's choice (:func:`tunnelsid.outputs.check_output`).
     """
+    from .outputs import remove_stale_temps, temp_prefix
+
     path = Path(path)
+    if path.is_dir():
+        raise BadInput(f"output {str(path)!r}: is a directory; give the file name to write")
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=path.suffix, dir=path.parent)
+    remove_stale_temps(path)  # what a writer killed earlier left beside it
+    fd, tmp = tempfile.mkstemp(prefix=temp_prefix(path), suffix=path.suffix, dir=path.parent)
     os.close(fd)
     tmp_path = Path(tmp)
     try:

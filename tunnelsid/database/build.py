@@ -43,8 +43,6 @@ import datetime as _dt
 import json
 import math
 import os
-import shutil
-import tempfile
 import threading
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -59,6 +57,7 @@ from scipy import stats
 from .. import __version__
 from .. import data as tsdata
 from ..errors import BadInput
+from ..outputs import atomic_dir, check_output, share_permissions
 from ..terms import Term, design_matrix, term_variables
 from .grid import Grid, load_grid
 
@@ -858,6 +857,7 @@ def write_database(
     support: Any = None,
     progress: Callable[[int, int], None] | None = None,
     client: Any = None,
+    force: bool = False,
 ) -> Path:
     """Evaluate ``models`` on ``grid`` block by block straight into a netCDF or zarr store.
 
@@ -866,16 +866,20 @@ def write_database(
     is called with (cells done, cells total) after each block (or group of blocks).
     ``client``: a ``distributed.Client``; a zarr store is then filled by the cluster's
     workers in parallel (each writes whole chunks; the workers must see ``path``).
+    An existing ``path`` that is not an earlier database of that format is refused before
+    anything is computed, unless ``force`` (:func:`tunnelsid.outputs.check_output`).
     """
-    plan = plan_database(models, grid, level=level, provenance=provenance, support=support)
     path = Path(path)
     fmt = format or ("zarr" if path.suffix.lower() == ".zarr" else "netcdf")
+    if fmt in ("netcdf", "zarr"):
+        check_output(path, fmt, force=force, what="database output")
+    plan = plan_database(models, grid, level=level, provenance=provenance, support=support)
     if fmt == "netcdf":
         if client is not None:
             raise BadInput(f"database output {path}: parallel writes need a .zarr store")
         _stream_netcdf(plan, path, progress)
     elif fmt == "zarr":
-        _stream_zarr(plan, path, progress, client)
+        _stream_zarr(plan, path, progress, client, force)
     else:
         raise BadInput(f"database output {path}: format {fmt!r}, expected netcdf or zarr")
     return path
@@ -989,11 +993,13 @@ def write_zarr_blocks(plan: DatabasePlan, store: str, blocks: list[tuple[slice, 
     return cells
 
 
-def _stream_zarr(plan: DatabasePlan, path: Path, progress, client: Any = None) -> None:
+def _stream_zarr(
+    plan: DatabasePlan, path: Path, progress, client: Any = None, force: bool = False
+) -> None:
     grid = plan.grid
     blocks = grid.blocks()
     total, done = grid.n_cells, 0
-    with atomic_dir(path) as tmp:
+    with atomic_dir(path, kind="zarr", force=force) as tmp:
         # metadata (consolidated) first; the region writes below only fill chunks
         _zarr_template(plan, blocks).to_zarr(
             tmp, compute=False, mode="w", zarr_format=2, consolidated=True
@@ -1023,43 +1029,6 @@ def _n_workers(client: Any) -> int:
         return max(1, len(client.scheduler_info().get("workers", {})))
     except Exception:  # noqa: BLE001 - any client that cannot say: one task per block group
         return 1
-
-
-def share_permissions(path: Path) -> None:
-    """Give a temporary folder the umask's usual permissions (mkdtemp makes it owner-only)."""
-    os.chmod(path, (0o777 if Path(path).is_dir() else 0o666) & ~tsdata.current_umask())
-
-
-class atomic_dir:
-    """Context manager: a temporary folder beside ``path``, swapped onto it on success.
-
-    An existing ``path`` is moved aside, replaced, then deleted; on error it is untouched.
-    """
-
-    def __init__(self, path: str | os.PathLike):
-        self.path = Path(path)
-
-    def __enter__(self) -> Path:
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.tmp = Path(tempfile.mkdtemp(prefix=f".{self.path.name}.", dir=self.path.parent))
-        return self.tmp
-
-    def __exit__(self, exc_type, exc, tb) -> bool:
-        if exc_type is not None:
-            shutil.rmtree(self.tmp, ignore_errors=True)
-            return False
-        share_permissions(self.tmp)
-        old = None
-        if self.path.exists():
-            old = self.path.with_name(f".{self.path.name}.old-{os.getpid()}")
-            os.replace(self.path, old)
-        os.replace(self.tmp, self.path)
-        if old is not None:
-            if old.is_dir():
-                shutil.rmtree(old, ignore_errors=True)
-            else:
-                old.unlink(missing_ok=True)
-        return False
 
 
 __all__ = [

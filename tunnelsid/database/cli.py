@@ -86,6 +86,7 @@ def run_database(args: argparse.Namespace) -> int:
         provenance=provenance,
         support=args.support,
         progress=progress,
+        force=args.force,
     )
     bar.close()
     db = open_database(path)
@@ -129,6 +130,7 @@ def run_export(args: argparse.Namespace) -> int:
             args.aircraft,
             properties=props or None,
             angles=args.angles,
+            force=args.force,
         )
         xml = root / "aircraft" / args.aircraft / f"{args.aircraft}.xml"
         emit(
@@ -145,6 +147,7 @@ def run_export(args: argparse.Namespace) -> int:
         check_points=args.check_points,
         properties=props or None,
         angles=args.angles,
+        force=args.force,
     )
     emit(args, {"path": str(path), "format": fmt}, f"wrote {path} ({fmt})")
     return 0

@@ -19,9 +19,11 @@ import xarray as xr
 
 from .. import data as tsdata
 from ..errors import BadInput
-from .build import atomic_dir
+from ..outputs import atomic_dir, check_output
 
 FORMATS = ("netcdf", "zarr", "csv", "daveml", "jsbsim")
+#: export format -> output kind of :func:`tunnelsid.outputs.check_output`
+OUTPUT_KINDS = {"netcdf": "netcdf", "zarr": "zarr", "csv": "csv", "daveml": "xml", "jsbsim": "xml"}
 SUFFIXES = {".nc": "netcdf", ".zarr": "zarr", ".csv": "csv", ".dml": "daveml", ".xml": "jsbsim"}
 
 
@@ -62,16 +64,20 @@ def export(
     check_points: Any = None,
     properties: Mapping[str, str] | None = None,
     angles: str = "deg",
+    force: bool = False,
 ) -> Path:
     """Write the database ``db`` as ``format`` to ``path`` atomically; returns the path.
 
     ``check_points``: tunnel points (DataFrame, Dataset or path) that become DAVE-ML
     checkData static shots. ``properties``: JSBSim property for a dimension, overriding
     :data:`tunnelsid.database.jsbsim.PROPERTIES`; ``angles``: JSBSim lookups in deg or rad.
+    An existing ``path`` that is not an earlier export of that format (a campaign folder, a
+    file of another kind) is refused before anything is read, unless ``force``.
     """
-    ds = open_database(db)
     fmt = format_of(path, format)
     path = Path(path)
+    check_output(path, OUTPUT_KINDS[fmt], force=force)
+    ds = open_database(db)
     if fmt == "netcdf":
         tsdata.write_netcdf(
             ds, path, title="tunnelsid aerodynamic database", history="exported as netCDF"
@@ -81,7 +87,7 @@ def export(
         for v in out.variables.values():
             v.encoding.pop("chunks", None)
             v.encoding.pop("preferred_chunks", None)
-        with atomic_dir(path) as tmp:
+        with atomic_dir(path, kind="zarr", force=force) as tmp:
             out.to_zarr(tmp, mode="w", zarr_format=2, consolidated=True)
     elif fmt == "csv":
         write_tidy_csv(ds, path)

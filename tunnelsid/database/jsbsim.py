@@ -282,17 +282,24 @@ def write_jsbsim_aircraft(
     properties: Mapping[str, str] | None = None,
     weight_lbs: float = 1000.0,
     angles: str = "deg",
+    force: bool = False,
 ) -> Path:
     """A minimal JSBSim aircraft ``root/aircraft/<name>/<name>.xml`` flying the database.
 
     Metrics from the reference geometry converted to JSBSim units (S ft^2, b and c ft);
     AERORP at the CG so that aerodynamic moments are those about the moment reference centre;
     no engines; the aerodynamics in ``<name>_aero.xml`` included with ``file=``.
-    Returns the folder to give ``jsbsim.FGFDMExec(root)``.
+    Returns the folder to give ``jsbsim.FGFDMExec(root)``. ``name`` is a plain name (it
+    cannot lead outside ``root``); existing files that are not XML are refused unless
+    ``force``.
     """
-    ref = reference_geometry(db, reference)
+    from ..outputs import check_output, child_path
+
     root = Path(root)
-    folder = root / "aircraft" / name
+    folder = child_path(root / "aircraft", name, "--aircraft")
+    for file in (folder / f"{name}_aero.xml", folder / f"{name}.xml"):
+        check_output(file, "xml", force=force, what="--aircraft")
+    ref = reference_geometry(db, reference)
     write_jsbsim_aero(db, folder / f"{name}_aero.xml", properties=properties, angles=angles)
     S, b, c = ref["S"] * FT2_PER_M2, ref["b"] * FT_PER_M, ref["c"] * FT_PER_M
     zero = "<x> 0 </x> <y> 0 </y> <z> 0 </z>"

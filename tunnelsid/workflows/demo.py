@@ -157,15 +157,18 @@ def run_demo(out_dir: str | Path = "tunnelsid-demo", *, progress: bool = True) -
     from ..database import build_database, export, write_jsbsim_aircraft
     from ..diagnose import improve
     from ..model import fit
+    from ..outputs import MARKER
     from ..rig import load_rig_file, serve_in_background
 
     start = time.monotonic()
     out = Path(out_dir).resolve()
     if out.exists():
-        if not (out / "demo.json").exists() and any(out.iterdir()):
-            raise BadInput(f"--out {out}: folder exists and is not an earlier demo's; pick another")
+        earlier = (out / "demo.json").exists() or (out / MARKER).exists()
+        if not out.is_dir() or (not earlier and any(out.iterdir())):
+            raise BadInput(f"--out {out}: exists and is not an earlier demo's folder; pick another")
         shutil.rmtree(out)
     out.mkdir(parents=True)
+    (out / MARKER).write_text("tunnelsid demo\n", encoding="utf-8")  # a killed demo is ours too
 
     campaign_file = tsdata.bundled_file("designs", "demo.toml")
     campaign = load_campaign(campaign_file)

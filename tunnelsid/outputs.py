@@ -1,0 +1,251 @@
+"""Output paths that never destroy inputs.
+
+Every writer names the kind of thing it writes (``netcdf``, ``json``, ``csv``, ``html``,
+``xml``, ``zarr``) and :func:`check_output` refuses to replace anything that is not that
+kind's earlier output: a file must carry the format's own signature (the HDF5/netCDF magic
+bytes, a JSON object, text for CSV, an HTML or XML start), a folder tunnelsid's marker file
+(:data:`MARKER`) or the zarr signature (``.zgroup``, ``zarr.json``). ``force=True`` (the
+commands' ``--force``) overrides that; a directory where a file is to be written is refused
+always. :func:`child_path` keeps names given by options (an aircraft name) under the output
+folder.
+
+:class:`atomic_dir` replaces a folder with no instant at which neither the old nor the new one
+exists: the new folder is built beside it and swapped in with ``renameat2(RENAME_EXCHANGE)``
+(Linux); elsewhere the old one is renamed aside first and a run that was killed in between
+is repaired by the next one (the old folder renamed back). Temporary names carry the writer's
+pid (``.NAME.tmp-PID-*``, ``.NAME.old-PID``), so the next write removes the leftovers of a
+killed writer and never those of a live one.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+import re
+import shutil
+import tempfile
+from pathlib import Path
+
+from .errors import BadInput
+
+#: Marker file in every folder tunnelsid writes as a whole (zarr stores, demo folders).
+MARKER = ".tunnelsid-output"
+#: File kinds and how to say them in a message.
+KINDS = {
+    "netcdf": "netCDF file",
+    "json": "JSON file",
+    "csv": "CSV file",
+    "html": "HTML file",
+    "xml": "XML file",
+    "zarr": "zarr store",
+    "folder": "tunnelsid output folder",
+}
+_NAME_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]*$")
+_HEAD = 4096
+
+
+def _head(path: Path) -> bytes:
+    with open(path, "rb") as fh:
+        return fh.read(_HEAD)
+
+
+def has_signature(path: Path, kind: str) -> bool:
+    """True when ``path`` looks like a ``kind`` file or folder tunnelsid could have written."""
+    if kind in ("zarr", "folder"):
+        if not path.is_dir():
+            return False
+        if (path / MARKER).exists():
+            return True
+        zarr = any((path / n).exists() for n in (".zgroup", "zarr.json", ".zmetadata"))
+        return kind == "zarr" and zarr
+    if not path.is_file():
+        return False
+    try:
+        head = _head(path)
+    except OSError:
+        return False
+    if not head:
+        return True  # an empty file holds nothing to lose
+    if kind == "netcdf":
+        return head.startswith((b"\x89HDF\r\n\x1a\n", b"CDF\x01", b"CDF\x02", b"CDF\x05"))
+    if b"\x00" in head:
+        return False
+    try:
+        text = head.decode("utf-8", errors="strict").lstrip("\ufeff \t\r\n").lower()
+    except UnicodeDecodeError:
+        # a multi-byte character cut at the end of the block is still text
+        text = head[:-4].decode("utf-8", errors="replace").lstrip("\ufeff \t\r\n").lower()
+    if kind == "json":
+        return text.startswith("{")
+    if kind == "html":
+        return text.startswith(("<!doctype html", "<html"))
+    if kind == "xml":
+        return text.startswith("<")
+    return kind == "csv"
+
+
+def check_output(
+    path: str | os.PathLike, kind: str, *, force: bool = False, what: str = "-o"
+) -> Path:
+    """``path`` if a ``kind`` may be written there, else :class:`BadInput` (exit 2).
+
+    Refused: a directory where a file goes; a file where a folder goes; an existing file or
+    folder that is not the kind's earlier output (unless ``force``); a parent that is a file.
+    """
+    if kind not in KINDS:
+        raise ValueError(f"output kind {kind!r}, expected one of {', '.join(KINDS)}")
+    p = Path(path)
+    desc = KINDS[kind]
+    folder_kind = kind in ("zarr", "folder")
+    for parent in p.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise BadInput(f"{what} {str(path)!r}: {parent} is a file, not a folder")
+            break
+    if not p.exists() and not p.is_symlink():
+        return p
+    if not folder_kind and p.is_dir():
+        raise BadInput(f"{what} {str(path)!r}: is a directory; give the {desc} name to write")
+    if folder_kind and not p.is_dir():
+        if force:
+            return p
+        raise BadInput(
+            f"{what} {str(path)!r}: exists and is a file, not a {desc};"
+            " refusing to replace it (--force to override)"
+        )
+    if force or has_signature(p, kind) or (folder_kind and not any(p.iterdir())):
+        return p
+    why = f"no {MARKER} marker" if folder_kind else "not its format"
+    raise BadInput(
+        f"{what} {str(path)!r}: exists and is not a {desc} written by tunnelsid ({why});"
+        " refusing to replace it (--force to override)"
+    )
+
+
+def child_path(root: str | os.PathLike, name: str, what: str) -> Path:
+    """``root/name`` for a plain name given by an option: no separators, no ``..``, so the
+    result stays under ``root`` (BadInput quoting the name otherwise)."""
+    if not isinstance(name, str) or not _NAME_RE.match(name) or name in (".", ".."):
+        raise BadInput(f"{what} {name!r}: expected a plain name (letters, digits, _ . -), no path")
+    base = Path(root).resolve()
+    out = (base / name).resolve()
+    if out.parent != base:
+        raise BadInput(f"{what} {name!r}: would write outside {root}")
+    return Path(root) / name
+
+
+# --------------------------------------------------------------------------- temp files
+
+
+def _pid_alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+_TMP_RE = re.compile(r"\.(?:tmp|old)-(\d+)")
+
+
+def remove_stale_temps(path: str | os.PathLike) -> None:
+    """Remove the temporary files and folders that writers of ``path`` killed before they
+    finished left beside it (``.NAME.tmp-PID-*``); restore ``.NAME.old-PID`` when ``path``
+    itself is gone (a replacement killed between its two renames)."""
+    path = Path(path)
+    parent = path.parent
+    if not parent.is_dir():
+        return
+    prefix = f".{path.name}."
+    for p in parent.iterdir():
+        if not p.name.startswith(prefix):
+            continue
+        m = _TMP_RE.match(p.name[len(prefix) - 1 :])
+        if not m or _pid_alive(int(m.group(1))):
+            continue
+        if p.name.startswith(f"{prefix}old-") and not path.exists():
+            os.replace(p, path)  # the old output comes back: the replacement never happened
+        elif p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p, ignore_errors=True)
+        else:
+            p.unlink(missing_ok=True)
+
+
+def temp_prefix(path: Path) -> str:
+    """Prefix of the temporary names of this process's writes of ``path``."""
+    return f".{path.name}.tmp-{os.getpid()}-"
+
+
+# --------------------------------------------------------------------------- folders
+
+_RENAME_EXCHANGE = 2
+_AT_FDCWD = -100
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap two paths atomically (Linux renameat2 RENAME_EXCHANGE); False if unsupported."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        fn = libc.renameat2
+    except (OSError, AttributeError):
+        return False
+    fn.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_uint]
+    rc = fn(_AT_FDCWD, os.fsencode(a), _AT_FDCWD, os.fsencode(b), _RENAME_EXCHANGE)
+    if rc == 0:
+        return True
+    err = ctypes.get_errno()
+    if err in (22, 38, 95):  # EINVAL, ENOSYS, EOPNOTSUPP: the filesystem cannot exchange
+        return False
+    raise OSError(err, os.strerror(err), str(b))
+
+
+def share_permissions(path: Path) -> None:
+    """Give a temporary folder the umask's usual permissions (mkdtemp makes it owner-only)."""
+    from .data import current_umask
+
+    os.chmod(path, (0o777 if Path(path).is_dir() else 0o666) & ~current_umask())
+
+
+class atomic_dir:
+    """Context manager: a temporary folder beside ``path``, swapped onto it on success.
+
+    ``kind`` and ``force`` as for :func:`check_output` (checked before anything is written);
+    the new folder carries :data:`MARKER`. On error the temporary folder is removed and
+    ``path`` is untouched; on success there is no instant without either folder.
+    """
+
+    def __init__(self, path: str | os.PathLike, *, kind: str = "folder", force: bool = False):
+        self.path = Path(path)
+        self.kind, self.force = kind, force
+
+    def __enter__(self) -> Path:
+        remove_stale_temps(self.path)
+        check_output(self.path, self.kind, force=self.force)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.tmp = Path(tempfile.mkdtemp(prefix=temp_prefix(self.path), dir=self.path.parent))
+        return self.tmp
+
+    def __exit__(self, exc_type, exc, tb) -> bool:
+        if exc_type is not None:
+            shutil.rmtree(self.tmp, ignore_errors=True)
+            return False
+        (self.tmp / MARKER).write_text("tunnelsid\n", encoding="utf-8")
+        share_permissions(self.tmp)
+        if self.path.exists() and _exchange(self.tmp, self.path):
+            old = self.tmp  # now holds the old folder
+        else:
+            old = None
+            if self.path.exists():
+                old = self.path.with_name(f".{self.path.name}.old-{os.getpid()}")
+                os.replace(self.path, old)
+            os.replace(self.tmp, self.path)
+        if old is not None:
+            if old.is_dir() and not old.is_symlink():
+                shutil.rmtree(old, ignore_errors=True)
+            else:
+                old.unlink(missing_ok=True)
+        return False
