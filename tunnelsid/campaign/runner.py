@@ -655,10 +655,12 @@ class _Runner:
         """Run the rig's safe sequence (once more after reconnecting when the first try
         fails: a signal may have cut a transaction short); the outcome as event detail."""
         detail: dict[str, Any] = {"why": why}
+        reconnected = False
         for attempt in range(2):
             try:
                 if attempt:
                     _quiet_close(self.rig)
+                    reconnected = True
                     self.rig.connect()
                 self.rig.safe().wait(timeout=self.cfg.acquisition.settle_timeout)
                 detail["safe_sequence"] = "done"
@@ -670,6 +672,8 @@ class _Runner:
             detail["health"] = {"ok": h.ok, "state": h.state, "faults": list(h.faults)}
         except Exception as exc:  # noqa: BLE001
             detail["health"] = f"unreadable: {exc}"
+        if reconnected:  # a link opened only for the safe sequence is not left open
+            _quiet_close(self.rig)
         return detail
 
     def _fault(self, step: Step, exc: RigFault) -> None:
