@@ -53,20 +53,12 @@ def add_json_flag(parser: argparse.ArgumentParser) -> None:
 def emit(args: argparse.Namespace, payload: dict[str, Any], text: str) -> None:
     """Print ``payload`` as JSON when ``--json`` was given, else the human ``text``."""
     if getattr(args, "json", False):
-        sys.stdout.write(json.dumps(payload, allow_nan=False, default=_json_default) + "\n")
+        from .validate import json_plain
+
+        sys.stdout.write(json.dumps(json_plain(payload), allow_nan=False) + "\n")
     else:
         sys.stdout.write(text.rstrip("\n") + "\n")
     sys.stdout.flush()
-
-
-def _json_default(obj: Any) -> Any:
-    import numpy as np
-
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    return str(obj)
 
 
 #: (command, option dest) -> kind written there (None: from the file name's suffix), checked

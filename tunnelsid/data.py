@@ -303,6 +303,7 @@ def load(source: Any, *, what: str = "DATA") -> xr.Dataset:
     suffix = path.suffix.lower()
     if suffix == ".csv":
         try:
+            _check_csv_header(path, what)
             df = pd.read_csv(path)
         except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
             raise BadInput(f"{what}: {path} is not a readable CSV ({_first_line(exc)})") from None
@@ -318,6 +319,23 @@ def load(source: Any, *, what: str = "DATA") -> xr.Dataset:
                 f"{what}: {path} is not a readable netCDF file ({_first_line(exc)})"
             ) from None
     raise BadInput(f"{what}: {path} is neither .csv nor .nc")
+
+
+def _check_csv_header(path: Path, what: str) -> None:
+    """BadInput for a header that names a column twice (pandas would rename the second
+    copy ``name.1`` and the first would silently be the one used)."""
+    import csv
+
+    try:
+        with open(path, encoding="utf-8", newline="") as fh:
+            header = next(csv.reader(fh), [])
+    except csv.Error as exc:
+        raise BadInput(f"{what}: {path} is not a readable CSV ({_first_line(exc)})") from None
+    seen: set[str] = set()
+    for name in (h.strip() for h in header):
+        if name in seen:
+            raise BadInput(f"{what}: {path}: column {name!r} appears more than once in the header")
+        seen.add(name)
 
 
 def _first_line(exc: BaseException) -> str:
@@ -929,10 +947,14 @@ def read_json_object(source: Any, what: str) -> tuple[dict[str, Any], str]:
         what = f"{what} {path}"
         if not path.exists():
             raise BadInput(f"{what}: no such file")
+        if path.is_dir():
+            raise BadInput(f"{what}: is a directory, not a JSON file")
         try:
             obj = json.loads(path.read_text(encoding="utf-8"))
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise BadInput(f"{what}: not valid JSON ({_first_line(exc)})") from None
+        except OSError as exc:
+            raise BadInput(f"{what}: unreadable ({exc.strerror or exc})") from None
     elif isinstance(source, str):
         try:
             obj = json.loads(source)

@@ -223,6 +223,27 @@ def parse_terms(text: str | Sequence[str | Term]) -> list[Term]:
     return terms
 
 
+#: Limits of a candidate polynomial space, checked before it is built: total order (a
+#: power above this overflows or is numerically meaningless in any tunnel variable) and the
+#: number of candidate terms, C(k + order, order) for k factors.
+MAX_ORDER = 10
+MAX_CANDIDATES = 2000
+
+
+def _space_size(
+    factors: Sequence[str], order: int, caps: Mapping[str, int], interactions: bool
+) -> int:
+    """Number of monomials of total order <= ``order`` with each factor's power capped
+    (a product of truncated polynomials 1 + x + ... + x^cap, counted without building it)."""
+    if not interactions:
+        return 1 + sum(min(caps.get(f, order), order) for f in factors)
+    counts = [1] + [0] * order  # counts[d]: monomials of total degree d so far
+    for f in factors:
+        cap = min(max(int(caps.get(f, order)), 0), order)
+        counts = [sum(counts[d - p] for p in range(min(cap, d) + 1)) for d in range(order + 1)]
+    return sum(counts)
+
+
 def polynomial_terms(
     factors: Sequence[str],
     max_order: int,
@@ -234,9 +255,21 @@ def polynomial_terms(
 
     ``per_factor`` caps each factor's own power. Ordered by total order, then by factor order.
     Includes the constant ``1`` first. ``interactions=False`` keeps single-factor powers only.
+    ``max_order`` above :data:`MAX_ORDER`, or a space of more than :data:`MAX_CANDIDATES`
+    terms, is a BadInput raised before anything is built.
     """
+    if isinstance(max_order, bool) or not isinstance(max_order, (int, np.integer)):
+        raise BadInput(f"max_order {max_order!r}: expected an integer")
+    if not 0 <= max_order <= MAX_ORDER:
+        raise BadInput(f"max_order {max_order}: must be between 0 and {MAX_ORDER}")
     per_factor = dict(per_factor or {})
     k = len(factors)
+    size = _space_size(factors, int(max_order), per_factor, interactions)
+    if size > MAX_CANDIDATES:
+        raise BadInput(
+            f"max_order {max_order} over {k} factors: {size} candidate terms, more than the"
+            f" limit of {MAX_CANDIDATES}; lower the order or cap factors with per_factor"
+        )
     out: list[Term] = []
     for degree in range(max_order + 1):
         for combo in itertools.combinations_with_replacement(range(k), degree):

@@ -27,7 +27,8 @@ Sections
     table per channel, in its units; default 2.5 x the rig's axis tolerance, qbar 3 % + 2 Pa);
     ``balance_stability`` (mV/V): no bridge may drift by more than this over the window
     (least-squares slope x window length; 0 switches the check off); ``settle_timeout``
-    (s, rig clock): longer is a rig fault (a stuck actuator).
+    (s, rig clock): longer is a rig fault (a stuck actuator). Limits (refused when the file
+    is read): samples <= 10^6, rate <= 10^5 Hz, hold <= 600 s, settle_timeout <= 1 day.
 
 ``[zeros]``
     Wind-off zeros at the start, after every ``every`` data points (0: start and end only) and
@@ -77,7 +78,6 @@ from __future__ import annotations
 
 import hashlib
 import os
-import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -86,6 +86,7 @@ from typing import Any
 from ..errors import BadInput
 from ..validate import integer as _int
 from ..validate import number as _num
+from ..validate import read_toml
 
 _SECTIONS = {
     "campaign",
@@ -193,16 +194,18 @@ class CampaignConfig:
         return hashlib.sha256(self.text.encode("utf-8")).hexdigest()
 
 
+#: Limits of ``[acquisition]`` and ``[zeros]``, checked when the file is read (before the
+#: tunnel moves): samples per acquisition, sample rate (Hz), hold and settle time (s).
+MAX_SAMPLES = 1_000_000
+MAX_RATE = 100_000.0
+MAX_HOLD = 600.0
+MAX_SECONDS = 86_400.0
+
+
 def load_campaign(path: str | os.PathLike) -> CampaignConfig:
     """Read and validate a campaign file; paths inside resolve against its folder."""
     p = Path(path)
-    if not p.is_file():
-        raise BadInput(f"campaign file {p}: not found")
-    try:
-        text = p.read_text(encoding="utf-8")
-        raw = tomllib.loads(text)
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise BadInput(f"campaign file {p}: not valid TOML: {' '.join(str(exc).split())}") from None
+    raw, text = read_toml(p, "campaign file")
     return campaign_from_dict(raw, p, text)
 
 
@@ -240,14 +243,16 @@ def campaign_from_dict(raw: Mapping[str, Any], source: Path, text: str = "") -> 
     if not isinstance(tol, Mapping):
         raise BadInput(f"{w}.tolerance: expected a table channel -> tolerance")
     acquisition = Acquisition(
-        samples=_int(a.get("samples", 100), f"{w}.samples", minimum=2),
-        rate=_num(a.get("rate", 500.0), f"{w}.rate", positive=True),
-        hold=_num(a.get("hold", 0.3), f"{w}.hold", nonneg=True),
+        samples=_int(a.get("samples", 100), f"{w}.samples", minimum=2, maximum=MAX_SAMPLES),
+        rate=_num(a.get("rate", 500.0), f"{w}.rate", positive=True, maximum=MAX_RATE),
+        hold=_num(a.get("hold", 0.3), f"{w}.hold", nonneg=True, maximum=MAX_HOLD),
         tolerance={str(k): _num(v, f"{w}.tolerance.{k}", positive=True) for k, v in tol.items()},
         balance_stability=_num(
             a.get("balance_stability", 0.0), f"{w}.balance_stability", nonneg=True
         ),
-        settle_timeout=_num(a.get("settle_timeout", 60.0), f"{w}.settle_timeout", positive=True),
+        settle_timeout=_num(
+            a.get("settle_timeout", 60.0), f"{w}.settle_timeout", positive=True, maximum=MAX_SECONDS
+        ),
     )
 
     z = _table(raw, "zeros", where)
@@ -259,7 +264,9 @@ def campaign_from_dict(raw: Mapping[str, Any], source: Path, text: str = "") -> 
     zeros = ZeroPlan(
         every=_int(z.get("every", 0), f"{w}.every", minimum=0),
         attitude={str(k): _num(v, f"{w}.attitude.{k}") for k, v in att.items()},
-        samples=None if "samples" not in z else _int(z["samples"], f"{w}.samples", minimum=2),
+        samples=None
+        if "samples" not in z
+        else _int(z["samples"], f"{w}.samples", minimum=2, maximum=MAX_SAMPLES),
     )
 
     t = _table(raw, "tares", where)
@@ -318,6 +325,14 @@ def campaign_from_dict(raw: Mapping[str, Any], source: Path, text: str = "") -> 
     responses = lv.get("responses", list(LiveSettings.responses))
     if not isinstance(responses, list) or not all(isinstance(x, str) for x in responses):
         raise BadInput(f"{w}.responses: expected a list of coefficient names")
+    from ..data import variable_role
+
+    for i, name in enumerate(responses):
+        if variable_role(None, name) != "response":
+            raise BadInput(
+                f"{w}.responses[{i}]: {name!r} is not a response the reduction gives"
+                " (CL, CD, CY, CX, CZ, Cl, Cm, Cn, their variants such as Cl_s, or loads)"
+            )
     model = lv.get("model", "design")
     if not isinstance(model, (str, list)):
         raise BadInput(f'{w}.model: expected "design", a model name or a list of terms')
@@ -395,6 +410,12 @@ def campaign_from_dict(raw: Mapping[str, Any], source: Path, text: str = "") -> 
             f'{w}: criterion = "live" needs a target (confirmation_rms, interval_target) or a'
             " budget (max_points)"
         )
+    for name in stop.pse_target:
+        if name not in live.responses:
+            raise BadInput(
+                f"{w}.pse_target.{name}: not one of live.responses {list(live.responses)}"
+                " (its target could never be met)"
+            )
     if (stop.pse_target or stop.augment) and live.every == 0:
         raise BadInput(
             f"{where}: stop: pse_target and augment need the live model (live.every > 0)"
@@ -466,10 +487,7 @@ def _design(d: dict[str, Any], base: Path, where: str) -> dict[str, Any]:
         return {"matrix": _path(d["matrix"], base, f"{where}: design.matrix")}
     if "spec" in d:
         path = _path(d["spec"], base, f"{where}: design.spec")
-        try:
-            spec = tomllib.loads(path.read_text(encoding="utf-8"))
-        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-            raise BadInput(f"{path}: not valid TOML: {' '.join(str(exc).split())}") from None
+        spec, _ = read_toml(path, "design spec")
         return {"spec": spec, "spec_source": str(path)}
     factors = d["factors"]
     if not isinstance(factors, Mapping) or not factors:

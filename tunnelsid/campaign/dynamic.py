@@ -34,9 +34,9 @@ import xarray as xr
 
 from .. import data as tsdata
 from ..errors import BadInput, RigFault
-from ..model.linear import _jsonable
 from ..reduce import BRIDGES, fit_weight_tare, reduce_points
 from ..reduce.chain import bridge_loads
+from ..validate import json_plain
 from .reduction import reduction_config
 
 R_AIR = 287.05  # J/(kg K)
@@ -135,7 +135,7 @@ def run_dynamic(
                 if out is not None:
                     tsdata.write_text(
                         Path(out) / "realtime.json",
-                        json.dumps(_jsonable({"runs": estimates}), allow_nan=False) + "\n",
+                        json.dumps(json_plain({"runs": estimates}), allow_nan=False) + "\n",
                     )
     finally:
         try:

@@ -162,6 +162,8 @@ class _Runner:
         self.reduction = reduction_config(cfg.reduction, self.rig_config, cfg.tares.mode)
         self._rig_arg = rig
         self._overrides = {**cfg.rig_overrides, **(overrides or {})}
+        # bad overrides (a port beyond 65535, text for a number) are bad input, found now
+        self.rig_config.with_overrides(**{k: v for k, v in self._overrides.items() if k != "truth"})
         self.rig: Any = None
         self._owns_rig = False
         self._last_write = time.monotonic()
@@ -1026,9 +1028,9 @@ def _ranges(design_obj: Any, matrix: pd.DataFrame, factors: list[str]) -> dict[s
 
 def _plain(obj: Any) -> Any:
     """Plain JSON types (numpy scalars and arrays converted) for the journal's meta."""
-    from ..reduce.chain import _json_default
+    from ..validate import json_plain
 
-    return json.loads(json.dumps(obj, default=_json_default))
+    return json_plain(obj, nonfinite="keep")
 
 
 _LOCK_NAME = LOCK_FILE
@@ -1164,14 +1166,13 @@ def reduce_campaign(
     """
     if zeros not in ("previous", "interpolate"):
         raise BadInput(f"reduce: zeros {zeros!r}: expected previous or interpolate")
-    import tomllib
-
     from ..rig import load_rig_file
+    from ..validate import read_toml
 
     folder = Path(campaign_dir)
     if not (folder / Journal.FILE).exists():
         raise BadInput(f"{folder}: not a campaign folder (no {Journal.FILE})")
-    raw_cfg = tomllib.loads((folder / "campaign.toml").read_text(encoding="utf-8"))
+    raw_cfg, _ = read_toml(folder / "campaign.toml", "campaign file")
     settings = dict(raw_cfg.get("reduction", {}))
     tares_mode = raw_cfg.get("tares", {}).get("mode", "fit")
     if reduction:

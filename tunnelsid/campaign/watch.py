@@ -419,9 +419,9 @@ def _read_realtime(folder: Path) -> Any:
 
 def _plain(obj: Any) -> Any:
     """JSON-plain: numpy scalars and arrays as Python, non-finite floats as null."""
-    from ..model.linear import _jsonable
+    from ..validate import json_plain
 
-    return _jsonable(obj)
+    return json_plain(obj)
 
 
 # -- the server ------------------------------------------------------------------------------

@@ -59,6 +59,7 @@ from .. import data as tsdata
 from ..errors import BadInput
 from ..outputs import atomic_dir, check_output, share_permissions
 from ..terms import Term, design_matrix, term_variables
+from ..validate import json_plain
 from .grid import Grid, load_grid
 
 #: Non-dimensional rates tabulated as derivatives when they are not breakpoints.
@@ -78,9 +79,20 @@ def load_model(source: Any) -> Any:
     """
     if hasattr(source, "predict"):
         return source
+
+    obj, what = tsdata.read_json_object(source, "model")
+    try:
+        return _model_from_json(obj)
+    except BadInput as exc:  # name the file the bad model came from
+        text = str(exc)
+        if what != "model" and text.startswith("model: "):
+            raise BadInput(f"{what}: {text[len('model: ') :]}") from None
+        raise
+
+
+def _model_from_json(obj: dict[str, Any]) -> Any:
     from ..model import Model
 
-    obj, _ = tsdata.read_json_object(source, "model")
     kind = obj.get("kind")
     if kind == "increment":
         from .prior import IncrementModel
@@ -430,9 +442,7 @@ class DatabasePlan:
                 for m in var.models
             )
             model_json = json.dumps(
-                [m.to_json() if hasattr(m, "to_json") else repr(m) for m in var.models],
-                allow_nan=False,
-                default=_json_default,
+                json_plain([m.to_json() if hasattr(m, "to_json") else repr(m) for m in var.models])
             )
             if var.kind == "value":
                 long_name = base
@@ -803,14 +813,6 @@ def _provenance(models, grid: Grid, provenance, level) -> dict[str, Any]:
     return attrs
 
 
-def _json_default(obj: Any) -> Any:
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    return str(obj)
-
-
 # --------------------------------------------------------------------------------------
 # building in memory and streaming to disk
 # --------------------------------------------------------------------------------------
@@ -888,7 +890,7 @@ def write_database(
 def _nc_attr(value: Any) -> Any:
     if isinstance(value, (str, int, float, np.ndarray, np.generic)):
         return value
-    return json.dumps(value, default=_json_default)
+    return json.dumps(json_plain(value, nonfinite="keep"))
 
 
 #: Serialises this package's netCDF/HDF5 file access between threads of one process (dask

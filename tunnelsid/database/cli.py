@@ -72,10 +72,12 @@ def run_database(args: argparse.Namespace) -> int:
     from .grid import load_grid
 
     grid = load_grid(args.grid)
-    bar = _progress_bar(args, grid.n_cells, "cell")
+    bars: list = []  # opened at the first block, so bad input meets no half-drawn bar
 
     def progress(done: int, total: int) -> None:
-        bar.update(done - bar.n)
+        if not bars:
+            bars.append(_progress_bar(args, grid.n_cells, "cell"))
+        bars[0].update(done - bars[0].n)
 
     provenance = {"campaign": args.campaign, "models": ", ".join(args.models)}
     path = write_database(
@@ -88,7 +90,8 @@ def run_database(args: argparse.Namespace) -> int:
         progress=progress,
         force=args.force,
     )
-    bar.close()
+    for bar in bars:
+        bar.close()
     db = open_database(path)
     frac = float(db["extrapolated"].mean().values)
     variables = [str(v) for v in db.data_vars]

@@ -29,22 +29,24 @@ reference geometry the dimensional exports (JSBSim) scale by::
 
 Rate inputs (``p_hat``, ``q_hat``, ``r_hat``) that are neither breakpoints nor fixed are
 tabulated as derivatives (damping tables), see :mod:`tunnelsid.database.build`.
+Limits: at most :data:`MAX_BREAKPOINTS` (10^6) breakpoints per dimension and
+:data:`MAX_CELLS` (10^9) cells, refused before anything is allocated.
 """
 
 from __future__ import annotations
 
 import math
 import os
-import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from .. import data as tsdata
 from ..errors import BadInput
+from ..validate import number as _number
+from ..validate import parse_toml, read_toml
 
 DEFAULT_CHUNK_CELLS = 250_000
 
@@ -167,17 +169,11 @@ def load_grid(source: Grid | Mapping[str, Any] | str | os.PathLike) -> Grid:
     if isinstance(source, (str, os.PathLike)):
         text = str(source)
         if isinstance(source, str) and ("[" in text and "\n" in text):
-            raw_text, what = text, "grid text"
+            what = "grid text"
+            spec = parse_toml(text, what)
         else:
-            path = Path(source)
-            what = str(path)
-            if not path.exists():
-                raise BadInput(f"grid {path}: no such file")
-            raw_text = path.read_text(encoding="utf-8")
-        try:
-            spec = tomllib.loads(raw_text)
-        except tomllib.TOMLDecodeError as exc:
-            raise BadInput(f"{what}: not valid TOML ({exc})") from None
+            what = str(source)
+            spec, _ = read_toml(source, "grid")
     elif isinstance(source, Mapping):
         spec = dict(source)
     else:
@@ -185,13 +181,10 @@ def load_grid(source: Grid | Mapping[str, Any] | str | os.PathLike) -> Grid:
     return _parse(spec, what)
 
 
-def _number(value: Any, where: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise BadInput(f"{where}: expected a number, got {value!r}")
-    x = float(value)
-    if not math.isfinite(x):
-        raise BadInput(f"{where}: expected a finite number, got {value!r}")
-    return x
+#: Size limits, checked before any breakpoint array is built: breakpoints per dimension and
+#: cells in the whole grid (streamed to disk block by block, but each cell still costs time).
+MAX_BREAKPOINTS = 1_000_000
+MAX_CELLS = 1_000_000_000
 
 
 def _breakpoints(name: str, table: Mapping[str, Any], what: str) -> np.ndarray:
@@ -213,12 +206,19 @@ def _breakpoints(name: str, table: Mapping[str, Any], what: str) -> np.ndarray:
             num = table["num"]
             if isinstance(num, bool) or not isinstance(num, int) or num < 1:
                 raise BadInput(f"{where}.num: expected a positive integer, got {num!r}")
+            if num > MAX_BREAKPOINTS:
+                raise BadInput(f"{where}.num: {num} is more than {MAX_BREAKPOINTS} breakpoints")
             x = np.linspace(start, stop, num)
         else:
             step = _number(table["step"], f"{where}.step")
             if step <= 0:
                 raise BadInput(f"{where}.step: must be positive, got {step!r}")
             k = (stop - start) / step
+            if k > MAX_BREAKPOINTS:
+                raise BadInput(
+                    f"{where}.step: {step!r} from {start!r} to {stop!r} gives more than"
+                    f" {MAX_BREAKPOINTS} breakpoints"
+                )
             n = round(k)
             if n < 0 or abs(k - n) > 1e-9 * max(1.0, abs(k)):
                 raise BadInput(f"{where}: stop {stop!r} is not start {start!r} + k*step {step!r}")
@@ -287,4 +287,10 @@ def _parse(spec: Mapping[str, Any], what: str) -> Grid:
     chunk_cells = ev.get("chunk_cells", DEFAULT_CHUNK_CELLS)
     if isinstance(chunk_cells, bool) or not isinstance(chunk_cells, int) or chunk_cells < 1:
         raise BadInput(f"{what}: [evaluation].chunk_cells must be a positive integer")
+    cells = math.prod(d.size for d in dims)
+    if cells > MAX_CELLS:
+        raise BadInput(
+            f"{what}: {' x '.join(str(d.size) for d in dims)} = {cells} cells, more than the"
+            f" limit of {MAX_CELLS}"
+        )
     return Grid(tuple(dims), fixed, reference, int(chunk_cells), what)

@@ -15,6 +15,7 @@ import pandas as pd
 
 from .._stage import make_callable
 from ..errors import BadInput
+from ..validate import json_plain
 from .coded import CodedModel, compile_terms
 from .core import KINDS, Design, build, load_spec
 from .space import FactorSpace, space_from_spec
@@ -84,7 +85,7 @@ def assess(matrix: Any, spec_or_design: Any, power: dict | None = None) -> dict[
     and region come from the spec or Design. ``power``: ``{"effect", "sigma"[, "alpha",
     "target"]}``. Returns the same figures as ``Design.figures``.
     """
-    from .core import _jsonable, _power
+    from .core import _power
     from .merit import figures_of_merit
 
     space, model = _space_model(spec_or_design)
@@ -92,7 +93,7 @@ def assess(matrix: Any, spec_or_design: Any, power: dict | None = None) -> dict[
     outside = ~(space.in_box(U, limits=True) & space.feasible(U))
     figs = figures_of_merit(model, space, U, power=_power(power))
     figs["n_outside_region"] = int(outside.sum())
-    return _jsonable(figs)
+    return json_plain(figs)
 
 
 def augment(

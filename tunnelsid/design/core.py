@@ -18,6 +18,10 @@ plus these optional ``[design]`` keys: ``blocks``, ``randomize``, ``order`` ("ra
 table (``effect``, ``sigma``, ``alpha``, ``target``). ``runs`` counts the design points
 before replication: the matrix has ``runs * (replicates + 1)`` runs plus centre points and
 check standards.
+
+Size limits (:data:`LIMITS`, checked before anything is built): ``runs``, ``center_points``
+and a full factorial's level combinations at most 5000, ``replicates`` 100, ``levels`` 101,
+``points_per_sweep`` 1000, ``starts`` 1000, and the whole matrix at most 100000 rows.
 """
 
 from __future__ import annotations
@@ -25,7 +29,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -37,6 +40,7 @@ import pandas as pd
 from .. import data as tsdata
 from ..errors import BadInput
 from ..terms import Term, model_terms, polynomial_terms
+from ..validate import json_plain, parse_toml, read_toml
 from . import classic, spacefill
 from .coded import compile_terms
 from .merit import figures_of_merit, region
@@ -124,7 +128,7 @@ class Design:
                 "matrix": {c: self.matrix[c].tolist() for c in self.matrix.columns},
             }
         )
-        return _jsonable(out)
+        return json_plain(out)
 
     def summary(self) -> str:
         f = self.figures
@@ -175,7 +179,7 @@ class Design:
                     "kind": self.kind,
                     "seed": self.seed,
                     "model": ",".join(str(t) for t in self.terms),
-                    "figures": json.dumps(_jsonable(self.figures)),
+                    "figures": json.dumps(json_plain(self.figures)),
                     "factors": json.dumps(self.factors.to_json()),
                 }
             )
@@ -183,20 +187,6 @@ class Design:
                 ds, path, title=f"tunnelsid test matrix ({self.kind})", history="design made"
             )
         return tsdata.write_table(self.matrix, path)
-
-
-def _jsonable(obj: Any) -> Any:
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return [_jsonable(v) for v in obj.tolist()]
-    if isinstance(obj, np.generic):
-        obj = obj.item()
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    return obj
 
 
 # -- spec loading --------------------------------------------------------------------------
@@ -209,19 +199,25 @@ def load_spec(spec: Any) -> dict[str, Any]:
         path = Path(text)
         looks_like_toml = "\n" in text or "[" in text or "=" in text
         if not looks_like_toml or path.suffix.lower() == ".toml":
-            if not path.exists():
-                raise BadInput(f"SPEC: no such file {path}")
-            try:
-                return tomllib.loads(path.read_text(encoding="utf-8"))
-            except tomllib.TOMLDecodeError as exc:
-                raise BadInput(f"SPEC: {path} is not valid TOML ({exc})") from None
-            except UnicodeDecodeError:
-                raise BadInput(f"SPEC: {path} is not a text file") from None
-        try:
-            return tomllib.loads(text)
-        except tomllib.TOMLDecodeError as exc:
-            raise BadInput(f"SPEC: not valid TOML ({exc})") from None
+            return read_toml(path, "SPEC")[0]
+        return parse_toml(text, "SPEC")
     raise BadInput(f"SPEC: expected a dict, a TOML path or TOML text, got {type(spec).__name__}")
+
+
+#: Largest value of each size key of ``[design]`` (a tunnel campaign is thousands of points
+#: at most; a larger number is a typo that would exhaust memory or time).
+LIMITS = {
+    "runs": 5000,
+    "center_points": 5000,
+    "centre_points": 5000,
+    "replicates": 100,
+    "levels": 101,
+    "points_per_sweep": 1000,
+    "starts": 1000,
+    "whole_plots": 5000,
+    "blocks": 5000,
+}
+MAX_MATRIX_ROWS = 100_000
 
 
 def _int(table: Mapping, key: str, default: int, low: int = 0) -> int:
@@ -230,6 +226,9 @@ def _int(table: Mapping, key: str, default: int, low: int = 0) -> int:
         raise BadInput(f"design.{key} = {v!r}: expected an integer")
     if v < low:
         raise BadInput(f"design.{key} = {v}: must be >= {low}")
+    high = LIMITS.get(key)
+    if high is not None and v > high:
+        raise BadInput(f"design.{key} = {v}: must be <= {high} (the documented limit)")
     return v
 
 
@@ -386,6 +385,12 @@ def build(spec: Any) -> Design:
     p = model.p
     n_center = _int(table, "center_points", _int(table, "centre_points", 0))
     replicates = _int(table, "replicates", 0)
+    size = _int(table, "runs", 0) if "runs" in table else 0
+    if isinstance(size, int) and size * (replicates + 1) + n_center > MAX_MATRIX_ROWS:
+        raise BadInput(
+            f"design.replicates = {replicates}: {size} runs x {replicates + 1} copies is more"
+            f" than the limit of {MAX_MATRIX_ROWS} matrix rows"
+        )
     blocks = _int(table, "blocks", 1, low=1)
     randomize = _bool(table, "randomize", _bool(table, "randomise", kind != "ofat"))
     order = table.get("order", "random" if randomize else "standard")
@@ -403,6 +408,12 @@ def build(spec: Any) -> Design:
 
     if kind == "full-factorial":
         n_lev = _int(table, "levels", 2, low=2)
+        combos = math.prod(len(f.coded_levels) if f.is_discrete else n_lev for f in space.factors)
+        if combos > LIMITS["runs"]:
+            raise BadInput(
+                f"design.kind = 'full-factorial': {combos} level combinations, more than the"
+                f" limit of {LIMITS['runs']} runs; use fewer levels or a fractional design"
+            )
         per = [
             f.coded_levels if f.is_discrete else np.linspace(-1, 1, n_lev) for f in space.factors
         ]

@@ -551,6 +551,8 @@ def _code(form: _Linear, factors: Sequence[Factor], strict: bool) -> HalfSpace:
 
 
 # -- factors from the spec -----------------------------------------------------------------
+#: Most levels a factor may have (a longer list or count is refused before it is built).
+MAX_LEVELS = 101
 _FACTOR_KEYS = {"range", "units", "levels", "hard_to_change", "limits", "baseline", "travel_cost"}
 
 
@@ -594,6 +596,8 @@ def factor_from_spec(name: str, table: Any, where: str = "factors") -> Factor:
     elif levels_spec is not None:
         if isinstance(levels_spec, bool) or not isinstance(levels_spec, int) or levels_spec < 2:
             raise BadInput(f"{w}.levels = {levels_spec!r}: expected an integer >= 2 or a list")
+        if levels_spec > MAX_LEVELS:
+            raise BadInput(f"{w}.levels = {levels_spec}: must be <= {MAX_LEVELS}")
         levels = tuple(float(v) for v in np.linspace(low, high, levels_spec))
     htc = table.get("hard_to_change", False)
     if not isinstance(htc, bool):

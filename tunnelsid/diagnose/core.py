@@ -26,6 +26,7 @@ from ..errors import BadInput
 from ..model.history import history_rows, refit_with
 from ..model.linear import Model
 from ..terms import Term, design_matrix, format_number, parse_terms, term_variables
+from ..validate import json_plain
 from .derived import LAG_NAME, derive_columns
 from .search import Searcher, build_families, column_roles, describe, nice_step
 
@@ -234,21 +235,21 @@ class Diagnosis:
             "rms_residual": _f(self.rms_residual),
             "noise_sigma": _f(self.noise_sigma),
             "outliers": [
-                {k: _jsonable(o[k]) for k in ("point", "row", "residual", "studentised", "p_value")}
+                {k: json_plain(o[k]) for k in ("point", "row", "residual", "studentised", "p_value")}
                 for o in self.outliers
             ],
             "noise": "replicates" if self.noise_sigma is not None else tsdata.NO_REPLICATES,
-            "weights": _jsonable(self.weights),
+            "weights": json_plain(self.weights),
             "replicate_factors": list(self.options.get("replicate_groups_by") or []),
             "lack_of_fit": lof,
             "suggestions": [s.to_json() for s in self.suggestions],
-            "worst": [_jsonable(w) for w in self.worst],
+            "worst": [json_plain(w) for w in self.worst],
             "at_noise_floor": self.at_noise_floor,
             "statement": self.statement,
             "n_candidates": int(self.n_candidates),
             "level": float(self.level),
-            "history": _jsonable(self.history),
-            "confirmation": _jsonable(self.confirmation),
+            "history": json_plain(self.history),
+            "confirmation": json_plain(self.confirmation),
             "fails_between_points": self.fails_between_points,
         }
 
@@ -1041,17 +1042,3 @@ def _f(x: Any) -> float | None:
         return None
     x = float(x)
     return x if math.isfinite(x) else None
-
-
-def _jsonable(obj: Any) -> Any:
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, (np.floating, float)):
-        return _f(obj)
-    if isinstance(obj, np.integer):
-        return int(obj)
-    if isinstance(obj, np.bool_):
-        return bool(obj)
-    return obj

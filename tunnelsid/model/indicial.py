@@ -44,8 +44,8 @@ import xarray as xr
 from .. import data as tsdata
 from ..errors import BadInput
 from ..terms import Term, design_matrix, parse_terms, term_variables
+from ..validate import json_plain
 from . import indicial_lag as lag
-from .linear import _jsonable
 
 DEG = math.pi / 180.0
 PARTS = ("static", "q", "a", "b")
@@ -414,7 +414,7 @@ class IndicialModel:
             },
             "units": dict(UNITS),
             "ranges": {k: [float(a), float(b)] for k, (a, b) in self.ranges.items()},
-            "info": _jsonable(self.info),
+            "info": json_plain(self.info),
         }
 
     @classmethod

@@ -20,6 +20,7 @@ from scipy import stats
 from .. import data as tsdata
 from ..errors import BadInput
 from ..terms import Term, design_matrix, parse_terms, term_variables
+from ..validate import json_plain, numbers, optional_number
 from . import stats as mstats
 
 
@@ -187,9 +188,9 @@ class Model:
             "lack_of_fit": self.lack_of_fit,
             "covariance": [[float(x) for x in row] for row in self.covariance],
             "ranges": {k: [float(a), float(b)] for k, (a, b) in self.ranges.items()},
-            "info": _jsonable(self.info),
-            "history": _jsonable(self.history),
-            "confirmation": _jsonable(self.confirmation),
+            "info": json_plain(self.info),
+            "history": json_plain(self.history),
+            "confirmation": json_plain(self.confirmation),
         }
 
     @classmethod
@@ -199,28 +200,53 @@ class Model:
         for key in ("response", "terms", "coefficients"):
             if key not in obj:
                 raise BadInput(f"{what}: missing key {key!r}")
+        if not isinstance(obj["response"], str) or not obj["response"]:
+            raise BadInput(f"{what}: response: expected a name, got {obj['response']!r}")
+        if not isinstance(obj["terms"], list) or not all(isinstance(t, str) for t in obj["terms"]):
+            raise BadInput(f"{what}: terms: expected a list of term strings")
         terms = parse_terms(list(obj["terms"]))
-        coef = np.asarray(obj["coefficients"], dtype=float)
-        if coef.shape != (len(terms),):
-            raise BadInput(f"{what}: {len(terms)} terms but {coef.size} coefficients")
+        coefficients = obj["coefficients"]
+        if isinstance(coefficients, list) and len(coefficients) != len(terms):
+            raise BadInput(f"{what}: {len(terms)} terms but {len(coefficients)} coefficients")
+        coef = np.asarray(numbers(coefficients, f"{what}: coefficients"), dtype=float)
         p = len(terms)
         if "covariance" in obj and obj["covariance"] is not None:
-            cov = np.asarray(obj["covariance"], dtype=float).reshape(p, p)
+            rows = obj["covariance"]
+            if not isinstance(rows, list) or len(rows) != p:
+                raise BadInput(f"{what}: covariance: expected {p} rows of {p} numbers")
+            cov = np.array(
+                [
+                    numbers(r, f"{what}: covariance[{i}]", size=p, finite=False)
+                    for i, r in enumerate(rows)
+                ]
+            ).reshape(p, p)
         else:
-            se = np.asarray(obj.get("std_errors") or np.zeros(p), dtype=float)
-            cov = np.diag(se**2)
-        rms = float(obj.get("rms_fit", np.nan))
+            se = obj.get("std_errors")
+            se = (
+                np.zeros(p)
+                if se is None
+                else numbers(se, f"{what}: std_errors", size=p, finite=False)
+            )
+            cov = np.diag(np.asarray(se, dtype=float) ** 2)
+        stat = {
+            k: optional_number(obj.get(k), f"{what}: {k}")
+            for k in ("rms_fit", "pse", "r2", "r2_adj", "sigma")
+        }
+        n_points = obj.get("n_points", 0)
+        if isinstance(n_points, bool) or not isinstance(n_points, int) or n_points < 0:
+            raise BadInput(f"{what}: n_points: expected a count, got {n_points!r}")
+        rms = stat["rms_fit"]
         return cls(
             response=str(obj["response"]),
             terms=terms,
             coefficients=coef,
             covariance=cov,
-            n_points=int(obj.get("n_points", 0)),
+            n_points=n_points,
             rms_fit=rms,
-            pse=float(obj.get("pse", np.nan)),
-            r2=float(obj.get("r2", np.nan)),
-            r2_adj=float(obj.get("r2_adj", np.nan)),
-            sigma=float(obj.get("sigma", rms)),
+            pse=stat["pse"],
+            r2=stat["r2"],
+            r2_adj=stat["r2_adj"],
+            sigma=rms if obj.get("sigma") is None else stat["sigma"],
             noise_sigma=obj.get("noise_sigma"),
             press=obj.get("press"),
             lack_of_fit=obj.get("lack_of_fit"),
@@ -340,22 +366,6 @@ def confirmation_line(c: dict[str, Any]) -> str:
     if c.get("fails_between_points"):
         text += ": the model FAILS between the tested points"
     return text
-
-
-def _jsonable(obj: Any) -> Any:
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _jsonable(obj.tolist())
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, float) and not np.isfinite(obj):
-        return None
-    if isinstance(obj, Term):
-        return str(obj)
-    return obj
 
 
 def _table(data: Any):

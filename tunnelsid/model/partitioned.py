@@ -26,7 +26,8 @@ import pandas as pd
 from .. import data as tsdata
 from ..errors import BadInput
 from ..terms import term_variables
-from .linear import Model, _jsonable, _table
+from ..validate import json_plain
+from .linear import Model, _table
 
 Bounds = dict[str, tuple[float, float]]
 
@@ -125,8 +126,8 @@ class PartitionedModel:
                 {"bounds": {k: list(v) for k, v in r.bounds.items()}, "model": r.model.to_json()}
                 for r in self.regions
             ],
-            "continuity": _jsonable(self.continuity),
-            "info": _jsonable(self.info),
+            "continuity": json_plain(self.continuity),
+            "info": json_plain(self.info),
         }
 
     @classmethod

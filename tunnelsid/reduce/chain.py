@@ -20,6 +20,7 @@ import xarray as xr
 from .. import __version__
 from .. import data as tsdata
 from ..errors import BadInput
+from ..validate import json_plain
 from . import steps
 from .steps import BRIDGES, COMPONENTS, Calibration
 
@@ -334,7 +335,7 @@ def reduction_attrs(config: ReductionConfig, tare_info: Mapping[str, Any]) -> di
         if item["step"] == "tares":
             item.update({k: v for k, v in tare_info.items() if k != "mode"})
     attrs: dict[str, Any] = {f"reduction_{i['step']}": "on" if i["on"] else "off" for i in record}
-    attrs["reduction"] = json.dumps(record, default=_json_default)
+    attrs["reduction"] = json.dumps(json_plain(record, nonfinite="keep"))
     attrs["reduction_software"] = f"tunnelsid {__version__}"
     return attrs
 
@@ -343,14 +344,6 @@ def _pointwise(raw: xr.Dataset, name: str, default: float | None) -> Any:
     if name in raw.variables and raw[name].dims == ("point",):
         return np.asarray(raw[name].values, dtype=float)
     return default
-
-
-def _json_default(obj: Any) -> Any:
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    return str(obj)
 
 
 def _calibration_std(config, loads, body_loads, coef, coefficients) -> dict[str, np.ndarray]:

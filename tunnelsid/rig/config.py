@@ -119,7 +119,6 @@ from __future__ import annotations
 
 import copy
 import os
-import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -127,7 +126,9 @@ from typing import Any
 
 from ..balance import COMPONENTS, Calibration
 from ..errors import BadInput
+from ..validate import integer as _integer
 from ..validate import number as _num
+from ..validate import read_toml
 
 #: keys of a rig file's [balance] table; the calibration stage writes the same table
 BALANCE_KEYS = (
@@ -224,7 +225,8 @@ class RigConfig:
             if value is None:
                 continue
             if key in _TRANSPORT_KEYS:
-                transport[key] = value
+                where = f"{self.source}: override {key}"
+                transport[key] = value if key == "kind" else _transport_value(key, value, where)
             elif key in ("speed", "seed", "stream_rate", "dt", "buffer"):
                 sim[key] = value
             elif key == "truth":
@@ -241,6 +243,26 @@ class RigConfig:
         if kind not in TRANSPORTS:
             raise BadInput(f"{self.source}: transport.kind {kind!r}: expected one of {TRANSPORTS}")
         return replace(self, transport=transport, sim=_sim(sim, self.source), **changes)
+
+
+def _transport_value(key: str, v: Any, where: str) -> Any:
+    """One ``[transport]`` value (from the file or an override) checked against its type;
+    ``port`` must be a TCP port number, 0 to 65535 (0: any free port, for servers)."""
+    typ = _TRANSPORT_KEYS[key]
+    w = where
+    if typ is float:
+        return _num(v, w, nonneg=True)
+    if typ is int:
+        if isinstance(v, bool) or not isinstance(v, int):
+            raise BadInput(f"{w}: expected an integer, got {v!r}")
+        if key == "port" and not 0 <= v <= 65535:
+            raise BadInput(f"{w}: {v} is not a TCP port (0 to 65535)")
+        if key != "port" and v < 0:
+            raise BadInput(f"{w}: must be >= 0, got {v}")
+        return v
+    if v is not None and not isinstance(v, str):
+        raise BadInput(f"{w}: expected a string, got {v!r}")
+    return v
 
 
 _TRANSPORT_KEYS = {
@@ -286,12 +308,7 @@ def load_rig_file(path: str | os.PathLike | Mapping[str, Any]) -> RigConfig:
     if isinstance(path, Mapping):
         return rig_config_from_dict(path, "<rig>")
     p = Path(path)
-    if not p.is_file():
-        raise BadInput(f"rig file {p}: not found")
-    try:
-        raw = tomllib.loads(p.read_text(encoding="utf-8"))
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise BadInput(f"rig file {p}: not valid TOML: {exc}") from None
+    raw, _ = read_toml(p, "rig file")
     return rig_config_from_dict(raw, str(p))
 
 
@@ -481,10 +498,10 @@ def _sim(raw: Mapping[str, Any], source: str) -> dict[str, Any]:
     _known(raw, {"speed", "seed", "dt", "stream_rate", "buffer"}, w)
     return {
         "speed": _num(raw.get("speed", 1.0), f"{w}.speed", nonneg=True),
-        "seed": int(raw.get("seed", 0)),
+        "seed": _integer(raw.get("seed", 0), f"{w}.seed", minimum=0),
         "dt": _num(raw.get("dt", 0.002), f"{w}.dt", positive=True),
         "stream_rate": _num(raw.get("stream_rate", 1000.0), f"{w}.stream_rate", positive=True),
-        "buffer": int(raw.get("buffer", 200_000)),
+        "buffer": _integer(raw.get("buffer", 200_000), f"{w}.buffer", minimum=1, maximum=10**8),
     }
 
 
@@ -559,21 +576,11 @@ def rig_config_from_dict(raw: Mapping[str, Any], source: str = "<rig>") -> RigCo
         "stream_port": None,
         "stream_baudrate": 921600,
     }
-    for k, typ in _TRANSPORT_KEYS.items():
+    for k in _TRANSPORT_KEYS:
         if k in t and k != "kind":
-            v = t[k]
-            if typ is float:
-                v = _num(v, f"{w}.{k}", nonneg=True)
-            elif typ is int:
-                if isinstance(v, bool) or not isinstance(v, int):
-                    raise BadInput(f"{w}.{k}: expected an integer, got {v!r}")
-            elif not isinstance(v, str):
-                raise BadInput(f"{w}.{k}: expected a string, got {v!r}")
-            transport[k] = v
+            transport[k] = _transport_value(k, t[k], f"{w}.{k}")
     if transport["word_order"] not in ("big", "little"):
         raise BadInput(f"{w}.word_order: {transport['word_order']!r}: expected big or little")
-    if not 0 <= transport["port"] <= 65535:
-        raise BadInput(f"{w}.port: {transport['port']} is not a TCP port")
     if transport["parity"] not in ("N", "E", "O"):
         raise BadInput(f"{w}.parity: expected N, E or O")
     if kind == "modbus-rtu" and not transport["serial_port"]:

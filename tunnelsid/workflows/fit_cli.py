@@ -229,8 +229,10 @@ def run_fit(args: argparse.Namespace) -> int:
         raise BadInput(f"{names}: not available with --method stepwise")
     if args.factors:
         factors = _split(args.factors, "--factors")
-        if args.max_order < 1:
-            raise BadInput(f"--max-order {args.max_order}: must be at least 1")
+        from ..terms import MAX_ORDER
+
+        if not 1 <= args.max_order <= MAX_ORDER:
+            raise BadInput(f"--max-order {args.max_order}: must be between 1 and {MAX_ORDER}")
         splines = _knots(args.knots, args.spline_order)
         if args.method == "stepwise":
             from ..model.stepwise import fit_stepwise

@@ -30,7 +30,6 @@ import json
 import os
 import sys
 import time
-import tomllib
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -39,17 +38,13 @@ from .. import data as tsdata
 from ..cli import add_json_flag, emit
 from ..database.grid import Grid, load_grid
 from ..errors import BadInput
+from ..validate import read_toml
 
 
 def load_spec(path: str | os.PathLike) -> dict[str, Any]:
     """Read a REGEN.toml: ``{"models": {...}, "grid": Grid, "level": float, "reduction": ...}``."""
     path = Path(path)
-    if not path.exists():
-        raise BadInput(f"regeneration spec {path}: no such file")
-    try:
-        raw = tomllib.loads(path.read_text(encoding="utf-8"))
-    except tomllib.TOMLDecodeError as exc:
-        raise BadInput(f"regeneration spec {path}: not valid TOML ({exc})") from None
+    raw, _ = read_toml(path, "regeneration spec")
     models = raw.get("models")
     if not isinstance(models, Mapping) or not models:
         raise BadInput(f"regeneration spec {path}: needs [models.<response>] tables")
