@@ -151,7 +151,7 @@ def test_rig_file_errors_name_the_field(tmp_path):
     bad.write_text(text.replace("rate = 8.0", "rate = -8.0"))
     with pytest.raises(BadInput, match="axes.alpha.rate"):
         load_rig_file(bad)
-    with pytest.raises(BadInput, match="not found"):
+    with pytest.raises(BadInput, match="missing.toml: no such file"):
         load_rig_file(tmp_path / "missing.toml")
 
 

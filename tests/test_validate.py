@@ -53,7 +53,7 @@ def test_a_good_toml_file_gives_its_tables_and_text(files):
         ("tunnelsid.rig:load_rig_file", "rig file"),
         ("tunnelsid.campaign:load_campaign", "campaign file"),
         ("tunnelsid.database.grid:load_grid", "grid"),
-        ("tunnelsid.database.regeneration:load_spec", "regeneration spec"),
+        ("tunnelsid.workflows.regeneration:load_spec", "regeneration spec"),
         ("tunnelsid.design:load_spec", "SPEC"),
     ],
 )

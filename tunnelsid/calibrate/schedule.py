@@ -38,7 +38,6 @@ from __future__ import annotations
 
 import itertools
 import os
-import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -201,14 +200,10 @@ def schedule_from_dict(
 
 def load_schedule(path: str | os.PathLike) -> ScheduleSpec:
     """Read and validate a schedule file (TOML)."""
+    from ..validate import read_toml
+
     p = Path(path)
-    if not p.is_file():
-        raise BadInput(f"schedule file {str(p)!r}: not found (or not a file)")
-    try:
-        text = p.read_text(encoding="utf-8")
-        raw = tomllib.loads(text)
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise BadInput(f"schedule file {p}: not valid TOML: {' '.join(str(exc).split())}") from None
+    raw, text = read_toml(p, "schedule file")
     return schedule_from_dict(raw, p, text)
 
 
