@@ -89,6 +89,10 @@ class Suggestion:
         }
 
 
+#: Keys of each outlier in the diagnosis JSON.
+OUTLIER_KEYS = ("point", "row", "residual", "studentised", "p_value")
+
+
 @dataclass
 class Diagnosis:
     """The comparison of a model with measurements. See :func:`diagnose`."""
@@ -234,10 +238,7 @@ class Diagnosis:
             "model_terms": [str(t) for t in self.model.terms],
             "rms_residual": _f(self.rms_residual),
             "noise_sigma": _f(self.noise_sigma),
-            "outliers": [
-                {k: json_plain(o[k]) for k in ("point", "row", "residual", "studentised", "p_value")}
-                for o in self.outliers
-            ],
+            "outliers": [json_plain({k: o[k] for k in OUTLIER_KEYS}) for o in self.outliers],
             "noise": "replicates" if self.noise_sigma is not None else tsdata.NO_REPLICATES,
             "weights": json_plain(self.weights),
             "replicate_factors": list(self.options.get("replicate_groups_by") or []),
