@@ -88,6 +88,9 @@ def test_on_a_cubic_i_optimal_design_of_a_stall_the_model_fails_between_the_test
     assert any("augment the design in alpha" in a for a in c["advice"])
     assert any("--knots alpha=" in a for a in c["advice"])
     assert d.statement.startswith("The model fails between the tested points")
+    # the points past the stall the fit cannot follow (alpha 20) are no bad points
+    if any(d.frame.alpha[o["index"]] > 18 for o in d.outliers):
+        assert "may be its error there, not bad points" in d.statement
     payload = d.to_json()
     assert payload["fails_between_points"] is True
     assert payload["confirmation"]["regions"][0]["where"]["alpha"] == [lo, hi]

@@ -143,8 +143,35 @@ class Diagnosis:
             return text
         if self.fails_between_points:
             tested = text[0].lower() + text[1:]
-            return f"{self.confirmation['statement']} At the tested points: {tested}"
+            out = f"{self.confirmation['statement']} At the tested points: {tested}"
+            inside = self._outliers_in_failing_region()
+            if inside:
+                out += (
+                    f" The outlying {outlier_text(inside)} lie where the model fails between"
+                    " the points: they may be its error there, not bad points."
+                )
+            return out
         return f"{text} {self.confirmation['statement']}"
+
+    def _outliers_in_failing_region(self) -> list[dict[str, Any]]:
+        """The outliers whose nearest confirmation point (factors scaled by their range)
+        lies outside its 95 % prediction interval: where the model fails between points."""
+        if not self.outliers or self.held_out is None:
+            return []
+        from ..model.confirmation import confirmation_errors
+
+        errors = confirmation_errors(self.model, self.held_out)
+        names = [f for f in self.factors if f in errors.columns and f in self.frame.columns]
+        if errors.empty or not names:
+            return []
+        span = np.array([np.ptp(self.frame[f].to_numpy(dtype=float)) or 1.0 for f in names])
+        C = errors[names].to_numpy(dtype=float) / span
+        out = []
+        for o in self.outliers:
+            x = self.frame.iloc[int(o["index"])][names].to_numpy(dtype=float) / span
+            if not errors["inside"].iloc[int(np.argmin(np.sum((C - x) ** 2, axis=1)))]:
+                out.append(o)
+        return out
 
     def _fit_statement(self) -> str:
         text = self._statement()
