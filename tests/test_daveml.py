@@ -14,7 +14,6 @@ import xarray as xr
 from scipy.interpolate import RegularGridInterpolator
 
 from tunnelsid.database.daveml import (
-    interpolate_gridded,
     parse_daveml,
     read_daveml,
     structure_problems,
@@ -299,15 +298,6 @@ def test_written_tables_interpolate_like_an_independent_implementation(tmp_path)
     assert edge[0] == edge[1]
 
 
-def test_interpolate_gridded_is_exact_at_nodes_and_linear_between():
-    rng = np.random.default_rng(0)
-    data = rng.normal(size=(ALPHA.size, DE.size))
-    a, d = np.meshgrid(ALPHA, DE, indexing="ij")
-    np.testing.assert_array_equal(interpolate_gridded([ALPHA, DE], data, [a, d]), data)
-    mid = interpolate_gridded([ALPHA, DE], data, [np.full(1, 2.0), np.full(1, -20.0)])
-    assert mid[0] == pytest.approx(0.5 * (data[1, 0] + data[2, 0]), abs=1e-15)
-
-
 def _dtd_path() -> Path | None:
     """The S-119 DTD where one is provided (it cannot be fetched here)."""
     for candidate in (
@@ -467,13 +457,3 @@ def test_database_export_rejects_a_database_without_coefficients(tmp_path):
         write_database_daveml(xr.Dataset({"x": ("point", [1.0])}), tmp_path / "x.dml")
 
 
-def test_interpolate_gridded_carries_trailing_component_axes():
-    rng = np.random.default_rng(9)
-    data = rng.normal(size=(ALPHA.size, DE.size, 3))
-    x = (np.array([[1.0, 9.5]]), np.array([[-7.0, 2.0]]))
-    got = interpolate_gridded([ALPHA, DE], data, x)
-    assert got.shape == (1, 2, 3)
-    for k in range(3):
-        np.testing.assert_array_equal(
-            got[..., k], interpolate_gridded([ALPHA, DE], data[..., k], x)
-        )

@@ -10,9 +10,9 @@ import pandas as pd
 import pytest
 from scipy.stats import qmc
 
-from tunnelsid.database.daveml import interpolate_gridded
 from tunnelsid.model import fit_mof, fit_terms
 from tunnelsid.rig.f16 import load_tables
+from tunnelsid.tables import lookup
 from tunnelsid.terms import polynomial_terms
 
 MORELLI_1998 = ["1", "alpha", "de", "alpha*de", "de^2", "alpha^2*de", "de^3", "alpha*de^2"]
@@ -25,7 +25,7 @@ def _cm_table():
     assert axes == ("de", "alpha")
 
     def cm(alpha, de):
-        return interpolate_gridded(bps, values, [np.asarray(de, float), np.asarray(alpha, float)])
+        return lookup(bps, values, [np.asarray(de, float), np.asarray(alpha, float)])
 
     A, D = np.meshgrid(bps[1], bps[0])
     grid = pd.DataFrame({"alpha": A.ravel(), "de": D.ravel()})

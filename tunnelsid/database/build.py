@@ -58,6 +58,7 @@ from .. import __version__
 from .. import data as tsdata
 from ..errors import BadInput
 from ..outputs import atomic_dir, check_output, share_permissions
+from ..tables import lookup
 from ..terms import Term, design_matrix, term_variables
 from ..validate import json_plain
 from .grid import Grid, load_grid
@@ -616,7 +617,8 @@ def _is_indicial(model: Any) -> bool:
 @dataclass
 class _Table:
     """A variable tabulated on one grid dimension (an indicial model's a, b, C_q over alpha),
-    broadcast over the others; evaluated at cells by np.interp (exact at the nodes)."""
+    broadcast over the others; evaluated at cells by the one table lookup
+    (:func:`tunnelsid.tables.lookup`: linear, exact at the nodes, held at the ends)."""
 
     name: str
     dim: str
@@ -626,9 +628,9 @@ class _Table:
 
     def evaluate(self, cells: Mapping[str, np.ndarray]) -> np.ndarray:
         if isinstance(cells, BlockCells):
-            y = np.interp(cells.column(self.dim), self.x, self.y)
+            y = lookup([self.x], self.y, [cells.column(self.dim)])
             return np.broadcast_to(y, cells.shape).reshape(-1)
-        return np.interp(cells[self.dim], self.x, self.y)
+        return lookup([self.x], self.y, [cells[self.dim]])
 
 
 @dataclass

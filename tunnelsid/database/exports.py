@@ -20,6 +20,7 @@ import xarray as xr
 from .. import data as tsdata
 from ..errors import BadInput
 from ..outputs import atomic_dir, check_output
+from ..tables import lookup
 
 FORMATS = ("netcdf", "zarr", "csv", "daveml", "jsbsim")
 #: export format -> output kind of :func:`tunnelsid.outputs.check_output`
@@ -151,13 +152,10 @@ def write_tidy_csv(ds: xr.Dataset, path: str | os.PathLike, *, max_cells: int = 
 def interpolate(
     db: xr.Dataset, state: Mapping[str, Any], names: list[str] | None = None
 ) -> dict[str, np.ndarray]:
-    """Database values at ``state`` by multilinear interpolation, clamped at the ends.
-
-    The same rule as JSBSim tables and DAVE-ML ``interpolate="linear"`` functions without
-    extrapolation: a state outside the breakpoints takes the edge value.
+    """Database values at ``state`` by the one table lookup (:func:`tunnelsid.tables.lookup`):
+    multilinear, a state outside the breakpoints takes the edge value, as JSBSim tables and
+    DAVE-ML ``interpolate="linear"`` functions without extrapolation do.
     """
-    from scipy.interpolate import RegularGridInterpolator
-
     names = names or [
         str(n) for n, v in db.data_vars.items() if v.dims and np.issubdtype(v.dtype, np.floating)
     ]
@@ -171,10 +169,6 @@ def interpolate(
         if not dims:
             out[name] = np.asarray(float(da.values))
             continue
-        pts = np.broadcast_arrays(*[np.asarray(state[d], dtype=float) for d in dims])
         axes = [np.asarray(da[d].values, dtype=float) for d in dims]
-        clipped = [np.clip(p, a[0], a[-1]) for p, a in zip(pts, axes, strict=True)]
-        f = RegularGridInterpolator(axes, np.asarray(da.values, dtype=float), method="linear")
-        xi = np.stack([c.reshape(-1) for c in clipped], axis=-1)
-        out[name] = f(xi).reshape(pts[0].shape)
+        out[name] = lookup(axes, np.asarray(da.values, dtype=float), [state[d] for d in dims])
     return out

@@ -37,6 +37,7 @@ import xarray as xr
 
 from .. import data as tsdata
 from ..errors import BadInput
+from ..tables import lookup
 from .build import RATES
 
 FT_PER_M = 1.0 / 0.3048
@@ -160,9 +161,9 @@ def _table_xml(
             raise BadInput(f"jsbsim export: breakpoints of {d} must be strictly increasing")
     lookups = ("row", "column", "table")
     lines = [f"{indent}<table>"]
-    for d, lookup in zip(dims, lookups, strict=False):
+    for d, kind in zip(dims, lookups, strict=False):
         lines.append(
-            f'{indent}  <independentVar lookup="{lookup}">{_lookup(d, properties, angles)[0]}'
+            f'{indent}  <independentVar lookup="{kind}">{_lookup(d, properties, angles)[0]}'
             "</independentVar>"
         )
     bps = [np.asarray(da[d].values, dtype=float) * _lookup(d, properties, angles)[1] for d in dims]
@@ -380,36 +381,9 @@ class JSBSimTable:
     values: np.ndarray  # shape (n_row[, n_col[, n_table]])
 
     def __call__(self, inputs: list[np.ndarray]) -> np.ndarray:
-        out = self.values
-        # interpolate the last dimension first so each step contracts one axis
-        arrays = np.broadcast_arrays(*[np.asarray(x, dtype=float) for x in inputs])
-        shape = arrays[0].shape
-        flat = [a.reshape(-1) for a in arrays]
-        n = flat[0].size
-        idx = []
-        for bp, x in zip(self.breakpoints, flat, strict=True):
-            if bp.size == 1:
-                idx.append((np.zeros(n, int), np.zeros(n, int), np.zeros(n)))
-                continue
-            xc = np.clip(x, bp[0], bp[-1])
-            i = np.clip(np.searchsorted(bp, xc, side="right") - 1, 0, bp.size - 2)
-            w = (xc - bp[i]) / (bp[i + 1] - bp[i])
-            idx.append((i, i + 1, w))
-        result = np.zeros(n)
-        k = len(idx)
-        for corner in range(2**k):
-            weight = np.ones(n)
-            sel = []
-            for d in range(k):
-                lo, hi, w = idx[d]
-                if corner >> d & 1:
-                    weight = weight * w
-                    sel.append(hi)
-                else:
-                    weight = weight * (1.0 - w)
-                    sel.append(lo)
-            result += weight * out[tuple(sel)]
-        return result.reshape(shape)
+        """The table at the property values ``inputs`` (the one lookup,
+        :func:`tunnelsid.tables.lookup`, held at the ends as JSBSim does)."""
+        return lookup(self.breakpoints, self.values, inputs)
 
 
 def _numbers(text: str | None, where: str) -> list[float]:

@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from ..database.daveml import interpolate_gridded
+from ..tables import lookup
 
 #: DML output varID -> tunnelsid coefficient name.
 DML_OUTPUTS = {"cx": "CX", "cy": "CY", "cz": "CZ", "cl": "Cl", "cm": "Cm", "cn": "Cn"}
@@ -64,7 +64,7 @@ class F16Tables:
         """Every table at the points ``values`` (axis name -> array), by key."""
         out = {}
         for axes, bps, stacked, keys in self.groups:
-            res = interpolate_gridded(bps, stacked, [values[a] for a in axes])
+            res = lookup(bps, stacked, [values[a] for a in axes])
             for i, k in enumerate(keys):
                 out[k] = res[..., i]
         return out

@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from ..database.daveml import interpolate_gridded
+from ..tables import lookup
 
 SIX = ("CX", "CY", "CZ", "Cl", "Cm", "Cn")
 #: The mirror image y -> -y: side force, rolling and yawing moments change sign.
@@ -49,7 +49,7 @@ class Table:
 
     def __call__(self, *xs: Any) -> np.ndarray:
         """Values at the points (trailing axis: components), linear, held at the ends."""
-        return interpolate_gridded(self.breakpoints, self.data, xs)
+        return lookup(self.breakpoints, self.data, xs)
 
     def six(self, *xs: Any) -> np.ndarray:
         """As :meth:`__call__`, spread onto the six components (zeros for absent ones)."""

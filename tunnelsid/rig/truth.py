@@ -36,6 +36,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import BadInput
+from ..tables import lookup
 
 COEFFICIENTS = ("CX", "CY", "CZ", "Cl", "Cm", "Cn")
 #: Airspeed assumed when the state has none (m/s), for models that need one.
@@ -464,9 +465,8 @@ class DatabaseTruth(Truth):
     def __init__(self, path: str | os.PathLike, *, reference: Mapping[str, float] | None = None):
         import xarray as xr
 
-        from ..database.daveml import database_coefficients, interpolate_gridded
+        from ..database.daveml import database_coefficients
 
-        self._interp = interpolate_gridded
         path = Path(path)
         if not path.exists():
             raise BadInput(f"truth.path: no such database {path}")
@@ -510,7 +510,7 @@ class DatabaseTruth(Truth):
 
     def _evaluate(self, x, state):
         return {
-            n: self._interp(bps, data, [x[d] for d in axes])
+            n: lookup(bps, data, [x[d] for d in axes])
             for n, (axes, bps, data) in self.tables.items()
         }
 
