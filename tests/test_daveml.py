@@ -455,5 +455,3 @@ def test_database_export_without_points_writes_grid_check_cases(tmp_path):
 def test_database_export_rejects_a_database_without_coefficients(tmp_path):
     with pytest.raises(BadInput, match="no coefficient"):
         write_database_daveml(xr.Dataset({"x": ("point", [1.0])}), tmp_path / "x.dml")
-
-

@@ -207,6 +207,29 @@ def test_jsbsim_between_nodes_and_beyond_the_grid_interpolates_like_tunnelsid(
         )
 
 
+def test_jsbsim_files_escape_names_and_descriptions(tmp_path, wind_db):
+    import xml.etree.ElementTree as ET
+
+    db = wind_db.copy()
+    db["CL"] = db["CL"].copy()
+    db["CL"].attrs["long_name"] = 'lift <&"> -- coefficient'
+    db.attrs["campaign"] = 'tunnel -- entry <&"1">'
+    name = 'model<&"1'
+    root = write_jsbsim_aircraft(db, tmp_path, name)
+    folder = root / "aircraft" / name
+    aircraft = ET.parse(folder / f"{name}.xml").getroot()  # well-formed despite the name
+    assert aircraft.get("name") == name
+    assert aircraft.find("aerodynamics").get("file") == f"{name}_aero.xml"
+    aero_root = ET.parse(folder / f"{name}_aero.xml").getroot()
+    texts = [d.text for d in aero_root.iter("description")]
+    assert 'lift <&"> -- coefficient' in texts
+    aero = read_jsbsim_aero(folder / f"{name}.xml")
+    state = {"alpha": np.array([3.0]), "beta": np.array([4.0]), "de": np.array([-2.5])}
+    np.testing.assert_allclose(
+        aero.coefficients(state)["CL"], interpolate(wind_db, state)["CL"], rtol=1e-12
+    )
+
+
 def test_reader_reads_the_exported_aerodynamics_back_as_the_database_coefficients(
     tmp_path, wind_db
 ):

@@ -139,10 +139,23 @@ def _lookup(name: str, properties: Mapping[str, str] | None, angles: str) -> tup
     return prop, 1.0
 
 
-def _table_xml(
-    da: xr.DataArray, properties: Mapping[str, str] | None, indent: str, angles: str = "deg"
-) -> str:
-    """A JSBSim <table> (or <value>) for a DataArray on at most three dimensions."""
+def _sub(parent: ET.Element, tag: str, text: str | None = None, **attrs: str) -> ET.Element:
+    """A child element; ElementTree escapes its text and attribute values when written."""
+    el = ET.SubElement(parent, tag, attrs)
+    if text is not None:
+        el.text = text
+    return el
+
+
+def _table_element(
+    parent: ET.Element,
+    da: xr.DataArray,
+    properties: Mapping[str, str] | None,
+    angles: str = "deg",
+) -> ET.Element:
+    """A JSBSim <table> (or <value>) under ``parent`` for a DataArray on at most three
+    dimensions: rows on the first, columns on the second, one tableData per breakPoint of
+    the third."""
     da = da.squeeze(drop=True)  # single-breakpoint dimensions are constant in them
     dims = [str(d) for d in da.dims]
     if len(dims) > 3:
@@ -154,41 +167,74 @@ def _table_xml(
     if not np.all(np.isfinite(values)):
         raise BadInput(f"jsbsim export: {da.name} has NaN or inf values")
     if not dims:
-        return f"{indent}<value>{_num(values)}</value>\n"
+        return _sub(parent, "value", _num(values))
     for d in dims:
         bp = np.asarray(da[d].values, dtype=float)
         if bp.size > 1 and np.any(np.diff(bp) <= 0):
             raise BadInput(f"jsbsim export: breakpoints of {d} must be strictly increasing")
-    lookups = ("row", "column", "table")
-    lines = [f"{indent}<table>"]
-    for d, kind in zip(dims, lookups, strict=False):
-        lines.append(
-            f'{indent}  <independentVar lookup="{kind}">{_lookup(d, properties, angles)[0]}'
-            "</independentVar>"
-        )
+    table = _sub(parent, "table")
+    for d, kind in zip(dims, ("row", "column", "table"), strict=False):
+        _sub(table, "independentVar", _lookup(d, properties, angles)[0], lookup=kind)
     bps = [np.asarray(da[d].values, dtype=float) * _lookup(d, properties, angles)[1] for d in dims]
 
-    def block2(v2: np.ndarray, ind: str) -> list[str]:
-        out = [ind + "  " + " ".join(_num(c) for c in bps[1])]
-        for r, row in zip(bps[0], v2, strict=True):
-            out.append(ind + _num(r) + " " + " ".join(_num(x) for x in row))
+    def rows_text(v2: np.ndarray) -> list[str]:
+        out = ["  " + " ".join(_num(c) for c in bps[1])]
+        out += [
+            _num(r) + " " + " ".join(_num(x) for x in row)
+            for r, row in zip(bps[0], v2, strict=True)
+        ]
         return out
 
+    def data(lines: list[str], **attrs: str) -> None:
+        _sub(table, "tableData", "\n" + "\n".join(lines) + "\n", **attrs)
+
     if len(dims) == 1:
-        lines.append(f"{indent}  <tableData>")
-        lines += [f"{indent}    {_num(r)} {_num(x)}" for r, x in zip(bps[0], values, strict=True)]
-        lines.append(f"{indent}  </tableData>")
+        data([f"{_num(r)} {_num(x)}" for r, x in zip(bps[0], values, strict=True)])
     elif len(dims) == 2:
-        lines.append(f"{indent}  <tableData>")
-        lines += block2(values, indent + "    ")
-        lines.append(f"{indent}  </tableData>")
+        data(rows_text(values))
     else:
         for k, t in enumerate(bps[2]):
-            lines.append(f'{indent}  <tableData breakPoint="{_num(t)}">')
-            lines += block2(values[:, :, k], indent + "    ")
-            lines.append(f"{indent}  </tableData>")
-    lines.append(f"{indent}</table>")
-    return "\n".join(lines) + "\n"
+            data(rows_text(values[:, :, k]), breakPoint=_num(t))
+    return table
+
+
+def aerodynamics_element(
+    db: xr.Dataset,
+    *,
+    properties: Mapping[str, str] | None = None,
+    prefix: str = "aero/coefficient",
+    angles: str = "deg",
+) -> ET.Element:
+    """The database as a JSBSim ``<aerodynamics>`` element, see the module docstring.
+
+    ``angles``: look angles up in degrees (``aero/alpha-deg``, breakpoints as in the
+    database) or radians (``aero/alpha-rad``, breakpoints converted).
+    """
+    if angles not in ("deg", "rad"):
+        raise BadInput(f"jsbsim export: angles {angles!r}, expected deg or rad")
+    entries = _entries(db)
+    root = ET.Element("aerodynamics")
+    prov = ", ".join(
+        f"{k}={db.attrs[k]}" for k in ("campaign", "tunnelsid_version", "created") if k in db.attrs
+    )
+    root.append(ET.Comment(_comment(f" tunnelsid database export ({prov}) ")))
+    axes: dict[str, ET.Element] = {}
+    for axis in AXIS_ORDER:
+        if any(e.axis == axis for e in entries):
+            axes[axis] = _sub(root, "axis", name=axis)
+    for e in entries:
+        factors = ["aero/qbar-psf", "metrics/Sw-sqft"]
+        if e.coefficient in MOMENT_AXES:
+            factors.append(MOMENT_AXES[e.coefficient][1])
+        if e.rate is not None:
+            factors += list(RATE_PROPERTIES[e.rate])
+        fn = _sub(axes[e.axis], "function", name=f"{prefix}/{e.variable}")
+        _sub(fn, "description", str(db[e.variable].attrs.get("long_name", e.variable)))
+        product = _sub(fn, "product")
+        for p in factors:
+            _sub(product, "property", p)
+        _table_element(product, db[e.variable], properties, angles)
+    return root
 
 
 def jsbsim_aerodynamics_xml(
@@ -198,51 +244,28 @@ def jsbsim_aerodynamics_xml(
     prefix: str = "aero/coefficient",
     angles: str = "deg",
 ) -> str:
-    """The database as a JSBSim ``<aerodynamics>`` element (text), see the module docstring.
-
-    ``angles``: look angles up in degrees (``aero/alpha-deg``, breakpoints as in the
-    database) or radians (``aero/alpha-rad``, breakpoints converted).
-    """
-    if angles not in ("deg", "rad"):
-        raise BadInput(f"jsbsim export: angles {angles!r}, expected deg or rad")
-    entries = _entries(db)
-    axes: dict[str, list[str]] = {}
-    for e in entries:
-        factors = ["aero/qbar-psf", "metrics/Sw-sqft"]
-        if e.coefficient in MOMENT_AXES:
-            factors.append(MOMENT_AXES[e.coefficient][1])
-        if e.rate is not None:
-            factors += list(RATE_PROPERTIES[e.rate])
-        attrs = db[e.variable].attrs
-        desc = attrs.get("long_name", e.variable)
-        body = [
-            f'    <function name="{prefix}/{e.variable}">',
-            f"      <description>{_xml_text(str(desc))}</description>",
-            "      <product>",
-        ]
-        body += [f"        <property>{p}</property>" for p in factors]
-        body.append(_table_xml(db[e.variable], properties, "        ", angles).rstrip("\n"))
-        body += ["      </product>", "    </function>"]
-        axes.setdefault(e.axis, []).append("\n".join(body))
-    prov = ", ".join(
-        f"{k}={db.attrs[k]}" for k in ("campaign", "tunnelsid_version", "created") if k in db.attrs
-    )
-    out = ["<aerodynamics>", f"  <!-- tunnelsid database export ({_xml_comment(prov)}) -->"]
-    for axis in AXIS_ORDER:
-        if axis in axes:
-            out.append(f'  <axis name="{axis}">')
-            out += axes[axis]
-            out.append("  </axis>")
-    out.append("</aerodynamics>")
-    return "\n".join(out) + "\n"
+    """The database's ``<aerodynamics>`` element (:func:`aerodynamics_element`) as XML text."""
+    root = aerodynamics_element(db, properties=properties, prefix=prefix, angles=angles)
+    return _serialise(root)
 
 
-def _xml_text(s: str) -> str:
-    return s.replace("&", "&amp;").replace("<", "&lt;").replace(">", "&gt;")
+def _comment(text: str) -> str:
+    """Text a comment can hold (no ``--``, no trailing ``-``)."""
+    while "--" in text:
+        text = text.replace("--", "- -")
+    return text if not text.endswith("-") else text + " "
 
 
-def _xml_comment(s: str) -> str:
-    return _xml_text(s).replace("--", "- -")
+def _location(parent: ET.Element, xyz: tuple[float, float, float], **attrs: str) -> None:
+    """A JSBSim <location> in inches."""
+    loc = _sub(parent, "location", unit="IN", **attrs)
+    for tag, v in zip(("x", "y", "z"), xyz, strict=True):
+        _sub(loc, tag, f" {v:g} ")
+
+
+def _serialise(root: ET.Element) -> str:
+    ET.indent(root, space="  ")
+    return ET.tostring(root, encoding="unicode") + "\n"
 
 
 def write_jsbsim_aero(
@@ -303,41 +326,34 @@ def write_jsbsim_aircraft(
     ref = reference_geometry(db, reference)
     write_jsbsim_aero(db, folder / f"{name}_aero.xml", properties=properties, angles=angles)
     S, b, c = ref["S"] * FT2_PER_M2, ref["b"] * FT_PER_M, ref["c"] * FT_PER_M
-    zero = "<x> 0 </x> <y> 0 </y> <z> 0 </z>"
-    text = f"""<?xml version="1.0"?>
-<fdm_config name="{name}" version="2.0" release="ALPHA">
-  <fileheader>
-    <author>tunnelsid</author>
-    <description>Minimal aircraft carrying a tunnelsid aerodynamic database</description>
-  </fileheader>
-  <metrics>
-    <wingarea unit="FT2"> {_num(S)} </wingarea>
-    <wingspan unit="FT"> {_num(b)} </wingspan>
-    <chord unit="FT"> {_num(c)} </chord>
-    <htailarea unit="FT2"> 0 </htailarea> <htailarm unit="FT"> 0 </htailarm>
-    <vtailarea unit="FT2"> 0 </vtailarea> <vtailarm unit="FT"> 0 </vtailarm>
-    <location name="AERORP" unit="IN"> {zero} </location>
-    <location name="EYEPOINT" unit="IN"> {zero} </location>
-    <location name="VRP" unit="IN"> {zero} </location>
-  </metrics>
-  <mass_balance>
-    <ixx unit="SLUG*FT2"> 100 </ixx> <iyy unit="SLUG*FT2"> 100 </iyy>
-    <izz unit="SLUG*FT2"> 100 </izz>
-    <emptywt unit="LBS"> {_num(weight_lbs)} </emptywt>
-    <location name="CG" unit="IN"> {zero} </location>
-  </mass_balance>
-  <ground_reactions>
-    <contact type="STRUCTURE" name="NOSE">
-      <location unit="IN"> <x> -10 </x> <y> 0 </y> <z> -10 </z> </location>
-      <static_friction> 0.8 </static_friction> <dynamic_friction> 0.5 </dynamic_friction>
-      <spring_coeff unit="LBS/FT"> 10000 </spring_coeff>
-      <damping_coeff unit="LBS/FT/SEC"> 2000 </damping_coeff>
-    </contact>
-  </ground_reactions>
-  <propulsion/>
-  <aerodynamics file="{name}_aero.xml"/>
-</fdm_config>
-"""
+    fdm = ET.Element("fdm_config", name=name, version="2.0", release="ALPHA")
+    header = _sub(fdm, "fileheader")
+    _sub(header, "author", "tunnelsid")
+    _sub(header, "description", "Minimal aircraft carrying a tunnelsid aerodynamic database")
+    metrics = _sub(fdm, "metrics")
+    _sub(metrics, "wingarea", f" {_num(S)} ", unit="FT2")
+    _sub(metrics, "wingspan", f" {_num(b)} ", unit="FT")
+    _sub(metrics, "chord", f" {_num(c)} ", unit="FT")
+    for tag, unit in (("htailarea", "FT2"), ("htailarm", "FT"), ("vtailarea", "FT2")):
+        _sub(metrics, tag, " 0 ", unit=unit)
+    _sub(metrics, "vtailarm", " 0 ", unit="FT")
+    for where in ("AERORP", "EYEPOINT", "VRP"):
+        _location(metrics, (0, 0, 0), name=where)
+    mass = _sub(fdm, "mass_balance")
+    for axis in ("ixx", "iyy", "izz"):
+        _sub(mass, axis, " 100 ", unit="SLUG*FT2")
+    _sub(mass, "emptywt", f" {_num(weight_lbs)} ", unit="LBS")
+    _location(mass, (0, 0, 0), name="CG")
+    ground = _sub(fdm, "ground_reactions")
+    contact = _sub(ground, "contact", type="STRUCTURE", name="NOSE")
+    _location(contact, (-10, 0, -10))
+    _sub(contact, "static_friction", " 0.8 ")
+    _sub(contact, "dynamic_friction", " 0.5 ")
+    _sub(contact, "spring_coeff", " 10000 ", unit="LBS/FT")
+    _sub(contact, "damping_coeff", " 2000 ", unit="LBS/FT/SEC")
+    _sub(fdm, "propulsion")
+    _sub(fdm, "aerodynamics", file=f"{name}_aero.xml")
+    text = '<?xml version="1.0"?>\n' + _serialise(fdm)
     tsdata.write_text(folder / f"{name}.xml", text)
     return root
 
