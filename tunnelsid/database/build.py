@@ -57,14 +57,12 @@ from scipy import stats
 from .. import __version__
 from .. import data as tsdata
 from ..errors import BadInput
-from ..outputs import atomic_dir, check_output, share_permissions
+from ..outputs import atomic_dir, check_output
 from ..tables import lookup
 from ..terms import Term, design_matrix, term_variables
 from ..validate import json_plain
-from .grid import Grid, load_grid
+from .grid import RATES, Grid, load_grid
 
-#: Non-dimensional rates tabulated as derivatives when they are not breakpoints.
-RATES = ("p_hat", "q_hat", "r_hat")
 #: Above this many model inputs the support is the data's box, not its convex hull.
 MAX_HULL_INPUTS = 7
 
@@ -76,7 +74,8 @@ def load_model(source: Any) -> Any:
     """A model object from a Model-like object, a JSON dict, JSON text or a MODEL.json path.
 
     Plain least-squares models become :class:`tunnelsid.model.Model`; JSON with a ``kind``
-    of ``partitioned`` / ``increment`` goes to the matching class when it is available.
+    of ``partitioned`` / ``increment`` (or the a, b, static parts of an indicial model) goes
+    to the matching class.
     """
     if hasattr(source, "predict"):
         return source
@@ -100,18 +99,12 @@ def _model_from_json(obj: dict[str, Any]) -> Any:
 
         return IncrementModel.from_json(obj)
     if kind == "partitioned" or "partitions" in obj:
-        try:
-            from ..model.partitioned import PartitionedModel
-        except ImportError:
-            raise BadInput(
-                "model: a partitioned model needs tunnelsid.model.PartitionedModel"
-            ) from None
+        from ..model.partitioned import PartitionedModel
+
         return PartitionedModel.from_json(obj)
     if {"a", "b", "static"} <= set(obj):
-        try:
-            from ..model.indicial import IndicialModel
-        except ImportError:
-            raise BadInput("model: an indicial model needs tunnelsid.model.indicial") from None
+        from ..model.indicial import IndicialModel
+
         return IndicialModel.from_json(obj)
     return Model.from_json(obj)
 
@@ -1036,10 +1029,7 @@ def _n_workers(client: Any) -> int:
 
 
 __all__ = [
-    "RATES",
     "DatabasePlan",
-    "atomic_dir",
-    "share_permissions",
     "build_database",
     "load_model",
     "plan_database",

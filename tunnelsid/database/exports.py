@@ -93,12 +93,8 @@ def export(
     elif fmt == "csv":
         write_tidy_csv(ds, path)
     elif fmt == "daveml":
-        try:
-            from .daveml import write_database_daveml
-        except ImportError:
-            raise BadInput(
-                "export daveml: tunnelsid.database.daveml.write_database_daveml is not available"
-            ) from None
+        from .daveml import write_database_daveml
+
         frame = None if check_points is None else tsdata.to_frame(check_points)
         write_database_daveml(ds.load(), path, check_points=frame)
     else:

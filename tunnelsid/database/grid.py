@@ -48,6 +48,9 @@ from ..errors import BadInput
 from ..validate import number as _number
 from ..validate import parse_toml, read_toml
 
+#: Non-dimensional rates tabulated as derivatives when they are not breakpoints.
+RATES = ("p_hat", "q_hat", "r_hat")
+
 DEFAULT_CHUNK_CELLS = 250_000
 
 

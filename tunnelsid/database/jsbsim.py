@@ -38,7 +38,7 @@ import xarray as xr
 from .. import data as tsdata
 from ..errors import BadInput
 from ..tables import lookup
-from .build import RATES
+from .grid import RATES
 
 FT_PER_M = 1.0 / 0.3048
 FT2_PER_M2 = FT_PER_M**2

@@ -24,7 +24,7 @@ import numpy as np
 from .. import data as tsdata
 from ..errors import BadInput
 from ..terms import Term, column_getter
-from .build import RATES
+from .grid import RATES
 
 
 @dataclass
