@@ -244,6 +244,17 @@ def test_files_written_before_cf_load_with_the_new_layout(tmp_path):
     assert again["point"].values.tolist() == df["step"].tolist()
 
 
+def test_a_table_indexed_by_repeating_matrix_points_is_written_with_a_unique_index(tmp_path):
+    # as reduce_points gives for raw steps stacked along point (their scalar point labels)
+    ds = xr.Dataset(
+        {"CL": ("point", [0.1, 0.2, 0.1]), "step": ("point", [3, 4, 6])},
+        coords={"point": [1, 2, 1]},
+    )
+    back = ts.load(tsdata.write_table(ds, tmp_path / "p.nc"))
+    assert back["point"].values.tolist() == [3, 4, 6]
+    assert back["matrix_point"].values.tolist() == [1, 2, 1]
+
+
 def test_regeneration_reads_a_folder_of_an_old_points_file(tmp_path):
     from tunnelsid.workflows.regeneration import regenerate_campaign
 

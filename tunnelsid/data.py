@@ -823,7 +823,7 @@ def write_table(
             df.to_csv(tmp, index=False)
     elif suffix == ".nc":
         write_netcdf(
-            load(data),
+            point_layout(load(data)),
             path,
             title=title or "tunnelsid point table",
             history=history or "point table written",
