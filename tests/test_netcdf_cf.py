@@ -120,6 +120,13 @@ def written(tmp_path_factory) -> dict[str, Path]:
     finally:
         rig.close()
 
+    from tunnelsid.rig.config import load_rig_file
+    from tunnelsid.rig.stand import SimStand
+
+    with SimStand(load_rig_file(SIM_RIG), seed=1, hold=0.1) as stand:
+        # what tunnelsid.calibrate.run writes per loading, through the same writer
+        tsdata.write_netcdf(stand.acquire(0.1, 200.0), tmp / "stand.nc", title="t", history="h")
+
     points = ts.load(tmp / "campaign")
     models = [fit_terms(points, r, ["1", "alpha", "beta", "alpha^2"]) for r in ("CL", "Cl")]
     grid = {"grid": {"alpha": {"values": [0.0, 4.0, 8.0, 16.0]}, "beta": {"values": [-4.0, 4.0]}}}
@@ -130,6 +137,7 @@ def written(tmp_path_factory) -> dict[str, Path]:
         **{f"raw {k} step": p for k, p in kinds.items()},
         "re-reduced points": tmp / "points.nc",
         "design matrix": tmp / "design.nc",
+        "calibration stand samples": tmp / "stand.nc",
         "dynamic.nc": tmp / "dynamic" / "dynamic.nc",
         "exported database": tmp / "database.nc",
         "streamed database (regeneration)": tmp / "streamed.nc",
@@ -151,6 +159,7 @@ def test_written_files_cover_every_kind(written):
         "raw tare step",
         "re-reduced points",
         "design matrix",
+        "calibration stand samples",
         "dynamic.nc",
         "exported database",
         "streamed database (regeneration)",

@@ -82,8 +82,12 @@ def run_schedule(
                 journal.settled(step.id)
                 samples = stand.acquire(spec.duration, spec.rate)
                 raw = f"raw/step_{step.id:05d}.nc"
-                with tsdata.atomic_path(out / raw) as tmp:
-                    samples.to_netcdf(tmp)
+                tsdata.write_netcdf(
+                    samples,
+                    out / raw,
+                    title=f"tunnelsid balance calibration {spec.name}: samples of step {step.id}",
+                    history=f"calibration stand samples of step {step.id} ({step.origin})",
+                )
                 journal.acquired(step.id, raw)
                 step = journal.step(step.id)
             with xr.open_dataset(out / str(step.raw)) as ds:
