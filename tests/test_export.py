@@ -210,23 +210,29 @@ def test_jsbsim_between_nodes_and_beyond_the_grid_interpolates_like_tunnelsid(
 def test_jsbsim_files_escape_names_and_descriptions(tmp_path, wind_db):
     import xml.etree.ElementTree as ET
 
+    from tunnelsid.database import jsbsim_aerodynamics_xml
+
     db = wind_db.copy()
     db["CL"] = db["CL"].copy()
     db["CL"].attrs["long_name"] = 'lift <&"> -- coefficient'
     db.attrs["campaign"] = 'tunnel -- entry <&"1">'
-    name = 'model<&"1'
-    root = write_jsbsim_aircraft(db, tmp_path, name)
-    folder = root / "aircraft" / name
-    aircraft = ET.parse(folder / f"{name}.xml").getroot()  # well-formed despite the name
-    assert aircraft.get("name") == name
-    assert aircraft.find("aerodynamics").get("file") == f"{name}_aero.xml"
-    aero_root = ET.parse(folder / f"{name}_aero.xml").getroot()
-    texts = [d.text for d in aero_root.iter("description")]
-    assert 'lift <&"> -- coefficient' in texts
-    aero = read_jsbsim_aero(folder / f"{name}.xml")
+    prefix = 'aero/c<&"x'  # lands in the function name attributes
+    elevator = 'fcs/elev<&"-pos-deg'  # lands in independentVar text
+    text = jsbsim_aerodynamics_xml(db, prefix=prefix, properties={"de": elevator})
+    root = ET.fromstring(text)  # well-formed despite the names
+    assert f"{prefix}/CL" in [f.get("name") for f in root.iter("function")]
+    assert elevator in [v.text for v in root.iter("independentVar")]
+    assert 'lift <&"> -- coefficient' in [d.text for d in root.iter("description")]
+    # the aircraft file (a plain name: it is a folder) and its aerodynamics read back
+    folder = write_jsbsim_aircraft(db, tmp_path, "model_1", properties={"de": elevator})
+    aircraft = folder / "aircraft" / "model_1" / "model_1.xml"
+    assert ET.parse(aircraft).getroot().find("aerodynamics").get("file") == "model_1_aero.xml"
+    aero = read_jsbsim_aero(aircraft)
     state = {"alpha": np.array([3.0]), "beta": np.array([4.0]), "de": np.array([-2.5])}
     np.testing.assert_allclose(
-        aero.coefficients(state)["CL"], interpolate(wind_db, state)["CL"], rtol=1e-12
+        aero.coefficients(state, {"de": elevator})["CL"],
+        interpolate(wind_db, state)["CL"],
+        rtol=1e-12,
     )
 
 
