@@ -557,32 +557,6 @@ def test_live_model_from_sufficient_statistics_finds_the_lift_slope(tmp_path):
     assert model["rms_fit"] < 2e-3
 
 
-def test_settle_needs_readbacks_in_tolerance_and_bridges_without_drift():
-    import xarray as xr
-
-    from tunnelsid.campaign.runner import settle_problem
-
-    rng = np.random.default_rng(0)
-    t = np.linspace(0.0, 0.3, 16)
-    noise = 4e-4 * rng.normal(size=t.size)  # the rig's bridge noise per sample
-
-    def window(alpha, drift):  # drift: mV/V over the window
-        return xr.Dataset(
-            {
-                "alpha": ("sample", alpha + 0 * t),
-                "bridge_NF": ("sample", 0.1 + noise + drift * t / 0.3),
-            },
-            coords={"time": ("sample", t)},
-        )
-
-    tol = {"alpha": 0.05}
-    assert settle_problem(window(4.0, 0.0), {"alpha": 4.0}, tol, 0.002) is None
-    assert "alpha off" in settle_problem(window(4.1, 0.0), {"alpha": 4.0}, tol, 0.002)
-    # a drift of 0.01 mV/V over the hold is 25 noise sigmas: caught; without the check: settled
-    assert "drifts" in settle_problem(window(4.0, 0.01), {"alpha": 4.0}, tol, 0.002)
-    assert settle_problem(window(4.0, 0.01), {"alpha": 4.0}, tol, 0.0) is None
-
-
 def test_a_raw_link_error_from_a_driver_is_a_rig_fault_with_a_resumable_folder(campaign, tmp_path):
     class DeadLink:  # the driver's socket dies: an OSError, not a RigFault
         def inject(self, name, **params):
@@ -650,3 +624,66 @@ def test_max_points_is_a_hard_cap(tmp_path):
     # the wind-off zero at the end is still taken: the balance ends the campaign zeroed
     steps = steps_table(tmp_path / "out")
     assert steps.kind.iloc[-1] == "zero" and steps.state.iloc[-1] == "reduced"
+
+
+class RecordingRig:
+    """A rig (test double) that keeps every status its ``set`` returned and counts connects."""
+
+    def __init__(self, rig):
+        self.__dict__["rig"] = rig
+        self.__dict__["statuses"] = []
+        self.__dict__["connects"] = 0
+
+    def connect(self):
+        self.__dict__["connects"] += 1
+        self.rig.connect()
+
+    def set(self, setpoints):
+        status = self.rig.set(setpoints)
+        self.statuses.append(status)
+        return status
+
+    def __getattr__(self, name):
+        return getattr(self.rig, name)
+
+    def __setattr__(self, name, value):  # settle_rule and the like land on the rig itself
+        setattr(self.rig, name, value)
+
+
+def test_the_settle_rule_the_runner_uses_is_the_rigs_with_the_campaigns_changes(tmp_path):
+    from tunnelsid.rig.base import SettleRule, SettleStatus
+
+    rig = RecordingRig(fast_rig())
+    own = rig.settle_rule
+    assert own == SettleRule.from_config(rig.config)
+    path = write_campaign(tmp_path, acquisition="samples = 50\nrate = 250.0\nhold = 0.2")
+    run_campaign(path, tmp_path / "out", rig=rig, progress=False)
+    # every step settled through the rig's own Status, by the rig's rule with the campaign's
+    # hold; tolerances and timeout stay the rig file's (the campaign gave none)
+    assert rig.statuses and all(isinstance(s, SettleStatus) and s.done for s in rig.statuses)
+    used = own.changed(hold=0.2)
+    assert all(s.rule == used for s in rig.statuses)
+    status = rig.statuses[-1]
+    assert status.describe()["tolerance"] == {
+        k: used.tolerance_of(k, v) for k, v in status.targets.items()
+    }
+    meta = sqlite3.connect(tmp_path / "out" / "journal.sqlite").execute(
+        "SELECT value FROM meta WHERE key = 'settle_rule'"
+    )
+    assert json.loads(meta.fetchone()[0]) == used.describe()
+    assert rig.settle_rule == own  # a rig passed in gets its own rule back
+    assert rig.connects == 0  # ... and is used as it came: connected by open_rig
+
+
+def test_a_campaign_connects_the_rig_it_opens_once(tmp_path, monkeypatch):
+    from tunnelsid.rig.inproc import SimRig
+
+    connects = []
+    real = SimRig.connect
+    monkeypatch.setattr(SimRig, "connect", lambda self: connects.append(self) or real(self))
+    rig_file = tmp_path / "fast.toml"
+    rig_file.write_text(fast_rig_text(), encoding="utf-8")
+    path = write_campaign(tmp_path)
+    result = run_campaign(path, tmp_path / "out", rig=rig_file, progress=False)
+    assert result.status == "complete"
+    assert len(connects) == 1

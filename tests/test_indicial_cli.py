@@ -111,7 +111,6 @@ def test_dynamic_runs_on_the_simulated_tunnel_recover_its_unsteady_truth(tmp_pat
         schroeder_sweep(9, 2.5, 0.5, 5, 3.0),
     ]
     rig = open_rig(speed=0.0, seed=2)
-    rig.connect()
     try:
         ds = run_dynamic(rig, [*trajectories_of(schedule), *held_out], qbar=1000.0, out=tmp_path)
     finally:

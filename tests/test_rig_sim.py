@@ -292,3 +292,25 @@ def test_faults_from_the_rig_file_are_active_from_the_start(tmp_path):
         assert not h.ok and "stuck_actuator axis=de" in h.faults[0]
         with pytest.raises(RigFault, match="de at .*not moving \\(stuck actuator"):
             r.set({"de": 5.0}).wait(timeout=2.0)
+
+
+def test_the_settle_window_needs_readbacks_in_tolerance_and_bridges_without_drift():
+    from tunnelsid.rig.base import SettleRule
+
+    rng = np.random.default_rng(0)
+    t = np.linspace(0.0, 0.3, 16)
+    noise = 4e-4 * rng.normal(size=t.size)  # the rig's bridge noise per sample
+
+    def window(alpha, drift):  # drift: mV/V over the window
+        return {"time": t, "alpha": alpha + 0 * t, "bridge_NF": 0.1 + noise + drift * t / 0.3}
+
+    rule = SettleRule({"alpha": 0.05}, qbar_relative=0.01, hold=0.3, timeout=5.0)
+    stable = rule.changed(balance_stability=0.002)
+    assert stable.window_problem(window(4.0, 0.0), {"alpha": 4.0}) is None
+    assert "alpha off" in stable.window_problem(window(4.1, 0.0), {"alpha": 4.0})
+    # a drift of 0.01 mV/V over the hold is 25 noise sigmas: caught; without the check: settled
+    assert "drifts" in stable.window_problem(window(4.0, 0.01), {"alpha": 4.0})
+    assert rule.window_problem(window(4.0, 0.01), {"alpha": 4.0}) is None
+    # qbar: relative to the target, never below 5 Pa
+    assert rule.tolerance_of("qbar", 1200.0) == pytest.approx(12.0)
+    assert rule.tolerance_of("qbar", 100.0) == 5.0

@@ -23,12 +23,14 @@ Sections
 
 ``[acquisition]``
     ``samples`` per point and ``rate`` (Hz): the acquisition lasts samples / rate s.
-    ``hold`` (s): every readback sample of a hold window must lie within ``tolerance`` (a
-    table per channel, in its units; default 2.5 x the rig's axis tolerance, qbar 3 % + 2 Pa);
-    ``balance_stability`` (mV/V): no bridge may drift by more than this over the window
-    (least-squares slope x window length; 0 switches the check off); ``settle_timeout``
-    (s, rig clock): longer is a rig fault (a stuck actuator). Limits (refused when the file
-    is read): samples <= 10^6, rate <= 10^5 Hz, hold <= 600 s, settle_timeout <= 1 day.
+    Settling is the rig's rule (``tunnelsid.rig.base.SettleRule``); these keys change its
+    parts for this campaign, each defaulting to the rig file's: ``hold`` (s the readbacks
+    must stay within ``tolerance``, a table per channel in its units; the rig's: its axis
+    tolerances, qbar its relative flow tolerance, at least 5 Pa), ``balance_stability``
+    (mV/V: then no bridge may drift by more than this over a hold window, least-squares
+    slope x window length; 0 switches the check off), ``settle_timeout`` (s, rig clock:
+    longer is a rig fault, a stuck actuator). Limits (refused when the file is read):
+    samples <= 10^6, rate <= 10^5 Hz, hold <= 600 s, settle_timeout <= 1 day.
 
 ``[zeros]``
     Wind-off zeros at the start, after every ``every`` data points (0: start and end only) and
@@ -104,16 +106,29 @@ _SECTIONS = {
 
 @dataclass(frozen=True)
 class Acquisition:
+    """``[acquisition]``; the settle keys (None / empty: the rig's) change the rig's
+    settle rule (``tunnelsid.rig.base.SettleRule.changed``)."""
+
     samples: int = 100
     rate: float = 500.0
-    hold: float = 0.3
+    hold: float | None = None
     tolerance: dict[str, float] = field(default_factory=dict)
-    balance_stability: float = 0.0
-    settle_timeout: float = 60.0
+    balance_stability: float | None = None
+    settle_timeout: float | None = None
 
     @property
     def duration(self) -> float:
         return self.samples / self.rate
+
+    def settle_changes(self) -> dict[str, Any]:
+        """The keyword arguments of ``SettleRule.changed`` this campaign gives."""
+        given = {
+            "tolerance": self.tolerance or None,
+            "hold": self.hold,
+            "timeout": self.settle_timeout,
+            "balance_stability": self.balance_stability,
+        }
+        return {k: v for k, v in given.items() if v is not None}
 
 
 @dataclass(frozen=True)
@@ -245,13 +260,17 @@ def campaign_from_dict(raw: Mapping[str, Any], source: Path, text: str = "") -> 
     acquisition = Acquisition(
         samples=_int(a.get("samples", 100), f"{w}.samples", minimum=2, maximum=MAX_SAMPLES),
         rate=_num(a.get("rate", 500.0), f"{w}.rate", positive=True, maximum=MAX_RATE),
-        hold=_num(a.get("hold", 0.3), f"{w}.hold", nonneg=True, maximum=MAX_HOLD),
+        hold=(_num(a["hold"], f"{w}.hold", nonneg=True, maximum=MAX_HOLD) if "hold" in a else None),
         tolerance={str(k): _num(v, f"{w}.tolerance.{k}", positive=True) for k, v in tol.items()},
-        balance_stability=_num(
-            a.get("balance_stability", 0.0), f"{w}.balance_stability", nonneg=True
+        balance_stability=(
+            _num(a["balance_stability"], f"{w}.balance_stability", nonneg=True)
+            if "balance_stability" in a
+            else None
         ),
-        settle_timeout=_num(
-            a.get("settle_timeout", 60.0), f"{w}.settle_timeout", positive=True, maximum=MAX_SECONDS
+        settle_timeout=(
+            _num(a["settle_timeout"], f"{w}.settle_timeout", positive=True, maximum=MAX_SECONDS)
+            if "settle_timeout" in a
+            else None
         ),
     )
 

@@ -61,11 +61,6 @@ from .reduction import (
     step_raw,
 )
 
-#: Default settle tolerances when neither the campaign nor the rig gives one (units of the
-#: channel); qbar: this fraction of the setpoint plus 2 Pa.
-DEFAULT_TOLERANCE = {"alpha": 0.05, "beta": 0.05, "de": 0.1, "da": 0.1, "dr": 0.1}
-QBAR_REL_TOLERANCE = 0.03
-SETTLE_RATE = 50.0  # Hz of the settle windows
 #: points.nc/csv are regenerated from the journal at most this often while running (wall s),
 #: and always at a live refit, a fault and the end (the journal holds every point anyway).
 POINTS_EVERY = 2.0
@@ -166,6 +161,7 @@ class _Runner:
         self.rig_config.with_overrides(**{k: v for k, v in self._overrides.items() if k != "truth"})
         self.rig: Any = None
         self._owns_rig = False
+        self._rig_rule: Any = None  # a passed-in rig's own settle rule, restored at the end
         self._last_write = time.monotonic()
         self._fit_text = "no fit yet"
         self._closed = False
@@ -186,8 +182,13 @@ class _Runner:
         self.candidates = pd.DataFrame(meta["candidates"], columns=self.factors)
 
     def _close_rig(self) -> None:
-        if self.rig is not None and self._owns_rig:
+        if self.rig is None:
+            return
+        if self._owns_rig:
             _quiet_close(self.rig)
+        elif self._rig_rule is not None:
+            self.rig.settle_rule = self._rig_rule
+            self._rig_rule = None
 
     # -- the lock -----------------------------------------------------------------------
     def _lock_folder(self, out: Path, resume: bool) -> FolderLock:
@@ -411,7 +412,7 @@ class _Runner:
             self.rig = self._open_rig()
         self._event("session", "campaign session started", detail={"resume": self.taken})
         self.units = self.journal.meta().get("units") or self._channel_units()
-        self.journal.set_meta({"units": self.units})
+        self.journal.set_meta({"units": self.units, "settle_rule": self._settle_rule()})
         self.ctx = ReductionContext(self.reduction)
         replay(self.ctx, steps)
         self.live = self._live_model(steps)
@@ -469,11 +470,26 @@ class _Runner:
             rig = self._rig_arg
         else:
             source = self._rig_arg if self._rig_arg is not None else self.rig_file
-            rig = open_rig(source, **self._overrides)
-        rig.connect()
+            rig = open_rig(source, **self._overrides)  # connected
+        self._apply_settle_rule(rig)
         if hasattr(rig, "on_event"):  # the rig's own warnings, trips and safe sequences
             rig.on_event(self._rig_event)
         return rig
+
+    def _apply_settle_rule(self, rig: Any) -> None:
+        """The campaign's ``[acquisition]`` settle keys change the rig's own settle rule; a
+        rig passed in gets its rule back when the campaign ends (``_close_rig``)."""
+        changes = self.cfg.acquisition.settle_changes()
+        rule = getattr(rig, "settle_rule", None)
+        if rule is None:
+            if changes:
+                raise BadInput(
+                    f"[acquisition] {', '.join(sorted(changes))}: this rig settles by its own"
+                    " rule (it has no settle_rule to change); leave them to the rig"
+                )
+            return
+        self._rig_rule = rule
+        rig.settle_rule = rule.changed(**changes)
 
     def _rig_event(self, ev: dict[str, Any]) -> None:
         """Record a rig event (balance warning, trip, safe sequence) as campaign data."""
@@ -481,6 +497,11 @@ class _Runner:
             return
         detail = {k: v for k, v in ev.items() if k not in ("kind", "message")}
         self._event(f"rig-{ev['kind']}", str(ev.get("message", "")), self._step_id, detail)
+
+    def _settle_rule(self) -> dict[str, Any] | None:
+        """The rig's settle rule as this session runs it (None: a rig with its own)."""
+        rule = getattr(self.rig, "settle_rule", None)
+        return rule.describe() if rule is not None else None
 
     def _channel_units(self) -> dict[str, str]:
         try:
@@ -576,9 +597,7 @@ class _Runner:
         sweep = self._sweep(step)
         self.journal.commanded(step.id, sweep)
         step = self.journal.step(step.id)
-        status = rig.set(setpoints)
-        status.wait(timeout=acq.settle_timeout)
-        self._settle(step)
+        rig.set(setpoints).wait()  # the rig's settle rule (campaign changes applied at open)
         self.journal.settled(step.id)
         samples = acq.samples
         if step.kind == "zero" and self.cfg.zeros.samples:
@@ -615,38 +634,6 @@ class _Runner:
                 return int(np.sign(a - b))
         return 0
 
-    def _tolerance(self, name: str, value: float) -> float:
-        acq = self.cfg.acquisition
-        if name in acq.tolerance:
-            return acq.tolerance[name]
-        if name == "qbar":
-            return QBAR_REL_TOLERANCE * abs(value) + 2.0
-        axes = getattr(self.rig_config, "axes", {})
-        if name in axes:
-            return max(float(axes[name].tolerance) * 2.5, 1e-6)
-        return DEFAULT_TOLERANCE.get(name, 0.05 * max(abs(value), 1.0))
-
-    def _settle(self, step: Step) -> None:
-        """Wait until every readback stays within tolerance and the bridges are stable over
-        a hold window of rig-clock samples; RigFault after settle_timeout (rig seconds)."""
-        acq = self.cfg.acquisition
-        if acq.hold <= 0:
-            return
-        rate = max(SETTLE_RATE, 8.0 / acq.hold)
-        tolerances = {k: self._tolerance(k, v) for k, v in step.setpoints.items()}
-        waited = 0.0
-        while True:
-            window = self.rig.acquire(acq.hold, rate)
-            waited += acq.hold
-            bad = settle_problem(window, step.setpoints, tolerances, acq.balance_stability)
-            if bad is None:
-                return
-            if waited >= acq.settle_timeout:
-                raise RigFault(
-                    f"step {step.id} ({step.kind}) did not settle within"
-                    f" {acq.settle_timeout:g} s: {bad}"
-                )
-
     def _load_raw(self, step: Step) -> xr.Dataset:
         if not step.raw:
             raise BadInput(f"step {step.id}: journal says acquired but names no raw file")
@@ -664,7 +651,7 @@ class _Runner:
                     _quiet_close(self.rig)
                     reconnected = True
                     self.rig.connect()
-                self.rig.safe().wait(timeout=self.cfg.acquisition.settle_timeout)
+                self.rig.safe().wait()
                 detail["safe_sequence"] = "done"
                 break
             except Exception as exc:  # noqa: BLE001 - the trip is recorded whatever happens
@@ -951,37 +938,6 @@ def write_points(out: Path, journal: Journal, ctx, units, live=None) -> xr.Datas
 
 
 # --------------------------------------------------------------------------- helpers
-
-
-def settle_problem(
-    window: xr.Dataset,
-    setpoints: dict[str, float],
-    tolerances: dict[str, float],
-    stability: float,
-) -> str | None:
-    """Why a hold window is not settled yet (None when it is).
-
-    Every readback sample must lie within its tolerance of the setpoint; with ``stability``
-    > 0 (mV/V) every bridge's drift over the window, the least-squares slope times the window
-    length, must stay below it (a slope is robust to the per-sample noise, a peak-to-peak is
-    not).
-    """
-    for name, target in setpoints.items():
-        if name in window:
-            dev = float(np.nanmax(np.abs(np.asarray(window[name].values, float) - target)))
-            if not dev <= tolerances[name]:
-                return f"{name} off by {dev:.4g} (tolerance {tolerances[name]:.4g})"
-    if stability > 0 and "time" in window.coords and window.sizes.get("sample", 0) >= 3:
-        t = np.asarray(window["time"].values, dtype=float)
-        t = t - t.mean()
-        span = float(t.max() - t.min())
-        for b in BRIDGES:
-            if b in window and span > 0:
-                y = np.asarray(window[b].values, dtype=float)
-                drift = abs(float(t @ (y - y.mean()) / (t @ t))) * span
-                if drift > stability:
-                    return f"{b} drifts by {drift:.3g} mV/V over the hold (stability {stability:g})"
-    return None
 
 
 def _provenance(meta: dict[str, Any], ctx: ReductionContext) -> dict[str, Any]:

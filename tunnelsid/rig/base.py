@@ -6,17 +6,18 @@ sequence, the event record. A driver supplies the link: ``_send``, ``_read``, ``
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
+from dataclasses import dataclass, replace
 from datetime import UTC, datetime
 from typing import Any
 
 import numpy as np
 import xarray as xr
 
+from ..balance import BRIDGES
 from ..errors import BadInput, RigFault, SafetyAbort
 from .config import AXES, COMPONENTS, RigConfig
-from .protocol import ChannelInfo, Health
+from .protocol import DYNAMIC_EXTRA_UNITS, SAMPLE_UNITS, ChannelInfo, Health
 from .safety import SETPOINTS, Safety
-from .sim import DYNAMIC_EXTRA_UNITS, SAMPLE_UNITS
 
 
 def samples_to_dataset(data: Mapping[str, np.ndarray], attrs: Mapping[str, Any]) -> xr.Dataset:
@@ -32,6 +33,24 @@ def samples_to_dataset(data: Mapping[str, np.ndarray], attrs: Mapping[str, Any])
     return ds
 
 
+def trajectory_arrays(trajectory: Any) -> tuple[np.ndarray, np.ndarray]:
+    """(time s, alpha deg) of a dynamic-mode trajectory: a Dataset or a mapping with both."""
+    if isinstance(trajectory, xr.Dataset):
+        if "alpha" not in trajectory:
+            raise BadInput("trajectory: needs a variable alpha (deg)")
+        t = np.asarray(trajectory["time"].values, dtype=float)
+        a = np.asarray(trajectory["alpha"].values, dtype=float)
+    elif isinstance(trajectory, Mapping):
+        try:
+            t = np.asarray(trajectory["time"], dtype=float)
+            a = np.asarray(trajectory["alpha"], dtype=float)
+        except KeyError as exc:
+            raise BadInput(f"trajectory: missing {exc}") from None
+    else:
+        raise BadInput("trajectory: expected an xarray Dataset with time and alpha")
+    return t, a
+
+
 class DoneStatus:
     """A status that is already complete."""
 
@@ -41,33 +60,149 @@ class DoneStatus:
         return None
 
 
-class SettleStatus:
-    """Done when every target's readback has stayed within tolerance for ``[support] hold``
-    seconds of rig time. ``wait(timeout)``: timeout in rig-clock seconds (default
-    ``[support] settle_timeout``); raises RigFault naming what did not settle."""
+#: Floor of the qbar settle tolerance, Pa (the rule's relative tolerance times a small qbar).
+QBAR_TOLERANCE_FLOOR = 5.0
 
-    def __init__(self, rig: BaseRig, targets: Mapping[str, float]) -> None:
+
+@dataclass(frozen=True)
+class SettleRule:
+    """When a rig is settled at its targets: THE settle rule of every tunnelsid rig.
+
+    Settled when every target's readback has stayed within its tolerance for ``hold``
+    seconds of rig time (readbacks polled every ``BaseRig.poll_interval``), and, with
+    ``balance_stability`` > 0 (mV/V), a following window of ``hold`` s of samples has every
+    readback within tolerance and no balance bridge drifting by more than
+    ``balance_stability`` over it (least-squares slope x window length: robust to the
+    per-sample noise, where a peak-to-peak is not). Not settled after ``timeout`` s of rig
+    time: RigFault naming what did not settle.
+
+    Tolerances: ``tolerance[name]`` (channel units) where given, else qbar
+    ``max(qbar_relative * |target|, 5 Pa)``. Built from the rig file
+    (:meth:`from_config`: ``[axes.<name>] tolerance``, ``[flow] tolerance``, ``[support]
+    hold, settle_timeout, balance_stability``); a campaign changes it with
+    :meth:`changed` (``[acquisition]`` keys).
+    """
+
+    tolerance: Mapping[str, float]
+    qbar_relative: float
+    hold: float
+    timeout: float
+    balance_stability: float = 0.0
+
+    @classmethod
+    def from_config(cls, cfg: RigConfig) -> SettleRule:
+        return cls(
+            tolerance={name: float(cfg.axes[name].tolerance) for name in AXES},
+            qbar_relative=float(cfg.flow["tolerance"]),
+            hold=float(cfg.support["hold"]),
+            timeout=float(cfg.support["settle_timeout"]),
+            balance_stability=float(cfg.support["balance_stability"]),
+        )
+
+    def changed(
+        self,
+        *,
+        tolerance: Mapping[str, float] | None = None,
+        hold: float | None = None,
+        timeout: float | None = None,
+        balance_stability: float | None = None,
+    ) -> SettleRule:
+        """This rule with the given parts replaced (``tolerance`` entries override per channel)."""
+        return replace(
+            self,
+            tolerance={**self.tolerance, **{k: float(v) for k, v in (tolerance or {}).items()}},
+            hold=self.hold if hold is None else float(hold),
+            timeout=self.timeout if timeout is None else float(timeout),
+            balance_stability=(
+                self.balance_stability if balance_stability is None else float(balance_stability)
+            ),
+        )
+
+    def tolerance_of(self, name: str, target: float) -> float:
+        """The settle tolerance of channel ``name`` at ``target`` (channel units)."""
+        if name in self.tolerance:
+            return float(self.tolerance[name])
+        if name == "qbar":
+            return max(self.qbar_relative * abs(target), QBAR_TOLERANCE_FLOOR)
+        raise BadInput(f"settle: no tolerance for channel {name!r}")
+
+    def describe(self, targets: Mapping[str, float] | None = None) -> dict[str, Any]:
+        """The rule as plain data; tolerances resolved at ``targets`` when given."""
+        out: dict[str, Any] = {
+            "rule": "readbacks within tolerance for hold s of rig time; with balance_stability,"
+            " then a hold-s window with no bridge drifting more than it",
+            "hold": self.hold,
+            "timeout": self.timeout,
+            "balance_stability": self.balance_stability,
+        }
+        if targets is None:
+            out["tolerance"] = dict(self.tolerance)
+            out["qbar_relative"] = self.qbar_relative
+        else:
+            out["tolerance"] = {k: self.tolerance_of(k, v) for k, v in targets.items()}
+        return out
+
+    def window_problem(
+        self, window: Mapping[str, np.ndarray], targets: Mapping[str, float]
+    ) -> str | None:
+        """Why a window of samples (arrays by channel, ``time`` in s) is not settled, or None."""
+        for name, target in targets.items():
+            if name in window:
+                dev = float(np.nanmax(np.abs(np.asarray(window[name], float) - target)))
+                tol = self.tolerance_of(name, target)
+                if not dev <= tol:
+                    return f"{name} off by {dev:.4g} (tolerance {tol:.4g})"
+        t = np.asarray(window.get("time", ()), dtype=float)
+        if self.balance_stability > 0 and t.size >= 3:
+            t = t - t.mean()
+            span = float(t.max() - t.min())
+            for b in BRIDGES:
+                if b in window and span > 0:
+                    y = np.asarray(window[b], dtype=float)
+                    drift = abs(float(t @ (y - y.mean()) / (t @ t))) * span
+                    if drift > self.balance_stability:
+                        return (
+                            f"{b} drifts by {drift:.3g} mV/V over the hold"
+                            f" (stability {self.balance_stability:g})"
+                        )
+        return None
+
+
+#: Sample rate of the balance-stability window, Hz (at least 8 samples per hold).
+STABILITY_RATE = 50.0
+
+
+class SettleStatus:
+    """The Status of ``set`` and ``safe``: done when ``rule`` (the rig's :class:`SettleRule`
+    when the status was made) holds at the targets. ``wait(timeout)``: timeout in rig-clock
+    seconds (default the rule's); raises RigFault naming what did not settle.
+    ``describe()``: the rule, with the tolerances at these targets."""
+
+    def __init__(
+        self, rig: BaseRig, targets: Mapping[str, float], rule: SettleRule | None = None
+    ) -> None:
         self.rig = rig
         self.targets = dict(targets)
+        self.rule = rule if rule is not None else rig.settle_rule
         self.done = False
 
     def tolerance(self, name: str) -> float:
-        cfg = self.rig.config
-        if name == "qbar":
-            return max(cfg.flow["tolerance"] * abs(self.targets[name]), 5.0)
-        return cfg.axes[name].tolerance
+        return self.rule.tolerance_of(name, self.targets[name])
+
+    def describe(self) -> dict[str, Any]:
+        return self.rule.describe(self.targets)
 
     def wait(self, timeout: float | None = None) -> None:
         if self.done:
             return
         rig = self.rig
-        cfg = rig.config
-        timeout = cfg.support["settle_timeout"] if timeout is None else float(timeout)
-        hold = cfg.support["hold"]
+        timeout = self.rule.timeout if timeout is None else float(timeout)
+        hold = self.rule.hold
         t0 = rig._now()
         since: float | None = None
         first = None
         values: dict[str, float] = {}
+        problem = None
         while True:
             values = rig._read_readbacks()
             now = values.get("time", rig._now())
@@ -84,12 +219,16 @@ class SettleStatus:
             if ok:
                 since = now if since is None else since
                 if now - since >= hold:
-                    self.done = True
-                    return
+                    problem = self._stability_problem()
+                    if problem is None:
+                        self.done = True
+                        return
+                    since = None
+                    now = rig._now()
             else:
                 since = None
-                if now - t0 > timeout:  # (in tolerance at the deadline: let the hold finish)
-                    break
+            if since is None and now - t0 > timeout:  # (in tolerance: let the hold finish)
+                break
             rig._sleep(rig.poll_interval)
         bad = []
         for k, v in self.targets.items():
@@ -102,7 +241,19 @@ class SettleStatus:
                     hint = " (loss of dynamic pressure?)" if values[k] < 0.5 * v else ""
                 unit = "Pa" if k == "qbar" else "deg"
                 bad.append(f"{k} at {values[k]:.3f} {unit}, commanded {v:g} {unit}{hint}")
+        if problem and not bad:
+            bad.append(problem)
         rig._fault(f"did not settle within {timeout:g} s (rig clock): " + "; ".join(bad))
+
+    def _stability_problem(self) -> str | None:
+        """The balance-stability window of the rule (None when it is off or passes)."""
+        rule = self.rule
+        if rule.balance_stability <= 0 or rule.hold <= 0:
+            return None
+        rate = max(STABILITY_RATE, 8.0 / rule.hold)
+        window = self.rig._record(rule.hold, rate)
+        window.pop("_dropped", None)
+        return rule.window_problem(window, self.targets)
 
 
 class BaseRig:
@@ -119,6 +270,8 @@ class BaseRig:
     def __init__(self, config: RigConfig) -> None:
         self.config = config
         self.safety = Safety(config)
+        #: the settle rule of every ``set`` and ``safe`` status (a campaign may change it)
+        self.settle_rule = SettleRule.from_config(config)
         self.events: list[dict[str, Any]] = []
         self._listeners: list[Callable[[dict[str, Any]], None]] = []
         self.commanded: dict[str, float] = {}
@@ -300,4 +453,12 @@ class BaseRig:
         raise RigFault(message)
 
 
-__all__ = ["BaseRig", "DoneStatus", "SettleStatus", "SETPOINTS", "samples_to_dataset"]
+__all__ = [
+    "BaseRig",
+    "DoneStatus",
+    "SettleRule",
+    "SettleStatus",
+    "SETPOINTS",
+    "samples_to_dataset",
+    "trajectory_arrays",
+]

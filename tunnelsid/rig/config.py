@@ -59,7 +59,8 @@ transport keys, ``[sim]`` keys, ``truth``, ``faults``, ``effects`` or ``unsteady
     of the readback), ``safe`` (the safe position).
 
 ``[support]``
-    ``hold`` (s), ``settle_timeout`` (s, rig clock: the default of ``status.wait()``).
+    ``hold`` (s), ``settle_timeout`` (s, rig clock: the default of ``status.wait()``),
+    ``balance_stability`` (mV/V, 0 = off): the settle rule, ``tunnelsid.rig.base.SettleRule``.
 
 ``[flow]``
     ``limits`` [lo, hi] for qbar (Pa), ``rate`` (Pa/s), ``tau`` (s, first-order fan lag),
@@ -719,11 +720,14 @@ def rig_config_from_dict(raw: Mapping[str, Any], source: str = "<rig>") -> RigCo
         )
 
     s = _table(raw, "support", source)
-    _known(s, {"hold", "settle_timeout"}, f"{source}: support")
+    _known(s, {"hold", "settle_timeout", "balance_stability"}, f"{source}: support")
     support = {
         "hold": _num(s.get("hold", 0.3), f"{source}: support.hold", nonneg=True),
         "settle_timeout": _num(
             s.get("settle_timeout", 30.0), f"{source}: support.settle_timeout", positive=True
+        ),
+        "balance_stability": _num(
+            s.get("balance_stability", 0.0), f"{source}: support.balance_stability", nonneg=True
         ),
     }
 

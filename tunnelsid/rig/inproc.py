@@ -10,7 +10,7 @@ import numpy as np
 import xarray as xr
 
 from ..errors import BadInput, RigFault
-from .base import BaseRig, samples_to_dataset
+from .base import BaseRig, samples_to_dataset, trajectory_arrays
 from .config import RigConfig
 from .sim import FAULTS, SimTunnel
 
@@ -84,7 +84,7 @@ class SimRig(BaseRig):
         ``rate`` Hz (default ``[dynamic] sample_rate``) over the trajectory. Returns samples
         with ``alpha_dot`` and ``q`` (deg/s) besides the usual channels."""
         self._check_open()
-        t, a = _trajectory_arrays(trajectory)
+        t, a = trajectory_arrays(trajectory)
         rate = float(rate or self.config.dynamic["sample_rate"])
         if not rate > 0:
             raise BadInput(f"move: rate {rate!r} must be > 0 Hz")
@@ -111,20 +111,3 @@ class SimRig(BaseRig):
             **{k: v for k, v in getattr(trajectory, "attrs", {}).items() if np.isscalar(v)},
         }
         return samples_to_dataset(data, attrs)
-
-
-def _trajectory_arrays(trajectory: Any) -> tuple[np.ndarray, np.ndarray]:
-    if isinstance(trajectory, xr.Dataset):
-        if "alpha" not in trajectory:
-            raise BadInput("trajectory: needs a variable alpha (deg)")
-        t = np.asarray(trajectory["time"].values, dtype=float)
-        a = np.asarray(trajectory["alpha"].values, dtype=float)
-    elif isinstance(trajectory, Mapping):
-        try:
-            t = np.asarray(trajectory["time"], dtype=float)
-            a = np.asarray(trajectory["alpha"], dtype=float)
-        except KeyError as exc:
-            raise BadInput(f"trajectory: missing {exc}") from None
-    else:
-        raise BadInput("trajectory: expected an xarray Dataset with time and alpha")
-    return t, a

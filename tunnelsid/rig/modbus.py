@@ -25,9 +25,8 @@ import numpy as np
 import xarray as xr
 
 from ..errors import BadInput, RigFault
-from .base import BaseRig, samples_to_dataset
+from .base import BaseRig, samples_to_dataset, trajectory_arrays
 from .config import AXES, RigConfig
-from .inproc import _trajectory_arrays
 from .registers import (
     COMMANDS,
     DEFAULT_MAP,
@@ -519,7 +518,7 @@ class ModbusRig(BaseRig):
         """Dynamic mode over Modbus: the trajectory is uploaded as points (holding registers
         from 1000, verified by reading back), started with the acquisition, and the buffered
         samples read back. Same result as ``SimRig.move``."""
-        t, a = _trajectory_arrays(trajectory)
+        t, a = trajectory_arrays(trajectory)
         rate = float(rate or self.config.dynamic["sample_rate"])
         self.safety.check_trajectory(t, a, self._current_commands())
         dt = float(np.min(np.diff(t)))

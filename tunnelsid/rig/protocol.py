@@ -26,6 +26,25 @@ from typing import Protocol, runtime_checkable
 
 import xarray as xr
 
+from ..balance import COMPONENTS
+
+#: Channels of one sample (the acquire Dataset variables), with units; the dynamic mode adds
+#: ``DYNAMIC_EXTRA_UNITS``.
+SAMPLE_UNITS = {
+    "alpha": "deg",
+    "beta": "deg",
+    "de": "deg",
+    "da": "deg",
+    "dr": "deg",
+    "qbar": "Pa",
+    **{f"bridge_{c}": "mV/V" for c in COMPONENTS},
+    "T_balance": "K",
+    "T0": "K",
+    "p0": "Pa",
+    "sweep": "1",
+}
+DYNAMIC_EXTRA_UNITS = {"alpha_dot": "deg/s", "q": "deg/s"}
+
 
 @dataclass(frozen=True)
 class ChannelInfo:

@@ -8,14 +8,12 @@ Frame (one line, NMEA-like)::
 the XOR of every byte between ``$`` and ``*``. ``BalanceStream`` (pyserial: a device path, a
 pty, ``socket://host:port`` or ``loop://``) frames the bytes, checks the checksum, resyncs on
 the next ``$`` after garbage and counts good, bad and dropped frames and the rate reached.
-``StreamServer`` is the simulated conditioner writing the stream to a pty.
+The simulated conditioner that writes the stream (``StreamServer``) is in
+:mod:`tunnelsid.rig.server`.
 """
 
 from __future__ import annotations
 
-import errno
-import os
-import threading
 import time as _time
 from typing import Any
 
@@ -186,88 +184,6 @@ class BalanceStream:
         return out
 
 
-class StreamServer:
-    """The simulated conditioner: frames at ``rate`` Hz from a SimTunnel to a file descriptor
-    (a pty master), in a thread. ``corrupt_frames`` (fault) damages every Nth frame."""
-
-    def __init__(self, tunnel, fd: int, rate: float | None = None) -> None:
-        from .sim import Recorder
-
-        self.tunnel = tunnel
-        self.fd = fd
-        self.rate = float(rate or tunnel.config.sim["stream_rate"])
-        self.recorder = Recorder()
-        self.seq = 0
-        self.overruns = 0
-        self._stop = threading.Event()
-        self.thread = threading.Thread(
-            target=self._run, name="tunnelsid-balance-stream", daemon=True
-        )
-        os.set_blocking(fd, False)
-
-    def start(self) -> None:
-        self.tunnel.start_recording(self.rate, -1, recorder=self.recorder)
-        self.thread.start()
-
-    def stop(self) -> None:
-        self._stop.set()
-        self.thread.join(timeout=5)
-        self.tunnel.stop_recording(self.recorder)
-
-    def _run(self) -> None:
-        pending = b""
-        while not self._stop.is_set():
-            data = self.tunnel.take_samples(recorder=self.recorder)
-            n = len(data["time"])
-            corrupt = self.tunnel.faults.get("corrupt_frames")
-            parts = []
-            for k in range(n):
-                frame = format_frame(
-                    self.seq,
-                    float(data["time"][k]),
-                    np.array([data[f"bridge_{c}"][k] for c in COMPONENTS]),
-                    float(data["T_balance"][k]),
-                )
-                if corrupt and self.seq % max(1, int(corrupt.get("every", 5))) == 0:
-                    i = 5 + self.seq % (len(frame) - 10)
-                    frame = frame[:i] + b"#\x07garbage" + frame[i + 2 :]
-                parts.append(frame)
-                self.seq += 1
-            # like a real conditioner, no backlog: what the line cannot take now is lost
-            # (only the rest of a frame already started is kept, so frames are never cut)
-            for frame in parts:
-                if pending:
-                    self.overruns += 1
-                    continue
-                pending = frame
-                try:
-                    pending = pending[os.write(self.fd, pending) :]
-                except BlockingIOError:
-                    if len(pending) == len(frame):
-                        pending = b""  # not started: drop it whole
-                        self.overruns += 1
-                except OSError as exc:
-                    if exc.errno not in (errno.EIO, errno.EAGAIN):
-                        raise
-                    pending = b""
-            if pending:
-                try:
-                    pending = pending[os.write(self.fd, pending) :]
-                except (BlockingIOError, OSError):
-                    pass
-            _time.sleep(0.002)
-
-
-def make_pty() -> tuple[int, int, str]:
-    """A raw pty pair: (master fd, slave fd, slave path)."""
-    import tty
-
-    master, slave = os.openpty()
-    tty.setraw(slave)
-    tty.setraw(master)
-    return master, slave, os.ttyname(slave)
-
-
 class SerialRig:
     """``transport.kind = "serial-line"``: the balance conditioner alone, read through
     ``BalanceStream`` (``transport.serial_port``). It measures; it has no setpoints."""
@@ -330,38 +246,3 @@ class SerialRig:
         return Health(
             ok=not faults, state="streaming" if self.stream.serial else "closed", faults=faults
         )
-
-
-class PtyLink:
-    """Two raw ptys joined by a relay thread, like ``socat pty pty``: one end for a server
-    that opens a device path (pymodbus), the other for the client."""
-
-    def __init__(self) -> None:
-        self.ma, self._sa, self.server_path = make_pty()
-        self.mb, self._sb, self.client_path = make_pty()
-        self._stop = threading.Event()
-        self.thread = threading.Thread(target=self._relay, name="tunnelsid-pty-link", daemon=True)
-        self.thread.start()
-
-    def _relay(self) -> None:
-        import select
-
-        pair = {self.ma: self.mb, self.mb: self.ma}
-        while not self._stop.is_set():
-            ready, _, _ = select.select(list(pair), [], [], 0.05)
-            for fd in ready:
-                try:
-                    data = os.read(fd, 4096)
-                except OSError:
-                    continue
-                if data:
-                    os.write(pair[fd], data)
-
-    def close(self) -> None:
-        self._stop.set()
-        self.thread.join(timeout=5)
-        for fd in (self.ma, self._sa, self.mb, self._sb):
-            try:
-                os.close(fd)
-            except OSError:
-                pass

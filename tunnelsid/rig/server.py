@@ -14,15 +14,18 @@ the port stops listening until the fault is cleared: a server restart).
 from __future__ import annotations
 
 import asyncio
+import errno
 import logging
+import os
 import threading
+import time as _time
 from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
 
 from ..errors import BadInput
-from .config import AXES, RigConfig, load_rig_file
+from .config import AXES, COMPONENTS, RigConfig, load_rig_file
 from .registers import (
     COMMANDS,
     DEFAULT_MAP,
@@ -41,7 +44,8 @@ from .registers import (
     window_size,
     words_to_float32_block,
 )
-from .sim import SimTunnel
+from .serial_line import format_frame
+from .sim import Recorder, SimTunnel
 
 try:  # pymodbus 3.x
     from pymodbus.constants import ExcCodes
@@ -513,7 +517,6 @@ def serve_in_background(
 
     if rig_file_or_config is None:
         rig_file_or_config = default_rig_path("sim.toml")
-    from .serial_line import PtyLink, StreamServer, make_pty
 
     cfg = load_rig_file(rig_file_or_config)
     overrides = {k: v for k, v in overrides.items() if v is not None}
@@ -549,3 +552,122 @@ def serve_in_background(
         handle.stream = StreamServer(server.tunnel, master)
         handle.stream.start()
     return handle
+
+
+# --------------------------------------------------------------------------------------
+# the simulated balance conditioner's serial stream, and pty links
+
+
+class StreamServer:
+    """The simulated conditioner: frames at ``rate`` Hz from a SimTunnel to a file descriptor
+    (a pty master), in a thread. ``corrupt_frames`` (fault) damages every Nth frame."""
+
+    def __init__(self, tunnel, fd: int, rate: float | None = None) -> None:
+        self.tunnel = tunnel
+        self.fd = fd
+        self.rate = float(rate or tunnel.config.sim["stream_rate"])
+        self.recorder = Recorder()
+        self.seq = 0
+        self.overruns = 0
+        self._stop = threading.Event()
+        self.thread = threading.Thread(
+            target=self._run, name="tunnelsid-balance-stream", daemon=True
+        )
+        os.set_blocking(fd, False)
+
+    def start(self) -> None:
+        self.tunnel.start_recording(self.rate, -1, recorder=self.recorder)
+        self.thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self.thread.join(timeout=5)
+        self.tunnel.stop_recording(self.recorder)
+
+    def _run(self) -> None:
+        pending = b""
+        while not self._stop.is_set():
+            data = self.tunnel.take_samples(recorder=self.recorder)
+            n = len(data["time"])
+            corrupt = self.tunnel.faults.get("corrupt_frames")
+            parts = []
+            for k in range(n):
+                frame = format_frame(
+                    self.seq,
+                    float(data["time"][k]),
+                    np.array([data[f"bridge_{c}"][k] for c in COMPONENTS]),
+                    float(data["T_balance"][k]),
+                )
+                if corrupt and self.seq % max(1, int(corrupt.get("every", 5))) == 0:
+                    i = 5 + self.seq % (len(frame) - 10)
+                    frame = frame[:i] + b"#\x07garbage" + frame[i + 2 :]
+                parts.append(frame)
+                self.seq += 1
+            # like a real conditioner, no backlog: what the line cannot take now is lost
+            # (only the rest of a frame already started is kept, so frames are never cut)
+            for frame in parts:
+                if pending:
+                    self.overruns += 1
+                    continue
+                pending = frame
+                try:
+                    pending = pending[os.write(self.fd, pending) :]
+                except BlockingIOError:
+                    if len(pending) == len(frame):
+                        pending = b""  # not started: drop it whole
+                        self.overruns += 1
+                except OSError as exc:
+                    if exc.errno not in (errno.EIO, errno.EAGAIN):
+                        raise
+                    pending = b""
+            if pending:
+                try:
+                    pending = pending[os.write(self.fd, pending) :]
+                except (BlockingIOError, OSError):
+                    pass
+            _time.sleep(0.002)
+
+
+def make_pty() -> tuple[int, int, str]:
+    """A raw pty pair: (master fd, slave fd, slave path)."""
+    import tty
+
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    tty.setraw(master)
+    return master, slave, os.ttyname(slave)
+
+
+class PtyLink:
+    """Two raw ptys joined by a relay thread, like ``socat pty pty``: one end for a server
+    that opens a device path (pymodbus), the other for the client."""
+
+    def __init__(self) -> None:
+        self.ma, self._sa, self.server_path = make_pty()
+        self.mb, self._sb, self.client_path = make_pty()
+        self._stop = threading.Event()
+        self.thread = threading.Thread(target=self._relay, name="tunnelsid-pty-link", daemon=True)
+        self.thread.start()
+
+    def _relay(self) -> None:
+        import select
+
+        pair = {self.ma: self.mb, self.mb: self.ma}
+        while not self._stop.is_set():
+            ready, _, _ = select.select(list(pair), [], [], 0.05)
+            for fd in ready:
+                try:
+                    data = os.read(fd, 4096)
+                except OSError:
+                    continue
+                if data:
+                    os.write(pair[fd], data)
+
+    def close(self) -> None:
+        self._stop.set()
+        self.thread.join(timeout=5)
+        for fd in (self.ma, self._sa, self.mb, self._sb):
+            try:
+                os.close(fd)
+            except OSError:
+                pass

@@ -41,6 +41,7 @@ from ..balance import BRIDGES, COMPONENTS, Calibration, body_to_balance, bridge_
 from ..errors import BadInput
 from ..terms import parse_terms
 from .config import AXES, COEFFICIENTS, FAULT_NAMES, RigConfig, load_rig_file
+from .protocol import DYNAMIC_EXTRA_UNITS, SAMPLE_UNITS
 
 #: Fault names and what they do.
 FAULTS = {
@@ -56,22 +57,6 @@ assert set(FAULTS) == set(FAULT_NAMES)
 
 R_AIR = 287.05
 GAMMA = 1.4
-
-#: Channels of one sample (the acquire Dataset variables), with units.
-SAMPLE_UNITS = {
-    "alpha": "deg",
-    "beta": "deg",
-    "de": "deg",
-    "da": "deg",
-    "dr": "deg",
-    "qbar": "Pa",
-    **{f"bridge_{c}": "mV/V" for c in COMPONENTS},
-    "T_balance": "K",
-    "T0": "K",
-    "p0": "Pa",
-    "sweep": "1",
-}
-DYNAMIC_EXTRA_UNITS = {"alpha_dot": "deg/s", "q": "deg/s"}
 
 
 class Clock:
@@ -155,13 +140,8 @@ def resolve_truth(spec: Any) -> Callable[[Mapping[str, np.ndarray]], Mapping[str
         return spec
     if not isinstance(spec, Mapping):
         raise BadInput(f"truth: expected a table with a kind or a callable, got {spec!r}")
-    try:
-        from .truth import load_truth
-    except ImportError as exc:  # the truths stage not installed yet
-        raise BadInput(
-            f"truth kind {spec.get('kind')!r}: tunnelsid.rig.truth is not available ({exc}); "
-            "pass truth=<callable> to open_rig"
-        ) from None
+    from .truth import load_truth
+
     return load_truth(dict(spec))
 
 

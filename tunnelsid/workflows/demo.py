@@ -268,8 +268,7 @@ def _dynamic_runs(port: int, out: Path) -> Any:
     )
     held_out = [ramp(4, 14, 20, hold=0.3), ramp(14, 4, 20, hold=0.3)]
     held_out.append(schroeder_sweep(9, 2.5, 0.5, 5, 3.0))
-    rig = open_rig(tsdata.bundled_file("rigs", "sim-modbus.toml"), port=port)
-    rig.connect()
+    rig = open_rig(tsdata.bundled_file("rigs", "sim-modbus.toml"), port=port)  # connected
     try:
         runs = run_dynamic(
             rig,
