@@ -24,3 +24,19 @@ def test_design_and_diagnose_stay_callable_after_their_stage_packages_are_import
     assert d.at_noise_floor, d.summary()
     assert d.to_json()["response"] == "CL"
     assert ts.load(data).sizes["point"] == 21
+
+
+def test_fit_refuses_an_unknown_option_by_name_and_takes_the_fitters_own():
+    import pytest
+
+    from tunnelsid.errors import BadInput
+
+    alpha = np.linspace(-4.0, 20.0, 13)
+    data = pd.DataFrame({"alpha": alpha, "CL": 0.1 + 0.08 * alpha + 1e-3 * np.sin(7 * alpha)})
+    with pytest.raises(BadInput, match=r"unknown option 'max_term' for MOF selection") as exc:
+        ts.fit(data, response="CL", factors=["alpha"], max_term=3)
+    assert "max_terms" in str(exc.value) and "\n" not in str(exc.value)
+    with pytest.raises(BadInput, match=r"unknown option 'prune' for least squares on terms"):
+        ts.fit(data, response="CL", terms="1,alpha", prune=False)  # a MOF option, not LS
+    assert len(ts.fit(data, response="CL", factors=["alpha"], max_terms=2).terms) <= 2
+    assert ts.fit(data, response="CL", terms="1,alpha", method="ls").info["method"] == "ls"

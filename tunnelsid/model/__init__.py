@@ -22,6 +22,7 @@ Public API:
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Sequence
 from typing import Any
 
@@ -70,7 +71,9 @@ def fit(
     Confirmation points of ``data`` (its ``confirmation`` column) and every row of
     ``confirm`` (a user's own confirmation table: DataFrame, Dataset or path) are held out
     of the fit; ``model.confirmation`` states how the model predicts them
-    (:mod:`tunnelsid.model.confirmation`).
+    (:mod:`tunnelsid.model.confirmation`). ``options`` are the keyword options of
+    :func:`fit_mof` (with factors) or :func:`fit_terms` (with terms); any other raises
+    BadInput naming it.
 
     ``exclude_outliers``: when the fit flags bad points (``model.info['outliers']``,
     :func:`tunnelsid.model.stats.outlier_test`), fit again in the same way without them;
@@ -107,12 +110,14 @@ def _fit_once(data, response, factors, max_order, terms, confirm, **options) -> 
     if terms is not None:
         if factors is not None:
             raise BadInput("fit: give either factors (MOF selection) or terms, not both")
+        _check_options(fit_terms, options, "least squares on terms")
         model = fit_terms(data, response, terms, **options)
     else:
         if not factors:
             raise BadInput("fit: give the factors to select terms from, or explicit terms")
         if isinstance(factors, str):
             factors = [f.strip() for f in factors.split(",") if f.strip()]
+        _check_options(fit_mof, options, "MOF selection")
         model = fit_mof(data, response, list(factors), max_order=max_order or 3, **options)
     if confirm is not None:
         from .. import data as tsdata
@@ -122,3 +127,18 @@ def _fit_once(data, response, factors, max_order, terms, confirm, **options) -> 
         source = "table" if model.confirmation is None else "campaign+table"
         attach_confirmation(model, held_out, source=source)
     return model
+
+
+#: Parameters of the fitters that ``fit`` passes itself (not options).
+_FIT_ARGUMENTS = {"data", "response", "factors", "max_order", "terms"}
+
+
+def _check_options(fitter: Any, options: dict[str, Any], how: str) -> None:
+    """BadInput naming the first option that ``fitter`` does not take."""
+    params = inspect.signature(fitter).parameters.values()
+    kinds = (inspect.Parameter.POSITIONAL_OR_KEYWORD, inspect.Parameter.KEYWORD_ONLY)
+    allowed = sorted(p.name for p in params if p.kind in kinds and p.name not in _FIT_ARGUMENTS)
+    unknown = [k for k in options if k not in allowed]
+    if unknown:
+        listed = ", ".join(sorted([*allowed, "confirm", "exclude_outliers"]))
+        raise BadInput(f"fit: unknown option {unknown[0]!r} for {how} (options: {listed})")
