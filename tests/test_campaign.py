@@ -489,11 +489,11 @@ def test_augmentation_adds_points_where_variance_is_highest_when_the_target_is_n
 
 
 def test_the_demo_campaign_plans_inside_the_envelope():
-    from tunnelsid.campaign.plan import design_matrix, plan_steps
+    from tunnelsid.campaign.plan import load_test_matrix, plan_steps
     from tunnelsid.rig.safety import Safety
 
     cfg = load_campaign(REPO / "designs" / "demo.toml")
-    matrix, factors, design = design_matrix(cfg)
+    matrix, factors, design = load_test_matrix(cfg)
     assert factors == ["alpha", "beta", "de"]
     assert matrix.check_standard.sum() >= 2 and matrix.replicate.max() >= 1
     steps = plan_steps(cfg, matrix, factors)

@@ -22,7 +22,7 @@ from test_campaign import (
 
 import tunnelsid as ts
 from tunnelsid.campaign import load_campaign, run_campaign
-from tunnelsid.campaign.plan import design_matrix, with_confirmation
+from tunnelsid.campaign.plan import load_test_matrix, with_confirmation
 from tunnelsid.errors import BadInput
 
 #: An I-optimal design for a quadratic: it tests few distinct levels of each factor.
@@ -46,7 +46,7 @@ def confirmation_campaign(tmp_path, conf="points = 5\nseed = 2", **sections):
 
 def planned_confirmation(path) -> pd.DataFrame:
     cfg = load_campaign(path)
-    matrix, factors, design = design_matrix(cfg)
+    matrix, factors, design = load_test_matrix(cfg)
     n = cfg.confirmation.count(len(matrix))
     out = with_confirmation(matrix, factors, design, n, cfg.confirmation.seed)
     return out[out.confirmation == 1].reset_index(drop=True)

@@ -12,7 +12,7 @@ from conftest import SIM_RIG
 
 from tunnelsid.campaign import run_campaign
 from tunnelsid.campaign.config import campaign_from_dict
-from tunnelsid.campaign.plan import design_matrix, plan_steps
+from tunnelsid.campaign.plan import load_test_matrix, plan_steps
 from tunnelsid.campaign.timing import (
     axis_settle_times,
     flow_settle_times,
@@ -59,7 +59,7 @@ def run_steps(folder) -> list[dict]:
 
 def _predicted(tmp_path, order: str, **kw):
     cfg, rig = _config(tmp_path, order, **kw)
-    matrix, factors, design_obj = design_matrix(cfg, rig)
+    matrix, factors, design_obj = load_test_matrix(cfg, rig)
     steps = plan_steps(cfg, matrix, factors)
     return predict_occupancy(steps, rig, cfg.acquisition), matrix
 

@@ -8,10 +8,11 @@ import pytest
 import scipy.io
 import xarray as xr
 
+from tunnelsid.data import BODY_COEFFICIENTS
 from tunnelsid.database.daveml import read_daveml
 from tunnelsid.errors import BadInput
 from tunnelsid.rig import f16, gtm
-from tunnelsid.rig.truth import COEFFICIENTS, load_truth, wind_to_body
+from tunnelsid.rig.truth import load_truth, wind_to_body
 
 # --- F-16 --------------------------------------------------------------------------------
 
@@ -55,7 +56,7 @@ NOMINAL_OUT = dict(CX=-0.004, CY=0.0, CZ=-0.416, Cl=0.0, Cm=-0.005, Cn=0.0)  # a
 def test_f16_truth_gives_frozen_nasa_values_without_the_shared_folder():
     truth = load_truth({"kind": "f16"})
     got = truth({k: np.array([0.0, v]) for k, v in SKEWED.items()} | {"alpha": [5.0, 16.2]})
-    for name in COEFFICIENTS:
+    for name in BODY_COEFFICIENTS:
         assert got[name][1] == pytest.approx(SKEWED_OUT[name], abs=1e-6)  # the file's tol
         assert got[name][0] == pytest.approx(NOMINAL_OUT[name], abs=1e-6)
     # Table nodes come back exactly: CZ0(alpha=10) and Cm0(de=-12, alpha=25) of the file.
@@ -68,8 +69,8 @@ def test_truth_defaults_missing_inputs_to_zero_and_keeps_the_state_shape():
     alpha = np.linspace(-4.0, 20.0, 12).reshape(3, 4)
     got = truth({"alpha": alpha, "time": 5.0})
     full = truth({"alpha": alpha, "beta": 0.0, "de": 0.0, "da": 0.0, "dr": 0.0})
-    assert set(got) == set(COEFFICIENTS)
-    for name in COEFFICIENTS:
+    assert set(got) == set(BODY_COEFFICIENTS)
+    for name in BODY_COEFFICIENTS:
         assert got[name].shape == (3, 4)
         np.testing.assert_array_equal(got[name], full[name])
 
@@ -86,7 +87,7 @@ def test_dimensional_rates_become_non_dimensional_with_the_reference_lengths():
 
 def test_f16_describe_gives_the_valid_ranges():
     d = load_truth({"kind": "f16"}).describe()
-    assert d["kind"] == "f16" and d["outputs"] == list(COEFFICIENTS)
+    assert d["kind"] == "f16" and d["outputs"] == list(BODY_COEFFICIENTS)
     assert d["inputs"]["alpha"]["range"] == [-10.0, 45.0]
     assert d["inputs"]["beta"]["range"] == [-30.0, 30.0]
     assert d["inputs"]["de"] == {"units": "deg", "default": 0.0, "range": [-24.0, 24.0]}
@@ -106,7 +107,7 @@ def test_gtm_static_surface_matches_the_mat_at_every_grid_node(gtm_mat):
     bas = _mat(gtm_mat)["C6_bas"]
     a, b = np.meshgrid(bas.alpha.astype(float), bas.beta.astype(float), indexing="ij")
     got = load_truth({"kind": "gtm"})({"alpha": a, "beta": b})
-    for k, name in enumerate(COEFFICIENTS):
+    for k, name in enumerate(BODY_COEFFICIENTS):
         np.testing.assert_allclose(got[name], bas.data[..., k], rtol=F32, atol=1e-12)
 
 
@@ -125,14 +126,14 @@ def test_gtm_control_and_rate_increments_match_the_mat_at_nodes(gtm_mat):
         assert d[name] - base[name] == pytest.approx(ele.data[i, j, stab0, 1, k], **tol)
     # Rudder -30 (a node of the negative-only table).
     d = gtm.coefficients(alpha, beta, dr=-30.0)
-    for k, name in enumerate(COEFFICIENTS):
+    for k, name in enumerate(BODY_COEFFICIENTS):
         assert d[name] - base[name] == pytest.approx(rud.data[i, j, 1, k], **tol)
     # Ailerons: right at +20 plus the left one, the mirror image of the right at -20.
     d = gtm.coefficients(alpha, beta, da=20.0)
     jm = list(bas.beta).index(-beta)
     mirror = np.array([1, -1, 1, -1, 1, -1])
     expected = ail.data[i, j, 5] + mirror * ail.data[i, jm, 1]
-    for k, name in enumerate(COEFFICIENTS):
+    for k, name in enumerate(BODY_COEFFICIENTS):
         assert d[name] - base[name] == pytest.approx(expected[k], **tol)
     # Pitch rate at a node (alpha 12 is row 10 of dC3_q), relative to zero rate.
     iq = list(q.alpha).index(12)
@@ -152,7 +153,7 @@ def test_gtm_rudder_is_antisymmetric_at_zero_sideslip():
 def test_gtm_interpolates_linearly_between_nodes_and_has_a_pitch_break():
     truth = load_truth({"kind": "gtm"})
     lo, hi, mid = (truth({"alpha": a, "beta": 2.0}) for a in (12.0, 13.0, 12.25))
-    for name in COEFFICIENTS:
+    for name in BODY_COEFFICIENTS:
         assert mid[name] == pytest.approx(0.75 * lo[name] + 0.25 * hi[name], abs=1e-12)
     cm = truth({"alpha": np.array([4.0, 8.0, 14.0, 18.0])})["Cm"]
     slope_low = (cm[1] - cm[0]) / 4.0
@@ -180,7 +181,7 @@ def test_daveml_truth_of_the_f16_file_equals_the_packaged_f16(f16_dml):
         "V": 80.0,
     }
     a, b = via_file(state), packaged(state)
-    for name in COEFFICIENTS:
+    for name in BODY_COEFFICIENTS:
         np.testing.assert_allclose(a[name], b[name], rtol=0, atol=1e-12)
     assert via_file.input_map["el"][0] == "de" and via_file.input_map["vt"][0] == "V"
     assert via_file.describe()["inputs"]["alpha"]["range"] == [-10.0, 45.0]
@@ -274,14 +275,14 @@ def test_database_truth_round_trips_a_gridded_database(tmp_path):
     A, B, D = np.meshgrid(alpha, beta, de, indexing="ij")
     C = truth_f16({"alpha": A, "beta": B, "de": D})
     db = xr.Dataset(
-        {k: (("alpha", "beta", "de"), C[k], {"units": "1"}) for k in COEFFICIENTS},
+        {k: (("alpha", "beta", "de"), C[k], {"units": "1"}) for k in BODY_COEFFICIENTS},
         coords={"alpha": alpha, "beta": beta, "de": de},
     )
     db.to_netcdf(tmp_path / "db.nc")
     truth = load_truth({"kind": "database", "path": "db.nc"}, base_dir=tmp_path)
     assert truth.inputs == ("alpha", "beta", "de")
     at_nodes = truth({"alpha": A, "beta": B, "de": D})
-    for k in COEFFICIENTS:
+    for k in BODY_COEFFICIENTS:
         np.testing.assert_allclose(at_nodes[k], C[k], rtol=0, atol=1e-12)
     between = truth({"alpha": 2.0, "beta": 2.5, "de": -5.0})
     corners = [

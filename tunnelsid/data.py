@@ -63,7 +63,12 @@ VARIABLES: dict[str, tuple[str, str]] = {
     "YM": ("N*m", "balance yawing moment"),
 }
 
-COEFFICIENTS = ("CL", "CD", "CY", "CX", "CZ", "Cl", "Cm", "Cn")
+#: The aerodynamic coefficient columns a point table may hold: wind-axis CL, CD, CY and
+#: body-axis CX, CZ, Cl, Cm, Cn (the responses of models and databases).
+COEFFICIENT_COLUMNS = ("CL", "CD", "CY", "CX", "CZ", "Cl", "Cm", "Cn")
+#: The body-axis coefficients at the moment reference centre: what an aerodynamic truth
+#: returns, what the simulator turns into balance loads (DEVELOPING, "Aerodynamic truth").
+BODY_COEFFICIENTS = ("CX", "CY", "CZ", "Cl", "Cm", "Cn")
 #: Columns that label points rather than measure them (never regressors by default).
 LABELS = ("run", "point", "matrix_point", "block", "replicate", "run_order")
 #: Balance loads: measured outputs like the coefficients.

@@ -137,7 +137,7 @@ def run_reduce(args: argparse.Namespace) -> int:
     else:
         stored = tsdata.load(args.dir)
         diffs = {}
-        for name in ("CL", "CD", "CY", "CX", "CZ", "Cl", "Cm", "Cn"):
+        for name in tsdata.COEFFICIENT_COLUMNS:
             if name in ds and name in stored and ds.sizes == stored.sizes:
                 diffs[name] = float(np.nanmax(np.abs(ds[name].values - stored[name].values)))
         payload["max_abs_difference"] = diffs

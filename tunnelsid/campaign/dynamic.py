@@ -42,7 +42,6 @@ from .reduction import reduction_config
 R_AIR = 287.05  # J/(kg K)
 #: Per-sample channels kept in the dynamic dataset besides the coefficients.
 KEEP = ("alpha", "alpha_dot", "q", "qbar", "V", "beta", "de", "da", "dr", "T0", "p0", "T_balance")
-COEFFICIENTS = ("CL", "CD", "CY", "CX", "CZ", "Cl", "Cm", "Cn")
 #: (units, long_name) of the trajectories' parameters stored as (run,) variables.
 PARAMETERS = {
     "alpha0": ("degree", "mean angle of attack of the motion"),
@@ -226,7 +225,7 @@ def reduce_run(
     reduced = reduce_points(_as_points(samples, per_sample=True), config, zeros=zeros, tare=tare)
     t = np.asarray(samples["time"].values, dtype=float)
     cols: dict[str, Any] = {}
-    for name in (*KEEP, *COEFFICIENTS):
+    for name in (*KEEP, *tsdata.COEFFICIENT_COLUMNS):
         if name in reduced:
             cols[name] = ("time", np.asarray(reduced[name].values, dtype=float))
     if "qbar" in cols and "T0" in cols and "p0" in cols:

@@ -29,7 +29,7 @@ MATRIX_LABELS = (
 CONFIRMATION = "confirmation"
 
 
-def design_matrix(
+def load_test_matrix(
     config: CampaignConfig, rig_config: Any = None
 ) -> tuple[pd.DataFrame, list[str], Any]:
     """The test matrix in run order, its factor names, and the Design (None for a CSV).

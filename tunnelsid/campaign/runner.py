@@ -51,7 +51,7 @@ from .config import CampaignConfig, load_campaign
 from .folder import LOCK_FILE, FolderLock, measured_data, remove_partial_writes, verify_folder
 from .journal import Journal, Step, file_sha256
 from .live import LiveModel, candidate_points, live_terms, targets_met
-from .plan import design_matrix, plan_steps, with_confirmation
+from .plan import load_test_matrix, plan_steps, with_confirmation
 from .reduction import (
     ReductionContext,
     points_dataset,
@@ -275,7 +275,7 @@ class _Runner:
     def _create(self, out: Path) -> Journal:
         """Plan the campaign, check it against the envelope, then create the folder."""
         cfg = self.cfg
-        matrix, factors, design_obj = design_matrix(cfg, self.rig_config)
+        matrix, factors, design_obj = load_test_matrix(cfg, self.rig_config)
         if cfg.stop.criterion == "live":
             from .sequential import check_start
 

@@ -69,7 +69,7 @@ class _NetcdfTables:
         self.db = open_database(path).load()
         from .jsbsim import MOMENT_AXES
 
-        known = set(tsdata.COEFFICIENTS) | set(MOMENT_AXES)
+        known = set(tsdata.COEFFICIENT_COLUMNS) | set(MOMENT_AXES)
         self.responses = [str(v) for v in self.db.data_vars if str(v) in known]
         if not self.responses:
             raise BadInput(f"prior {path}: no coefficient variable (CL, CD, ..., Cn) in it")

@@ -48,7 +48,17 @@ _NOT_CAUSES = ("response", "spread", "setpoint", "label")
 #: Label columns searched as categorical offsets.
 CATEGORY_NAMES = ("block", "run", "config", "configuration", "entry", "day")
 #: Other measured outputs (never explain one response by another).
-OUTPUT_NAMES = set(tsdata.COEFFICIENTS) | {"NF", "AF", "SF", "RM", "PM", "YM", "CN", "CA", "CC"}
+OUTPUT_NAMES = set(tsdata.COEFFICIENT_COLUMNS) | {
+    "NF",
+    "AF",
+    "SF",
+    "RM",
+    "PM",
+    "YM",
+    "CN",
+    "CA",
+    "CC",
+}
 
 
 @dataclass

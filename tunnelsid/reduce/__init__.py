@@ -5,7 +5,7 @@ the single steps are pure functions in :mod:`tunnelsid.reduce.steps`, their sign
 conventions frozen by hand-computed vectors in ``tests/test_reduce.py``.
 """
 
-from .chain import COEFFICIENT_NAMES, ReductionConfig, reduce_points, stack_samples
+from .chain import ReductionConfig, reduce_points, stack_samples
 from .steps import (
     BRIDGES,
     COMPONENTS,
@@ -18,7 +18,6 @@ from .steps import (
 
 __all__ = [
     "BRIDGES",
-    "COEFFICIENT_NAMES",
     "COMPONENTS",
     "Calibration",
     "ReductionConfig",

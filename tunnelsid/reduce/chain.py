@@ -24,8 +24,6 @@ from ..validate import json_plain
 from . import steps
 from .steps import BRIDGES, COMPONENTS, Calibration
 
-COEFFICIENT_NAMES = ("CL", "CD", "CY", "CX", "CZ", "Cl", "Cm", "Cn")
-
 
 @dataclass(frozen=True)
 class ReductionConfig:

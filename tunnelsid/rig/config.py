@@ -126,6 +126,7 @@ from pathlib import Path
 from typing import Any
 
 from ..balance import COMPONENTS, Calibration
+from ..data import BODY_COEFFICIENTS
 from ..errors import BadInput
 from ..validate import integer as _integer
 from ..validate import number as _num
@@ -147,7 +148,6 @@ BALANCE_KEYS = (
 )
 AXES = ("alpha", "beta", "de", "da", "dr")
 TRANSPORTS = ("simulated", "modbus-tcp", "modbus-rtu", "serial-line")
-COEFFICIENTS = ("CX", "CY", "CZ", "Cl", "Cm", "Cn")
 #: register types and the 16-bit registers (or bits) each takes
 REGISTER_TYPES = {"float32": 2, "float64": 4, "int16": 1, "uint16": 1, "uint32": 2, "bit": 1}
 
@@ -386,8 +386,8 @@ def _check_variables(block: Mapping[str, Any], allowed: tuple[str, ...], where: 
 
 
 def _coefficient(v: Any, where: str) -> str:
-    if v not in COEFFICIENTS:
-        raise BadInput(f"{where}: {v!r} is not one of {COEFFICIENTS}")
+    if v not in BODY_COEFFICIENTS:
+        raise BadInput(f"{where}: {v!r} is not one of {BODY_COEFFICIENTS}")
     return v
 
 

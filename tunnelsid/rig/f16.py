@@ -31,7 +31,6 @@ from ..tables import lookup
 
 #: DML output varID -> tunnelsid coefficient name.
 DML_OUTPUTS = {"cx": "CX", "cy": "CY", "cz": "CZ", "cl": "Cl", "cm": "Cm", "cn": "Cn"}
-COEFFICIENTS = ("CX", "CY", "CZ", "Cl", "Cm", "Cn")
 FT = 0.3048
 
 

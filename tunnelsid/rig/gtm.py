@@ -31,9 +31,9 @@ from typing import Any
 
 import numpy as np
 
+from ..data import BODY_COEFFICIENTS
 from ..tables import lookup
 
-SIX = ("CX", "CY", "CZ", "Cl", "Cm", "Cn")
 #: The mirror image y -> -y: side force, rolling and yawing moments change sign.
 MIRROR = np.array([1.0, -1.0, 1.0, -1.0, 1.0, -1.0])
 #: Reference geometry of the T-2 (NASA GTM DesignSim): span, chord in m; area in m^2.
@@ -56,7 +56,7 @@ class Table:
         part = self(*xs)
         out = np.zeros(part.shape[:-1] + (6,))
         for k, name in enumerate(self.components):
-            out[..., SIX.index(name)] = part[..., k]
+            out[..., BODY_COEFFICIENTS.index(name)] = part[..., k]
         return out
 
 
@@ -130,4 +130,4 @@ def coefficients(
     rates = _rate_increments()
     for key, rate in (("dC3_p", p_hat), ("dC3_q", q_hat), ("dC3_r", r_hat)):
         C = C + rates[key].six(alpha, rate)
-    return {name: C[..., k] for k, name in enumerate(SIX)}
+    return {name: C[..., k] for k, name in enumerate(BODY_COEFFICIENTS)}

@@ -38,9 +38,10 @@ from typing import Any
 import numpy as np
 
 from ..balance import BRIDGES, COMPONENTS, Calibration, body_to_balance, bridge_zeros, weight_loads
+from ..data import BODY_COEFFICIENTS
 from ..errors import BadInput
 from ..terms import parse_terms
-from .config import AXES, COEFFICIENTS, FAULT_NAMES, RigConfig, load_rig_file
+from .config import AXES, FAULT_NAMES, RigConfig, load_rig_file
 from .protocol import DYNAMIC_EXTRA_UNITS, SAMPLE_UNITS
 
 #: Fault names and what they do.
@@ -603,7 +604,7 @@ class SimTunnel:
         }
         coeffs = self.truth(state)
         C = {}
-        for name in COEFFICIENTS:
+        for name in BODY_COEFFICIENTS:
             v = np.asarray(coeffs.get(name, 0.0), dtype=float)
             C[name] = np.broadcast_to(v, (n,)).astype(float).copy()
         for name, poly in self.term_effects:

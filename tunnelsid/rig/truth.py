@@ -35,10 +35,10 @@ from typing import Any
 
 import numpy as np
 
+from ..data import BODY_COEFFICIENTS
 from ..errors import BadInput
 from ..tables import lookup
 
-COEFFICIENTS = ("CX", "CY", "CZ", "Cl", "Cm", "Cn")
 #: Airspeed assumed when the state has none (m/s), for models that need one.
 NOMINAL_V = 30.0
 STATE_UNITS = {
@@ -141,7 +141,8 @@ class Truth:
         shape = next(iter(x.values())).shape if x else ()
         out = _body(self._evaluate(x, state), x, f"truth {self.kind}")
         return {
-            k: np.broadcast_to(np.asarray(out[k], dtype=float), shape).copy() for k in COEFFICIENTS
+            k: np.broadcast_to(np.asarray(out[k], dtype=float), shape).copy()
+            for k in BODY_COEFFICIENTS
         }
 
     def describe(self) -> dict[str, Any]:
@@ -151,7 +152,7 @@ class Truth:
         return {
             "kind": self.kind,
             "source": self.source,
-            "outputs": list(COEFFICIENTS),
+            "outputs": list(BODY_COEFFICIENTS),
             "inputs": {
                 name: {
                     "units": STATE_UNITS.get(name, "deg" if name.startswith("d_") else ""),
@@ -175,7 +176,7 @@ def _body(out: Mapping[str, Any], x: Mapping[str, np.ndarray], where: str) -> di
             out["CL"], out["CD"], out.get("CY", zero), x.get("alpha", zero), x.get("beta", zero)
         )
         out.update(CX=CX, CY=CY, CZ=CZ)
-    for k in COEFFICIENTS:
+    for k in BODY_COEFFICIENTS:
         out.setdefault(k, 0.0)
     return out
 
@@ -303,7 +304,7 @@ def _guess_output(var_id: str, name: str) -> str | None:
     """Our coefficient for a file's output: its exact name first (CL is lift, Cl roll),
     then common spellings in any case (the NASA files' cx ... cn are body axes)."""
     for key in (var_id, name):
-        if key in COEFFICIENTS + ("CL", "CD"):
+        if key in BODY_COEFFICIENTS + ("CL", "CD"):
             return key
     return _GUESS_OUTPUTS.get(var_id.lower()) or _GUESS_OUTPUTS.get(name.lower())
 
@@ -371,7 +372,7 @@ class DaveMLTruth(Truth):
         for var in m.outputs:
             v = m.variables[var]
             ours = given_out.get(var) or _guess_output(var, v.name)
-            if ours in COEFFICIENTS + ("CL", "CD"):
+            if ours in BODY_COEFFICIENTS + ("CL", "CD"):
                 self.output_map[var] = ours
         got = set(self.output_map.values())
         if not ({"CX", "CZ"} <= got or {"CL", "CD"} <= got):
@@ -477,7 +478,7 @@ class DatabaseTruth(Truth):
             raise BadInput(
                 f"truth.path: {path} is not a readable netCDF database ({exc})"
             ) from None
-        names = [n for n in database_coefficients(db) if n in COEFFICIENTS + ("CL", "CD")]
+        names = [n for n in database_coefficients(db) if n in BODY_COEFFICIENTS + ("CL", "CD")]
         have = set(names)
         if not ({"CX", "CZ"} <= have or {"CL", "CD"} <= have):
             raise BadInput(f"truth.path: {path} holds neither CX/CZ nor CL/CD on grid dimensions")
