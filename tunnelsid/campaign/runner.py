@@ -126,8 +126,11 @@ def run_campaign(
 ) -> CampaignResult:
     """Run (or resume) a campaign into ``out_dir``; returns a :class:`CampaignResult`.
 
-    ``rig``: None (open the campaign's rig file), a rig file path, or an object that
-    implements :class:`tunnelsid.rig.protocol.Rig` (e.g. a Modbus rig on a served port).
+    ``rig``: None (open the campaign's rig file), a rig file path, or a connected object that
+    implements :class:`tunnelsid.rig.protocol.Rig` (as ``open_rig`` returns it; the runner
+    does not connect it again, and closes only the rigs it opened).
+    Steps settle by the rig's own rule (``rig.settle_rule``, changed for this run by the
+    campaign's ``[acquisition]`` settle keys and restored afterwards).
     ``rig_overrides`` go to ``open_rig`` (e.g. ``port=``), over the campaign's own.
     Raises BadInput for a bad campaign or an out-of-envelope matrix (before the tunnel
     moves) and RigFault for a fault or a trip (the folder stays resumable).
