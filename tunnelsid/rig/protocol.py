@@ -10,6 +10,8 @@ Besides the protocol, the rigs of ``tunnelsid.rig`` (``open_rig``) have:
 - ``events`` (list of dicts: ``time``, ``utc``, ``kind`` = warn | trip | fault | safe,
   ``message``, data) and ``on_event(callback)``;
 - ``move(trajectory, rate=None) -> xr.Dataset`` (``DynamicRig``): the dynamic mode;
+- ``settle_rule`` (``base.SettleRule``): when a ``set`` counts as settled; a campaign may
+  replace it with ``settle_rule.changed(...)`` for its run;
 - ``config`` (the ``RigConfig``); the in-process simulator also ``tunnel`` and
   ``inject(name, **params)`` / ``clear(name=None)`` for faults.
 
@@ -76,8 +78,9 @@ class Health:
 class Status(Protocol):
     """Completion of a ``set`` or ``safe``: ``wait`` returns when done or raises RigFault.
 
-    ``timeout`` is in seconds of the rig clock (sim time for the simulator; default the rig
-    file's ``[support] settle_timeout``)."""
+    ``timeout`` is in seconds of the rig clock (sim time for the simulator; default the
+    settle rule's). The rigs of ``tunnelsid.rig`` return a ``base.SettleStatus``: the one
+    settle rule (``rig.settle_rule``), with ``describe()`` giving it."""
 
     @property
     def done(self) -> bool: ...
