@@ -52,10 +52,11 @@ def bench_runner(n: int, tmp: Path) -> None:
     campaign = tmp / "c.toml"
     campaign.write_text(
         f'[campaign]\nrig = "{rig_file}"\n[design]\nmatrix = "m.csv"\n[conditions]\nqbar = 800.0\n'
-        "[acquisition]\nsamples = 100\nrate = 500.0\nhold = 0.0\n[tares]\nmode = 'off'\n",
+        "[acquisition]\nsamples = 100\nrate = 500.0\n[tares]\nmode = 'off'\n",
         encoding="utf-8",
     )
-    # bare: the same rig work, nothing recorded (zeros at start and end as the runner does)
+    # bare: the same rig work (the rig's own settle rule, as the campaign gives no settle
+    # keys), nothing recorded (zeros at start and end as the runner does)
     rig = open_rig(rig_file)
     t0 = time.perf_counter()
     for sp in [{"alpha": 0.0, "beta": 0.0, "qbar": 0.0}]:
