@@ -8,7 +8,9 @@
 - :mod:`~tunnelsid.workflows.diagnose_cli`: ``tunnelsid diagnose`` (``--html`` writes the
   report, ``--add`` refits);
 - :mod:`~tunnelsid.workflows.indicial_cli`: ``tunnelsid indicial`` (``--figure`` draws the
-  loops with the report's figures, ``--frequency-domain`` cross-checks the model).
+  loops with the report's figures, ``--frequency-domain`` cross-checks the model);
+- :mod:`~tunnelsid.workflows.calibrate_cli`: ``tunnelsid calibrate`` (the balance
+  calibration and its report).
 
 Workflows import stages; no stage imports a workflow (``tests/test_structure.py``).
 """
