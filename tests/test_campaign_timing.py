@@ -44,7 +44,8 @@ def _config(tmp_path, order: str, runs: int = 60, blocks: int = 3):
         "conditions": {"qbar": 1200.0},
         "acquisition": {"samples": 50, "rate": 500.0, "hold": 0.25},
         "zeros": {"every": 10, "attitude": {"alpha": 0.0, "beta": 0.0, "de": 0.0}},
-        "tares": {"mode": "fit", "alpha": [0.0, 10.0]},
+        # three tare attitudes: two (one at the zeros' alpha) leave the CG fit ill-posed
+        "tares": {"mode": "fit", "alpha": [0.0, 10.0, 20.0]},
     }
     path = tmp_path / f"{order}.toml"
     return campaign_from_dict(raw, path, repr(raw)), load_rig_file(rig)

@@ -448,7 +448,6 @@ class _Runner:
             self.rig_config,
             self.cfg.acquisition,
             zero_samples=self.cfg.zeros.samples,
-            tolerance=self._tolerance,
         )
         p.pop("per_step_s")
         return p

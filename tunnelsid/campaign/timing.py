@@ -2,14 +2,15 @@
 
 A step (a data point, a wind-off zero, a tare point) occupies the tunnel for
 
-    t_step = t_move + hold_rig + n_windows * hold + samples / rate
+    t_step = t_move + hold (+ hold with balance_stability) + samples / rate
 
-``t_move``: the slowest commanded channel's time to come within its rig tolerance for good,
+``t_move``: the slowest commanded channel's time to come within its settle tolerance for good,
 from the rig file's servo model of each axis (``[axes.<name>]`` rate deg/s, wn rad/s, zeta:
 ``x'' = wn^2 (u - x) - 2 zeta wn x'`` with ``|x'| <= rate``) and of the fan (``[flow]`` rate
 Pa/s, tau s: a first-order lag, rate limited), integrated from the previous step's setpoints;
-``hold_rig``: the rig's own settle hold (``[support] hold``); then the campaign's hold
-window(s) (``[acquisition] hold``; one when the rig has settled) and the acquisition.
+then the settle rule's hold (``tunnelsid.rig.base.SettleRule``: the rig file's, with the
+campaign's ``[acquisition]`` settle keys), a second hold for the balance-stability window
+when the rule has one, and the acquisition.
 Wind-on time is the time of steps with qbar > 0; the rest is wind-off (zeros, tares and the
 fan ramps to and from them). ``travel`` sums the axes' part of t_move, ``fan`` the flow's.
 
@@ -21,15 +22,15 @@ is not part of the campaign).
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
 
+from ..rig.base import SettleRule
+
 #: Integration step of the servo and fan models (s).
 DT = 0.002
-#: Campaign settle windows assumed per step: one hold window when the rig reports settled.
-WINDOWS_PER_STEP = 1
 
 
 def axis_settle_times(
@@ -86,7 +87,7 @@ def predict_occupancy(
     *,
     zero_samples: int | None = None,
     start: Mapping[str, float] | None = None,
-    tolerance: Callable[[str, float], float] | None = None,
+    settle: SettleRule | None = None,
 ) -> dict[str, Any]:
     """Predicted tunnel time of ``steps`` (plan step dicts with ``kind`` and ``setpoints``).
 
@@ -95,11 +96,12 @@ def predict_occupancy(
     qbar changes; moving: the time either is under way). ``span_s`` is from the first
     acquisition to the last (what the measured occupancy is compared with), ``total_s``
     adds the first step. ``start``: the rig's state
-    before the first step (default: every axis at 0, wind off). ``tolerance(name, value)``:
-    the campaign's own settle tolerance, when tighter than the rig's it is the one that
-    counts (the campaign's hold windows wait for it); the fan's is narrowed by the rms
-    readback turbulence (``[flow] turbulence`` x qbar), which must stay inside it too.
+    before the first step (default: every axis at 0, wind off). ``settle``: the settle rule
+    the run uses (default: the rig file's, changed by ``acquisition``'s settle keys); its
+    tolerances are where a move ends, the fan's narrowed by the rms readback turbulence
+    (``[flow] turbulence`` x qbar), which must stay inside it too.
     """
+    rule = settle or SettleRule.from_config(rig_config).changed(**acquisition.settle_changes())
     steps = [_as_dict(s) for s in steps]
     n = len(steps)
     state = {"qbar": 0.0, **{k: 0.0 for k in rig_config.axes}, **dict(start or {})}
@@ -118,9 +120,7 @@ def predict_occupancy(
         if c == "qbar":
             fl = rig_config.flow
             q = np.abs(X[1:, j])
-            tol = np.maximum(fl["tolerance"] * q, 5.0)
-            if tolerance is not None:
-                tol = np.minimum(tol, [tolerance(c, v) for v in X[1:, j]])
+            tol = np.array([rule.tolerance_of(c, v) for v in X[1:, j]])
             tol = np.maximum(tol - float(fl.get("turbulence", 0.0)) * q, 0.5 * tol)
             t = flow_settle_times(X[:-1, j], X[1:, j], float(fl["rate"]), float(fl["tau"]), tol)
             fan_t = np.maximum(fan_t, t)
@@ -129,15 +129,13 @@ def predict_occupancy(
             t = np.zeros(n)
             moving = d != 0
             if moving.any():
-                tol = ax.tolerance
-                if tolerance is not None:
-                    tol = min(tol, min(tolerance(c, v) for v in X[1:, j][moving]))
+                tol = min(rule.tolerance_of(c, v) for v in X[1:, j][moving])
                 t[moving] = axis_settle_times(d[moving], ax.rate, ax.wn, ax.zeta, tol)
             axes_t = np.maximum(axes_t, t)
         else:
             continue
         move = np.maximum(move, t)
-    hold_rig = float(rig_config.support.get("hold", 0.0))
+    hold = rule.hold * (2.0 if rule.balance_stability > 0 else 1.0)  # + the stability window
     acq = np.array(
         [
             (zero_samples if s["kind"] == "zero" and zero_samples else acquisition.samples)
@@ -145,7 +143,7 @@ def predict_occupancy(
             for s in steps
         ]
     )
-    per = move + hold_rig + WINDOWS_PER_STEP * acquisition.hold + acq
+    per = move + hold + acq
     wind_on = np.array([float(s["setpoints"].get("qbar", 0.0)) > 0 for s in steps])
     # span: from the middle of the first acquisition to the middle of the last
     span = float(per[1:].sum() + 0.5 * (acq[0] - acq[-1])) if n > 1 else 0.0
