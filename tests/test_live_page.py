@@ -20,7 +20,6 @@ from scipy import stats
 from test_campaign import fast_rig, write_campaign
 
 from tunnelsid.campaign import run_campaign
-from tunnelsid.campaign.runner import SETTLE_RATE
 from tunnelsid.campaign.watch import (
     CampaignView,
     LivePage,
@@ -61,9 +60,9 @@ def journal_rows(out: Path) -> tuple[list[dict], dict[str, dict[str, int]]]:
 
 
 class GatedRig:
-    """The simulated tunnel, but every step's acquisition (not the settle windows) waits for
-    the test's permit; after ``fail_after`` of them it raises a rig fault (a link lost
-    mid-campaign)."""
+    """The simulated tunnel, but every step's acquisition waits for the test's permit
+    (settling is the rig's own status and acquires nothing through here); after
+    ``fail_after`` of them it raises a rig fault (a link lost mid-campaign)."""
 
     def __init__(self, rig, fail_after: int | None = None) -> None:
         self.rig = rig
@@ -73,8 +72,6 @@ class GatedRig:
         self.n = 0
 
     def acquire(self, duration, rate=None, **kwargs):
-        if rate == SETTLE_RATE:
-            return self.rig.acquire(duration, rate, **kwargs)
         self.waiting.set()
         assert self.permits.acquire(timeout=120), "the test never let the acquisition go"
         self.waiting.clear()
