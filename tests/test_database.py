@@ -242,6 +242,44 @@ def test_hull_of_points_on_a_line_keeps_only_the_segment():
     np.testing.assert_array_equal(db.extrapolated.isel(de=0).values, [0, 0, 0, 1])
 
 
+@pytest.mark.parametrize("block", [1, 7, 1 << 21])
+def test_hull_support_in_bounded_blocks_is_the_delaunay_answer(monkeypatch, block):
+    # 3 inputs, 300 scattered points (dozens of facets), a 9 x 10 x 8 grid reaching beyond
+    # them: the blocked facet test (a block of 1 or 7 (line, facet) pairs, or all at once)
+    # marks exactly the cells outside scipy's Delaunay triangulation of the same points
+    from scipy.spatial import Delaunay
+
+    import tunnelsid.database.build as build
+
+    monkeypatch.setattr(build, "HULL_BLOCK", block)
+    rng = np.random.default_rng(5)
+    pts = pd.DataFrame(
+        {
+            "alpha": rng.normal(8, 5, 300),
+            "de": rng.normal(0, 6, 300),
+            "beta": rng.uniform(-5, 5, 300),
+        }
+    )
+    pts["CL"] = 0.1 * pts.alpha + 0.01 * pts.de + 0.001 * pts.beta + rng.normal(0, 1e-3, 300)
+    m = fit_terms(pts, "CL", ["1", "alpha", "de", "beta"])
+    grid = {
+        "grid": {
+            "alpha": {"start": -10, "stop": 26, "num": 9},
+            "de": {"start": -18, "stop": 18, "num": 10},
+            "beta": {"start": -7, "stop": 7, "num": 8},
+        },
+        "evaluation": {"chunk_cells": 160},  # several blocks
+    }
+    db = build_database([m], grid, support=pts)
+    cells = np.stack(np.meshgrid(db.alpha, db.de, db.beta, indexing="ij"), axis=-1).reshape(-1, 3)
+    outside = Delaunay(pts[["alpha", "de", "beta"]].to_numpy()).find_simplex(cells) < 0
+    assert 0 < outside.sum() < outside.size
+    np.testing.assert_array_equal(db.extrapolated.values.reshape(-1), outside.astype(np.int8))
+    hull = build._Hull(pts[["alpha", "de", "beta"]].to_numpy(), ["alpha", "de", "beta"])
+    scattered = {"alpha": cells[:, 0], "de": cells[:, 1], "beta": cells[:, 2]}
+    np.testing.assert_array_equal(hull.contains(scattered, len(cells)), ~outside)
+
+
 def test_box_support_uses_the_models_fitted_ranges(models, points):
     db = build_database(models, GRID)
     lo, hi = models[0].ranges["alpha"]

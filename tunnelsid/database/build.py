@@ -65,6 +65,9 @@ from .grid import RATES, Grid, load_grid
 
 #: Above this many model inputs the support is the data's box, not its convex hull.
 MAX_HULL_INPUTS = 7
+#: (cell or grid line, hull facet) pairs tested at once by the convex-hull support test:
+#: 2^21 pairs, 16 MiB per temporary, whatever the grid size and the number of facets.
+HULL_BLOCK = 1 << 21
 
 
 # --------------------------------------------------------------------------------------
@@ -333,31 +336,52 @@ class _Hull:
                 return self._contains_lines(cells, int(np.argmax(sizes)))
         return self._contains_points(cells)
 
+    def _facet_batches(self, rows: int) -> list[slice]:
+        """Facet slices such that rows x facets stays within :data:`HULL_BLOCK` numbers."""
+        f = self.equations.shape[0] if self.equations is not None else 0
+        step = max(1, HULL_BLOCK // max(rows, 1))
+        return [slice(a, min(a + step, f)) for a in range(0, f, step)]
+
     def _contains_lines(self, cells: BlockCells, line: int) -> np.ndarray:
         """The hull test along grid lines: on a line where only input ``line`` varies, each
         facet g.q + h <= tol bounds q_line on one side, so the hull cuts the line to one
-        interval [lo, hi]; cost (cells / line length) x facets instead of cells x facets."""
+        interval [lo, hi]; cost (cells / line length) x facets instead of cells x facets.
+        Lines and facets are taken in batches of at most :data:`HULL_BLOCK` (line, facet)
+        pairs, so the memory is bounded whatever the grid and the number of facets; min,
+        max and all over the batches give exactly the one-shot answer."""
         tol = 1e-9
         A, b = self.equations[:, :-1], self.equations[:, -1]
         g = self.basis @ A.T  # (inputs, facets): facet value = sum_v g[v] q_v + h
         h = b - self.center @ g
         cols = [
-            (cells.column(v) - lo) / s
+            np.asarray((cells.column(v) - lo) / s, dtype=float)
             for v, lo, s in zip(self.names, self.lo, self.scale, strict=True)
         ]
-        P = h
-        for k, c in enumerate(cols):
-            if k != line:
-                P = P + np.asarray(c)[..., None] * g[k]
-        slope = g[line]
-        up, down = slope > 1e-12, slope < -1e-12
-        flat = ~(up | down)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            bound = (tol - P) / np.where(flat, 1.0, slope)
-        hi = np.min(np.where(up, bound, np.inf), axis=-1)
-        lo = np.max(np.where(down, bound, -np.inf), axis=-1)
-        ok = np.all(np.where(flat, P <= tol, True), axis=-1)
+        others = [k for k in range(len(cols)) if k != line]
+        shape = np.broadcast_shapes(*(cols[k].shape for k in others)) if others else ()
+        # one row per line: the coordinates of the other inputs (n_lines, inputs - 1)
+        Q = np.stack([np.broadcast_to(cols[k], shape).reshape(-1) for k in others], axis=1)
+        n_lines = Q.shape[0]
+        go, slope = g[others], g[line]
+        hi = np.full(n_lines, np.inf)
+        lo = np.full(n_lines, -np.inf)
+        ok = np.ones(n_lines, dtype=bool)
+        batch = max(1, min(n_lines, HULL_BLOCK))
+        for r in range(0, n_lines, batch):
+            rows = slice(r, min(r + batch, n_lines))
+            for f in self._facet_batches(rows.stop - rows.start):
+                P = Q[rows] @ go[:, f] + h[f]  # (lines, facets) facet values less the line term
+                s_f = slope[f]
+                up, down = s_f > 1e-12, s_f < -1e-12
+                flat = ~(up | down)
+                if flat.any():
+                    ok[rows] &= np.all(P[:, flat] <= tol, axis=1)
+                if up.any():
+                    hi[rows] = np.minimum(hi[rows], np.min((tol - P[:, up]) / s_f[up], axis=1))
+                if down.any():
+                    lo[rows] = np.maximum(lo[rows], np.max((tol - P[:, down]) / s_f[down], axis=1))
         q = cols[line]
+        hi, lo, ok = hi.reshape(shape), lo.reshape(shape), ok.reshape(shape)
         inside = ok & (q >= lo) & (q <= hi)
         return np.broadcast_to(inside, cells.shape).reshape(-1)
 
@@ -373,7 +397,12 @@ class _Hull:
         if self.interval is not None:
             inside &= (z[:, 0] >= self.interval[0] - tol) & (z[:, 0] <= self.interval[1] + tol)
         elif self.equations is not None:
-            inside &= np.all(z @ self.equations[:, :-1].T + self.equations[:, -1] <= tol, axis=1)
+            A, b = self.equations[:, :-1], self.equations[:, -1]
+            batch = max(1, min(len(z), HULL_BLOCK))
+            for r in range(0, len(z), batch):
+                rows = slice(r, min(r + batch, len(z)))
+                for f in self._facet_batches(rows.stop - rows.start):
+                    inside[rows] &= np.all(z[rows] @ A[f].T + b[f] <= tol, axis=1)
         return inside
 
 

@@ -64,6 +64,8 @@ def fit(
     *,
     confirm: Any = None,
     exclude_outliers: bool = False,
+    stream: bool | None = None,
+    scheduler: Any = None,
     **options: Any,
 ) -> Model:
     """Fit a model of ``response``: MOF selection over ``factors`` or least squares on ``terms``.
@@ -80,7 +82,29 @@ def fit(
     the result's history holds the fit on all points and ``info['excluded_outliers']`` the
     points set aside (``row`` of ``data``, ``point`` label, ``residual``, ``studentised``,
     ``p_value``).
+
+    Chunked data is streamed (:func:`tunnelsid.model.streaming.fit_streamed`, never more
+    than a chunk in memory): a dask-backed Dataset, a zarr store, a folder of campaign
+    folders or a list of sources; ``stream=True`` streams any source (a large netCDF file),
+    ``stream=False`` loads it. ``scheduler``: a ``distributed.Client`` or a scheduler
+    address; the chunks' partial statistics are then computed on the cluster's workers.
     """
+    if stream is None:
+        from ..chunked import is_chunked
+
+        stream = scheduler is not None or is_chunked(data)
+    if stream:
+        if confirm is not None or exclude_outliers:
+            raise BadInput(
+                "fit: confirm= and exclude_outliers need the data in memory (not streamed)"
+            )
+        if terms is not None and factors is not None:
+            raise BadInput("fit: give either factors (MOF selection) or terms, not both")
+        if terms is None and not factors:
+            raise BadInput("fit: give the factors to select terms from, or explicit terms")
+        if isinstance(factors, str):
+            factors = [f.strip() for f in factors.split(",") if f.strip()]
+        return _fit_streamed(data, response, factors, max_order, terms, scheduler, options)
     model = _fit_once(data, response, factors, max_order, terms, confirm, **options)
     if not exclude_outliers or not model.info.get("n_outliers"):
         return model
@@ -142,3 +166,50 @@ def _check_options(fitter: Any, options: dict[str, Any], how: str) -> None:
     if unknown:
         listed = ", ".join(sorted([*allowed, "confirm", "exclude_outliers"]))
         raise BadInput(f"fit: unknown option {unknown[0]!r} for {how} (options: {listed})")
+
+
+def _fit_streamed(data, response, factors, max_order, terms, scheduler, options) -> Model:
+    from ..chunked import READ_ROWS, open_chunked
+    from .streaming import fit_streamed
+
+    read_rows = options.pop("read_rows", READ_ROWS)
+    if options.pop("splines", None):
+        raise BadInput("fit: splines (a local basis from the levels) needs the data in memory")
+    options.pop("n_knots", None)
+    _check_options(fit_streamed, options, "a streamed fit")
+    table = open_chunked(data, rows=read_rows)
+    if factors is not None:
+        options["max_order"] = max_order or 3
+    client, own = _client(scheduler)
+    try:
+        return fit_streamed(
+            table,
+            response,
+            factors=None if factors is None else list(factors),
+            terms=terms,
+            client=client,
+            **options,
+        )
+    finally:
+        if own:
+            client.close()
+
+
+def _client(scheduler: Any) -> tuple[Any, bool]:
+    """(client, whether we opened it) for a Client, an address or None."""
+    if scheduler is None:
+        return None, False
+    try:
+        from distributed import Client
+    except ImportError:
+        raise BadInput(
+            "fit: scheduler= needs dask.distributed (pip install tunnelsid[scale])"
+        ) from None
+    if isinstance(scheduler, Client):
+        return scheduler, False
+    if not isinstance(scheduler, str) or not scheduler.strip():
+        raise BadInput(f"fit: scheduler {scheduler!r}: expected an address such as tcp://host:8786")
+    try:
+        return Client(scheduler.strip(), timeout="10s"), True
+    except (OSError, TimeoutError) as exc:
+        raise BadInput(f"fit: cannot reach the dask scheduler {scheduler!r} ({exc})") from None

@@ -37,11 +37,7 @@ from .linear import (
     resolve_weights,
 )
 from .splines import MAX_KNOTS, data_knots, local_basis
-from .sufficient import SufficientStatistics
-
-#: Rows per chunk when accumulating the Gram matrix (bounds the working memory to
-#: CHUNK_ROWS x candidates doubles).
-CHUNK_ROWS = 32768
+from .sufficient import CHUNK_ROWS, SufficientStatistics
 
 
 def fit_mof(

@@ -65,6 +65,14 @@ def residual_autocovariance(
         f = np.fft.rfft(v, nfft)
         r += np.fft.irfft(f * np.conj(f), nfft)[: cap + 1]
     r /= n_total
+    return parzen_window(r, n_total)
+
+
+def parzen_window(r: np.ndarray, n_total: int) -> tuple[np.ndarray, int]:
+    """The lag window of :func:`residual_autocovariance` applied to the raw pooled
+    autocovariance r(0..cap) of ``n_total`` residuals (a streamed fit accumulates r chunk by
+    chunk): K = 5 x the last lag before the white-noise band, at most cap, Parzen weights."""
+    cap = r.size - 1
     if r[0] <= 0:
         return r[:1], 0
     rho = r / r[0]

@@ -25,6 +25,7 @@ physical units, then physical terms the data does not support are pruned by PSE 
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -34,7 +35,7 @@ import numpy as np
 from scipy import stats
 
 from ..errors import BadInput
-from ..terms import Factor, Term, column_getter, parse_terms, polynomial_terms
+from ..terms import Factor, Term, _length, column_getter, parse_terms, polynomial_terms
 
 #: Relative residual norm below which a candidate counts as a linear combination of the terms
 #: already chosen (|p_k| / |x_k| after orthogonalisation).
@@ -49,6 +50,10 @@ NOISE_BOUNDS = ("bonferroni", "5sigma", "sigma")
 #: much are aliased by the design: the distinct part of one is under sqrt(1 - r^2) = 14 % of
 #: its spread, so the data cannot tell which of them is at work.
 ALIAS_CORRELATION = 0.99
+
+#: Rows evaluated at once when accumulating (bounds the working memory to CHUNK_ROWS x
+#: candidates doubles).
+CHUNK_ROWS = 32768
 
 
 def expand_affine(
@@ -209,7 +214,7 @@ class CandidateBasis:
             (get(f) - c) / h
             for f, c, h in zip(self.factors, self.centre, self.half_range, strict=True)
         ]
-        n = cols[0].size
+        n = cols[0].size if cols else _length(data)
         if out is None:
             out = np.empty((n, self.n_candidates))
         max_e = [max((e[i] for e in self.exponents), default=0) for i in range(len(cols))]
@@ -414,28 +419,53 @@ class SufficientStatistics:
 
     def __init__(
         self,
-        basis: CandidateBasis,
+        basis: CandidateBasis | None,
         response: str,
         *,
         method: str = "gram",
         z_shift: float | None = None,
         replicate_factors: Sequence[str] = (),
+        build: Mapping[str, Any] | None = None,
+        chunk_rows: int = CHUNK_ROWS,
     ) -> None:
         if method not in ("gram", "qr"):
             raise BadInput(f"method {method!r}: expected gram or qr")
-        self.basis = basis
+        if basis is None and build is None:
+            raise BadInput("SufficientStatistics: give a candidate basis or the factors")
+        if int(chunk_rows) < 1:
+            raise BadInput(f"chunk_rows {chunk_rows}: must be at least 1")
+        self._basis = basis
+        self._build = dict(build or {})  # CandidateBasis.build arguments but the ranges
         self.response = response
         self.method = method
         self.z_shift = z_shift
         self.replicate_factors = tuple(replicate_factors)
-        m = basis.n_candidates + 1
-        self._acc = np.zeros((m, m))
+        self.chunk_rows = int(chunk_rows)
+        self._acc: np.ndarray | None = None
         self.n = 0
         self.sum_z = 0.0  # of z - z_shift
+        self.lo: np.ndarray | None = None
+        self.hi: np.ndarray | None = None
+        self._groups: dict[tuple, list[float]] = {}  # key -> [count, mean, M2] (Welford)
+        if basis is not None:
+            self._start(basis)
+
+    def _start(self, basis: CandidateBasis) -> None:
+        self._basis = basis
+        m = basis.n_candidates + 1
+        self._acc = np.zeros((m, m))
         self.lo = np.full(len(basis.factors), np.inf)
         self.hi = np.full(len(basis.factors), -np.inf)
-        self._groups: dict[tuple, list[float]] = {}  # key -> [count, mean, M2] (Welford)
-        self._buffer: np.ndarray | None = None
+
+    @property
+    def basis(self) -> CandidateBasis:
+        """The candidates; without ``ranges`` they are fixed by the first chunk added."""
+        if self._basis is None:
+            raise BadInput(
+                "SufficientStatistics: no ranges were given and no data added yet, so the"
+                " candidate scaling is not fixed"
+            )
+        return self._basis
 
     @classmethod
     def for_factors(
@@ -444,18 +474,38 @@ class SufficientStatistics:
         response: str,
         max_order: int = 3,
         *,
-        ranges: Mapping[str, Sequence[float]],
+        ranges: Mapping[str, Sequence[float]] | None = None,
         per_factor: Mapping[str, int] | None = None,
         extra: Sequence[str | Term] = (),
         extra_scale: Sequence[float] | None = None,
         method: str = "gram",
         z_shift: float | None = None,
         replicate_factors: Sequence[str] = (),
+        chunk_rows: int = CHUNK_ROWS,
     ) -> SufficientStatistics:
-        """An empty accumulator for MOF candidates over ``factors`` scaled by ``ranges``."""
-        basis = CandidateBasis.build(factors, max_order, ranges, per_factor, extra, extra_scale)
+        """An empty accumulator for MOF candidates over ``factors`` scaled by ``ranges``.
+
+        Without ``ranges`` the scaling is fixed by the first chunk's factor ranges (then every
+        accumulator to be merged must see the same first chunk or be given ``ranges``).
+        """
+        args = {
+            "factors": list(factors),
+            "max_order": max_order,
+            "per_factor": per_factor,
+            "extra": list(extra),
+            "extra_scale": extra_scale,
+        }
+        basis = None if ranges is None else CandidateBasis.build(ranges=ranges, **args)
+        if ranges is None:  # check the arguments now, with a nominal range
+            CandidateBasis.build(ranges={f: (0.0, 1.0) for f in factors}, **args)
         return cls(
-            basis, response, method=method, z_shift=z_shift, replicate_factors=replicate_factors
+            basis,
+            response,
+            method=method,
+            z_shift=z_shift,
+            replicate_factors=replicate_factors,
+            build=None if basis is not None else args,
+            chunk_rows=chunk_rows,
         )
 
     @property
@@ -467,10 +517,17 @@ class SufficientStatistics:
         """Add the rows of ``chunk`` (DataFrame, Dataset or mapping of arrays, scalars allowed).
 
         Rows with NaN or inf in a needed column raise :class:`BadInput` unless
-        ``exclude_nonfinite``; returns the number of rows added.
+        ``exclude_nonfinite``; returns the number of rows added. A chunk longer than
+        ``chunk_rows`` is added in slices of that many rows (bounded working memory).
         """
         get = column_getter(chunk)
-        names = [self.response, *self.basis.variables]
+        factors = self._basis.factors if self._basis is not None else self._build["factors"]
+        extra_vars = (
+            self._basis.variables
+            if self._basis is not None
+            else [v for t in parse_terms(list(self._build["extra"])) for v in t.variables]
+        )
+        names = list(dict.fromkeys([self.response, *factors, *extra_vars]))
         cols = {v: np.atleast_1d(get(v)) for v in names}
         extra_cols = {}
         for f in self.replicate_factors:
@@ -497,18 +554,27 @@ class SufficientStatistics:
             n = int(ok.sum())
         if n == 0:
             return 0
+        if self._basis is None:  # no ranges given: the first chunk fixes the scaling
+            ranges = {f: (float(cols[f].min()), float(cols[f].max())) for f in factors}
+            self._start(CandidateBasis.build(ranges=ranges, **self._build))
         z = cols[self.response]
         if self.z_shift is None:
             self.z_shift = float(np.mean(z))
-        A = np.empty((n, self.n_candidates + 1), order="F")  # columns contiguous
-        self.basis.evaluate(cols, out=A[:, :-1])
-        A[:, -1] = z - self.z_shift
-        self._add_rows(A)
+        step = self.chunk_rows
+        for start in range(0, n, step):
+            part = {v: x[start : start + step] for v, x in cols.items()}
+            m = part[self.response].size
+            A = np.empty((m, self.n_candidates + 1), order="F")  # columns contiguous
+            self.basis.evaluate(part, out=A[:, :-1])
+            A[:, -1] = part[self.response] - self.z_shift
+            self._add_rows(A)
+            if self.replicate_factors:
+                self._add_groups(
+                    {v: x[start : start + step] for v, x in extra_cols.items()}, A[:, -1]
+                )
         for i, f in enumerate(self.basis.factors):
             self.lo[i] = min(self.lo[i], float(cols[f].min()))
             self.hi[i] = max(self.hi[i], float(cols[f].max()))
-        if self.replicate_factors:
-            self._add_groups(extra_cols, A[:, -1])
         return n
 
     def update_matrix(self, X_scaled: np.ndarray, z: np.ndarray) -> None:
@@ -550,29 +616,63 @@ class SufficientStatistics:
         mean = np.bincount(inv, weights=z) / cnt
         m2 = np.bincount(inv, weights=(z - mean[inv]) ** 2)
         for g, key in enumerate(map(tuple, uniq)):
-            nb, mb, m2b = float(cnt[g]), float(mean[g]), float(m2[g])
-            if key in self._groups:
-                na, ma, m2a = self._groups[key]
-                nt = na + nb
-                d = mb - ma
-                self._groups[key] = [nt, ma + d * nb / nt, m2a + m2b + d * d * na * nb / nt]
-            else:
-                self._groups[key] = [nb, mb, m2b]
+            self._merge_group(key, float(cnt[g]), float(mean[g]), float(m2[g]))
+
+    def _merge_group(self, key: tuple, nb: float, mb: float, m2b: float) -> None:
+        """Chan's parallel update of one group's count, mean and M2."""
+        if key in self._groups:
+            na, ma, m2a = self._groups[key]
+            nt = na + nb
+            d = mb - ma
+            self._groups[key] = [nt, ma + d * nb / nt, m2a + m2b + d * d * na * nb / nt]
+        else:
+            self._groups[key] = [nb, mb, m2b]
+
+    def shifted(self, z_shift: float) -> SufficientStatistics:
+        """This accumulator re-expressed for the response shift ``z_shift`` (in place).
+
+        z - s' = (z - s) + (s - s') * 1: with the constant candidate c, the accumulated
+        [X z-s] becomes [X z-s] T, T = I + (s - s') e_c e_z'; G' = T' G T, R' = R T (still
+        triangular: only the last column changes). Exact up to rounding.
+        """
+        if self.z_shift is None or self.n == 0 or z_shift == self.z_shift:
+            self.z_shift = float(z_shift)
+            return self
+        d = float(self.z_shift) - float(z_shift)
+        c = _constant_index(self.basis)
+        m = self.n_candidates + 1
+        T = np.eye(m)
+        T[c, -1] = d
+        self._acc = T.T @ self._acc @ T if self.method == "gram" else self._acc @ T
+        self.sum_z += self.n * d
+        self._groups = {k: [g[0], g[1] + d, g[2]] for k, g in self._groups.items()}
+        self.z_shift = float(z_shift)
+        return self
 
     def merge(self, other: SufficientStatistics) -> SufficientStatistics:
-        """Add another accumulator built on the same basis and shift (parallel chunks)."""
+        """Add another accumulator built on the same basis (parallel chunks). A different
+        response shift (each accumulator's default is its first chunk's mean) is converted
+        exactly to this one's (:meth:`shifted`)."""
+        if other.n == 0:
+            return self
+        if self._basis is None:  # still empty: take the other's scaling
+            self._start(other.basis)
         if other.basis is not self.basis and (
             other.basis.exponents != self.basis.exponents
             or not np.array_equal(other.basis.centre, self.basis.centre)
             or not np.array_equal(other.basis.half_range, self.basis.half_range)
+            or other.basis.extra != self.basis.extra
+            or not np.array_equal(other.basis.extra_scale, self.basis.extra_scale)
         ):
-            raise BadInput("merge: the accumulators use different candidate bases")
-        if other.n == 0:
-            return self
+            raise BadInput(
+                "merge: the accumulators use different candidate bases (give the same ranges)"
+            )
+        if other.method != self.method:
+            raise BadInput(f"merge: accumulation methods differ ({self.method}, {other.method})")
         if self.n == 0:
             self.z_shift = other.z_shift
-        if other.z_shift != self.z_shift or other.method != self.method:
-            raise BadInput("merge: the accumulators use a different response shift or method")
+        if other.z_shift != self.z_shift:
+            other = copy.deepcopy(other).shifted(self.z_shift)
         if self.method == "gram":
             self._acc += other._acc
         else:
@@ -583,13 +683,7 @@ class SufficientStatistics:
         self.lo = np.minimum(self.lo, other.lo)
         self.hi = np.maximum(self.hi, other.hi)
         for key, (nb, mb, m2b) in other._groups.items():
-            if key in self._groups:
-                na, ma, m2a = self._groups[key]
-                nt = na + nb
-                d = mb - ma
-                self._groups[key] = [nt, ma + d * nb / nt, m2a + m2b + d * d * na * nb / nt]
-            else:
-                self._groups[key] = [nb, mb, m2b]
+            self._merge_group(key, nb, mb, m2b)
         return self
 
     # -- derived quantities ---------------------------------------------------------------

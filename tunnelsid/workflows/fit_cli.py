@@ -35,7 +35,15 @@ def register(subparsers: Any) -> None:
             "--improve adds the significant missing effects while the validation error falls."
         ),
     )
-    p.add_argument("data", metavar="DATA", help="point table (.csv, .nc) or campaign folder")
+    p.add_argument(
+        "data",
+        metavar="DATA",
+        nargs="+",
+        help=(
+            "point table (.csv, .nc), campaign folder, zarr store or folder of campaign"
+            " folders; several are fitted together (streamed chunk by chunk)"
+        ),
+    )
     p.add_argument("--response", "-r", required=True, help="response column, e.g. CL")
     group = p.add_mutually_exclusive_group(required=True)
     group.add_argument("--factors", help="comma-separated factors for MOF selection")
@@ -121,6 +129,18 @@ def register(subparsers: Any) -> None:
         "--drop-nonfinite",
         action="store_true",
         help="exclude rows with NaN or inf in the columns used (reported), instead of failing",
+    )
+    p.add_argument(
+        "--stream",
+        action="store_true",
+        help="stream the data chunk by chunk (never all rows in memory); automatic for zarr"
+        " stores, folders of campaigns and several DATA",
+    )
+    p.add_argument(
+        "--scheduler",
+        metavar="ADDR",
+        default=None,
+        help="dask.distributed scheduler (tcp://host:8786): chunks' statistics on its workers",
     )
     add_json_flag(p)
     p.set_defaults(func=run_fit)
@@ -213,13 +233,22 @@ def _knots(items: Sequence[str], order: int) -> list:
 
 
 def run_fit(args: argparse.Namespace) -> int:
+    from ..chunked import is_chunked
     from ..cli import emit
     from ..data import load
     from ..diagnose import expand_additions
     from ..model import fit
     from ..model.history import refit_with
 
-    data = load(args.data)
+    source = args.data[0] if len(args.data) == 1 else list(args.data)
+    streamed = bool(args.stream or args.scheduler or is_chunked(source))
+    in_memory = args.add or args.method == "stepwise" or getattr(args, "improve", False)
+    if streamed and (in_memory or getattr(args, "confirm", None)):
+        raise BadInput(
+            "--add, --improve, --confirm and --method stepwise need the data in memory: give"
+            " one .nc/.csv or campaign folder without --stream/--scheduler"
+        )
+    data = source if streamed else load(source)
     options: dict[str, Any] = {"exclude_nonfinite": args.drop_nonfinite}
     replicate = replicate_kwargs(args)
     if args.exclude_outliers:
@@ -227,6 +256,8 @@ def run_fit(args: argparse.Namespace) -> int:
     if replicate and args.method == "stepwise" and args.factors:
         names = ", ".join("--" + k.replace("_", "-") for k in replicate)
         raise BadInput(f"{names}: not available with --method stepwise")
+    if streamed:
+        options.update(stream=True, scheduler=args.scheduler)
     if args.factors:
         factors = _split(args.factors, "--factors")
         from ..terms import MAX_ORDER

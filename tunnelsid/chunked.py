@@ -1,0 +1,214 @@
+"""Point tables too large for memory, read as a sequence of row chunks.
+
+:func:`open_chunked` accepts what ``tunnelsid fit`` streams: an xarray Dataset (dask-backed
+or not) or a DataFrame, a zarr store, a netCDF or CSV path, a campaign folder, a folder of
+campaign folders, or a list of any of these. The result is a :class:`ChunkedTable`: an
+ordered list of :class:`Chunk` s, each loading only the columns asked for, either here
+(``chunk.load(columns)``) or as a dask task (``chunk.delayed(columns)``) that a
+``dask.distributed`` worker computes (the workers must see the files). Nothing is read
+until a chunk is loaded, except the column names and lengths.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import xarray as xr
+
+from .errors import BadInput
+
+#: Rows read per chunk when the source does not fix its own chunks (8 MB per column).
+READ_ROWS = 1 << 20
+
+
+@dataclass(frozen=True)
+class Chunk:
+    """Rows ``start:stop`` of one table (a Dataset, lazily backed or not, or a CSV file)."""
+
+    table: Any  # xr.Dataset | pd.DataFrame | Path (CSV read whole)
+    start: int
+    stop: int
+    label: str
+
+    @property
+    def rows(self) -> int:
+        return self.stop - self.start
+
+    def load(self, columns: Sequence[str]) -> dict[str, np.ndarray]:
+        """The chunk's ``columns`` as float arrays (reads the file here)."""
+        if isinstance(self.table, Path):
+            return _read_csv(self.table, list(columns), self.label)
+        if isinstance(self.table, pd.DataFrame):
+            part = self.table.iloc[self.start : self.stop]
+            return {c: part[c].to_numpy(dtype=float) for c in columns}
+        arrays = [self.table[c].data[self.start : self.stop] for c in columns]
+        if any(hasattr(a, "dask") for a in arrays):
+            import dask
+
+            arrays = dask.compute(*arrays, scheduler="sync")
+        return {c: np.asarray(a, dtype=float) for c, a in zip(columns, arrays, strict=True)}
+
+    def delayed(self, columns: Sequence[str]) -> Any:
+        """A dask ``Delayed`` computing :meth:`load` where the task runs."""
+        import dask
+
+        columns = list(columns)
+        if isinstance(self.table, Path):
+            return dask.delayed(_read_csv, pure=True)(self.table, columns, self.label)
+        if isinstance(self.table, pd.DataFrame):
+            part = self.table.iloc[self.start : self.stop]
+            return dask.delayed(_as_columns)(columns, *[part[c].to_numpy() for c in columns])
+        arrays = [self.table[c].data[self.start : self.stop] for c in columns]
+        return dask.delayed(_as_columns, pure=True)(columns, *arrays)
+
+
+def _as_columns(columns: list[str], *arrays: Any) -> dict[str, np.ndarray]:
+    return {c: np.asarray(a, dtype=float).ravel() for c, a in zip(columns, arrays, strict=True)}
+
+
+def _read_csv(path: Path, columns: list[str], label: str) -> dict[str, np.ndarray]:
+    try:
+        df = pd.read_csv(path, usecols=columns)
+    except ValueError as exc:
+        raise BadInput(f"DATA: {label}: {str(exc).splitlines()[0]}") from None
+    return {c: df[c].to_numpy(dtype=float) for c in columns}
+
+
+@dataclass
+class ChunkedTable:
+    """An ordered sequence of row chunks and the columns every one of them holds."""
+
+    chunks: list[Chunk]
+    columns: list[str]
+    description: str
+
+    @property
+    def n_rows(self) -> int:
+        return sum(c.rows for c in self.chunks)
+
+    def require(self, columns: Sequence[str]) -> None:
+        """BadInput naming the first missing column."""
+        for c in columns:
+            if c not in self.columns:
+                raise BadInput(f"data has no column {c!r} ({self.description})")
+
+
+def is_chunked(data: Any) -> bool:
+    """True for sources that ``tunnelsid fit`` streams rather than loads: a dask-backed
+    Dataset, a zarr store, a folder of campaign folders or a list of sources."""
+    if isinstance(data, xr.Dataset):
+        return any(v.chunks is not None for v in data.data_vars.values())
+    if isinstance(data, (list, tuple)):
+        return True
+    if isinstance(data, (str, os.PathLike)):
+        p = Path(data)
+        return _is_zarr(p) or (p.is_dir() and not _is_campaign(p))
+    return False
+
+
+def open_chunked(data: Any, *, rows: int = READ_ROWS) -> ChunkedTable:
+    """The chunks of ``data`` (see the module docstring); ``rows`` caps a chunk's length."""
+    if int(rows) < 1:
+        raise BadInput(f"chunk rows {rows}: must be at least 1")
+    sources = list(data) if isinstance(data, (list, tuple)) else [data]
+    if not sources:
+        raise BadInput("DATA: an empty list of sources")
+    chunks: list[Chunk] = []
+    columns: list[str] | None = None
+    labels = []
+    for src in sources:
+        for table, label in _tables(src, int(rows)):
+            cols, n = _schema(table, label)
+            columns = cols if columns is None else [c for c in columns if c in cols]
+            labels.append(label)
+            # a CSV file is read whole: one chunk
+            step = n if isinstance(table, Path) else _chunk_rows(table, int(rows))
+            chunks += [Chunk(table, a, min(a + step, n), label) for a in range(0, n, max(step, 1))]
+    if not chunks:
+        raise BadInput(f"DATA: {', '.join(labels) or 'the sources'} hold no rows")
+    what = labels[0] if len(labels) == 1 else f"{len(labels)} tables ({labels[0]}, ...)"
+    return ChunkedTable(chunks, list(columns or []), what)
+
+
+def _tables(src: Any, rows: int = READ_ROWS) -> list[tuple[Any, str]]:
+    """(table, label) for one source: Datasets (lazily opened files) or CSV paths."""
+    if isinstance(src, xr.Dataset):
+        return [(src, "the Dataset")]
+    if isinstance(src, pd.DataFrame):
+        return [(src.reset_index(drop=True), "the DataFrame")]
+    if not isinstance(src, (str, os.PathLike)):
+        raise BadInput(f"DATA: expected paths, a DataFrame or a Dataset, got {type(src).__name__}")
+    p = Path(src)
+    if _is_zarr(p):
+        try:
+            return [(xr.open_zarr(p), str(p))]
+        except (OSError, ValueError, KeyError) as exc:
+            raise BadInput(f"DATA: {p} is not a readable zarr store ({_first(exc)})") from None
+    if p.is_dir():
+        if _is_campaign(p):
+            name = "points.nc" if (p / "points.nc").exists() else "points.csv"
+            return _tables(p / name, rows)
+        found = sorted(c for c in p.iterdir() if c.is_dir() and _is_campaign(c))
+        if not found:
+            raise BadInput(f"DATA: folder {p} holds no points.nc nor campaign folders")
+        return [t for c in found for t in _tables(c, rows)]
+    if not p.exists():
+        raise BadInput(f"DATA: no such file {p}")
+    suffix = p.suffix.lower()
+    if suffix == ".csv":
+        return [(p, str(p))]
+    if suffix in (".nc", ".netcdf", ".h5"):
+        try:
+            ds = xr.open_dataset(p, chunks={"point": rows})
+        except (OSError, ValueError) as exc:
+            raise BadInput(f"DATA: {p} is not a readable netCDF file ({_first(exc)})") from None
+        return [(ds, str(p))]
+    raise BadInput(f"DATA: {p} is neither .csv, .nc nor a zarr store")
+
+
+def _schema(table: Any, label: str) -> tuple[list[str], int]:
+    if isinstance(table, Path):
+        try:
+            head = pd.read_csv(table, nrows=0)
+            with open(table, "rb") as fh:
+                n = max(sum(1 for _ in fh) - 1, 0)
+        except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
+            raise BadInput(f"DATA: {label} is not a readable CSV ({_first(exc)})") from None
+        return [str(c) for c in head.columns], n
+    if isinstance(table, pd.DataFrame):
+        return [str(c) for c in table.columns], len(table)
+    if "point" not in table.sizes:
+        raise BadInput(f"DATA: {label} has no dimension 'point' (a point table)")
+    names = [str(k) for k, v in table.variables.items() if v.dims == ("point",)]
+    return names, int(table.sizes["point"])
+
+
+def _chunk_rows(table: Any, rows: int) -> int:
+    """Chunk length: a dask-backed Dataset's own chunks along point (a chunk is read whole
+    anyway), else ``rows``."""
+    if isinstance(table, xr.Dataset):
+        sizes = [v.chunks[0][0] for v in table.data_vars.values() if v.chunks is not None]
+        if sizes:
+            return max(1, min(sizes))
+    return rows
+
+
+def _is_zarr(p: Path) -> bool:
+    return p.suffix.lower() == ".zarr" or (
+        p.is_dir() and any((p / m).exists() for m in (".zgroup", "zarr.json", ".zmetadata"))
+    )
+
+
+def _is_campaign(p: Path) -> bool:
+    return (p / "points.nc").exists() or (p / "points.csv").exists()
+
+
+def _first(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()
+    return text[0] if text else type(exc).__name__
