@@ -175,3 +175,19 @@ def test_hysteresis_between_sweep_directions_is_lack_of_fit_not_noise():
     assert m.lack_of_fit["p"] < 1e-6
     mof = fit_mof(df, "CL", ["alpha"], max_order=2)
     assert mof.info["selection"]["noise_bound"]["noise_var"] ** 0.5 == pytest.approx(0.002, rel=0.5)
+
+
+def test_the_one_interval_rule_is_t_times_the_root_of_x_cov_x_plus_noise():
+    from tunnelsid.model.linear import covariance_factor, interval_half_width
+
+    rng = np.random.default_rng(1)
+    A = rng.normal(size=(4, 4))
+    cov = A @ A.T * 1e-4
+    X = rng.normal(size=(50, 4))
+    direct = 2.1 * np.sqrt(np.einsum("ij,jk,ik->i", X, cov, X) + 0.03**2)
+    got = interval_half_width(X, covariance_factor(cov), 2.1, 0.03)
+    np.testing.assert_allclose(got, direct, rtol=1e-12)
+    confidence = interval_half_width(X, covariance_factor(cov), 2.1)
+    np.testing.assert_allclose(
+        confidence, 2.1 * np.sqrt(np.einsum("ij,jk,ik->i", X, cov, X)), rtol=1e-12
+    )

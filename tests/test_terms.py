@@ -120,3 +120,32 @@ def test_scanned_knots_print_short_and_read_back_as_the_same_term():
     assert str(t) == "max(alpha-3.8,0)"
     assert parse_term(str(t)) == t
     assert str(Term((Factor("T0", 1, 297.15000000000003, -1),))) == "max(297.15-T0,0)"
+
+
+def test_one_evaluator_gives_the_same_values_on_few_rows_many_rows_and_grid_tables():
+    from tunnelsid.terms import CompiledTerms, hinge
+
+    terms = parse_terms(["1", "alpha", "alpha^2*de", "max(alpha-4,0)^2*de", "max(2-de,0)^3"])
+    rng = np.random.default_rng(0)
+    data = {"alpha": rng.uniform(-4, 20, 300), "de": rng.uniform(-10, 10, 300)}
+    a, d = data["alpha"], data["de"]
+    expected = np.column_stack(
+        [np.ones(300), a, a**2 * d, np.maximum(a - 4, 0) ** 2 * d, np.maximum(2 - d, 0) ** 3]
+    )
+    compiled = CompiledTerms(terms)
+    many = compiled.evaluate(data)  # one in-place product per term
+    few = np.vstack(
+        [compiled.evaluate({k: v[i : i + 10] for k, v in data.items()}) for i in range(0, 300, 10)]
+    )
+    np.testing.assert_allclose(many, expected, rtol=1e-13, atol=1e-12)
+    np.testing.assert_allclose(few, many, rtol=1e-13, atol=1e-12)  # one product per base
+    # a term is the product of its variables' parts (grids use these tables)
+    parts = compiled.univariate("alpha", a) * compiled.univariate("de", d)
+    np.testing.assert_allclose(parts, many, rtol=1e-13, atol=1e-12)
+    # coded units: knots coded like the data, u = (x - 8) / 12
+    coded = CompiledTerms(terms, {"alpha": (8.0, 12.0)})
+    u = (a - 8.0) / 12.0
+    np.testing.assert_allclose(
+        coded.evaluate(data)[:, 3], hinge(u, -4 / 12, 1) ** 2 * d, rtol=1e-12
+    )
+    assert hinge(3.0, 5.0, -1) == 2.0 and hinge(3.0, 5.0, 1) == 0.0

@@ -37,6 +37,14 @@ def format_number(x: float) -> str:
     return f"{x:.10g}"
 
 
+def hinge(x: Any, knot: float | None, direction: int = 1) -> Any:
+    """The one spline rule: ``x`` itself without a knot, else max(x - knot, 0) (direction
+    +1) or max(knot - x, 0) (direction -1); arrays or scalars."""
+    if knot is None:
+        return x
+    return np.maximum(x - knot, 0.0) if direction > 0 else np.maximum(knot - x, 0.0)
+
+
 @dataclass(frozen=True)
 class Factor:
     """One factor of a term: ``var^power`` or, with ``knot`` set, a hinge.
@@ -73,12 +81,7 @@ class Factor:
         return base if self.power == 1 else f"{base}^{self.power}"
 
     def evaluate(self, x: np.ndarray) -> np.ndarray:
-        if self.knot is None:
-            base = x
-        elif self.direction > 0:
-            base = np.maximum(x - self.knot, 0.0)
-        else:
-            base = np.maximum(self.knot - x, 0.0)
+        base = hinge(x, self.knot, self.direction)
         return base if self.power == 1 else base**self.power
 
 
@@ -132,16 +135,9 @@ class Term:
 
     def evaluate(self, data: Any, n: int | None = None) -> np.ndarray:
         """Values of the term at every row of ``data`` (DataFrame, Dataset or mapping)."""
-        get = column_getter(data)
-        if not self.factors:
-            if n is None:
-                n = _length(data)
-            return np.ones(n)
-        out = None
-        for f in self.factors:
-            v = f.evaluate(get(f.var))
-            out = v.copy() if out is None else out * v
-        return np.asarray(out, dtype=float)
+        if not self.factors and n is None:
+            n = _length(data)
+        return CompiledTerms((self,)).evaluate(data, n)[:, 0]
 
 
 def _merge(factors: Iterable[Factor]) -> Term:
@@ -304,11 +300,7 @@ def model_terms(factors: Sequence[str], model: str | Sequence[str]) -> list[Term
 
 def design_matrix(terms: Sequence[Term], data: Any) -> np.ndarray:
     """The regressor matrix X[i, j] = term_j at row i, shape (n_rows, n_terms)."""
-    n = _length(data)
-    X = np.empty((n, len(terms)))
-    for j, t in enumerate(terms):
-        X[:, j] = t.evaluate(data, n)
-    return X
+    return CompiledTerms(terms).evaluate(data, _length(data))
 
 
 def term_variables(terms: Iterable[Term]) -> list[str]:
@@ -343,3 +335,118 @@ def _length(data: Any) -> int:
         for v in data.data_vars.values():
             return int(v.size)
     return len(data)
+
+
+class CompiledTerms:
+    """Terms compiled once for fast repeated evaluation: the one term evaluator.
+
+    Every term is a product of powers of *bases*: a variable or a hinge of one (the spline
+    rule of :func:`hinge`), X[:, j] = prod_b base_b^E[j, b]. The powers of each base are
+    built once per call by repeated multiplication and shared by all terms. ``coded``
+    maps a variable to (centre, half range): a hinge's knot is coded u_c = (c - centre) /
+    half and the data are read in coded units u = (x - centre) / half (``data_coded``: the
+    data are coded already), as designs and the MOF candidates use them. A few rows
+    (design exchanges) take one vectorised product per base; many rows (fits, grids) one
+    in-place product per term.
+    """
+
+    def __init__(
+        self,
+        terms: Sequence[Term],
+        coded: Mapping[str, tuple[float, float]] | None = None,
+        *,
+        data_coded: bool = False,
+    ) -> None:
+        self.terms = tuple(terms)
+        self.coded = dict(coded or {})
+        self.data_coded = bool(data_coded)
+        index: dict[tuple, int] = {}
+        bases: list[tuple[str, float | None, int]] = []
+        rows: list[dict[int, int]] = []
+        for t in self.terms:
+            row: dict[int, int] = {}
+            for f in t.factors:
+                knot = f.knot
+                if knot is not None and f.var in self.coded:
+                    c, h = self.coded[f.var]
+                    knot = (knot - c) / h
+                key = (f.var, knot, f.direction if knot is not None else 0)
+                if key not in index:
+                    index[key] = len(bases)
+                    bases.append((f.var, knot, f.direction))
+                b = index[key]
+                row[b] = row.get(b, 0) + f.power
+            rows.append(row)
+        self.bases = tuple(bases)
+        E = np.zeros((len(self.terms), len(bases)), dtype=int)
+        for j, row in enumerate(rows):
+            for b, e in row.items():
+                E[j, b] = e
+        self.exponents = E
+        self._rows = [sorted(r.items()) for r in rows]
+
+    @property
+    def p(self) -> int:
+        return len(self.terms)
+
+    @property
+    def variables(self) -> list[str]:
+        return list(dict.fromkeys(b[0] for b in self.bases))
+
+    def _powers(self, get, b: int) -> list[np.ndarray]:
+        var, knot, direction = self.bases[b]
+        x = get(var)
+        if var in self.coded and not self.data_coded:
+            c, h = self.coded[var]
+            x = (x - c) / h
+        v = hinge(x, knot, direction)
+        top = int(self.exponents[:, b].max(initial=0))
+        pw = [np.ones_like(v), v]
+        for _ in range(2, top + 1):
+            pw.append(pw[-1] * v)
+        return pw
+
+    def evaluate(
+        self, data: Any, n: int | None = None, out: np.ndarray | None = None
+    ) -> np.ndarray:
+        """X (n, p) at the rows of ``data`` (DataFrame, Dataset or mapping of arrays)."""
+        get = column_getter(data)
+        powers = [self._powers(get, b) for b in range(len(self.bases))]
+        if n is None:
+            n = powers[0][1].size if powers else _length(data)
+        if out is None:
+            out = np.empty((n, self.p))
+        if n <= 64:  # few rows: one vectorised product per base
+            out[...] = 1.0
+            for b, pw in enumerate(powers):
+                P = np.stack([np.broadcast_to(v, (n,)) for v in pw], axis=1)
+                out *= P[:, self.exponents[:, b]]
+            return out
+        for j, row in enumerate(self._rows):
+            col = out[:, j]
+            if not row:
+                col.fill(1.0)
+                continue
+            (b0, e0), *rest = row
+            if rest:
+                np.multiply(powers[b0][e0], powers[rest[0][0]][rest[0][1]], out=col)
+                for b, e in rest[1:]:
+                    np.multiply(col, powers[b][e], out=col)
+            else:
+                np.copyto(col, powers[b0][e0])
+        return out
+
+    def univariate(self, var: str, values: np.ndarray) -> np.ndarray:
+        """G (len(values), p): the part of every term that depends on ``var`` alone, at
+        ``values`` (1 where a term lacks it). A term's value is the product of its
+        variables' parts; grids evaluate terms as outer products of these tables."""
+        values = np.asarray(values, dtype=float).reshape(-1)
+        G = np.ones((values.size, self.p))
+        get = {var: values}.__getitem__
+        for b, (v, _, _) in enumerate(self.bases):
+            if v != var:
+                continue
+            pw = self._powers(get, b)
+            P = np.stack(pw, axis=1)
+            G *= P[:, self.exponents[:, b]]
+        return G

@@ -57,9 +57,10 @@ from scipy import stats
 from .. import __version__
 from .. import data as tsdata
 from ..errors import BadInput
+from ..model.linear import covariance_factor, interval_half_width, t_quantile
 from ..outputs import atomic_dir, check_output
 from ..tables import lookup
-from ..terms import Term, design_matrix, term_variables
+from ..terms import CompiledTerms, Term, design_matrix, term_variables
 from ..validate import json_plain
 from .grid import RATES, Grid, load_grid
 
@@ -127,15 +128,7 @@ def _model_variables(model: Any) -> list[str]:
 
 def _t_quantile(model: Any, level: float) -> float:
     dof = int(getattr(model, "dof", getattr(model, "n_points", 0) - len(model.terms)))
-    return float(stats.t.ppf(0.5 + level / 2.0, max(dof, 1)))
-
-
-def _cov_factor(cov: np.ndarray) -> np.ndarray:
-    """A with A A' = Cov (symmetric eigen-factor, robust to a singular Cov)."""
-    cov = 0.5 * (np.asarray(cov, dtype=float) + np.asarray(cov, dtype=float).T)
-    w, v = np.linalg.eigh(cov)
-    keep = w > max(float(w.max(initial=0.0)), 0.0) * 1e-14
-    return v[:, keep] * np.sqrt(w[keep])
+    return t_quantile(dof, level)
 
 
 def _strip(term: Term, rate: str) -> Term:
@@ -183,18 +176,23 @@ class BlockCells(Mapping):
         return len(self._cols)
 
     def design(self, terms: Sequence[Term]) -> np.ndarray:
-        """X[i, j] = term_j at cell i (Fortran order: each column one contiguous pass)."""
+        """X[i, j] = term_j at cell i (Fortran order: each column one contiguous pass).
+
+        A term is the product of its variables' parts; each part is a table on that
+        variable's own axis (:meth:`tunnelsid.terms.CompiledTerms.univariate`), so a term
+        costs one multiplication over the block."""
         X = np.empty((self.n, len(terms)), order="F")
+        compiled = CompiledTerms(terms)
+        tables = {}
+        for v in compiled.variables:
+            col = self.column(v)
+            tables[v] = compiled.univariate(v, col).reshape(np.shape(col) + (len(terms),))
         for j, term in enumerate(terms):
             out = X[:, j].reshape(self.shape)
             if not term.factors:
                 out[...] = 1.0
                 continue
-            per_var: dict[str, np.ndarray] = {}
-            for f in term.factors:  # factors of one variable multiply on its 1-D axis
-                v = f.evaluate(self.column(f.var))
-                per_var[f.var] = v if f.var not in per_var else per_var[f.var] * v
-            parts = sorted(per_var.values(), key=np.size)
+            parts = sorted((tables[v][..., j] for v in term.variables), key=np.size)
             acc = parts[0]
             for v in parts[1:-1]:
                 acc = acc * v
@@ -223,16 +221,10 @@ class _LinearPart:
             X = cells.design(self.terms)
         else:
             X = design_matrix(self.terms, cells)
-        # work on X' (terms x cells, C order): BLAS runs the long axis contiguously
-        XT = X.T
-        y = self.coefficients @ XT
+        y = self.coefficients @ X.T
         if not bounds:
             return y, None
-        Z = self.factor.T @ XT  # (A'X'): var_i = |A' x_i|^2 = x_i' Cov x_i
-        var = np.einsum("ji,ji->i", Z, Z)
-        if self.noise:
-            var += self.sigma**2
-        return y, self.t * np.sqrt(var)
+        return y, interval_half_width(X, self.factor, self.t, self.sigma if self.noise else 0.0)
 
 
 @dataclass
@@ -714,7 +706,7 @@ def _add_linear(model, value: _Variable, rates, variables, level) -> None:
             _LinearPart(
                 [terms[j] for j in static_idx],
                 coef[static_idx],
-                _cov_factor(cov[np.ix_(static_idx, static_idx)]),
+                covariance_factor(cov[np.ix_(static_idx, static_idx)]),
                 float(model.sigma),
                 t,
                 first,
@@ -741,7 +733,7 @@ def _add_linear(model, value: _Variable, rates, variables, level) -> None:
             _LinearPart(
                 [_strip(terms[j], rate) for j in idx],
                 coef[idx],
-                _cov_factor(cov[np.ix_(idx, idx)]),
+                covariance_factor(cov[np.ix_(idx, idx)]),
                 0.0,
                 t,
                 False,

@@ -1,4 +1,5 @@
-"""Model terms evaluated in coded factor units, fast enough for exchange algorithms.
+"""Model terms evaluated in coded factor units, fast enough for exchange algorithms
+(by the one term evaluator, :class:`tunnelsid.terms.CompiledTerms`).
 
 A design is optimised for the model written in coded units u in [-1, 1]: a term ``alpha^2``
 means u_alpha^2, and a hinge ``max(alpha-12,0)`` means ``max(u_alpha - u_12, 0)`` (the factor
@@ -8,13 +9,13 @@ half-range drops out as a column scale, which no design criterion sees).
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import cached_property
 
 import numpy as np
 
 from ..errors import BadInput
-from ..terms import Term
+from ..terms import CompiledTerms, Term
 from .space import FactorSpace
 
 
@@ -29,42 +30,26 @@ class CodedModel:
     terms: tuple[Term, ...]
     exponents: np.ndarray
     hinges: tuple[tuple[int, int, int, float, int], ...]
-
-    @cached_property
-    def _int_exponents(self) -> tuple[np.ndarray, list[int]]:
-        E = self.exponents.astype(int)
-        return E, [int(E[:, j].max()) if E.size else 0 for j in range(E.shape[1])]
+    names: tuple[str, ...] = ()
+    coding: dict[str, tuple[float, float]] = field(default_factory=dict)  # name -> (mid, half)
 
     @property
     def p(self) -> int:
         return len(self.terms)
 
+    @cached_property
+    def _compiled(self) -> CompiledTerms:
+        return CompiledTerms(self.terms, self.coding, data_coded=True)
+
     def __call__(self, U: np.ndarray) -> np.ndarray:
         """Regressor rows F[i, t] = f_t(U[i]) for coded points U (n, k)."""
         U = np.atleast_2d(np.asarray(U, dtype=float))
-        E, tops = self._int_exponents
-        F = np.ones((len(U), self.p))
-        for j in range(U.shape[1]):
-            col, top = E[:, j], tops[j]
-            if top == 0:
-                continue
-            P = np.ones((len(U), top + 1))
-            for e in range(1, top + 1):
-                P[:, e] = P[:, e - 1] * U[:, j]
-            F *= P[:, col]
-        for t, j, power, knot, direction in self.hinges:
-            base = np.maximum(direction * (U[:, j] - knot), 0.0)
-            F[:, t] *= base**power
-        return F
+        cols = {name: U[:, j] for j, name in enumerate(self.names)}
+        return self._compiled.evaluate(cols, len(U))
 
     def univariate(self, j: int, u: np.ndarray) -> np.ndarray:
         """The factor-j part of every term at coded values u: G[i, t] (1 where t lacks j)."""
-        u = np.asarray(u, dtype=float)
-        G = u[:, None] ** self.exponents[None, :, j]
-        for t, jj, power, knot, direction in self.hinges:
-            if jj == j:
-                G[:, t] *= np.maximum(direction * (u - knot), 0.0) ** power
-        return G
+        return self._compiled.univariate(self.names[j], u)
 
     def knots(self, j: int) -> list[float]:
         return sorted({h[3] for h in self.hinges if h[1] == j})
@@ -103,4 +88,5 @@ def compile_terms(terms: Sequence[Term], space: FactorSpace) -> CodedModel:
             else:
                 fac = space.factors[j]
                 hinges.append((t, j, f.power, (f.knot - fac.mid) / fac.half, f.direction))
-    return CodedModel(tuple(terms), E, tuple(hinges))
+    coding = {f.name: (f.mid, f.half) for f in space.factors}
+    return CodedModel(tuple(terms), E, tuple(hinges), tuple(names), coding)

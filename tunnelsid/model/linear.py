@@ -99,13 +99,10 @@ class Model:
         if not 0 < level < 1:
             raise BadInput(f"interval level {level}: must be between 0 and 1")
         X = self.design_matrix(data)
-        cov = self._covariance(coloured)
-        var = np.einsum("ij,jk,ik->i", X, cov, X)
-        if kind == "prediction":
-            var = var + self.sigma**2
-        t = stats.t.ppf(0.5 + level / 2, max(self.dof, 1))
+        factor = covariance_factor(self._covariance(coloured))
+        noise = self.sigma if kind == "prediction" else 0.0
+        half = interval_half_width(X, factor, t_quantile(self.dof, level), noise)
         y = X @ self.coefficients
-        half = t * np.sqrt(np.clip(var, 0.0, None))
         return y - half, y + half
 
     def diagnostics(self, data: Any, weights: str | np.ndarray | None = "auto") -> Any:
@@ -366,6 +363,49 @@ def confirmation_line(c: dict[str, Any]) -> str:
     if c.get("fails_between_points"):
         text += ": the model FAILS between the tested points"
     return text
+
+
+def t_quantile(dof: int, level: float) -> float:
+    """The two-sided Student-t quantile t_{dof} of an interval at ``level`` (dof >= 1)."""
+    return float(stats.t.ppf(0.5 + level / 2.0, max(int(dof), 1)))
+
+
+def covariance_factor(cov: np.ndarray) -> np.ndarray:
+    """A with A A' = Cov (symmetric eigen-factor, robust to a singular Cov)."""
+    cov = 0.5 * (np.asarray(cov, dtype=float) + np.asarray(cov, dtype=float).T)
+    w, v = np.linalg.eigh(cov)
+    keep = w > max(float(w.max(initial=0.0)), 0.0) * 1e-14
+    return v[:, keep] * np.sqrt(w[keep])
+
+
+def interval_half_width(
+    X: np.ndarray, factor: np.ndarray, t: float, noise_sigma: float = 0.0
+) -> np.ndarray:
+    """The one interval rule: half width t sqrt(x' Cov x + s^2) at each row x of ``X``, with
+    ``factor`` A (A A' = Cov, :func:`covariance_factor`) so that x' Cov x = |A' x|^2;
+    ``noise_sigma`` s for a prediction interval (a new point), 0 for a confidence interval
+    (the mean). Works on X' (terms x rows): BLAS runs along the long axis."""
+    Z = factor.T @ np.asarray(X).T
+    var = np.einsum("ji,ji->i", Z, Z)
+    if noise_sigma:
+        var += float(noise_sigma) ** 2
+    return t * np.sqrt(var)
+
+
+def _jsonable(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _jsonable(obj.tolist())
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, float) and not np.isfinite(obj):
+        return None
+    if isinstance(obj, Term):
+        return str(obj)
+    return obj
 
 
 def _table(data: Any):

@@ -29,13 +29,22 @@ import copy
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import Any
 
 import numpy as np
 from scipy import stats
 
 from ..errors import BadInput
-from ..terms import Factor, Term, _length, column_getter, parse_terms, polynomial_terms
+from ..terms import (
+    CompiledTerms,
+    Factor,
+    Term,
+    _length,
+    column_getter,
+    parse_terms,
+    polynomial_terms,
+)
 
 #: Relative residual norm below which a candidate counts as a linear combination of the terms
 #: already chosen (|p_k| / |x_k| after orthogonalisation).
@@ -207,38 +216,26 @@ class CandidateBasis:
     def terms(self) -> list[Term]:
         return [self.physical_term(j) for j in range(self.n_candidates)]
 
-    def evaluate(self, data: Any, out: np.ndarray | None = None) -> np.ndarray:
-        """Scaled candidate matrix (n, M) at the rows of ``data``."""
-        get = column_getter(data)
-        cols = [
-            (get(f) - c) / h
+    @cached_property
+    def _compiled(self) -> tuple[CompiledTerms, CompiledTerms]:
+        """The one term evaluator for the scaled monomials and for the extra terms."""
+        coded = {
+            f: (float(c), float(h))
             for f, c, h in zip(self.factors, self.centre, self.half_range, strict=True)
-        ]
-        n = cols[0].size if cols else _length(data)
+        }
+        poly = [self.physical_term(j) for j in range(self.n_poly)]
+        return CompiledTerms(poly, coded), CompiledTerms(self.extra)
+
+    def evaluate(self, data: Any, out: np.ndarray | None = None) -> np.ndarray:
+        """Scaled candidate matrix (n, M) at the rows of ``data``: the monomials of
+        s = (x - centre) / half_range, then the extra terms divided by their scales."""
+        poly, extra = self._compiled
+        n = _length(data) if not self.factors else column_getter(data)(self.factors[0]).size
         if out is None:
             out = np.empty((n, self.n_candidates))
-        max_e = [max((e[i] for e in self.exponents), default=0) for i in range(len(cols))]
-        powers = []
-        for s, me in zip(cols, max_e, strict=True):
-            pw = [None, s]
-            for _ in range(2, me + 1):
-                pw.append(pw[-1] * s)
-            powers.append(pw)
-        for j, e in enumerate(self.exponents):
-            col = out[:, j]
-            first = True
-            for i, p in enumerate(e):
-                if p == 0:
-                    continue
-                if first:
-                    np.copyto(col, powers[i][p])
-                    first = False
-                else:
-                    np.multiply(col, powers[i][p], out=col)
-            if first:
-                col.fill(1.0)
-        for j, t in enumerate(self.extra):
-            out[:, self.n_poly + j] = t.evaluate(data, n) / self.extra_scale[j]
+        poly.evaluate(data, n, out=out[:, : self.n_poly])
+        if self.extra:
+            out[:, self.n_poly :] = extra.evaluate(data, n) / self.extra_scale
         return out
 
     def physical_in_scaled(self) -> np.ndarray:

@@ -40,7 +40,7 @@ import numpy as np
 from ..balance import BRIDGES, COMPONENTS, Calibration, body_to_balance, bridge_zeros, weight_loads
 from ..data import BODY_COEFFICIENTS
 from ..errors import BadInput
-from ..terms import parse_terms
+from ..terms import hinge, parse_terms
 from .config import AXES, FAULT_NAMES, RigConfig, load_rig_file
 from .protocol import DYNAMIC_EXTRA_UNITS, SAMPLE_UNITS
 
@@ -99,11 +99,8 @@ class _Poly:
         total = 0.0
         for term, c in zip(self.terms, self.coefficients, strict=True):
             v = c
-            for f in term.factors:
-                x = env[f.var]
-                if f.knot is not None:
-                    x = max(x - f.knot, 0.0) if f.direction > 0 else max(f.knot - x, 0.0)
-                v *= x**f.power
+            for f in term.factors:  # the terms' one spline rule, on floats
+                v *= float(hinge(env[f.var], f.knot, f.direction)) ** f.power
             total += v
         return total
 
