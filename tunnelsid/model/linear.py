@@ -392,22 +392,6 @@ def interval_half_width(
     return t * np.sqrt(var)
 
 
-def _jsonable(obj: Any) -> Any:
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _jsonable(obj.tolist())
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, float) and not np.isfinite(obj):
-        return None
-    if isinstance(obj, Term):
-        return str(obj)
-    return obj
-
-
 def _table(data: Any):
     """Data as something columns can be read from (DataFrame or Dataset), loaded if a path."""
     if isinstance(data, (str, os.PathLike)):
