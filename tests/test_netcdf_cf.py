@@ -25,12 +25,6 @@ from tunnelsid import data as tsdata
 
 pytestmark = pytest.mark.slow
 
-#: The checker's one error no tunnelsid file can avoid honestly: a dimension named ``time``
-#: must carry standard_name "time", which CF ties to units "<unit> since <epoch>", but the
-#: dynamic runs' shared time axis is the time since each run's own start (no common epoch).
-#: CONVENTIONS fixes the name of that dimension; see README "netCDF files".
-DYNAMIC_TIME = "Coordinate variable 'time' should have standard_name='time'"
-
 MATRIX = pd.DataFrame(
     {
         "alpha": [0.0, 8.0, 16.0, 4.0, 8.0, 0.0, -2.0, 8.0],
@@ -75,13 +69,29 @@ def suite() -> CheckSuite:
 
 
 @pytest.fixture(scope="module")
-def written(tmp_path_factory) -> dict[str, Path]:
+def dynamic(tmp_path_factory) -> tuple[xr.Dataset, Path]:
+    """A forced oscillation and a ramp on the fast simulated rig: (the (run, time) Dataset
+    run_dynamic returns, the folder it wrote dynamic.nc to)."""
+    from tunnelsid.campaign.dynamic import run_dynamic
+    from tunnelsid.design.dynamic import forced_oscillation, ramp
+    from tunnelsid.rig import open_rig
+
+    out = tmp_path_factory.mktemp("cf-dynamic")
+    rig = open_rig(tomllib.loads(fast_rig_text()))
+    try:
+        trajectories = [forced_oscillation(8.0, 2.0, 0.05, 0.115, 40.0, 2), ramp(4, 10, 20)]
+        ds = run_dynamic(rig, trajectories, qbar=800.0, out=out, tare_alphas=[0.0, 10.0])
+    finally:
+        rig.close()
+    return ds, out
+
+
+@pytest.fixture(scope="module")
+def written(tmp_path_factory, dynamic) -> dict[str, Path]:
     """name -> path of every kind of netCDF file tunnelsid writes."""
     from tunnelsid.campaign import reduce_campaign, run_campaign
-    from tunnelsid.campaign.dynamic import run_dynamic
     from tunnelsid.database import build_database, export
     from tunnelsid.database.build import write_database
-    from tunnelsid.design.dynamic import forced_oscillation, ramp
     from tunnelsid.model import fit_terms
     from tunnelsid.rig import open_rig
 
@@ -112,14 +122,6 @@ def written(tmp_path_factory) -> dict[str, Path]:
     )
     design.save(tmp / "design.nc")
 
-    rig = open_rig(rig_cfg)
-    rig.connect()
-    try:
-        trajectories = [forced_oscillation(8.0, 2.0, 0.05, 0.115, 40.0, 2), ramp(4, 10, 20)]
-        run_dynamic(rig, trajectories, qbar=800.0, out=tmp / "dynamic", tare_alphas=[0.0, 10.0])
-    finally:
-        rig.close()
-
     from tunnelsid.rig.config import load_rig_file
     from tunnelsid.rig.stand import SimStand
 
@@ -138,7 +140,7 @@ def written(tmp_path_factory) -> dict[str, Path]:
         "re-reduced points": tmp / "points.nc",
         "design matrix": tmp / "design.nc",
         "calibration stand samples": tmp / "stand.nc",
-        "dynamic.nc": tmp / "dynamic" / "dynamic.nc",
+        "dynamic.nc": dynamic[1] / "dynamic.nc",
         "exported database": tmp / "database.nc",
         "streamed database (regeneration)": tmp / "streamed.nc",
     }
@@ -167,10 +169,7 @@ def test_written_files_cover_every_kind(written):
 )
 def test_file_passes_cf_1_8_without_errors(suite, written, name):
     errors, warnings = cf_problems(suite, written[name])
-    if name == "dynamic.nc":
-        assert errors and all(DYNAMIC_TIME in e for e in errors), errors
-    else:
-        assert errors == [], "\n".join(errors)
+    assert errors == [], "\n".join(errors)
     # the warnings that remain: names differing only in case (CL/Cl, CL_std/Cl_std, ...),
     # which the point-table and database conventions need
     for w in warnings:
@@ -211,6 +210,35 @@ def test_database_units_read_back_in_udunits_spelling(written):
     with xr.open_dataset(written["exported database"]) as db:
         assert db["alpha"].attrs["units"] == "degree"
         assert db["CL"].attrs["units"] == "1"
+
+
+def test_dynamic_runs_on_disk_are_samples_of_elapsed_time_with_each_run_s_start_date(dynamic):
+    ds, folder = dynamic
+    path = folder / "dynamic.nc"
+    with xr.open_dataset(path) as raw:  # what CF tools see
+        assert raw["alpha"].dims == ("run", "sample") and "time" not in raw.variables
+        assert raw["elapsed_time"].dims == ("sample",)
+        assert raw["elapsed_time"].attrs["units"] == "s"
+        np.testing.assert_array_equal(raw["elapsed_time"].values, ds["time"].values)
+        start = raw["run_start"]  # decoded by xarray as the runs' dates
+        assert start.attrs["standard_name"] == "time" and start.dtype.kind == "M"
+        np.testing.assert_array_equal(start.values, ds["run_start"].values)
+        assert np.all(np.diff(start.values) > np.timedelta64(0))
+        age = np.datetime64(pd.Timestamp.now(tz="UTC").tz_localize(None)) - start.values[0]
+        assert np.timedelta64(0) < age < np.timedelta64(1, "h")  # UTC, not local time
+    with xr.open_dataset(path, decode_times=False) as enc:
+        units = enc["run_start"].attrs["units"]
+        assert units.startswith("seconds since ") and enc["run_start"].values[0] < 1.0
+    back = ts.load(path)  # and tunnelsid reads it as it wrote it: (run, time)
+    assert back["alpha"].dims == ("run", "time") and back["time"].attrs["units"] == "s"
+    for name in ("alpha", "q", "CZ", "Cm", "k", "input", "run_start"):
+        np.testing.assert_array_equal(back[name].values, ds[name].values)
+    np.testing.assert_array_equal(back["time"].values, ds["time"].values)
+    # the file as a CF tool opens it fits as well (the layout is read, not assumed)
+    with xr.open_dataset(path) as raw:
+        opened = ts.indicial(raw, response="CZ", a_terms="1", b_terms="1")
+    direct = ts.indicial(ds, response="CZ", a_terms="1", b_terms="1")
+    np.testing.assert_allclose(opened.a.coefficients, direct.a.coefficients, rtol=1e-9)
 
 
 # -- files written before this change ------------------------------------------------------
@@ -275,6 +303,48 @@ def test_regeneration_reads_a_folder_of_an_old_points_file(tmp_path):
     assert result["n_points"] == 8
     with xr.open_dataset(result["database"]) as db:
         np.testing.assert_allclose(db["CL"].values, 0.1 + 0.07 * db["alpha"].values, atol=5e-3)
+
+
+def _old_dynamic_files(ds: xr.Dataset, folder: Path) -> dict[str, Path]:
+    """dynamic.nc as tunnelsid wrote it before this change (dimensions (run, time), no
+    run_start: what ``write_netcdf`` of the (run, time) Dataset gives), and as it wrote it
+    before CF-1.8 (plain xarray: units 'deg' and 'deg/s', int64 run ids)."""
+    old = ds.drop_vars("run_start")
+    cf = folder / "cf" / "dynamic.nc"
+    cf.parent.mkdir()
+    tsdata.write_netcdf(old, cf, title="tunnelsid dynamic runs", history="dynamic runs")
+    plain = old.assign_coords(run=old["run"].values.astype(np.int64))
+    for name in ("alpha", "alpha_dot", "q"):
+        plain[name].attrs["units"] = "deg" if name == "alpha" else "deg/s"
+    before = folder / "before-cf" / "dynamic.nc"
+    before.parent.mkdir()
+    plain.to_netcdf(before, engine="netcdf4")
+    return {"cf": cf, "before-cf": before}
+
+
+def test_dynamic_files_written_before_load_and_give_the_same_indicial_model(dynamic, tmp_path):
+    from tunnelsid.model.indicial import dynamic_runs
+
+    ds, folder = dynamic
+    terms = {"a_terms": "1", "b_terms": "1"}
+    now = ts.indicial(folder, response="CZ", **terms)  # the folder, as the CLI reads it
+    for kind, path in _old_dynamic_files(ds, tmp_path).items():
+        back = ts.load(path)
+        assert back["alpha"].dims == ("run", "time"), kind
+        assert back["alpha"].attrs["units"] == "degree", kind
+        assert back["q"].attrs["units"] == "degree/s", kind
+        np.testing.assert_array_equal(back["CZ"].values, ds["CZ"].values)
+        runs = dynamic_runs(back, ["CZ"])
+        assert [r.n for r in runs] == [r.n for r in dynamic_runs(ds, ["CZ"])], kind
+        old = ts.indicial(path.parent, response="CZ", **terms)
+        np.testing.assert_allclose(old.a.coefficients, now.a.coefficients, rtol=1e-9)
+        np.testing.assert_allclose(old.b.coefficients, now.b.coefficients, rtol=1e-9)
+        # re-written by today's writer, an old file becomes one of the new layout
+        from tunnelsid.campaign.dynamic import write_dynamic
+
+        again = write_dynamic(back, tmp_path / f"{kind}-again.nc")
+        with xr.open_dataset(again) as new:
+            assert new["CZ"].dims == ("run", "sample"), kind
 
 
 # -- units ---------------------------------------------------------------------------------

@@ -155,6 +155,10 @@ _DEG = re.compile(r"(?<![A-Za-z])deg(?:rees?)?(?![A-Za-z])")
 CONVENTIONS = "CF-1.8"
 #: The matrix point id of a point table; its index (dimension ``point``) is the journal step.
 MATRIX_POINT = "matrix_point"
+#: Dynamic runs on disk: dimension ``sample`` and the time since each run's start
+#: ``elapsed_time`` (s) for the (run, time) layout's dimension and coordinate ``time``.
+SAMPLE, ELAPSED_TIME = "sample", "elapsed_time"
+ELAPSED_TIME_LONG_NAME = "time since the run's start"
 
 
 def normalise_units(units: Any) -> Any:
@@ -249,6 +253,41 @@ def point_layout(ds: xr.Dataset) -> xr.Dataset:
     return out.assign_coords(point=("point", np.arange(n), {"long_name": "row number"}))
 
 
+def dynamic_file_layout(ds: xr.Dataset) -> xr.Dataset:
+    """Dynamic runs (dimensions ``(run, time)``, ``time`` s from each run's start) as CF-1.8
+    stores them: dimension ``sample``, coordinate ``elapsed_time`` (s).
+
+    CF makes a dimension named ``time`` a time axis (standard_name ``time``, units
+    ``<unit> since <epoch>``), but the runs share one axis of time since each run's own
+    start; the runs' start dates are the auxiliary coordinate ``run_start(run)``. This is CF's
+    orthogonal multidimensional representation without ``featureType`` (CF 9.1: a tunnel run
+    has no geolocation, which every discrete sampling geometry requires). Anything else is
+    returned as is. :func:`dynamic_layout` reads it back.
+    """
+    if "run" not in ds.dims or "time" not in ds.dims or "time" not in ds.coords:
+        return ds
+    out = ds.rename_vars(time=ELAPSED_TIME).swap_dims(time=SAMPLE)  # no index on sample
+    out[ELAPSED_TIME].attrs.update(units="s", long_name=ELAPSED_TIME_LONG_NAME)
+    return out
+
+
+def dynamic_layout(ds: xr.Dataset) -> xr.Dataset:
+    """Dynamic runs as tunnelsid reads them, ``(run, time)`` with coordinate ``time`` (s from
+    each run's start), from the file layout of :func:`dynamic_file_layout`; files written
+    before it (already ``(run, time)``) and any other Dataset are returned as they are."""
+    if (
+        "run" not in ds.dims
+        or SAMPLE not in ds.dims
+        or ELAPSED_TIME not in ds.variables
+        or ds[ELAPSED_TIME].dims != (SAMPLE,)
+        or "time" in ds.variables
+    ):
+        return ds
+    out = ds.swap_dims({SAMPLE: ELAPSED_TIME}).rename({ELAPSED_TIME: "time"})
+    out["time"].attrs.update(units="s", long_name=ELAPSED_TIME_LONG_NAME)
+    return out
+
+
 def _matrix_point(ds: xr.Dataset) -> xr.Dataset:
     """``point`` (index values) as the ``matrix_point`` data variable; no index left."""
     old = ds["point"]
@@ -318,7 +357,7 @@ def load(source: Any, *, what: str = "DATA") -> xr.Dataset:
     if suffix in (".nc", ".netcdf", ".h5"):
         try:
             with xr.open_dataset(path) as ds:
-                return annotate(point_layout(ds.load()))
+                return annotate(point_layout(dynamic_layout(ds.load())))
         except (OSError, ValueError) as exc:
             raise BadInput(
                 f"{what}: {path} is not a readable netCDF file ({_first_line(exc)})"
@@ -886,9 +925,9 @@ def cf_dataset(ds: xr.Dataset, *, title: str, history: str) -> tuple[xr.Dataset,
 
     Units in UDUNITS spelling and a ``long_name`` on every variable (:func:`cf_attrs`);
     integers as 32-bit ``int`` (CF-1.8 has no 64-bit type; values beyond its range become
-    double), booleans as ``byte``; no ``_FillValue`` on coordinates (CF 2.5.1); attrs
-    ``Conventions``, ``title`` (kept when present) and ``history`` (``history`` appended as a
-    new line, CF 2.6.2).
+    double), booleans as ``byte``; datetimes (UTC) as seconds since the earliest (CF 4.4);
+    no ``_FillValue`` on coordinates (CF 2.5.1); attrs ``Conventions``, ``title`` (kept when
+    present) and ``history`` (``history`` appended as a new line, CF 2.6.2).
     """
     out = ds.copy()
     encoding: dict[str, dict[str, Any]] = {}
@@ -905,6 +944,8 @@ def cf_dataset(ds: xr.Dataset, *, title: str, history: str) -> tuple[xr.Dataset,
             enc["dtype"] = "int32" if fits else "float64"
         elif kind == "u":
             enc["dtype"] = "int16" if size == 1 else "int32"
+        elif kind == "M":
+            enc.update(_time_encoding(np.asarray(var.values)))
         target = out.variables[name]
         target.attrs = cf_attrs(str(name), target.attrs)
         if "flag_values" in target.attrs:  # CF 3.5: of the variable's own type
@@ -924,6 +965,15 @@ def cf_dataset(ds: xr.Dataset, *, title: str, history: str) -> tuple[xr.Dataset,
     attrs["history"] = (previous + "\n" if previous else "") + history_line(history)
     out.attrs = attrs
     return out, encoding
+
+
+def _time_encoding(values: np.ndarray) -> dict[str, Any]:
+    """Encoding of datetime64 values (UTC): seconds since the earliest, ISO-8601 (CF 4.4)."""
+    finite = values[~np.isnat(values)]
+    if finite.size == 0:
+        return {}
+    epoch = np.datetime_as_string(finite.min().astype("datetime64[s]"))
+    return {"units": f"seconds since {epoch}Z", "calendar": "standard", "dtype": "float64"}
 
 
 def write_netcdf(ds: xr.Dataset, path: str | os.PathLike, *, title: str, history: str) -> Path:

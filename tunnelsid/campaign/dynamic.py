@@ -8,9 +8,11 @@ and reduces every sample through the same reduction chain as static points
 (``tunnelsid.reduce.reduce_points``, one sample per row), so the coefficients of a dynamic
 run are computed exactly as a static point's. The result has dimensions (run, time), time in
 s from each run's start, variables alpha, alpha_dot, q, qbar, V and the coefficients, the
-trajectory's numeric attrs as (run,) variables, and attrs ``l`` (m) and ``V`` (m/s), ready
-for ``tunnelsid indicial``. With ``out`` it is written to ``DIR/dynamic.nc`` atomically after
-every run, so a fault loses at most the run in progress.
+trajectory's numeric attrs as (run,) variables, each run's UTC start date ``run_start``, and
+attrs ``l`` (m) and ``V`` (m/s), ready for ``tunnelsid indicial``. With ``out`` it is written
+to ``DIR/dynamic.nc`` atomically after every run, so a fault loses at most the run in
+progress; on disk the dimension ``time`` is ``sample`` with coordinate ``elapsed_time`` (CF-1.8,
+``tunnelsid.data.dynamic_file_layout``), and ``ts.load`` reads it back as (run, time).
 
 With ``realtime=["CZ", ...]`` every run's reduced samples are also fed, one at a time, to the
 real-time frequency-domain estimators (``tunnelsid.model.indicial_frequency``: a sweep's
@@ -22,6 +24,7 @@ samples over when the run ends; the estimators are causal and keep no history.
 
 from __future__ import annotations
 
+import datetime as _dt
 import json
 import os
 from collections.abc import Mapping, Sequence
@@ -66,6 +69,9 @@ PARAMETERS = {
     "start_time": ("s", "rig clock time at the start of the run"),
     "schedule_run": ("1", "row of the oscillation schedule the run comes from"),
 }
+#: Each run's acquisition start (UTC), a (run,) datetime64 variable.
+RUN_START = "run_start"
+RUN_START_LONG_NAME = "date and time (UTC) at which the run's acquisition started"
 
 
 def run_dynamic(
@@ -123,8 +129,11 @@ def run_dynamic(
     result = None
     try:
         for i, traj in enumerate(trajectories):
+            started = _dt.datetime.now(_dt.UTC)
             samples = rig.move(traj, rate) if rate else rig.move(traj)
-            runs.append(reduce_run(samples, config, zeros, tare, run=i, trajectory=traj))
+            runs.append(
+                reduce_run(samples, config, zeros, tare, run=i, trajectory=traj, started=started)
+            )
             l_ref = float(samples.attrs.get("l", np.nan))
             result = stack_reduced_runs(runs, l=l_ref)
             if out_path is not None:
@@ -219,9 +228,11 @@ def reduce_run(
     *,
     run: int,
     trajectory: xr.Dataset | None = None,
+    started: _dt.datetime | None = None,
 ) -> xr.Dataset:
     """One dynamic run: every sample reduced to coefficients (dimension time, s from the
-    run's start), V from qbar and the air density ``p0 / (R T0)``."""
+    run's start), V from qbar and the air density ``p0 / (R T0)``; ``started`` (the date the
+    acquisition began, timezone-aware) becomes the attr ``run_start`` (datetime64, UTC)."""
     reduced = reduce_points(_as_points(samples, per_sample=True), config, zeros=zeros, tare=tare)
     t = np.asarray(samples["time"].values, dtype=float)
     cols: dict[str, Any] = {}
@@ -233,6 +244,9 @@ def reduce_run(
         cols["V"] = ("time", np.sqrt(2.0 * np.clip(cols["qbar"][1], 0.0, None) / rho))
     ds = xr.Dataset(cols, coords={"time": t - t[0]})
     ds.attrs.update({"run": int(run), "start_time": float(t[0])})
+    if started is not None:
+        utc = started.astimezone(_dt.UTC).replace(tzinfo=None)
+        ds.attrs[RUN_START] = np.datetime64(utc, "us").astype("datetime64[ns]")
     # the rig's attrs (its l, its rate) win over the trajectory's nominal ones; a nominal
     # value named like a measured channel (the design's V) is kept as <name>_nominal
     for source in (samples.attrs, trajectory.attrs if trajectory is not None else {}):
@@ -245,8 +259,9 @@ def reduce_run(
 
 def stack_reduced_runs(runs: Sequence[xr.Dataset], *, l: float) -> xr.Dataset:
     """Runs (dimension time each) as one (run, time) Dataset padded with NaN; the runs'
-    scalar attrs become (run,) variables (NaN or "" where a run lacks one); attrs l (m) and V
-    (mean airspeed, m/s). Runs are aligned by sample index: rig clocks jitter."""
+    scalar attrs become (run,) variables (NaN or "" where a run lacks one), ``run_start`` a
+    (run,) datetime64 coordinate (NaT where a run lacks one); attrs l (m) and V (mean
+    airspeed, m/s). Runs are aligned by sample index: rig clocks jitter."""
     n = max(r.sizes["time"] for r in runs)
     longest = max(runs, key=lambda r: r.sizes["time"])
     names = list(dict.fromkeys(str(k) for r in runs for k in r.data_vars))
@@ -263,7 +278,12 @@ def stack_reduced_runs(runs: Sequence[xr.Dataset], *, l: float) -> xr.Dataset:
     keys = list(dict.fromkeys(k for r in runs for k in r.attrs if k not in ("run", "rig", "mode")))
     for k in keys:
         values = [r.attrs.get(k) for r in runs]
-        if all(v is None or isinstance(v, (int, float, np.number)) for v in values):
+        if k == RUN_START:
+            nat = np.datetime64("NaT", "ns")
+            starts = np.array([nat if v is None else v for v in values], "datetime64[ns]")
+            attrs = {"standard_name": "time", "long_name": RUN_START_LONG_NAME}
+            ds = ds.assign_coords({k: ("run", starts, attrs)})  # each run's date, for CF tools
+        elif all(v is None or isinstance(v, (int, float, np.number)) for v in values):
             ds[k] = ("run", np.array([np.nan if v is None else v for v in values], dtype=float))
         else:
             ds[k] = ("run", np.asarray(["" if v is None else str(v) for v in values]))
@@ -272,14 +292,15 @@ def stack_reduced_runs(runs: Sequence[xr.Dataset], *, l: float) -> xr.Dataset:
     ds.attrs.update(
         {"l": float(l), "V": float(np.nanmean(ds["V"].values)) if "V" in ds else float("nan")}
     )
-    ds["time"].attrs.update(units="s", long_name="seconds from the start of the run")
+    ds["time"].attrs.update(units="s", long_name=tsdata.ELAPSED_TIME_LONG_NAME)
     return tsdata.annotate(ds)
 
 
 def write_dynamic(ds: xr.Dataset, path: str | os.PathLike) -> Path:
-    """Write the (run, time) Dataset as CF netCDF, atomically."""
+    """Write the (run, time) Dataset as CF-1.8 netCDF (the layout of
+    :func:`tunnelsid.data.dynamic_file_layout`), atomically."""
     return tsdata.write_netcdf(
-        ds,
+        tsdata.dynamic_file_layout(ds),
         path,
         title="tunnelsid dynamic runs (forced oscillations, ramps, sweeps)",
         history=f"{ds.sizes.get('run', 0)} dynamic runs reduced",

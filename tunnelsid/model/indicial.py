@@ -88,12 +88,13 @@ class DynamicRun:
 
 def load_dynamic(source: Any, *, what: str = "DATA") -> xr.Dataset:
     """Dynamic data as a Dataset: a (run, time) Dataset, a .nc file, a CSV with a ``run``
-    column, or a campaign folder holding ``dynamic.nc``."""
+    column, or a campaign folder holding ``dynamic.nc``; a ``dynamic.nc`` as opened by
+    xarray (``(run, sample)``, ``elapsed_time``) is read as (run, time) too."""
     if isinstance(source, (str, os.PathLike)):
         path = Path(source)
         if path.is_dir() and (path / "dynamic.nc").exists():
             source = path / "dynamic.nc"
-    return tsdata.load(source, what=what)
+    return tsdata.dynamic_layout(tsdata.load(source, what=what))
 
 
 def dynamic_runs(
