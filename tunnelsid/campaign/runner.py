@@ -751,23 +751,9 @@ class _Runner:
         from ..design import augment
 
         done, _ = tsdata.split_confirmation(pd.DataFrame(rows))  # held-out points inform no design
-        cols = self.factors + [f"{f}_set" for f in self.factors if f"{f}_set" in done] + ["point"]
-        existing = done[[c for c in cols if c in done]]
+        existing = self._existing_points(done)
         new = augment(existing, self.cfg.design["spec"], stop.augment, stop.criterion)
-        first = 1 + max(s.point for s in self.journal.steps("WHERE kind='data'"))
-        new = _augment_rows(new, self.factors, first, existing)
-        origin = f"augment-{rounds + 1}"
-        groups = int(meta.get("tare_groups") or 0)
-        steps = plan_steps(
-            self.cfg,
-            new,
-            self.factors,
-            origin=origin,
-            tare_group_start=groups,
-            data_done=len(rows),
-            initial=False,
-        )
-        self._check_envelope_dicts(steps)
+        new, steps, groups = self._round_steps(new, existing, rounds, meta, len(rows))
         self.journal.add_steps(
             steps, meta={"augment_rounds": rounds + 1, "tare_groups": groups + _groups(steps)}
         )
@@ -777,6 +763,31 @@ class _Runner:
             detail={"points": new[self.factors].to_dict("records"), "report": report},
         )
         return len(new)
+
+    def _existing_points(self, done: pd.DataFrame) -> pd.DataFrame:
+        """The factor settings (commanded where recorded) and point ids of the points taken."""
+        cols = self.factors + [f"{f}_set" for f in self.factors if f"{f}_set" in done] + ["point"]
+        return done[[c for c in cols if c in done]]
+
+    def _round_steps(
+        self, points: pd.DataFrame, existing: pd.DataFrame, rounds: int, meta: dict, data_done: int
+    ) -> tuple[pd.DataFrame, list, int]:
+        """An augmentation round's new points as journal steps (numbered after the last data
+        point, envelope-checked): ``(new rows, steps, tare groups before the round)``."""
+        first = 1 + max(s.point for s in self.journal.steps("WHERE kind='data'"))
+        new = _augment_rows(points, self.factors, first, existing)
+        groups = int(meta.get("tare_groups") or 0)
+        steps = plan_steps(
+            self.cfg,
+            new,
+            self.factors,
+            origin=f"augment-{rounds + 1}",
+            tare_group_start=groups,
+            data_done=data_done,
+            initial=False,
+        )
+        self._check_envelope_dicts(steps)
+        return new, steps, groups
 
     def _sequential_round(self) -> int:
         """One round of the sequential strategy (:mod:`tunnelsid.campaign.sequential`):
@@ -823,23 +834,8 @@ class _Runner:
             families, self.candidates, min(stop.augment, budget), self.factors
         )
         points = self._travel_ordered(points)
-        done = fit_frame
-        cols = self.factors + [f"{f}_set" for f in self.factors if f"{f}_set" in done] + ["point"]
-        existing = done[[c for c in cols if c in done]]
-        first = 1 + max(s.point for s in self.journal.steps("WHERE kind='data'"))
-        new = _augment_rows(points, self.factors, first, existing)
-        origin = f"augment-{rounds + 1}"
-        groups = int(meta.get("tare_groups") or 0)
-        steps = plan_steps(
-            self.cfg,
-            new,
-            self.factors,
-            origin=origin,
-            tare_group_start=groups,
-            data_done=n_done,
-            initial=False,
-        )
-        self._check_envelope_dicts(steps)
+        existing = self._existing_points(fit_frame)
+        new, steps, groups = self._round_steps(points, existing, rounds, meta, n_done)
         self.journal.add_steps(
             steps,
             meta={
