@@ -335,7 +335,7 @@ def test_a_full_disk_mid_run_makes_the_served_tunnel_safe_and_exits_3(
 ):
     campaign = _modbus_campaign(tmp_path)
     out = tmp_path / "out"
-    real, calls = runner_module._write_raw, []
+    real, calls = runner_module.write_raw, []
 
     def write_raw(ds, path):
         calls.append(path)
@@ -344,13 +344,13 @@ def test_a_full_disk_mid_run_makes_the_served_tunnel_safe_and_exits_3(
         real(ds, path)
 
     with served_tunnel(tmp_path) as handle:
-        monkeypatch.setattr(runner_module, "_write_raw", write_raw)
+        monkeypatch.setattr(runner_module, "write_raw", write_raw)
         code = main(["run", str(campaign), "--out", str(out), "--port", str(handle.port)])
         err = capsys.readouterr().err
         assert code == 3, err
         assert "writing the campaign folder failed" in err and "No space left" in err
         _assert_safe(handle, out, "No space left on device")
-        monkeypatch.setattr(runner_module, "_write_raw", real)
+        monkeypatch.setattr(runner_module, "write_raw", real)
         _finish(campaign, out, handle)
 
 

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import xarray as xr
 
+from tunnelsid.campaign import reduce_campaign
 from tunnelsid.campaign.reduction import ReductionContext
-from tunnelsid.campaign.runner import reduce_campaign
 from tunnelsid.errors import BadInput
 from tunnelsid.reduce import Calibration, ReductionConfig
 

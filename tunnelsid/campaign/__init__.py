@@ -9,7 +9,8 @@
 
 from .config import CampaignConfig, load_campaign
 from .journal import Journal
-from .runner import CampaignResult, reduce_campaign, run_campaign
+from .reduction import reduce_campaign
+from .runner import CampaignResult, run_campaign
 
 __all__ = [
     "CampaignConfig",

@@ -120,7 +120,7 @@ def run_reduce(args: argparse.Namespace) -> int:
     import numpy as np
 
     from .. import data as tsdata
-    from .runner import reduce_campaign
+    from .reduction import reduce_campaign
 
     ds = reduce_campaign(args.dir, zeros=args.zeros)
     payload: dict = {

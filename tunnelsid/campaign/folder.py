@@ -248,3 +248,31 @@ def remove_partial_writes(folder: Path) -> None:
     """Remove :func:`partial_writes` (call with the folder locked)."""
     for p in partial_writes(folder):
         p.unlink(missing_ok=True)
+
+
+def remove_if_only_lock(out: Path) -> None:
+    """Remove a folder that holds nothing but its lock file (a run that never started)."""
+    try:
+        if {p.name for p in out.iterdir()} <= {LOCK_FILE}:
+            (out / LOCK_FILE).unlink(missing_ok=True)
+            out.rmdir()
+    except OSError:
+        pass
+
+
+def only_creation_files(out: Path) -> bool:
+    """True for a folder that a run left before its journal existed."""
+    if not out.exists():
+        return True
+    if not out.is_dir():
+        return False
+    names = {p.name for p in out.iterdir() if not p.name.startswith(".")}
+    raw = out / "raw"
+    return names <= {
+        "campaign.toml",
+        "rig.toml",
+        "matrix.csv",
+        "points.nc",
+        "points.csv",
+        "raw",
+    } and (not raw.exists() or not any(raw.iterdir()))

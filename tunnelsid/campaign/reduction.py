@@ -1,5 +1,6 @@
 """Reduction of campaign steps: the causal context (preceding zero, latest tare polar) of
-each step, the same for the live run and for ``tunnelsid reduce DIR`` (re-reduction).
+each step, the same for the live run and for ``tunnelsid reduce DIR`` (re-reduction,
+:func:`reduce_campaign`); the raw step files and the folder's points.nc/points.csv.
 
 A data step is reduced with the bridge zeros of the last wind-off zero before it and the
 weight tare fitted to the last complete tare polar before it; nothing taken later changes a
@@ -9,8 +10,10 @@ point already reduced, so the live reduction and the re-reduction agree exactly.
 from __future__ import annotations
 
 import json
+import os
 from collections.abc import Mapping, Sequence
 from dataclasses import replace
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -31,7 +34,7 @@ from ..reduce import (
     reduce_points,
 )
 from ..reduce.chain import reduction_attrs
-from .journal import Step
+from .journal import Journal, Step
 from .plan import CONFIRMATION
 
 #: Per-step labels copied into every reduced row.
@@ -99,6 +102,26 @@ def step_raw(samples: xr.Dataset, step: Step, time_offset: float) -> xr.Dataset:
         ds["point"].attrs["long_name"] = tsdata.VARIABLES[tsdata.MATRIX_POINT][1]
     ds.attrs.update(kind=step.kind, origin=step.origin, step=int(step.id))
     return ds
+
+
+def write_raw(ds: xr.Dataset, path: Path) -> None:
+    """One step's raw record (:func:`step_raw`) as CF netCDF at ``path`` (atomic)."""
+    step = ds.attrs.get("step", path.stem)
+    tsdata.write_netcdf(
+        ds,
+        path,
+        title=f"tunnelsid raw samples of campaign step {step}",
+        history=f"raw samples of step {step} ({ds.attrs.get('kind', 'data')}) acquired",
+    )
+
+
+def load_raw(path: Path) -> xr.Dataset:
+    """One step's raw samples (dimension sample)."""
+    try:
+        with xr.open_dataset(path, engine="netcdf4") as ds:
+            return tsdata.annotate(ds.load())
+    except (OSError, ValueError) as exc:
+        raise BadInput(f"raw samples {path}: unreadable ({exc})") from None
 
 
 class ReductionContext:
@@ -300,3 +323,98 @@ def points_dataset(
     ds.attrs.setdefault("software", f"tunnelsid {__version__}")
     ds.attrs["factors"] = ",".join(factors)
     return ds
+
+
+def provenance(meta: Mapping[str, Any], ctx: ReductionContext) -> dict[str, Any]:
+    """Dataset attrs: where the points come from (the journal's ``meta``) and how they were
+    reduced."""
+    return {
+        "campaign": meta.get("campaign"),
+        "campaign_sha256": meta.get("campaign_sha256"),
+        "campaign_source": meta.get("campaign_source"),
+        "rig_source": meta.get("rig_source"),
+        "design_source": meta.get("design_source"),
+        "terms": ",".join(meta.get("terms", [])),
+        "software": f"tunnelsid {__version__}",
+        **ctx.attrs(),
+    }
+
+
+def write_points(
+    out: Path,
+    journal: Journal,
+    ctx: ReductionContext,
+    units: Mapping[str, str],
+    live: Sequence[Mapping[str, Any]] | None = None,
+) -> xr.Dataset:
+    """points.nc and points.csv from the journal's reduced data rows (atomic writes); the
+    last live-model report, when given, in the attrs."""
+    meta = journal.meta()
+    rows = [s.reduced for s in journal.steps("WHERE kind='data' AND state='reduced'")]
+    attrs = provenance(meta, ctx)
+    if live:
+        attrs["live_model"] = json.dumps(live[-1], default=str)
+    ds = points_dataset(rows, meta["factors"], units, attrs)
+    title = f"tunnelsid campaign {meta.get('campaign') or out.name}: reduced points"
+    tsdata.write_table(ds, out / "points.nc", title=title, history=f"{len(rows)} points reduced")
+    tsdata.write_table(ds, out / "points.csv")
+    return ds
+
+
+def _zero_track(folder: Path, steps: Sequence[Any]) -> tuple[np.ndarray, np.ndarray] | None:
+    """Times (s) and mean bridge outputs (mV/V) of every wind-off zero, in time order."""
+    track = []
+    for step in steps:
+        if step.kind == "zero":
+            raw = load_raw(folder / step.raw)
+            bridges = [float(np.nanmean(raw[b].values)) for b in BRIDGES]
+            track.append((float(np.nanmean(raw["time"].values)), bridges))
+    if len(track) < 2:
+        return None
+    track.sort()
+    return np.array([t for t, _ in track]), np.array([b for _, b in track])
+
+
+def reduce_campaign(
+    campaign_dir: str | os.PathLike,
+    *,
+    reduction: dict[str, Any] | None = None,
+    zeros: str = "previous",
+) -> xr.Dataset:
+    """Re-reduce a campaign folder from its raw samples, without the tunnel.
+
+    Runs every recorded step through the same causal chain as the live run (zeros, tare
+    polars, data points in step order). With the folder's own settings the result equals
+    its points.nc; ``reduction`` (a ``[reduction]`` table, optionally with ``tares_mode``)
+    re-reduces with other settings, e.g. the wall corrections switched on. ``zeros``:
+    "previous" (as live: the last wind-off zero before each point) or "interpolate"
+    (linear in time between the zeros that bracket each point: the balance's thermal drift
+    between zeros removed, what only a reduction after the run can do).
+    """
+    if zeros not in ("previous", "interpolate"):
+        raise BadInput(f"reduce: zeros {zeros!r}: expected previous or interpolate")
+    from ..rig import load_rig_file
+    from ..validate import read_toml
+
+    folder = Path(campaign_dir)
+    if not (folder / Journal.FILE).exists():
+        raise BadInput(f"{folder}: not a campaign folder (no {Journal.FILE})")
+    raw_cfg, _ = read_toml(folder / "campaign.toml", "campaign file")
+    settings = dict(raw_cfg.get("reduction", {}))
+    tares_mode = raw_cfg.get("tares", {}).get("mode", "fit")
+    if reduction:
+        reduction = dict(reduction)
+        tares_mode = reduction.pop("tares_mode", tares_mode)
+        settings.update(reduction)
+    cfg = reduction_config(settings, load_rig_file(folder / "rig.toml"), tares_mode)
+    rows = []
+    with Journal(folder / Journal.FILE) as journal:
+        meta = journal.meta()
+        steps = list(journal.steps("WHERE state IN ('acquired', 'reduced') AND raw IS NOT NULL"))
+        ctx = ReductionContext(cfg, _zero_track(folder, steps) if zeros == "interpolate" else None)
+        for step in steps:
+            row = run_step_reduction(ctx, step, load_raw(folder / step.raw))
+            if step.kind == "data":
+                rows.append(row)
+    attrs = {**provenance(meta, ctx), "rereduced_from": str(folder)}
+    return points_dataset(rows, meta["factors"], meta.get("units") or {}, attrs)

@@ -46,19 +46,30 @@ import xarray as xr
 from .. import __version__
 from .. import data as tsdata
 from ..errors import BadInput, RigFault
-from ..reduce import BRIDGES
+from .augment import existing_points, round_steps, tare_groups, travel_ordered
 from .config import CampaignConfig, load_campaign
-from .folder import LOCK_FILE, FolderLock, measured_data, remove_partial_writes, verify_folder
+from .folder import (
+    LOCK_FILE,
+    FolderLock,
+    measured_data,
+    only_creation_files,
+    remove_if_only_lock,
+    remove_partial_writes,
+    verify_folder,
+)
 from .journal import Journal, Step, file_sha256
 from .live import LiveModel, candidate_points, live_terms, targets_met
 from .plan import load_test_matrix, plan_steps, with_confirmation
 from .reduction import (
     ReductionContext,
+    load_raw,
     points_dataset,
     reduction_config,
     replay,
     run_step_reduction,
     step_raw,
+    write_points,
+    write_raw,
 )
 
 #: points.nc/csv are regenerated from the journal at most this often while running (wall s),
@@ -207,14 +218,14 @@ class _Runner:
             return FolderLock(out).acquire()
         except BaseException:
             if self._created:
-                _remove_if_only_lock(out)
+                remove_if_only_lock(out)
             raise
 
     def _unlock(self, failed: bool = False) -> None:
         """Release the lock; a folder this run created and left empty goes too."""
         self.lock.release()
         if failed and self._created:
-            _remove_if_only_lock(self.out)
+            remove_if_only_lock(self.out)
 
     # -- the folder ---------------------------------------------------------------------
     def _open_folder(self, resume: bool) -> Journal:
@@ -229,7 +240,7 @@ class _Runner:
                 measured = measured_data(out)
                 if measured:
                     raise BadInput(f"--resume: {jpath} is missing but {measured[0]}{refuse}")
-                if _only_creation_files(out):
+                if only_creation_files(out):
                     # never started, or killed while the folder was being created
                     return self._create(out)
                 raise BadInput(f"--resume: {out} holds no campaign journal")
@@ -266,10 +277,10 @@ class _Runner:
             return journal
         if jpath.exists():
             raise BadInput(f"--out {out}: already holds a campaign (use --resume to continue it)")
-        if out.exists() and any(p.name != _LOCK_NAME for p in out.iterdir()):
+        if out.exists() and any(p.name != LOCK_FILE for p in out.iterdir()):
             hint = (
                 " (a run killed while creating it: use --resume)"
-                if _only_creation_files(out)
+                if only_creation_files(out)
                 else ""
             )
             raise BadInput(f"--out {out}: exists and is not empty{hint}")
@@ -330,7 +341,7 @@ class _Runner:
                 "design_figures": _plain(getattr(design_obj, "figures", None) or {}),
                 "occupancy_predicted": self._predict(steps),
                 "augment_rounds": 0,
-                "tare_groups": _groups(steps),
+                "tare_groups": tare_groups(steps),
                 "created": time.time(),
                 "software": f"tunnelsid {__version__}",
             },
@@ -608,7 +619,7 @@ class _Runner:
         raw = step_raw(data, step, self._campaign_time_offset(data))
         name = f"raw/step_{step.id:05d}.nc"
         try:
-            _write_raw(raw, self.out / name)
+            write_raw(raw, self.out / name)
             sha = file_sha256(self.out / name)
         except OSError as exc:  # the folder, not the rig: not a link error
             raise FolderWriteError(f"{self.out / name}: {exc}") from exc
@@ -736,12 +747,12 @@ class _Runner:
         return report
 
     def _maybe_augment(self) -> int:
-        """Design exhausted: if a PSE target is unmet, add points where variance is highest."""
+        """Design exhausted: if a PSE target is unmet, add points where variance is highest
+        (the sequential strategy, ``criterion = "live"``, has rounds of its own)."""
         stop = self.cfg.stop
         if stop.criterion == "live":
             return self._sequential_round()
-        meta = self.journal.meta()
-        rounds = int(meta.get("augment_rounds", 0))
+        rounds = int(self.journal.meta().get("augment_rounds", 0))
         if not stop.augment or rounds >= stop.augment_rounds or not stop.pse_target:
             return 0
         rows = self.live.rows
@@ -751,129 +762,93 @@ class _Runner:
         from ..design import augment
 
         done, _ = tsdata.split_confirmation(pd.DataFrame(rows))  # held-out points inform no design
-        existing = self._existing_points(done)
+        existing = existing_points(done, self.factors)
         new = augment(existing, self.cfg.design["spec"], stop.augment, stop.criterion)
-        new, steps, groups = self._round_steps(new, existing, rounds, meta, len(rows))
-        self.journal.add_steps(
-            steps, meta={"augment_rounds": rounds + 1, "tare_groups": groups + _groups(steps)}
-        )
-        self._event(
-            "augment",
-            f"{len(new)} points added where the prediction variance is highest",
-            detail={"points": new[self.factors].to_dict("records"), "report": report},
-        )
-        return len(new)
-
-    def _existing_points(self, done: pd.DataFrame) -> pd.DataFrame:
-        """The factor settings (commanded where recorded) and point ids of the points taken."""
-        cols = self.factors + [f"{f}_set" for f in self.factors if f"{f}_set" in done] + ["point"]
-        return done[[c for c in cols if c in done]]
-
-    def _round_steps(
-        self, points: pd.DataFrame, existing: pd.DataFrame, rounds: int, meta: dict, data_done: int
-    ) -> tuple[pd.DataFrame, list, int]:
-        """An augmentation round's new points as journal steps (numbered after the last data
-        point, envelope-checked): ``(new rows, steps, tare groups before the round)``."""
-        first = 1 + max(s.point for s in self.journal.steps("WHERE kind='data'"))
-        new = _augment_rows(points, self.factors, first, existing)
-        groups = int(meta.get("tare_groups") or 0)
-        steps = plan_steps(
-            self.cfg,
+        return self._add_round(
             new,
-            self.factors,
-            origin=f"augment-{rounds + 1}",
-            tare_group_start=groups,
-            data_done=data_done,
-            initial=False,
+            existing,
+            len(rows),
+            f"{len(new)} points added where the prediction variance is highest",
+            {"report": report},
         )
-        self._check_envelope_dicts(steps)
-        return new, steps, groups
 
     def _sequential_round(self) -> int:
-        """One round of the sequential strategy (:mod:`tunnelsid.campaign.sequential`):
-        fit the competing models, judge them against the targets, add points or stop."""
-        from .sequential import choose_points, fit_family, judge
+        """One round of the sequential strategy (:func:`.sequential.plan_round`): fit the
+        competing models, judge them against the targets, add points or stop."""
+        from .sequential import plan_round
 
-        stop, live = self.cfg.stop, self.cfg.live
         meta = self.journal.meta()
         if meta.get("strategy_status"):
             return 0
-        rounds = int(meta.get("augment_rounds", 0))
         frame = pd.DataFrame(self.live.rows)
-        fit_frame, held_out = tsdata.split_confirmation(frame)
-        families = {
-            r: fit_family(
-                fit_frame, r, self.factors, max_order=live.max_order, splines=live.splines
-            )
-            for r in live.responses
-            if r in fit_frame.columns
-        }
-        families = {r: f for r, f in families.items() if f}
-        verdict = judge(
-            families,
-            held_out,
-            self.candidates,
-            confirmation_rms=stop.confirmation_rms,
-            interval_target=stop.interval_target,
-            n_points=len(frame),
+        rounds = int(meta.get("augment_rounds", 0))
+        plan = plan_round(
+            frame, self.candidates, self.factors, self.cfg.live, self.cfg.stop, rounds
         )
-        self._fit_text = verdict.text()
-        history = list(meta.get("strategy_rounds") or []) + [_plain(verdict.to_json())]
-        n_done = len(frame)
-        budget = (stop.max_points - n_done) if stop.max_points is not None else stop.augment
-        status = None
-        if verdict.targets_met:
-            status = "targets met"
-        elif rounds >= stop.augment_rounds or budget <= 0 or stop.augment <= 0:
-            status = "budget spent, targets not met: " + ", ".join(verdict.unmet)
-        if status is not None:
-            self.journal.set_meta({"strategy_rounds": history, "strategy_status": status})
-            self._event("stop", f"sequential strategy after {n_done} points: {status}")
+        self._fit_text = plan.verdict.text()
+        history = list(meta.get("strategy_rounds") or []) + [_plain(plan.verdict.to_json())]
+        if plan.status is not None:
+            self.journal.set_meta({"strategy_rounds": history, "strategy_status": plan.status})
+            self._event("stop", f"sequential strategy after {len(frame)} points: {plan.status}")
             return 0
-        points, why = choose_points(
-            families, self.candidates, min(stop.augment, budget), self.factors
+        last = self.journal.steps("WHERE kind='data'", last=True, limit=1)
+        points = travel_ordered(
+            plan.points,
+            self.factors,
+            meta["ranges"],
+            self.rig_config,
+            start=last[0].setpoints if last else None,
         )
-        points = self._travel_ordered(points)
-        existing = self._existing_points(fit_frame)
-        new, steps, groups = self._round_steps(points, existing, rounds, meta, n_done)
+        fit_frame, _ = tsdata.split_confirmation(frame)
+        return self._add_round(
+            points,
+            existing_points(fit_frame, self.factors),
+            len(frame),
+            f"{len(points)} points added where the models' prediction variance and"
+            f" disagreement are highest ({self._fit_text})",
+            {"choice": plan.choice},
+            {"strategy_rounds": history},
+        )
+
+    def _add_round(
+        self,
+        points: pd.DataFrame,
+        existing: pd.DataFrame,
+        data_done: int,
+        message: str,
+        detail: dict[str, Any],
+        meta: dict[str, Any] | None = None,
+    ) -> int:
+        """Plan a round's ``points`` as steps (:func:`.augment.round_steps`), check them
+        against the envelope and add them to the journal with the round's ``meta`` and an
+        ``augment`` event; returns the number of points added."""
+        before = self.journal.meta()
+        rounds = int(before.get("augment_rounds", 0))
+        groups = int(before.get("tare_groups") or 0)
+        first = 1 + max(s.point for s in self.journal.steps("WHERE kind='data'"))
+        new, steps = round_steps(
+            self.cfg,
+            points,
+            existing,
+            self.factors,
+            round_no=rounds + 1,
+            first_point=first,
+            tare_group_start=groups,
+            data_done=data_done,
+        )
+        self._check_envelope_dicts(steps)
         self.journal.add_steps(
             steps,
             meta={
                 "augment_rounds": rounds + 1,
-                "tare_groups": groups + _groups(steps),
-                "strategy_rounds": history,
+                "tare_groups": groups + tare_groups(steps),
+                **(meta or {}),
             },
         )
         self._event(
-            "augment",
-            f"{len(new)} points added where the models' prediction variance and disagreement"
-            f" are highest ({self._fit_text})",
-            detail={"points": new[self.factors].to_dict("records"), "choice": why},
+            "augment", message, detail={"points": new[self.factors].to_dict("records"), **detail}
         )
         return len(new)
-
-    def _travel_ordered(self, points: pd.DataFrame) -> pd.DataFrame:
-        """New points in a travel-minimising order from where the rig stands, each factor
-        weighed by its axis rate (:func:`tunnelsid.design.order.travel_order`)."""
-        from ..design.order import travel_order
-        from .timing import travel_costs
-
-        ranges = self.journal.meta()["ranges"]
-        lo = np.array([ranges[f][0] for f in self.factors], dtype=float)
-        hi = np.array([ranges[f][1] for f in self.factors], dtype=float)
-        half = np.where(hi > lo, 0.5 * (hi - lo), 1.0)
-        mid = 0.5 * (hi + lo)
-        costs = travel_costs(self.rig_config, ranges)
-        cost = np.array([costs[f] for f in self.factors])
-        U = (points[self.factors].to_numpy(dtype=float) - mid) / half
-        last = self.journal.steps("WHERE kind='data'", last=True, limit=1)
-        start = None
-        if last:
-            sp = last[0].setpoints
-            start = (
-                np.array([sp.get(f, m) for f, m in zip(self.factors, mid, strict=True)]) - mid
-            ) / half
-        return points.iloc[travel_order(U, cost, start)].reset_index(drop=True)
 
     def _skip_rest(self, reason: str) -> None:
         pending = [s.id for s in self.journal.steps() if s.kind == "data" and not s.done]
@@ -921,54 +896,7 @@ class _Runner:
         return write_points(self.out, self.journal, self.ctx, self.units, self.live_reports)
 
 
-def write_points(out: Path, journal: Journal, ctx, units, live=None) -> xr.Dataset:
-    """points.nc and points.csv from the journal's reduced data rows (atomic writes)."""
-    meta = journal.meta()
-    rows = [s.reduced for s in journal.steps("WHERE kind='data' AND state='reduced'")]
-    attrs = _provenance(meta, ctx)
-    if live:
-        attrs["live_model"] = json.dumps(live[-1], default=str)
-    ds = points_dataset(rows, meta["factors"], units, attrs)
-    title = f"tunnelsid campaign {meta.get('campaign') or out.name}: reduced points"
-    tsdata.write_table(ds, out / "points.nc", title=title, history=f"{len(rows)} points reduced")
-    tsdata.write_table(ds, out / "points.csv")
-    return ds
-
-
 # --------------------------------------------------------------------------- helpers
-
-
-def _provenance(meta: dict[str, Any], ctx: ReductionContext) -> dict[str, Any]:
-    """Dataset attrs: where the points come from and how they were reduced."""
-    return {
-        "campaign": meta.get("campaign"),
-        "campaign_sha256": meta.get("campaign_sha256"),
-        "campaign_source": meta.get("campaign_source"),
-        "rig_source": meta.get("rig_source"),
-        "design_source": meta.get("design_source"),
-        "terms": ",".join(meta.get("terms", [])),
-        "software": f"tunnelsid {__version__}",
-        **ctx.attrs(),
-    }
-
-
-def _write_raw(ds: xr.Dataset, path: Path) -> None:
-    step = ds.attrs.get("step", path.stem)
-    tsdata.write_netcdf(
-        ds,
-        path,
-        title=f"tunnelsid raw samples of campaign step {step}",
-        history=f"raw samples of step {step} ({ds.attrs.get('kind', 'data')}) acquired",
-    )
-
-
-def load_raw(path: Path) -> xr.Dataset:
-    """One step's raw samples (dimension sample)."""
-    try:
-        with xr.open_dataset(path, engine="netcdf4") as ds:
-            return tsdata.annotate(ds.load())
-    except (OSError, ValueError) as exc:
-        raise BadInput(f"raw samples {path}: unreadable ({exc})") from None
 
 
 def _ranges(design_obj: Any, matrix: pd.DataFrame, factors: list[str]) -> dict[str, list[float]]:
@@ -987,72 +915,10 @@ def _plain(obj: Any) -> Any:
     return json_plain(obj, nonfinite="keep")
 
 
-_LOCK_NAME = LOCK_FILE
-
-
-def _remove_if_only_lock(out: Path) -> None:
-    """Remove a folder that holds nothing but its lock file (a run that never started)."""
-    try:
-        if {p.name for p in out.iterdir()} <= {_LOCK_NAME}:
-            (out / _LOCK_NAME).unlink(missing_ok=True)
-            out.rmdir()
-    except OSError:
-        pass
-
-
-def _only_creation_files(out: Path) -> bool:
-    """True for a folder that a run left before its journal existed."""
-    if not out.exists():
-        return True
-    if not out.is_dir():
-        return False
-    names = {p.name for p in out.iterdir() if not p.name.startswith(".")}
-    raw = out / "raw"
-    return names <= {
-        "campaign.toml",
-        "rig.toml",
-        "matrix.csv",
-        "points.nc",
-        "points.csv",
-        "raw",
-    } and (not raw.exists() or not any(raw.iterdir()))
-
-
-def _groups(steps: list[dict]) -> int:
-    return len({s["tare_group"] for s in steps if s["kind"] == "tare"})
-
-
 def _terms(meta: dict[str, Any]):
     from ..terms import parse_terms
 
     return parse_terms(meta["terms"])
-
-
-def _augment_rows(
-    new: pd.DataFrame, factors: list[str], first_point: int, existing
-) -> pd.DataFrame:
-    """Augmented runs as matrix rows: a run that repeats a point taken keeps its point id
-    (a replicate), a new location gets a new id from ``first_point``; run order follows."""
-    if not set(factors) <= set(new.columns):
-        raise BadInput(f"design.augment returned columns {list(new.columns)}, not the factors")
-    df = new[factors].reset_index(drop=True).astype(float)
-    taken = {}
-    for _, row in existing.iterrows():
-        key = tuple(np.round([row.get(f"{f}_set", row[f]) for f in factors], 9))
-        taken.setdefault(key, int(row["point"]))
-    ids, fresh = [], first_point
-    for _, row in df.iterrows():
-        key = tuple(np.round(row[factors].to_numpy(dtype=float), 9))
-        if key not in taken:
-            taken[key] = fresh
-            fresh += 1
-        ids.append(taken[key])
-    df["point"] = ids
-    df["run_order"] = np.arange(len(df)) + first_point
-    df["block"] = int(new["block"].iloc[0]) if "block" in new else 0
-    df["replicate"] = [sum(1 for j in ids[:i] if j == p) for i, p in enumerate(ids)]
-    df["check_standard"] = 0
-    return df
 
 
 def _describe(step: Step) -> str:
@@ -1086,62 +952,3 @@ def _quiet_close(rig: Any) -> None:
         rig.close()
     except Exception:  # noqa: BLE001 - closing a dead link must not hide the real error
         pass
-
-
-def _zero_track(folder: Path, steps: Sequence[Any]) -> tuple[np.ndarray, np.ndarray] | None:
-    """Times (s) and mean bridge outputs (mV/V) of every wind-off zero, in time order."""
-    track = []
-    for step in steps:
-        if step.kind == "zero":
-            raw = load_raw(folder / step.raw)
-            bridges = [float(np.nanmean(raw[b].values)) for b in BRIDGES]
-            track.append((float(np.nanmean(raw["time"].values)), bridges))
-    if len(track) < 2:
-        return None
-    track.sort()
-    return np.array([t for t, _ in track]), np.array([b for _, b in track])
-
-
-def reduce_campaign(
-    campaign_dir: str | os.PathLike,
-    *,
-    reduction: dict[str, Any] | None = None,
-    zeros: str = "previous",
-) -> xr.Dataset:
-    """Re-reduce a campaign folder from its raw samples, without the tunnel.
-
-    Runs every recorded step through the same causal chain as the live run (zeros, tare
-    polars, data points in step order). With the folder's own settings the result equals
-    its points.nc; ``reduction`` (a ``[reduction]`` table, optionally with ``tares_mode``)
-    re-reduces with other settings, e.g. the wall corrections switched on. ``zeros``:
-    "previous" (as live: the last wind-off zero before each point) or "interpolate"
-    (linear in time between the zeros that bracket each point: the balance's thermal drift
-    between zeros removed, what only a reduction after the run can do).
-    """
-    if zeros not in ("previous", "interpolate"):
-        raise BadInput(f"reduce: zeros {zeros!r}: expected previous or interpolate")
-    from ..rig import load_rig_file
-    from ..validate import read_toml
-
-    folder = Path(campaign_dir)
-    if not (folder / Journal.FILE).exists():
-        raise BadInput(f"{folder}: not a campaign folder (no {Journal.FILE})")
-    raw_cfg, _ = read_toml(folder / "campaign.toml", "campaign file")
-    settings = dict(raw_cfg.get("reduction", {}))
-    tares_mode = raw_cfg.get("tares", {}).get("mode", "fit")
-    if reduction:
-        reduction = dict(reduction)
-        tares_mode = reduction.pop("tares_mode", tares_mode)
-        settings.update(reduction)
-    cfg = reduction_config(settings, load_rig_file(folder / "rig.toml"), tares_mode)
-    rows = []
-    with Journal(folder / Journal.FILE) as journal:
-        meta = journal.meta()
-        steps = list(journal.steps("WHERE state IN ('acquired', 'reduced') AND raw IS NOT NULL"))
-        ctx = ReductionContext(cfg, _zero_track(folder, steps) if zeros == "interpolate" else None)
-        for step in steps:
-            row = run_step_reduction(ctx, step, load_raw(folder / step.raw))
-            if step.kind == "data":
-                rows.append(row)
-    attrs = {**_provenance(meta, ctx), "rereduced_from": str(folder)}
-    return points_dataset(rows, meta["factors"], meta.get("units") or {}, attrs)

@@ -19,7 +19,8 @@ order and knot searched), then, each time the planned points are done:
    damped by the variance reduction there, so a batch spreads over the places the models
    cannot agree on instead of piling onto one.
 
-Pure functions of point tables and models; the runner owns the journal and the tunnel.
+:func:`plan_round` is one round as the runner takes it (steps 1-3 with the budget rules);
+pure functions of point tables and models, the runner owns the journal and the tunnel.
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ import pandas as pd
 from .. import data as tsdata
 from ..errors import BadInput
 from ..terms import design_matrix
+from .config import LiveSettings, StopRules
 
 #: Fewest confirmation points a confirmation-rms target is judged on.
 MIN_CONFIRMATION = 5
@@ -274,3 +276,55 @@ def check_start(
                 + (f" and a local basis of order {splines[f]}" if f in splines else "")
                 + f" and needs at least {need} (use a space-filling start: kind = sobol)"
             )
+
+
+@dataclass
+class RoundPlan:
+    """What one round decides: its verdict, then either the strategy's end (``status``) or
+    the points to add (factor columns) and what drove their choice."""
+
+    verdict: Round
+    status: str | None = None
+    points: pd.DataFrame | None = None
+    choice: dict[str, Any] = field(default_factory=dict)
+
+
+def plan_round(
+    frame: pd.DataFrame,
+    candidates: pd.DataFrame,
+    factors: Sequence[str],
+    live: LiveSettings,
+    stop: StopRules,
+    rounds: int,
+) -> RoundPlan:
+    """One round on the points so far (``frame``, confirmation points included) after
+    ``rounds`` rounds: fit every response's family on the fit points, judge it on the
+    held-out ones (:func:`judge`), then end ("targets met"; "budget spent, targets not met:
+    ..." when ``stop.augment_rounds`` rounds are done, ``stop.max_points`` is reached or
+    ``stop.augment`` is 0) or choose ``min(stop.augment, points left in the budget)``
+    candidates (:func:`choose_points`)."""
+    fit_frame, held_out = tsdata.split_confirmation(frame)
+    families = {
+        r: fit_family(fit_frame, r, factors, max_order=live.max_order, splines=live.splines)
+        for r in live.responses
+        if r in fit_frame.columns
+    }
+    families = {r: f for r, f in families.items() if f}
+    n_done = len(frame)
+    verdict = judge(
+        families,
+        held_out,
+        candidates,
+        confirmation_rms=stop.confirmation_rms,
+        interval_target=stop.interval_target,
+        n_points=n_done,
+    )
+    budget = (stop.max_points - n_done) if stop.max_points is not None else stop.augment
+    if verdict.targets_met:
+        return RoundPlan(verdict, status="targets met")
+    if rounds >= stop.augment_rounds or budget <= 0 or stop.augment <= 0:
+        return RoundPlan(
+            verdict, status="budget spent, targets not met: " + ", ".join(verdict.unmet)
+        )
+    points, why = choose_points(families, candidates, min(stop.augment, budget), factors)
+    return RoundPlan(verdict, points=points, choice=why)
