@@ -32,7 +32,7 @@ import numpy as np
 import pandas as pd
 
 from tunnelsid.model import SufficientStatistics, fit_mof
-from tunnelsid.model.sufficient import CandidateBasis
+from tunnelsid.model.candidates import CandidateBasis
 from tunnelsid.terms import parse_term
 
 RANGES = {

@@ -112,7 +112,7 @@ def case_fit(n: int, scheduler: str | None = None) -> dict:
 
 
 def case_baseline(n: int) -> dict:
-    from tunnelsid.model.sufficient import CandidateBasis
+    from tunnelsid.model.candidates import CandidateBasis
 
     basis = CandidateBasis.build(FACTORS, 4, RANGES)
     ds = generated(n)

@@ -11,7 +11,10 @@ Public API:
 - :func:`fit_mof` (``mof``): MOF with PSE stopping; options in its docstring.
 - :class:`SufficientStatistics` (``sufficient``): the Gram matrix / R of [X z] accumulated
   chunk by chunk (``update(chunk)``, ``merge(other)``) or point by point, and
-  ``select()`` / ``fit()`` from it alone: data larger than memory, the campaign's live model.
+  ``select()`` / ``fit()`` from it alone: data larger than memory, the campaign's live model;
+  its candidates are :class:`CandidateBasis` (``candidates``), the selection engine
+  (noise bound, PSE path, pruning, local search: :class:`Selection`) is ``selection``.
+- :func:`tunnelsid.model.streaming.fit_streamed` (``streaming``): fits of chunked data.
 - :func:`fit_stepwise` (``stepwise``): F-to-enter / F-to-remove.
 - :func:`spline_terms`, :func:`spline_candidates` (``splines``): hinge terms at knots.
 - :func:`fit_mixed` (``mixed``): mixed estimation with prior information (Eq. 28).
@@ -30,13 +33,15 @@ import numpy as np
 
 from ..errors import BadInput
 from ..terms import Term
+from .candidates import CandidateBasis
 from .linear import Model, fit_terms
 from .mixed import fit_mixed
 from .mof import fit_mof
 from .partitioned import PartitionedModel, fit_partitioned
+from .selection import Selection
 from .splines import spline_candidates, spline_terms
 from .stepwise import fit_stepwise
-from .sufficient import CandidateBasis, Selection, SufficientStatistics
+from .sufficient import SufficientStatistics
 
 __all__ = [
     "CandidateBasis",

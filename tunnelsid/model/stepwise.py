@@ -20,7 +20,7 @@ from .. import data as tsdata
 from ..errors import BadInput
 from ..terms import Term, design_matrix, parse_terms, polynomial_terms
 from .linear import Model, _table, finite_rows, fit_terms
-from .sufficient import COLLINEAR_TOL, subset_fit
+from .selection import COLLINEAR_TOL, subset_fit
 
 
 def stepwise_path(

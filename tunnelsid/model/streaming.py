@@ -46,8 +46,9 @@ from ..chunked import ChunkedTable
 from ..errors import BadInput
 from ..terms import Term, design_matrix, parse_terms, term_variables
 from . import stats as mstats
+from .candidates import CandidateBasis
 from .linear import Model, predicted_squared_error
-from .sufficient import CHUNK_ROWS, CandidateBasis, SufficientStatistics
+from .sufficient import CHUNK_ROWS, SufficientStatistics
 
 #: Lag products C_k accumulated in the rows pass; more lags need one more pass.
 PROBE_LAGS = 8
