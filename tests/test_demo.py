@@ -16,6 +16,7 @@ import pytest
 import xarray as xr
 from conftest import render_in_chromium
 
+from tunnelsid.campaign import Journal
 from tunnelsid.model import Model, fit_terms
 from tunnelsid.reduce.steps import wind_axes
 from tunnelsid.rig.truth import load_truth
@@ -62,8 +63,19 @@ def test_demo_campaign_ran_every_point_over_modbus_tcp(demo):
     assert rig["transport"]["host"] == "127.0.0.1"
     points = xr.open_dataset(campaign / "points.nc")
     n_matrix = sum(1 for _ in open(campaign / "matrix.csv")) - 1
-    assert points.sizes["point"] == summary["n_points"] == n_matrix
+    with Journal(campaign / Journal.FILE) as journal:
+        data = journal.steps("WHERE kind='data'")
+    added = [s for s in data if s.origin.startswith("augment-")]
+    assert all(s.state == "reduced" for s in data), "every planned point was taken"
+    assert points.sizes["point"] == summary["n_points"] == n_matrix + len(added)
     assert np.isfinite(points["CL"].values).all()
+    # the sequential strategy: rounds of at most `augment` points until the targets are met
+    # or the budget is spent, never beyond it
+    stop = tomllib.loads((campaign / "campaign.toml").read_text())["stop"]
+    rounds = summary["strategy"]
+    assert rounds and 0 < len(added) <= stop["augment"] * (len(rounds) - 1)
+    assert summary["n_points"] <= stop["max_points"]
+    assert summary["campaign_status"].startswith("complete: ")
 
 
 def _noise_upper(model: Model) -> float:
@@ -108,6 +120,8 @@ def test_reduced_coefficients_and_database_agree_with_the_simulator_truth(demo):
     out, summary = demo
     db = xr.open_dataset(summary["database"]).load()
     points = xr.open_dataset(summary["points"]).load()
+    if "confirmation" in points:  # the bound holds on the fitted points; see the next test
+        points = points.isel(point=np.flatnonzero(points["confirmation"].values == 0))
     factors = ("alpha", "beta", "de")
     state = {d: points[d].values for d in factors}
     truth = _truth_at(state)
@@ -129,6 +143,49 @@ def test_reduced_coefficients_and_database_agree_with_the_simulator_truth(demo):
         np.testing.assert_allclose(
             db[r].values.ravel(), model.predict(nodes), rtol=1e-9, atol=1e-12
         )
+
+
+def test_database_bounds_hold_new_measurements_between_the_tested_points(demo):
+    """The database's 95 % prediction bounds are honest between the tested points.
+
+    A new measurement in this tunnel is the simulator's truth plus the tunnel's own error:
+    its systematic offset and its scatter, both measured here against the truth at the
+    campaign's points (the sim's thermal zero drift, sensor offsets and balance noise: what
+    any new point would carry, and no statistic of the tunnel alone can remove an offset).
+    At 400 random points of the tested region such a measurement falls inside the model's
+    95 % prediction interval (what the database's ``_lower``/``_upper`` hold at its nodes,
+    covariates at the database's reference values) as often as the issue's target allows:
+    a true coverage between 90 % and 99 %, so the count inside lies between the 0.05 %
+    quantile of Binomial(400, 0.90) and the 99.95 % quantile of Binomial(400, 0.99).
+    Bounds as narrow as the I-optimal recipe's (28 % / 14 % / 52 %) fail it, and so do
+    bounds so wide they say nothing. The confirmation statistics are the model's own.
+    """
+    from scipy import stats
+
+    out, summary = demo
+    db = xr.open_dataset(summary["database"]).load()
+    points = xr.open_dataset(summary["points"]).load()
+    measured_at = {d: points[d].values for d in ("alpha", "beta", "de")}
+    truth_measured = _truth_at(measured_at)
+    fixed = {k[len("fixed_") :]: float(v) for k, v in db.attrs.items() if k.startswith("fixed_")}
+    rng = np.random.default_rng(12)
+    n = 400
+    ranges = {"alpha": (-4.0, 20.0), "beta": (-10.0, 10.0), "de": (-10.0, 10.0)}
+    state = {d: rng.uniform(lo, hi, n) for d, (lo, hi) in ranges.items()}
+    truth = _truth_at(state)
+    lo_k = stats.binom.ppf(0.0005, n, 0.90)
+    hi_k = stats.binom.ppf(0.9995, n, 0.99)
+    for r in CHECKED:
+        error = points[r].values - truth_measured[r]
+        offset, scatter = float(error.mean()), float(error.std(ddof=1))
+        model = Model.from_json(out / "models" / f"{r}.json")
+        at = {v: (state[v] if v in state else np.full(n, fixed[v])) for v in model.variables}
+        lo, hi = model.interval(at, 0.95, "prediction")
+        y = truth[r] + offset + rng.normal(0.0, scatter, n)
+        inside = int(np.sum((y >= lo) & (y <= hi)))
+        assert lo_k <= inside <= hi_k, f"{r}: {inside} of {n} inside the 95 % bounds"
+        conf = summary["models"][r]["confirmation"]
+        assert conf["n"] == 16 and 0 <= conf["coverage_95"] <= 1
 
 
 def test_each_added_effect_brought_the_model_closer_to_the_truth(demo):

@@ -77,6 +77,12 @@ class Round:
         return "; ".join(parts)
 
 
+def term_cap(n_points: int, n_factors: int) -> int:
+    """The most terms a strategy model may have on ``n_points`` fitted points: mean leverage
+    p / N <= ``MAX_MEAN_LEVERAGE``, but never fewer than a linear model plus two."""
+    return max(n_factors + 2, int(n_points * MAX_MEAN_LEVERAGE))
+
+
 def fit_family(
     frame: Any,
     response: str,
@@ -96,7 +102,7 @@ def fit_family(
 
     fit_rows, _ = tsdata.split_confirmation(frame)
     n = int(fit_rows.sizes["point"]) if hasattr(fit_rows, "sizes") else len(fit_rows)
-    cap = max(len(factors) + 2, int(n * MAX_MEAN_LEVERAGE))
+    cap = term_cap(n, len(factors))
     orders = sorted({max(1, int(max_order) - 1), int(max_order)})
     variants: list[tuple[str, dict[str, Any]]] = []
     for k in orders:

@@ -53,23 +53,37 @@ class Improvement:
         return "\n".join(lines)
 
 
-def validation_error(diagnosis: Diagnosis) -> tuple[str, float]:
+VALIDATIONS = ("auto", "press", "confirmation")
+
+
+def validation_error(diagnosis: Diagnosis, validation: str = "auto") -> tuple[str, float]:
     """(kind, value) of the diagnosed model's validation error: ``confirmation`` rms at the
-    held-out points when there are any, else ``press`` (sqrt(PRESS / N))."""
+    held-out points when there are any (``auto``) or always (``confirmation``), else
+    ``press`` (sqrt(PRESS / N)). ``press`` keeps the confirmation points out of every
+    choice, so that their statistics stay an independent check of the final model."""
+    if validation not in VALIDATIONS:
+        raise BadInput(f"improve: validation {validation!r}: expected one of {VALIDATIONS}")
     c = diagnosis.confirmation
-    if c and c.get("n") and c.get("rms") is not None:
+    has = bool(c and c.get("n") and c.get("rms") is not None)
+    if validation == "confirmation" and not has:
+        raise BadInput("improve: validation 'confirmation': the data hold no confirmation points")
+    if has and validation != "press":
         return "confirmation", float(c["rms"])
     m = diagnosis.model
     return "press", math.sqrt(m.press / m.n_points) if m.press else math.inf
 
 
-def next_effect(diagnosis: Diagnosis) -> tuple[Suggestion | None, float]:
-    """The best-ranked significant suggestion that lowers the validation error, and the
-    validation error after it (None, current when there is none)."""
-    kind, current = validation_error(diagnosis)
+def next_effect(
+    diagnosis: Diagnosis, *, max_terms: int | None = None, validation: str = "auto"
+) -> tuple[Suggestion | None, float]:
+    """The best-ranked significant suggestion that lowers the validation error (and keeps the
+    model within ``max_terms`` terms), and the validation error after it (None, current when
+    there is none)."""
+    kind, current = validation_error(diagnosis, validation)
+    room = math.inf if max_terms is None else max_terms - len(diagnosis.model.terms)
     for s in diagnosis.suggestions:
         after = s.confirmation_rms_after if kind == "confirmation" else s.validation_rms_after
-        if s.significant and after is not None and after < current:
+        if s.significant and after is not None and after < current and len(s.terms) <= room:
             return s, float(after)
     return None, current
 
@@ -80,29 +94,39 @@ def improve(
     *,
     confirm: Any = None,
     max_steps: int = 4,
+    max_terms: int | None = None,
+    validation: str = "auto",
     level: float = 0.01,
     **options: Any,
 ) -> Improvement:
     """Add the best significant suggestion while the validation error falls (see the module
     doc); ``options`` go to :func:`tunnelsid.diagnose.diagnose` (``exclude``, ``knots``...).
+    ``validation`` is the error that must fall (:func:`validation_error`). ``max_terms``
+    caps the model's size (a suggestion that would pass it is skipped), e.g. to keep the
+    mean leverage p / N low enough for leave-one-out errors to mean something.
     ``model.history`` of the result holds every version; ``steps`` what each added."""
     if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 0:
         raise BadInput(f"improve: max_steps {max_steps!r}: expected an integer >= 0")
+    if max_terms is not None and (
+        isinstance(max_terms, bool) or not isinstance(max_terms, int) or max_terms < 1
+    ):
+        raise BadInput(f"improve: max_terms {max_terms!r}: expected an integer >= 1")
     model = as_model(model)
     d = diagnose(data, model, level=level, confirm=confirm, **options)
-    kind, _ = validation_error(d)
+    kind, _ = validation_error(d, validation)
     steps: list[dict[str, Any]] = []
     stopped = f"max_steps {max_steps} reached"
     for k in range(1, max_steps + 1):
-        pick, after = next_effect(d)
+        pick, after = next_effect(d, max_terms=max_terms, validation=validation)
         if pick is None:
             stopped = (
                 "no significant suggestion"
                 if not any(s.significant for s in d.suggestions)
                 else f"no significant suggestion lowers the {kind} error"
+                + ("" if max_terms is None else f" within {max_terms} terms")
             )
             break
-        _, before = validation_error(d)
+        _, before = validation_error(d, validation)
         steps.append(
             {
                 "step": k,

@@ -56,6 +56,9 @@ class DemoResult:
     exports: dict[str, Path] = field(default_factory=dict)
     report: Path | None = None
     seconds: float = 0.0
+    strategy: list[dict[str, Any]] = field(default_factory=list)
+    status: str = ""
+    occupancy: dict[str, Any] = field(default_factory=dict)
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -73,10 +76,13 @@ class DemoResult:
                     "noise_sigma": m.noise_sigma,
                     "versions": len(m.history) + 1,
                     "at_noise_floor": self.diagnoses[r].at_noise_floor,
-                    "confirmation": m.confirmation,
+                    "confirmation": _confirmation(m),
                 }
                 for r, m in self.models.items()
             },
+            "campaign_status": self.status,
+            "strategy": self.strategy,
+            "occupancy": self.occupancy,
             "unsteady": {
                 r: {
                     "path": str(self.out_dir / "models" / f"{r}_indicial.json"),
@@ -99,14 +105,38 @@ class DemoResult:
             f"  design: {self.design_figures.get('n_runs', '?')} runs, I criterion (average"
             f" prediction variance) {self.design_figures.get('i_criterion', float('nan')):.3f},"
             f" D-efficiency {self.design_figures.get('d_efficiency', float('nan')):.3f}",
-            "  models (rms fit against noise sigma from replicates):",
         ]
+        if self.strategy:
+            last = self.strategy[-1]
+            lines.append(
+                f"  sequential strategy: {len(self.strategy)} rounds, {self.status}"
+                f" ({last['n_points']} points, {last['n_confirmation']} of them confirmation)"
+            )
+        occ = self.occupancy or {}
+        measured, predicted = occ.get("measured"), occ.get("predicted")
+        at_design = occ.get("predicted_at_design")
+        if measured and predicted and at_design:
+            lines.append(
+                f"  tunnel time from the rig file {predicted['span_s']:.0f} s for the points"
+                f" run ({at_design['span_s']:.0f} s planned at design, wind on"
+                f" {predicted['wind_on_s']:.0f} s, travel {predicted['travel_s']:.0f} s);"
+                f" on the simulator's clock {measured['span_s']:.0f} s (it runs faster than"
+                " the wall clock, so the computer's own time counts that many times over)"
+            )
+        lines.append("  models (rms fit against noise sigma from replicates; confirmation):")
         for r, m in self.models.items():
             noise = "n/a" if m.noise_sigma is None else f"{m.noise_sigma:.2e}"
             status = "at the noise floor" if self.diagnoses[r].at_noise_floor else "effects remain"
+            c = _confirmation(m)
+            conf = (
+                f"; confirmation rms {c['rms']:.2e}, {100 * c['coverage_95']:.0f} % of"
+                f" {c['n']} in the 95 % intervals"
+                if c
+                else ""
+            )
             lines.append(
                 f"    {r:<3} {len(m.terms):>2} terms, {len(m.history) + 1} versions, rms fit"
-                f" {m.rms_fit:.2e} vs noise {noise} ({status})"
+                f" {m.rms_fit:.2e} vs noise {noise} ({status}){conf}"
             )
         for r, v in self.validation.items():
             lines.append(
@@ -123,6 +153,14 @@ class DemoResult:
         if self.report:
             lines.append(f"  report:          {self.report}")
         return "\n".join(lines)
+
+
+def _confirmation(model: Any) -> dict[str, Any] | None:
+    """The model's confirmation statistics (rms, coverage, count), None without any."""
+    c = getattr(model, "confirmation", None)
+    if not c or not c.get("n"):
+        return None
+    return {k: c.get(k) for k in ("n", "rms", "expected_rms", "coverage_95")}
 
 
 def _log(progress: bool, text: str) -> None:
@@ -154,9 +192,9 @@ def run_demo(out_dir: str | Path = "tunnelsid-demo", *, progress: bool = True) -
     """Run the whole main job into ``out_dir`` (replaced if it holds an earlier demo)."""
     from .. import data as tsdata
     from ..campaign import load_campaign, reduce_campaign, run_campaign
+    from ..campaign.sequential import best_of, fit_family, term_cap
     from ..database import build_database, export, write_jsbsim_aircraft
     from ..diagnose import improve
-    from ..model import fit
     from ..outputs import MARKER
     from ..rig import load_rig_file, serve_in_background
 
@@ -202,8 +240,21 @@ def run_demo(out_dir: str | Path = "tunnelsid-demo", *, progress: bool = True) -
     diagnoses: dict[str, Any] = {}
     for r in responses:
         _log(progress, f"modelling {r}")
-        model = fit(ds, response=r, factors=factors, max_order=3)
-        improved = improve(ds, model, max_steps=MAX_ADDITIONS)
+        # the sequential strategy's family: MOF at two orders, with and without the local
+        # basis, the best by leave-one-out error; then the diagnosis adds effects while they
+        # lower the leave-one-out error, within the strategy's mean-leverage cap. The
+        # confirmation points choose nothing: their statistics judge the final model.
+        family = fit_family(
+            ds, r, factors, max_order=campaign.live.max_order, splines=campaign.live.splines
+        )
+        model = family[best_of(family)]
+        improved = improve(
+            ds,
+            model,
+            max_steps=MAX_ADDITIONS,
+            max_terms=term_cap(model.n_points, len(factors)),
+            validation="press",
+        )
         model, d = improved.model, improved.diagnosis
         model.save(out / "models" / f"{r}.json")
         models[r], diagnoses[r] = model, d
@@ -242,6 +293,9 @@ def run_demo(out_dir: str | Path = "tunnelsid-demo", *, progress: bool = True) -
         dynamic=dynamic,
         database=Path(db_path),
         exports=exports,
+        strategy=list(result.strategy),
+        status=result.status,
+        occupancy=dict(result.occupancy),
     )
     _log(progress, "writing the report")
     demo.seconds = time.monotonic() - start
@@ -346,9 +400,30 @@ def _write_report(demo: DemoResult, ds: Any) -> Path:
             "Campaign",
             f"{demo.n_points} points over {', '.join(demo.factors)}, run on the simulated"
             f" tunnel through the Modbus TCP driver on 127.0.0.1, reduced from the balance"
-            f" bridges to coefficients; the whole demo took {demo.seconds:.0f} s.",
+            f" bridges to coefficients; the whole demo took {demo.seconds:.0f} s."
+            + (
+                f" The sequential strategy ran {len(demo.strategy)} rounds: {demo.status}."
+                if demo.strategy
+                else ""
+            ),
         ),
         table_section("Models", models),
+        table_section(
+            "Accuracy between the tested points",
+            pd.DataFrame(
+                [
+                    {
+                        "response": r,
+                        "confirmation points": c["n"],
+                        "confirmation rms": c["rms"],
+                        "rms the intervals claim": c["expected_rms"],
+                        "inside the 95 % prediction intervals": c["coverage_95"],
+                    }
+                    for r, m in demo.models.items()
+                    if (c := _confirmation(m))
+                ]
+            ),
+        ),
         table_section(
             "Design figures of merit",
             pd.DataFrame({"figure": list(figures), "value": list(figures.values())}),

@@ -115,6 +115,14 @@ def register(subparsers: Any) -> None:
         metavar="N",
         help="with --improve: at most N additions (default 4)",
     )
+    p.add_argument(
+        "--improve-by",
+        choices=("auto", "press", "confirmation"),
+        default="auto",
+        help="with --improve: the error that must fall (auto: confirmation rms when there are"
+        " confirmation points, else PRESS; press keeps the confirmation points an independent"
+        " check)",
+    )
     p.add_argument("-o", "--output", metavar="MODEL.json", help="write the model as JSON")
     add_replicate_options(p)
     p.add_argument(
@@ -325,7 +333,13 @@ def run_fit(args: argparse.Namespace) -> int:
 
         if args.improve_steps < 0:
             raise BadInput(f"--improve-steps {args.improve_steps}: must be >= 0")
-        improvement = improve(data, model, confirm=args.confirm, max_steps=args.improve_steps)
+        improvement = improve(
+            data,
+            model,
+            confirm=args.confirm,
+            max_steps=args.improve_steps,
+            validation=args.improve_by,
+        )
         model = improvement.model
     n_out = int(model.info.get("n_excluded") or 0)
     if n_out:
