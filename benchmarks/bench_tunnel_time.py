@@ -13,7 +13,8 @@ stall near alpha 14 deg, python truth kind), over alpha -4..20, beta -10..10, de
 
 Printed for CL, CD and Cm: rms error against the truth at random points of the region,
 the coverage of the 95 % prediction intervals (of a new measurement: truth plus the
-tunnel's noise, whose sigma comes from the replicates) and of the 95 % confidence
+tunnel's own error, its offset and scatter measured against the truth at the campaign's
+fitted points, noise and drift as any new point carries them) and of the 95 % confidence
 intervals (of the truth itself), the points used (confirmation points included) and the
 tunnel time, with ratios to OFAT. Targets (issue 12): points <= 1/3, error <= OFAT's for
 all three, prediction coverage 90-99 %, tunnel time <= 0.5 x OFAT's.
@@ -163,8 +164,11 @@ def main() -> int:
 
     fit_rows, held = tsdata.split_confirmation(seq)
     live = {"max_order": seq_cfg.live.max_order, "splines": seq_cfg.live.splines}
+    true_fitted = truth(fit_rows)
     rows = []
     for r in RESPONSES:
+        tunnel_error = fit_rows[r].to_numpy(dtype=float) - true_fitted[r]
+        offset, scatter = float(tunnel_error.mean()), float(tunnel_error.std(ddof=1))
         fam = fit_family(
             fit_rows, r, list(FACTORS), max_order=live["max_order"], splines=live["splines"]
         )
@@ -172,8 +176,7 @@ def main() -> int:
         m = fam[name]
         err_seq = m.predict(test) - true[r]
         err_ofat = ofat_predict(ofat, r, test) - true[r]
-        noise = m.noise_sigma if m.noise_sigma is not None else m.sigma
-        new_measurement = true[r] + rng.normal(0.0, noise, len(test))
+        new_measurement = true[r] + offset + rng.normal(0.0, scatter, len(test))
         lo, hi = m.interval(test, 0.95, "prediction")
         clo, chi = m.interval(test, 0.95, "confidence")
         rows.append(
@@ -184,7 +187,8 @@ def main() -> int:
                 "rms sequential": np.sqrt(np.mean(err_seq**2)),
                 "PI coverage": np.mean((new_measurement >= lo) & (new_measurement <= hi)),
                 "CI coverage of truth": np.mean((true[r] >= clo) & (true[r] <= chi)),
-                "noise sigma": noise,
+                "noise sigma (replicates)": m.noise_sigma,
+                "tunnel error (offset, scatter)": f"{offset:.1e}, {scatter:.1e}",
             }
         )
     table = pd.DataFrame(rows)

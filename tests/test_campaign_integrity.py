@@ -274,7 +274,7 @@ def _modbus_campaign(tmp_path: Path) -> Path:
 def _link(handle):
     from tunnelsid.rig import open_rig
 
-    return open_rig(CLIENT_RIG, port=handle.port, timeout=1.0, retries=2, backoff=0.01)
+    return open_rig(CLIENT_RIG, port=handle.port, timeout=3.0, retries=2, backoff=0.01)
 
 
 def _assert_safe(handle, out: Path, words: str) -> None:

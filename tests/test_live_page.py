@@ -121,6 +121,17 @@ def page_state(driver, counts: dict, timeout: float = 30.0) -> dict:
     )
 
 
+def wait_for_text(driver, element_id: str, text: str, timeout: float = 30.0) -> bool:
+    """True once the element's text contains ``text`` (polled: the browser notices a closed
+    event stream on its own schedule, later on a loaded machine)."""
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        if text in driver.find_element("id", element_id).text:
+            return True
+        time.sleep(0.1)
+    return False
+
+
 def assert_page_equals_journal(driver, out: Path) -> dict:
     rows, counts = journal_rows(out)
     s = page_state(driver, counts)
@@ -179,8 +190,7 @@ def test_live_page_follows_a_campaign_in_chromium_across_a_fault_and_a_resume(tm
         s = assert_page_equals_journal(driver, out)
         assert any("simulated link fault" in f["message"] for f in s["journal"]["faults"])
         page.close()  # the campaign process is gone: the page says so, and waits
-        time.sleep(1.5)
-        assert "reconnecting" in driver.find_element("id", "status").text
+        assert wait_for_text(driver, "status", "reconnecting")
 
         # session 2: resumed on the same port; the open page reconnects by itself
         page = LivePage(CampaignView(out, responses=("CL", "Cm")), port)

@@ -35,7 +35,7 @@ def served():
 @pytest.fixture
 def rig(served):
     # a generous timeout: the server shares two cores with the whole test run
-    r = open_rig(RIG, port=served.port, timeout=1.0, retries=1, backoff=0.01)
+    r = open_rig(RIG, port=served.port, timeout=3.0, retries=1, backoff=0.01)
     yield r
     r.close()
 
@@ -159,7 +159,7 @@ def test_the_plc_refuses_out_of_limit_setpoints_itself(served):
 def test_modbus_rtu_over_a_tcp_socket(tmp_path):
     with serve_in_background(RIG, port=0, framer="rtu", truth=linear_truth, speed=50) as h:
         rig = open_rig(
-            RIG, kind="modbus-rtu", serial_port=f"socket://127.0.0.1:{h.port}", timeout=1.0
+            RIG, kind="modbus-rtu", serial_port=f"socket://127.0.0.1:{h.port}", timeout=3.0
         )
         rig.set({"alpha": 2.0}).wait()
         ds = rig.acquire(0.1, 200.0)
@@ -296,7 +296,7 @@ def test_little_endian_word_order_end_to_end(tmp_path):
 
 def test_samples_lost_in_an_overrun_ring_are_counted_and_keep_the_time_base():
     with serve_in_background(RIG, port=0, truth=linear_truth, speed=50, buffer=300) as h:
-        rig = open_rig(RIG, port=h.port, timeout=1.0)
+        rig = open_rig(RIG, port=h.port, timeout=3.0)
         ds = rig.acquire(2.0, 1000.0)  # 50 000 samples/s of wall time: more than a link reads
         lost = int(ds.attrs["dropped"])
         assert ds.sizes["sample"] == 2000 and lost > 0

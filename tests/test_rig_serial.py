@@ -80,7 +80,7 @@ def test_a_silent_stream_is_a_rig_fault():
 
 def test_modbus_rtu_over_a_pty_pair():
     with serve_in_background(RIG, port=0, rtu_pty=True, truth=linear_truth, speed=50) as h:
-        rig = open_rig(RIG, kind="modbus-rtu", serial_port=h.rtu_pty, timeout=1.0)
+        rig = open_rig(RIG, kind="modbus-rtu", serial_port=h.rtu_pty, timeout=3.0)
         rig.set({"alpha": -2.0}).wait()
         assert abs(rig.read()["alpha"] + 2.0) < 0.05
         rig.close()
@@ -115,7 +115,7 @@ def test_rig_serve_on_ptys_for_rtu_and_the_stream():
         s.open()
         assert len(s.acquire(50)["time"]) == 50
         s.close()
-        rig = open_rig(RIG, kind="modbus-rtu", serial_port=info["rtu_pty"], timeout=1.0)
+        rig = open_rig(RIG, kind="modbus-rtu", serial_port=info["rtu_pty"], timeout=3.0)
         assert abs(rig.read()["alpha"]) < 0.05
         rig.close()
     finally:
