@@ -167,7 +167,15 @@ def test_database_bounds_hold_new_measurements_between_the_tested_points(demo):
     points = xr.open_dataset(summary["points"]).load()
     measured_at = {d: points[d].values for d in ("alpha", "beta", "de")}
     truth_measured = _truth_at(measured_at)
-    fixed = {k[len("fixed_") :]: float(v) for k, v in db.attrs.items() if k.startswith("fixed_")}
+    # covariates (a temperature the diagnosis added) at the database's stated reference
+    at_value = {
+        k[len("reference_") :]: float(v)
+        for k, v in db.attrs.items()
+        if k.startswith("reference_") and not k.endswith("_source")
+    }
+    at_value |= {
+        k[len("fixed_") :]: float(v) for k, v in db.attrs.items() if k.startswith("fixed_")
+    }
     rng = np.random.default_rng(12)
     n = 400
     ranges = {"alpha": (-4.0, 20.0), "beta": (-10.0, 10.0), "de": (-10.0, 10.0)}
@@ -179,7 +187,7 @@ def test_database_bounds_hold_new_measurements_between_the_tested_points(demo):
         error = points[r].values - truth_measured[r]
         offset, scatter = float(error.mean()), float(error.std(ddof=1))
         model = Model.from_json(out / "models" / f"{r}.json")
-        at = {v: (state[v] if v in state else np.full(n, fixed[v])) for v in model.variables}
+        at = {v: (state[v] if v in state else np.full(n, at_value[v])) for v in model.variables}
         lo, hi = model.interval(at, 0.95, "prediction")
         y = truth[r] + offset + rng.normal(0.0, scatter, n)
         inside = int(np.sum((y >= lo) & (y <= hi)))
