@@ -184,24 +184,24 @@ def test_expansion_of_the_orthogonal_function_model_to_physical_terms_is_exact()
     np.testing.assert_allclose(y_phys, Xs @ theta_s, rtol=1e-9, atol=1e-12)
 
 
-def test_accumulated_replicate_groups_give_the_pure_error_of_the_data():
+def test_an_accumulator_takes_the_noise_from_the_replicates_pure_error():
     rng = np.random.default_rng(13)
     df = _design(rng, 30, replicates=4)
     for f in RANGES:
         df[f"{f}_set"] = df[f]
         df[f] = df[f] + rng.normal(0, 0.01, len(df))  # readbacks scatter about the setpoint
     df["CL"] = _truth(df) + rng.normal(0, 0.004, len(df))
-    acc = SufficientStatistics.for_factors(
-        list(RANGES), "CL", 3, ranges=RANGES, replicate_factors=list(RANGES)
-    )
+    acc = SufficientStatistics.for_factors(list(RANGES), "CL", 3, ranges=RANGES)
     for start in range(0, len(df), 17):
         acc.update(df.iloc[start : start + 17])
-    ss, dof = acc.pure_error()
     groups = ts.data.replicate_groups(df, list(RANGES))
-    ref_ss, ref_dof = ts.data.pure_error(df.CL.to_numpy(), groups)
-    assert dof == ref_dof == 90
-    assert ss == pytest.approx(ref_ss, rel=1e-10)
-    assert acc.fit().info["selection"]["noise_bound"]["source"] == "replicates"
+    ss, dof = ts.data.pure_error(df.CL.to_numpy(), groups)
+    assert dof == 90
+    model = acc.fit(pure_error=(ss, dof))
+    assert model.info["selection"]["noise_bound"]["source"] == "replicates"
+    assert model.noise_sigma == pytest.approx(np.sqrt(ss / dof), rel=1e-12)
+    assert model.info["df_pure_error"] == 90 and model.lack_of_fit["df_pe"] == 90
+    assert acc.fit().noise_sigma is None  # no replicates given: no pure error
 
 
 def test_mof_with_fewer_points_than_candidates_still_selects():

@@ -124,8 +124,9 @@ def test_fit_command_takes_a_local_basis_and_refuses_a_bad_order(tmp_path, capsy
     assert "splines.alpha = 5" in capsys.readouterr().err
 
 
-def test_the_live_models_statistics_know_the_levels_of_their_replicate_groups():
+def test_accumulated_statistics_restricted_by_the_factor_levels_drop_unsupported_powers():
     from tunnelsid.model import SufficientStatistics
+    from tunnelsid.model.mof import factor_levels
 
     rng = np.random.default_rng(8)
     n = 60
@@ -136,15 +137,11 @@ def test_the_live_models_statistics_know_the_levels_of_their_replicate_groups():
     frame["de"] = frame["de_set"] + rng.normal(0, 0.01, n)
     frame["CL"] = 0.07 * frame["alpha"] + 0.01 * frame["de"] + rng.normal(0, SIGMA, n)
     ss = SufficientStatistics.for_factors(
-        ["alpha", "de"],
-        "CL",
-        3,
-        ranges={"alpha": (-4, 20), "de": (-5, 10)},
-        replicate_factors=["de"],
+        ["alpha", "de"], "CL", 3, ranges={"alpha": (-4, 20), "de": (-5, 10)}
     )
     ss.update(frame)
-    levels = ss.levels()
-    assert set(levels) == {"de"} and np.allclose(np.sort(levels["de"]), [-5.0, 5.0, 10.0])
-    sel = ss.select()
+    levels = factor_levels(frame, ["de"])  # one per replicate group of de alone
+    assert np.allclose(np.sort(levels["de"]), [-5.0, 5.0, 10.0])
+    sel = ss.select(levels=levels)
     assert "de^3" in sel.unsupported and "alpha*de^2" not in sel.unsupported
     assert all(t.power_of("de") <= 2 for t in sel.terms)

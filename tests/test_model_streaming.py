@@ -15,7 +15,7 @@ from tunnelsid import data as tsdata
 from tunnelsid.chunked import open_chunked
 from tunnelsid.errors import BadInput
 from tunnelsid.model import SufficientStatistics, fit
-from tunnelsid.model.streaming import GroupMoments, RowStats
+from tunnelsid.model.streaming import RowStats
 
 FACTORS = ["alpha", "beta"]
 # rounding: the streamed coefficients come from the candidates' Gram matrix (condition ~1e3
@@ -88,6 +88,17 @@ def test_mof_on_a_dask_backed_dataset_is_the_in_memory_fit():
     assert_same_model(memory, streamed)
     assert streamed.info["streamed"]["chunks"] == 5
     assert streamed.info["streamed"]["passes"] == 3  # white residuals: no lag pass
+
+
+def test_measured_factors_without_setpoints_group_by_the_in_memory_rule():
+    # no alpha_set / beta_set: replicates are readbacks within the tolerance (0.5 % of the
+    # range), grouped chunk by chunk by the one rule of tunnelsid.replicates
+    df = _table(seed=5).drop(columns=["alpha_set", "beta_set"])
+    memory = fit(df, "CL", factors=FACTORS, max_order=3)
+    streamed = fit(tsdata.from_frame(df).chunk({"point": 650}), "CL", factors=FACTORS)
+    assert memory.info["df_pure_error"] == 3000 - 39  # 13 x 3 settings
+    assert streamed.info["df_pure_error"] == memory.info["df_pure_error"]
+    assert_same_model(memory, streamed)
 
 
 def test_coloured_residuals_longer_than_a_chunk_take_a_fourth_pass_and_match():
@@ -215,18 +226,6 @@ def test_accumulators_with_their_own_default_shifts_merge_exactly(method):
     sel_a, sel_w = a.select(), whole.select()
     assert sel_a.terms == sel_w.terms
     np.testing.assert_allclose(sel_a.coefficients, sel_w.coefficients, rtol=1e-8)
-
-
-def test_group_moments_merge_to_the_pure_error_of_the_whole():
-    rng = np.random.default_rng(9)
-    keys = rng.integers(0, 30, (1000, 2))
-    y = rng.normal(size=1000)
-    whole = GroupMoments.of(keys, y)
-    merged = GroupMoments.of(keys[:337], y[:337]).merge(GroupMoments.of(keys[337:], y[337:]))
-    groups = tsdata.replicate_groups(pd.DataFrame(keys, columns=["a", "b"]), ["a", "b"])
-    ss, df = tsdata.pure_error(y, groups)
-    assert merged.pure_error()[1] == df == whole.pure_error()[1]
-    assert merged.pure_error()[0] == pytest.approx(ss, rel=1e-12)
 
 
 def test_row_statistics_merge_lag_products_across_the_seam():

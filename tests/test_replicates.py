@@ -185,3 +185,87 @@ def test_a_stall_the_model_misses_is_lack_of_fit_not_noise():
     d = ts.diagnose(df, model)
     assert not d.at_noise_floor and d.outliers == []
     assert "alpha" in d.suggestions[0].variables and d.suggestions[0].significant
+
+
+def _streamed_groups(df: pd.DataFrame, factors: list[str], values: np.ndarray, step: int):
+    """The streamed form of the rule: cells of each chunk (tolerances and anchors of the whole
+    table), merged chunk by chunk; returns the merged cells and the row labels."""
+    from tunnelsid.replicates import SettingCells, setting_cells
+
+    tol = tsdata.replicate_tolerance(df, factors)
+    cols, exact = [], []
+    for f in factors:
+        x, ex = tsdata._grouping_column(df, f)
+        cols.append(x)
+        exact.append(ex)
+    X = np.column_stack(cols)
+    lo = np.nanmin(X, axis=0)
+    tols = np.array([tol[f] for f in factors])
+    cells = np.column_stack(
+        [setting_cells(X[:, d], lo[d], tols[d], exact[d]) for d in range(len(factors))]
+    )
+    merged = None
+    for start in range(0, len(df), step):
+        part = slice(start, start + step)
+        chunk = SettingCells.of(cells[part], values[part], X[part])
+        merged = chunk if merged is None else merged.merge(chunk)
+    linked = ~np.asarray(exact)
+    return merged, merged.row_groups(cells, linked, tols), linked, tols
+
+
+def _same_partition(a: np.ndarray, b: np.ndarray) -> bool:
+    """Rows labelled -1 stand alone (a group of one)."""
+    a = np.where(a < 0, -1 - np.arange(a.size), a)
+    b = np.where(b < 0, -1 - np.arange(b.size), b)
+    pairs = pd.crosstab(a, b).gt(0)
+    return bool((pairs.sum(axis=1) == 1).all() and (pairs.sum(axis=0) == 1).all())
+
+
+def test_cells_merged_chunk_by_chunk_give_the_groups_and_pure_error_of_the_table():
+    # measured alpha (replicates straddling cell edges), a dense alpha sweep (a chain: its
+    # points stand alone), commanded beta, an integer block label, a drifting covariate
+    rng = np.random.default_rng(21)
+    settings = np.repeat(np.linspace(0, 10, 11), 6)
+    sweep = np.linspace(12.0, 14.0, 120)  # closer than the tolerance: a continuum
+    alpha = np.concatenate([settings + rng.normal(0, 0.01, settings.size), sweep])
+    n = alpha.size
+    df = pd.DataFrame(
+        {
+            "alpha": alpha,
+            "beta": np.zeros(n),
+            "beta_set": np.r_[rng.choice([-2.0, 0.0, 2.0], settings.size), np.zeros(120)],
+            "block": np.r_[rng.integers(1, 3, settings.size), np.ones(120)].astype(float),
+            "T": 20 + 0.01 * np.arange(n) + rng.normal(0, 0.1, n),
+        }
+    )
+    df["CL"] = 0.1 * df.alpha + 0.002 * df["T"] + rng.normal(0, 0.003, n)
+    df = df.sample(frac=1.0, random_state=3).reset_index(drop=True)  # chunks mix settings
+    factors = ["alpha", "beta", "block"]
+    labels = tsdata.replicate_groups(df, factors)
+    y, T = df.CL.to_numpy(), df["T"].to_numpy()
+    merged, streamed, linked, tol = _streamed_groups(df, factors, np.column_stack([y, T]), 37)
+    assert _same_partition(labels, streamed)
+    alone = np.bincount(labels)[labels] == 1
+    assert alone[df.alpha.between(11.9, 14.1)].all()  # the sweep stands alone
+    for covariates in (None, T[:, None]):
+        ref = tsdata.pure_error(y, labels, covariates)
+        got = (
+            merged.pure_error(linked, tol)
+            if covariates is not None
+            else _streamed_groups(df, factors, y[:, None], 37)[0].pure_error(linked, tol)
+        )
+        assert got[1] == ref[1] > 0
+        assert got[0] == pytest.approx(ref[0], rel=1e-9)
+
+
+def test_readback_spread_sets_the_tolerance_of_a_streamed_fit_as_in_memory():
+    # measured factors only (no _set twins), a readback spread column: the in-memory and the
+    # streamed fit group by the same tolerance (3 median spreads) and find the same noise
+    rng = np.random.default_rng(22)
+    a = np.repeat(np.linspace(-4, 20, 25), 8) + rng.normal(0, 0.01, 200)
+    df = pd.DataFrame({"alpha": a, "alpha_std": rng.uniform(0.008, 0.012, 200)})
+    df["CL"] = 0.1 + 0.08 * df.alpha + rng.normal(0, 0.003, 200)
+    memory = ts.fit(df, "CL", terms=["1", "alpha"], weights=None)
+    streamed = ts.fit(tsdata.from_frame(df).chunk({"point": 45}), "CL", terms=["1", "alpha"])
+    assert memory.info["df_pure_error"] == streamed.info["df_pure_error"] == 200 - 25
+    assert streamed.noise_sigma == pytest.approx(memory.noise_sigma, rel=1e-9)

@@ -22,6 +22,16 @@ import pandas as pd
 import xarray as xr
 
 from .errors import BadInput
+from .replicates import (  # the grouping rule's numerics; its constants are read from here
+    EXACT_FRACTION,  # noqa: F401
+    READBACK_SIGMAS,  # noqa: F401
+    REPLICATE_FRACTION,  # noqa: F401
+    cell_keys,
+    link_cells,
+    pure_error_from_within,
+    setting_cells,
+    setting_tolerance,
+)
 
 #: name -> (units, long_name), from CONVENTIONS "Variables, names, units".
 VARIABLES: dict[str, tuple[str, str]] = {
@@ -472,46 +482,81 @@ def design_factors(
     fit searched, whatever their names).
     """
     df = to_frame(data)
-    cols = set(df.columns)
+
+    def repeats(v: str) -> bool:
+        x = pd.to_numeric(df[v], errors="coerce").to_numpy(dtype=float)
+        return bool(x.size) and distinct_values(x).size <= 0.8 * x.size
+
+    return design_factor_rule(
+        list(df.columns), variables, factors, lambda v: variable_role(data, v), repeats
+    )
+
+
+def distinct_values(x: np.ndarray) -> np.ndarray:
+    """The distinct finite values of a column, to 9 decimals (what "repeats" counts)."""
+    x = np.asarray(x, dtype=float)
+    return np.unique(np.round(x[np.isfinite(x)], 9))
+
+
+def design_factor_rule(
+    columns: Sequence[str],
+    variables: Sequence[str],
+    factors: Sequence[str],
+    role: Any,
+    repeats: Any,
+) -> list[str]:
+    """:func:`design_factors` on a table's column names, with ``role(name)`` (its
+    :func:`variable_role`) and ``repeats(name)`` (fewer distinct values than 80 % of the
+    points) asked only of the variables that need them (a streamed fit counts those)."""
+    cols = set(columns)
     out: list[str] = [f for f in factors if f in cols]
     for v in dict.fromkeys(variables):
         if v not in cols:
             continue
-        if f"{v}_set" in cols or variable_role(data, v) == "factor":
-            out.append(v)
-            continue
-        x = pd.to_numeric(df[v], errors="coerce").to_numpy(dtype=float)
-        if x.size and np.unique(np.round(x[np.isfinite(x)], 9)).size <= 0.8 * x.size:
+        if f"{v}_set" in cols or role(v) == "factor" or repeats(v):
             out.append(v)
     extra = ["sweep"] if "sweep" in cols else []
-    extra += [c[:-4] for c in df.columns if isinstance(c, str) and c.endswith("_set")]
+    extra += [c[:-4] for c in columns if isinstance(c, str) and c.endswith("_set")]
     return list(dict.fromkeys(out + [c for c in extra if c in cols]))
 
 
-#: Measured factor values within this fraction of the factor's range (max - min over the
-#: table) of each other are one setting, when the table records no readback spread.
-REPLICATE_FRACTION = 0.005
-#: With a readback spread ``<factor>_std`` (standard deviation of the samples within a
-#: point), values within this many median spreads of each other are one setting.
-READBACK_SIGMAS = 3.0
-#: Commanded values (``<factor>_set``) and integer-valued columns (labels, the sweep
-#: direction, blocks) group when equal to this fraction of their range.
-EXACT_FRACTION = 1e-6
+def check_tolerance(tolerance: Any, columns: Sequence[str]) -> None:
+    """A replicate tolerance is a positive number or a mapping of known columns to them."""
+    if isinstance(tolerance, Mapping):  # names of other columns are kept for other models
+        unknown = [k for k in tolerance if k not in set(columns)]
+        if unknown:
+            raise BadInput(f"replicate_tolerance: data has no column {unknown[0]!r}")
+    elif tolerance is not None and (not np.isfinite(tolerance) or tolerance <= 0):
+        raise BadInput(f"replicate_tolerance {tolerance!r}: must be a positive number")
+
+
+def grouping_column_name(columns: Sequence[str], f: str) -> str:
+    """The column whose values group a factor: its commanded twin ``<f>_set`` when the
+    table has one, else the factor itself."""
+    return f"{f}_set" if f"{f}_set" in set(columns) else f
 
 
 def _grouping_column(df: pd.DataFrame, f: str) -> tuple[np.ndarray, bool]:
-    """(values, exact) of a grouping factor: commanded values where the table has them
-    (exact), else the recorded values (exact for integer-valued columns that are no factor:
-    labels, the sweep direction, blocks)."""
-    if f"{f}_set" in df.columns:
-        return pd.to_numeric(df[f"{f}_set"], errors="coerce").to_numpy(dtype=float), True
-    if f not in df.columns:
+    """(values, exact) of a grouping factor (:func:`grouping_column_name`,
+    :func:`grouping_is_exact`)."""
+    name = grouping_column_name(list(df.columns), f)
+    if name not in df.columns:
         raise BadInput(f"data has no column {f!r}")
-    x = pd.to_numeric(df[f], errors="coerce").to_numpy(dtype=float)
-    if variable_role(df, f) == "factor":
-        return x, False
+    x = pd.to_numeric(df[name], errors="coerce").to_numpy(dtype=float)
     finite = x[np.isfinite(x)]
-    return x, bool(finite.size and np.all(finite == np.round(finite)))
+    integer = bool(finite.size and np.all(finite == np.round(finite)))
+    return x, grouping_is_exact(list(df.columns), f, integer)
+
+
+def grouping_is_exact(columns: Sequence[str], f: str, integer_valued: bool) -> bool:
+    """Whether a grouping factor's values group when equal: commanded values (a
+    ``<f>_set`` twin) and integer-valued columns that are no factor (labels, the sweep
+    direction, blocks) do; measured factors group within a tolerance."""
+    if f"{f}_set" in set(columns):
+        return True
+    if variable_role(None, f) == "factor":
+        return False
+    return integer_valued
 
 
 def parse_tolerance(text: str, what: str = "--replicate-tolerance") -> float | dict[str, float]:
@@ -556,32 +601,23 @@ def replicate_tolerance(
     no spread gets a tolerance of 1e-12.
     """
     df = to_frame(data)
-    if isinstance(tolerance, Mapping):  # names of other columns are kept for other models
-        unknown = [k for k in tolerance if k not in df.columns]
-        if unknown:
-            raise BadInput(f"replicate_tolerance: data has no column {unknown[0]!r}")
-    elif tolerance is not None and (not np.isfinite(tolerance) or tolerance <= 0):
-        raise BadInput(f"replicate_tolerance {tolerance!r}: must be a positive number")
+    check_tolerance(tolerance, list(df.columns))
     out: dict[str, float] = {}
     for f in factors:
         x, exact = _grouping_column(df, f)
         finite = x[np.isfinite(x)]
-        span = float(np.ptp(finite)) if finite.size else 0.0
-        if exact:
-            tol = EXACT_FRACTION * span
-        elif isinstance(tolerance, Mapping) and f in tolerance:
-            tol = float(tolerance[f])
-        elif tolerance is not None and not isinstance(tolerance, Mapping):
-            tol = float(tolerance) * span
-        elif f"{f}_std" in df.columns:
-            spread = pd.to_numeric(df[f"{f}_std"], errors="coerce").to_numpy(dtype=float)
-            spread = spread[np.isfinite(spread)]
-            tol = READBACK_SIGMAS * float(np.median(spread)) if spread.size else 0.0
-            if tol <= 0:
-                tol = REPLICATE_FRACTION * span
-        else:
-            tol = REPLICATE_FRACTION * span
-        out[f] = tol if tol > 0 else 1e-12
+        spread = None
+        if f"{f}_std" in df.columns:
+            sd = pd.to_numeric(df[f"{f}_std"], errors="coerce").to_numpy(dtype=float)
+            sd = sd[np.isfinite(sd)]
+            spread = float(np.median(sd)) if sd.size else None
+        out[f] = setting_tolerance(
+            float(np.ptp(finite)) if finite.size else 0.0,
+            exact,
+            absolute=tolerance.get(f) if isinstance(tolerance, Mapping) else None,
+            fraction=None if isinstance(tolerance, Mapping) else tolerance,
+            spread=spread,
+        )
     return out
 
 
@@ -619,100 +655,32 @@ def replicate_groups(
         coords.append((f, x, exact))
     if n < 2 or finite.sum() < 2:
         return singletons
-    cells = np.zeros((n, len(factors)), dtype=np.int64)
+    cells = np.zeros((int(finite.sum()), len(factors)), dtype=np.int64)
+    values = np.zeros(cells.shape)
     for d, (f, x, exact) in enumerate(coords):
-        lo = float(np.min(x[finite]))
-        scaled = (np.where(finite, x, lo) - lo) / tol[f]
-        c = np.round(scaled) if exact else np.floor(scaled)
-        cells[:, d] = c.astype(np.int64)
-        cd = cells[finite, d]
-        uniq = pd.unique(cd)
-        repeats = uniq.size < cd.size or (not exact and bool(pd.Index(uniq).isin(uniq + 1).any()))
-        if not repeats:  # this factor never repeats within its tolerance
+        own = x[np.isfinite(x)]
+        cells[:, d] = setting_cells(x[finite], float(own.min()), tol[f], exact)
+        values[:, d] = x[finite]
+        uniq = pd.unique(cells[:, d])
+        repeats = uniq.size < len(cells) or (
+            not exact and bool(pd.Index(uniq).isin(uniq + 1).any())
+        )
+        if not repeats:  # this factor never repeats within its tolerance: all stand alone
             return singletons
         linked.append(not exact)
-    key, offsets = _cell_keys(cells[finite], np.asarray(linked))
+    key, _ = cell_keys(cells, np.asarray(linked))
     cell_of, uniq = pd.factorize(key)
-    m = uniq.size
-    labels = cell_of.astype(np.int64)
-    if offsets is not None and m > 1:
-        index = pd.Index(uniq)
-        rows, cols = [], []
-        for off in offsets:
-            j = index.get_indexer(uniq + off)
-            hit = np.flatnonzero(j >= 0)
-            rows.append(hit)
-            cols.append(j[hit])
-        r = np.concatenate(rows)
-        if r.size:
-            from scipy.sparse import coo_matrix
-            from scipy.sparse.csgraph import connected_components
-
-            graph = coo_matrix((np.ones(r.size), (r, np.concatenate(cols))), shape=(m, m))
-            _, comp = connected_components(graph, directed=False)
-            labels = comp[cell_of].astype(np.int64)
-            labels = _split_chains(labels, linked, tol, coords, finite)
+    first = np.unique(cell_of, return_index=True)[1]
+    by_cell = pd.DataFrame(values).groupby(cell_of, sort=True)
+    lo, hi = by_cell.min().to_numpy(), by_cell.max().to_numpy()
+    tols = np.array([tol[f] for f in factors])
+    labels = link_cells(cells[first], np.asarray(linked), tols, lo, hi)[cell_of]
+    alone = labels < 0
+    labels[alone] = labels.max(initial=0) + 1 + np.arange(int(alone.sum()))
     out = singletons.copy()
-    fin_idx = np.flatnonzero(finite)
     codes, _ = pd.factorize(labels)
-    out[fin_idx] = codes
+    out[np.flatnonzero(finite)] = codes
     out[~finite] = codes.max() + 1 + np.arange(int((~finite).sum()))
-    return out
-
-
-def _cell_keys(cells: np.ndarray, linked: np.ndarray) -> tuple[np.ndarray, Any]:
-    """One int64 key per cell, and the key offsets of the touching cells (half of them:
-    the graph is undirected), or None when no factor is measured."""
-    span = cells.max(axis=0) + 2  # room for the +1 neighbour
-    if float(np.prod(span.astype(float))) >= 2.0**62:  # keys would overflow: compress
-        # coordinates far apart never touch; a cell whose neighbour is absent keeps its own
-        # code, so ranks of (c, c + 1) pairs keep adjacency
-        comp = np.empty_like(cells)
-        for d in range(cells.shape[1]):
-            u = np.unique(cells[:, d])
-            gap = np.diff(u) > 1 if linked[d] else np.ones(max(u.size - 1, 0), dtype=bool)
-            rank = np.concatenate([[0], np.cumsum(np.where(gap, 2, 1))])
-            comp[:, d] = rank[np.searchsorted(u, cells[:, d])]
-        cells = comp
-        span = cells.max(axis=0) + 2
-        if float(np.prod(span.astype(float))) >= 2.0**62:
-            raise BadInput(
-                "replicate groups: too many distinct settings for the tolerance (make"
-                " --replicate-tolerance larger or name fewer replicate factors)"
-            )
-    strides = np.ones(cells.shape[1], dtype=np.int64)
-    for d in range(cells.shape[1] - 2, -1, -1):
-        strides[d] = strides[d + 1] * span[d + 1]
-    key = cells @ strides
-    dims = np.flatnonzero(linked)
-    if dims.size == 0:
-        return key, None
-    import itertools
-
-    offsets = []
-    for steps in itertools.product((-1, 0, 1), repeat=dims.size):
-        if any(steps) and next(s for s in steps if s) > 0:  # the first non-zero step is +1
-            offsets.append(int(np.dot(steps, strides[dims])))
-    return key, offsets
-
-
-def _split_chains(labels, linked, tol, coords, finite) -> np.ndarray:
-    """Points of merged groups spreading over more than two tolerances in a measured factor
-    become their own groups (a chain of settings closer than the tolerance, as a dense sweep
-    gives, is a continuum, not repeated settings)."""
-    bad = np.zeros(labels.max() + 1, dtype=bool)
-    for d, (f, x, _exact) in enumerate(coords):
-        if not linked[d]:
-            continue
-        v = pd.Series(x[finite])
-        g = v.groupby(labels)
-        spread = (g.max() - g.min()).to_numpy()
-        bad[g.max().index.to_numpy()[spread > 2.0 * tol[f] * (1 + 1e-9)]] = True
-    if not bad.any():
-        return labels
-    out = labels.copy()
-    chained = bad[labels]
-    out[chained] = labels.max() + 1 + np.arange(int(chained.sum()))
     return out
 
 
@@ -747,22 +715,13 @@ def pure_error(
         return sw * (v - means[inv])
 
     df = n - uniq.size
-    yd = demean(y)
+    V = demean(y)[:, None]
+    norms = np.zeros(0)
     if covariates is not None and np.size(covariates) and df > 0:
         C = np.asarray(covariates, dtype=float).reshape(n, -1)
-        Cd = np.column_stack([demean(C[:, j]) for j in range(C.shape[1])])
-        ref = np.sqrt(np.sum((sw[:, None] * C) ** 2, axis=0))
-        Q, R = np.linalg.qr(Cd)
-        keep = np.abs(np.diag(R)) > 1e-8 * np.where(ref > 0, ref, 1.0)
-        if keep.any():
-            Qk, Rk = np.linalg.qr(Cd[:, keep])
-            good = np.abs(np.diag(Rk)) > 1e-8 * np.where(ref[keep] > 0, ref[keep], 1.0)
-            Qk = Qk[:, good]
-            yd = yd - Qk @ (Qk.T @ yd)
-            df -= int(good.sum())
-    if df <= 0:
-        return 0.0, 0
-    return float(yd @ yd), int(df)
+        V = np.column_stack([V, *(demean(C[:, j]) for j in range(C.shape[1]))])
+        norms = np.sqrt(np.sum((sw[:, None] * C) ** 2, axis=0))
+    return pure_error_from_within(V.T @ V, norms, df)
 
 
 def noise_sigma(y: np.ndarray, groups: np.ndarray) -> float | None:

@@ -179,16 +179,7 @@ class LiveModel:
     def _fit_mof(self, acc: Any, frame: pd.DataFrame, response: str):
         """MOF from the accumulator, with the noise bound, noise and lack of fit from the
         replicates of the points so far."""
-        from ..model.linear import lack_of_fit
-
-        ss_pe, df_pe = _live_pure_error(frame, response, self.factors)
-        options = {}
-        if df_pe > 0 and ss_pe > 0:
-            options = {"noise_var": ss_pe / df_pe, "noise_dof": df_pe, "noise_source": "replicates"}
-        m = acc.fit(**options)
-        rss = m.rms_fit**2 * m.n_points
-        m.noise_sigma, m.lack_of_fit = lack_of_fit(rss, m.dof, ss_pe, df_pe)
-        return m
+        return acc.fit(pure_error=_live_pure_error(frame, response, self.factors))
 
     def _fit(self, frame: pd.DataFrame, response: str):
         if self.method == "mof":

@@ -162,11 +162,14 @@ def _fit_once(data, response, factors, max_order, terms, confirm, **options) -> 
 _FIT_ARGUMENTS = {"data", "response", "factors", "max_order", "terms"}
 
 
-def _check_options(fitter: Any, options: dict[str, Any], how: str) -> None:
-    """BadInput naming the first option that ``fitter`` does not take."""
+def _check_options(
+    fitter: Any, options: dict[str, Any], how: str, more: Sequence[str] = ()
+) -> None:
+    """BadInput naming the first option that ``fitter`` (or the ``more`` names) does not take."""
     params = inspect.signature(fitter).parameters.values()
     kinds = (inspect.Parameter.POSITIONAL_OR_KEYWORD, inspect.Parameter.KEYWORD_ONLY)
-    allowed = sorted(p.name for p in params if p.kind in kinds and p.name not in _FIT_ARGUMENTS)
+    names = {p.name for p in params if p.kind in kinds} | set(more)
+    allowed = sorted(names - _FIT_ARGUMENTS)
     unknown = [k for k in options if k not in allowed]
     if unknown:
         listed = ", ".join(sorted([*allowed, "confirm", "exclude_outliers"]))
@@ -181,7 +184,10 @@ def _fit_streamed(data, response, factors, max_order, terms, scheduler, options)
     if options.pop("splines", None):
         raise BadInput("fit: splines (a local basis from the levels) needs the data in memory")
     options.pop("n_knots", None)
-    _check_options(fit_streamed, options, "a streamed fit")
+    from .mof import OPTION_NAMES
+
+    mof_names = [k for k in OPTION_NAMES if k != "factors"] if factors is not None else []
+    _check_options(fit_streamed, options, "a streamed fit", mof_names)
     table = open_chunked(data, rows=read_rows)
     if factors is not None:
         options["max_order"] = max_order or 3

@@ -458,6 +458,20 @@ def _initial_b(b_terms: Sequence[Term], runs: Sequence[DynamicRun], b0: float) -
     return coef
 
 
+def _halving_step(theta: np.ndarray, step: np.ndarray, evaluate: Any, cost: float):
+    """The Gauss-Newton step with halving: (lam, theta + lam step, evaluate(it)) for the
+    largest lam = 1, 1/2, 1/4, ... above 1e-6 whose cost (the first value ``evaluate``
+    returns) is finite and not above ``cost``; None when no such lam exists."""
+    lam = 1.0
+    while lam > 1e-6:
+        trial = theta + lam * step
+        result = evaluate(trial)
+        if np.isfinite(result[0]) and result[0] <= cost:
+            return lam, trial, result
+        lam *= 0.5
+    return None
+
+
 def _output_error(rts, theta, sizes, max_iterations, tolerance):
     """Gauss-Newton on J = 1/2 sum v^2/R + N/2 ln R, R = v'v/N re-estimated each iteration.
 
@@ -479,16 +493,11 @@ def _output_error(rts, theta, sizes, max_iterations, tolerance):
     while it < max_iterations:
         it += 1
         step = _lsq(S, v)
-        lam = 1.0
-        while lam > 1e-6:
-            trial = theta + lam * step
-            J_trial, v_trial, S_trial = evaluate(trial)
-            if np.isfinite(J_trial) and J_trial <= J:
-                break
-            lam *= 0.5
-        else:
+        found = _halving_step(theta, step, evaluate, J)
+        if found is None:
             converged = True  # no descent along the Gauss-Newton direction: at the minimum
             break
+        lam, trial, (J_trial, v_trial, S_trial) = found
         dJ = J - J_trial
         theta, J, v, S = trial, J_trial, v_trial, S_trial
         history.append(float(J))
@@ -568,16 +577,11 @@ def frequency_domain_output_error(
     while it < max_iterations:
         it += 1
         step = np.linalg.lstsq(J, r, rcond=None)[0]
-        lam = 1.0
-        while lam > 1e-6:
-            trial = theta + lam * step
-            c_t, r_t, J_t, v_t = evaluate(trial)
-            if np.isfinite(c_t) and c_t <= cost:
-                break
-            lam *= 0.5
-        else:
+        found = _halving_step(theta, step, evaluate, cost)
+        if found is None:
             converged = True  # no descent along the Gauss-Newton direction: at the minimum
             break
+        _, trial, (c_t, r_t, J_t, v_t) = found
         done = cost - c_t <= tolerance * max(cost, 1e-300)
         theta, cost, r, J, v = trial, c_t, r_t, J_t, v_t
         if done:

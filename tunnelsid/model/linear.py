@@ -706,12 +706,9 @@ def assemble(
     rss = float(resid @ resid)
     dof = n - p
     s2 = rss / dof if dof > 0 else np.nan
-    cov = (s2 if np.isfinite(s2) else 0.0) * xtx_inv if covariance is None else covariance
     has_const = any(t.is_constant for t in terms)
     ybar = float(np.sum(sw**2 * y) / np.sum(sw**2))
     tss = float(np.sum(sw**2 * (y - ybar) ** 2)) if has_const else float(yw @ yw)
-    r2 = 1.0 - rss / tss if tss > 0 else 1.0
-    r2_adj = 1.0 - (1.0 - r2) * (n - int(has_const)) / dof if dof > 0 else np.nan
     if Q is None:
         Q, R = np.linalg.qr(Xw)
     infl = mstats.influence(Q, resid, dof)
@@ -720,17 +717,12 @@ def assemble(
     # noise from replicates (the one rule: tunnelsid.data.design_factors, replicate_groups
     # within tolerance, pure_error with the covariate terms regressed out within groups)
     group_vars = replicate_group_vars(frame, terms, replicate_factors, replicate_forced)
-    ss_pe, df_pe = replicate_pure_error(
+    pure = replicate_pure_error(
         frame, y, X, terms, group_vars, replicate_tolerance, weights, groups=groups
     )
-    sigma_pe, lof = lack_of_fit(rss, dof, ss_pe, df_pe)
-    if sigma_max2 is None:
-        sigma_max2, bound = (
-            (sigma_pe**2, "replicates") if sigma_pe is not None else (float(s2), "residual")
-        )
-    else:
-        bound = "given"
-    pse = predicted_squared_error(rss, n, p, float(sigma_max2) if np.isfinite(sigma_max2) else 0.0)
+    fields, noise_info = summary_statistics(
+        terms, rss, n, tss, xtx_inv, pure, sigma_max2=sigma_max2, covariance=covariance
+    )
     ranges = {v: [float(frame[v].min()), float(frame[v].max())] for v in variables}
     means = {v: float(frame[v].mean()) for v in variables}
 
@@ -738,15 +730,12 @@ def assemble(
     info: dict[str, Any] = {
         "method": method,
         "means": means,  # of each variable over the fitted points (covariate references)
-        "sigma_max2": float(sigma_max2) if np.isfinite(sigma_max2) else None,
-        "sigma_max2_source": bound,
+        **noise_info,
         "n_excluded": int((~mask).sum()),
         "replicate_factors": group_vars,
         "replicate_factors_named": None if replicate_factors is None else group_vars,
         "replicate_forced": [f for f in replicate_forced if f in group_vars],
         "replicate_tolerance": _tolerance_json(replicate_tolerance),
-        "df_pure_error": int(df_pe),
-        "noise": "replicates" if sigma_pe is not None else tsdata.NO_REPLICATES,
         "press_rms": None if press is None else float(np.sqrt(press / n)),
         "max_leverage": float(np.max(infl["leverage"])) if n else None,
         **mstats.outliers(
@@ -765,20 +754,61 @@ def assemble(
         info["covariance_coloured"] = cov_c
         info["residual_correlation"] = {**cinfo, "order": order_by}
     info["collinearity"] = mstats.collinearity(Xw, terms, R)
-    return Model(
-        response=response,
-        terms=list(terms),
-        coefficients=theta,
-        covariance=cov,
-        n_points=n,
-        rms_fit=float(np.sqrt(rss / n)),
-        pse=float(pse),
-        r2=float(r2),
-        r2_adj=float(r2_adj),
-        sigma=float(np.sqrt(s2)) if np.isfinite(s2) else 0.0,
-        noise_sigma=sigma_pe,
-        press=press,
-        lack_of_fit=lof,
-        ranges=ranges,
-        info=info,
-    )
+    return Model(response, list(terms), theta, **fields, press=press, ranges=ranges, info=info)
+
+
+def summary_statistics(
+    terms: Sequence[Term],
+    rss: float,
+    n: int,
+    tss: float,
+    xtx_inv: np.ndarray,
+    pure_error: tuple[float, int] = (0.0, 0),
+    *,
+    sigma_max2: float | None = None,
+    covariance: np.ndarray | None = None,
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The statistics of a fit that need only sums: the one rule for every fitter (in
+    memory, streamed, from sufficient statistics).
+
+    s^2 = rss / (N - p); covariance s^2 (X'X)^-1 (Eq. 23) unless ``covariance`` is given;
+    R^2 = 1 - rss / tss with ``tss`` about the mean when the terms hold the constant (else
+    sum y^2), adjusted by (N - [constant]) / (N - p); noise sigma and lack of fit from the
+    ``pure_error`` (SS_pe, df_pe) of the replicates (:func:`lack_of_fit`); PSE with
+    ``sigma_max2`` (given), else the pure-error variance, else s^2. Returns the
+    :class:`Model` fields and the ``info`` keys ``sigma_max2``, ``sigma_max2_source``,
+    ``df_pure_error``, ``noise``."""
+    p = len(terms)
+    dof = n - p
+    ss_pe, df_pe = pure_error
+    s2 = rss / dof if dof > 0 else np.nan
+    cov = (s2 if np.isfinite(s2) else 0.0) * xtx_inv if covariance is None else covariance
+    has_const = any(t.is_constant for t in terms)
+    r2 = 1.0 - rss / tss if tss > 0 else 1.0
+    r2_adj = 1.0 - (1.0 - r2) * (n - int(has_const)) / dof if dof > 0 else np.nan
+    sigma_pe, lof = lack_of_fit(rss, dof, ss_pe, df_pe)
+    if sigma_max2 is None:
+        sigma_max2, bound = (
+            (sigma_pe**2, "replicates") if sigma_pe is not None else (float(s2), "residual")
+        )
+    else:
+        bound = "given"
+    pse = predicted_squared_error(rss, n, p, float(sigma_max2) if np.isfinite(sigma_max2) else 0.0)
+    fields = {
+        "covariance": cov,
+        "n_points": int(n),
+        "rms_fit": float(np.sqrt(rss / n)),
+        "pse": float(pse),
+        "r2": float(r2),
+        "r2_adj": float(r2_adj),
+        "sigma": float(np.sqrt(s2)) if np.isfinite(s2) else 0.0,
+        "noise_sigma": sigma_pe,
+        "lack_of_fit": lof,
+    }
+    info = {
+        "sigma_max2": float(sigma_max2) if np.isfinite(sigma_max2) else None,
+        "sigma_max2_source": bound,
+        "df_pure_error": int(df_pe),
+        "noise": "replicates" if sigma_pe is not None else tsdata.NO_REPLICATES,
+    }
+    return fields, info

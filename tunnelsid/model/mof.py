@@ -21,6 +21,7 @@ space from the data alone:
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, fields
 from typing import Any
 
 import numpy as np
@@ -28,6 +29,7 @@ import numpy as np
 from .. import data as tsdata
 from ..errors import BadInput
 from ..terms import Term, design_matrix, parse_terms
+from .candidates import CandidateBasis
 from .linear import (
     Model,
     _table,
@@ -36,6 +38,7 @@ from .linear import (
     replicate_pure_error,
     resolve_weights,
 )
+from .selection import Selection
 from .splines import MAX_KNOTS, data_knots, local_basis
 from .sufficient import CHUNK_ROWS, SufficientStatistics
 
@@ -95,17 +98,30 @@ def fit_mof(
     """
     table, held_out = tsdata.split_confirmation(_table(data))
     frame = tsdata.to_frame(table)
-    if isinstance(factors, str):
-        factors = [f.strip() for f in factors.split(",")]
-    factors = list(factors)
-    extra = parse_terms(list(candidates)) if candidates else []
+    opts = MofOptions.of(
+        factors,
+        max_order,
+        per_factor,
+        candidates,
+        sigma_max2=sigma_max2,
+        noise_sigma=noise_sigma,
+        noise_bound=noise_bound,
+        alpha=alpha,
+        force=force,
+        max_terms=max_terms,
+        prune=prune,
+        refine=refine,
+        method=method,
+    )
+    factors = list(opts.factors)
+    extra = list(opts.candidates)
     splines = dict(splines or {})
     for f, k in splines.items():
         if f not in factors:
             raise BadInput(f"splines: {f!r} is not one of the factors {factors}")
         if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or not 1 <= k <= 3:
             raise BadInput(f"splines.{f} = {k!r}: the spline order must be 1, 2 or 3")
-    needed = list(dict.fromkeys([response, *factors, *(v for t in extra for v in t.variables)]))
+    needed = opts.needed(response)
     for name in needed:
         if name not in frame.columns:
             raise BadInput(f"data has no column {name!r}")
@@ -122,13 +138,7 @@ def fit_mof(
         spline_info[f] = {"order": int(k), "knots": data_knots(levels[f], int(k), n_knots)}
     cols = {v: frame[v].to_numpy(dtype=float) for v in needed}
     ranges = {f: (float(cols[f].min()), float(cols[f].max())) for f in factors}
-    extra_scale = None
-    if extra:
-        rms = [float(np.sqrt(np.mean(t.evaluate(cols, n) ** 2))) for t in extra]
-        for t, r in zip(extra, rms, strict=True):
-            if r == 0:
-                raise BadInput(f"candidate {str(t)!r} is zero at every point")
-        extra_scale = rms
+    basis = opts.basis(ranges, extra, [float(np.sum(t.evaluate(cols, n) ** 2)) for t in extra], n)
     z = cols[response]
 
     # replicate groups (the one rule: tunnelsid.data.design_factors of the factors, groups
@@ -143,16 +153,8 @@ def fit_mof(
     groups = tsdata.replicate_groups(frame, group_vars, replicate_tolerance) if group_vars else None
     w, winfo = resolve_weights(frame, response, weights, groups, mask)
 
-    ss = SufficientStatistics.for_factors(
-        factors,
-        response,
-        max_order,
-        ranges=ranges,
-        per_factor=per_factor,
-        extra=extra,
-        extra_scale=extra_scale,
-        method=method,
-        z_shift=float(np.mean(z)) if w is None else 0.0,
+    ss = SufficientStatistics(
+        basis, response, method=opts.method, z_shift=float(np.mean(z)) if w is None else 0.0
     )
     step = max(int(chunk_rows), 1)
     for start in range(0, n, step):
@@ -164,15 +166,10 @@ def fit_mof(
             ss.update_matrix(ss.basis.evaluate(chunk) * sw[:, None], chunk[response] * sw)
 
     # noise from replicates, the candidate covariates regressed out within groups
-    noise_var = noise_dof = None
-    source = "replicates"
-    if noise_sigma is not None:
-        if not np.isfinite(noise_sigma) or noise_sigma <= 0:
-            raise BadInput(f"noise_sigma {noise_sigma}: must be a positive number")
-        noise_var, source = float(noise_sigma) ** 2, "given noise sigma"
-    elif group_vars:
+    pure = (0.0, 0)
+    if group_vars and opts.noise_sigma is None:
         covar = [t for t in extra if set(t.variables) - set(group_vars)]
-        ss_pe, df_pe = replicate_pure_error(
+        pure = replicate_pure_error(
             frame,
             z,
             design_matrix(covar, frame) if covar else np.zeros((n, 0)),
@@ -182,21 +179,7 @@ def fit_mof(
             w,
             groups=groups,
         )
-        if df_pe > 0 and ss_pe > 0:
-            noise_var, noise_dof = ss_pe / df_pe, df_pe
-    sel = ss.select(
-        sigma_max2=sigma_max2,
-        noise_var=noise_var,
-        noise_dof=noise_dof,
-        noise_source=source,
-        noise_bound=noise_bound,
-        alpha=alpha,
-        force=force,
-        max_terms=max_terms,
-        prune=prune,
-        refine=refine,
-        levels=levels,
-    )
+    sel = opts.select(ss, pure, levels)
     model = fit_terms(
         frame,
         response,
@@ -210,18 +193,143 @@ def fit_mof(
     model.info["weights"] = winfo
     model.info["replicate_factors_named"] = None if replicate_factors is None else list(group_vars)
     model.info["replicate_forced"] = list(factors)  # a diagnosis groups by them too
-    model.info["sigma_max2_source"] = sel.bound.source
     model.info["n_excluded"] = int((~mask).sum())
-    model.info["candidates"] = {
-        **ss.basis.to_json(),
-        "max_order": int(max_order),
-        "per_factor": dict(per_factor or {}),
-        "splines": spline_info,
-    }
-    model.info["selection"] = sel.info()
+    opts.record(model.info, sel, basis, spline_info)
     from .confirmation import attach_confirmation
 
     return attach_confirmation(model, held_out)
+
+
+@dataclass(frozen=True)
+class MofOptions:
+    """The options of a MOF selection, checked once, and what they decide: the columns
+    needed, the candidate basis, the noise of the bound and the selection, what the model's
+    ``info`` records. The in-memory (:func:`fit_mof`) and the streamed
+    (:func:`tunnelsid.model.streaming.fit_streamed`) fits both go through it."""
+
+    factors: tuple[str, ...]
+    max_order: int = 3
+    per_factor: Mapping[str, int] | None = None
+    candidates: tuple[Term, ...] = ()
+    sigma_max2: float | None = None
+    noise_sigma: float | None = None
+    noise_bound: str = "bonferroni"
+    alpha: float = 0.05
+    force: tuple[str | Term, ...] = ("1",)
+    max_terms: int | None = None
+    prune: bool = True
+    refine: bool = True
+    method: str = "gram"
+
+    @classmethod
+    def of(
+        cls,
+        factors: Sequence[str] | str,
+        max_order: int = 3,
+        per_factor: Mapping[str, int] | None = None,
+        candidates: Sequence[str | Term] = (),
+        **options: Any,
+    ) -> MofOptions:
+        """The options from a fitter's arguments (``factors`` may be ``"alpha,beta"``); an
+        unknown option is a BadInput naming it."""
+        unknown = [k for k in options if k not in OPTION_NAMES]
+        if unknown:
+            listed = ", ".join(OPTION_NAMES)
+            raise BadInput(f"fit: unknown MOF option {unknown[0]!r} (options: {listed})")
+        if isinstance(factors, str):
+            factors = [f.strip() for f in factors.split(",")]
+        noise_sigma = options.get("noise_sigma")
+        if noise_sigma is not None and (not np.isfinite(noise_sigma) or noise_sigma <= 0):
+            raise BadInput(f"noise_sigma {noise_sigma}: must be a positive number")
+        if options.get("method", "gram") not in ("gram", "qr"):
+            raise BadInput(f"method {options['method']!r}: expected gram or qr")
+        force = options.pop("force", ("1",))
+        return cls(
+            tuple(factors),
+            int(max_order),
+            per_factor,
+            tuple(parse_terms(list(candidates))) if candidates else (),
+            force=tuple(force) if force else (),
+            **options,
+        )
+
+    def needed(self, response: str) -> list[str]:
+        """The columns every fitted row must hold (finite)."""
+        extra_vars = (v for t in self.candidates for v in t.variables)
+        return list(dict.fromkeys([response, *self.factors, *extra_vars]))
+
+    def basis(
+        self,
+        ranges: Mapping[str, Sequence[float]],
+        extra: Sequence[Term],
+        sums_of_squares: Sequence[float],
+        n: int,
+    ) -> CandidateBasis:
+        """The candidates over the factors' ``ranges``; each ``extra`` candidate (the given
+        ones, and spline hinges) scaled by its rms over the N fitted points (from its sum
+        of squares); one zero at every point is a BadInput."""
+        scale = None
+        if extra:
+            scale = [float(np.sqrt(ss / n)) for ss in sums_of_squares]
+            for t, r in zip(extra, scale, strict=True):
+                if r == 0:
+                    raise BadInput(f"candidate {str(t)!r} is zero at every point")
+        return CandidateBasis.build(
+            self.factors, self.max_order, ranges, self.per_factor, extra, scale
+        )
+
+    def select(
+        self,
+        ss: SufficientStatistics,
+        pure_error: tuple[float, int],
+        levels: Mapping[str, Sequence[float]] | None,
+    ) -> Selection:
+        """MOF selection (:func:`tunnelsid.model.selection.select_terms`) with the noise the
+        options name: ``noise_sigma`` (balance repeatability), else the replicates' pure
+        error (SS_pe, df_pe), else the selection's own fallbacks (full-model residual,
+        Morelli); ``levels`` restrict the candidates."""
+        noise_var = noise_dof = None
+        source = "replicates"
+        ss_pe, df_pe = pure_error
+        if self.noise_sigma is not None:
+            noise_var, source = float(self.noise_sigma) ** 2, "given noise sigma"
+        elif df_pe > 0 and ss_pe > 0:
+            noise_var, noise_dof = ss_pe / df_pe, df_pe
+        return ss.select(
+            sigma_max2=self.sigma_max2,
+            noise_var=noise_var,
+            noise_dof=noise_dof,
+            noise_source=source,
+            noise_bound=self.noise_bound,
+            alpha=self.alpha,
+            force=self.force,
+            max_terms=self.max_terms,
+            prune=self.prune,
+            refine=self.refine,
+            levels=levels,
+        )
+
+    def record(
+        self,
+        info: dict[str, Any],
+        sel: Selection,
+        basis: CandidateBasis,
+        splines: Mapping[str, Any] | None = None,
+    ) -> None:
+        """What a MOF model's ``info`` says about its selection: ``sigma_max2_source``,
+        ``candidates`` (the basis, ``max_order``, ``per_factor``, ``splines``), ``selection``."""
+        info["sigma_max2_source"] = sel.bound.source
+        info["candidates"] = {
+            **basis.to_json(),
+            "max_order": int(self.max_order),
+            "per_factor": dict(self.per_factor or {}),
+            "splines": dict(splines or {}),
+        }
+        info["selection"] = sel.info()
+
+
+#: The names :meth:`MofOptions.of` takes.
+OPTION_NAMES = tuple(f.name for f in fields(MofOptions))
 
 
 def factor_levels(frame: Any, factors: Sequence[str]) -> dict[str, np.ndarray]:

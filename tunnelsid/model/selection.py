@@ -376,7 +376,7 @@ def select_terms(
     greedy path over the physical monomials; the lower PSE wins (``search_start``).
 
     Only candidates the factors' distinct ``levels`` support take part
-    (:meth:`CandidateBasis.supported`; default the levels of the replicate groups); the
+    (:meth:`CandidateBasis.supported`; none left out without ``levels``); the
     candidates left out are listed in ``unsupported``, and candidates the design cannot tell
     apart from a chosen term (:func:`alias_groups`) in ``aliases``."""
     basis = ss.basis
@@ -392,7 +392,7 @@ def select_terms(
             raise BadInput(f"forced term {str(t)!r} is not a candidate")
         forced.append(index[t])
     B = ss.virtual_data()
-    lv = ss.levels() if levels is None else dict(levels)
+    lv = dict(levels or {})
     supported = basis.supported(lv) if lv else np.ones(M, dtype=bool)
     supported[forced] = True
     B[:, :-1][:, ~supported] = 0.0  # an unsupported candidate never enters
@@ -413,10 +413,6 @@ def select_terms(
             raise BadInput(f"sigma_max2 {sigma_max2}: must be a non-negative number")
         bound = NoiseBound(float(sigma_max2), "given", "given")
     else:
-        if noise_var is None:
-            ss_pe, df_pe = ss.pure_error()
-            if df_pe > 0 and ss_pe > 0:
-                noise_var, noise_dof, noise_source = ss_pe / df_pe, df_pe, "replicates"
         if noise_var is None or noise_var <= 0:
             full = forward_path(B, forced, min(M, n - 1))
             rank = len(full[0])

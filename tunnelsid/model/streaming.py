@@ -6,15 +6,22 @@ for a :class:`~tunnelsid.chunked.ChunkedTable`; it never holds more than one chu
 an exact, ordered merge of small partial results:
 
 1. **scan**: usable rows, ranges of the columns, the response's sum, the extra candidates'
-   mean squares, distinct values of the columns that may define replicate groups, whether
-   ``time`` / ``run_order`` increase along the stream;
+   mean squares, distinct values of the variables that may define replicate groups
+   (:func:`tunnelsid.data.design_factor_rule`), which grouping columns are integer-valued,
+   the readback spreads' distinct values (their exact median), whether ``time`` /
+   ``run_order`` increase along the stream;
 2. **statistics**: the candidates' Gram matrix (:class:`SufficientStatistics`) for MOF, or
-   R of the QR of [X y] on explicit terms, and the replicate groups' count, mean and M2 of
-   the response; the terms are selected (MOF) and the coefficients solved from these alone;
+   R of the QR of [X y] on explicit terms, and the replicate cells
+   (:class:`tunnelsid.replicates.SettingCells`: the one rule of
+   :func:`tunnelsid.data.replicate_groups`, cells of one tolerance hashed chunk by chunk,
+   touching cells linked once at the end) with the count, mean and cross products of the
+   response and the covariates; the terms are selected (MOF) and the coefficients solved
+   from these alone;
 3. **rows**: residuals, leverage h = x'(X'X)^-1 x, PRESS, externally studentised residuals
    (outliers), X'X of the terms, the residual autocovariance r_0..r_Lmax and the lag products
-   C_k = sum x_i x_{i+k}' for k <= 8 across chunk seams, pure error of the response less the
-   covariate terms;
+   C_k = sum x_i x_{i+k}' for k <= 8 across chunk seams; the replicate cells again only when
+   the selected model's covariate terms differ from the candidates' (pure error of the
+   response less the covariate terms);
 4. only when the residuals stay correlated beyond 8 lags: C_k up to the lag Eq. 25 keeps.
 
 The model carries the same terms, coefficients and statistics as the in-memory fit to
@@ -44,10 +51,12 @@ from scipy import stats
 from .. import data as tsdata
 from ..chunked import ChunkedTable
 from ..errors import BadInput
+from ..replicates import SettingCells, setting_cells, setting_tolerance
 from ..terms import Term, design_matrix, parse_terms, term_variables
 from . import stats as mstats
 from .candidates import CandidateBasis
-from .linear import Model, predicted_squared_error
+from .linear import Model, _tolerance_json, summary_statistics
+from .mof import MofOptions
 from .sufficient import CHUNK_ROWS, SufficientStatistics
 
 #: Lag products C_k accumulated in the rows pass; more lags need one more pass.
@@ -69,134 +78,6 @@ CANDIDATE_T = 2.5
 
 
 # -- small mergeable partial results ---------------------------------------------------------
-_M1 = np.uint64(0x9E3779B97F4A7C15)
-_M2 = np.uint64(0xBF58476D1CE4E5B9)
-_M3 = np.uint64(0x94D049BB133111EB)
-
-
-def _mix(h: np.ndarray) -> np.ndarray:
-    """The splitmix64 finaliser (a bijection of uint64)."""
-    h = (h ^ (h >> np.uint64(30))) * _M2
-    h = (h ^ (h >> np.uint64(27))) * _M3
-    return h ^ (h >> np.uint64(31))
-
-
-def key_hashes(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Two independent 64-bit hashes of each row of integer ``keys`` (N, k): the first
-    groups the rows (a 1-D sort instead of a sort of rows), the second detects the
-    (~G^2 / 2^65) chance that two different keys share the first."""
-    k = np.ascontiguousarray(keys, dtype=np.int64).view(np.uint64)
-    h1 = np.full(k.shape[0], np.uint64(0x243F6A8885A308D3))
-    h2 = np.full(k.shape[0], np.uint64(0x13198A2E03707344))
-    with np.errstate(over="ignore"):
-        for j in range(k.shape[1]):
-            h1 = _mix(h1 * _M1 + k[:, j])
-            h2 = _mix((h2 ^ _mix(k[:, j] + _M3)) * _M2)
-    return h1.view(np.int64), h2.view(np.int64)
-
-
-@dataclass
-class GroupMoments:
-    """Count and mean of values (the response, then covariates) per replicate group, and
-    the pooled within-group cross products W = sum_g sum_i (v_i - vbar_g)(v_i - vbar_g)',
-    groups keyed by hashes of their integer keys (:func:`key_hashes`). ``lost`` says why
-    groups stopped being tracked: more than ``cap`` of them (bounded memory), or a hash
-    collision."""
-
-    hash: np.ndarray  # (G,) int64, sorted unique
-    check: np.ndarray  # (G,) int64, the second hash
-    count: np.ndarray  # (G,)
-    mean: np.ndarray  # (G, m)
-    within: np.ndarray  # (m, m)
-    sumsq: np.ndarray  # (m,) sum of v^2 (the covariates' scale for the rank test)
-    lost: str | None = None
-    cap: int = GROUP_CAP
-
-    @classmethod
-    def of(cls, keys: np.ndarray, values: np.ndarray, cap: int = GROUP_CAP) -> GroupMoments:
-        v = np.asarray(values, dtype=float).reshape(len(keys), -1)
-        h1, h2 = key_hashes(keys)
-        m = v.shape[1]
-        return cls._grouped(h1, h2, np.ones(len(v)), v, np.zeros((m, m)), (v * v).sum(0), cap)
-
-    @classmethod
-    def _grouped(cls, h1, h2, cnt_in, mean_in, within, sumsq, cap: int) -> GroupMoments:
-        uniq, first, inv = np.unique(h1, return_index=True, return_inverse=True)
-        inv = inv.ravel()
-        m = mean_in.shape[1]
-        if len(uniq) > cap:
-            return cls.untracked(f"more than {cap} distinct settings", m)
-        check = h2[first]
-        if not np.array_equal(check[inv], h2):
-            return cls.untracked("a hash collision between two settings", m)
-        cnt = np.bincount(inv, weights=cnt_in, minlength=len(uniq))
-        mean = (
-            np.column_stack(
-                [
-                    np.bincount(inv, weights=cnt_in * mean_in[:, j], minlength=len(uniq))
-                    for j in range(m)
-                ]
-            )
-            / cnt[:, None]
-        )
-        # Chan's pairwise update: W = sum W_parts + sum_parts n_i (mean_i - mean)(...)'
-        d = (mean_in - mean[inv]) * np.sqrt(cnt_in)[:, None]
-        return cls(uniq, check, cnt, mean, within + d.T @ d, sumsq, cap=cap)
-
-    @classmethod
-    def untracked(cls, why: str, m: int = 1) -> GroupMoments:
-        z = np.zeros(0)
-        return cls(
-            z.astype(np.int64),
-            z.astype(np.int64),
-            z,
-            np.zeros((0, m)),
-            np.zeros((m, m)),
-            np.zeros(m),
-            why,
-        )
-
-    def merge(self, other: GroupMoments) -> GroupMoments:
-        if self.lost or other.lost:
-            return GroupMoments.untracked(self.lost or other.lost, self.mean.shape[1])
-        return GroupMoments._grouped(
-            np.concatenate([self.hash, other.hash]),
-            np.concatenate([self.check, other.check]),
-            np.concatenate([self.count, other.count]),
-            np.concatenate([self.mean, other.mean]),
-            self.within + other.within,
-            self.sumsq + other.sumsq,
-            self.cap,
-        )
-
-    def pure_error(self) -> tuple[float, int]:
-        """(SS_pe, df_pe) as :func:`tunnelsid.data.pure_error`: the within-group SS of the
-        first value, the others (covariates) regressed out within the groups first (their
-        rank taken from the pooled cross products, 1e-8 of each one's norm), df = N - G -
-        rank."""
-        if self.lost or not len(self.count):
-            return 0.0, 0
-        W = 0.5 * (self.within + self.within.T)
-        df = int(round(self.count.sum())) - len(self.count)
-        ss = float(W[0, 0])
-        if W.shape[0] > 1 and df > 0:
-            ref = np.sqrt(self.sumsq[1:])
-            # a factor B with B'B = W_cc, then the Frisch-Waugh residual of y on the kept part
-            w_cc, w_cy = W[1:, 1:], W[1:, 0]
-            lam, V = np.linalg.eigh(w_cc)
-            B = np.sqrt(np.clip(lam, 0.0, None))[:, None] * V.T
-            _, R = np.linalg.qr(B)
-            keep = np.abs(np.diag(R)) > 1e-8 * np.where(ref > 0, ref, 1.0)
-            if keep.any():
-                sub = w_cc[np.ix_(keep, keep)]
-                coef = np.linalg.lstsq(sub, w_cy[keep], rcond=None)[0]
-                ss = float(max(ss - w_cy[keep] @ coef, 0.0))
-                df -= int(keep.sum())
-        if df <= 0:
-            return 0.0, 0
-        return ss, int(df)
-
-
 @dataclass
 class Scan:
     """Pass 1: what the data holds before anything is fitted."""
@@ -212,6 +93,8 @@ class Scan:
     distinct: dict[str, np.ndarray | None] = field(default_factory=dict)
     order: dict[str, list] = field(default_factory=dict)  # col -> [first, last, increasing, finite]
     ok_per_chunk: list[int] = field(default_factory=list)
+    integer: dict[str, bool] = field(default_factory=dict)  # every finite value an integer
+    spreads: dict[str, tuple | None] = field(default_factory=dict)  # <f>_std: (values, counts)
 
     def merge(self, other: Scan) -> Scan:
         self.n_rows += other.n_rows
@@ -254,7 +137,36 @@ class Scan:
             a[2] = a[2] and inc
             a[3] = a[3] and fin
         self.ok_per_chunk += other.ok_per_chunk
+        for c, v in other.integer.items():
+            self.integer[c] = self.integer.get(c, True) and v
+        for c, d in other.spreads.items():
+            mine = self.spreads.get(c, (np.zeros(0), np.zeros(0)))
+            if mine is None or d is None:
+                self.spreads[c] = None
+                continue
+            u, inv = np.unique(np.concatenate([mine[0], d[0]]), return_inverse=True)
+            counts = np.bincount(inv.ravel(), weights=np.concatenate([mine[1], d[1]]))
+            self.spreads[c] = None if u.size > DISTINCT_CAP else (u, counts)
         return self
+
+    def median(self, column: str) -> float | None:
+        """The median of a spread column over the fitted rows (exact: from its distinct
+        values and their counts), None when it has no finite value."""
+        d = self.spreads.get(column)
+        if d is None:
+            raise BadInput(
+                f"column {column!r} has more than {DISTINCT_CAP} distinct values: a streamed"
+                " fit cannot take its median for the replicate tolerance (give"
+                " replicate_tolerance / --replicate-tolerance)"
+            )
+        values, counts = d
+        total = counts.sum()
+        if not total:
+            return None
+        cum = np.cumsum(counts)
+        lo = values[np.searchsorted(cum, (total - 1) // 2 + 1)]
+        hi = values[np.searchsorted(cum, total // 2 + 1)]
+        return float(0.5 * (lo + hi))
 
 
 @dataclass
@@ -278,7 +190,7 @@ class RowStats:
     head_x: np.ndarray | None = None
     tail_x: np.ndarray | None = None
     candidates: list[tuple[int, float, float]] = field(default_factory=list)  # (i, u, e)
-    groups: GroupMoments | None = None
+    groups: SettingCells | None = None
 
     def merge(self, b: RowStats) -> RowStats:
         """``self`` followed by ``b`` in acquisition order (lag products across the seam)."""
@@ -332,9 +244,14 @@ class _Problem:
     group_candidates: list[str] = field(default_factory=list)  # distinct-count in the scan
     order_columns: list[str] = field(default_factory=list)
     extra: list[Term] = field(default_factory=list)
+    integer_columns: list[str] = field(default_factory=list)  # integer-valued? in the scan
+    spread_columns: list[str] = field(default_factory=list)  # <f>_std: median in the scan
     key_columns: list[str] = field(default_factory=list)  # replicate keys (<f>_set or f)
-    key_scale: list[float] = field(default_factory=list)
-    level_keys: list[tuple[str, int]] = field(default_factory=list)  # MOF factor, key index
+    key_lo: list[float] = field(default_factory=list)  # smallest value (the cells' anchor)
+    key_tol: list[float] = field(default_factory=list)  # the one tolerance rule
+    key_exact: list[bool] = field(default_factory=list)
+    covariates: list[Term] = field(default_factory=list)  # regressed out within the groups
+    level_keys: list[tuple[str, int, float]] = field(default_factory=list)  # f, key, tol
     confirmation: bool = False  # the data has a confirmation column: those rows held out
 
     def columns(self, *more: str) -> list[str]:
@@ -368,15 +285,41 @@ class _Problem:
             )
         return ok
 
-    def keys(self, cols: Mapping[str, np.ndarray], ok: np.ndarray) -> np.ndarray:
-        """Replicate-group keys, the rule of :func:`tunnelsid.data.replicate_groups` with the
-        spans of the whole data: round(x / (1e-6 span))."""
-        return np.column_stack(
+    @property
+    def linked(self) -> np.ndarray:
+        """Which key columns are measured (touching cells link)."""
+        return ~np.asarray(self.key_exact, dtype=bool)
+
+    def cells(
+        self, cols: Mapping[str, np.ndarray], ok: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(cells, x, fin) of the fitted rows: the tolerance-quantised keys of
+        :func:`tunnelsid.replicates.setting_cells` (the rule of
+        :func:`tunnelsid.data.replicate_groups`, anchored and scaled by the whole data's
+        smallest value and tolerance), the key values, and which fitted rows have every key
+        finite (the others stand alone)."""
+        x = np.column_stack([cols[c][ok] for c in self.key_columns])
+        fin = np.all(np.isfinite(x), axis=1)
+        x = x[fin]
+        cells = np.column_stack(
             [
-                np.round(cols[c][ok] / s).astype(np.int64)
-                for c, s in zip(self.key_columns, self.key_scale, strict=True)
+                setting_cells(x[:, d], lo, tol, exact)
+                for d, (lo, tol, exact) in enumerate(
+                    zip(self.key_lo, self.key_tol, self.key_exact, strict=True)
+                )
             ]
         )
+        return cells, x, fin
+
+    def group_cells(
+        self, cols: Mapping[str, np.ndarray], ok: np.ndarray, values: np.ndarray
+    ) -> SettingCells:
+        """The replicate cells of the fitted rows with ``values`` (n_ok, m) per row."""
+        cells, x, fin = self.cells(cols, ok)
+        v = np.asarray(values, dtype=float).reshape(int(ok.sum()), -1)
+        out = SettingCells.of(cells, v[fin], x, cap=GROUP_CAP)
+        out.sumsq = (v * v).sum(0)  # every fitted row: the covariates' norms
+        return out
 
 
 def _scan(cols: dict[str, np.ndarray], prob: _Problem, label: str) -> Scan:
@@ -399,9 +342,16 @@ def _scan(cols: dict[str, np.ndarray], prob: _Problem, label: str) -> Scan:
         sub = {v: x[ok] for v, x in cols.items()}
         out.extra_ss = np.array([float(np.sum(t.evaluate(sub, out.n_ok) ** 2)) for t in prob.extra])
     for c in prob.group_candidates:
-        x = cols[c][ok]
-        u = np.unique(np.round(x[np.isfinite(x)], 9))
+        u = tsdata.distinct_values(cols[c][ok])
         out.distinct[c] = None if u.size > DISTINCT_CAP else u
+    for c in prob.integer_columns:
+        x = cols[c][ok]
+        x = x[np.isfinite(x)]
+        out.integer[c] = bool(np.all(x == np.round(x)))
+    for c in prob.spread_columns:
+        x = cols[c][ok]
+        u, counts = np.unique(x[np.isfinite(x)], return_counts=True)
+        out.spreads[c] = None if u.size > DISTINCT_CAP else (u, counts.astype(float))
     for c in prob.order_columns:
         x = cols[c][ok]
         fin = bool(np.all(np.isfinite(x)))
@@ -412,17 +362,22 @@ def _scan(cols: dict[str, np.ndarray], prob: _Problem, label: str) -> Scan:
 
 def _statistics(
     cols: dict[str, np.ndarray], prob: _Problem, acc: SufficientStatistics, label: str
-) -> tuple[SufficientStatistics, GroupMoments | None]:
+) -> tuple[SufficientStatistics, SettingCells | None, dict[str, SettingCells]]:
     ok = prob.finite(cols, label)
     acc = copy.deepcopy(acc)  # the empty template is shared by every chunk's task
-    acc.update({v: cols[v][ok] for v in prob.needed})
+    sub = {v: cols[v][ok] for v in prob.needed}
+    acc.update(sub)
     groups, levels = None, {}
     if prob.key_columns:
-        K = prob.keys(cols, ok)
-        groups = GroupMoments.of(K, cols[prob.response][ok] - acc.z_shift)
-        for f, i in prob.level_keys:  # a factor's levels: its groups alone, valued at the
-            x = cols[prob.key_columns[i]][ok]  # mean commanded setting (mof.factor_levels)
-            levels[f] = GroupMoments.of(K[:, i : i + 1], x, cap=LEVELS_CAP)
+        z = sub[prob.response] - acc.z_shift
+        covar = design_matrix(prob.covariates, sub) if prob.covariates else np.zeros((z.size, 0))
+        groups = prob.group_cells(cols, ok, np.column_stack([z, covar]))
+        for f, i, tol in prob.level_keys:  # a factor's levels: its groups alone, valued at
+            x = cols[prob.key_columns[i]][ok]  # the mean setting (mof.factor_levels)
+            x = x[np.isfinite(x)]
+            exact = prob.key_exact[i]
+            cells = setting_cells(x, prob.key_lo[i], tol, exact)[:, None]
+            levels[f] = SettingCells.of(cells, x, x, cap=LEVELS_CAP)
     return acc, groups, levels
 
 
@@ -439,7 +394,7 @@ class _Fitted:
     max_lag: int
     x_lags: int
     rows_only_lags: bool = False  # pass 4: only the lag products
-    groups: bool = True  # replicate groups still tracked after the statistics pass
+    groups: bool = True  # the rows pass forms the replicate groups (covariate terms)
 
 
 def _rows(cols: dict[str, np.ndarray], prob: _Problem, fit: _Fitted, offset: int, label: str):
@@ -479,8 +434,7 @@ def _rows(cols: dict[str, np.ndarray], prob: _Problem, fit: _Fitted, offset: int
     out.auto = _autocorrelation_sums(e, L)
     out.head_e, out.tail_e = e[:L].copy(), (e[-L:].copy() if L else e[:0])
     if prob.key_columns and fit.groups:  # the response, then the covariate terms' columns
-        values = np.column_stack([y, X[:, fit.covar_terms]]) if fit.covar_terms else y
-        out.groups = GroupMoments.of(prob.keys(cols, ok), values)
+        out.groups = prob.group_cells(cols, ok, np.column_stack([y, X[:, fit.covar_terms]]))
     return out
 
 
@@ -561,7 +515,7 @@ def _n_workers(client: Any) -> int:
 
 
 def _merge(a: Any, b: Any) -> Any:
-    if isinstance(a, tuple):  # (SufficientStatistics, GroupMoments | None, levels)
+    if isinstance(a, tuple):  # (SufficientStatistics, SettingCells | None, levels)
         acc = a[0].merge(b[0])
         groups = a[1].merge(b[1]) if a[1] is not None and b[1] is not None else None
         return acc, groups, {f: g.merge(b[2][f]) for f, g in a[2].items()}
@@ -575,35 +529,31 @@ def fit_streamed(
     *,
     factors: Sequence[str] | None = None,
     terms: Sequence[str | Term] | str | None = None,
-    max_order: int = 3,
-    per_factor: Mapping[str, int] | None = None,
     sigma_max2: float | None = None,
     exclude_nonfinite: bool = False,
-    noise_sigma: float | None = None,
-    noise_bound: str = "bonferroni",
-    alpha: float = 0.05,
-    force: Sequence[str | Term] = ("1",),
-    candidates: Sequence[str | Term] = (),
-    max_terms: int | None = None,
-    prune: bool = True,
-    refine: bool = True,
-    method: str = "gram",
     chunk_rows: int = CHUNK_ROWS,
     replicate_factors: Sequence[str] | None = None,
+    replicate_tolerance: float | Mapping[str, float] | None = None,
     client: Any = None,
     progress: Callable[[str, int, int], None] | None = None,
+    **mof_options: Any,
 ) -> Model:
-    """MOF over ``factors`` (options of :func:`~tunnelsid.model.fit_mof`) or least squares
-    on ``terms`` (of :func:`~tunnelsid.model.fit_terms`), streamed over ``table``."""
+    """MOF over ``factors`` or least squares on ``terms`` (the options of
+    :func:`~tunnelsid.model.fit_terms`), streamed over ``table``; ``mof_options`` are the
+    selection's (:class:`~tunnelsid.model.mof.MofOptions`: ``max_order``, ``per_factor``,
+    ``candidates``, ``noise_sigma``, ``noise_bound``, ``alpha``, ``force``, ``max_terms``,
+    ``prune``, ``refine``, ``method``), as :func:`~tunnelsid.model.fit_mof` takes them."""
     if (factors is None) == (terms is None):
         raise BadInput("fit: give either factors (MOF selection) or terms, not both")
     mof = factors is not None
     if mof:
-        factors = list(factors)
-        extra = parse_terms(list(candidates)) if candidates else []
-        needed = list(dict.fromkeys([response, *factors, *(v for t in extra for v in t.variables)]))
+        opts = MofOptions.of(factors, sigma_max2=sigma_max2, **mof_options)
+        factors, extra = list(opts.factors), list(opts.candidates)
+        needed = opts.needed(response)
         fixed_terms: list[Term] = []
     else:
+        if mof_options:
+            raise BadInput(f"fit: {next(iter(mof_options))!r} is an option of MOF selection")
         fixed_terms = parse_terms(terms)
         if not fixed_terms:
             raise BadInput("terms: the model needs at least one term")
@@ -611,17 +561,25 @@ def fit_streamed(
         needed = [response, *term_variables(fixed_terms)]
     table.require(needed)
     cols = table.columns
-    sweep = ["sweep"] if "sweep" in cols else []
     order_cols = [c for c in ("time", "run_order") if c in cols]
+    tsdata.check_tolerance(replicate_tolerance, cols)
+    first = table.chunks[0].table if table.chunks else None
+
+    def role(v: str) -> str:
+        return tsdata.variable_role(first, v)
+
+    # design factors (data.design_factor_rule): a variable that is no factor and has no
+    # commanded twin counts when its values repeat, counted in the scan
+    variables = list(factors) if mof else term_variables(fixed_terms)
     if replicate_factors is None:
-        base = [*factors, *sweep] if mof else [*term_variables(fixed_terms), *sweep]
-        cand = list(base) + [c for c in cols if c in tsdata.FACTOR_NAMES or c.startswith("d_")]
-        cand += [c[:-4] for c in cols if c.endswith("_set") and c[:-4] in cols]
-        cand = [c for c in dict.fromkeys(cand) if c in cols]
-        # the MOF factors always split groups: only the other candidates are counted
-        counted = [c for c in cand if f"{c}_set" not in cols and not (mof and c in base)]
+        counted = [
+            v for v in variables if not mof and f"{v}_set" not in cols and role(v) != "factor"
+        ]
     else:
-        base, cand, counted = [], [v for v in replicate_factors if v in cols], []
+        counted = []
+        missing = [v for v in replicate_factors if v not in cols]
+        if missing:
+            raise BadInput(f"replicate_factors: data has no column {missing[0]!r}")
     prob = _Problem(
         response,
         needed,
@@ -631,82 +589,62 @@ def fit_streamed(
         extra=extra,
         confirmation=tsdata.CONFIRMATION in cols,
     )
-    key_cols = list(dict.fromkeys(f"{c}_set" if f"{c}_set" in cols else c for c in cand))
-    scan_cols = prob.columns(*counted, *order_cols, *key_cols)
+    every = tsdata.design_factor_rule(cols, variables, variables if mof else (), role, bool)
+    if replicate_factors is not None:
+        every = list(dict.fromkeys(replicate_factors))
+    key_cols = list(dict.fromkeys(tsdata.grouping_column_name(cols, c) for c in every))
+    prob.integer_columns = key_cols
+    prob.spread_columns = [f"{c}_std" for c in every if f"{c}_std" in cols]
+    scan_cols = prob.columns(*counted, *order_cols, *key_cols, *prob.spread_columns)
 
     # pass 1: the scan
     scan = _run(table, scan_cols, _scan, (prob,), client, progress=progress, name="scan")
     n = scan.n_ok
     if n < 2:
         raise BadInput(f"{n} usable points: a fit needs at least 2")
-    # design factors (data.design_factors): a _set twin, or repeated values
     if replicate_factors is None:
-        chosen = []
-        for c in cand:
-            d = scan.distinct.get(c, "twin")
-            if isinstance(d, str) or (d is not None and d.size <= 0.8 * n):
-                chosen.append(c)
-        group_vars = list(dict.fromkeys([*base, *chosen])) if mof else chosen
+        group_vars = tsdata.design_factor_rule(
+            cols,
+            variables,
+            variables if mof else (),
+            role,
+            lambda v: scan.distinct.get(v) is not None and scan.distinct[v].size <= 0.8 * n,
+        )
     else:
-        group_vars = cand
-    key_cols = [f"{c}_set" if f"{c}_set" in cols else c for c in group_vars]
-    prob.key_columns = key_cols
-    prob.key_scale = []
-    for c in key_cols:
-        span = scan.hi.get(c, 0.0) - scan.lo.get(c, 0.0)
-        prob.key_scale.append(span * 1e-6 if span > 0 else 1e-9)
+        group_vars = every
+    _replicate_keys(prob, scan, cols, group_vars, replicate_tolerance)
     if mof:
         prob.level_keys = [
-            (f, key_cols.index(f"{f}_set" if f"{f}_set" in cols else f)) for f in factors
+            (f, group_vars.index(f), _key_tolerance(scan, cols, f, None)) for f in factors
         ]
+    key_cols = prob.key_columns
     stat_cols = prob.columns(*key_cols)
     mean_y = scan.sum_z / n
 
-    # pass 2: the statistics
+    # pass 2: the statistics (and the replicate cells, the candidate covariates with them)
     if mof:
         ranges = {f: (scan.lo[f], scan.hi[f]) for f in factors}
-        extra_scale = None
-        if extra:
-            rms = np.sqrt(scan.extra_ss / n)
-            for t, r in zip(extra, rms, strict=True):
-                if r == 0:
-                    raise BadInput(f"candidate {str(t)!r} is zero at every point")
-            extra_scale = [float(r) for r in rms]
-        basis = CandidateBasis.build(factors, max_order, ranges, per_factor, extra, extra_scale)
+        basis = opts.basis(ranges, extra, list(scan.extra_ss) if extra else [], n)
+        prob.covariates = [t for t in extra if set(t.variables) - set(group_vars)]
     else:
         basis = _term_basis(fixed_terms, scan, n)
+        prob.covariates = [t for t in fixed_terms if set(t.variables) - set(group_vars)]
     empty = SufficientStatistics(
-        basis, response, method=method if mof else "qr", z_shift=mean_y, chunk_rows=chunk_rows
+        basis, response, method=opts.method if mof else "qr", z_shift=mean_y, chunk_rows=chunk_rows
     )
     acc, groups, level_groups = _run(
         table, stat_cols, _statistics, (prob, empty), client, progress=progress, name="statistics"
     )
     # levels (mof.factor_levels) where tracked; a factor with more than LEVELS_CAP levels
     # supports every power and hinge of the candidates, so it is left unrestricted
-    levels = {f: np.sort(g.mean[:, 0]) for f, g in level_groups.items() if not g.lost}
-    noise_var = noise_dof = None
-    source = "replicates"
-    ss_pe, df_pe = groups.pure_error() if groups is not None else (0.0, 0)
+    levels = {}
+    for f, i, tol in prob.level_keys:
+        means = level_groups[f].group_means(prob.linked[i : i + 1], np.array([tol]))
+        if means is not None:
+            levels[f] = np.sort(means)
+    pure = (0.0, 0) if groups is None else groups.pure_error(prob.linked, np.array(prob.key_tol))
     if mof:
-        if noise_sigma is not None:
-            if not np.isfinite(noise_sigma) or noise_sigma <= 0:
-                raise BadInput(f"noise_sigma {noise_sigma}: must be a positive number")
-            noise_var, source = float(noise_sigma) ** 2, "given noise sigma"
-        elif df_pe > 0 and ss_pe > 0:
-            noise_var, noise_dof = ss_pe / df_pe, df_pe
-        sel = acc.select(
-            sigma_max2=sigma_max2,
-            noise_var=noise_var,
-            noise_dof=noise_dof,
-            noise_source=source,
-            noise_bound=noise_bound,
-            alpha=alpha,
-            force=force,
-            max_terms=max_terms,
-            prune=prune,
-            refine=refine,
-            levels=levels,
-        )
+        sel = opts.select(acc, pure, levels)
         model_terms, theta, xtx_inv = sel.terms, sel.coefficients, sel.covariance
         rss_est = sel.rss
     else:
@@ -727,22 +665,27 @@ def fit_streamed(
         covar_terms,
         max_lag,
         min(PROBE_LAGS, max_lag),
-        groups=groups is not None and not groups.lost,
+        groups=groups is not None
+        and not groups.lost
+        and [model_terms[j] for j in covar_terms] != prob.covariates,
     )
     offsets = np.concatenate([[0], np.cumsum(scan.ok_per_chunk)[:-1]]).astype(int)
     row_cols = prob.columns(*key_cols)
 
+    def rows_pass(fitted: _Fitted, columns: list[str], name: str) -> RowStats:
+        return _run(
+            table,
+            columns,
+            _rows,
+            (prob, fitted),
+            client,
+            per_chunk=lambda i: (int(offsets[i]),),
+            progress=progress,
+            name=name,
+        )
+
     # pass 3: the rows
-    rows = _run(
-        table,
-        row_cols,
-        _rows,
-        (prob, fit),
-        client,
-        per_chunk=lambda i: (int(offsets[i]),),
-        progress=progress,
-        name="rows",
-    )
+    rows = rows_pass(fit, row_cols, "rows")
     passes = 3
     r_auto = rows.auto / n
     r_win, L = mstats.parzen_window(r_auto, n) if max_lag else (r_auto[:1], 0)
@@ -751,16 +694,7 @@ def fit_streamed(
         fit4 = _Fitted(
             model_terms, fit.theta, chol_inv, mean_y, np.inf, [], max_lag, L, rows_only_lags=True
         )
-        lag_rows = _run(
-            table,
-            prob.columns(),
-            _rows,
-            (prob, fit4),
-            client,
-            per_chunk=lambda i: (int(offsets[i]),),
-            progress=progress,
-            name="lags",
-        )
+        lag_rows = rows_pass(fit4, prob.columns(), "lags")
         lagged = list(lag_rows.lagged[:L])
         passes = 4
     r_auto = (r_win, L, bool(max_lag < max(1, n // 4) and L == max_lag))
@@ -775,13 +709,14 @@ def fit_streamed(
         lagged,
         xtx_inv,
         group_vars,
-        sel_info=(sel if mof else None),
-        sigma_max2=(sel.bound.sigma_max2 if mof else sigma_max2),
-        mof_info=(
-            {**basis.to_json(), "max_order": int(max_order), "per_factor": dict(per_factor or {})}
-            if mof
-            else None
+        pure=(
+            rows.groups.pure_error(prob.linked, np.array(prob.key_tol))
+            if rows.groups is not None
+            else pure
         ),
+        selection=((opts, sel, basis) if mof else None),
+        sigma_max2=(sel.bound.sigma_max2 if mof else sigma_max2),
+        replicate_tolerance=replicate_tolerance,
         order_cols=order_cols,
         groups_lost=None if groups is None else groups.lost,
         named=replicate_factors is not None,
@@ -789,6 +724,41 @@ def fit_streamed(
         client=client,
         dof=dof,
     )
+
+
+def _key_tolerance(
+    scan: Scan, cols: Sequence[str], f: str, tolerance: float | Mapping[str, float] | None
+) -> float:
+    """The one tolerance rule (:func:`tunnelsid.replicates.setting_tolerance`, as
+    :func:`tunnelsid.data.replicate_tolerance`) from the scan's ranges, integer flags and
+    the exact median readback spread."""
+    c = tsdata.grouping_column_name(cols, f)
+    span = scan.hi[c] - scan.lo[c] if c in scan.lo else 0.0
+    exact = tsdata.grouping_is_exact(cols, f, c in scan.lo and scan.integer.get(c, False))
+    mapping = isinstance(tolerance, Mapping)
+    absolute = tolerance.get(f) if mapping else None
+    fraction = None if mapping else tolerance
+    spread = None
+    if not exact and absolute is None and fraction is None and f"{f}_std" in cols:
+        spread = scan.median(f"{f}_std")
+    return setting_tolerance(span, exact, absolute=absolute, fraction=fraction, spread=spread)
+
+
+def _replicate_keys(
+    prob: _Problem,
+    scan: Scan,
+    cols: Sequence[str],
+    group_vars: Sequence[str],
+    tolerance: float | Mapping[str, float] | None,
+) -> None:
+    """The key columns of the replicate cells with their anchors, tolerances and kinds."""
+    prob.key_columns = [tsdata.grouping_column_name(cols, f) for f in group_vars]
+    prob.key_lo = [scan.lo.get(c, 0.0) for c in prob.key_columns]
+    prob.key_tol = [_key_tolerance(scan, cols, f, tolerance) for f in group_vars]
+    prob.key_exact = [
+        tsdata.grouping_is_exact(cols, f, c in scan.lo and scan.integer.get(c, False))
+        for f, c in zip(group_vars, prob.key_columns, strict=True)
+    ]
 
 
 def _term_basis(terms: list[Term], scan: Scan, n: int) -> CandidateBasis:
@@ -841,9 +811,10 @@ def _assemble_streamed(
     xtx_inv: np.ndarray,
     group_vars: list[str],
     *,
-    sel_info: Any,
+    pure: tuple[float, int],
+    selection: tuple | None,
     sigma_max2: float | None,
-    mof_info: dict | None,
+    replicate_tolerance: Any,
     order_cols: list[str],
     groups_lost: str | None,
     named: bool = False,
@@ -851,46 +822,18 @@ def _assemble_streamed(
     client: Any,
     dof: int,
 ) -> Model:
-    """The statistics of :func:`tunnelsid.model.linear.assemble` from the streamed moments."""
+    """The statistics of :func:`tunnelsid.model.linear.assemble` from the streamed moments
+    (those that need only sums by :func:`tunnelsid.model.linear.summary_statistics`)."""
     n, p = rows.n, len(terms)
     rss = rows.rss
-    s2 = rss / dof if dof > 0 else np.nan
-    cov = (s2 if np.isfinite(s2) else 0.0) * xtx_inv
     has_const = any(t.is_constant for t in terms)
     theta = fit.theta
-    if has_const:
-        tss = rows.tss
-    else:
-        tss = rows.tss + n * fit.mean_y**2  # sum y^2 = sum (y - ybar)^2 + n ybar^2
-    r2 = 1.0 - rss / tss if tss > 0 else 1.0
-    r2_adj = 1.0 - (1.0 - r2) * (n - int(has_const)) / dof if dof > 0 else np.nan
+    # sum y^2 = sum (y - ybar)^2 + n ybar^2 for a model without the constant
+    tss = rows.tss if has_const else rows.tss + n * fit.mean_y**2
     press = None if rows.exact else rows.press
-
-    sigma_pe, lof = None, None
-    ss_pe, df_pe = 0.0, 0
-    if rows.groups is not None and not rows.groups.lost:
-        ss_pe, df_pe = rows.groups.pure_error()
-        if df_pe > 0:
-            sigma_pe = float(np.sqrt(ss_pe / df_pe))
-            df_lof = dof - df_pe
-            if df_lof > 0 and ss_pe > 0:
-                ss_lof = max(rss - ss_pe, 0.0)
-                F = (ss_lof / df_lof) / (ss_pe / df_pe)
-                lof = {
-                    "F": float(F),
-                    "p": float(stats.f.sf(F, df_lof, df_pe)),
-                    "df_lof": int(df_lof),
-                    "df_pe": int(df_pe),
-                    "ss_lof": ss_lof,
-                    "ss_pe": ss_pe,
-                }
-    if sigma_max2 is None:
-        sigma_max2, bound = (
-            (sigma_pe**2, "replicates") if sigma_pe is not None else (float(s2), "residual")
-        )
-    else:
-        bound = "given"
-    pse = predicted_squared_error(rss, n, p, float(sigma_max2) if np.isfinite(sigma_max2) else 0.0)
+    fields, noise_info = summary_statistics(
+        terms, rss, n, tss, xtx_inv, pure, sigma_max2=sigma_max2
+    )
     variables = term_variables(terms)
     ranges = {v: [float(scan.lo[v]), float(scan.hi[v])] for v in variables}
 
@@ -917,16 +860,13 @@ def _assemble_streamed(
             order_by = c if inc else f"stream (not sorted by {c})"
             break
     info: dict[str, Any] = {
-        "method": "MOF" if mof_info is not None else "least squares",
-        "sigma_max2": float(sigma_max2) if np.isfinite(sigma_max2) else None,
-        "sigma_max2_source": bound,
+        "method": "MOF" if selection is not None else "least squares",
+        **noise_info,
         "n_excluded": int(scan.n_rows - n),
         "replicate_factors": group_vars,
-        "replicate_factors_named": group_vars if (named or mof_info is not None) else None,
+        "replicate_factors_named": group_vars if (named or selection is not None) else None,
         "replicate_forced": [],
-        "replicate_tolerance": None,
-        "df_pure_error": int(df_pe),
-        "noise": "replicates" if sigma_pe is not None else tsdata.NO_REPLICATES,
+        "replicate_tolerance": _tolerance_json(replicate_tolerance),
         "press_rms": None if press is None else float(np.sqrt(press / n)),
         "max_leverage": float(rows.max_h) if n else None,
         **outl,
@@ -955,27 +895,10 @@ def _assemble_streamed(
         "replicates": f"not tracked ({groups_lost})" if groups_lost else "tracked",
         "confirmation_points_held_out": int(scan.held_out),
     }
-    if sel_info is not None:
-        info["sigma_max2_source"] = sel_info.bound.source
-        info["candidates"] = mof_info
-        info["selection"] = sel_info.info()
-    model = Model(
-        response=response,
-        terms=list(terms),
-        coefficients=theta,
-        covariance=cov,
-        n_points=n,
-        rms_fit=float(np.sqrt(rss / n)),
-        pse=float(pse),
-        r2=float(r2),
-        r2_adj=float(r2_adj),
-        sigma=float(np.sqrt(s2)) if np.isfinite(s2) else 0.0,
-        noise_sigma=sigma_pe,
-        press=press,
-        lack_of_fit=lof,
-        ranges=ranges,
-        info=info,
-    )
+    if selection is not None:
+        opts, sel, basis = selection
+        opts.record(info, sel, basis)
+    model = Model(response, list(terms), theta, **fields, press=press, ranges=ranges, info=info)
     if scan.held_rows:
         import pandas as pd
 

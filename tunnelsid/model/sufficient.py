@@ -33,7 +33,6 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
-from scipy import stats
 
 from ..errors import BadInput
 from ..terms import Term, column_getter, parse_terms
@@ -54,8 +53,9 @@ class SufficientStatistics:
     ``method="qr"`` keeps the triangular R of [X z] updated by a QR of [R; chunk] (Householder,
     never squares the condition number; for high orders). Both give the same selection.
     The response is shifted by a fixed ``z_shift`` (the first chunk's mean) so that a large
-    mean does not cancel the residual. Optionally accumulates pure error within replicate
-    groups keyed on the commanded values of ``replicate_factors``.
+    mean does not cancel the residual. Replicate groups are not its business: the noise
+    (pure error by the one rule of :mod:`tunnelsid.replicates`, e.g. a streamed
+    :class:`~tunnelsid.replicates.SettingCells`) is given to :meth:`select` / :meth:`fit`.
     """
 
     def __init__(
@@ -65,7 +65,6 @@ class SufficientStatistics:
         *,
         method: str = "gram",
         z_shift: float | None = None,
-        replicate_factors: Sequence[str] = (),
         build: Mapping[str, Any] | None = None,
         chunk_rows: int = CHUNK_ROWS,
     ) -> None:
@@ -80,14 +79,12 @@ class SufficientStatistics:
         self.response = response
         self.method = method
         self.z_shift = z_shift
-        self.replicate_factors = tuple(replicate_factors)
         self.chunk_rows = int(chunk_rows)
         self._acc: np.ndarray | None = None
         self.n = 0
         self.sum_z = 0.0  # of z - z_shift
         self.lo: np.ndarray | None = None
         self.hi: np.ndarray | None = None
-        self._groups: dict[tuple, list[float]] = {}  # key -> [count, mean, M2] (Welford)
         if basis is not None:
             self._start(basis)
 
@@ -121,7 +118,6 @@ class SufficientStatistics:
         extra_scale: Sequence[float] | None = None,
         method: str = "gram",
         z_shift: float | None = None,
-        replicate_factors: Sequence[str] = (),
         chunk_rows: int = CHUNK_ROWS,
     ) -> SufficientStatistics:
         """An empty accumulator for MOF candidates over ``factors`` scaled by ``ranges``.
@@ -144,7 +140,6 @@ class SufficientStatistics:
             response,
             method=method,
             z_shift=z_shift,
-            replicate_factors=replicate_factors,
             build=None if basis is not None else args,
             chunk_rows=chunk_rows,
         )
@@ -170,13 +165,6 @@ class SufficientStatistics:
         )
         names = list(dict.fromkeys([self.response, *factors, *extra_vars]))
         cols = {v: np.atleast_1d(get(v)) for v in names}
-        extra_cols = {}
-        for f in self.replicate_factors:
-            key = f"{f}_set"
-            try:
-                extra_cols[f] = np.atleast_1d(get(key))
-            except BadInput:
-                extra_cols[f] = cols[f] if f in cols else np.atleast_1d(get(f))
         n = cols[self.response].size
         ok = np.ones(n, dtype=bool)
         for v, x in cols.items():
@@ -191,7 +179,6 @@ class SufficientStatistics:
                     " (exclude them explicitly with exclude_nonfinite=True)"
                 )
             cols = {v: x[ok] for v, x in cols.items()}
-            extra_cols = {v: x[ok] for v, x in extra_cols.items()}
             n = int(ok.sum())
         if n == 0:
             return 0
@@ -209,10 +196,6 @@ class SufficientStatistics:
             self.basis.evaluate(part, out=A[:, :-1])
             A[:, -1] = part[self.response] - self.z_shift
             self._add_rows(A)
-            if self.replicate_factors:
-                self._add_groups(
-                    {v: x[start : start + step] for v, x in extra_cols.items()}, A[:, -1]
-                )
         for i, f in enumerate(self.basis.factors):
             self.lo[i] = min(self.lo[i], float(cols[f].min()))
             self.hi[i] = max(self.hi[i], float(cols[f].max()))
@@ -240,35 +223,6 @@ class SufficientStatistics:
         self.n += A.shape[0]
         self.sum_z += float(A[:, -1].sum())
 
-    def _add_groups(self, cols: Mapping[str, np.ndarray], z: np.ndarray) -> None:
-        keys = []
-        for i, f in enumerate(self.basis.factors):
-            if f in cols:
-                s = (cols[f] - self.basis.centre[i]) / self.basis.half_range[i]
-                keys.append(np.round(s * 1e6).astype(np.int64))
-        for f in self.replicate_factors:
-            if f not in self.basis.factors:
-                x = cols[f]
-                keys.append(np.round(x * 1e6).astype(np.int64))
-        K = np.column_stack(keys)
-        uniq, inv = np.unique(K, axis=0, return_inverse=True)
-        inv = inv.ravel()
-        cnt = np.bincount(inv)
-        mean = np.bincount(inv, weights=z) / cnt
-        m2 = np.bincount(inv, weights=(z - mean[inv]) ** 2)
-        for g, key in enumerate(map(tuple, uniq)):
-            self._merge_group(key, float(cnt[g]), float(mean[g]), float(m2[g]))
-
-    def _merge_group(self, key: tuple, nb: float, mb: float, m2b: float) -> None:
-        """Chan's parallel update of one group's count, mean and M2."""
-        if key in self._groups:
-            na, ma, m2a = self._groups[key]
-            nt = na + nb
-            d = mb - ma
-            self._groups[key] = [nt, ma + d * nb / nt, m2a + m2b + d * d * na * nb / nt]
-        else:
-            self._groups[key] = [nb, mb, m2b]
-
     def shifted(self, z_shift: float) -> SufficientStatistics:
         """This accumulator re-expressed for the response shift ``z_shift`` (in place).
 
@@ -286,7 +240,6 @@ class SufficientStatistics:
         T[c, -1] = d
         self._acc = T.T @ self._acc @ T if self.method == "gram" else self._acc @ T
         self.sum_z += self.n * d
-        self._groups = {k: [g[0], g[1] + d, g[2]] for k, g in self._groups.items()}
         self.z_shift = float(z_shift)
         return self
 
@@ -323,8 +276,6 @@ class SufficientStatistics:
         self.sum_z += other.sum_z
         self.lo = np.minimum(self.lo, other.lo)
         self.hi = np.maximum(self.hi, other.hi)
-        for key, (nb, mb, m2b) in other._groups.items():
-            self._merge_group(key, nb, mb, m2b)
         return self
 
     # -- derived quantities ---------------------------------------------------------------
@@ -349,103 +300,54 @@ class SufficientStatistics:
         w = np.clip(w, 0.0, None)
         return (np.sqrt(w)[:, None] * V.T) * d[None, :]
 
-    def levels(self) -> dict[str, np.ndarray]:
-        """Distinct levels (physical units) of each factor among the replicate groups' keys
-        (commanded values); empty without replicate factors."""
-        if not self._groups:
-            return {}
-        K = np.array(list(self._groups), dtype=float)
-        keyed = [i for i, f in enumerate(self.basis.factors) if f in self.replicate_factors]
-        out = {}
-        for col, i in enumerate(keyed):  # the group keys: keyed factors first (_add_groups)
-            s = np.unique(K[:, col]) / 1e6
-            out[self.basis.factors[i]] = self.basis.centre[i] + self.basis.half_range[i] * s
-        return out
-
-    def pure_error(self) -> tuple[float, int]:
-        """Pure-error sum of squares and degrees of freedom from the accumulated groups."""
-        if not self._groups:
-            return 0.0, 0
-        ss = sum(g[2] for g in self._groups.values())
-        dof = int(sum(g[0] for g in self._groups.values()) - len(self._groups))
-        return float(ss), dof
-
     def response_ss(self) -> float:
         """sum (z - zbar)^2 from the statistics."""
         zz = self.gram[-1, -1]
         return float(max(zz - self.sum_z**2 / self.n, 0.0)) if self.n else 0.0
 
     # -- selection --------------------------------------------------------------------------
-    def select(
-        self,
-        *,
-        sigma_max2: float | None = None,
-        noise_var: float | None = None,
-        noise_dof: int | None = None,
-        noise_source: str = "given",
-        noise_bound: str = "bonferroni",
-        alpha: float = 0.05,
-        force: Sequence[str | Term] = ("1",),
-        max_terms: int | None = None,
-        prune: bool = True,
-        refine: bool = True,
-        levels: Mapping[str, Sequence[float]] | None = None,
-    ) -> Selection:
-        """MOF selection with PSE stopping from the accumulated statistics.
+    def select(self, **options: Any) -> Selection:
+        """MOF selection with PSE stopping from the accumulated statistics: the options of
+        :func:`tunnelsid.model.selection.select_terms` (the bound's noise, in order of
+        preference: ``sigma_max2``; ``noise_var``, the replicates' pure error; the residual
+        variance of the full candidate model with at least 10 degrees of freedom; Morelli's
+        response-variance bound; ``levels`` restricting the candidates)."""
+        return select_terms(self, **options)
 
-        Noise for the bound, in order of preference: ``sigma_max2`` given; ``noise_var``
-        given (e.g. pure error computed from the data); pure error of the accumulated
-        replicate groups; the residual variance of the full candidate model (when it leaves
-        at least 10 degrees of freedom); else Morelli's response-variance bound.
-        ``levels``: distinct levels per factor (default: those of the replicate groups, when
-        accumulated) restricting the candidates (:meth:`CandidateBasis.supported`).
-        """
-        return select_terms(
-            self,
-            levels=levels,
-            sigma_max2=sigma_max2,
-            noise_var=noise_var,
-            noise_dof=noise_dof,
-            noise_source=noise_source,
-            noise_bound=noise_bound,
-            alpha=alpha,
-            force=force,
-            max_terms=max_terms,
-            prune=prune,
-            refine=refine,
-        )
-
-    def fit(self, **select_options: Any):
+    def fit(self, *, pure_error: tuple[float, int] | None = None, **select_options: Any):
         """A :class:`~tunnelsid.model.Model` from the statistics alone (no PRESS or residuals).
 
-        Coefficients and covariance s^2 (X'X)^-1 (Eq. 23) of the selected physical terms;
+        Coefficients and covariance s^2 (X'X)^-1 (Eq. 23) of the selected physical terms,
+        the statistics of :func:`tunnelsid.model.linear.summary_statistics`;
+        ``pure_error`` (SS_pe, df_pe) of the replicate groups, when known, gives the noise
+        for the bound, ``noise_sigma`` and the lack-of-fit test;
         ``info['from_sufficient_statistics'] = True``. With the data at hand prefer
         :func:`tunnelsid.model.fit_mof`, which refits through ``fit_terms``.
         """
-        from .linear import Model
+        from .linear import Model, summary_statistics
 
-        sel = self.select(**select_options)
-        n, p = self.n, len(sel.terms)
-        dof = n - p
-        s2 = sel.rss / dof if dof > 0 else float("nan")
-        cov = sel.covariance * (s2 if np.isfinite(s2) else 0.0)
-        tss = self.response_ss()
-        r2 = 1.0 - sel.rss / tss if tss > 0 else 1.0
-        r2_adj = 1.0 - (1.0 - r2) * (n - 1) / dof if dof > 0 else float("nan")
-        ss_pe, df_pe = self.pure_error()
-        sigma_pe = float(np.sqrt(ss_pe / df_pe)) if df_pe > 0 and ss_pe > 0 else None
-        lof = None
-        if sigma_pe is not None and dof - df_pe > 0:
-            ss_lof = max(sel.rss - ss_pe, 0.0)
-            F = (ss_lof / (dof - df_pe)) / (ss_pe / df_pe)
-            lof = {
-                "F": float(F),
-                "p": float(stats.f.sf(F, dof - df_pe, df_pe)),
-                "df_lof": int(dof - df_pe),
-                "df_pe": int(df_pe),
-                "ss_lof": float(ss_lof),
-                "ss_pe": float(ss_pe),
+        ss_pe, df_pe = pure_error or (0.0, 0)
+        if df_pe > 0 and ss_pe > 0 and "noise_var" not in select_options:
+            select_options = {
+                "noise_var": ss_pe / df_pe,
+                "noise_dof": df_pe,
+                "noise_source": "replicates",
+                **select_options,
             }
+        sel = self.select(**select_options)
+        n = self.n
+        mean = (self.z_shift or 0.0) + self.sum_z / n
+        has_const = any(t.is_constant for t in sel.terms)
+        tss = self.response_ss() + (0.0 if has_const else n * mean**2)
+        fields, noise_info = summary_statistics(
+            sel.terms,
+            sel.rss,
+            n,
+            tss,
+            sel.covariance,
+            (ss_pe, df_pe),
+            sigma_max2=sel.bound.sigma_max2,
+        )
         ranges = {
             f: [float(a), float(b)]
             for f, a, b in zip(self.basis.factors, self.lo, self.hi, strict=True)
@@ -455,22 +357,14 @@ class SufficientStatistics:
             response=self.response,
             terms=sel.terms,
             coefficients=sel.coefficients,
-            covariance=cov,
-            n_points=n,
-            rms_fit=float(np.sqrt(sel.rss / n)),
-            pse=sel.pse,
-            r2=float(r2),
-            r2_adj=float(r2_adj),
-            sigma=float(np.sqrt(s2)) if np.isfinite(s2) else 0.0,
-            noise_sigma=sigma_pe,
+            **fields,
             press=None,
-            lack_of_fit=lof,
             ranges=ranges,
             info={
                 "method": "MOF",
                 "from_sufficient_statistics": True,
                 "accumulation": self.method,
-                "sigma_max2": sel.bound.sigma_max2,
+                **noise_info,
                 "sigma_max2_source": sel.bound.source,
                 "candidates": self.basis.to_json(),
                 "selection": sel.info(),

@@ -1,0 +1,386 @@
+"""The one replicate-grouping and pure-error rule, as pure numerics on arrays.
+
+:func:`tunnelsid.data.replicate_groups` and :func:`tunnelsid.data.pure_error` (point tables
+in memory) and the streamed fits (:mod:`tunnelsid.model.streaming`, chunk by chunk) both
+use these pieces, so the two give the same groups and the same pure error:
+
+1. a tolerance per factor (:func:`setting_tolerance`): commanded or integer-valued columns
+   group when equal (``EXACT_FRACTION`` of the range), measured ones within a fraction of
+   the range or a multiple of the median readback spread;
+2. every point falls in a cell of one tolerance per factor (:func:`setting_cells`,
+   anchored at the factor's smallest value): the tolerance-quantised key;
+3. occupied cells that touch (in every measured factor the same or the next cell) form one
+   group, unless the group spreads over more than two tolerances in a measured factor (a
+   chain of closely spaced settings, a continuum: its points stand alone)
+   (:func:`link_cells`, on the distinct cells only, so linear in N);
+4. pure error is the pooled within-group sum of squares of the response with covariates
+   regressed out within the groups (:func:`pure_error_from_within`), df = N - G - rank.
+
+:class:`SettingCells` accumulates per-cell counts, means and cross products chunk by chunk
+(cells keyed by a 64-bit hash of their integer coordinates) and merges exactly, so a
+streamed fit applies steps 3 and 4 to the whole data without holding its rows.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+
+from .errors import BadInput
+
+#: Measured factor values within this fraction of the factor's range (max - min over the
+#: table) of each other are one setting, when the table records no readback spread.
+REPLICATE_FRACTION = 0.005
+#: With a readback spread ``<factor>_std`` (standard deviation of the samples within a
+#: point), values within this many median spreads of each other are one setting.
+READBACK_SIGMAS = 3.0
+#: Commanded values (``<factor>_set``) and integer-valued columns (labels, the sweep
+#: direction, blocks) group when equal to this fraction of their range.
+EXACT_FRACTION = 1e-6
+#: Relative size (to a covariate's norm) of its part within the groups below which it adds
+#: no rank (it does not vary within any group).
+COVARIATE_RANK_TOL = 1e-8
+
+
+def setting_tolerance(
+    span: float,
+    exact: bool,
+    *,
+    absolute: float | None = None,
+    fraction: float | None = None,
+    spread: float | None = None,
+) -> float:
+    """The tolerance (the factor's units) within which two values are one setting.
+
+    ``exact`` (commanded or integer-valued columns): ``EXACT_FRACTION * span``; else the
+    ``absolute`` tolerance when given, else ``fraction * span``, else ``READBACK_SIGMAS *
+    spread`` (the median readback standard deviation, when recorded and positive), else
+    ``REPLICATE_FRACTION * span``. Never below 1e-12."""
+    if exact:
+        tol = EXACT_FRACTION * span
+    elif absolute is not None:
+        tol = float(absolute)
+    elif fraction is not None:
+        tol = float(fraction) * span
+    elif spread is not None and spread > 0:
+        tol = READBACK_SIGMAS * float(spread)
+    else:
+        tol = REPLICATE_FRACTION * span
+    return tol if tol > 0 else 1e-12
+
+
+def setting_cells(x: np.ndarray, lo: float, tol: float, exact: bool) -> np.ndarray:
+    """Integer cell of each value: round((x - lo) / tol) for exact columns (equal values
+    share it), floor((x - lo) / tol) for measured ones (neighbours are linked later);
+    ``lo`` is the factor's smallest finite value over the data. Non-finite x give 0."""
+    x = np.asarray(x, dtype=float)
+    scaled = (np.where(np.isfinite(x), x, lo) - lo) / tol
+    return (np.round(scaled) if exact else np.floor(scaled)).astype(np.int64)
+
+
+def cell_keys(cells: np.ndarray, linked: np.ndarray) -> tuple[np.ndarray, list[int] | None]:
+    """One int64 key per row of ``cells`` (n, k), and the key offsets of the touching cells
+    (half of them: the graph is undirected), or None when no factor is measured."""
+    cells = np.asarray(cells, dtype=np.int64)
+    linked = np.asarray(linked, dtype=bool)
+    cells = cells - cells.min(axis=0, initial=0)
+    span = cells.max(axis=0, initial=0) + 2  # room for the +1 neighbour
+    if float(np.prod(span.astype(float))) >= 2.0**62:  # keys would overflow: compress
+        # coordinates far apart never touch; a cell whose neighbour is absent keeps its own
+        # code, so ranks of (c, c + 1) pairs keep adjacency
+        comp = np.empty_like(cells)
+        for d in range(cells.shape[1]):
+            u = np.unique(cells[:, d])
+            gap = np.diff(u) > 1 if linked[d] else np.ones(max(u.size - 1, 0), dtype=bool)
+            rank = np.concatenate([[0], np.cumsum(np.where(gap, 2, 1))])
+            comp[:, d] = rank[np.searchsorted(u, cells[:, d])]
+        cells = comp
+        span = cells.max(axis=0, initial=0) + 2
+        if float(np.prod(span.astype(float))) >= 2.0**62:
+            raise BadInput(
+                "replicate groups: too many distinct settings for the tolerance (make"
+                " --replicate-tolerance larger or name fewer replicate factors)"
+            )
+    strides = np.ones(cells.shape[1], dtype=np.int64)
+    for d in range(cells.shape[1] - 2, -1, -1):
+        strides[d] = strides[d + 1] * span[d + 1]
+    key = cells @ strides
+    dims = np.flatnonzero(linked)
+    if dims.size == 0:
+        return key, None
+    offsets = []
+    for steps in itertools.product((-1, 0, 1), repeat=dims.size):
+        if any(steps) and next(s for s in steps if s) > 0:  # the first non-zero step is +1
+            offsets.append(int(np.dot(steps, strides[dims])))
+    return key, offsets
+
+
+def link_cells(
+    cells: np.ndarray,
+    linked: np.ndarray,
+    tol: np.ndarray,
+    lo: np.ndarray | None = None,
+    hi: np.ndarray | None = None,
+) -> np.ndarray:
+    """Group label of each of the m distinct occupied ``cells`` (m, k): touching cells are
+    one group (connected components); -1 for the cells of a group spreading over more than
+    two tolerances in a measured factor (its points stand alone). ``lo`` / ``hi`` (m, k):
+    each cell's smallest and largest value of each factor (needed for measured factors)."""
+    cells = np.asarray(cells, dtype=np.int64)
+    linked = np.asarray(linked, dtype=bool)
+    m = len(cells)
+    labels = np.arange(m, dtype=np.int64)
+    if m < 2 or not linked.any():
+        return labels
+    key, offsets = cell_keys(cells, linked)
+    index = pd.Index(key)
+    rows, cols = [], []
+    for off in offsets or []:
+        j = index.get_indexer(key + off)
+        hit = np.flatnonzero(j >= 0)
+        rows.append(hit)
+        cols.append(j[hit])
+    r = np.concatenate(rows) if rows else np.zeros(0, dtype=np.int64)
+    if not r.size:
+        return labels
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    graph = coo_matrix((np.ones(r.size), (r, np.concatenate(cols))), shape=(m, m))
+    _, labels = connected_components(graph, directed=False)
+    labels = labels.astype(np.int64)
+    g = labels.max() + 1
+    chained = np.zeros(g, dtype=bool)
+    for d in np.flatnonzero(linked):
+        gmin = np.full(g, np.inf)
+        gmax = np.full(g, -np.inf)
+        np.minimum.at(gmin, labels, lo[:, d])
+        np.maximum.at(gmax, labels, hi[:, d])
+        chained |= gmax - gmin > 2.0 * float(tol[d]) * (1 + 1e-9)
+    return np.where(chained[labels], -1, labels)
+
+
+def pure_error_from_within(within: np.ndarray, norms: np.ndarray, df: int) -> tuple[float, int]:
+    """(SS_pe, df_pe) from the pooled within-group cross products ``within`` of
+    [response, covariates] (v - group mean, summed over groups) and ``df`` = N - G.
+
+    The covariates are regressed out of the response within the groups (Frisch-Waugh):
+    SS_pe = W_yy - w_cy' W_cc^-1 w_cy over the covariates that vary within the groups
+    (their residual, after the covariates before them, above ``COVARIATE_RANK_TOL`` of
+    their ``norms``, the root sum of squares over the points), and df_pe falls by their
+    number. (0, 0) when no degree of freedom is left."""
+    W = 0.5 * (np.asarray(within, dtype=float) + np.asarray(within, dtype=float).T)
+    ss = float(W[0, 0])
+    q = W.shape[0] - 1
+    if q and df > 0:
+        ref = np.where(np.asarray(norms, dtype=float) > 0, norms, 1.0)
+        keep = _varying(W[1:, 1:], ref)
+        if keep.any():
+            sub = W[1:, 1:][np.ix_(keep, keep)]
+            good = _varying(sub, ref[keep])  # again on the kept ones, as QR twice
+            idx = np.flatnonzero(keep)[good]
+            w_cc, w_cy = W[1:, 1:][np.ix_(idx, idx)], W[1:, 0][idx]
+            coef = np.linalg.lstsq(w_cc, w_cy, rcond=None)[0]
+            ss = float(max(ss - w_cy @ coef, 0.0))
+            df -= int(idx.size)
+    if df <= 0:
+        return 0.0, 0
+    return ss, int(df)
+
+
+def _varying(w_cc: np.ndarray, ref: np.ndarray) -> np.ndarray:
+    """Covariates whose within-group part, after those before them, is above the rank
+    tolerance: |R_jj| of R'R = W_cc (a QR of any B with B'B = W_cc)."""
+    lam, V = np.linalg.eigh(0.5 * (w_cc + w_cc.T))
+    B = np.sqrt(np.clip(lam, 0.0, None))[:, None] * V.T
+    R = np.linalg.qr(B, mode="r")
+    return np.abs(np.diag(R)) > COVARIATE_RANK_TOL * ref
+
+
+# -- streaming: mergeable per-cell moments ----------------------------------------------------
+_M1 = np.uint64(0x9E3779B97F4A7C15)
+_M2 = np.uint64(0xBF58476D1CE4E5B9)
+_M3 = np.uint64(0x94D049BB133111EB)
+
+
+def _mix(h: np.ndarray) -> np.ndarray:
+    """The splitmix64 finaliser (a bijection of uint64)."""
+    h = (h ^ (h >> np.uint64(30))) * _M2
+    h = (h ^ (h >> np.uint64(27))) * _M3
+    return h ^ (h >> np.uint64(31))
+
+
+def key_hashes(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two independent 64-bit hashes of each row of integer ``keys`` (N, k): the first
+    groups the rows (a 1-D sort instead of a sort of rows), the second detects the
+    (~G^2 / 2^65) chance that two different keys share the first."""
+    k = np.ascontiguousarray(keys, dtype=np.int64).view(np.uint64)
+    h1 = np.full(k.shape[0], np.uint64(0x243F6A8885A308D3))
+    h2 = np.full(k.shape[0], np.uint64(0x13198A2E03707344))
+    with np.errstate(over="ignore"):
+        for j in range(k.shape[1]):
+            h1 = _mix(h1 * _M1 + k[:, j])
+            h2 = _mix((h2 ^ _mix(k[:, j] + _M3)) * _M2)
+    return h1.view(np.int64), h2.view(np.int64)
+
+
+#: At most this many occupied cells (distinct settings) are tracked by default.
+CELL_CAP = 1 << 20
+
+
+@dataclass
+class SettingCells:
+    """Per occupied cell (the tolerance-quantised key of :func:`setting_cells`): its
+    coordinates, count, the mean of values v (the response, then covariates), their
+    within-cell cross products, and the smallest and largest grouping value per factor.
+    Cells are keyed by hashes of their coordinates (:func:`key_hashes`); ``merge`` adds
+    another chunk's cells exactly (Chan's update). ``lost`` says why cells stopped being
+    tracked: more than ``cap`` of them (bounded memory), or a hash collision."""
+
+    hash: np.ndarray  # (G,) int64, sorted unique
+    check: np.ndarray  # (G,) int64, the second hash
+    cells: np.ndarray  # (G, k) int64 coordinates
+    count: np.ndarray  # (G,)
+    mean: np.ndarray  # (G, m)
+    m2: np.ndarray  # (G, m, m) sum over the cell of (v - mean)(v - mean)'
+    lo: np.ndarray  # (G, k)
+    hi: np.ndarray  # (G, k)
+    sumsq: np.ndarray  # (m,) sum of v^2 over every point given (covariate norms)
+    lost: str | None = None
+    cap: int = CELL_CAP
+
+    @classmethod
+    def of(
+        cls, cells: np.ndarray, values: np.ndarray, x: np.ndarray, cap: int = CELL_CAP
+    ) -> SettingCells:
+        """The cells of points with coordinates ``cells`` (n, k), values ``values`` (n, m)
+        and grouping values ``x`` (n, k)."""
+        cells = np.asarray(cells, dtype=np.int64).reshape(len(cells), -1)
+        n, k = cells.shape
+        v = np.asarray(values, dtype=float).reshape(n, -1)
+        x = np.asarray(x, dtype=float).reshape(n, k)
+        m = v.shape[1]
+        h1, h2 = key_hashes(cells)
+        zeros = np.zeros((n, m, m))
+        return cls._grouped(h1, h2, cells, np.ones(n), v, zeros, x, x, (v * v).sum(0), cap)
+
+    @classmethod
+    def _grouped(cls, h1, h2, cells, cnt_in, mean_in, m2_in, lo, hi, sumsq, cap):
+        uniq, first, inv = np.unique(h1, return_index=True, return_inverse=True)
+        inv = inv.ravel()
+        k, m = cells.shape[1], mean_in.shape[1]
+        if len(uniq) > cap:
+            return cls.untracked(f"more than {cap} distinct settings", k, m)
+        check = h2[first]
+        if not np.array_equal(check[inv], h2) or not np.array_equal(cells[first][inv], cells):
+            return cls.untracked("a hash collision between two settings", k, m)
+        g = len(uniq)
+        cnt = np.bincount(inv, weights=cnt_in, minlength=g)
+        mean = (
+            np.column_stack(
+                [np.bincount(inv, weights=cnt_in * mean_in[:, j], minlength=g) for j in range(m)]
+            ).reshape(g, m)
+            / cnt[:, None]
+        )
+        # Chan's pairwise update: M2 = sum M2_parts + sum_parts n_i (mean_i - mean)(...)'
+        d = mean_in - mean[inv]
+        m2 = np.empty((g, m, m))
+        for a in range(m):
+            for b in range(a, m):
+                w = m2_in[:, a, b] + cnt_in * d[:, a] * d[:, b]
+                m2[:, a, b] = m2[:, b, a] = np.bincount(inv, weights=w, minlength=g)
+        glo = np.full((g, k), np.inf)
+        ghi = np.full((g, k), -np.inf)
+        np.minimum.at(glo, inv, lo)
+        np.maximum.at(ghi, inv, hi)
+        return cls(uniq, check, cells[first], cnt, mean, m2, glo, ghi, sumsq, cap=cap)
+
+    @classmethod
+    def untracked(cls, why: str, k: int = 1, m: int = 1) -> SettingCells:
+        e = np.zeros(0)
+        return cls(
+            e.astype(np.int64),
+            e.astype(np.int64),
+            np.zeros((0, k), dtype=np.int64),
+            e,
+            np.zeros((0, m)),
+            np.zeros((0, m, m)),
+            np.zeros((0, k)),
+            np.zeros((0, k)),
+            np.zeros(m),
+            why,
+        )
+
+    def merge(self, other: SettingCells) -> SettingCells:
+        if self.lost or other.lost:
+            k, m = self.cells.shape[1], self.mean.shape[1]
+            return SettingCells.untracked(self.lost or other.lost, k, m)
+        return SettingCells._grouped(
+            np.concatenate([self.hash, other.hash]),
+            np.concatenate([self.check, other.check]),
+            np.concatenate([self.cells, other.cells]),
+            np.concatenate([self.count, other.count]),
+            np.concatenate([self.mean, other.mean]),
+            np.concatenate([self.m2, other.m2]),
+            np.concatenate([self.lo, other.lo]),
+            np.concatenate([self.hi, other.hi]),
+            self.sumsq + other.sumsq,
+            self.cap,
+        )
+
+    def groups(self, linked: np.ndarray, tol: np.ndarray) -> np.ndarray:
+        """Group label of each cell (:func:`link_cells`; -1: its points stand alone)."""
+        return link_cells(self.cells, linked, tol, self.lo, self.hi)
+
+    def row_groups(self, cells: np.ndarray, linked: np.ndarray, tol: np.ndarray) -> np.ndarray:
+        """The group label of rows with coordinates ``cells`` (n, k) among these cells (-1:
+        the row stands alone, or its cell is not one of them)."""
+        labels = self.groups(linked, tol)
+        h1, _ = key_hashes(np.asarray(cells, dtype=np.int64).reshape(len(cells), -1))
+        i = np.clip(np.searchsorted(self.hash, h1), 0, max(len(self.hash) - 1, 0))
+        found = self.hash[i] == h1 if len(self.hash) else np.zeros(len(h1), dtype=bool)
+        return np.where(found, labels[i], -1)
+
+    def group_moments(
+        self, linked: np.ndarray, tol: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(count, mean (G, m), pooled within-group cross products (m, m)) of the groups;
+        the cells of chained groups are left out (their points stand alone)."""
+        labels = self.groups(linked, tol)
+        keep = labels >= 0
+        inv, uniq = pd.factorize(labels[keep])
+        g, m = uniq.size, self.mean.shape[1]
+        cnt_in, mean_in = self.count[keep], self.mean[keep]
+        cnt = np.bincount(inv, weights=cnt_in, minlength=g)
+        mean = (
+            np.column_stack(
+                [np.bincount(inv, weights=cnt_in * mean_in[:, j], minlength=g) for j in range(m)]
+            ).reshape(g, m)
+            / np.where(cnt > 0, cnt, 1.0)[:, None]
+        )
+        d = (mean_in - mean[inv]) * np.sqrt(cnt_in)[:, None]
+        within = self.m2[keep].sum(axis=0) + d.T @ d
+        return cnt, mean, within
+
+    def pure_error(self, linked: np.ndarray, tol: np.ndarray) -> tuple[float, int]:
+        """(SS_pe, df_pe) of the first value with the others (covariates) regressed out
+        within the groups, as :func:`tunnelsid.data.pure_error`; (0, 0) when lost."""
+        if self.lost or not len(self.count):
+            return 0.0, 0
+        cnt, _, within = self.group_moments(linked, tol)
+        df = int(round(cnt.sum())) - len(cnt)
+        return pure_error_from_within(within, np.sqrt(self.sumsq[1:]), df)
+
+    def group_means(self, linked: np.ndarray, tol: np.ndarray) -> np.ndarray | None:
+        """The mean of the first value in each group (a factor's levels), or None when a
+        group was chained (its points' own values are not kept) or cells were lost."""
+        if self.lost:
+            return None
+        labels = self.groups(linked, tol)
+        if (labels < 0).any():
+            return None
+        _, mean, _ = self.group_moments(linked, tol)
+        return mean[:, 0]
