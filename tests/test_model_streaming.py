@@ -279,3 +279,14 @@ def test_cli_fits_several_campaigns_streamed_and_refuses_in_memory_only_options(
     )
     assert code == 2
     assert "need the data in memory" in capsys.readouterr().err
+
+
+def test_a_streamed_fit_weights_points_equally_and_refuses_other_weights():
+    df = _table(seed=11, n=400)
+    chunked = tsdata.from_frame(df).chunk({"point": 100})
+    equal = fit(chunked, "CL", terms=["1", "alpha"], weights=None)
+    assert equal.info["weights"]["source"] == "equal"
+    with pytest.raises(BadInput, match="weights need the data in memory"):
+        fit(chunked, "CL", terms=["1", "alpha"], weights="T")
+    with pytest.raises(BadInput, match="unknown option 'splinez' for a streamed fit"):
+        fit(chunked, "CL", terms=["1", "alpha"], splinez=1)

@@ -163,13 +163,18 @@ _FIT_ARGUMENTS = {"data", "response", "factors", "max_order", "terms"}
 
 
 def _check_options(
-    fitter: Any, options: dict[str, Any], how: str, more: Sequence[str] = ()
+    fitter: Any,
+    options: dict[str, Any],
+    how: str,
+    more: Sequence[str] = (),
+    hidden: set[str] = frozenset(),
 ) -> None:
-    """BadInput naming the first option that ``fitter`` (or the ``more`` names) does not take."""
+    """BadInput naming the first option that ``fitter`` (or the ``more`` names) does not take
+    (``hidden``: parameters ``fit`` passes itself)."""
     params = inspect.signature(fitter).parameters.values()
     kinds = (inspect.Parameter.POSITIONAL_OR_KEYWORD, inspect.Parameter.KEYWORD_ONLY)
     names = {p.name for p in params if p.kind in kinds} | set(more)
-    allowed = sorted(names - _FIT_ARGUMENTS)
+    allowed = sorted(names - _FIT_ARGUMENTS - set(hidden))
     unknown = [k for k in options if k not in allowed]
     if unknown:
         listed = ", ".join(sorted([*allowed, "confirm", "exclude_outliers"]))
@@ -186,8 +191,13 @@ def _fit_streamed(data, response, factors, max_order, terms, scheduler, options)
     options.pop("n_knots", None)
     from .mof import OPTION_NAMES
 
+    weights = options.pop("weights", None)
+    if weights is not None and not (isinstance(weights, str) and weights == "auto"):
+        raise BadInput(
+            "fit: weights need the data in memory (a streamed fit weights every point equally)"
+        )
     mof_names = [k for k in OPTION_NAMES if k != "factors"] if factors is not None else []
-    _check_options(fit_streamed, options, "a streamed fit", mof_names)
+    _check_options(fit_streamed, options, "a streamed fit", mof_names, hidden={"table", "client"})
     table = open_chunked(data, rows=read_rows)
     if factors is not None:
         options["max_order"] = max_order or 3
