@@ -5,7 +5,7 @@ stall near alpha 14 deg, python truth kind), over alpha -4..20, beta -10..10, de
 
 - OFAT: alpha polars at 1 deg over a 5 x 5 beta/de grid (625 points; each polar swept in
   the direction opposite to the last, the fastest OFAT), the database their multilinear
-  interpolation (``tunnelsid.database`` gridded lookup) at the commanded settings;
+  interpolation (``tunnelsid.tables.lookup``, the one gridded lookup) at the commanded settings;
 - the sequential strategy: ``designs/database.toml`` as shipped (Sobol start with
   confirmation points, rounds of augmentation chosen by the live models until the
   confirmation target is met or the budget is spent); the database the best model of the
@@ -51,9 +51,9 @@ from tunnelsid.campaign import Journal, run_campaign  # noqa: E402
 from tunnelsid.campaign.config import campaign_from_dict  # noqa: E402
 from tunnelsid.campaign.sequential import best_of, fit_family  # noqa: E402
 from tunnelsid.campaign.timing import measured_occupancy, predict_occupancy  # noqa: E402
-from tunnelsid.database.daveml import interpolate_gridded  # noqa: E402
 from tunnelsid.rig import load_rig_file  # noqa: E402
 from tunnelsid.rig.stall import smooth_stall  # noqa: E402
+from tunnelsid.tables import lookup  # noqa: E402
 
 RESPONSES = ("CL", "CD", "Cm")
 FACTORS = ("alpha", "beta", "de")
@@ -126,7 +126,7 @@ def ofat_predict(frame: pd.DataFrame, response: str, at: pd.DataFrame) -> np.nda
     grid = frame.groupby(keys)[response].mean()
     axes = [np.unique(np.round(frame[k].to_numpy(dtype=float), 9)) for k in keys]
     table = grid.to_numpy().reshape([len(a) for a in axes])
-    return interpolate_gridded(axes, table, [at[f].to_numpy(dtype=float) for f in FACTORS])
+    return lookup(axes, table, [at[f].to_numpy(dtype=float) for f in FACTORS])
 
 
 def tunnel_time(folder: Path, rig_real, cfg) -> dict:

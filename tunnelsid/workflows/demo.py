@@ -9,6 +9,7 @@ Every stage is the package's own public API; nothing here computes anything itse
 from __future__ import annotations
 
 import argparse
+import os
 import shutil
 import sys
 import time
@@ -189,24 +190,46 @@ def demo_grid(factors: list[str], models: list[Any], ds: Any) -> dict[str, Any]:
 
 
 def run_demo(out_dir: str | Path = "tunnelsid-demo", *, progress: bool = True) -> DemoResult:
-    """Run the whole main job into ``out_dir`` (replaced if it holds an earlier demo)."""
+    """Run the whole main job into ``out_dir``, which may hold an earlier demo.
+
+    The earlier demo is renamed aside (``.NAME.old-PID``) while the new one runs, removed
+    once it has finished and put back if it fails; a demo killed in between leaves its
+    partial folder (marked as a demo's), and the next run removes the old one.
+    """
+    from ..outputs import MARKER, remove_stale_temps
+
+    start = time.monotonic()
+    out = Path(out_dir).resolve()
+    remove_stale_temps(out)
+    old = None
+    if out.exists() or out.is_symlink():
+        earlier = out.is_dir() and ((out / "demo.json").exists() or (out / MARKER).exists())
+        if not out.is_dir() or out.is_symlink() or (not earlier and any(out.iterdir())):
+            raise BadInput(f"--out {out}: exists and is not an earlier demo's folder; pick another")
+        old = out.with_name(f".{out.name}.old-{os.getpid()}")
+        os.replace(out, old)
+    try:
+        out.mkdir(parents=True)
+        (out / MARKER).write_text("tunnelsid demo\n", encoding="utf-8")  # a killed one is ours
+        demo = _run_into(out, progress, start)
+    except BaseException:
+        shutil.rmtree(out, ignore_errors=True)
+        if old is not None:
+            os.replace(old, out)
+        raise
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+    return demo
+
+
+def _run_into(out: Path, progress: bool, start: float) -> DemoResult:
+    """The main job into the fresh folder ``out``."""
     from .. import data as tsdata
     from ..campaign import load_campaign, reduce_campaign, run_campaign
     from ..campaign.sequential import best_of, fit_family, term_cap
     from ..database import build_database, export, write_jsbsim_aircraft
     from ..diagnose import improve
-    from ..outputs import MARKER
     from ..rig import load_rig_file, serve_in_background
-
-    start = time.monotonic()
-    out = Path(out_dir).resolve()
-    if out.exists():
-        earlier = (out / "demo.json").exists() or (out / MARKER).exists()
-        if not out.is_dir() or (not earlier and any(out.iterdir())):
-            raise BadInput(f"--out {out}: exists and is not an earlier demo's folder; pick another")
-        shutil.rmtree(out)
-    out.mkdir(parents=True)
-    (out / MARKER).write_text("tunnelsid demo\n", encoding="utf-8")  # a killed demo is ours too
 
     campaign_file = tsdata.bundled_file("designs", "demo.toml")
     campaign = load_campaign(campaign_file)
