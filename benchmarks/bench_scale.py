@@ -97,6 +97,7 @@ def _rss_mib() -> float:
 
 def case_fit(n: int, scheduler: str | None = None) -> dict:
     import tunnelsid as ts
+    import tunnelsid.model.streaming  # noqa: F401 - imported before the clock, as the baseline's
 
     ds = generated(n)
     base = _rss_mib()

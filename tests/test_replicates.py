@@ -269,3 +269,24 @@ def test_readback_spread_sets_the_tolerance_of_a_streamed_fit_as_in_memory():
     streamed = ts.fit(tsdata.from_frame(df).chunk({"point": 45}), "CL", terms=["1", "alpha"])
     assert memory.info["df_pure_error"] == streamed.info["df_pure_error"] == 200 - 25
     assert streamed.noise_sigma == pytest.approx(memory.noise_sigma, rel=1e-9)
+
+
+def test_touching_cells_are_linked_as_a_brute_force_search_links_them():
+    # clustered cells in three measured factors and one exact: every pair compared directly
+    from scipy.sparse.csgraph import connected_components
+
+    from tunnelsid.replicates import link_cells
+
+    rng = np.random.default_rng(23)
+    centres = rng.integers(0, 40, (60, 4))
+    cells = np.unique(centres[rng.integers(0, 60, 400)] + rng.integers(-1, 2, (400, 4)), axis=0)
+    cells[:, 3] = np.abs(cells[:, 3]) % 3  # the exact factor: 3 values
+    cells = np.unique(cells, axis=0)
+    linked = np.array([True, True, True, False])
+    lo = hi = cells.astype(float)  # one value per cell: no chains (tolerance 100)
+    got = link_cells(cells, linked, np.full(4, 100.0), lo, hi)
+    d = np.abs(cells[:, None, :] - cells[None, :, :])
+    touch = np.all(d[:, :, :3] <= 1, axis=2) & (d[:, :, 3] == 0)
+    _, want = connected_components(touch, directed=False)
+    assert _same_partition(got, want)
+    assert len(np.unique(want)) < len(cells)  # some cells do link

@@ -28,6 +28,7 @@ from .replicates import (  # the grouping rule's numerics; its constants are rea
     REPLICATE_FRACTION,  # noqa: F401
     cell_keys,
     link_cells,
+    never_repeats,
     pure_error_from_within,
     setting_cells,
     setting_tolerance,
@@ -661,11 +662,7 @@ def replicate_groups(
         own = x[np.isfinite(x)]
         cells[:, d] = setting_cells(x[finite], float(own.min()), tol[f], exact)
         values[:, d] = x[finite]
-        uniq = pd.unique(cells[:, d])
-        repeats = uniq.size < len(cells) or (
-            not exact and bool(pd.Index(uniq).isin(uniq + 1).any())
-        )
-        if not repeats:  # this factor never repeats within its tolerance: all stand alone
+        if never_repeats(cells[:, d], exact):  # within its tolerance: all stand alone
             return singletons
         linked.append(not exact)
     key, _ = cell_keys(cells, np.asarray(linked))

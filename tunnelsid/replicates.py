@@ -118,6 +118,19 @@ def cell_keys(cells: np.ndarray, linked: np.ndarray) -> tuple[np.ndarray, list[i
     return key, offsets
 
 
+def never_repeats(coordinate: np.ndarray, exact: bool, counts: np.ndarray | None = None) -> bool:
+    """Whether a factor never repeats within its tolerance: no two points share its cell
+    and (measured) none lies in the next cell. ``coordinate``: the factor's cell of each
+    point, or of each distinct multi-factor cell with its point ``counts``. Then every
+    point stands alone (no two points share or touch a cell in every factor)."""
+    if counts is not None and np.any(counts > 1):
+        return False
+    uniq = pd.unique(np.asarray(coordinate))
+    if uniq.size < len(coordinate):
+        return False
+    return exact or not bool(pd.Index(uniq).isin(uniq + 1).any())
+
+
 def link_cells(
     cells: np.ndarray,
     linked: np.ndarray,
@@ -135,14 +148,15 @@ def link_cells(
     labels = np.arange(m, dtype=np.int64)
     if m < 2 or not linked.any():
         return labels
-    key, offsets = cell_keys(cells, linked)
+    live = _may_touch(cells, linked)  # cells that can touch another at all
+    key, offsets = cell_keys(cells[live], linked)
     index = pd.Index(key)
     rows, cols = [], []
     for off in offsets or []:
         j = index.get_indexer(key + off)
         hit = np.flatnonzero(j >= 0)
-        rows.append(hit)
-        cols.append(j[hit])
+        rows.append(live[hit])
+        cols.append(live[j[hit]])
     r = np.concatenate(rows) if rows else np.zeros(0, dtype=np.int64)
     if not r.size:
         return labels
@@ -161,6 +175,29 @@ def link_cells(
         np.maximum.at(gmax, labels, hi[:, d])
         chained |= gmax - gmin > 2.0 * float(tol[d]) * (1 + 1e-9)
     return np.where(chained[labels], -1, labels)
+
+
+def _may_touch(cells: np.ndarray, linked: np.ndarray) -> np.ndarray:
+    """Indices of the distinct cells that may touch another: those whose projection on
+    every factor but the last measured one is shared with, or touches, another cell's (two
+    touching cells touch in every projection). On scattered data in several measured
+    factors this leaves few cells for the full neighbour search."""
+    m = len(cells)
+    lin = np.flatnonzero(linked)
+    if lin.size < 2:
+        return np.arange(m)
+    keep = np.ones(cells.shape[1], dtype=bool)
+    keep[lin[-1]] = False
+    key, offsets = cell_keys(cells[:, keep], linked[keep])
+    code, uniq = pd.factorize(key)
+    near = np.bincount(code, minlength=uniq.size) > 1  # a projection shared by two cells
+    index = pd.Index(uniq)
+    for off in offsets or []:
+        j = index.get_indexer(uniq + off)
+        hit = np.flatnonzero(j >= 0)
+        near[hit] = True
+        near[j[hit]] = True
+    return np.flatnonzero(near[code])
 
 
 def pure_error_from_within(within: np.ndarray, norms: np.ndarray, df: int) -> tuple[float, int]:
@@ -269,34 +306,31 @@ class SettingCells:
 
     @classmethod
     def _grouped(cls, h1, h2, cells, cnt_in, mean_in, m2_in, lo, hi, sumsq, cap):
-        uniq, first, inv = np.unique(h1, return_index=True, return_inverse=True)
-        inv = inv.ravel()
+        order = np.argsort(h1, kind="stable")
+        hs = h1[order]
+        first = np.ones(hs.size, dtype=bool)
+        first[1:] = hs[1:] != hs[:-1]
+        starts = np.flatnonzero(first)
         k, m = cells.shape[1], mean_in.shape[1]
-        if len(uniq) > cap:
+        if starts.size > cap:
             return cls.untracked(f"more than {cap} distinct settings", k, m)
-        check = h2[first]
-        if not np.array_equal(check[inv], h2) or not np.array_equal(cells[first][inv], cells):
+        inv = np.empty(hs.size, dtype=np.int64)
+        inv[order] = np.cumsum(first) - 1
+        lead = order[starts]  # one row of each cell
+        if not np.array_equal(h2[lead][inv], h2) or not np.array_equal(cells[lead][inv], cells):
             return cls.untracked("a hash collision between two settings", k, m)
-        g = len(uniq)
-        cnt = np.bincount(inv, weights=cnt_in, minlength=g)
-        mean = (
-            np.column_stack(
-                [np.bincount(inv, weights=cnt_in * mean_in[:, j], minlength=g) for j in range(m)]
-            ).reshape(g, m)
-            / cnt[:, None]
-        )
+
+        def total(v: np.ndarray) -> np.ndarray:  # sums over each cell's rows
+            return np.add.reduceat(v[order], starts, axis=0)
+
+        cnt = total(cnt_in)
+        mean = total(cnt_in[:, None] * mean_in) / cnt[:, None]
         # Chan's pairwise update: M2 = sum M2_parts + sum_parts n_i (mean_i - mean)(...)'
-        d = mean_in - mean[inv]
-        m2 = np.empty((g, m, m))
-        for a in range(m):
-            for b in range(a, m):
-                w = m2_in[:, a, b] + cnt_in * d[:, a] * d[:, b]
-                m2[:, a, b] = m2[:, b, a] = np.bincount(inv, weights=w, minlength=g)
-        glo = np.full((g, k), np.inf)
-        ghi = np.full((g, k), -np.inf)
-        np.minimum.at(glo, inv, lo)
-        np.maximum.at(ghi, inv, hi)
-        return cls(uniq, check, cells[first], cnt, mean, m2, glo, ghi, sumsq, cap=cap)
+        d = (mean_in - mean[inv]) * np.sqrt(cnt_in)[:, None]
+        m2 = total(m2_in + d[:, :, None] * d[:, None, :])
+        glo = np.minimum.reduceat(lo[order], starts, axis=0)
+        ghi = np.maximum.reduceat(hi[order], starts, axis=0)
+        return cls(hs[starts], h2[lead], cells[lead], cnt, mean, m2, glo, ghi, sumsq, cap=cap)
 
     @classmethod
     def untracked(cls, why: str, k: int = 1, m: int = 1) -> SettingCells:
@@ -332,7 +366,12 @@ class SettingCells:
         )
 
     def groups(self, linked: np.ndarray, tol: np.ndarray) -> np.ndarray:
-        """Group label of each cell (:func:`link_cells`; -1: its points stand alone)."""
+        """Group label of each cell (:func:`link_cells`; -1: its points stand alone); when
+        some factor never repeats (:func:`never_repeats`) every cell is its own group."""
+        linked = np.asarray(linked, dtype=bool)
+        for d in range(self.cells.shape[1]):
+            if never_repeats(self.cells[:, d], not linked[d], self.count):
+                return np.arange(len(self.count), dtype=np.int64)
         return link_cells(self.cells, linked, tol, self.lo, self.hi)
 
     def row_groups(self, cells: np.ndarray, linked: np.ndarray, tol: np.ndarray) -> np.ndarray:

@@ -842,14 +842,19 @@ def _assemble_streamed(
     # when N 2 P(T_{dof-1} > |t_i|) < OUTLIER_LEVEL; only the candidates can be
     flagged = []
     if dof - 1 >= 3 and rows.candidates:
-        for i, u, e_i in rows.candidates:
-            with np.errstate(divide="ignore", invalid="ignore"):
-                t = u / np.sqrt(max((rss - u**2) / (dof - 1), 1e-300))
-            p_val = min(1.0, n * 2.0 * float(stats.t.sf(abs(t), dof - 1)))
-            if p_val < mstats.OUTLIER_LEVEL:
-                flagged.append(
-                    {"row": int(i), "residual": e_i, "studentised": float(t), "p_value": p_val}
-                )
+        rows_i, u, e = (np.array(c) for c in zip(*rows.candidates, strict=True))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = u / np.sqrt(np.maximum((rss - u**2) / (dof - 1), 1e-300))
+        p_val = np.minimum(1.0, n * 2.0 * stats.t.sf(np.abs(t), dof - 1))
+        for k in np.flatnonzero(p_val < mstats.OUTLIER_LEVEL):
+            flagged.append(
+                {
+                    "row": int(rows_i[k]),
+                    "residual": float(e[k]),
+                    "studentised": float(t[k]),
+                    "p_value": float(p_val[k]),
+                }
+            )
         flagged.sort(key=lambda f: -abs(f["studentised"]))
     outl = mstats.outliers(flagged)
 
