@@ -20,7 +20,8 @@ from conftest import SIM_RIG
 from tunnelsid.balance import BRIDGES, COMPONENTS, Calibration
 from tunnelsid.calibrate import build_schedule, calibrate, fit_calibration, schedule_from_dict
 from tunnelsid.cli import main
-from tunnelsid.errors import BadInput, SafetyAbort
+from tunnelsid.errors import BadInput, RigFault, SafetyAbort
+from tunnelsid.rig.base import SettleStatus
 from tunnelsid.rig.config import load_rig_file
 from tunnelsid.rig.stand import SimStand
 
@@ -106,6 +107,52 @@ def test_the_stand_applies_known_loads_through_the_rig_protocol_and_refuses_over
         assert np.allclose(stand.applied, F)  # the refused loading changed nothing
         stand.safe()
         assert not np.any(stand.applied)
+
+
+def test_the_stand_settles_by_the_rigs_rule():
+    """A loading's status is the rig's SettleStatus under the stand's SettleRule: the load
+    cells within 6 sigma of their noise for the schedule's hold (stand clock), then the rig
+    file's balance-stability window, RigFault after its settle timeout."""
+    cfg = load_rig_file(SIM_RIG)
+    with SimStand(cfg, seed=1, hold=0.5) as stand:
+        rule = stand.settle_rule
+        support = cfg.support
+        assert (rule.hold, rule.timeout) == (0.5, support["settle_timeout"])
+        assert rule.balance_stability == support["balance_stability"]
+        status = stand.set({"NF": 100.0, "PM": -2.0})
+        assert isinstance(status, SettleStatus) and status.rule is rule
+        tolerance = status.describe()["tolerance"]
+        assert set(tolerance) == set(COMPONENTS)
+        assert tolerance["NF"] == pytest.approx(6 * stand.load_noise[0])
+        t0 = stand.tunnel.now()
+        status.wait()
+        assert 0.5 <= stand.tunnel.now() - t0 < 0.5 + 2 * stand.poll_interval
+
+    class Slipping(SimStand):  # a weight sliding off: the cells read 1 % short of NF
+        def _read_readbacks(self):
+            return {**super()._read_readbacks(), "NF": 0.99 * self.applied[0]}
+
+    with Slipping(cfg, seed=1, hold=0.5) as stand:
+        stand.settle_rule = stand.settle_rule.changed(timeout=1.0)
+        with pytest.raises(RigFault, match=r"within 1 s .*NF at 99\.000 N, commanded 100 N"):
+            stand.set({"NF": 100.0}).wait()
+
+    # the stability window: bridge noise 4e-4 mV/V per sample gives a drift estimate of
+    # ~3e-4 mV/V over 25 samples; 0.01 passes (after hold + window), 1e-6 never does
+    raw = tomllib.loads(SIM_RIG.read_text(encoding="utf-8"))
+    for stability in (0.01, 1e-6):
+        raw["support"]["balance_stability"] = stability
+        with SimStand(raw, seed=1, hold=0.5) as stand:
+            stand.settle_rule = stand.settle_rule.changed(timeout=3.0)
+            status = stand.set({"NF": 100.0})
+            t0 = stand.tunnel.now()
+            if stability > 1e-3:
+                status.wait()
+                # the hold, then the window: 25 samples at 50 Hz span 0.48 s
+                assert stand.tunnel.now() - t0 == pytest.approx(0.5 + 0.48, abs=0.02)
+            else:
+                with pytest.raises(RigFault, match=r"bridge_\w+ drifts by .* \(stability 1e-06\)"):
+                    status.wait()
 
 
 def test_the_calibration_recovers_the_rigs_matrices_within_their_standard_errors(calibrated):

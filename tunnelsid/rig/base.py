@@ -8,7 +8,7 @@ from __future__ import annotations
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, replace
 from datetime import UTC, datetime
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 import xarray as xr
@@ -172,14 +172,31 @@ class SettleRule:
 STABILITY_RATE = 50.0
 
 
+class SettleDevice(Protocol):
+    """What :class:`SettleStatus` polls: every rig driver (:class:`BaseRig`) and the
+    calibration stand (:class:`tunnelsid.rig.stand.SimStand`)."""
+
+    settle_rule: SettleRule
+    poll_interval: float
+    #: units of the setpoint channels, for the message of a status that did not settle
+    setpoint_units: Mapping[str, str]
+
+    def _now(self) -> float: ...
+    def _sleep(self, dt: float) -> None: ...
+    def _read_readbacks(self) -> dict[str, float]: ...
+    def _plc_status_from(self, values: Mapping[str, float]) -> dict[str, Any]: ...
+    def _record(self, duration: float, rate: float) -> dict[str, np.ndarray]: ...
+    def _fault(self, message: str) -> None: ...
+
+
 class SettleStatus:
-    """The Status of ``set`` and ``safe``: done when ``rule`` (the rig's :class:`SettleRule`
-    when the status was made) holds at the targets. ``wait(timeout)``: timeout in rig-clock
-    seconds (default the rule's); raises RigFault naming what did not settle.
-    ``describe()``: the rule, with the tolerances at these targets."""
+    """The Status of ``set`` and ``safe``: done when ``rule`` (the device's
+    :class:`SettleRule` when the status was made) holds at the targets. ``wait(timeout)``:
+    timeout in device-clock seconds (default the rule's); raises RigFault naming what did
+    not settle. ``describe()``: the rule, with the tolerances at these targets."""
 
     def __init__(
-        self, rig: BaseRig, targets: Mapping[str, float], rule: SettleRule | None = None
+        self, rig: SettleDevice, targets: Mapping[str, float], rule: SettleRule | None = None
     ) -> None:
         self.rig = rig
         self.targets = dict(targets)
@@ -239,7 +256,7 @@ class SettleStatus:
                     hint = ", not moving (stuck actuator?)"
                 if k == "qbar":
                     hint = " (loss of dynamic pressure?)" if values[k] < 0.5 * v else ""
-                unit = "Pa" if k == "qbar" else "deg"
+                unit = rig.setpoint_units.get(k, "")
                 bad.append(f"{k} at {values[k]:.3f} {unit}, commanded {v:g} {unit}{hint}")
         if problem and not bad:
             bad.append(problem)
@@ -266,6 +283,8 @@ class BaseRig:
 
     #: rig-clock seconds between readback polls while settling
     poll_interval = 0.01
+    #: units of the setpoint channels
+    setpoint_units: Mapping[str, str] = {name: SAMPLE_UNITS[name] for name in SETPOINTS}
 
     def __init__(self, config: RigConfig) -> None:
         self.config = config

@@ -8,6 +8,12 @@ applied loads known to the load cells' accuracy (``load_noise_pct`` of capacity,
 
 Loads beyond ``max_pct`` of a component's capacity are refused before anything is applied
 (SafetyAbort); ``safe()`` removes every load.
+
+A loading settles by the rig's one rule (:class:`tunnelsid.rig.base.SettleRule`, run by
+:class:`tunnelsid.rig.base.SettleStatus`): ``stand.settle_rule`` has the load cells'
+tolerance (:data:`LOAD_TOLERANCE_SIGMAS` standard deviations of their noise), the
+schedule's ``hold`` and the rig file's ``[support] settle_timeout`` and
+``balance_stability``; ``set(...).describe()`` states it.
 """
 
 from __future__ import annotations
@@ -20,34 +26,30 @@ import xarray as xr
 
 from ..balance import BRIDGES, COMPONENTS
 from ..errors import BadInput, RigFault, SafetyAbort
-from .base import DoneStatus, samples_to_dataset
+from .base import BaseRig, DoneStatus, SettleRule, SettleStatus, samples_to_dataset
 from .config import RigConfig, load_rig_file
 from .protocol import ChannelInfo, Health
 from .sim import SimTunnel
 
-
-class LoadStatus:
-    """Done once the loading has been held for ``hold`` s of stand time (the sleeve and
-    weights come to rest)."""
-
-    def __init__(self, stand: SimStand, hold: float) -> None:
-        self.stand = stand
-        self.hold = hold
-        self.done = False
-
-    def wait(self, timeout: float | None = None) -> None:
-        if not self.done:
-            self.stand.tunnel.sleep(self.hold)
-            self.done = True
+#: A load cell reading counts as on its loading within this many standard deviations of
+#: the cells' noise (6: a reading outside it once in ~5e8 by chance, i.e. the loading moved).
+LOAD_TOLERANCE_SIGMAS = 6.0
 
 
 class SimStand:
     """The simulated balance on its calibration stand (in-process).
 
-    ``hold`` (s): time a loading is held before it is read; ``load_noise_pct``: 1-sigma
-    error of the applied loads' load cells, % of capacity; ``max_pct``: the largest load a
-    component may be given, % of capacity.
+    ``hold`` (s): time a loading is held before it is read (the settle rule's hold);
+    ``load_noise_pct``: 1-sigma error of the applied loads' load cells, % of capacity;
+    ``max_pct``: the largest load a component may be given, % of capacity.
     """
+
+    #: stand-clock seconds between load-cell polls while settling (as a rig's)
+    poll_interval = BaseRig.poll_interval
+    #: units of the six loads (the setpoints)
+    setpoint_units: Mapping[str, str] = {
+        c: "N" if i < 3 else "N*m" for i, c in enumerate(COMPONENTS)
+    }
 
     def __init__(
         self,
@@ -66,8 +68,19 @@ class SimStand:
             )
         self.tunnel = SimTunnel(self.config, seed=seed, speed=0.0)
         self.capacity = self.tunnel.capacity
-        self.hold = float(hold)
         self.load_noise = float(load_noise_pct) / 100.0 * self.capacity
+        rig_rule = SettleRule.from_config(self.config)
+        #: the settle rule of every ``set`` (the rig's rule over the six loads)
+        self.settle_rule = SettleRule(
+            tolerance={
+                c: LOAD_TOLERANCE_SIGMAS * float(s)
+                for c, s in zip(COMPONENTS, self.load_noise, strict=True)
+            },
+            qbar_relative=0.0,
+            hold=float(hold),
+            timeout=rig_rule.timeout,
+            balance_stability=rig_rule.balance_stability,
+        )
         self.max_pct = float(max_pct)
         self.applied = np.zeros(6)
         self._open = False
@@ -90,7 +103,7 @@ class SimStand:
     def describe(self) -> dict[str, ChannelInfo]:
         lim = self.max_pct / 100.0 * self.capacity
         out = {
-            c: ChannelInfo(c, "N" if i < 3 else "N*m", "setpoint", (-lim[i], lim[i]))
+            c: ChannelInfo(c, self.setpoint_units[c], "setpoint", (-lim[i], lim[i]))
             for i, c in enumerate(COMPONENTS)
         }
         for i, name in enumerate(BRIDGES):
@@ -130,17 +143,20 @@ class SimStand:
             )
         return F
 
-    def set(self, setpoints: Mapping[str, Any]) -> LoadStatus:
+    def set(self, setpoints: Mapping[str, Any]) -> SettleStatus:
+        """Apply a loading; the status settles by ``settle_rule`` at the six loads."""
         F = self.loads(setpoints)
         self._check_open()
         self.applied = F
         self.tunnel.stand_loads = F.copy()
-        return LoadStatus(self, self.hold)
+        return SettleStatus(self, dict(zip(COMPONENTS, F.tolist(), strict=True)))
+
+    def _cells(self, n: int) -> np.ndarray:
+        """``n`` readings of the six load cells, (n, 6) N or N*m."""
+        return self.applied + self.tunnel.rng.standard_normal((n, 6)) * self.load_noise
 
     def _measured(self, data: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
-        n = len(data["time"])
-        rng = self.tunnel.rng
-        cells = self.applied + rng.standard_normal((n, 6)) * self.load_noise
+        cells = self._cells(len(data["time"]))
         out = {"time": data["time"], **{b: data[b] for b in BRIDGES}}
         out["T_balance"] = data["T_balance"]
         out.update({c: cells[:, i] for i, c in enumerate(COMPONENTS)})
@@ -157,8 +173,8 @@ class SimStand:
             raise BadInput(f"acquire: duration {duration!r} s and rate {rate!r} Hz must be > 0")
         data = self._measured(self.tunnel.record(duration, rate))
         ds = samples_to_dataset(data, {"rate": float(rate), "source": "calibration stand"})
-        for i, c in enumerate(COMPONENTS):
-            ds[c].attrs.update(units="N" if i < 3 else "N*m", long_name=f"applied {c}")
+        for c in COMPONENTS:
+            ds[c].attrs.update(units=self.setpoint_units[c], long_name=f"applied {c}")
         return ds
 
     def safe(self) -> DoneStatus:
@@ -168,3 +184,25 @@ class SimStand:
 
     def health(self) -> Health:
         return Health(ok=True, state="loaded" if np.any(self.applied) else "unloaded")
+
+    # ------------------------------------------- what SettleStatus polls (as a driver's)
+    def _now(self) -> float:
+        return self.tunnel.now()
+
+    def _sleep(self, dt: float) -> None:
+        self.tunnel.sleep(dt)
+
+    def _read_readbacks(self) -> dict[str, float]:
+        """The load cells, once, and the stand time."""
+        cells = self._cells(1)[0]
+        return {"time": self.tunnel.now(), **dict(zip(COMPONENTS, cells.tolist(), strict=True))}
+
+    def _plc_status_from(self, values: Mapping[str, float]) -> dict[str, Any]:
+        return {}  # no fan, no flow to lose
+
+    def _record(self, duration: float, rate: float) -> dict[str, np.ndarray]:
+        """Samples of the bridges and the load cells (the rule's stability window)."""
+        return self._measured(self.tunnel.record(duration, rate))
+
+    def _fault(self, message: str) -> None:
+        raise RigFault(message)
