@@ -12,7 +12,7 @@ import argparse
 import importlib
 import json
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -41,6 +41,23 @@ class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> None:  # type: ignore[override]
         sys.stderr.write(f"{self.prog}: error: {message}\n")
         raise SystemExit(2)
+
+
+def add_command(
+    sub: argparse._SubParsersAction,
+    name: str,
+    run: Callable[[argparse.Namespace], int],
+    *,
+    help: str,
+    description: str,
+) -> argparse.ArgumentParser:
+    """The one way a command is declared: subcommand ``name`` of ``sub`` running
+    ``run(args) -> int``, with ``--json`` (:func:`add_json_flag`); the command's own
+    arguments go on the parser returned."""
+    parser = sub.add_parser(name, help=help, description=description)
+    add_json_flag(parser)
+    parser.set_defaults(func=run)
+    return parser
 
 
 def add_json_flag(parser: argparse.ArgumentParser) -> None:

@@ -33,6 +33,7 @@ from .replicates import (  # the grouping rule's numerics; its constants are rea
     setting_cells,
     setting_tolerance,
 )
+from .validate import read_text
 
 #: name -> (units, long_name), from CONVENTIONS "Variables, names, units".
 VARIABLES: dict[str, tuple[str, str]] = {
@@ -953,22 +954,12 @@ def read_json_object(source: Any, what: str) -> tuple[dict[str, Any], str]:
     a file). Bad JSON, a missing file or a non-object is a one-line :class:`BadInput`.
     """
     obj = source
+    text = source if isinstance(source, str) else None
     if isinstance(source, (str, os.PathLike)) and not str(source).lstrip().startswith("{"):
-        path = Path(source)
-        what = f"{what} {path}"
-        if not path.exists():
-            raise BadInput(f"{what}: no such file")
-        if path.is_dir():
-            raise BadInput(f"{what}: is a directory, not a JSON file")
+        text, what = read_text(source, what, "JSON")
+    if text is not None:
         try:
-            obj = json.loads(path.read_text(encoding="utf-8"))
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise BadInput(f"{what}: not valid JSON ({_first_line(exc)})") from None
-        except OSError as exc:
-            raise BadInput(f"{what}: unreadable ({exc.strerror or exc})") from None
-    elif isinstance(source, str):
-        try:
-            obj = json.loads(source)
+            obj = json.loads(text)
         except json.JSONDecodeError as exc:
             raise BadInput(f"{what}: not valid JSON ({_first_line(exc)})") from None
     if not isinstance(obj, dict):

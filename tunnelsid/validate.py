@@ -83,27 +83,31 @@ def _quote(v: Any, limit: int = 60) -> str:
     return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
-def read_toml(source: str | os.PathLike, what: str) -> tuple[dict[str, Any], str]:
-    """The one TOML reader: a file's tables and its text, ``what`` naming it in errors.
-
-    One wording for every failure, each a one-line :class:`BadInput`:
-    ``{what} {path}: no such file`` / ``is a directory, not a TOML file`` /
-    ``not a UTF-8 text file`` / ``not valid TOML ({reason})``.
-    """
+def read_text(source: str | os.PathLike, what: str, kind: str) -> tuple[str, str]:
+    """The one reader of an input text file: ``(text, where)``, ``where`` = ``{what}
+    {path}`` for later messages. One wording for every failure, each a one-line
+    :class:`BadInput`: ``{where}: no such file`` / ``is a directory, not a {kind} file`` /
+    ``unreadable ({reason})`` / ``not a UTF-8 text file``."""
     path = Path(source)
     where = f"{what} {path}"
     if not path.exists():
         raise BadInput(f"{where}: no such file")
     if path.is_dir():
-        raise BadInput(f"{where}: is a directory, not a TOML file")
+        raise BadInput(f"{where}: is a directory, not a {kind} file")
     try:
         data = path.read_bytes()
     except OSError as exc:
         raise BadInput(f"{where}: unreadable ({exc.strerror or exc})") from None
     try:
-        text = data.decode("utf-8")
+        return data.decode("utf-8"), where
     except UnicodeDecodeError:
         raise BadInput(f"{where}: not a UTF-8 text file") from None
+
+
+def read_toml(source: str | os.PathLike, what: str) -> tuple[dict[str, Any], str]:
+    """The one TOML reader: a file's tables and its text, ``what`` naming it in errors
+    (:func:`read_text`'s wording, then ``not valid TOML ({reason})``)."""
+    text, where = read_text(source, what, "TOML")
     return parse_toml(text, where), text
 
 

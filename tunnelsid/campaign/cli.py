@@ -6,12 +6,14 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from ..cli import add_json_flag, emit
+from ..cli import add_command, emit
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
+    p = add_command(
+        sub,
         "run",
+        run_run,
         help="run a campaign on a rig; the campaign folder is durable and resumable",
         description="Run a campaign (design, rig, acquisition, reduction, stop rules) into DIR."
         " A killed or faulted run continues with --resume; exit 3 on a rig fault.",
@@ -31,11 +33,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="serve a live page of the campaign on 127.0.0.1:PORT (no PORT or 0: a free port;"
         " the address is printed on stderr); it only reads the campaign folder",
     )
-    add_json_flag(p)
-    p.set_defaults(func=run_run)
 
-    r = sub.add_parser(
+    r = add_command(
+        sub,
         "reduce",
+        run_reduce,
         help="re-reduce a campaign folder from its raw samples",
         description="Re-run the reduction chain on the raw samples of a campaign folder"
         " (no tunnel). Without -o it compares with DIR/points.nc.",
@@ -49,11 +51,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="wind-off zero of each point: the one before it (as live, default) or"
         " interpolated in time between the bracketing zeros (removes thermal drift)",
     )
-    add_json_flag(r)
-    r.set_defaults(func=run_reduce)
 
-    c = sub.add_parser(
+    c = add_command(
+        sub,
         "check",
+        run_check,
         help="report a campaign folder's state: journal integrity, raw files, resumability",
         description="Check a campaign folder without changing it: the journal's integrity"
         " (SQLite quick_check, schema version), its agreement with raw/ (every file and its"
@@ -61,8 +63,6 @@ def register(sub: argparse._SubParsersAction) -> None:
         " consistent, 2 when something disagrees (run --resume refuses such a folder).",
     )
     c.add_argument("dir", metavar="DIR", help="a campaign folder written by tunnelsid run")
-    add_json_flag(c)
-    c.set_defaults(func=run_check)
 
 
 def run_run(args: argparse.Namespace) -> int:

@@ -6,12 +6,14 @@ import argparse
 import sys
 from typing import Any
 
-from ..cli import add_json_flag, emit
+from ..cli import add_command, emit
 
 
 def register(sub: Any) -> None:
-    p = sub.add_parser(
+    p = add_command(
+        sub,
         "database",
+        run_database,
         help="evaluate models on a breakpoint grid into an xarray database",
         description="Evaluate MODEL.json files on the breakpoints of GRID.toml into a netCDF"
         " (.nc) or zarr (.zarr) database, block by block (grids larger than memory are fine).",
@@ -26,11 +28,11 @@ def register(sub: Any) -> None:
         "--support", metavar="DATA", help="tunnel points: flag cells outside their convex hull"
     )
     p.add_argument("--campaign", default="", help="campaign name or folder for the provenance")
-    add_json_flag(p)
-    p.set_defaults(func=run_database)
 
-    p = sub.add_parser(
+    p = add_command(
+        sub,
         "export",
+        run_export,
         help="export a database: netcdf, zarr, csv, daveml, jsbsim",
         description="Export a tunnelsid database for simulators and other tools.",
     )
@@ -56,8 +58,6 @@ def register(sub: Any) -> None:
         help="jsbsim: write a minimal aircraft PATH/aircraft/NAME/ (metrics from the database's"
         " reference geometry) that jsbsim.FGFDMExec(PATH) loads",
     )
-    add_json_flag(p)
-    p.set_defaults(func=run_export)
 
 
 def _progress_bar(args: argparse.Namespace, total: int, unit: str):

@@ -6,10 +6,12 @@ import argparse
 
 
 def register(subparsers) -> None:
-    from ..cli import add_json_flag
+    from ..cli import add_command
 
-    p = subparsers.add_parser(
+    p = add_command(
+        subparsers,
         "design",
+        run_design,
         help="build a test matrix and its figures of merit from a design spec",
         description="Build a test matrix (one row per run, in run order) from a design spec "
         "(CONVENTIONS 'Design spec') and report D- and G-efficiency, the I criterion, VIFs, "
@@ -23,8 +25,6 @@ def register(subparsers) -> None:
         help="instead of building a matrix, report the figures of an existing one (.csv/.nc) "
         "for the spec's factors, model and region",
     )
-    add_json_flag(p)
-    p.set_defaults(func=run_design)
 
 
 def run_design(args: argparse.Namespace) -> int:

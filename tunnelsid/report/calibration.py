@@ -13,7 +13,7 @@ import pandas as pd
 import plotly.graph_objects as go
 
 from ..balance import BRIDGES, COMPONENTS, invert_bridges
-from .figures import _TEMPLATE, _t
+from .figures import _t, styled
 from .html import Section, write_report
 
 
@@ -59,14 +59,13 @@ def check_loads_figure(fit: Any) -> go.Figure:
         tol = check.tolerance_pct
         for y in (tol, -tol):
             fig.add_hline(y=y, line={"dash": "dot", "color": "firebrick"})
-    fig.update_layout(
-        template=_TEMPLATE,
-        title=_t("check loads: predicted minus applied, % of capacity"),
-        yaxis_title=_t("error (% of capacity)"),
-        showlegend=False,
+    return styled(
+        fig,
+        "check loads: predicted minus applied, % of capacity",
+        y="error (% of capacity)",
         height=420,
+        showlegend=False,
     )
-    return fig
 
 
 def residuals_figure(fit: Any, loadings: pd.DataFrame) -> go.Figure:
@@ -79,14 +78,13 @@ def residuals_figure(fit: Any, loadings: pd.DataFrame) -> go.Figure:
     for i, c in enumerate(COMPONENTS):
         u = 100.0 * F[:, i] / fit.calibration.capacity[i]
         fig.add_trace(go.Scatter(x=u, y=err[:, i], mode="markers", name=_t(c), marker={"size": 5}))
-    fig.update_layout(
-        template=_TEMPLATE,
-        title=_t("load residuals of the calibration loadings (iterative inverse)"),
-        xaxis_title=_t("applied load of the component (% of capacity)"),
-        yaxis_title=_t("residual (% of capacity)"),
+    return styled(
+        fig,
+        "load residuals of the calibration loadings (iterative inverse)",
+        x="applied load of the component (% of capacity)",
+        y="residual (% of capacity)",
         height=440,
     )
-    return fig
 
 
 def calibration_report(

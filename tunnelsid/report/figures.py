@@ -25,9 +25,26 @@ def _t(text: Any) -> str:
     return html.escape(str(text), quote=False)
 
 
-def _label(var: str) -> str:
+def axis_label(var: str) -> str:
+    """A variable's axis title with its units: ``alpha (deg)`` (unescaped text)."""
     u = units_of(var)
-    return _t(f"{var} ({u})" if u and u not in ("1",) else var)
+    return f"{var} ({u})" if u and u not in ("1",) else var
+
+
+def styled(
+    fig: go.Figure,
+    title: str,
+    *,
+    x: str | None = None,
+    y: str | None = None,
+    height: int = 460,
+    **layout: Any,
+) -> go.Figure:
+    """``fig`` in the report's one style: its template, the title and axis titles ``x``,
+    ``y`` (text, escaped here), ``height`` px; ``layout``: further plotly layout keys."""
+    axes = {k: _t(v) for k, v in (("xaxis_title", x), ("yaxis_title", y)) if v is not None}
+    fig.update_layout(template=_TEMPLATE, title=_t(title), height=height, **axes, **layout)
+    return fig
 
 
 #: How outlying points (set aside in the diagnosis's tests) are drawn.
@@ -81,14 +98,9 @@ def measured_vs_predicted(
                     line={"dash": "dot", "color": "gray"},
                 )
             )
-    fig.update_layout(
-        template=_TEMPLATE,
-        title=_t(f"{response}: measured vs model"),
-        xaxis_title=_t(f"model {response}"),
-        yaxis_title=_t(f"measured {response}"),
-        height=460,
+    return styled(
+        fig, f"{response}: measured vs model", x=f"model {response}", y=f"measured {response}"
     )
-    return fig
 
 
 def residuals_vs(
@@ -151,13 +163,12 @@ def residuals_vs(
                     row=r,
                     col=c,
                 )
-        fig.update_xaxes(title_text=_label(v), row=r, col=c)
-    fig.update_layout(
-        template=_TEMPLATE,
-        title=_t(f"{response} residuals (measured - model) against each variable"),
+        fig.update_xaxes(title_text=_t(axis_label(v)), row=r, col=c)
+    return styled(
+        fig,
+        f"{response} residuals (measured - model) against each variable",
         height=max(320, 280 * rows),
     )
-    return fig
 
 
 def residual_map(
@@ -207,14 +218,12 @@ def residual_map(
             line={"color": "#d62728", "width": 2},
             fillcolor="rgba(214,39,40,0.08)",
         )
-    fig.update_layout(
-        template=_TEMPLATE,
-        title=_t(f"{response} residual map over {x} and {z} (red boxes: error above noise)"),
-        xaxis_title=_label(x),
-        yaxis_title=_label(z),
-        height=460,
+    return styled(
+        fig,
+        f"{response} residual map over {x} and {z} (red boxes: error above noise)",
+        x=axis_label(x),
+        y=axis_label(z),
     )
-    return fig
 
 
 def model_slice(
@@ -284,14 +293,7 @@ def model_slice(
                     marker={"size": 6, "color": "#d62728"},
                 )
             )
-        fig.update_layout(
-            template=_TEMPLATE,
-            title=_t(title),
-            xaxis_title=_label(x),
-            yaxis_title=_t(model.response),
-            height=460,
-        )
-        return fig
+        return styled(fig, title, x=axis_label(x), y=model.response)
     zs = np.linspace(float(frame[z].min()), float(frame[z].max()), n)
     X, Z = np.meshgrid(xs, zs)
     grid = pd.DataFrame({x: X.ravel(), z: Z.ravel(), **{k: v for k, v in fixed.items()}})
@@ -330,14 +332,7 @@ def model_slice(
                 text=[f"{model.response} {v:.4g}" for v in pts[model.response]],
             )
         )
-    fig.update_layout(
-        template=_TEMPLATE,
-        title=_t(title),
-        xaxis_title=_label(x),
-        yaxis_title=_label(z),
-        height=500,
-    )
-    return fig
+    return styled(fig, title, x=axis_label(x), y=axis_label(z), height=500)
 
 
 def _curves_by_level(model, frame, x, fixed, levels_of, n):
@@ -378,14 +373,7 @@ def _curves_by_level(model, frame, x, fixed, levels_of, n):
             )
     fixed_text = ", ".join(f"{k} = {v:.3g}" for k, v in fixed.items())
     title = f"{model.response} model by {var}" + (f" at {fixed_text}" if fixed_text else "")
-    fig.update_layout(
-        template=_TEMPLATE,
-        title=_t(title),
-        xaxis_title=_label(x),
-        yaxis_title=_t(model.response),
-        height=460,
-    )
-    return fig
+    return styled(fig, title, x=axis_label(x), y=model.response)
 
 
 def history_figure(
@@ -443,10 +431,7 @@ def history_figure(
         )
         fig.update_yaxes(type="log", title_text="lack-of-fit p", secondary_y=True)
     fig.update_yaxes(title_text="error (response units)", rangemode="tozero", secondary_y=False)
-    fig.update_layout(
-        template=_TEMPLATE, title="Model versions: the error falls to the noise floor", height=440
-    )
-    return fig
+    return styled(fig, "Model versions: the error falls to the noise floor", height=440)
 
 
 def confirmation_figure(errors: Any, response: str) -> go.Figure:
@@ -479,11 +464,9 @@ def confirmation_figure(errors: Any, response: str) -> go.Figure:
     v = np.concatenate([errors["observed"].to_numpy(float), errors["predicted"].to_numpy(float)])
     lo, hi = float(v.min()), float(v.max())
     fig.add_trace(go.Scatter(x=[lo, hi], y=[lo, hi], mode="lines", name="1:1"))
-    fig.update_layout(
-        template=_TEMPLATE,
-        title=_t(f"{response}: confirmation points (never fitted) against the model"),
-        xaxis_title=_t(f"model {response} with its 95 % prediction interval"),
-        yaxis_title=_t(f"measured {response}"),
-        height=460,
+    return styled(
+        fig,
+        f"{response}: confirmation points (never fitted) against the model",
+        x=f"model {response} with its 95 % prediction interval",
+        y=f"measured {response}",
     )
-    return fig

@@ -9,6 +9,7 @@ import pandas as pd
 
 from ..errors import BadInput
 from ..model.indicial import DEG, IndicialModel, hysteresis_loops
+from .figures import styled
 
 
 def loops_figure(
@@ -76,12 +77,11 @@ def loops_figure(
             )
         fig.update_xaxes(title_text="alpha (deg)", row=r + 1, col=c + 1)
         fig.update_yaxes(title_text=model.response, row=r + 1, col=c + 1)
-    fig.update_layout(
-        title=title or f"{model.response} hysteresis loops: measured and predicted",
+    return styled(
+        fig,
+        title or f"{model.response} hysteresis loops: measured and predicted",
         height=300 * rows + 80,
-        template="plotly_white",
     )
-    return fig
 
 
 def components_figure(components: pd.DataFrame, response: str):
@@ -109,5 +109,4 @@ def components_figure(components: pd.DataFrame, response: str):
                 col=col,
             )
     fig.update_xaxes(title_text="reduced frequency k = omega l / V")
-    fig.update_layout(title=f"{response}: oscillation components", template="plotly_white")
-    return fig
+    return styled(fig, f"{response}: oscillation components", height=450)

@@ -8,12 +8,14 @@ import sys
 
 
 def register(subparsers) -> None:
-    from ..cli import add_json_flag
+    from ..cli import add_command
 
     rig = subparsers.add_parser("rig", help="rig tools: serve the simulated tunnel")
     sub = rig.add_subparsers(dest="rig_command", metavar="RIG_COMMAND")
-    p = sub.add_parser(
+    p = add_command(
+        sub,
         "serve",
+        run_serve,
         help="serve the simulated tunnel over Modbus TCP (127.0.0.1 unless --host)",
         description=(
             "Serve the simulated tunnel of RIG.toml as a Modbus TCP server (register map: "
@@ -33,8 +35,6 @@ def register(subparsers) -> None:
     p.add_argument("--speed", type=float, default=None, help="sim seconds per wall second")
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
-    add_json_flag(p)
-    p.set_defaults(func=run_serve)
     rig.set_defaults(func=lambda args: (rig.print_help(sys.stderr), 2)[1])
 
 

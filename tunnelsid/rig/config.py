@@ -391,14 +391,22 @@ def _coefficient(v: Any, where: str) -> str:
     return v
 
 
-def _effects(items: Any, where: str) -> tuple[dict[str, Any], ...]:
+def _array_of_tables(items: Any, where: str, name: str) -> list[tuple[str, Mapping[str, Any]]]:
+    """A TOML array of tables ``[[name]]`` as (``where[i]`` for messages, table) pairs."""
     if not isinstance(items, list):
-        raise BadInput(f"{where}: expected an array of tables [[effects]]")
+        raise BadInput(f"{where}: expected an array of tables [[{name}]]")
     out = []
     for i, e in enumerate(items):
         w = f"{where}[{i}]"
         if not isinstance(e, Mapping):
             raise BadInput(f"{w}: expected a table")
+        out.append((w, e))
+    return out
+
+
+def _effects(items: Any, where: str) -> tuple[dict[str, Any], ...]:
+    out = []
+    for i, (w, e) in enumerate(_array_of_tables(items, where, "effects")):
         kind = e.get("kind", "terms")
         if kind == "terms":
             _known(e, {"kind", "name", "coefficient", "terms", "coefficients"}, w)
@@ -441,13 +449,8 @@ def _effects(items: Any, where: str) -> tuple[dict[str, Any], ...]:
 
 
 def _unsteady(items: Any, where: str) -> tuple[dict[str, Any], ...]:
-    if not isinstance(items, list):
-        raise BadInput(f"{where}: expected an array of tables [[unsteady]]")
     out = []
-    for i, e in enumerate(items):
-        w = f"{where}[{i}]"
-        if not isinstance(e, Mapping):
-            raise BadInput(f"{w}: expected a table")
+    for w, e in _array_of_tables(items, where, "unsteady"):
         _known(e, {"coefficient", "a", "b", "cq"}, w)
         item = {
             "kind": "lag",
@@ -590,15 +593,9 @@ def rig_config_from_dict(raw: Mapping[str, Any], source: str = "<rig>") -> RigCo
         raise BadInput(f"{w}.serial_port: required for serial-line")
 
     # registers
-    regs_raw = raw.get("registers", [])
-    if not isinstance(regs_raw, list):
-        raise BadInput(f"{source}: registers: expected an array of tables [[registers]]")
     registers = []
     seen: set[tuple[str, str]] = set()
-    for i, r in enumerate(regs_raw):
-        rw = f"{source}: registers[{i}]"
-        if not isinstance(r, Mapping):
-            raise BadInput(f"{rw}: expected a table")
+    for rw, r in _array_of_tables(raw.get("registers", []), f"{source}: registers", "registers"):
         _known(r, {"name", "table", "address", "type", "units", "scale", "offset"}, rw)
         name = r.get("name")
         if not isinstance(name, str) or not name:

@@ -6,12 +6,14 @@ from __future__ import annotations
 import argparse
 import sys
 
-from ..cli import add_json_flag, emit
+from ..cli import add_command, emit
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
+    p = add_command(
+        sub,
         "calibrate",
+        run_calibrate,
         help="calibrate the balance: loading schedule, stand run, fit, check loads",
         description="Run a loading schedule on the rig's balance calibration stand, fit the"
         " calibration per bridge with term selection, check it on held-out loads and write"
@@ -22,8 +24,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, metavar="DIR", help="the calibration folder")
     p.add_argument("--resume", action="store_true", help="continue the run in DIR")
     p.add_argument("--seed", type=int, help="the simulated balance's noise seed")
-    add_json_flag(p)
-    p.set_defaults(func=run_calibrate)
 
 
 def run_calibrate(args: argparse.Namespace) -> int:

@@ -10,10 +10,12 @@ import argparse
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    from ..cli import add_json_flag
+    from ..cli import add_command
 
-    p = subparsers.add_parser(
+    p = add_command(
+        subparsers,
         "diagnose",
+        run_diagnose,
         help="compare a model with measurements and rank the missing effects",
         description=(
             "Residuals, noise from replicates, lack of fit against pure error, the regions "
@@ -67,8 +69,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     from .fit_cli import add_replicate_options
 
     add_replicate_options(p)
-    add_json_flag(p)
-    p.set_defaults(func=run_diagnose)
 
 
 def run_diagnose(args: argparse.Namespace) -> int:

@@ -19,10 +19,12 @@ from ..errors import BadInput
 
 
 def register(subparsers: Any) -> None:
-    from ..cli import add_json_flag
+    from ..cli import add_command
 
-    p = subparsers.add_parser(
+    p = add_command(
+        subparsers,
         "fit",
+        run_fit,
         help="fit a model: MOF term selection over factors, or least squares on given terms",
         description=(
             "Fit a model of one response. With --factors, multivariate orthogonal functions "
@@ -150,8 +152,6 @@ def register(subparsers: Any) -> None:
         default=None,
         help="dask.distributed scheduler (tcp://host:8786): chunks' statistics on its workers",
     )
-    add_json_flag(p)
-    p.set_defaults(func=run_fit)
 
 
 def add_replicate_options(p: argparse.ArgumentParser) -> None:

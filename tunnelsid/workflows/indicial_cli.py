@@ -8,10 +8,12 @@ from pathlib import Path
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from ..cli import add_json_flag
+    from ..cli import add_command
 
-    p = sub.add_parser(
+    p = add_command(
+        sub,
         "indicial",
+        run_indicial,
         help="identify an indicial-function unsteady model from dynamic runs",
         description=(
             "Identify C = C_static(alpha) + (l/V) C_q(alpha) q - x, x_dot = -b(alpha) x + "
@@ -62,8 +64,6 @@ def register(sub: argparse._SubParsersAction) -> None:
         metavar="LOOPS.html",
         help="write the measured and predicted hysteresis loops (held-out runs if given)",
     )
-    add_json_flag(p)
-    p.set_defaults(func=run_indicial)
 
 
 def run_indicial(args: argparse.Namespace) -> int:
