@@ -21,6 +21,7 @@ from tunnelsid.balance import BRIDGES, COMPONENTS, Calibration
 from tunnelsid.calibrate import build_schedule, calibrate, fit_calibration, schedule_from_dict
 from tunnelsid.cli import main
 from tunnelsid.errors import BadInput, RigFault, SafetyAbort
+from tunnelsid.outputs import check_output
 from tunnelsid.rig.base import SettleStatus
 from tunnelsid.rig.config import load_rig_file
 from tunnelsid.rig.stand import SimStand
@@ -232,6 +233,7 @@ def test_calibrate_cli_prints_the_json_and_fails_a_model_that_misses_the_balance
     assert all(set(COMPONENTS) <= set(t) for t in out["terms"].values())
     assert (tmp_path / "o" / "calibration.html").stat().st_size > 10000
     assert (tmp_path / "o" / "balance.toml").is_file()
+    assert check_output(tmp_path / "o", "folder") == tmp_path / "o"  # marked as tunnelsid's
     with sqlite3.connect(tmp_path / "o" / "journal.sqlite") as db:
         states = {s for (s,) in db.execute("SELECT DISTINCT state FROM steps")}
     assert states == {"reduced"}

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pandas as pd
@@ -14,7 +15,13 @@ from tunnelsid.cli import main
 from tunnelsid.database import build_database
 from tunnelsid.errors import BadInput
 from tunnelsid.model import fit_terms
-from tunnelsid.workflows.regeneration import campaign_folders, load_spec, regenerate
+from tunnelsid.outputs import check_output
+from tunnelsid.workflows.regeneration import (
+    campaign_folders,
+    load_spec,
+    local_cluster,
+    regenerate,
+)
 
 pytest.importorskip("distributed")
 
@@ -145,6 +152,7 @@ def test_cli_regenerate_reads_the_spec_and_prints_json(tmp_path, campaigns, caps
     )
     out = json.loads(capsys.readouterr().out)
     assert code == 0 and len(out["campaigns"]) == 3 and out["n_cells"] == 3
+    assert check_output(tmp_path / "o", "folder") == tmp_path / "o"  # marked as tunnelsid's
     with xr.open_dataset(out["campaigns"][0]["database"]) as db:
         assert db.CL_lower.attrs["level"] == 0.9
 
@@ -160,6 +168,33 @@ def test_bad_regeneration_inputs_are_refused(tmp_path, campaigns, capsys):
     spec.write_text('[models.CL]\nterms = ["1"]\n')
     assert main(["regenerate", str(root), "--spec", str(spec), "--out", str(tmp_path / "o")]) == 2
     assert "needs grid" in capsys.readouterr().err
+
+
+def test_bad_input_in_a_worker_is_the_one_line_error_without_a_worker_traceback(
+    tmp_path, campaigns, capfd
+):
+    """A BadInput raised inside a dask task (a model of a response the data lack) reaches
+    the user as the command's one line, naming the campaign; the worker logs nothing."""
+    root, _ = campaigns
+    spec = tmp_path / "REGEN.toml"
+    spec.write_text('[grid.alpha]\nvalues = [0, 5]\n[fixed]\nde = 0\n[models.CX]\nterms = ["1"]\n')
+    argv = ["regenerate", str(root), "--spec", str(spec), "--out", str(tmp_path / "o")]
+    code = main([*argv, "--in-process", "--json"])
+    out, err = capfd.readouterr()  # file-descriptor level: the worker's log handler too
+    assert code == 2 and out == ""
+    assert re.fullmatch(
+        r"tunnelsid regenerate: error: campaign run\d: data has no column 'CX'\n", err
+    ), err
+
+
+def test_the_local_cluster_listens_on_the_loopback_only():
+    """Scheduler and workers, and their HTTP servers, bind 127.0.0.1 (threads: inproc://)."""
+    with local_cluster(1, processes=False) as cluster:
+        servers = [cluster.scheduler.http_server]
+        servers += [w.http_server for w in cluster.workers.values()]
+        hosts = {sock.getsockname()[0] for s in servers for sock in s._sockets.values()}
+        assert hosts == {"127.0.0.1"}
+        assert cluster.scheduler_address.startswith("inproc://")
 
 
 def test_regenerate_re_reduces_real_campaign_folders_from_their_raw_samples(tmp_path):

@@ -86,6 +86,31 @@ def test_zarr_output_onto_a_campaign_folder_is_refused_and_the_folder_survives(
     assert (target / MARKER).exists() and not (target / "journal.sqlite").exists()
 
 
+@pytest.mark.parametrize(
+    "argv", [["calibrate", "SCHEDULE.toml"], ["regenerate", "DIR", "--spec", "REGEN.toml"]]
+)
+def test_a_command_writing_a_folder_never_writes_into_one_that_is_not_its_own(
+    tmp_path, capsys, argv
+):
+    """calibrate --out and regenerate --out are checked before any work (their inputs are
+    not even read): another program's folder and a file are refused in one line."""
+    target = tmp_path / "campaign"
+    files = campaign_like(target)
+    assert main([*argv, "--out", str(target)]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and str(target) in err and "--force" in err
+    assert intact(target, files)
+    notes = tmp_path / "notes.txt"
+    notes.write_text("mine", encoding="utf-8")
+    assert main([*argv, "--out", str(notes)]) == 2
+    assert "is a file, not a tunnelsid output folder" in capsys.readouterr().err
+    assert notes.read_text(encoding="utf-8") == "mine"
+    if argv[0] == "calibrate":  # --resume: calibrate checks the folder it continues itself
+        assert main([*argv, "--out", str(target), "--resume"]) == 2
+        err = capsys.readouterr().err
+        assert "SCHEDULE.toml" in err and "--out" not in err
+
+
 def test_a_zarr_export_replaces_its_own_earlier_store(inputs, tmp_path):
     target = tmp_path / "db.zarr"
     for _ in range(2):

@@ -80,7 +80,9 @@ def emit(args: argparse.Namespace, payload: dict[str, Any], text: str) -> None:
 
 #: (command, option dest) -> kind written there (None: from the file name's suffix), checked
 #: by :func:`tunnelsid.outputs.check_output` before the command runs: nothing that is not the
-#: kind's earlier output is replaced without ``--force``, no directory where a file goes.
+#: kind's earlier output is replaced without ``--force``, no directory where a file goes, no
+#: file where a folder goes (a ``folder`` is tunnelsid's when it holds the ``MARKER``; with
+#: ``--resume`` the command checks the folder it continues itself).
 OUTPUTS: dict[tuple[str, str], str | None] = {
     ("design", "output"): None,
     ("fit", "output"): "json",
@@ -91,6 +93,8 @@ OUTPUTS: dict[tuple[str, str], str | None] = {
     ("reduce", "output"): None,
     ("database", "out"): None,
     ("export", "out"): None,
+    ("calibrate", "out"): "folder",
+    ("regenerate", "out"): "folder",
 }
 _SUFFIX_KINDS = {
     ".csv": "csv",
@@ -109,7 +113,7 @@ def _check_outputs(args: argparse.Namespace) -> None:
 
     for (command, dest), kind in OUTPUTS.items():
         value = getattr(args, dest, None) if args.command == command else None
-        if not value:
+        if not value or getattr(args, "resume", False):
             continue
         if command == "export":
             if getattr(args, "aircraft", None):

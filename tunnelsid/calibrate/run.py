@@ -24,6 +24,7 @@ from .. import data as tsdata
 from ..balance import BRIDGES, COMPONENTS
 from ..campaign.journal import Journal
 from ..errors import BadInput
+from ..outputs import MARKER
 from .schedule import ScheduleSpec, build_schedule
 
 JOURNAL = "journal.sqlite"
@@ -67,6 +68,7 @@ def run_schedule(
         capacity = np.asarray(stand.capacity, dtype=float)
         table = build_schedule(spec, capacity)
         out.mkdir(parents=True, exist_ok=True)
+        (out / MARKER).write_text("tunnelsid calibrate\n", encoding="utf-8")
         (out / "raw").mkdir(exist_ok=True)
         if spec.text:
             tsdata.write_text(out / "schedule.toml", spec.text)

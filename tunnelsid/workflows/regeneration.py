@@ -35,9 +35,10 @@ from pathlib import Path
 from typing import Any
 
 from .. import data as tsdata
-from ..cli import add_json_flag, emit
+from ..cli import add_command, emit
 from ..database.grid import Grid, load_grid
 from ..errors import BadInput
+from ..outputs import MARKER
 from ..validate import read_toml
 
 
@@ -207,6 +208,17 @@ def regenerate_campaign(
     }
 
 
+def _campaign_task(folder: str, *args: Any) -> dict[str, Any]:
+    """:func:`regenerate_campaign` as the dask task: an expected BadInput comes back as a
+    value, ``{"bad_input": "campaign NAME: message"}``, that the client raises, so the
+    worker logs no "Compute Failed" traceback for it (the user sees the one-line error);
+    anything else raises in the worker, logged with its traceback."""
+    try:
+        return regenerate_campaign(folder, *args)
+    except BadInput as exc:
+        return {"bad_input": f"campaign {Path(folder).name}: {exc}"}
+
+
 def _fan_out(grid: Any, db_format: str) -> bool:
     """True inside a dask task when a zarr database is big enough (over 4 evaluation blocks)
     to share its blocks among the cluster's workers."""
@@ -219,6 +231,24 @@ def _fan_out(grid: Any, db_format: str) -> bool:
     except (ImportError, ValueError):
         return False
     return True
+
+
+def local_cluster(n_workers: int, processes: bool = True) -> Any:
+    """A :class:`distributed.LocalCluster` of ``n_workers`` single-threaded workers (worker
+    processes, or threads of this process) whose every server listens on 127.0.0.1 only:
+    the scheduler and worker processes talk over TCP on the loopback (threads over
+    inproc://), and their HTTP servers take free loopback ports (never 0.0.0.0:8787)."""
+    from distributed import LocalCluster
+
+    where = {"host": "127.0.0.1"} if processes else {}
+    return LocalCluster(
+        n_workers=n_workers,
+        threads_per_worker=1,
+        processes=processes,
+        dashboard_address="127.0.0.1:0",
+        worker_dashboard_address="127.0.0.1:0",
+        **where,
+    )
 
 
 def regenerate(
@@ -249,7 +279,7 @@ def regenerate(
         raise BadInput("regenerate: give reduction settings or a reducer, not both")
     if db_format not in ("netcdf", "zarr"):
         raise BadInput(f"regenerate: database format {db_format!r}, expected netcdf or zarr")
-    from distributed import Client, LocalCluster, as_completed
+    from distributed import Client, as_completed
 
     folders = campaign_folders(campaign_dirs)
     grid_obj = load_grid(grid)
@@ -258,6 +288,7 @@ def regenerate(
         _check_model_spec(response, m, "regenerate models")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    (out / MARKER).write_text("tunnelsid regenerate\n", encoding="utf-8")  # ours to rewrite
     cluster = None
     own_client = False
     if isinstance(scheduler, Client):
@@ -266,15 +297,7 @@ def regenerate(
         if scheduler is None:
             if n_workers < 1:
                 raise BadInput(f"regenerate: n_workers {n_workers} must be at least 1")
-            # worker processes talk over TCP on the loopback only; threads use inproc://
-            where = {"host": "127.0.0.1"} if processes else {}
-            cluster = LocalCluster(
-                n_workers=n_workers,
-                threads_per_worker=1,
-                processes=processes,
-                dashboard_address=None,
-                **where,
-            )
+            cluster = local_cluster(n_workers, processes)
             client = Client(cluster)
         else:
             client = Client(str(scheduler))
@@ -282,7 +305,7 @@ def regenerate(
     try:
         futures = [
             client.submit(
-                regenerate_campaign,
+                _campaign_task,
                 str(f),
                 str(out),
                 dict(models),
@@ -299,7 +322,11 @@ def regenerate(
         results = []
         bar = _bar(len(futures), progress)
         for fut in as_completed(futures):
-            results.append(fut.result())
+            result = fut.result()
+            if "bad_input" in result:
+                bar.close()
+                raise BadInput(result["bad_input"])
+            results.append(result)
             bar.update(1)
             bar.set_postfix_str(results[-1]["name"])
         bar.close()
@@ -330,8 +357,10 @@ def _bar(total: int, progress: bool):
 
 
 def register(sub: Any) -> None:
-    p = sub.add_parser(
+    p = add_command(
+        sub,
         "regenerate",
+        run_regenerate,
         help="re-reduce, re-model and rebuild the databases of a folder of campaigns on dask",
         description="Regenerate the databases of campaign folders (re-reduced from their raw"
         " samples where they have them, else their points.nc), on a dask cluster.",
@@ -351,8 +380,6 @@ def register(sub: Any) -> None:
         action="store_true",
         help="run the local workers as threads of this process (small jobs, tests)",
     )
-    add_json_flag(p)
-    p.set_defaults(func=run_regenerate)
 
 
 def run_regenerate(args: argparse.Namespace) -> int:
