@@ -67,6 +67,14 @@ def add_json_flag(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def progress_bar(total: int, unit: str, *, enabled: bool = True) -> Any:
+    """A command's progress bar: tqdm on stderr (stdout stays for ``--json``), gone when
+    closed; ``enabled=False`` draws nothing."""
+    from tqdm import tqdm
+
+    return tqdm(total=total, unit=unit, file=sys.stderr, disable=not enabled, leave=False)
+
+
 def emit(args: argparse.Namespace, payload: dict[str, Any], text: str) -> None:
     """Print ``payload`` as JSON when ``--json`` was given, else the human ``text``."""
     if getattr(args, "json", False):

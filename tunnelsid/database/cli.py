@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 import argparse
-import sys
 from typing import Any
 
-from ..cli import add_command, emit
+from ..cli import add_command, emit, progress_bar
 
 
 def register(sub: Any) -> None:
@@ -60,12 +59,6 @@ def register(sub: Any) -> None:
     )
 
 
-def _progress_bar(args: argparse.Namespace, total: int, unit: str):
-    from tqdm import tqdm
-
-    return tqdm(total=total, unit=unit, file=sys.stderr, disable=bool(args.json), leave=False)
-
-
 def run_database(args: argparse.Namespace) -> int:
     from .build import write_database
     from .exports import open_database
@@ -76,7 +69,7 @@ def run_database(args: argparse.Namespace) -> int:
 
     def progress(done: int, total: int) -> None:
         if not bars:
-            bars.append(_progress_bar(args, grid.n_cells, "cell"))
+            bars.append(progress_bar(grid.n_cells, "cell", enabled=not args.json))
         bars[0].update(done - bars[0].n)
 
     provenance = {"campaign": args.campaign, "models": ", ".join(args.models)}

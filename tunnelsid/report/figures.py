@@ -51,6 +51,13 @@ def styled(
 OUTLIER_MARKER = {"symbol": "x", "size": 11, "color": "crimson", "line": {"width": 2}}
 
 
+def outlier_trace(x: np.ndarray, y: np.ndarray, **kw: Any) -> go.Scatter:
+    """The points set aside as outliers, each a red cross; ``kw``: further trace keys."""
+    return go.Scatter(
+        x=x, y=y, mode="markers", name="outlier (set aside)", marker=OUTLIER_MARKER, **kw
+    )
+
+
 def _outlier_mask(n: int, outliers: Sequence[int]) -> np.ndarray:
     mask = np.zeros(n, dtype=bool)
     mask[[int(i) for i in outliers]] = True
@@ -77,15 +84,7 @@ def measured_vs_predicted(
         )
     )
     if bad.any():
-        fig.add_trace(
-            go.Scatter(
-                x=yh[bad],
-                y=y[bad],
-                mode="markers",
-                name="outlier (set aside)",
-                marker=OUTLIER_MARKER,
-            )
-        )
+        fig.add_trace(outlier_trace(yh[bad], y[bad]))
     fig.add_trace(go.Scatter(x=[lo, hi], y=[lo, hi], mode="lines", name="1:1"))
     if sigma:
         for s, name in ((2 * sigma, "+2 sigma"), (-2 * sigma, "-2 sigma")):
@@ -136,18 +135,7 @@ def residuals_vs(
             col=c,
         )
         if bad.any():
-            fig.add_trace(
-                go.Scatter(
-                    x=x[bad],
-                    y=e[bad],
-                    mode="markers",
-                    marker=OUTLIER_MARKER,
-                    name="outlier (set aside)",
-                    showlegend=k == 0,
-                ),
-                row=r,
-                col=c,
-            )
+            fig.add_trace(outlier_trace(x[bad], e[bad], showlegend=k == 0), row=r, col=c)
         if sigma:
             xs = [float(np.min(x)), float(np.max(x))]
             for s in (2 * sigma, -2 * sigma):

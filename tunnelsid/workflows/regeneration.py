@@ -28,14 +28,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 from .. import data as tsdata
-from ..cli import add_command, emit
+from ..cli import add_command, emit, progress_bar
 from ..database.grid import Grid, load_grid
 from ..errors import BadInput
 from ..outputs import MARKER
@@ -320,7 +319,7 @@ def regenerate(
             for f in folders
         ]
         results = []
-        bar = _bar(len(futures), progress)
+        bar = progress_bar(len(futures), "campaign", enabled=progress)
         for fut in as_completed(futures):
             result = fut.result()
             if "bad_input" in result:
@@ -344,12 +343,6 @@ def regenerate(
     }
     tsdata.write_text(out / "regeneration.json", json.dumps(summary, indent=2) + "\n")
     return summary
-
-
-def _bar(total: int, progress: bool):
-    from tqdm import tqdm
-
-    return tqdm(total=total, unit="campaign", file=sys.stderr, disable=not progress, leave=False)
 
 
 # --------------------------------------------------------------------------------------
