@@ -121,6 +121,17 @@ def page_state(driver, counts: dict, timeout: float = 30.0) -> dict:
     )
 
 
+def wait_for_state(driver, holds, timeout: float = 30.0) -> bool:
+    """True once the page's last snapshot satisfies ``holds(state)`` (polled)."""
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        s = driver.execute_script("return window.tunnelsidState || null")
+        if s and holds(s):
+            return True
+        time.sleep(0.1)
+    return False
+
+
 def wait_for_text(driver, element_id: str, text: str, timeout: float = 30.0) -> bool:
     """True once the element's text contains ``text`` (polled: the browser notices a closed
     event stream on its own schedule, later on a loaded machine)."""
@@ -187,8 +198,12 @@ def test_live_page_follows_a_campaign_in_chromium_across_a_fault_and_a_resume(tm
         runner.join()
         assert isinstance(errors.pop(), RigFault)
         assert seen[-1] == 5 and seen == sorted(seen)
-        s = assert_page_equals_journal(driver, out)
-        assert any("simulated link fault" in f["message"] for f in s["journal"]["faults"])
+        assert_page_equals_journal(driver, out)
+        # the fault event leaves the step counts as they were: wait for the push that has it
+        assert wait_for_state(
+            driver,
+            lambda s: any("simulated link fault" in f["message"] for f in s["journal"]["faults"]),
+        )
         page.close()  # the campaign process is gone: the page says so, and waits
         assert wait_for_text(driver, "status", "reconnecting")
 
