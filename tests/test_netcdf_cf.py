@@ -228,7 +228,7 @@ def test_dynamic_runs_on_disk_are_samples_of_elapsed_time_with_each_run_s_start_
         assert np.timedelta64(0) < age < np.timedelta64(1, "h")  # UTC, not local time
     with xr.open_dataset(path, decode_times=False) as enc:
         units = enc["run_start"].attrs["units"]
-        assert units.startswith("seconds since ") and enc["run_start"].values[0] < 1.0
+        assert units.startswith("microseconds since ") and enc["run_start"].values[0] < 1e6
     back = ts.load(path)  # and tunnelsid reads it as it wrote it: (run, time)
     assert back["alpha"].dims == ("run", "time") and back["time"].attrs["units"] == "s"
     for name in ("alpha", "q", "CZ", "Cm", "k", "input", "run_start"):

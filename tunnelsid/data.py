@@ -882,7 +882,7 @@ def cf_dataset(ds: xr.Dataset, *, title: str, history: str) -> tuple[xr.Dataset,
 
     Units in UDUNITS spelling and a ``long_name`` on every variable (:func:`cf_attrs`);
     integers as 32-bit ``int`` (CF-1.8 has no 64-bit type; values beyond its range become
-    double), booleans as ``byte``; datetimes (UTC) as seconds since the earliest (CF 4.4);
+    double), booleans as ``byte``; datetimes (UTC) as microseconds since the earliest (CF 4.4);
     no ``_FillValue`` on coordinates (CF 2.5.1); attrs ``Conventions``, ``title`` (kept when
     present) and ``history`` (``history`` appended as a new line, CF 2.6.2).
     """
@@ -925,12 +925,16 @@ def cf_dataset(ds: xr.Dataset, *, title: str, history: str) -> tuple[xr.Dataset,
 
 
 def _time_encoding(values: np.ndarray) -> dict[str, Any]:
-    """Encoding of datetime64 values (UTC): seconds since the earliest, ISO-8601 (CF 4.4)."""
+    """Encoding of datetime64 values (UTC): microseconds since the earliest, ISO-8601 (CF 4.4).
+
+    Microseconds, not seconds: a time to the microsecond is then a whole number in the
+    double, so it reads back exactly (fractional seconds come back a nanosecond off now and
+    then); a double holds whole microseconds exactly for 285 years."""
     finite = values[~np.isnat(values)]
     if finite.size == 0:
         return {}
     epoch = np.datetime_as_string(finite.min().astype("datetime64[s]"))
-    return {"units": f"seconds since {epoch}Z", "calendar": "standard", "dtype": "float64"}
+    return {"units": f"microseconds since {epoch}Z", "calendar": "standard", "dtype": "float64"}
 
 
 def write_netcdf(ds: xr.Dataset, path: str | os.PathLike, *, title: str, history: str) -> Path:
