@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from ..cli import add_json_flag, emit
+from ..cli import add_command, emit
 from ..errors import BadInput
 
 #: Responses the demo models, in the order they are reported.
@@ -487,12 +487,14 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def register(sub: Any) -> None:
-    p = sub.add_parser(
+    p = add_command(
+        sub,
         "demo",
+        _run,
         help="the whole main job on the built-in simulated tunnel",
-        description="Design, run over Modbus TCP on the simulated tunnel, reduce, model, "
-        "diagnose, build and export the database, and write the HTML report.",
+        description="Design, run over Modbus TCP on the simulated tunnel (the sequential "
+        "database strategy), reduce, model, diagnose, build and export the database, and "
+        "write the HTML report. An earlier demo in --out is replaced once the new one has "
+        "finished; any other non-empty folder is refused.",
     )
     p.add_argument("--out", default="tunnelsid-demo", help="output folder (default %(default)s)")
-    add_json_flag(p)
-    p.set_defaults(func=_run)
