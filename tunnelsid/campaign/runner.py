@@ -178,6 +178,7 @@ class _Runner:
         self._rig_rule: Any = None  # a passed-in rig's own settle rule, restored at the end
         self._last_write = time.monotonic()
         self._fit_text = "no fit yet"
+        self._round_text = ""
         self._closed = False
         self._step_id: int | None = None
         self.journal: Journal | None = None
@@ -718,7 +719,10 @@ class _Runner:
             return None
         report = self.live_fit()
         self.write_points()
-        self._fit_text = _postfix(report)
+        # with the sequential strategy the line keeps its last round's verdict (the family
+        # that judges the targets), not the single live model's figures beside it
+        if stop.criterion != "live" or not self._round_text:
+            self._fit_text = _postfix(report)
         if stop.pse_target and n >= stop.min_points and targets_met(report, stop.pse_target):
             self._event("stop", f"PSE targets met after {n} points", detail=report)
             return "stopped: PSE target met"
@@ -785,7 +789,7 @@ class _Runner:
         plan = plan_round(
             frame, self.candidates, self.factors, self.cfg.live, self.cfg.stop, rounds
         )
-        self._fit_text = plan.verdict.text()
+        self._fit_text = self._round_text = plan.verdict.text()
         history = list(meta.get("strategy_rounds") or []) + [_plain(plan.verdict.to_json())]
         if plan.status is not None:
             self.journal.set_meta({"strategy_rounds": history, "strategy_status": plan.status})
