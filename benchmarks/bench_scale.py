@@ -33,28 +33,9 @@ import time
 
 import numpy as np
 
-RANGES = {
-    "alpha": (-10.0, 10.0),
-    "beta": (-10.0, 10.0),
-    "de": (-25.0, 25.0),
-    "da": (-20.0, 20.0),
-    "dr": (-30.0, 30.0),
-}
-TRUTH_SCALED = {  # coefficients per scaled unit, as in bench_model.py
-    "1": 0.05,
-    "alpha": 0.8,
-    "alpha^2": -0.12,
-    "alpha*beta": 0.06,
-    "de": -0.3,
-    "alpha*de": 0.05,
-    "beta*da": 0.04,
-    "dr": 0.07,
-    "alpha^2*de": -0.03,
-    "alpha^4": 0.02,
-    "alpha^3*de": 0.015,
-    "beta^2*dr^2": 0.01,
-}
-SIGMA = 0.02
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from bench_model import RANGES, SIGMA, TRUTH_SCALED  # noqa: E402 - the same truth as bench_model
+
 CHUNK = 1 << 18
 FACTORS = list(RANGES)
 

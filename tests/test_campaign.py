@@ -458,19 +458,24 @@ def test_sigkill_at_a_random_instant_then_resume_loses_and_repeats_nothing(tmp_p
     np.testing.assert_array_equal(again.CL.values, ds.CL.values)
 
 
-def test_augmentation_adds_points_where_variance_is_highest_when_the_target_is_not_met(tmp_path):
+def write_augmenting_campaign(tmp_path: Path) -> Path:
+    """A 2-level factorial whose PSE target is out of reach: CD is quadratic in alpha here
+    and an interaction model never reaches 1e-12, so one D-optimal round of 3 is added."""
     design = (
         'kind = "full-factorial"\nmodel = "linear"\nlevels = 2\ncenter_points = 1\nseed = 3\n'
         "[design.factors.alpha]\nrange = [-4.0, 16.0]\n[design.factors.beta]\nrange = [-6.0, 6.0]"
     )
-    path = write_campaign(
+    return write_campaign(
         tmp_path,
         design=design,
         zeros="every = 0",
         live="every = 5\nresponses = ['CD']\nmodel = 'interaction'",
-        # CD is quadratic in alpha here: an interaction model never reaches 1e-12
         stop="pse_target = { CD = 1e-12 }\naugment = 3\naugment_rounds = 1\ncriterion = 'd'",
     )
+
+
+def test_augmentation_adds_points_where_variance_is_highest_when_the_target_is_not_met(tmp_path):
+    path = write_augmenting_campaign(tmp_path)
     out = tmp_path / "out"
     result = run_campaign(path, out, rig=fast_rig(), progress=False)
     assert result.status == "complete: PSE target not met"

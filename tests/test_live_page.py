@@ -17,7 +17,7 @@ import pandas as pd
 import pytest
 from conftest import chromium
 from scipy import stats
-from test_campaign import fast_rig, write_campaign
+from test_campaign import fast_rig, write_augmenting_campaign, write_campaign
 
 from tunnelsid.campaign import run_campaign
 from tunnelsid.campaign.watch import (
@@ -305,17 +305,7 @@ def test_the_page_previews_the_augmentation_round_the_runner_then_adds(tmp_path)
     next round would add, and they are the ones the runner then journals."""
     from tunnelsid.campaign import load_campaign
 
-    design = (
-        'kind = "full-factorial"\nmodel = "linear"\nlevels = 2\ncenter_points = 1\nseed = 3\n'
-        "[design.factors.alpha]\nrange = [-4.0, 16.0]\n[design.factors.beta]\nrange = [-6.0, 6.0]"
-    )
-    path = write_campaign(
-        tmp_path,
-        design=design,
-        zeros="every = 0",
-        live="every = 5\nresponses = ['CD']\nmodel = 'interaction'",
-        stop="pse_target = { CD = 1e-12 }\naugment = 3\naugment_rounds = 1\ncriterion = 'd'",
-    )
+    path = write_augmenting_campaign(tmp_path)
     cfg = load_campaign(path)
     out = tmp_path / "out"
     view = CampaignView(out, responses=["CD"], augment=(cfg.design["spec"], 3, "d"))
