@@ -377,3 +377,32 @@ def test_an_unexpected_exception_makes_the_served_tunnel_safe_and_exits_1(
         monkeypatch.setattr(runner_module, "run_step_reduction", real)
         _finish(campaign, out, handle)
     assert reduce_campaign(out).sizes["point"] == len(SMALL)
+
+
+def test_a_run_that_loses_the_lock_race_leaves_the_winners_folder(tmp_path, monkeypatch):
+    """Two runs start on a new folder at once: both create it, one takes the lock. The
+    other stops with the holder named and touches nothing: the folder and its lock file
+    are the winner's (removing them would let a third run lock a fresh copy)."""
+    from tunnelsid.campaign.folder import LOCK_FILE
+
+    class HeldByTheOtherRun:
+        def __init__(self, folder):
+            self.folder = Path(folder)
+
+        def acquire(self):
+            (self.folder / LOCK_FILE).write_text("4242\n")  # the winner's lock file
+            raise BadInput(f"--out {self.folder}: in use by pid 4242")
+
+    monkeypatch.setattr(runner_module, "FolderLock", HeldByTheOtherRun)
+    out = tmp_path / "new"
+    with pytest.raises(BadInput, match="pid 4242"):
+        run_campaign(write_campaign(tmp_path, SMALL), out, rig=fast_rig(), progress=False)
+    assert (out / LOCK_FILE).read_text() == "4242\n"
+
+
+def test_an_out_folder_that_cannot_be_made_is_bad_input(tmp_path):
+    (tmp_path / "a-file").write_text("not a folder\n")
+    out = tmp_path / "a-file" / "campaign"
+    with pytest.raises(BadInput, match="cannot create the folder"):
+        run_campaign(write_campaign(tmp_path, SMALL), out, rig=fast_rig(), progress=False)
+    assert (tmp_path / "a-file").read_text() == "not a folder\n"

@@ -100,6 +100,19 @@ def _truth_at(state: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     return {"CL": wind[:, 0], "CD": wind[:, 1], "CY": wind[:, 2], "Cm": body["Cm"]}
 
 
+def _conditions(db: xr.Dataset) -> dict[str, float]:
+    """The values the database holds its non-tabulated variables at: covariates at their
+    stated reference (``reference_<name>``), overridden by the grid's fixed values."""
+    values = {
+        k[len("reference_") :]: float(v)
+        for k, v in db.attrs.items()
+        if k.startswith("reference_") and not k.endswith("_source")
+    }
+    return values | {
+        k[len("fixed_") :]: float(v) for k, v in db.attrs.items() if k.startswith("fixed_")
+    }
+
+
 def test_reduced_coefficients_and_database_agree_with_the_simulator_truth(demo):
     """The tunnel measured the truth, and the database holds what was measured.
 
@@ -125,7 +138,7 @@ def test_reduced_coefficients_and_database_agree_with_the_simulator_truth(demo):
     factors = ("alpha", "beta", "de")
     state = {d: points[d].values for d in factors}
     truth = _truth_at(state)
-    fixed = {k[len("fixed_") :]: float(v) for k, v in db.attrs.items() if k.startswith("fixed_")}
+    fixed = _conditions(db)
     for r in CHECKED:
         model = Model.from_json(out / "models" / f"{r}.json")
         measured = float(np.sqrt(np.mean((points[r].values - truth[r]) ** 2)))
@@ -155,10 +168,14 @@ def test_database_bounds_hold_new_measurements_between_the_tested_points(demo):
     At 400 random points of the tested region such a measurement falls inside the model's
     95 % prediction interval (what the database's ``_lower``/``_upper`` hold at its nodes,
     covariates at the database's reference values) as often as the issue's target allows:
-    a true coverage between 90 % and 99 %, so the count inside lies between the 0.05 %
-    quantile of Binomial(400, 0.90) and the 99.95 % quantile of Binomial(400, 0.99).
-    Bounds as narrow as the I-optimal recipe's (28 % / 14 % / 52 %) fail it, and so do
-    bounds so wide they say nothing. The confirmation statistics are the model's own.
+    a true coverage between 90 % and 99 %, so the count inside is at least the 0.05 %
+    quantile of Binomial(400, 0.90). Bounds as narrow as the I-optimal recipe's
+    (28 % / 14 % / 52 %) fail it. At 400 points a 95 % count cannot tell 99 % from 100 %,
+    so bounds too wide are caught by the 50 % intervals: with normal errors, a claimed
+    sigma r times the true one (r between z_0.95 / z_0.975 and z_0.995 / z_0.975, the same
+    90-99 % target) puts 2 Phi(z_0.75 r) - 1, i.e. 43-62 %, inside them, and the count must
+    lie in that band's central 99.9 % binomial range. The summary's confirmation figures
+    are the saved model's own.
     """
     from scipy import stats
 
@@ -167,22 +184,17 @@ def test_database_bounds_hold_new_measurements_between_the_tested_points(demo):
     points = xr.open_dataset(summary["points"]).load()
     measured_at = {d: points[d].values for d in ("alpha", "beta", "de")}
     truth_measured = _truth_at(measured_at)
-    # covariates (a temperature the diagnosis added) at the database's stated reference
-    at_value = {
-        k[len("reference_") :]: float(v)
-        for k, v in db.attrs.items()
-        if k.startswith("reference_") and not k.endswith("_source")
-    }
-    at_value |= {
-        k[len("fixed_") :]: float(v) for k, v in db.attrs.items() if k.startswith("fixed_")
-    }
+    at_value = _conditions(db)
     rng = np.random.default_rng(12)
     n = 400
     ranges = {"alpha": (-4.0, 20.0), "beta": (-10.0, 10.0), "de": (-10.0, 10.0)}
     state = {d: rng.uniform(lo, hi, n) for d, (lo, hi) in ranges.items()}
     truth = _truth_at(state)
     lo_k = stats.binom.ppf(0.0005, n, 0.90)
-    hi_k = stats.binom.ppf(0.9995, n, 0.99)
+    z = stats.norm.ppf
+    ratio = np.array([z(0.95), z(0.995)]) / z(0.975)  # claimed / true sigma at 90 %, 99 %
+    c50 = 2 * stats.norm.cdf(z(0.75) * ratio) - 1
+    lo_50, hi_50 = stats.binom.ppf(0.0005, n, c50[0]), stats.binom.ppf(0.9995, n, c50[1])
     for r in CHECKED:
         error = points[r].values - truth_measured[r]
         offset, scatter = float(error.mean()), float(error.std(ddof=1))
@@ -191,9 +203,14 @@ def test_database_bounds_hold_new_measurements_between_the_tested_points(demo):
         lo, hi = model.interval(at, 0.95, "prediction")
         y = truth[r] + offset + rng.normal(0.0, scatter, n)
         inside = int(np.sum((y >= lo) & (y <= hi)))
-        assert lo_k <= inside <= hi_k, f"{r}: {inside} of {n} inside the 95 % bounds"
+        assert inside >= lo_k, f"{r}: {inside} of {n} inside the 95 % bounds"
+        lo5, hi5 = model.interval(at, 0.5, "prediction")
+        inside_50 = int(np.sum((y >= lo5) & (y <= hi5)))
+        assert lo_50 <= inside_50 <= hi_50, f"{r}: {inside_50} of {n} inside the 50 % bounds"
         conf = summary["models"][r]["confirmation"]
-        assert conf["n"] == 16 and 0 <= conf["coverage_95"] <= 1
+        own = model.confirmation
+        assert conf["n"] == own["n"] == 16
+        assert conf["coverage_95"] == pytest.approx(own["n_inside_95"] / own["n"])
 
 
 def test_each_added_effect_brought_the_model_closer_to_the_truth(demo):

@@ -78,3 +78,17 @@ def test_a_folder_that_is_not_a_demos_is_refused_untouched(tmp_path, monkeypatch
         demo_module.run_demo(out, progress=False)
     assert (out / "run42.csv").read_text() == "alpha,CL\n0,0.1\n"
     assert leftovers(out) == []
+
+
+def test_another_commands_marked_folder_is_not_an_earlier_demo(tmp_path, monkeypatch):
+    """A calibration (or regeneration) folder carries the same marker file, with its own
+    command in it: the demo refuses it rather than replace measured stand data."""
+    out = tmp_path / "calibration"
+    out.mkdir()
+    (out / MARKER).write_text("tunnelsid calibrate\n")
+    (out / "journal.sqlite").write_bytes(b"the stand's measurements")
+    monkeypatch.setattr(demo_module, "_run_into", lambda *a: pytest.fail("ran"))
+    with pytest.raises(BadInput, match="not an earlier demo's folder"):
+        demo_module.run_demo(out, progress=False)
+    assert (out / "journal.sqlite").read_bytes() == b"the stand's measurements"
+    assert leftovers(out) == []

@@ -290,3 +290,23 @@ def test_a_streamed_fit_weights_points_equally_and_refuses_other_weights():
         fit(chunked, "CL", terms=["1", "alpha"], weights="T")
     with pytest.raises(BadInput, match="unknown option 'splinez' for a streamed fit"):
         fit(chunked, "CL", terms=["1", "alpha"], splinez=1)
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("alpha,CL\n1,0.1\n2,oops\n3,0.3\n", "column 'CL' is not numeric"),
+        ("alpha,alpha,CL\n1,1,0.1\n2,2,0.2\n", "column 'alpha' appears more than once"),
+    ],
+)
+def test_a_streamed_table_that_is_not_numbers_is_one_line_of_bad_input(tmp_path, text, message):
+    """Streamed files get the in-memory reader's checks: a text cell and a repeated header
+    column are a BadInput naming the column, not a conversion traceback or a silent
+    ``alpha.1``; a DataFrame with a text column likewise."""
+    path = tmp_path / "points.csv"
+    path.write_text(text)
+    with pytest.raises(BadInput, match=re.escape(message)):
+        fit([path, path], "CL", terms=["1", "alpha"])
+    frame = pd.DataFrame({"alpha": [1.0, 2.0, 3.0], "CL": ["0.1", "x", "0.3"]})
+    with pytest.raises(BadInput, match="column 'CL' is not numeric"):
+        fit(frame, "CL", terms=["1", "alpha"], stream=True)

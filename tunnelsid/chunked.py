@@ -21,6 +21,7 @@ import numpy as np
 import pandas as pd
 import xarray as xr
 
+from .data import _check_csv_header, _first_line
 from .errors import BadInput
 
 #: Rows read per chunk when the source does not fix its own chunks (8 MB per column).
@@ -46,13 +47,13 @@ class Chunk:
             return _read_csv(self.table, list(columns), self.label)
         if isinstance(self.table, pd.DataFrame):
             part = self.table.iloc[self.start : self.stop]
-            return {c: part[c].to_numpy(dtype=float) for c in columns}
+            return {c: _floats(part[c].to_numpy(), c, self.label) for c in columns}
         arrays = [self.table[c].data[self.start : self.stop] for c in columns]
         if any(hasattr(a, "dask") for a in arrays):
             import dask
 
             arrays = dask.compute(*arrays, scheduler="sync")
-        return {c: np.asarray(a, dtype=float) for c, a in zip(columns, arrays, strict=True)}
+        return {c: _floats(a, c, self.label) for c, a in zip(columns, arrays, strict=True)}
 
     def delayed(self, columns: Sequence[str]) -> Any:
         """A dask ``Delayed`` computing :meth:`load` where the task runs."""
@@ -63,13 +64,23 @@ class Chunk:
             return dask.delayed(_read_csv, pure=True)(self.table, columns, self.label)
         if isinstance(self.table, pd.DataFrame):
             part = self.table.iloc[self.start : self.stop]
-            return dask.delayed(_as_columns)(columns, *[part[c].to_numpy() for c in columns])
+            return dask.delayed(_as_columns)(
+                columns, self.label, *[part[c].to_numpy() for c in columns]
+            )
         arrays = [self.table[c].data[self.start : self.stop] for c in columns]
-        return dask.delayed(_as_columns, pure=True)(columns, *arrays)
+        return dask.delayed(_as_columns, pure=True)(columns, self.label, *arrays)
 
 
-def _as_columns(columns: list[str], *arrays: Any) -> dict[str, np.ndarray]:
-    return {c: np.asarray(a, dtype=float).ravel() for c, a in zip(columns, arrays, strict=True)}
+def _floats(values: Any, column: str, label: str) -> np.ndarray:
+    """``values`` as a float array, or BadInput naming the column that is not numeric."""
+    try:
+        return np.asarray(values, dtype=float)
+    except (TypeError, ValueError):
+        raise BadInput(f"DATA: {label}: column {column!r} is not numeric") from None
+
+
+def _as_columns(columns: list[str], label: str, *arrays: Any) -> dict[str, np.ndarray]:
+    return {c: _floats(a, c, label).ravel() for c, a in zip(columns, arrays, strict=True)}
 
 
 def _read_csv(path: Path, columns: list[str], label: str) -> dict[str, np.ndarray]:
@@ -77,7 +88,7 @@ def _read_csv(path: Path, columns: list[str], label: str) -> dict[str, np.ndarra
         df = pd.read_csv(path, usecols=columns)
     except ValueError as exc:
         raise BadInput(f"DATA: {label}: {str(exc).splitlines()[0]}") from None
-    return {c: df[c].to_numpy(dtype=float) for c in columns}
+    return {c: _floats(df[c].to_numpy(), c, label) for c in columns}
 
 
 @dataclass
@@ -149,7 +160,7 @@ def _tables(src: Any, rows: int = READ_ROWS) -> list[tuple[Any, str]]:
         try:
             return [(xr.open_zarr(p), str(p))]
         except (OSError, ValueError, KeyError) as exc:
-            raise BadInput(f"DATA: {p} is not a readable zarr store ({_first(exc)})") from None
+            raise BadInput(f"DATA: {p} is not a readable zarr store ({_first_line(exc)})") from None
     if p.is_dir():
         if _is_campaign(p):
             name = "points.nc" if (p / "points.nc").exists() else "points.csv"
@@ -167,19 +178,21 @@ def _tables(src: Any, rows: int = READ_ROWS) -> list[tuple[Any, str]]:
         try:
             ds = xr.open_dataset(p, chunks={"point": rows})
         except (OSError, ValueError) as exc:
-            raise BadInput(f"DATA: {p} is not a readable netCDF file ({_first(exc)})") from None
+            why = _first_line(exc)
+            raise BadInput(f"DATA: {p} is not a readable netCDF file ({why})") from None
         return [(ds, str(p))]
     raise BadInput(f"DATA: {p} is neither .csv, .nc nor a zarr store")
 
 
 def _schema(table: Any, label: str) -> tuple[list[str], int]:
     if isinstance(table, Path):
+        _check_csv_header(table, "DATA")
         try:
             head = pd.read_csv(table, nrows=0)
             with open(table, "rb") as fh:
                 n = max(sum(1 for _ in fh) - 1, 0)
         except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
-            raise BadInput(f"DATA: {label} is not a readable CSV ({_first(exc)})") from None
+            raise BadInput(f"DATA: {label} is not a readable CSV ({_first_line(exc)})") from None
         return [str(c) for c in head.columns], n
     if isinstance(table, pd.DataFrame):
         return [str(c) for c in table.columns], len(table)
@@ -207,8 +220,3 @@ def _is_zarr(p: Path) -> bool:
 
 def _is_campaign(p: Path) -> bool:
     return (p / "points.nc").exists() or (p / "points.csv").exists()
-
-
-def _first(exc: BaseException) -> str:
-    text = str(exc).strip().splitlines()
-    return text[0] if text else type(exc).__name__

@@ -178,7 +178,6 @@ class _Runner:
         self._rig_rule: Any = None  # a passed-in rig's own settle rule, restored at the end
         self._last_write = time.monotonic()
         self._fit_text = "no fit yet"
-        self._round_text = ""
         self._closed = False
         self._step_id: int | None = None
         self.journal: Journal | None = None
@@ -214,19 +213,25 @@ class _Runner:
         if out.exists() and not out.is_dir():
             raise BadInput(f"--out {out}: exists and is not a folder")
         self._created = not out.exists()
-        out.mkdir(parents=True, exist_ok=True)
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise BadInput(f"--out {out}: cannot create the folder ({exc.strerror})") from None
         try:
             return FolderLock(out).acquire()
+        except BadInput:
+            raise  # another run holds it: the folder and its lock file are that run's
         except BaseException:
             if self._created:
                 remove_if_only_lock(out)
             raise
 
     def _unlock(self, failed: bool = False) -> None:
-        """Release the lock; a folder this run created and left empty goes too."""
-        self.lock.release()
+        """Release the lock; a folder this run created and left empty goes too (while the
+        lock is still held, so that no other run can have taken it in between)."""
         if failed and self._created:
             remove_if_only_lock(self.out)
+        self.lock.release()
 
     # -- the folder ---------------------------------------------------------------------
     def _open_folder(self, resume: bool) -> Journal:
@@ -721,7 +726,7 @@ class _Runner:
         self.write_points()
         # with the sequential strategy the line keeps its last round's verdict (the family
         # that judges the targets), not the single live model's figures beside it
-        if stop.criterion != "live" or not self._round_text:
+        if stop.criterion != "live" or not self.journal.meta().get("strategy_rounds"):
             self._fit_text = _postfix(report)
         if stop.pse_target and n >= stop.min_points and targets_met(report, stop.pse_target):
             self._event("stop", f"PSE targets met after {n} points", detail=report)
@@ -789,7 +794,7 @@ class _Runner:
         plan = plan_round(
             frame, self.candidates, self.factors, self.cfg.live, self.cfg.stop, rounds
         )
-        self._fit_text = self._round_text = plan.verdict.text()
+        self._fit_text = plan.verdict.text()
         history = list(meta.get("strategy_rounds") or []) + [_plain(plan.verdict.to_json())]
         if plan.status is not None:
             self.journal.set_meta({"strategy_rounds": history, "strategy_status": plan.status})

@@ -189,6 +189,10 @@ def demo_grid(factors: list[str], models: list[Any], ds: Any) -> dict[str, Any]:
     return {"grid": grid, "fixed": fixed} if fixed else {"grid": grid}
 
 
+#: The first line of the marker file in a demo's folder.
+DEMO_MARKER = "tunnelsid demo"
+
+
 def run_demo(out_dir: str | Path = "tunnelsid-demo", *, progress: bool = True) -> DemoResult:
     """Run the whole main job into ``out_dir``, which may hold an earlier demo.
 
@@ -203,14 +207,14 @@ def run_demo(out_dir: str | Path = "tunnelsid-demo", *, progress: bool = True) -
     remove_stale_temps(out)
     old = None
     if out.exists() or out.is_symlink():
-        earlier = out.is_dir() and ((out / "demo.json").exists() or (out / MARKER).exists())
+        earlier = out.is_dir() and ((out / "demo.json").exists() or _demo_marker(out / MARKER))
         if not out.is_dir() or out.is_symlink() or (not earlier and any(out.iterdir())):
             raise BadInput(f"--out {out}: exists and is not an earlier demo's folder; pick another")
         old = out.with_name(f".{out.name}.old-{os.getpid()}")
         os.replace(out, old)
     try:
         out.mkdir(parents=True)
-        (out / MARKER).write_text("tunnelsid demo\n", encoding="utf-8")  # a killed one is ours
+        (out / MARKER).write_text(DEMO_MARKER + "\n", encoding="utf-8")  # a killed one is ours
         demo = _run_into(out, progress, start)
     except BaseException:
         shutil.rmtree(out, ignore_errors=True)
@@ -220,6 +224,15 @@ def run_demo(out_dir: str | Path = "tunnelsid-demo", *, progress: bool = True) -
     if old is not None:
         shutil.rmtree(old, ignore_errors=True)
     return demo
+
+
+def _demo_marker(path: Path) -> bool:
+    """True when ``path`` is the marker a demo writes (other commands' folders carry the
+    same marker file with their own name in it: a calibration is never a demo)."""
+    try:
+        return path.is_file() and path.read_text(encoding="utf-8").startswith(DEMO_MARKER)
+    except (OSError, UnicodeDecodeError):
+        return False
 
 
 def _run_into(out: Path, progress: bool, start: float) -> DemoResult:
