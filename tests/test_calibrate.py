@@ -8,6 +8,7 @@ noise (4e-4 mV/V per raw sample), so every recovered number has a known truth.
 from __future__ import annotations
 
 import json
+import os
 import sqlite3
 import tomllib
 from pathlib import Path
@@ -319,3 +320,38 @@ def test_the_calibration_report_draws_its_check_loads_in_a_real_browser(calibrat
     page = render_in_chromium(path, tmp_path / "profile", 2)
     assert page.n_plots == page.n_rendered == 2
     assert page.errors == [], page.errors
+
+
+def test_a_calibration_folder_is_taken_by_one_run_at_a_time_and_its_files_checksummed(tmp_path):
+    """The stand's steps are journalled as a campaign's are: a second run on a folder that
+    one holds is refused naming the holder before any loading is taken, and every raw file
+    is recorded with its SHA-256 (what `tunnelsid check` and a resume verify)."""
+    from tunnelsid.calibrate import load_schedule, run_schedule
+    from tunnelsid.campaign.folder import FolderLock
+    from tunnelsid.campaign.journal import file_sha256
+
+    spec = load_schedule(write_schedule(tmp_path, linear=True))
+    cfg = load_rig_file(SIM_RIG)
+
+    class Interrupted(SimStand):
+        def acquire(self, duration, rate):
+            raise KeyboardInterrupt("stopped after the schedule was written")
+
+    out = tmp_path / "o"
+    with pytest.raises(KeyboardInterrupt), Interrupted(cfg, seed=1, hold=0.1) as stand:
+        run_schedule(spec, out, stand)
+
+    def states():
+        with sqlite3.connect(out / "journal.sqlite") as db:
+            return db.execute("SELECT id, state, attempts FROM steps ORDER BY id").fetchall()
+
+    before = states()
+    with FolderLock(out), SimStand(cfg, seed=2, hold=0.1) as stand:  # another run holds it
+        with pytest.raises(BadInput, match=f"pid {os.getpid()}"):
+            run_schedule(spec, out, stand, resume=True)
+    assert states() == before  # the refused run took nothing
+    with SimStand(cfg, seed=2, hold=0.1) as stand:
+        run_schedule(spec, out, stand, resume=True)
+    with sqlite3.connect(out / "journal.sqlite") as db:
+        rows = db.execute("SELECT raw, raw_sha256 FROM steps").fetchall()
+    assert rows and all(sha == file_sha256(out / raw) for raw, sha in rows)

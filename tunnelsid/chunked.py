@@ -37,10 +37,6 @@ class Chunk:
     stop: int
     label: str
 
-    @property
-    def rows(self) -> int:
-        return self.stop - self.start
-
     def load(self, columns: Sequence[str]) -> dict[str, np.ndarray]:
         """The chunk's ``columns`` as float arrays (reads the file here)."""
         if isinstance(self.table, Path):
@@ -98,10 +94,6 @@ class ChunkedTable:
     chunks: list[Chunk]
     columns: list[str]
     description: str
-
-    @property
-    def n_rows(self) -> int:
-        return sum(c.rows for c in self.chunks)
 
     def require(self, columns: Sequence[str]) -> None:
         """BadInput naming the first missing column."""

@@ -22,7 +22,8 @@ import xarray as xr
 
 from .. import data as tsdata
 from ..balance import BRIDGES, COMPONENTS
-from ..campaign.journal import Journal
+from ..campaign.folder import FolderLock, raw_name
+from ..campaign.journal import Journal, file_sha256
 from ..errors import BadInput
 from ..outputs import MARKER
 from .schedule import ScheduleSpec, build_schedule
@@ -76,6 +77,11 @@ def run_schedule(
         journal = Journal(journal_path, create=True)
         journal.add_steps(_steps(table), meta={"kind": "balance calibration", "name": spec.name})
     try:
+        lock = FolderLock(out).acquire()  # one process takes the steps (BadInput naming it)
+    except BaseException:
+        journal.close()
+        raise
+    try:
         total = len(journal.steps())
         while (step := journal.next_step()) is not None:
             if step.state in ("pending", "commanded", "settled"):
@@ -83,14 +89,14 @@ def run_schedule(
                 stand.set(step.setpoints).wait()
                 journal.settled(step.id)
                 samples = stand.acquire(spec.duration, spec.rate)
-                raw = f"raw/step_{step.id:05d}.nc"
+                raw = raw_name(step.id)
                 tsdata.write_netcdf(
                     samples,
                     out / raw,
                     title=f"tunnelsid balance calibration {spec.name}: samples of step {step.id}",
                     history=f"calibration stand samples of step {step.id} ({step.origin})",
                 )
-                journal.acquired(step.id, raw)
+                journal.acquired(step.id, raw, file_sha256(out / raw))
                 step = journal.step(step.id)
             with xr.open_dataset(out / str(step.raw)) as ds:
                 row = {
@@ -107,6 +113,7 @@ def run_schedule(
             stand.safe().wait()
         finally:
             journal.close()
+            lock.release()
     loadings = loadings_table(out, table)
     tsdata.write_text(out / "loadings.csv", loadings.to_csv(index=False))
     return loadings

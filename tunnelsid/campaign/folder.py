@@ -29,6 +29,12 @@ LOCK_FILE = ".tunnelsid.lock"
 _RAW_RE = re.compile(r"^step_(\d+)\.nc$")
 
 
+def raw_name(step_id: int) -> str:
+    """The raw-samples file of journal step ``step_id``, relative to the folder (what
+    :data:`_RAW_RE` reads back)."""
+    return f"raw/step_{int(step_id):05d}.nc"
+
+
 class FolderLock:
     """Exclusive lock of one campaign folder for the life of a run (``with FolderLock(d):``)."""
 

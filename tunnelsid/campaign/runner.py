@@ -53,6 +53,7 @@ from .folder import (
     FolderLock,
     measured_data,
     only_creation_files,
+    raw_name,
     remove_if_only_lock,
     remove_partial_writes,
     verify_folder,
@@ -86,7 +87,6 @@ class _Signal(BaseException):
 
     def __init__(self, signum: int) -> None:
         super().__init__(signal.Signals(signum).name)
-        self.signum = signum
 
 
 class FolderWriteError(Exception):
@@ -623,7 +623,7 @@ class _Runner:
             samples = self.cfg.zeros.samples
         data = rig.acquire(samples / acq.rate, acq.rate)
         raw = step_raw(data, step, self._campaign_time_offset(data))
-        name = f"raw/step_{step.id:05d}.nc"
+        name = raw_name(step.id)
         try:
             write_raw(raw, self.out / name)
             sha = file_sha256(self.out / name)

@@ -627,7 +627,7 @@ def fit_streamed(
         basis = opts.basis(ranges, extra, list(scan.extra_ss) if extra else [], n)
         prob.covariates = [t for t in extra if set(t.variables) - set(group_vars)]
     else:
-        basis = _term_basis(fixed_terms, scan, n)
+        basis = _term_basis(fixed_terms)
         prob.covariates = [t for t in fixed_terms if set(t.variables) - set(group_vars)]
     empty = SufficientStatistics(
         basis, response, method=opts.method if mof else "qr", z_shift=mean_y, chunk_rows=chunk_rows
@@ -761,7 +761,7 @@ def _replicate_keys(
     ]
 
 
-def _term_basis(terms: list[Term], scan: Scan, n: int) -> CandidateBasis:
+def _term_basis(terms: list[Term]) -> CandidateBasis:
     """Explicit terms as 'extra' candidates of a basis with no polynomial part but the
     constant slot unused: the statistics pass then accumulates R of [X y]."""
     return CandidateBasis((), (), np.zeros(0), np.zeros(0), tuple(terms), np.ones(len(terms)))
