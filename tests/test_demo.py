@@ -86,6 +86,21 @@ def _noise_upper(model: Model) -> float:
     return float(model.noise_sigma * np.sqrt(df / stats.chi2.ppf(0.01, df)))
 
 
+def _repeatability_upper(points: xr.Dataset, response: str) -> float:
+    """Upper 99 % confidence limit of the check standards' sigma (the same setting repeated
+    through the run, so it sees the drift between wind-off zeros that replicates taken
+    close together in time do not): s sqrt(df / chi2_0.01(df)), df = n - 1; 0 with < 2."""
+    from scipy import stats
+
+    if "check_standard" not in points:
+        return 0.0
+    values = points[response].values[points["check_standard"].values == 1]
+    if values.size < 2:
+        return 0.0
+    df = values.size - 1
+    return float(np.std(values, ddof=1) * np.sqrt(df / stats.chi2.ppf(0.01, df)))
+
+
 def _truth_on(db: xr.Dataset) -> dict[str, np.ndarray]:
     """The simulator's F-16 truth at every database cell."""
     grids = np.meshgrid(*[db[d].values for d in ("alpha", "beta", "de")], indexing="ij")
@@ -116,11 +131,12 @@ def _conditions(db: xr.Dataset) -> dict[str, float]:
 def test_reduced_coefficients_and_database_agree_with_the_simulator_truth(demo):
     """The tunnel measured the truth, and the database holds what was measured.
 
-    1. Reduction: rms(measured - truth) <= 3 noise_sigma, with noise_sigma at the upper end
-       of its 99 % confidence interval (a few replicate groups give it a few degrees of
-       freedom). The replicate noise sees only the random part; the reduction's systematic
-       errors (weight-tare fit, zero drift between wind-off zeros) repeat at replicates and
-       are allowed up to twice that again.
+    1. Reduction: rms(measured - truth) <= 3 noise_sigma, with noise_sigma the larger of the
+       replicates' and the check standards' (repeated through the run: they see the drift
+       between the zeros), each at the upper end of its 99 % confidence interval (a few
+       groups give them a few degrees of freedom). The replicate noise sees only the
+       random part; the reduction's systematic errors (weight-tare fit, zero drift between
+       wind-off zeros) repeat at replicates and are allowed up to twice that again.
     2. Database: its model, with every covariate at the value the database fixes it to
        (``fixed_*`` attrs: sweep 0, the campaign's mean of the others), evaluated at the
        tested points. database - truth = (database - measured) + (measured - truth), so by
@@ -142,7 +158,8 @@ def test_reduced_coefficients_and_database_agree_with_the_simulator_truth(demo):
     for r in CHECKED:
         model = Model.from_json(out / "models" / f"{r}.json")
         measured = float(np.sqrt(np.mean((points[r].values - truth[r]) ** 2)))
-        assert measured < 3.0 * _noise_upper(model), f"{r}: reduction error {measured:.2e}"
+        sigma = max(_noise_upper(model), _repeatability_upper(points, r))
+        assert measured < 3.0 * sigma, f"{r}: reduction error {measured:.2e}"
         at_points = {
             v: (state[v] if v in state else np.full(len(state["alpha"]), fixed[v]))
             for v in model.variables
