@@ -34,7 +34,7 @@ import numpy as np
 from ..errors import BadInput
 from ..terms import Term
 from .candidates import CandidateBasis
-from .linear import Model, fit_terms
+from .linear import Model, _table, fit_terms
 from .mixed import fit_mixed
 from .mof import fit_mof
 from .partitioned import PartitionedModel, fit_partitioned
@@ -110,6 +110,7 @@ def fit(
         if isinstance(factors, str):
             factors = [f.strip() for f in factors.split(",") if f.strip()]
         return _fit_streamed(data, response, factors, max_order, terms, scheduler, options)
+    data = _table(data)  # a path is read once, for the fit and for the outliers' labels
     model = _fit_once(data, response, factors, max_order, terms, confirm, **options)
     if not exclude_outliers or not model.info.get("n_outliers"):
         return model

@@ -588,6 +588,45 @@ def fit_terms(
     frame, mask, terms, X, y = prepare(data, response, terms, exclude_nonfinite=exclude_nonfinite)
     group_vars = replicate_group_vars(frame, terms, replicate_factors, replicate_forced)
     groups = tsdata.replicate_groups(frame, group_vars, replicate_tolerance) if group_vars else None
+    model = fit_prepared(
+        frame,
+        mask,
+        response,
+        terms,
+        X,
+        y,
+        groups,
+        sigma_max2=sigma_max2,
+        method=method,
+        replicate_factors=replicate_factors,
+        replicate_tolerance=replicate_tolerance,
+        replicate_forced=replicate_forced,
+        weights=weights,
+    )
+    from .confirmation import attach_confirmation
+
+    return attach_confirmation(model, held_out)
+
+
+def fit_prepared(
+    frame: Any,
+    mask: np.ndarray,
+    response: str,
+    terms: list[Term],
+    X: np.ndarray,
+    y: np.ndarray,
+    groups: np.ndarray | None,
+    *,
+    sigma_max2: float | None = None,
+    method: str = "least squares",
+    replicate_factors: Sequence[str] | None = None,
+    replicate_tolerance: float | Mapping[str, float] | None = None,
+    replicate_forced: Sequence[str] = (),
+    weights: str | np.ndarray | None = "auto",
+) -> Model:
+    """The least-squares fit of :func:`fit_terms` on inputs already validated by
+    :func:`prepare` (``frame`` its fitted rows, ``mask`` which data rows they are) and the
+    replicate ``groups`` of those rows already formed (None: no replicate factors)."""
     w, winfo = resolve_weights(frame, response, weights, groups, mask)
     sw = np.ones(len(y)) if w is None else np.sqrt(w)
     Q, R = _qr_checked(X * sw[:, None], terms)
@@ -595,7 +634,7 @@ def fit_terms(
     p = X.shape[1]
     Rinv = np.linalg.solve(R, np.eye(p))
     xtx_inv = Rinv @ Rinv.T
-    model = assemble(
+    return assemble(
         frame,
         mask,
         response,
@@ -615,9 +654,6 @@ def fit_terms(
         weights=w,
         weights_info=winfo,
     )
-    from .confirmation import attach_confirmation
-
-    return attach_confirmation(model, held_out)
 
 
 def replicate_group_vars(

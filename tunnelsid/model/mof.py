@@ -15,7 +15,8 @@ space from the data alone:
 6. a local search on the same PSE over all physical monomials (add, remove, swap one term;
    every move lowers PSE): a truth sparse in physical units (``beta^3`` over beta in [8, 34])
    is found even where centred orthogonal functions spread it over ``1, s, s^2, s^3``;
-7. final least squares through ``fit_terms`` so statistics are computed in one place.
+7. final least squares through ``fit_prepared`` (the body of ``fit_terms``) on the replicate
+   groups already formed, so statistics are computed in one place.
 """
 
 from __future__ import annotations
@@ -34,7 +35,8 @@ from .linear import (
     Model,
     _table,
     finite_rows,
-    fit_terms,
+    fit_prepared,
+    prepare,
     replicate_pure_error,
     resolve_weights,
 )
@@ -180,10 +182,16 @@ def fit_mof(
             groups=groups,
         )
     sel = opts.select(ss, pure, levels)
-    model = fit_terms(
-        frame,
+    # the selected terms on the same rows, with the replicate groups formed above
+    fitted, fit_mask, terms, X, y = prepare(frame, response, sel.terms)
+    model = fit_prepared(
+        fitted,
+        fit_mask,
         response,
-        sel.terms,
+        terms,
+        X,
+        y,
+        None if groups is None else groups[fit_mask],
         sigma_max2=sel.bound.sigma_max2,
         method="MOF",
         replicate_factors=group_vars,
