@@ -94,7 +94,9 @@ def case_fit(n: int, scheduler: str | None = None) -> dict:
 
 
 def case_baseline(n: int) -> dict:
+    from tunnelsid.chunked import open_chunked
     from tunnelsid.model.candidates import CandidateBasis
+    from tunnelsid.model.sufficient import CHUNK_ROWS
 
     basis = CandidateBasis.build(FACTORS, 4, RANGES)
     ds = generated(n)
@@ -102,12 +104,12 @@ def case_baseline(n: int) -> dict:
     t0 = time.perf_counter()
     G = np.zeros((basis.n_candidates, basis.n_candidates))
     t_gen = 0.0
-    for start in range(0, n, CHUNK):
+    for chunk in open_chunked(ds).chunks:  # the fit's chunks, read as the fit reads them
         g0 = time.perf_counter()
-        part = {c: ds[c].data[start : start + CHUNK].compute(scheduler="sync") for c in FACTORS}
+        part = chunk.load(FACTORS)
         t_gen += time.perf_counter() - g0
-        for a in range(0, part[FACTORS[0]].size, 32768):  # the accumulator's evaluation block
-            X = basis.evaluate({c: v[a : a + 32768] for c, v in part.items()})
+        for a in range(0, part[FACTORS[0]].size, CHUNK_ROWS):  # the accumulator's block
+            X = basis.evaluate({c: v[a : a + CHUNK_ROWS] for c, v in part.items()})
             G += X.T @ X
     wall = time.perf_counter() - t0
     return {"wall_s": wall, "generate_s": t_gen, "peak_above_start_mib": _rss_mib() - base}

@@ -167,6 +167,30 @@ def test_time_out_of_order_is_named_instead_of_sorted():
     assert streamed.info["residual_correlation"]["order"] == "stream (not sorted by time)"
 
 
+def test_settings_beyond_the_cap_are_not_tracked_and_later_chunks_form_no_cells(monkeypatch):
+    from tunnelsid.model import streaming
+
+    monkeypatch.setattr(streaming, "GROUP_CAP", 100)
+    formed = []
+    group_cells = streaming._Problem.group_cells
+    monkeypatch.setattr(
+        streaming._Problem,
+        "group_cells",
+        lambda self, *a: formed.append(1) or group_cells(self, *a),
+    )
+    rng = np.random.default_rng(8)  # scattered readbacks: about one setting per point
+    df = pd.DataFrame({"alpha": rng.uniform(-4, 20, 600), "beta": rng.uniform(-10, 10, 600)})
+    df["CL"] = 0.1 + 0.08 * df.alpha + 0.002 * df.alpha * df.beta + rng.normal(0, 0.003, 600)
+    terms = ["1", "alpha", "alpha*beta"]
+    memory = fit(df, "CL", terms=terms)
+    streamed = fit(tsdata.from_frame(df).chunk({"point": 50}), "CL", terms=terms)
+    why = streamed.info["streamed"]["replicates"]
+    assert why == "not tracked (more than 100 distinct settings)"
+    assert streamed.noise_sigma is None and streamed.lack_of_fit is None
+    np.testing.assert_allclose(streamed.coefficients, memory.coefficients, rtol=RTOL)
+    assert 3 <= len(formed) < 12  # once the cells merged are lost, later chunks form none
+
+
 def test_a_dask_cluster_gives_the_same_model_bit_for_bit():
     distributed = pytest.importorskip("distributed")
     df = _table(seed=6, n=4000)

@@ -17,7 +17,7 @@ use these pieces, so the two give the same groups and the same pure error:
    regressed out within the groups (:func:`pure_error_from_within`), df = N - G - rank.
 
 :class:`SettingCells` accumulates per-cell counts, means and cross products chunk by chunk
-(cells keyed by a 64-bit hash of their integer coordinates) and merges exactly, so a
+(cells grouped by a 64-bit hash of their integer coordinates) and merges exactly, so a
 streamed fit applies steps 3 and 4 to the whole data without holding its rows.
 """
 
@@ -149,21 +149,14 @@ def link_cells(
     if m < 2 or not linked.any():
         return labels
     live = _may_touch(cells, linked)  # cells that can touch another at all
-    key, offsets = cell_keys(cells[live], linked)
-    index = pd.Index(key)
-    rows, cols = [], []
-    for off in offsets or []:
-        j = index.get_indexer(key + off)
-        hit = np.flatnonzero(j >= 0)
-        rows.append(live[hit])
-        cols.append(live[j[hit]])
-    r = np.concatenate(rows) if rows else np.zeros(0, dtype=np.int64)
+    i, j = touching_pairs(cells[live], linked)
+    r = live[i]
     if not r.size:
         return labels
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
-    graph = coo_matrix((np.ones(r.size), (r, np.concatenate(cols))), shape=(m, m))
+    graph = coo_matrix((np.ones(r.size), (r, live[j])), shape=(m, m))
     _, labels = connected_components(graph, directed=False)
     labels = labels.astype(np.int64)
     g = labels.max() + 1
@@ -188,16 +181,72 @@ def _may_touch(cells: np.ndarray, linked: np.ndarray) -> np.ndarray:
         return np.arange(m)
     keep = np.ones(cells.shape[1], dtype=bool)
     keep[lin[-1]] = False
-    key, offsets = cell_keys(cells[:, keep], linked[keep])
-    code, uniq = pd.factorize(key)
-    near = np.bincount(code, minlength=uniq.size) > 1  # a projection shared by two cells
-    index = pd.Index(uniq)
-    for off in offsets or []:
-        j = index.get_indexer(uniq + off)
-        hit = np.flatnonzero(j >= 0)
-        near[hit] = True
-        near[j[hit]] = True
-    return np.flatnonzero(near[code])
+    i, j = touching_pairs(cells[:, keep], linked[keep])
+    near = np.zeros(m, dtype=bool)
+    near[i] = near[j] = True
+    return np.flatnonzero(near)
+
+
+def touching_pairs(cells: np.ndarray, linked: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pairs (i, j) of rows of ``cells`` (m, k) that touch (equal in the exact factors, at
+    most one cell apart in every measured one), enough to connect every group of touching
+    rows: the graph of the pairs has the components of the touching graph.
+
+    Two cells touch exactly when they share a cell of side 2 in one of the 2^L grids shifted
+    by 0 or 1 along each of the L measured factors (along a factor, values c and c + 1 share
+    floor(c / 2) or floor((c + 1) / 2)); the rows sharing a coarse cell are found by one sort
+    per grid, consecutive ones paired. Coarse cells are hashed (a linear code updated by one
+    addition per grid, then mixed); a hash shared by different coarse cells is detected and
+    those rows are grouped exactly."""
+    cells = np.asarray(cells, dtype=np.int64)
+    m, k = cells.shape
+    none = np.zeros(0, dtype=np.intp)
+    if m < 2:
+        return none, none
+    c = cells - cells.min(axis=0)
+    lin = np.flatnonzero(linked)
+    low = c.copy()
+    low[:, lin] >>= 1  # every measured factor's coarse cell in the unshifted grid
+    high = (c[:, lin] + 1) >> 1  # ... and in the grid shifted by one
+    mult = _mix((np.arange(k, dtype=np.uint64) + np.uint64(1)) * _M1) | np.uint64(1)
+    with np.errstate(over="ignore"):
+        code = (low.view(np.uint64) * mult).sum(axis=1, dtype=np.uint64)
+        step = (high - low[:, lin]).view(np.uint64) * mult[lin]  # 0 or the factor's multiplier
+    bits = int(m - 1).bit_length()
+    index = np.uint64((1 << bits) - 1)
+    rows = np.arange(m, dtype=np.uint64)
+    coarse = low.copy()
+    out_i, out_j = [], []
+    for s in range(1 << lin.size):  # Gray code: one factor's shift changes per grid
+        if s:
+            b = (s & -s).bit_length() - 1
+            on = (s ^ (s >> 1)) >> b & 1
+            with np.errstate(over="ignore"):
+                code = code + step[:, b] if on else code - step[:, b]
+            coarse[:, lin[b]] = high[:, b] if on else low[:, lin[b]]
+        tagged = (_mix(code) & ~index) | rows
+        tagged.sort()
+        top = tagged & ~index
+        same = np.flatnonzero(top[1:] == top[:-1])
+        if not same.size:
+            continue
+        i = (tagged[same] & index).astype(np.intp)
+        j = (tagged[same + 1] & index).astype(np.intp)
+        good = np.all(coarse[i] == coarse[j], axis=1)
+        if not good.all():  # a hash shared by different coarse cells: group those exactly
+            run = np.cumsum(np.r_[True, top[1:] != top[:-1]])
+            bad = np.isin(run, run[same[~good]])
+            who = (tagged[bad] & index).astype(np.intp)
+            _, code_of = np.unique(coarse[who], axis=0, return_inverse=True)
+            order = np.argsort(code_of.ravel(), kind="stable")
+            twin = np.flatnonzero(np.diff(code_of.ravel()[order]) == 0)
+            i = np.concatenate([i[good], who[order[twin]]])
+            j = np.concatenate([j[good], who[order[twin + 1]]])
+        out_i.append(i)
+        out_j.append(j)
+    if not out_i:
+        return none, none
+    return np.concatenate(out_i), np.concatenate(out_j)
 
 
 def pure_error_from_within(within: np.ndarray, norms: np.ndarray, df: int) -> tuple[float, int]:
@@ -250,18 +299,15 @@ def _mix(h: np.ndarray) -> np.ndarray:
     return h ^ (h >> np.uint64(31))
 
 
-def key_hashes(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Two independent 64-bit hashes of each row of integer ``keys`` (N, k): the first
-    groups the rows (a 1-D sort instead of a sort of rows), the second detects the
-    (~G^2 / 2^65) chance that two different keys share the first."""
+def key_hash(keys: np.ndarray) -> np.ndarray:
+    """A 64-bit hash of each row of integer ``keys`` (N, k): rows are grouped by a 1-D sort
+    instead of a sort of rows (the keys themselves are compared to rule out a collision)."""
     k = np.ascontiguousarray(keys, dtype=np.int64).view(np.uint64)
-    h1 = np.full(k.shape[0], np.uint64(0x243F6A8885A308D3))
-    h2 = np.full(k.shape[0], np.uint64(0x13198A2E03707344))
+    h = np.full(k.shape[0], np.uint64(0x243F6A8885A308D3))
     with np.errstate(over="ignore"):
         for j in range(k.shape[1]):
-            h1 = _mix(h1 * _M1 + k[:, j])
-            h2 = _mix((h2 ^ _mix(k[:, j] + _M3)) * _M2)
-    return h1.view(np.int64), h2.view(np.int64)
+            h = _mix(h * _M1 + k[:, j])
+    return h.view(np.int64)
 
 
 #: At most this many occupied cells (distinct settings) are tracked by default.
@@ -273,12 +319,11 @@ class SettingCells:
     """Per occupied cell (the tolerance-quantised key of :func:`setting_cells`): its
     coordinates, count, the mean of values v (the response, then covariates), their
     within-cell cross products, and the smallest and largest grouping value per factor.
-    Cells are keyed by hashes of their coordinates (:func:`key_hashes`); ``merge`` adds
+    Cells are keyed by a hash of their coordinates (:func:`key_hash`); ``merge`` adds
     another chunk's cells exactly (Chan's update). ``lost`` says why cells stopped being
     tracked: more than ``cap`` of them (bounded memory), or a hash collision."""
 
     hash: np.ndarray  # (G,) int64, sorted unique
-    check: np.ndarray  # (G,) int64, the second hash
     cells: np.ndarray  # (G, k) int64 coordinates
     count: np.ndarray  # (G,)
     mean: np.ndarray  # (G, m)
@@ -294,49 +339,91 @@ class SettingCells:
         cls, cells: np.ndarray, values: np.ndarray, x: np.ndarray, cap: int = CELL_CAP
     ) -> SettingCells:
         """The cells of points with coordinates ``cells`` (n, k), values ``values`` (n, m)
-        and grouping values ``x`` (n, k)."""
+        and grouping values ``x`` (n, k). Few possible cells (the coordinates' box holds at
+        most 2 n): the points are added up by the cell's index in the box, else grouped by
+        a sort of their cells' hashes."""
         cells = np.asarray(cells, dtype=np.int64).reshape(len(cells), -1)
         n, k = cells.shape
         v = np.asarray(values, dtype=float).reshape(n, -1)
         x = np.asarray(x, dtype=float).reshape(n, k)
         m = v.shape[1]
-        h1, h2 = key_hashes(cells)
-        zeros = np.zeros((n, m, m))
-        return cls._grouped(h1, h2, cells, np.ones(n), v, zeros, x, x, (v * v).sum(0), cap)
+        sumsq = (v * v).sum(0)
+        if n == 0:
+            return cls._grouped(cells, np.ones(0), v, None, x, x, sumsq, cap)
+        c0 = cells.min(axis=0)
+        span = cells.max(axis=0) - c0 + 1
+        if float(np.prod(span.astype(float))) > 2.0 * n:
+            return cls._grouped(cells, np.ones(n), v, None, x, x, sumsq, cap)
+        box = np.ravel_multi_index(tuple((cells - c0).T), tuple(span))
+        occupied = np.flatnonzero(np.bincount(box, minlength=int(np.prod(span))))
+        g = occupied.size
+        if g > cap:
+            return cls.untracked(f"more than {cap} distinct settings", k, m)
+        where = np.empty(int(np.prod(span)), dtype=np.intp)
+        where[occupied] = np.arange(g)
+        inv = where[box]
+        cnt = np.bincount(inv, minlength=g).astype(float)
+        mean = np.column_stack([np.bincount(inv, v[:, j], g) for j in range(m)]) / cnt[:, None]
+        d = v - np.take(mean, inv, axis=0)
+        m2 = np.empty((g, m, m))
+        for i in range(m):
+            for j in range(i, m):
+                m2[:, i, j] = m2[:, j, i] = np.bincount(inv, d[:, i] * d[:, j], g)
+        lo, hi = np.full((g, k), np.inf), np.full((g, k), -np.inf)
+        for j in range(k):
+            np.minimum.at(lo[:, j], inv, x[:, j])
+            np.maximum.at(hi[:, j], inv, x[:, j])
+        coords = np.column_stack(np.unravel_index(occupied, tuple(span))) + c0
+        return cls._grouped(coords, cnt, mean, m2, lo, hi, sumsq, cap)
 
     @classmethod
-    def _grouped(cls, h1, h2, cells, cnt_in, mean_in, m2_in, lo, hi, sumsq, cap):
-        order = np.argsort(h1, kind="stable")
-        hs = h1[order]
+    def _grouped(cls, cells, cnt_in, mean_in, m2_in, lo, hi, sumsq, cap, *, h=None, runs=False):
+        """The cells of rows (cells, counts, means, cross products ``m2_in``, None for
+        single points, and value ranges) that may repeat a cell; ``h``: the cells' hashes
+        (else computed), made of sorted runs when ``runs`` (a merge: a stable sort merges
+        them fast). Rows are grouped by hash; the cells are compared to rule out a
+        collision (then the cells are lost)."""
+        h = key_hash(cells) if h is None else h
+        order = np.argsort(h, kind="stable" if runs else None)
+        hs = h[order]
         first = np.ones(hs.size, dtype=bool)
         first[1:] = hs[1:] != hs[:-1]
         starts = np.flatnonzero(first)
         k, m = cells.shape[1], mean_in.shape[1]
         if starts.size > cap:
             return cls.untracked(f"more than {cap} distinct settings", k, m)
+
+        def sort(v: np.ndarray) -> np.ndarray:  # rows in hash order (take: a fast gather)
+            return np.take(v, order, axis=0)
+
+        if starts.size == hs.size:  # no cell twice (scattered settings): nothing to add up
+            m2 = np.zeros((hs.size, m, m)) if m2_in is None else sort(m2_in)
+            glo = sort(lo)
+            ghi = glo if hi is lo else sort(hi)  # single points: lo is hi (never written)
+            return cls(hs, sort(cells), sort(cnt_in), sort(mean_in), m2, glo, ghi, sumsq, cap=cap)
         inv = np.empty(hs.size, dtype=np.int64)
         inv[order] = np.cumsum(first) - 1
-        lead = order[starts]  # one row of each cell
-        if not np.array_equal(h2[lead][inv], h2) or not np.array_equal(cells[lead][inv], cells):
+        lead_cells = np.take(cells, order[starts], axis=0)  # one row of each cell
+        if not np.array_equal(np.take(lead_cells, inv, axis=0), cells):
             return cls.untracked("a hash collision between two settings", k, m)
 
         def total(v: np.ndarray) -> np.ndarray:  # sums over each cell's rows
-            return np.add.reduceat(v[order], starts, axis=0)
+            return np.add.reduceat(sort(v), starts, axis=0)
 
         cnt = total(cnt_in)
         mean = total(cnt_in[:, None] * mean_in) / cnt[:, None]
         # Chan's pairwise update: M2 = sum M2_parts + sum_parts n_i (mean_i - mean)(...)'
-        d = (mean_in - mean[inv]) * np.sqrt(cnt_in)[:, None]
-        m2 = total(m2_in + d[:, :, None] * d[:, None, :])
-        glo = np.minimum.reduceat(lo[order], starts, axis=0)
-        ghi = np.maximum.reduceat(hi[order], starts, axis=0)
-        return cls(hs[starts], h2[lead], cells[lead], cnt, mean, m2, glo, ghi, sumsq, cap=cap)
+        d = (mean_in - np.take(mean, inv, axis=0)) * np.sqrt(cnt_in)[:, None]
+        outer = d[:, :, None] * d[:, None, :]
+        m2 = total(outer if m2_in is None else m2_in + outer)
+        glo = np.minimum.reduceat(sort(lo), starts, axis=0)
+        ghi = np.maximum.reduceat(sort(hi), starts, axis=0)
+        return cls(hs[starts], lead_cells, cnt, mean, m2, glo, ghi, sumsq, cap=cap)
 
     @classmethod
     def untracked(cls, why: str, k: int = 1, m: int = 1) -> SettingCells:
         e = np.zeros(0)
         return cls(
-            e.astype(np.int64),
             e.astype(np.int64),
             np.zeros((0, k), dtype=np.int64),
             e,
@@ -353,8 +440,6 @@ class SettingCells:
             k, m = self.cells.shape[1], self.mean.shape[1]
             return SettingCells.untracked(self.lost or other.lost, k, m)
         return SettingCells._grouped(
-            np.concatenate([self.hash, other.hash]),
-            np.concatenate([self.check, other.check]),
             np.concatenate([self.cells, other.cells]),
             np.concatenate([self.count, other.count]),
             np.concatenate([self.mean, other.mean]),
@@ -363,6 +448,8 @@ class SettingCells:
             np.concatenate([self.hi, other.hi]),
             self.sumsq + other.sumsq,
             self.cap,
+            h=np.concatenate([self.hash, other.hash]),
+            runs=True,
         )
 
     def groups(self, linked: np.ndarray, tol: np.ndarray) -> np.ndarray:
@@ -378,7 +465,7 @@ class SettingCells:
         """The group label of rows with coordinates ``cells`` (n, k) among these cells (-1:
         the row stands alone, or its cell is not one of them)."""
         labels = self.groups(linked, tol)
-        h1, _ = key_hashes(np.asarray(cells, dtype=np.int64).reshape(len(cells), -1))
+        h1 = key_hash(np.asarray(cells, dtype=np.int64).reshape(len(cells), -1))
         i = np.clip(np.searchsorted(self.hash, h1), 0, max(len(self.hash) - 1, 0))
         found = self.hash[i] == h1 if len(self.hash) else np.zeros(len(h1), dtype=bool)
         return np.where(found, labels[i], -1)

@@ -361,19 +361,31 @@ def _scan(cols: dict[str, np.ndarray], prob: _Problem, label: str) -> Scan:
 
 
 def _statistics(
-    cols: dict[str, np.ndarray], prob: _Problem, acc: SufficientStatistics, label: str
+    cols: dict[str, np.ndarray],
+    prob: _Problem,
+    acc: SufficientStatistics,
+    lost: tuple[str | None, dict[str, str | None]],
+    label: str,
 ) -> tuple[SufficientStatistics, SettingCells | None, dict[str, SettingCells]]:
+    """``lost``: why the cells merged so far stopped being tracked (then this chunk's are
+    not formed), for the replicate cells and each factor's levels."""
     ok = prob.finite(cols, label)
     acc = copy.deepcopy(acc)  # the empty template is shared by every chunk's task
     sub = {v: cols[v][ok] for v in prob.needed}
     acc.update(sub)
     groups, levels = None, {}
-    if prob.key_columns:
+    k, m = len(prob.key_columns), 1 + len(prob.covariates)
+    if prob.key_columns and lost[0]:
+        groups = SettingCells.untracked(lost[0], k, m)
+    elif prob.key_columns:
         z = sub[prob.response] - acc.z_shift
         covar = design_matrix(prob.covariates, sub) if prob.covariates else np.zeros((z.size, 0))
         groups = prob.group_cells(cols, ok, np.column_stack([z, covar]))
-        for f, i, tol in prob.level_keys:  # a factor's levels: its groups alone, valued at
-            x = cols[prob.key_columns[i]][ok]  # the mean setting (mof.factor_levels)
+    for f, i, tol in prob.level_keys:  # a factor's levels: its groups alone, valued at
+        if lost[1].get(f):  # the mean setting (mof.factor_levels)
+            levels[f] = SettingCells.untracked(lost[1][f])
+        else:
+            x = cols[prob.key_columns[i]][ok]
             x = x[np.isfinite(x)]
             exact = prob.key_exact[i]
             cells = setting_cells(x, prob.key_lo[i], tol, exact)[:, None]
@@ -460,24 +472,40 @@ def _run(
     args: Sequence[Any],
     client: Any,
     *,
-    per_chunk: Callable[[int], Sequence[Any]] = lambda i: (),
+    per_chunk: Callable[[int, Any], Sequence[Any]] = lambda i, merged: (),
     progress: Callable[[str, int, int], None] | None = None,
     name: str = "",
 ) -> Any:
-    """``task(chunk_columns, *args, *per_chunk(i), label)`` for every chunk, merged in order."""
-    merged = None
+    """``task(chunk_columns, *args, *per_chunk(i, merged), label)`` for every chunk, merged
+    in chunk order: ``merged`` holds the partial results of consecutive runs of the chunks
+    before i (on a cluster, of those merged when chunk i is sent), and a run merges with the
+    one before it when they are as long (a binary counter: each row's partial result is
+    merged about log2(chunks) times, the result independent of timing and of workers)."""
     total = len(table.chunks)
+    runs: list[list] = []  # [chunks, partial result] of consecutive chunks, in order
 
-    def fold(acc, part):
-        return part if acc is None else _merge(acc, part)
+    def fold(part):
+        size = 1
+        while runs and runs[-1][0] == size:
+            size += runs[-1][0]
+            part = _merge(runs.pop()[1], part)
+        runs.append([size, part])
+
+    def merged() -> list:
+        return [r[1] for r in runs]
+
+    def result():
+        out = runs[0][1]
+        for _, part in runs[1:]:
+            out = _merge(out, part)
+        return out
 
     if client is None:
         for i, chunk in enumerate(table.chunks):
-            part = task(chunk.load(columns), *args, *per_chunk(i), chunk.label)
-            merged = fold(merged, part)
+            fold(task(chunk.load(columns), *args, *per_chunk(i, merged()), chunk.label))
             if progress:
                 progress(name, i + 1, total)
-        return merged
+        return result()
     from distributed import wait
 
     shared = client.scatter(list(args), broadcast=True, hash=False)
@@ -490,8 +518,9 @@ def _run(
         while nxt_submit < total and len(pending) + len(done) < window:
             chunk = table.chunks[nxt_submit]
             data = client.compute(chunk.delayed(columns))
+            extra = per_chunk(nxt_submit, merged())
             pending[nxt_submit] = client.submit(
-                task, data, *shared, *per_chunk(nxt_submit), chunk.label, pure=False
+                task, data, *shared, *extra, chunk.label, pure=False
             )
             loading[nxt_submit] = data  # held until its task is done
             nxt_submit += 1
@@ -500,11 +529,23 @@ def _run(
             done[i] = pending.pop(i).result()
             loading.pop(i).release()
         while nxt_merge in done:  # merge in chunk order: the result does not depend on timing
-            merged = fold(merged, done.pop(nxt_merge))
+            fold(done.pop(nxt_merge))
             nxt_merge += 1
             if progress:
                 progress(name, nxt_merge, total)
-    return merged
+    return result()
+
+
+def _lost(merged: list[tuple]) -> tuple[str | None, dict[str, str | None]]:
+    """Why the statistics pass's cells merged so far (``merged``: partial results in chunk
+    order) are not tracked, the first reason (as merging them gives), for the replicate
+    cells and each factor's levels: the later chunks need not form theirs."""
+    groups = next((g.lost for _, g, _ in merged if g is not None and g.lost), None)
+    levels: dict[str, str | None] = {}
+    for _, _, parts in merged:
+        for f, g in parts.items():
+            levels[f] = levels.get(f) or g.lost
+    return groups, levels
 
 
 def _n_workers(client: Any) -> int:
@@ -633,7 +674,14 @@ def fit_streamed(
         basis, response, method=opts.method if mof else "qr", z_shift=mean_y, chunk_rows=chunk_rows
     )
     acc, groups, level_groups = _run(
-        table, stat_cols, _statistics, (prob, empty), client, progress=progress, name="statistics"
+        table,
+        stat_cols,
+        _statistics,
+        (prob, empty),
+        client,
+        per_chunk=lambda i, merged: (_lost(merged),),
+        progress=progress,
+        name="statistics",
     )
     # levels (mof.factor_levels) where tracked; a factor with more than LEVELS_CAP levels
     # supports every power and hinge of the candidates, so it is left unrestricted
@@ -679,7 +727,7 @@ def fit_streamed(
             _rows,
             (prob, fitted),
             client,
-            per_chunk=lambda i: (int(offsets[i]),),
+            per_chunk=lambda i, merged: (int(offsets[i]),),
             progress=progress,
             name=name,
         )
