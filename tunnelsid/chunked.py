@@ -34,7 +34,7 @@ class Chunk:
 
     table: Any  # xr.Dataset | pd.DataFrame | Path (CSV read whole)
     start: int
-    stop: int
+    stop: int | None  # None: to the end (a CSV file, whose rows are counted when read)
     label: str
 
     def load(self, columns: Sequence[str]) -> dict[str, np.ndarray]:
@@ -130,8 +130,10 @@ def open_chunked(data: Any, *, rows: int = READ_ROWS) -> ChunkedTable:
             cols, n = _schema(table, label)
             columns = cols if columns is None else [c for c in columns if c in cols]
             labels.append(label)
-            # a CSV file is read whole: one chunk
-            step = n if isinstance(table, Path) else _chunk_rows(table, int(rows))
+            if n is None:  # a CSV file with rows is read whole: one chunk
+                chunks.append(Chunk(table, 0, None, label))
+                continue
+            step = _chunk_rows(table, int(rows))
             chunks += [Chunk(table, a, min(a + step, n), label) for a in range(0, n, max(step, 1))]
     if not chunks:
         raise BadInput(f"DATA: {', '.join(labels) or 'the sources'} hold no rows")
@@ -176,16 +178,16 @@ def _tables(src: Any, rows: int = READ_ROWS) -> list[tuple[Any, str]]:
     raise BadInput(f"DATA: {p} is neither .csv, .nc nor a zarr store")
 
 
-def _schema(table: Any, label: str) -> tuple[list[str], int]:
+def _schema(table: Any, label: str) -> tuple[list[str], int | None]:
+    """The column names and the number of rows; for a CSV file None when it has rows (they
+    are counted when it is read, not here), 0 when it has none."""
     if isinstance(table, Path):
         _check_csv_header(table, "DATA")
         try:
-            head = pd.read_csv(table, nrows=0)
-            with open(table, "rb") as fh:
-                n = max(sum(1 for _ in fh) - 1, 0)
+            head = pd.read_csv(table, nrows=1)
         except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
             raise BadInput(f"DATA: {label} is not a readable CSV ({_first_line(exc)})") from None
-        return [str(c) for c in head.columns], n
+        return [str(c) for c in head.columns], (None if len(head) else 0)
     if isinstance(table, pd.DataFrame):
         return [str(c) for c in table.columns], len(table)
     if "point" not in table.sizes:

@@ -524,29 +524,41 @@ def prepare(
     frame = tsdata.to_frame(table).loc[mask].reset_index(drop=True)
     y = frame[response].to_numpy(dtype=float)
     X = design_matrix(terms, frame)
-    n, p = X.shape
-    if n < p:
-        raise BadInput(f"{n} points cannot fit {p} terms (need at least as many points as terms)")
+    check_terms(terms, X.shape[0], np.linalg.norm(X, axis=0))
     has_const = any(u.is_constant for u in terms)
     for j, t in enumerate(terms):
-        if not np.any(X[:, j]):
-            raise BadInput(f"term {str(t)!r} is zero at every point")
         if not t.is_constant and np.ptp(X[:, j]) == 0 and has_const:
             raise BadInput(f"term {str(t)!r} is constant over the data (collinear with '1')")
     return frame, mask, terms, X, y
 
 
-def _qr_checked(X: np.ndarray, terms: Sequence[Term]) -> tuple[np.ndarray, np.ndarray]:
-    """Thin QR of X; a column that is a combination of the others is a BadInput."""
-    Q, R = np.linalg.qr(X)
-    diag = np.abs(np.diag(R))
-    col_norm = np.linalg.norm(X, axis=0)
-    rel = diag / np.where(col_norm > 0, col_norm, 1.0)
+def check_terms(terms: Sequence[Term], n: int, col_norm: np.ndarray) -> None:
+    """BadInput for fewer points ``n`` than terms or a term zero at every point (its
+    column's norm ``col_norm`` is 0)."""
+    if n < len(terms):
+        raise BadInput(
+            f"{n} points cannot fit {len(terms)} terms (need at least as many points as terms)"
+        )
+    for j, t in enumerate(terms):
+        if col_norm[j] == 0:
+            raise BadInput(f"term {str(t)!r} is zero at every point")
+
+
+def check_rank(terms: Sequence[Term], R: np.ndarray, col_norm: np.ndarray) -> None:
+    """BadInput naming a term that is a linear combination of the others: |R_jj| below
+    1e-10 of its column's norm (R of the QR of X, or accumulated chunk by chunk)."""
+    rel = np.abs(np.diag(R)[: len(terms)]) / np.where(col_norm > 0, col_norm, 1.0)
     if np.any(rel < 1e-10):
         j = int(np.argmin(rel))
         raise BadInput(
             f"term {str(terms[j])!r} is a linear combination of the others over this data"
         )
+
+
+def _qr_checked(X: np.ndarray, terms: Sequence[Term]) -> tuple[np.ndarray, np.ndarray]:
+    """Thin QR of X; a column that is a combination of the others is a BadInput."""
+    Q, R = np.linalg.qr(X)
+    check_rank(terms, R, np.linalg.norm(X, axis=0))
     return Q, R
 
 

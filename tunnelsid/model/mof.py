@@ -40,7 +40,7 @@ from .linear import (
     replicate_pure_error,
     resolve_weights,
 )
-from .selection import Selection
+from .selection import Selection, bound_noise
 from .splines import MAX_KNOTS, data_knots, local_basis
 from .sufficient import CHUNK_ROWS, SufficientStatistics
 
@@ -296,18 +296,9 @@ class MofOptions:
         options name: ``noise_sigma`` (balance repeatability), else the replicates' pure
         error (SS_pe, df_pe), else the selection's own fallbacks (full-model residual,
         Morelli); ``levels`` restrict the candidates."""
-        noise_var = noise_dof = None
-        source = "replicates"
-        ss_pe, df_pe = pure_error
-        if self.noise_sigma is not None:
-            noise_var, source = float(self.noise_sigma) ** 2, "given noise sigma"
-        elif df_pe > 0 and ss_pe > 0:
-            noise_var, noise_dof = ss_pe / df_pe, df_pe
         return ss.select(
             sigma_max2=self.sigma_max2,
-            noise_var=noise_var,
-            noise_dof=noise_dof,
-            noise_source=source,
+            **bound_noise(self.noise_sigma, pure_error),
             noise_bound=self.noise_bound,
             alpha=self.alpha,
             force=self.force,

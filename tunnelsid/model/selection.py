@@ -573,6 +573,18 @@ def alias_groups(
     return out
 
 
+def bound_noise(noise_sigma: float | None, pure_error: tuple[float, int]) -> dict[str, Any]:
+    """The noise options of :func:`select_terms` for a given ``noise_sigma`` (balance
+    repeatability), else the replicates' pure error (SS_pe, df_pe) when it has a degree of
+    freedom and a positive sum, else none (the selection's own fallbacks)."""
+    ss_pe, df_pe = pure_error
+    if noise_sigma is not None:
+        return {"noise_var": float(noise_sigma) ** 2, "noise_source": "given noise sigma"}
+    if df_pe > 0 and ss_pe > 0:
+        return {"noise_var": ss_pe / df_pe, "noise_dof": df_pe, "noise_source": "replicates"}
+    return {}
+
+
 def noise_bound_for(
     noise_var: float | None,
     noise_dof: int | None,

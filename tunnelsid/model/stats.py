@@ -59,13 +59,22 @@ def residual_autocovariance(
     n_total = sum(v.size for v in runs)
     shortest = min(v.size for v in runs)
     cap = max(1, shortest // 4) if max_lag is None else max(1, min(max_lag, shortest - 1))
-    r = np.zeros(cap + 1)
-    for v in runs:
-        nfft = 1 << int(np.ceil(np.log2(2 * v.size)))
-        f = np.fft.rfft(v, nfft)
-        r += np.fft.irfft(f * np.conj(f), nfft)[: cap + 1]
-    r /= n_total
+    r = sum(lag_products(v, cap) for v in runs) / n_total
     return parzen_window(r, n_total)
+
+
+def lag_products(v: np.ndarray, max_lag: int) -> np.ndarray:
+    """s_k = sum_i v_i v_{i+k} for k = 0..max_lag (0 where k reaches past the series), by
+    FFT (zero-padded to at least twice the length: no wrap-around)."""
+    v = np.asarray(v, dtype=float)
+    out = np.zeros(max_lag + 1)
+    top = min(max_lag, v.size - 1)
+    if top < 0:
+        return out
+    nfft = 1 << int(np.ceil(np.log2(2 * v.size)))
+    f = np.fft.rfft(v, nfft)
+    out[: top + 1] = np.fft.irfft(f * np.conj(f), nfft)[: top + 1]
+    return out
 
 
 def parzen_window(r: np.ndarray, n_total: int) -> tuple[np.ndarray, int]:

@@ -55,7 +55,7 @@ from ..replicates import SettingCells, setting_cells, setting_tolerance
 from ..terms import Term, design_matrix, parse_terms, term_variables
 from . import stats as mstats
 from .candidates import CandidateBasis
-from .linear import Model, _tolerance_json, summary_statistics
+from .linear import Model, _tolerance_json, check_rank, check_terms, summary_statistics
 from .mof import MofOptions
 from .sufficient import CHUNK_ROWS, SufficientStatistics
 
@@ -83,7 +83,6 @@ class Scan:
     """Pass 1: what the data holds before anything is fitted."""
 
     n_rows: int = 0  # rows less the confirmation points
-    n_ok: int = 0
     held_out: int = 0
     held_rows: dict[str, np.ndarray] = field(default_factory=dict)  # confirmation points
     lo: dict[str, float] = field(default_factory=dict)
@@ -109,7 +108,6 @@ class Scan:
                 c: np.concatenate([self.held_rows.get(c, np.zeros(0)), v])
                 for c, v in other.held_rows.items()
             }
-        self.n_ok += other.n_ok
         for c, v in other.lo.items():
             self.lo[c] = min(self.lo.get(c, np.inf), v)
             self.hi[c] = max(self.hi.get(c, -np.inf), other.hi[c])
@@ -148,6 +146,11 @@ class Scan:
             counts = np.bincount(inv.ravel(), weights=np.concatenate([mine[1], d[1]]))
             self.spreads[c] = None if u.size > DISTINCT_CAP else (u, counts)
         return self
+
+    @property
+    def n_ok(self) -> int:
+        """The rows fitted."""
+        return sum(self.ok_per_chunk)
 
     def median(self, column: str) -> float | None:
         """The median of a spread column over the fitted rows (exact: from its distinct
@@ -326,7 +329,7 @@ def _scan(cols: dict[str, np.ndarray], prob: _Problem, label: str) -> Scan:
     ok = prob.finite(cols, label)
     held_mask = prob.held_out(cols, label)
     held = int(held_mask.sum())
-    out = Scan(n_rows=int(ok.size) - held, n_ok=int(ok.sum()), ok_per_chunk=[int(ok.sum())])
+    out = Scan(n_rows=int(ok.size) - held, ok_per_chunk=[int(ok.sum())])
     out.held_out = held
     if held:
         out.held_rows = {c: cols[c][held_mask] for c in prob.columns()}
@@ -443,24 +446,10 @@ def _rows(cols: dict[str, np.ndarray], prob: _Problem, fit: _Fitted, offset: int
     cand = np.flatnonzero((u2 > fit.t_cut2) & (h <= 1 - 1e-10))
     out.candidates = [(offset + int(i), float(e[i] / np.sqrt(one_h[i])), float(e[i])) for i in cand]
     L = fit.max_lag
-    out.auto = _autocorrelation_sums(e, L)
+    out.auto = mstats.lag_products(e, L)
     out.head_e, out.tail_e = e[:L].copy(), (e[-L:].copy() if L else e[:0])
     if prob.key_columns and fit.groups:  # the response, then the covariate terms' columns
         out.groups = prob.group_cells(cols, ok, np.column_stack([y, X[:, fit.covar_terms]]))
-    return out
-
-
-def _autocorrelation_sums(e: np.ndarray, max_lag: int) -> np.ndarray:
-    """s_k = sum_i e_i e_{i+k}, k = 0..max_lag (zero beyond the chunk), by FFT as in
-    :func:`tunnelsid.model.stats.residual_autocovariance`."""
-    n = e.size
-    out = np.zeros(max_lag + 1)
-    top = min(max_lag, n - 1)
-    if top < 0:
-        return out
-    nfft = 1 << int(np.ceil(np.log2(2 * n)))
-    f = np.fft.rfft(e, nfft)
-    out[: top + 1] = np.fft.irfft(f * np.conj(f), nfft)[: top + 1]
     return out
 
 
@@ -818,22 +807,13 @@ def _term_basis(terms: list[Term]) -> CandidateBasis:
 def _solve_terms(acc: SufficientStatistics, terms: list[Term], n: int):
     """theta, (X'X)^-1 and rss from R of [X y - shift] (the checks of ``fit_terms``)."""
     p = len(terms)
-    if n < p:
-        raise BadInput(f"{n} points cannot fit {p} terms (need at least as many points as terms)")
-    R = acc.virtual_data()
-    Rx, rz = R[:p, :p], R[:p, p]
     G = acc.gram
     col_norm = np.sqrt(np.clip(np.diag(G)[:p], 0.0, None))
+    check_terms(terms, n, col_norm)
+    R = acc.virtual_data()
+    Rx, rz = R[:p, :p], R[:p, p]
+    check_rank(terms, Rx, col_norm)
     has_const = any(t.is_constant for t in terms)
-    for j, t in enumerate(terms):
-        if col_norm[j] == 0:
-            raise BadInput(f"term {str(t)!r} is zero at every point")
-    rel = np.abs(np.diag(Rx)) / np.where(col_norm > 0, col_norm, 1.0)
-    if np.any(rel < 1e-10):
-        j = int(np.argmin(rel))
-        raise BadInput(
-            f"term {str(terms[j])!r} is a linear combination of the others over this data"
-        )
     theta = np.linalg.solve(Rx, rz)
     Rinv = np.linalg.solve(Rx, np.eye(p))
     xtx_inv = Rinv @ Rinv.T

@@ -37,7 +37,7 @@ import numpy as np
 from ..errors import BadInput
 from ..terms import Term, column_getter, parse_terms
 from .candidates import CandidateBasis
-from .selection import Selection, select_terms
+from .selection import Selection, bound_noise, select_terms
 
 __all__ = ["CHUNK_ROWS", "CandidateBasis", "Selection", "SufficientStatistics"]
 
@@ -327,13 +327,8 @@ class SufficientStatistics:
         from .linear import Model, summary_statistics
 
         ss_pe, df_pe = pure_error or (0.0, 0)
-        if df_pe > 0 and ss_pe > 0 and "noise_var" not in select_options:
-            select_options = {
-                "noise_var": ss_pe / df_pe,
-                "noise_dof": df_pe,
-                "noise_source": "replicates",
-                **select_options,
-            }
+        if "noise_var" not in select_options:
+            select_options = {**bound_noise(None, (ss_pe, df_pe)), **select_options}
         sel = self.select(**select_options)
         n = self.n
         mean = (self.z_shift or 0.0) + self.sum_z / n
