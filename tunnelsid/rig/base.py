@@ -5,6 +5,7 @@ sequence, the event record. A driver supplies the link: ``_send``, ``_read``, ``
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, replace
 from datetime import UTC, datetime
@@ -49,6 +50,53 @@ def trajectory_arrays(trajectory: Any) -> tuple[np.ndarray, np.ndarray]:
     else:
         raise BadInput("trajectory: expected an xarray Dataset with time and alpha")
     return t, a
+
+
+#: Fewest samples on which a bridge that reads the same value every time counts as frozen.
+FROZEN_MIN_SAMPLES = 8
+
+
+def reading_problem(data: Mapping[str, np.ndarray], config: RigConfig) -> str | None:
+    """Why an acquisition's samples cannot be a measurement (None when they can).
+
+    A sample lost on the link is a row of NaN in every channel (the driver keeps the time
+    base) and is no problem unless every sample was lost. A non-finite value on a sample
+    that arrived is a failed sensor or conditioner; a balance bridge that reads exactly the
+    same value on at least :data:`FROZEN_MIN_SAMPLES` samples, on a balance whose rig file
+    gives it noise, is a frozen conditioner (real bridges always scatter).
+    """
+    channels = {
+        k: np.asarray(v, dtype=float)
+        for k, v in data.items()
+        if not k.startswith("_") and k not in ("time", "sweep") and np.ndim(v) == 1
+    }
+    if not channels:
+        return None
+    block = np.stack(list(channels.values()), axis=1)
+    if block.shape[0] == 0:
+        return "no samples"
+    lost = np.all(np.isnan(block), axis=1)
+    if lost.all():
+        return f"all {block.shape[0]} samples lost on the link"
+    for name, values in channels.items():
+        bad = ~np.isfinite(values[~lost])
+        if bad.any():
+            return (
+                f"{name} is not finite (NaN or inf) on {int(bad.sum())} of {int((~lost).sum())}"
+                " samples (a failed sensor or conditioner?)"
+            )
+    noise = dict(zip(BRIDGES, config.balance.get("noise", ()), strict=False))
+    for name in BRIDGES:
+        values = channels.get(name)
+        if values is None or float(noise.get(name, 0.0)) <= 0:
+            continue
+        kept = values[~lost]
+        if kept.size >= FROZEN_MIN_SAMPLES and np.all(kept == kept[0]):
+            return (
+                f"{name} reads {kept[0]:.7g} mV/V on all {kept.size} samples, where the"
+                f" balance's noise is {float(noise[name]):g} mV/V (a frozen conditioner?)"
+            )
+    return None
 
 
 class DoneStatus:
@@ -249,12 +297,14 @@ class SettleStatus:
             rig._sleep(rig.poll_interval)
         bad = []
         for k, v in self.targets.items():
-            if abs(values[k] - v) > self.tolerance(k):
+            if not abs(values[k] - v) <= self.tolerance(k):  # a NaN readback is off too
                 moved = abs(values[k] - first[k]) if first else 0.0
                 hint = ""
-                if k != "qbar" and moved < self.tolerance(k):
+                if not math.isfinite(values[k]):
+                    hint = " (the readback is not a number: a failed sensor?)"
+                elif k != "qbar" and moved < self.tolerance(k):
                     hint = ", not moving (stuck actuator?)"
-                if k == "qbar":
+                elif k == "qbar":
                     hint = " (loss of dynamic pressure?)" if values[k] < 0.5 * v else ""
                 unit = rig.setpoint_units.get(k, "")
                 bad.append(f"{k} at {values[k]:.3f} {unit}, commanded {v:g} {unit}{hint}")
@@ -388,6 +438,9 @@ class BaseRig:
         return samples_to_dataset(data, attrs)
 
     def _watch_samples(self, data: Mapping[str, np.ndarray]) -> None:
+        problem = reading_problem(data, self.config)
+        if problem:
+            self._fault(f"bad readings from the rig: {problem}; the samples are not used")
         level, message, info = self.safety.assess(data)
         if level == "warn":
             self._event("warn", message, loads_pct=info)
@@ -478,6 +531,7 @@ __all__ = [
     "SettleRule",
     "SettleStatus",
     "SETPOINTS",
+    "reading_problem",
     "samples_to_dataset",
     "trajectory_arrays",
 ]

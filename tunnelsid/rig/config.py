@@ -113,7 +113,8 @@ transport keys, ``[sim]`` keys, ``truth``, ``faults``, ``effects`` or ``unsteady
     Faults active from the start, by name (see ``tunnelsid.rig.sim.FAULTS``), each ``true`` or
     a table of parameters: ``stuck_actuator = {axis = "alpha"}``, ``loss_of_qbar = true``,
     ``balance_overload = {component = "NF", pct = 150}``, ``silent_peer``,
-    ``modbus_exception = {code = 4}``, ``corrupt_frames = {every = 10}``, ``drop_connection``.
+    ``modbus_exception = {code = 4}``, ``corrupt_frames = {every = 10}``, ``drop_connection``,
+    ``nan_readings = {channel = "bridge_NF"}``, ``frozen_readings = {channel = "qbar"}``.
 """
 
 from __future__ import annotations
@@ -476,6 +477,8 @@ FAULT_NAMES = (
     "stuck_actuator",
     "balance_overload",
     "loss_of_qbar",
+    "nan_readings",
+    "frozen_readings",
 )
 
 

@@ -53,6 +53,9 @@ FAULTS = {
     "stuck_actuator": "an axis (axis, default alpha) stops moving and never settles",
     "balance_overload": "a load on a component (component, pct of capacity, default NF 150)",
     "loss_of_qbar": "the fan trips: qbar decays to zero whatever is commanded",
+    "nan_readings": "a channel (channel, default bridge_NF) reads NaN: a failed sensor",
+    "frozen_readings": "a channel (channel, default bridge_NF) repeats the value it had when"
+    " the fault came on: a frozen conditioner",
 }
 assert set(FAULTS) == set(FAULT_NAMES)
 
@@ -246,6 +249,14 @@ class SimTunnel:
                 params.setdefault("code", 4)
             if name == "corrupt_frames":
                 params.setdefault("every", 5)
+            if name in ("nan_readings", "frozen_readings"):
+                channel = params.setdefault("channel", "bridge_NF")
+                if channel not in SAMPLE_UNITS or channel == "sweep":
+                    raise BadInput(
+                        f"fault {name}: channel {channel!r} is not a measured channel"
+                        f" (expected one of {[c for c in SAMPLE_UNITS if c != 'sweep']})"
+                    )
+                params.pop("value", None)  # frozen at the first reading under the fault
             self.faults[name] = dict(params)
         self._faults_changed()
 
@@ -557,7 +568,7 @@ class SimTunnel:
         for i, ax in enumerate(self._axes):
             out[ax.name] = row[1 + i] + float(self.rng.standard_normal()) * ax.noise
         out["qbar"] = max(row[2 + len(AXES)], 0.0) + float(self.rng.standard_normal()) * 0.2
-        return out
+        return self._bad_readings(out)
 
     def measure(self, rows: list[tuple], dynamic: bool = False) -> dict[str, np.ndarray]:
         """Turn state snapshots into measured channels (vectorised over the rows)."""
@@ -650,6 +661,22 @@ class SimTunnel:
         if dynamic:
             out["alpha_dot"] = alpha_dot
             out["q"] = alpha_dot
+        return self._bad_readings(out)
+
+    def _bad_readings(self, out: dict[str, Any]) -> dict[str, Any]:
+        """The ``nan_readings`` and ``frozen_readings`` faults on measured channels (arrays
+        or single readings): NaN, or the value the channel had when the fault came on."""
+        for name in ("nan_readings", "frozen_readings"):
+            fault = self.faults.get(name)
+            if not fault or fault["channel"] not in out:
+                continue
+            channel = fault["channel"]
+            values = np.asarray(out[channel], dtype=float)
+            if name == "nan_readings":
+                value = float("nan")
+            else:
+                value = fault.setdefault("value", float(values.flat[0]) if values.size else 0.0)
+            out[channel] = np.full_like(values, value) if values.ndim else value
         return out
 
     # ------------------------------------------------------------------ status

@@ -1,0 +1,130 @@
+"""Rig faults a campaign must survive: a failed or frozen sensor stops the run safely and
+leaves the folder resumable, over the real links (Modbus TCP and Modbus RTU on a pty).
+
+The defect these tests pin: a balance bridge or a qbar transducer that read NaN made every
+later point of the campaign NaN, reduced and marked done (``status complete``): the tunnel
+time was spent, the points were worthless and a resume would never take them again. A
+frozen conditioner (the same value on every sample) gave points that looked right and were
+wrong. Both are rig faults now: the safe sequence, a ``fault`` event, exit 3, and the step
+taken again on resume.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import fast_rig_text
+from test_campaign import SMALL, fast_rig, steps_table, truth, write_campaign
+
+import tunnelsid as ts
+from tunnelsid.campaign import run_campaign
+from tunnelsid.errors import RigFault
+from tunnelsid.rig import open_rig, serve_in_background
+from tunnelsid.rig.base import reading_problem
+from tunnelsid.rig.config import load_rig_file
+
+REPO = Path(__file__).resolve().parents[1]
+CLIENT_RIG = REPO / "rigs" / "sim-modbus.toml"  # same balance and model as rigs/sim.toml
+
+
+@contextlib.contextmanager
+def served(tmp_path: Path, transport: str):
+    """The simulated tunnel served on ``transport`` and a function opening a link to it."""
+    rig = tmp_path / "served.toml"
+    rig.write_text(fast_rig_text(), encoding="utf-8")
+    pty = transport == "rtu-pty"
+    handle = serve_in_background(rig, port=0, truth=truth, speed=50.0, rtu_pty=pty)
+
+    def link():
+        if pty:
+            return open_rig(CLIENT_RIG, kind="modbus-rtu", serial_port=handle.rtu_pty, timeout=3.0)
+        return open_rig(CLIENT_RIG, port=handle.port, timeout=3.0, retries=2, backoff=0.01)
+
+    try:
+        yield handle, link
+    finally:
+        handle.stop()
+
+
+def inject_after(rig, n: int, inject) -> object:
+    """Call ``inject()`` right after the ``n``-th wind-on set of ``rig`` (the rig itself,
+    so the campaign's settle rule and everything else stay the real rig's)."""
+    real, count = rig.set, [0]
+
+    def set_(setpoints):
+        status = real(setpoints)
+        if setpoints.get("qbar", 0) > 0:
+            count[0] += 1
+            if count[0] == n:
+                inject()
+        return status
+
+    rig.set = set_
+    return rig
+
+
+@pytest.mark.network
+@pytest.mark.parametrize(
+    "transport, fault, words",
+    [
+        ("tcp", "nan_readings", "bridge_NF is not finite"),
+        ("rtu-pty", "nan_readings", "bridge_NF is not finite"),
+        ("tcp", "frozen_readings", "bridge_NF reads"),
+    ],
+)
+def test_a_failed_or_frozen_bridge_stops_the_campaign_safely_and_resume_retakes_the_point(
+    tmp_path, transport, fault, words
+):
+    campaign = write_campaign(tmp_path, SMALL, tares="alpha = [-4.0, 12.0]")
+    out = tmp_path / "out"
+    with served(tmp_path, transport) as (handle, link):
+        rig = inject_after(link(), 3, lambda: handle.tunnel.inject(fault))
+        with pytest.raises(RigFault, match=words):
+            run_campaign(campaign, out, rig=rig, progress=False)
+        rig.close()  # a rig passed in stays open: ours, to close (a pty is locked while open)
+        commands = handle.tunnel.commands  # the safe sequence ran: safe attitude, wind off
+        assert commands["qbar"] == 0.0 and commands["alpha"] == 0.0
+        events = [json.loads(line) for line in (out / "events.log").read_text().splitlines()]
+        faults = [e for e in events if e["kind"] == "fault"]
+        assert len(faults) == 1 and words in faults[0]["message"]
+        assert faults[0]["detail"]["safe_sequence"] == "done"
+        partial = ts.load(out)
+        assert 0 < partial.sizes["point"] < len(SMALL)
+        assert np.isfinite(partial.CL.values).all()  # no worthless point was stored
+        handle.tunnel.clear()  # the operator mends the sensor, then resumes
+        with link() as rig:
+            result = run_campaign(campaign, out, resume=True, rig=rig, progress=False)
+    assert result.status == "complete"
+    ds = ts.load(out)
+    assert sorted(ds.run_order.values.tolist()) == SMALL.run_order.tolist()
+    assert np.isfinite(ds.CL.values).all() and np.isfinite(ds.CD.values).all()
+    steps = steps_table(out)
+    assert (steps.acquisitions == 1).all() and (steps.attempts == 2).sum() == 1
+
+
+def test_a_readback_that_is_not_a_number_is_named_when_the_rig_does_not_settle():
+    rig = fast_rig(nan_readings={"channel": "alpha"})
+    with pytest.raises(RigFault, match=r"alpha at nan deg, commanded 4 deg \(the readback is not"):
+        rig.set({"alpha": 4.0}).wait(timeout=0.5)
+
+
+def test_samples_lost_on_the_link_are_no_fault_but_all_lost_is():
+    cfg = load_rig_file(REPO / "rigs" / "sim.toml")
+    rng = np.random.default_rng(0)
+    n = 40
+    data = {"time": np.arange(n) * 0.01, "sweep": np.zeros(n), "qbar": 800 + rng.normal(0, 1, n)}
+    for c in ("NF", "AF", "SF", "RM", "PM", "YM"):
+        data[f"bridge_{c}"] = 0.1 + rng.normal(0, 4e-4, n)
+    lost = {k: v.copy() for k, v in data.items()}
+    for k in lost:
+        if k not in ("time", "sweep"):
+            lost[k][5:9] = np.nan  # a ring-buffer overrun: whole rows lost, time base kept
+    assert reading_problem(data, cfg) is None and reading_problem(lost, cfg) is None
+    gone = {k: (v if k in ("time", "sweep") else np.full(n, np.nan)) for k, v in data.items()}
+    assert "all 40 samples lost" in reading_problem(gone, cfg)
+    one = {**data, "qbar": np.where(np.arange(n) == 7, np.inf, data["qbar"])}
+    assert "qbar is not finite (NaN or inf) on 1 of 40" in reading_problem(one, cfg)
