@@ -12,7 +12,9 @@ taken again on resume.
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
+import sqlite3
 from pathlib import Path
 
 import numpy as np
@@ -128,3 +130,61 @@ def test_samples_lost_on_the_link_are_no_fault_but_all_lost_is():
     assert "all 40 samples lost" in reading_problem(gone, cfg)
     one = {**data, "qbar": np.where(np.arange(n) == 7, np.inf, data["qbar"])}
     assert "qbar is not finite (NaN or inf) on 1 of 40" in reading_problem(one, cfg)
+
+
+@pytest.mark.network
+@pytest.mark.parametrize(
+    "raw_error, words",
+    [
+        (OSError(errno.ENOSPC, "No space left on device"), "No space left on device"),
+        (RuntimeError("NetCDF: HDF error"), "NetCDF: HDF error"),  # netCDF-C on a full disk
+    ],
+)
+def test_a_disk_that_fills_mid_run_still_makes_the_served_tunnel_safe(
+    tmp_path, monkeypatch, capsys, raw_error, words
+):
+    """A full disk refuses everything at once: the raw file, the journal, the event log.
+    The safe sequence must run all the same (the rig's events of it cannot be recorded:
+    they go to stderr), and the exit is 3 naming the write that failed."""
+    from tunnelsid.campaign import runner as runner_module
+    from tunnelsid.campaign.journal import Journal
+    from tunnelsid.cli import main
+
+    real_raw, real_tx, full = runner_module.write_raw, Journal._tx, []
+
+    def write_raw(ds, path):
+        if len([p for p in (tmp_path / "out" / "raw").iterdir()]) == 4:
+            full.append(path)  # the disk is full from here on
+        if full:
+            raise raw_error
+        real_raw(ds, path)
+
+    def tx(self, statements):
+        if full:
+            raise sqlite3.OperationalError("database or disk is full")
+        real_tx(self, statements)
+
+    campaign = write_campaign(
+        tmp_path,
+        SMALL,
+        campaign=f'name = "full"\nrig = "{CLIENT_RIG}"',
+        tares="alpha = [-4.0, 12.0]",
+    )
+    out = tmp_path / "out"
+    with served(tmp_path, "tcp") as (handle, link):
+        monkeypatch.setattr(runner_module, "write_raw", write_raw)
+        monkeypatch.setattr(Journal, "_tx", tx)
+        code = main(["run", str(campaign), "--out", str(out), "--port", str(handle.port)])
+        err = capsys.readouterr().err
+        assert full and code == 3, err
+        assert "writing the campaign folder failed" in err and words in err
+        assert "safe sequence done" in err
+        commands = handle.tunnel.commands
+        assert commands["qbar"] == 0.0 and commands["alpha"] == 0.0 and commands["beta"] == 0.0
+        monkeypatch.setattr(runner_module, "write_raw", real_raw)  # space freed: resume
+        monkeypatch.setattr(Journal, "_tx", real_tx)
+        with link() as rig:
+            result = run_campaign(campaign, out, resume=True, rig=rig, progress=False)
+    assert result.status == "complete"
+    assert sorted(ts.load(out).run_order.values.tolist()) == SMALL.run_order.tolist()
+    assert (steps_table(out).acquisitions == 1).all()

@@ -29,6 +29,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import shutil
 import signal
 import sqlite3
 import sys
@@ -515,7 +516,13 @@ class _Runner:
         if self._closed or self.journal is None or ev.get("kind") not in RIG_EVENTS:
             return
         detail = {k: v for k, v in ev.items() if k not in ("kind", "message")}
-        self._event(f"rig-{ev['kind']}", str(ev.get("message", "")), self._step_id, detail)
+        try:
+            self._event(f"rig-{ev['kind']}", str(ev.get("message", "")), self._step_id, detail)
+        except Exception as exc:  # noqa: BLE001 - a full disk must not stop the safe sequence
+            sys.stderr.write(
+                f"tunnelsid run: rig-{ev['kind']}: {ev.get('message', '')} (not recorded:"
+                f" {type(exc).__name__}: {exc})\n"
+            )
 
     def _settle_rule(self) -> dict[str, Any] | None:
         """The rig's settle rule as this session runs it (None: a rig with its own)."""
@@ -627,8 +634,8 @@ class _Runner:
         try:
             write_raw(raw, self.out / name)
             sha = file_sha256(self.out / name)
-        except OSError as exc:  # the folder, not the rig: not a link error
-            raise FolderWriteError(f"{self.out / name}: {exc}") from exc
+        except (OSError, RuntimeError) as exc:  # the folder, not the rig: not a link error
+            raise FolderWriteError(_write_failure(self.out / name, exc)) from exc
         self.journal.acquired(step.id, name, sha)
         self.taken += 1
         return raw
@@ -902,7 +909,10 @@ class _Runner:
     # -- outputs ------------------------------------------------------------------------
     def write_points(self) -> xr.Dataset:
         self._last_write = time.monotonic()
-        return write_points(self.out, self.journal, self.ctx, self.units, self.live_reports)
+        try:
+            return write_points(self.out, self.journal, self.ctx, self.units, self.live_reports)
+        except (OSError, RuntimeError) as exc:
+            raise FolderWriteError(_write_failure(self.out / "points.nc", exc)) from exc
 
 
 # --------------------------------------------------------------------------- helpers
@@ -954,6 +964,16 @@ def _postfix(report: dict[str, Any]) -> str:
         where = ",".join(f"{k}={v:.3g}" for k, v in mv["where"].items())
         parts.append(f"max var at {where}")
     return "; ".join(parts) or "live model: too few points yet"
+
+
+def _write_failure(path: Path, exc: BaseException) -> str:
+    """What a failed write of the folder says: the file, the error (netCDF reports a full
+    disk as a RuntimeError "HDF error") and the space left on that disk."""
+    try:
+        free = f"{shutil.disk_usage(path.parent).free / 1e6:.3g} MB free there"
+    except OSError:
+        free = "free space unknown"
+    return f"{path}: {type(exc).__name__}: {exc} ({free})"
 
 
 def _quiet_close(rig: Any) -> None:

@@ -517,7 +517,10 @@ class BaseRig:
         }
         self.events.append(ev)
         for cb in list(self._listeners):
-            cb(ev)
+            try:
+                cb(ev)
+            except Exception:  # noqa: BLE001 - a listener that cannot record (a full disk)
+                pass  # must not stop the rig: the event stays in ``events``, the sequence goes on
         return ev
 
     def _fault(self, message: str) -> None:
