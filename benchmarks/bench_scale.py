@@ -11,12 +11,14 @@ fresh subprocess and reports its wall time and its peak resident memory above th
 interpreter's after imports (``ru_maxrss``), so the numbers do not leak into each other.
 
 - ``fit``: ``ts.fit(dataset, ...)`` streamed (scan, statistics, rows passes), in process;
-- ``baseline``: the same chunks turned into the candidate matrix and one Gram product
-  X'X accumulated chunk by chunk (the least any fit on these candidates must do);
+- ``baseline``: the same chunks (read once each, as the fit reads them) turned into the
+  candidate matrix and one Gram product X'X accumulated chunk by chunk (the least any fit
+  on these candidates must do);
   target: fit <= 2x baseline; peak memory flat in N (< 1 GB at 1e8);
 - ``cluster``: the streamed fit on a LocalCluster of 1 and of ``--workers`` single-threaded
-  worker processes (127.0.0.1); target: >= 1.6x speed-up with 2 workers where the machine
-  has 2 free cores (the cores are printed; a shared machine makes this noisy);
+  worker processes (127.0.0.1), each having imported the package before the clock starts;
+  target: >= 1.6x speed-up with 2 workers where the machine has 2 free cores besides the
+  client's (the cores and load averages are printed; a shared machine makes this noisy);
 - ``support``: the convex-hull support (extrapolation) test of a database on
   ``--support-cells`` cells from 1e5 support points in 3 inputs; target < 1 GB.
 """
@@ -130,6 +132,9 @@ def case_cluster(n: int, workers: int) -> dict:
     ):
         import tunnelsid as ts
 
+        client.wait_for_workers(workers)
+        # every worker imports the package and the generator before the clock, as here
+        client.run(lambda: bool(__import__("tunnelsid.model.streaming") and _chunk(0, 1, 0)))
         ds = generated(n)
         t0 = time.perf_counter()
         ts.fit(ds, "CZ", factors=FACTORS, max_order=4, scheduler=client, noise_sigma=SIGMA)
@@ -198,6 +203,10 @@ CASES = {
 }
 
 
+def _load() -> str:
+    return "load average " + " ".join(f"{x:.1f}" for x in os.getloadavg())
+
+
 def run_case(name: str, *args) -> dict:
     """One case in a fresh interpreter (clean peak memory)."""
     cmd = [sys.executable, __file__, "--case", name, *map(str, args)]
@@ -224,8 +233,7 @@ def main() -> None:
         print(json.dumps(fn(*vals)))
         return
     cores = os.cpu_count()
-    load = os.getloadavg()[0]
-    print(f"cores {cores}, load average {load:.1f} (a shared machine: timings are noisy)")
+    print(f"cores {cores}, {_load()} (on a shared machine timings are noisy)")
     sizes = [int(n) for n in args.n] + ([int(1e8)] if args.huge else [])
     for n in sizes:
         fit = run_case("fit", n)
@@ -238,7 +246,7 @@ def main() -> None:
             f" peak +{base['peak_above_start_mib']:.0f} MiB"
         )
         ratio = fit["wall_s"] / base["wall_s"]
-        print(f"RATIO time fit / (candidates + Gram) = {ratio:.2f} (target <= 2)")
+        print(f"RATIO time fit / (candidates + Gram) = {ratio:.2f} (target <= 2); {_load()}")
     if not args.skip_cluster:
         n = int(args.cluster_n)
         one = run_case("cluster", n, 1)
@@ -249,7 +257,8 @@ def main() -> None:
         )
         print(
             f"RATIO speed-up {args.workers} workers / 1 = {one['wall_s'] / many['wall_s']:.2f}"
-            f" (target >= 1.6 with {args.workers} free cores; this machine has {cores})"
+            f" (target >= 1.6 with {args.workers} free cores; this machine has {cores});"
+            f" {_load()}"
         )
     sup = run_case("support", int(args.support_cells), int(args.support_points))
     print(

@@ -323,7 +323,7 @@ class SettingCells:
     another chunk's cells exactly (Chan's update). ``lost`` says why cells stopped being
     tracked: more than ``cap`` of them (bounded memory), or a hash collision."""
 
-    hash: np.ndarray  # (G,) int64, sorted unique
+    hash: np.ndarray  # (G,) int64, unique (in no order)
     cells: np.ndarray  # (G, k) int64 coordinates
     count: np.ndarray  # (G,)
     mean: np.ndarray  # (G, m)
@@ -377,30 +377,29 @@ class SettingCells:
         return cls._grouped(coords, cnt, mean, m2, lo, hi, sumsq, cap)
 
     @classmethod
-    def _grouped(cls, cells, cnt_in, mean_in, m2_in, lo, hi, sumsq, cap, *, h=None, runs=False):
+    def _grouped(cls, cells, cnt_in, mean_in, m2_in, lo, hi, sumsq, cap, *, h=None):
         """The cells of rows (cells, counts, means, cross products ``m2_in``, None for
         single points, and value ranges) that may repeat a cell; ``h``: the cells' hashes
-        (else computed), made of sorted runs when ``runs`` (a merge: a stable sort merges
-        them fast). Rows are grouped by hash; the cells are compared to rule out a
-        collision (then the cells are lost)."""
+        (else computed). Rows are grouped by hash, the cells compared to rule out a
+        collision (then the cells are lost); rows that repeat no cell are kept as they are,
+        in no order (nothing to add up: scattered settings cost one sort of the hashes)."""
         h = key_hash(cells) if h is None else h
-        order = np.argsort(h, kind="stable" if runs else None)
-        hs = h[order]
+        k, m = cells.shape[1], mean_in.shape[1]
+        hs = np.sort(h)
         first = np.ones(hs.size, dtype=bool)
         first[1:] = hs[1:] != hs[:-1]
-        starts = np.flatnonzero(first)
-        k, m = cells.shape[1], mean_in.shape[1]
-        if starts.size > cap:
+        g = int(np.count_nonzero(first))
+        if g > cap:
             return cls.untracked(f"more than {cap} distinct settings", k, m)
+        if g == hs.size:
+            m2 = np.zeros((hs.size, m, m)) if m2_in is None else m2_in
+            return cls(h, cells, cnt_in, mean_in, m2, lo, hi, sumsq, cap=cap)
+        order = np.argsort(h)
+        starts = np.flatnonzero(first)
 
         def sort(v: np.ndarray) -> np.ndarray:  # rows in hash order (take: a fast gather)
             return np.take(v, order, axis=0)
 
-        if starts.size == hs.size:  # no cell twice (scattered settings): nothing to add up
-            m2 = np.zeros((hs.size, m, m)) if m2_in is None else sort(m2_in)
-            glo = sort(lo)
-            ghi = glo if hi is lo else sort(hi)  # single points: lo is hi (never written)
-            return cls(hs, sort(cells), sort(cnt_in), sort(mean_in), m2, glo, ghi, sumsq, cap=cap)
         inv = np.empty(hs.size, dtype=np.int64)
         inv[order] = np.cumsum(first) - 1
         lead_cells = np.take(cells, order[starts], axis=0)  # one row of each cell
@@ -449,7 +448,6 @@ class SettingCells:
             self.sumsq + other.sumsq,
             self.cap,
             h=np.concatenate([self.hash, other.hash]),
-            runs=True,
         )
 
     def groups(self, linked: np.ndarray, tol: np.ndarray) -> np.ndarray:
@@ -466,9 +464,11 @@ class SettingCells:
         the row stands alone, or its cell is not one of them)."""
         labels = self.groups(linked, tol)
         h1 = key_hash(np.asarray(cells, dtype=np.int64).reshape(len(cells), -1))
-        i = np.clip(np.searchsorted(self.hash, h1), 0, max(len(self.hash) - 1, 0))
-        found = self.hash[i] == h1 if len(self.hash) else np.zeros(len(h1), dtype=bool)
-        return np.where(found, labels[i], -1)
+        order = np.argsort(self.hash)
+        hs = self.hash[order]
+        i = np.clip(np.searchsorted(hs, h1), 0, max(len(hs) - 1, 0))
+        found = hs[i] == h1 if len(hs) else np.zeros(len(h1), dtype=bool)
+        return np.where(found, labels[order[i]] if len(hs) else -1, -1)
 
     def group_moments(
         self, linked: np.ndarray, tol: np.ndarray
