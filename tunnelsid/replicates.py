@@ -160,12 +160,14 @@ def link_cells(
     _, labels = connected_components(graph, directed=False)
     labels = labels.astype(np.int64)
     g = labels.max() + 1
+    # only a group of several cells can spread over more than two tolerances
+    several = np.flatnonzero(np.bincount(labels, minlength=g)[labels] > 1)
     chained = np.zeros(g, dtype=bool)
     for d in np.flatnonzero(linked):
         gmin = np.full(g, np.inf)
         gmax = np.full(g, -np.inf)
-        np.minimum.at(gmin, labels, lo[:, d])
-        np.maximum.at(gmax, labels, hi[:, d])
+        np.minimum.at(gmin, labels[several], lo[several, d])
+        np.maximum.at(gmax, labels[several], hi[several, d])
         chained |= gmax - gmin > 2.0 * float(tol[d]) * (1 + 1e-9)
     return np.where(chained[labels], -1, labels)
 
@@ -471,12 +473,16 @@ class SettingCells:
         return np.where(found, labels[order[i]] if len(hs) else -1, -1)
 
     def group_moments(
-        self, linked: np.ndarray, tol: np.ndarray
+        self, linked: np.ndarray, tol: np.ndarray, *, singles: bool = True
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(count, mean (G, m), pooled within-group cross products (m, m)) of the groups;
-        the cells of chained groups are left out (their points stand alone)."""
+        the cells of chained groups are left out (their points stand alone), and without
+        ``singles`` the groups of one point (which add nothing to the pure error)."""
         labels = self.groups(linked, tol)
         keep = labels >= 0
+        if not singles:
+            cells_in = np.bincount(labels[keep], minlength=len(labels))
+            keep &= (self.count > 1) | (cells_in[np.where(keep, labels, 0)] > 1)
         inv, uniq = pd.factorize(labels[keep])
         g, m = uniq.size, self.mean.shape[1]
         cnt_in, mean_in = self.count[keep], self.mean[keep]
@@ -496,7 +502,7 @@ class SettingCells:
         within the groups, as :func:`tunnelsid.data.pure_error`; (0, 0) when lost."""
         if self.lost or not len(self.count):
             return 0.0, 0
-        cnt, _, within = self.group_moments(linked, tol)
+        cnt, _, within = self.group_moments(linked, tol, singles=False)
         df = int(round(cnt.sum())) - len(cnt)
         return pure_error_from_within(within, np.sqrt(self.sumsq[1:]), df)
 
