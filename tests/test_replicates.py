@@ -290,3 +290,33 @@ def test_touching_cells_are_linked_as_a_brute_force_search_links_them():
     _, want = connected_components(touch, directed=False)
     assert _same_partition(got, want)
     assert len(np.unique(want)) < len(cells)  # some cells do link
+
+
+@pytest.mark.parametrize("hash_bits", [64, 3])
+def test_touching_pairs_connect_what_a_brute_force_search_connects(monkeypatch, hash_bits):
+    # random cells in 1-4 factors, some exact; with 3 hash bits nearly every coarse cell
+    # shares its hash with others: the collisions are found and grouped exactly
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    from tunnelsid import replicates
+
+    if hash_bits < 64:
+        mix = replicates._mix
+        keep = np.uint64(64 - hash_bits)
+        monkeypatch.setattr(replicates, "_mix", lambda h: (mix(h) >> keep) << keep)
+    rng = np.random.default_rng(24)
+    for _ in range(40):
+        k = int(rng.integers(1, 5))
+        cells = np.unique(
+            rng.integers(0, rng.integers(2, 15), (int(rng.integers(2, 300)), k)), axis=0
+        )
+        linked = rng.random(k) < 0.7
+        i, j = replicates.touching_pairs(cells, linked)
+        d = np.abs(cells[:, None, :] - cells[None, :, :])
+        touch = np.all(np.where(linked, d <= 1, d == 0), axis=2)
+        assert touch[i, j].all() and (i != j).all()  # every pair touches
+        _, want = connected_components(touch, directed=False)
+        graph = coo_matrix((np.ones(i.size), (i, j)), shape=(len(cells), len(cells)))
+        _, got = connected_components(graph, directed=False)
+        assert _same_partition(got, want)
