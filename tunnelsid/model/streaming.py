@@ -72,9 +72,10 @@ GROUP_CAP = 1 << 20
 LEVELS_CAP = 1 << 16
 #: At most this many confirmation points (held-out rows, kept in memory) in a streamed fit.
 CONFIRMATION_CAP = 100_000
-#: Externally studentised residuals above this (with the selection's rss) are kept as
-#: outlier candidates and re-tested with the final rss (outliers are |t| > 3).
-CANDIDATE_T = 2.5
+#: Outlier candidates are kept from this fraction of the least |u| / s a flagged point can
+#: have (a margin for the selection's rss against the final one) and re-tested with the
+#: final rss: how many are kept falls with N instead of growing with it.
+CANDIDATE_FRACTION = 0.9
 
 
 # -- small mergeable partial results ---------------------------------------------------------
@@ -698,7 +699,7 @@ def fit_streamed(
         np.asarray(theta, dtype=float),
         chol_inv,
         mean_y,
-        (CANDIDATE_T**2) * s2_del_est,
+        _candidate_cut(n, dof) ** 2 * s2_del_est,
         covar_terms,
         max_lag,
         min(PROBE_LAGS, max_lag),
@@ -761,6 +762,18 @@ def fit_streamed(
         client=client,
         dof=dof,
     )
+
+
+def _candidate_cut(n: int, dof: int) -> float:
+    """|u| / s (u = e / sqrt(1 - h), s^2 = rss / (dof - 1)) above which a residual may be an
+    outlier by the Bonferroni rule of :func:`tunnelsid.model.stats.outlier_test`: its
+    externally studentised t^2 = (dof - 1) a / (1 - a), a = u^2 / rss, exceeds the critical
+    t_c at n points only if (u / s)^2 = (dof - 1) a > t_c^2 (dof - 1) / (dof - 1 + t_c^2);
+    CANDIDATE_FRACTION of that."""
+    if dof - 1 < 3:
+        return np.inf  # no outlier test
+    t_c = float(stats.t.isf(mstats.OUTLIER_LEVEL / (2.0 * n), dof - 1))
+    return CANDIDATE_FRACTION * t_c * float(np.sqrt((dof - 1) / (dof - 1 + t_c**2)))
 
 
 def _key_tolerance(
