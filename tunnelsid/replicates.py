@@ -437,9 +437,13 @@ class SettingCells:
         )
 
     def merge(self, other: SettingCells) -> SettingCells:
+        k, m = self.cells.shape[1], self.mean.shape[1]
         if self.lost or other.lost:
-            k, m = self.cells.shape[1], self.mean.shape[1]
             return SettingCells.untracked(self.lost or other.lost, k, m)
+        if len(self.hash) + len(other.hash) > self.cap:  # count the hashes before the rest
+            both = np.sort(np.concatenate([self.hash, other.hash]))
+            if 1 + int(np.count_nonzero(both[1:] != both[:-1])) > self.cap:
+                return SettingCells.untracked(f"more than {self.cap} distinct settings", k, m)
         return SettingCells._grouped(
             np.concatenate([self.cells, other.cells]),
             np.concatenate([self.count, other.count]),
