@@ -14,6 +14,7 @@ import pytest
 import tunnelsid as ts
 from tunnelsid.cli import main
 from tunnelsid.design import confirmation_points
+from tunnelsid.model.mof import factor_levels
 
 NOISE = 2e-4  # balance noise on CL (the fast simulated rig gives about this)
 
@@ -88,9 +89,15 @@ def test_on_a_cubic_i_optimal_design_of_a_stall_the_model_fails_between_the_test
     assert any("augment the design in alpha" in a for a in c["advice"])
     assert any("--knots alpha=" in a for a in c["advice"])
     assert d.statement.startswith("The model fails between the tested points")
-    # the points past the stall the fit cannot follow (alpha 20) are no bad points
-    if any(d.frame.alpha[o["index"]] > 18 for o in d.outliers):
-        assert "may be its error there, not bad points" in d.statement
+    # the levels the advice counts are the model's (one per replicate group of the factor:
+    # the design's 1.606 and 1.625 deg are one level of alpha), 11 of each factor
+    fitted = df[df.confirmation == 0]
+    assert c["levels"] == {f: v.size for f, v in factor_levels(fitted, ["alpha", "de"]).items()}
+    assert c["levels"] == {"alpha": 11, "de": 11}
+    # the fit cannot follow the stall out to alpha = 20 (residuals ~10 x the noise): the
+    # points there are outliers of the fit, and the statement says they are no bad points
+    assert d.outliers and all(d.frame.alpha[o["index"]] > 18 for o in d.outliers)
+    assert "may be its error there, not bad points" in d.statement
     payload = d.to_json()
     assert payload["fails_between_points"] is True
     assert payload["confirmation"]["regions"][0]["where"]["alpha"] == [lo, hi]
@@ -102,7 +109,7 @@ def test_where_the_model_is_the_truth_it_holds_its_bounds_between_the_points(des
     terms = ["1", "alpha", "alpha^2", "alpha^3", "de", "alpha*de"]
     d = ts.diagnose(df, ts.fit(df, "CL", terms=terms))
     assert not d.fails_between_points
-    # 24 points: fewer than 20 inside the 95 % intervals has probability 0.7 % (binomial)
+    # 24 points: fewer than 20 inside the 95 % intervals has probability 0.60 % (binomial)
     assert d.confirmation["n_inside_95"] >= 20
     assert "holds its bounds" in d.statement
 

@@ -19,26 +19,8 @@ import pandas as pd
 
 from .. import data as tsdata
 from ..model.confirmation import confirmation_errors, confirmation_statistics
+from ..model.mof import factor_levels
 from ..terms import format_number
-
-#: Settings of a factor closer than this fraction of its range count as one level.
-LEVEL_TOLERANCE = 0.01
-
-
-def factor_levels(frame: pd.DataFrame, factor: str) -> np.ndarray:
-    """The levels of ``factor`` the fitted points test (commanded ``<f>_set`` where present),
-    sorted; settings closer than 1 % of the range to the previous level join it."""
-    col = f"{factor}_set" if f"{factor}_set" in frame.columns else factor
-    x = np.sort(frame[col].to_numpy(dtype=float))
-    x = x[np.isfinite(x)]
-    if x.size == 0:
-        return x
-    tol = LEVEL_TOLERANCE * float(np.ptp(x))
-    levels = [x[0]]
-    for v in x[1:]:
-        if v - levels[-1] > tol:
-            levels.append(v)
-    return np.array(levels)
 
 
 def assess_confirmation(
@@ -57,7 +39,7 @@ def assess_confirmation(
     out = confirmation_statistics(model, held_out, level=level, source=source)
     factors = [v for v in model.variables if v in fit_frame.columns]
     factors = [v for v in factors if tsdata.variable_role(fit_frame, v) == "factor"] or factors
-    levels = {f: factor_levels(fit_frame, f) for f in factors}
+    levels = {f: np.sort(v[np.isfinite(v)]) for f, v in factor_levels(fit_frame, factors).items()}
     out["levels"] = {f: int(v.size) for f, v in levels.items()}
     out["regions"] = []
     out["advice"] = []
