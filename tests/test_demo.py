@@ -137,12 +137,13 @@ def test_reduced_coefficients_and_database_agree_with_the_simulator_truth(demo):
        groups give them a few degrees of freedom). The replicate noise sees only the
        random part; the reduction's systematic errors (weight-tare fit, zero drift between
        wind-off zeros) repeat at replicates and are allowed up to twice that again.
-    2. Database: its model, with every covariate at the value the database fixes it to
-       (``fixed_*`` attrs: sweep 0, the campaign's mean of the others), evaluated at the
-       tested points. database - truth = (database - measured) + (measured - truth), so by
-       Minkowski's inequality rms(database - truth) <= rms_fit + rms(measured - truth),
-       exactly when the model has no covariate terms; 5 % slack for those that do. A
-       spurious covariate term (a sweep or qbar effect fixed in the database) breaks it.
+    2. Database: its model, with every covariate at the value the database holds it at
+       (``reference_*`` attrs: sweep 0, the others at the mean of the campaign's points),
+       evaluated at the tested points. database - truth = (database - measured) +
+       (measured - truth), so by Minkowski's inequality rms(database - truth) <= rms_fit +
+       rms(measured - truth), exactly when the model has no covariate terms; 5 % slack for
+       those that do. A spurious covariate term (a sweep or qbar effect held in the
+       database) breaks it.
     3. The database's grid holds that model at its nodes.
     A wrong sign, unit or axis anywhere fails these by orders of magnitude.
     """

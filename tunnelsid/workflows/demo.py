@@ -170,13 +170,14 @@ def _log(progress: bool, text: str) -> None:
         sys.stderr.flush()
 
 
-def demo_grid(factors: list[str], models: list[Any], ds: Any) -> dict[str, Any]:
+def demo_grid(factors: list[str], ds: Any) -> dict[str, Any]:
     """The demo's breakpoint grid: each factor's tested range at the GRID_STEP spacing.
 
     Model variables that are not factors (covariates a diagnosis added: time, temperatures,
-    the sweep direction) are fixed at their campaign mean, ``sweep`` at 0 (no approach
-    direction: the mean of the up and down branches), so the database describes the
-    aircraft, not the day of the test.
+    the sweep direction) are neither tabulated nor fixed here: the database holds them at
+    its stated references (:func:`tunnelsid.database.build.covariate_references` over the
+    campaign's points given as ``support``: their mean, ``sweep`` at 0), so it describes
+    the aircraft, not the day of the test.
     """
     grid: dict[str, Any] = {}
     for f in factors:
@@ -184,9 +185,7 @@ def demo_grid(factors: list[str], models: list[Any], ds: Any) -> dict[str, Any]:
         step = GRID_STEP.get(f, (hi - lo) / 10.0)
         values = np.arange(np.ceil(lo / step - 1e-9) * step, hi + 1e-9, step)
         grid[f] = {"values": [float(v) for v in values]}
-    covariates = {v for m in models for v in m.variables} - set(factors)
-    fixed = {v: 0.0 if v == "sweep" else float(ds[v].mean()) for v in sorted(covariates)}
-    return {"grid": grid, "fixed": fixed} if fixed else {"grid": grid}
+    return {"grid": grid}
 
 
 #: The first line of the marker file in a demo's folder.
@@ -298,7 +297,7 @@ def _run_into(out: Path, progress: bool, start: float) -> DemoResult:
     unsteady, references, validation = _unsteady_models(dynamic, out, progress)
 
     _log(progress, "building the database")
-    grid = demo_grid(factors, list(models.values()), ds)
+    grid = demo_grid(factors, ds)
     geometry = load_rig_file(sim_file).model
     grid["reference"] = {k: float(geometry[k]) for k in ("S", "b", "c") if k in geometry}
     provenance = {"campaign": str(out / "campaign"), "campaign_file": str(campaign_file)}
