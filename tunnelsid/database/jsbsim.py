@@ -38,6 +38,7 @@ import xarray as xr
 from .. import data as tsdata
 from ..errors import BadInput
 from ..tables import lookup
+from .daveml.elements import sub_element
 from .grid import RATES
 
 FT_PER_M = 1.0 / 0.3048
@@ -139,14 +140,6 @@ def _lookup(name: str, properties: Mapping[str, str] | None, angles: str) -> tup
     return prop, 1.0
 
 
-def _sub(parent: ET.Element, tag: str, text: str | None = None, **attrs: str) -> ET.Element:
-    """A child element; ElementTree escapes its text and attribute values when written."""
-    el = ET.SubElement(parent, tag, attrs)
-    if text is not None:
-        el.text = text
-    return el
-
-
 def _table_element(
     parent: ET.Element,
     da: xr.DataArray,
@@ -167,14 +160,14 @@ def _table_element(
     if not np.all(np.isfinite(values)):
         raise BadInput(f"jsbsim export: {da.name} has NaN or inf values")
     if not dims:
-        return _sub(parent, "value", _num(values))
+        return sub_element(parent, "value", _num(values))
     for d in dims:
         bp = np.asarray(da[d].values, dtype=float)
         if bp.size > 1 and np.any(np.diff(bp) <= 0):
             raise BadInput(f"jsbsim export: breakpoints of {d} must be strictly increasing")
-    table = _sub(parent, "table")
+    table = sub_element(parent, "table")
     for d, kind in zip(dims, ("row", "column", "table"), strict=False):
-        _sub(table, "independentVar", _lookup(d, properties, angles)[0], lookup=kind)
+        sub_element(table, "independentVar", _lookup(d, properties, angles)[0], lookup=kind)
     bps = [np.asarray(da[d].values, dtype=float) * _lookup(d, properties, angles)[1] for d in dims]
 
     def rows_text(v2: np.ndarray) -> list[str]:
@@ -186,7 +179,7 @@ def _table_element(
         return out
 
     def data(lines: list[str], **attrs: str) -> None:
-        _sub(table, "tableData", "\n" + "\n".join(lines) + "\n", **attrs)
+        sub_element(table, "tableData", "\n" + "\n".join(lines) + "\n", **attrs)
 
     if len(dims) == 1:
         data([f"{_num(r)} {_num(x)}" for r, x in zip(bps[0], values, strict=True)])
@@ -221,18 +214,18 @@ def aerodynamics_element(
     axes: dict[str, ET.Element] = {}
     for axis in AXIS_ORDER:
         if any(e.axis == axis for e in entries):
-            axes[axis] = _sub(root, "axis", name=axis)
+            axes[axis] = sub_element(root, "axis", name=axis)
     for e in entries:
         factors = ["aero/qbar-psf", "metrics/Sw-sqft"]
         if e.coefficient in MOMENT_AXES:
             factors.append(MOMENT_AXES[e.coefficient][1])
         if e.rate is not None:
             factors += list(RATE_PROPERTIES[e.rate])
-        fn = _sub(axes[e.axis], "function", name=f"{prefix}/{e.variable}")
-        _sub(fn, "description", str(db[e.variable].attrs.get("long_name", e.variable)))
-        product = _sub(fn, "product")
+        fn = sub_element(axes[e.axis], "function", name=f"{prefix}/{e.variable}")
+        sub_element(fn, "description", str(db[e.variable].attrs.get("long_name", e.variable)))
+        product = sub_element(fn, "product")
         for p in factors:
-            _sub(product, "property", p)
+            sub_element(product, "property", p)
         _table_element(product, db[e.variable], properties, angles)
     return root
 
@@ -258,9 +251,9 @@ def _comment(text: str) -> str:
 
 def _location(parent: ET.Element, xyz: tuple[float, float, float], **attrs: str) -> None:
     """A JSBSim <location> in inches."""
-    loc = _sub(parent, "location", unit="IN", **attrs)
+    loc = sub_element(parent, "location", unit="IN", **attrs)
     for tag, v in zip(("x", "y", "z"), xyz, strict=True):
-        _sub(loc, tag, f" {v:g} ")
+        sub_element(loc, tag, f" {v:g} ")
 
 
 def _serialise(root: ET.Element) -> str:
@@ -327,32 +320,32 @@ def write_jsbsim_aircraft(
     write_jsbsim_aero(db, folder / f"{name}_aero.xml", properties=properties, angles=angles)
     S, b, c = ref["S"] * FT2_PER_M2, ref["b"] * FT_PER_M, ref["c"] * FT_PER_M
     fdm = ET.Element("fdm_config", name=name, version="2.0", release="ALPHA")
-    header = _sub(fdm, "fileheader")
-    _sub(header, "author", "tunnelsid")
-    _sub(header, "description", "Minimal aircraft carrying a tunnelsid aerodynamic database")
-    metrics = _sub(fdm, "metrics")
-    _sub(metrics, "wingarea", f" {_num(S)} ", unit="FT2")
-    _sub(metrics, "wingspan", f" {_num(b)} ", unit="FT")
-    _sub(metrics, "chord", f" {_num(c)} ", unit="FT")
+    header = sub_element(fdm, "fileheader")
+    sub_element(header, "author", "tunnelsid")
+    sub_element(header, "description", "Minimal aircraft carrying a tunnelsid aerodynamic database")
+    metrics = sub_element(fdm, "metrics")
+    sub_element(metrics, "wingarea", f" {_num(S)} ", unit="FT2")
+    sub_element(metrics, "wingspan", f" {_num(b)} ", unit="FT")
+    sub_element(metrics, "chord", f" {_num(c)} ", unit="FT")
     for tag, unit in (("htailarea", "FT2"), ("htailarm", "FT"), ("vtailarea", "FT2")):
-        _sub(metrics, tag, " 0 ", unit=unit)
-    _sub(metrics, "vtailarm", " 0 ", unit="FT")
+        sub_element(metrics, tag, " 0 ", unit=unit)
+    sub_element(metrics, "vtailarm", " 0 ", unit="FT")
     for where in ("AERORP", "EYEPOINT", "VRP"):
         _location(metrics, (0, 0, 0), name=where)
-    mass = _sub(fdm, "mass_balance")
+    mass = sub_element(fdm, "mass_balance")
     for axis in ("ixx", "iyy", "izz"):
-        _sub(mass, axis, " 100 ", unit="SLUG*FT2")
-    _sub(mass, "emptywt", f" {_num(weight_lbs)} ", unit="LBS")
+        sub_element(mass, axis, " 100 ", unit="SLUG*FT2")
+    sub_element(mass, "emptywt", f" {_num(weight_lbs)} ", unit="LBS")
     _location(mass, (0, 0, 0), name="CG")
-    ground = _sub(fdm, "ground_reactions")
-    contact = _sub(ground, "contact", type="STRUCTURE", name="NOSE")
+    ground = sub_element(fdm, "ground_reactions")
+    contact = sub_element(ground, "contact", type="STRUCTURE", name="NOSE")
     _location(contact, (-10, 0, -10))
-    _sub(contact, "static_friction", " 0.8 ")
-    _sub(contact, "dynamic_friction", " 0.5 ")
-    _sub(contact, "spring_coeff", " 10000 ", unit="LBS/FT")
-    _sub(contact, "damping_coeff", " 2000 ", unit="LBS/FT/SEC")
-    _sub(fdm, "propulsion")
-    _sub(fdm, "aerodynamics", file=f"{name}_aero.xml")
+    sub_element(contact, "static_friction", " 0.8 ")
+    sub_element(contact, "dynamic_friction", " 0.5 ")
+    sub_element(contact, "spring_coeff", " 10000 ", unit="LBS/FT")
+    sub_element(contact, "damping_coeff", " 2000 ", unit="LBS/FT/SEC")
+    sub_element(fdm, "propulsion")
+    sub_element(fdm, "aerodynamics", file=f"{name}_aero.xml")
     text = '<?xml version="1.0"?>\n' + _serialise(fdm)
     tsdata.write_text(folder / f"{name}.xml", text)
     return root

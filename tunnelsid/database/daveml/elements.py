@@ -1,5 +1,6 @@
 """DAVE-ML and MathML namespaces, the tolerance of check shots, and the XML helpers
-the reader, MathML evaluator, writer and schema check share."""
+the reader, MathML evaluator, writer and schema check share (the element builder
+:func:`sub_element` also serves the JSBSim writer)."""
 
 from __future__ import annotations
 
@@ -18,6 +19,16 @@ DTD_SYSTEM = "http://www.daveml.org/DTDs/2p0/DAVEfunc.dtd"
 
 #: Tolerance written into check shots when the caller gives none (absolute, as S-119 says).
 DEFAULT_TOL = 1e-6
+
+
+def sub_element(parent: ET.Element, tag: str, text: str | None = None, **attrs: Any) -> ET.Element:
+    """A child ``<tag>`` of ``parent`` with ``text`` and the attributes not None (the one
+    element builder of the DAVE-ML and JSBSim writers); ElementTree escapes text and
+    attribute values when written."""
+    el = ET.SubElement(parent, tag, {k: v for k, v in attrs.items() if v is not None})
+    if text is not None:
+        el.text = text
+    return el
 
 
 def local_name(tag: Any) -> str:

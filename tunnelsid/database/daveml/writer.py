@@ -18,7 +18,7 @@ import numpy as np
 from ...data import normalise_units, units_of, write_text
 from ...errors import BadInput
 from ...tables import EXTRAPOLATIONS
-from .elements import DAVEML_NS, DEFAULT_TOL, DTD_PUBLIC, DTD_SYSTEM, MATHML_NS
+from .elements import DAVEML_NS, DEFAULT_TOL, DTD_PUBLIC, DTD_SYSTEM, MATHML_NS, sub_element
 from .reader import parse_daveml
 
 
@@ -67,13 +67,6 @@ def _check_id(name: str, what: str) -> str:
     return name
 
 
-def _sub(parent: ET.Element, tag: str, text: str | None = None, **attrs: str) -> ET.Element:
-    el = ET.SubElement(parent, tag, {k: v for k, v in attrs.items() if v is not None})
-    if text is not None:
-        el.text = text
-    return el
-
-
 def _uncertainty_element(
     parent: ET.Element, spec: Mapping[str, Any], shape: tuple, what: str
 ) -> None:
@@ -87,18 +80,18 @@ def _uncertainty_element(
     bounds_list = list(bounds) if isinstance(bounds, (list, tuple)) else [bounds]
     if pdf == "normalPDF" and len(bounds_list) != 1:
         raise BadInput(f"{what}: a normalPDF takes one bound (the numSigmas half-width)")
-    unc = _sub(parent, "uncertainty", effect=effect)
+    unc = sub_element(parent, "uncertainty", effect=effect)
     attrs = {"numSigmas": _fmt(spec.get("numSigmas", 1.0))} if pdf == "normalPDF" else {}
-    node = _sub(unc, pdf, **attrs)
+    node = sub_element(unc, pdf, **attrs)
     for b in bounds_list:
         arr = np.asarray(b, dtype=float)
-        el = _sub(node, "bounds")
+        el = sub_element(node, "bounds")
         if arr.ndim == 0:
             el.text = _fmt(arr)
         else:
             if arr.shape != shape:
                 raise BadInput(f"{what}: uncertainty bounds of shape {arr.shape}, table is {shape}")
-            _sub(el, "dataTable", _fmt_table(arr, max(shape[-1], 1)))
+            sub_element(el, "dataTable", _fmt_table(arr, max(shape[-1], 1)))
 
 
 def _build_tree(
@@ -109,26 +102,26 @@ def _build_tree(
     uncertainty: Mapping[str, Mapping[str, Any]],
 ) -> ET.Element:
     root = ET.Element("DAVEfunc", {"xmlns": DAVEML_NS})
-    fh = _sub(root, "fileHeader", name=str(header.get("name", "tunnelsid database")))
+    fh = sub_element(root, "fileHeader", name=str(header.get("name", "tunnelsid database")))
     author = header.get("author", "tunnelsid")
     author = {"name": author} if isinstance(author, str) else dict(author)
-    _sub(
+    sub_element(
         fh,
         "author",
         name=str(author.get("name", "tunnelsid")),
         org=str(author.get("org", header.get("org", "tunnelsid"))),
         email=author.get("email"),
     )
-    _sub(fh, "creationDate", date=str(header.get("date", _dt.date.today().isoformat())))
+    sub_element(fh, "creationDate", date=str(header.get("date", _dt.date.today().isoformat())))
     if header.get("version"):
-        _sub(fh, "fileVersion", str(header["version"]))
+        sub_element(fh, "fileVersion", str(header["version"]))
     lines = [str(header.get("description", "")).strip()]
     for k, v in header.items():
         if k not in ("name", "author", "org", "date", "version", "description"):
             lines.append(f"{k}: {v}")
     text = "\n".join(x for x in lines if x)
     if text:
-        _sub(fh, "description", text)
+        sub_element(fh, "description", text)
 
     # Variables: inputs, then table outputs and internal tables, then build-up outputs.
     in_specs = {_check_id(k, "inputs"): _spec(v, f"input {k!r}") for k, v in inputs.items()}
@@ -155,7 +148,7 @@ def _build_tree(
         is_output: bool,
         parts: Sequence[str] = (),
     ) -> None:
-        el = _sub(
+        el = sub_element(
             root,
             "variableDef",
             name=str(spec.get("name", var_id)),
@@ -165,21 +158,21 @@ def _build_tree(
             maxValue=_fmt(spec["max"]) if spec.get("max") is not None else None,
         )
         if spec.get("description"):
-            _sub(el, "description", str(spec["description"]))
+            sub_element(el, "description", str(spec["description"]))
         if parts:
-            calc = _sub(el, "calculation")
-            m = _sub(calc, "math", xmlns=MATHML_NS)
+            calc = sub_element(el, "calculation")
+            m = sub_element(calc, "math", xmlns=MATHML_NS)
             if len(parts) == 1:
-                _sub(m, "ci", parts[0])
+                sub_element(m, "ci", parts[0])
             else:
-                ap = _sub(m, "apply")
-                _sub(ap, "plus")
+                ap = sub_element(m, "apply")
+                sub_element(ap, "plus")
                 for p in parts:
-                    _sub(ap, "ci", p)
+                    sub_element(ap, "ci", p)
         if is_input:
-            _sub(el, "isInput")
+            sub_element(el, "isInput")
         if is_output:
-            _sub(el, "isOutput")
+            sub_element(el, "isOutput")
 
     for k, spec in in_specs.items():
         variable(k, spec, is_input=True, is_output=False)
@@ -220,36 +213,36 @@ def _build_tree(
                     f"{var}_bp" if all(b[0] != var for b in bp_ids) else f"{var}_bp{len(bp_ids)}"
                 )
                 bp_ids[key] = bp_id
-                el = _sub(
+                el = sub_element(
                     root,
                     "breakpointDef",
                     name=var,
                     bpID=bp_id,
                     units=daveml_units((in_specs.get(var) or {}).get("units")),
                 )
-                _sub(el, "bpVals", ", ".join(_fmt(b) for b in bp))
+                sub_element(el, "bpVals", ", ".join(_fmt(b) for b in bp))
             refs.append((var, bp_ids[key], bp))
         prepared.append((k, t, values, refs))
 
     for k, t, values, refs in prepared:
-        gt = _sub(
+        gt = sub_element(
             root,
             "griddedTableDef",
             name=f"{k}_table",
             gtID=f"{k}_table",
             units=daveml_units(t.get("units")),
         )
-        br = _sub(gt, "breakpointRefs")
+        br = sub_element(gt, "breakpointRefs")
         for _, bp_id, _ in refs:
-            _sub(br, "bpRef", bpID=bp_id)
+            sub_element(br, "bpRef", bpID=bp_id)
         if k in uncertainty:
             _uncertainty_element(gt, uncertainty[k], values.shape, f"uncertainty of {k!r}")
-        _sub(gt, "dataTable", _fmt_table(values, max(values.shape[-1], 1)))
+        sub_element(gt, "dataTable", _fmt_table(values, max(values.shape[-1], 1)))
 
     for k, t, _values, refs in prepared:
-        fn = _sub(root, "function", name=f"{k}_fn")
+        fn = sub_element(root, "function", name=f"{k}_fn")
         if t.get("description"):
-            _sub(fn, "description", str(t["description"]))
+            sub_element(fn, "description", str(t["description"]))
         extrapolate = t.get("extrapolate", "neither")
         for var, _, bp in refs:
             ex = (
@@ -259,7 +252,7 @@ def _build_tree(
                 raise BadInput(
                     f"table {k!r}: extrapolate {ex!r} (expected one of {EXTRAPOLATIONS})"
                 )
-            _sub(
+            sub_element(
                 fn,
                 "independentVarRef",
                 varID=var,
@@ -268,19 +261,19 @@ def _build_tree(
                 extrapolate=ex,
                 interpolate="linear",
             )
-        _sub(fn, "dependentVarRef", varID=k)
-        defn = _sub(fn, "functionDefn", name=f"{k}_defn")
-        _sub(defn, "griddedTableRef", gtID=f"{k}_table")
+        sub_element(fn, "dependentVarRef", varID=k)
+        defn = sub_element(fn, "functionDefn", name=f"{k}_defn")
+        sub_element(defn, "griddedTableRef", gtID=f"{k}_table")
     return root
 
 
 def _signal(parent: ET.Element, name: str, units: str, value: float, tol: float | None) -> None:
-    s = _sub(parent, "signal")
-    _sub(s, "signalName", name)
-    _sub(s, "signalUnits", units)
-    _sub(s, "signalValue", _fmt(value))
+    s = sub_element(parent, "signal")
+    sub_element(s, "signalName", name)
+    sub_element(s, "signalUnits", units)
+    sub_element(s, "signalValue", _fmt(value))
     if tol is not None:
-        _sub(s, "tol", _fmt(tol))
+        sub_element(s, "tol", _fmt(tol))
 
 
 def _serialise(root: ET.Element) -> str:
@@ -325,7 +318,7 @@ def write_daveml(
     if check_shots:
         model = parse_daveml(ET.tostring(root), source=str(path))
         units = {k: v.units for k, v in model.variables.items()}
-        cd = _sub(root, "checkData")
+        cd = sub_element(root, "checkData")
         for i, shot in enumerate(check_shots):
             name = str(shot.get("name", f"check {i + 1}"))
             given = dict(shot.get("inputs") or {})
@@ -337,13 +330,13 @@ def write_daveml(
                 values = model.evaluate(given)
                 expected = {k: float(values[k]) for k in model.outputs}
             tol = float(shot.get("tol", DEFAULT_TOL))
-            el = _sub(cd, "staticShot", name=name)
+            el = sub_element(cd, "staticShot", name=name)
             if shot.get("description"):
-                _sub(el, "description", str(shot["description"]))
-            ci = _sub(el, "checkInputs")
+                sub_element(el, "description", str(shot["description"]))
+            ci = sub_element(el, "checkInputs")
             for k in model.inputs:
                 _signal(ci, model.variables[k].name, units[k], float(given[k]), None)
-            co = _sub(el, "checkOutputs")
+            co = sub_element(el, "checkOutputs")
             for k, v in expected.items():
                 k = model.resolve(k)
                 _signal(co, model.variables[k].name, units[k], float(v), tol)
