@@ -28,10 +28,11 @@ from test_campaign import SMALL, fast_rig, steps_table, truth, write_campaign
 import tunnelsid as ts
 from tunnelsid.campaign import reduce_campaign, run_campaign
 from tunnelsid.campaign import runner as runner_module
-from tunnelsid.campaign.folder import FolderLock, folder_report
+from tunnelsid.campaign.folder import FolderLock, folder_report, raw_name
 from tunnelsid.campaign.journal import SCHEMA_VERSION, file_sha256
 from tunnelsid.cli import main
 from tunnelsid.errors import BadInput, RigFault
+from tunnelsid.outputs import temp_prefix
 
 REPO = Path(__file__).resolve().parents[1]
 CLIENT_RIG = REPO / "rigs" / "sim-modbus.toml"  # same balance and model as rigs/sim.toml
@@ -187,10 +188,13 @@ def test_check_reports_a_complete_folder_as_json(tmp_path, capsys):
 
 def test_check_reports_a_resumable_and_an_inconsistent_folder(tmp_path, capsys):
     campaign, out = _half_run(tmp_path)
-    (out / "raw" / ".step_00009.nc.tmp").write_bytes(b"partial")  # a kill mid-write
+    # a kill mid-write leaves the writer's temporary name (tunnelsid.outputs.temp_prefix)
+    partial = out / "raw" / f"{temp_prefix(out / raw_name(9))}k1ll.nc"
+    partial.write_bytes(b"partial")
     assert main(["check", str(out), "--json"]) == 0
     report = json.loads(capsys.readouterr().out)
-    assert report["status"] == "resumable" and report["temporary_files"]
+    assert report["status"] == "resumable"
+    assert report["temporary_files"] == [str(partial.relative_to(out))]
     (out / "journal.sqlite").write_bytes(b"")
     assert main(["check", str(out)]) == 2
     captured = capsys.readouterr()
@@ -200,10 +204,13 @@ def test_check_reports_a_resumable_and_an_inconsistent_folder(tmp_path, capsys):
 
 def test_a_resume_removes_temporary_files_a_kill_left(tmp_path):
     campaign, out = _half_run(tmp_path)
-    leftover = out / "raw" / ".step_00009.nc.tmp"
-    leftover.write_bytes(b"partial")
+    leftovers = [out / "raw" / f"{temp_prefix(out / raw_name(9))}k1ll.nc"]
+    leftovers.append(out / f"{temp_prefix(out / 'points.nc')}k1ll.nc")
+    for p in leftovers:
+        p.write_bytes(b"partial")
     run_campaign(campaign, out, resume=True, rig=fast_rig(), progress=False)
-    assert not leftover.exists()
+    assert not any(p.exists() for p in leftovers)
+    assert folder_report(out)["temporary_files"] == []
 
 
 # ------------------------------------------------------------------ one process per folder

@@ -149,35 +149,47 @@ def _pid_alive(pid: int) -> bool:
     return True
 
 
-_TMP_RE = re.compile(r"\.(?:tmp|old)-(\d+)")
-
-
-def remove_stale_temps(path: str | os.PathLike) -> None:
-    """Remove the temporary files and folders that writers of ``path`` killed before they
-    finished left beside it (``.NAME.tmp-PID-*``); restore ``.NAME.old-PID`` when ``path``
-    itself is gone (a replacement killed between its two renames)."""
-    path = Path(path)
-    parent = path.parent
-    if not parent.is_dir():
-        return
-    prefix = f".{path.name}."
-    for p in parent.iterdir():
-        if not p.name.startswith(prefix):
-            continue
-        m = _TMP_RE.match(p.name[len(prefix) - 1 :])
-        if not m or _pid_alive(int(m.group(1))):
-            continue
-        if p.name.startswith(f"{prefix}old-") and not path.exists():
-            os.replace(p, path)  # the old output comes back: the replacement never happened
-        elif p.is_dir() and not p.is_symlink():
-            shutil.rmtree(p, ignore_errors=True)
-        else:
-            p.unlink(missing_ok=True)
+#: A temporary name (:func:`temp_prefix`'s ``.NAME.tmp-PID-*``, or ``.NAME.old-PID``).
+_TEMP_RE = re.compile(r"^\.(?P<name>.+)\.(?P<kind>tmp|old)-(?P<pid>\d+)(?:-|$)")
 
 
 def temp_prefix(path: Path) -> str:
     """Prefix of the temporary names of this process's writes of ``path``."""
     return f".{path.name}.tmp-{os.getpid()}-"
+
+
+def temp_target(path: str | os.PathLike) -> Path | None:
+    """The path a temporary file or folder stands for (``.NAME.tmp-PID-*`` and
+    ``.NAME.old-PID`` beside ``NAME``), None for any other name."""
+    p = Path(path)
+    m = _TEMP_RE.match(p.name)
+    return p.with_name(m["name"]) if m else None
+
+
+def temporary_files(folder: str | os.PathLike) -> list[Path]:
+    """The temporary files and folders of writes in ``folder`` (any writer's), sorted."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        return []
+    return sorted(p for p in folder.iterdir() if temp_target(p) is not None)
+
+
+def remove_stale_temps(path: str | os.PathLike, *, live_too: bool = False) -> None:
+    """Remove the temporary files and folders that writers of ``path`` killed before they
+    finished left beside it (``.NAME.tmp-PID-*``); restore ``.NAME.old-PID`` when ``path``
+    itself is gone (a replacement killed between its two renames). ``live_too``: also those
+    of writers still running (for a caller that holds the folder's lock, so none is)."""
+    path = Path(path)
+    for p in temporary_files(path.parent):
+        m = _TEMP_RE.match(p.name)
+        if m["name"] != path.name or (not live_too and _pid_alive(int(m["pid"]))):
+            continue
+        if m["kind"] == "old" and not path.exists():
+            os.replace(p, path)  # the old output comes back: the replacement never happened
+        elif p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p, ignore_errors=True)
+        else:
+            p.unlink(missing_ok=True)
 
 
 # --------------------------------------------------------------------------- folders

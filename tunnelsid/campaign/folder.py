@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import BadInput
+from ..outputs import remove_stale_temps, temp_target, temporary_files
 from .journal import STATES, Journal, file_sha256
 
 LOCK_FILE = ".tunnelsid.lock"
@@ -243,17 +244,16 @@ def folder_report(folder: str | os.PathLike, *, checksums: bool = True) -> dict[
 
 
 def partial_writes(folder: Path) -> list[Path]:
-    """Temporary files of atomic writes that a kill interrupted (never the real files)."""
-    found = []
-    for pattern in (".points.*", ".campaign.toml.*", ".rig.toml.*", ".matrix.csv.*", "raw/.step_*"):
-        found.extend(folder.glob(pattern))
-    return sorted(found)
+    """Temporary files of atomic writes that a kill interrupted, in the folder and ``raw/``
+    (:func:`tunnelsid.outputs.temporary_files`: the names every writer's temporary files
+    carry; never the real files)."""
+    return [*temporary_files(folder), *temporary_files(folder / "raw")]
 
 
 def remove_partial_writes(folder: Path) -> None:
-    """Remove :func:`partial_writes` (call with the folder locked)."""
-    for p in partial_writes(folder):
-        p.unlink(missing_ok=True)
+    """Remove :func:`partial_writes` (call with the folder locked: no writer is live)."""
+    for target in sorted({temp_target(p) for p in partial_writes(folder)}):
+        remove_stale_temps(target, live_too=True)
 
 
 def remove_if_only_lock(out: Path) -> None:
