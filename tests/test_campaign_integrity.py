@@ -202,6 +202,25 @@ def test_check_reports_a_resumable_and_an_inconsistent_folder(tmp_path, capsys):
     assert main(["check", str(tmp_path / "missing")]) == 2
 
 
+def test_check_reads_the_point_table_once(tmp_path, monkeypatch):
+    """A folder's report opens points.nc once, with a usable journal or an unusable one."""
+    import xarray as xr
+
+    campaign, out = _half_run(tmp_path)
+    opened = []
+    real_open = xr.open_dataset
+
+    def counting_open(path, *args, **kwargs):
+        opened.append(Path(path).name)
+        return real_open(path, *args, **kwargs)
+
+    monkeypatch.setattr(xr, "open_dataset", counting_open)
+    assert folder_report(out)["status"] == "resumable" and opened == ["points.nc"]
+    (out / "journal.sqlite").write_bytes(b"")
+    opened.clear()
+    assert folder_report(out)["status"] == "inconsistent" and opened == ["points.nc"]
+
+
 def test_a_resume_removes_temporary_files_a_kill_left(tmp_path):
     campaign, out = _half_run(tmp_path)
     leftovers = [out / "raw" / f"{temp_prefix(out / raw_name(9))}k1ll.nc"]

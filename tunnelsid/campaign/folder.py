@@ -130,23 +130,34 @@ def stored_points(folder: Path) -> tuple[int, list[int] | None]:
     return n, (steps if n else [])
 
 
-def measured_data(folder: Path) -> list[str]:
-    """What in a folder without a usable journal shows that points were measured."""
+def measured_data(folder: Path, points: tuple[int, list[int] | None] | None = None) -> list[str]:
+    """What in a folder without a usable journal shows that points were measured.
+    ``points``: :func:`stored_points` when the caller has read it (else read here, an
+    unreadable table counting as none)."""
     found = []
     raws = raw_files(folder)
     if raws:
         found.append(f"{len(raws)} raw sample files in {folder / 'raw'}")
-    try:
-        n, _ = stored_points(folder)
-    except BadInput:
-        n = 0
+    if points is None:
+        try:
+            points = stored_points(folder)
+        except BadInput:
+            points = (0, [])
+    n = points[0]
     if n:
         found.append(f"{n} points in {folder / 'points.nc'}")
     return found
 
 
-def verify_folder(folder: Path, journal: Journal, *, checksums: bool = True) -> list[str]:
-    """Every way the journal and the files of ``folder`` disagree (empty: they agree)."""
+def verify_folder(
+    folder: Path,
+    journal: Journal,
+    *,
+    checksums: bool = True,
+    points: tuple[int, list[int] | None] | None = None,
+) -> list[str]:
+    """Every way the journal and the files of ``folder`` disagree (empty: they agree).
+    ``points``: :func:`stored_points` when the caller has read it."""
     problems: list[str] = []
     steps = {s.id: s for s in journal.steps()}
     recorded = journal.raw_checksums()
@@ -176,7 +187,7 @@ def verify_folder(folder: Path, journal: Journal, *, checksums: bool = True) -> 
     if len(in_flight) > 1:
         problems.append(f"steps {in_flight} are all in flight (one process at a time takes one)")
     reduced = {s.id for s in steps.values() if s.kind == "data" and s.state == "reduced"}
-    n, point_steps = stored_points(folder)
+    n, point_steps = stored_points(folder) if points is None else points
     if point_steps is not None:
         unknown = sorted(set(point_steps) - reduced)
         if unknown:
@@ -212,11 +223,13 @@ def folder_report(folder: str | os.PathLike, *, checksums: bool = True) -> dict[
         journal = Journal(jpath)
     except BadInput as exc:
         problems.append(str(exc))
-        problems.extend(f"the journal is unusable but {m}" for m in measured_data(folder))
-        report.update(status="inconsistent" if measured_data(folder) else "not started")
+        measured = measured_data(folder)
+        problems.extend(f"the journal is unusable but {m}" for m in measured)
+        report.update(status="inconsistent" if measured else "not started")
         report["journal"] = {"ok": False}
         return report
     with journal:
+        points = stored_points(folder)  # read once, for the checks and the count
         meta = journal.meta()
         counts = Counter(s.state for s in journal.steps())
         kinds = Counter(s.kind for s in journal.steps() if s.state == "reduced")
@@ -229,17 +242,16 @@ def folder_report(folder: str | os.PathLike, *, checksums: bool = True) -> dict[
         report["steps"] = {state: counts.get(state, 0) for state in STATES}
         report["reduced"] = dict(kinds)
         if not meta.get("planned"):
-            measured = measured_data(folder)
+            measured = measured_data(folder, points)
             problems.extend(f"the journal holds no plan but {m}" for m in measured)
             report["status"] = "inconsistent" if measured else "not started"
         else:
-            problems.extend(verify_folder(folder, journal, checksums=checksums))
+            problems.extend(verify_folder(folder, journal, checksums=checksums, points=points))
             left = sum(n for state, n in counts.items() if state not in ("reduced", "skipped"))
             report["status"] = "inconsistent" if problems else ("resumable" if left else "complete")
     if report["locked_by"] and report["status"] != "inconsistent":
         report["status"] = "running"
-    n, _ = stored_points(folder)
-    report["points"] = n
+    report["points"] = points[0]
     return report
 
 
