@@ -22,6 +22,7 @@ import tomli_w
 
 from .. import data as tsdata
 from ..errors import BadInput
+from ..validate import json_plain
 from .fit import BalanceFit, CheckResult, fit_calibration, predict_loads
 from .run import loadings_table, run_schedule
 from .schedule import KINDS, ScheduleSpec, build_schedule, load_schedule, schedule_from_dict
@@ -117,14 +118,6 @@ def calibrate(
     )
     tsdata.write_text(
         out / "calibration.json",
-        json.dumps(fit.to_json(), indent=1, allow_nan=False, default=_plain),
+        json.dumps(json_plain(fit.to_json()), indent=1, allow_nan=False),
     )
     return CalibrationResult(out_dir=out, fit=fit, loadings=loadings, balance_file=balance_file)
-
-
-def _plain(x: Any) -> Any:
-    import numpy as np
-
-    if isinstance(x, np.generic):
-        return x.item()
-    raise TypeError(f"not JSON: {type(x).__name__}")

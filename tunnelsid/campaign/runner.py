@@ -47,6 +47,7 @@ import xarray as xr
 from .. import __version__
 from .. import data as tsdata
 from ..errors import BadInput, RigFault
+from ..validate import json_plain
 from .augment import existing_points, round_steps, tare_groups, travel_ordered
 from .config import CampaignConfig, load_campaign
 from .folder import (
@@ -345,7 +346,9 @@ class _Runner:
                     "rule": "scrambled Sobol points inside the design region, randomised"
                     " into the run order; held out of every fit",
                 },
-                "design_figures": _plain(getattr(design_obj, "figures", None) or {}),
+                "design_figures": json_plain(
+                    getattr(design_obj, "figures", None) or {}, nonfinite="keep"
+                ),
                 "occupancy_predicted": self._predict(steps),
                 "augment_rounds": 0,
                 "tare_groups": tare_groups(steps),
@@ -802,7 +805,9 @@ class _Runner:
             frame, self.candidates, self.factors, self.cfg.live, self.cfg.stop, rounds
         )
         self._fit_text = plan.verdict.text()
-        history = list(meta.get("strategy_rounds") or []) + [_plain(plan.verdict.to_json())]
+        history = list(meta.get("strategy_rounds") or []) + [
+            json_plain(plan.verdict.to_json(), nonfinite="keep")
+        ]
         if plan.status is not None:
             self.journal.set_meta({"strategy_rounds": history, "strategy_status": plan.status})
             self._event("stop", f"sequential strategy after {len(frame)} points: {plan.status}")
@@ -925,13 +930,6 @@ def _ranges(design_obj: Any, matrix: pd.DataFrame, factors: list[str]) -> dict[s
         f: [float(x) for x in space_ranges.get(f, (matrix[f].min(), matrix[f].max()))]
         for f in factors
     }
-
-
-def _plain(obj: Any) -> Any:
-    """Plain JSON types (numpy scalars and arrays converted) for the journal's meta."""
-    from ..validate import json_plain
-
-    return json_plain(obj, nonfinite="keep")
 
 
 def _terms(meta: dict[str, Any]):

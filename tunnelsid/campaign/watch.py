@@ -45,6 +45,7 @@ import pandas as pd
 
 from .. import data as tsdata
 from ..errors import BadInput
+from ..validate import json_plain
 from .journal import DONE, Journal, Step, open_read_only, read_events, read_meta, read_steps
 
 #: A point whose residual leaves this prediction interval of the live model is suspect.
@@ -158,7 +159,7 @@ class CampaignView:
         }
         snap["variance"] = self._variance(rows, live, meta, factors, data)
         snap["realtime"] = _read_realtime(self.folder)
-        return _plain(snap)
+        return json_plain(snap)  # non-finite floats as null: the page reads strict JSON
 
     def _live_report(self, rows, meta, factors) -> dict[str, Any]:
         from ..terms import parse_terms
@@ -415,13 +416,6 @@ def _read_realtime(folder: Path) -> Any:
         return json.loads(path.read_text(encoding="utf-8"))
     except (OSError, ValueError):
         return None  # being replaced: the next snapshot has it
-
-
-def _plain(obj: Any) -> Any:
-    """JSON-plain: numpy scalars and arrays as Python, non-finite floats as null."""
-    from ..validate import json_plain
-
-    return json_plain(obj)
 
 
 # -- the server ------------------------------------------------------------------------------
