@@ -355,3 +355,51 @@ def test_a_calibration_folder_is_taken_by_one_run_at_a_time_and_its_files_checks
     with sqlite3.connect(out / "journal.sqlite") as db:
         rows = db.execute("SELECT raw, raw_sha256 FROM steps").fetchall()
     assert rows and all(sha == file_sha256(out / raw) for raw, sha in rows)
+
+
+@pytest.mark.parametrize("damage", ["tampered", "truncated"])
+def test_a_calibration_resume_refuses_a_raw_file_that_is_not_the_one_recorded(
+    tmp_path, capsys, damage
+):
+    """As a campaign's resume does, a calibration's verifies its folder first: a raw file
+    changed after the journal recorded its SHA-256 is refused with one line naming it, and
+    the refused resume takes no loading and writes no file."""
+    from tunnelsid.calibrate import load_schedule, run_schedule
+    from tunnelsid.campaign.folder import raw_name
+
+    schedule = write_schedule(tmp_path, linear=True)
+    spec = load_schedule(schedule)
+
+    class Dies(SimStand):
+        taken = 0
+
+        def acquire(self, duration, rate):
+            if Dies.taken == 6:
+                raise KeyboardInterrupt("killed")
+            Dies.taken += 1
+            return super().acquire(duration, rate)
+
+    out = tmp_path / "o"
+    with pytest.raises(KeyboardInterrupt), Dies(load_rig_file(SIM_RIG), seed=1, hold=0.1) as st:
+        run_schedule(spec, out, st)
+    raw = out / raw_name(3)
+    data = raw.read_bytes()
+    if damage == "tampered":  # one byte of the samples changed, the size kept
+        raw.write_bytes(data[:-100] + bytes([data[-100] ^ 0xFF]) + data[-99:])
+    else:  # cut short, as a copy that stopped half-way leaves it
+        raw.write_bytes(data[: len(data) // 2])
+
+    def files():
+        return {
+            str(p.relative_to(out)): p.read_bytes()
+            for p in sorted(out.rglob("*"))
+            if p.is_file() and p.name != ".tunnelsid.lock"
+        }
+
+    before = files()
+    argv = ["calibrate", str(schedule), "--out", str(out), "--resume", "--seed", "2"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "raw/step_00003.nc" in err, err
+    assert "differs from the one the journal recorded" in err
+    assert files() == before  # nothing taken, nothing written

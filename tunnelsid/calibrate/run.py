@@ -6,7 +6,10 @@ reduced), ``raw/step_NNNNN.nc`` (every sample of every step, written before the 
 says acquired) and, at the end, ``loadings.csv``: one row per loading with the applied loads
 (the load cells' mean), the bridge outputs with the zeros removed (linear in time between the
 bracketing zero readings) and their standard deviations. A killed run resumes: reduced steps
-are never taken again.
+are never taken again, and a resume first checks the folder as a campaign's resume does
+(:func:`tunnelsid.campaign.folder.require_consistent`: every raw file the journal recorded
+there with its SHA-256, none it does not know), refusing a disagreement before it takes or
+writes anything.
 """
 
 from __future__ import annotations
@@ -22,7 +25,7 @@ import xarray as xr
 
 from .. import data as tsdata
 from ..balance import BRIDGES, COMPONENTS
-from ..campaign.folder import FolderLock, raw_name
+from ..campaign.folder import FolderLock, raw_name, require_consistent
 from ..campaign.journal import Journal, file_sha256
 from ..errors import BadInput
 from ..outputs import MARKER
@@ -59,6 +62,8 @@ def run_schedule(
     if resume:
         if not journal_path.is_file():
             raise BadInput(f"--resume {str(out)!r}: no calibration journal there")
+        if not (out / "schedule.csv").is_file():
+            raise BadInput(f"--resume {str(out)!r}: no schedule.csv there (the steps as run)")
         table = pd.read_csv(out / "schedule.csv")
         journal = Journal(journal_path)
     else:
@@ -82,6 +87,8 @@ def run_schedule(
         journal.close()
         raise
     try:
+        if resume:  # the journal is the truth once it agrees with the raw files on disk
+            require_consistent(out, journal, f"; refusing to resume: see tunnelsid check {out}")
         total = len(journal.steps())
         while (step := journal.next_step()) is not None:
             if step.state in ("pending", "commanded", "settled"):

@@ -199,6 +199,19 @@ def verify_folder(
     return problems
 
 
+def require_consistent(folder: Path, journal: Journal, refuse: str) -> None:
+    """Refuse a resume of ``folder`` whose journal and files disagree (:func:`verify_folder`,
+    checksums included): BadInput, one line with the first disagreement (naming its file),
+    how many more, then ``refuse`` (what the refusal protects)."""
+    problems = verify_folder(folder, journal)
+    if problems:
+        more = f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""
+        raise BadInput(
+            f"--resume: the journal {folder / Journal.FILE} disagrees with the folder:"
+            f" {problems[0]}{more}{refuse}"
+        )
+
+
 def folder_report(folder: str | os.PathLike, *, checksums: bool = True) -> dict[str, Any]:
     """The state of a campaign folder: journal integrity, steps by state, agreement of the
     journal with ``raw/`` and ``points.nc``, the lock holder, leftover temporary files.

@@ -58,7 +58,7 @@ from .folder import (
     raw_name,
     remove_if_only_lock,
     remove_partial_writes,
-    verify_folder,
+    require_consistent,
 )
 from .journal import Journal, Step, file_sha256
 from .live import LiveModel, candidate_points, live_terms, targets_met
@@ -274,14 +274,11 @@ class _Runner:
                     f"--resume: {cfg.source} differs from the campaign file this folder was"
                     f" started with ({out / 'campaign.toml'}); resume with that one"
                 )
-            problems = verify_folder(out, journal)
-            if problems:
+            try:
+                require_consistent(out, journal, refuse)
+            except BadInput:
                 journal.close()
-                more = f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""
-                raise BadInput(
-                    f"--resume: the journal {jpath} disagrees with the folder: {problems[0]}"
-                    f"{more}{refuse}"
-                )
+                raise
             return journal
         if jpath.exists():
             raise BadInput(f"--out {out}: already holds a campaign (use --resume to continue it)")
