@@ -213,6 +213,56 @@ def test_a_folder_is_replaced_by_an_exchange_with_no_instant_without_it(tmp_path
     assert sorted(p.name for p in tmp_path.iterdir()) == ["store"]
 
 
+CSV_TABLES = {
+    "points": "alpha,beta,CL\n0.0,1.0,0.1\n4.0,-1.0,0.42\n",
+    "header only": "alpha,CL\n",
+    "windows lines and a byte-order mark": "\ufeffalpha,CL\r\n1,2\r\n\r\n3,4\r\n",
+    "quoted names and cells": '"alpha, deg",note\n1,"a, b"\n2,"two\nlines"\n',
+    "longer than the head read (its cut last line not judged)": "alpha,CL\n"
+    + "".join(f"{i * 0.1:.6f},{i * 0.01:.6f}\n" for i in range(800)),
+}
+NOT_CSV_TABLES = {
+    "prose": "Notes on the test.\nWe ran alpha sweeps, then beta ones, and looked.\n",
+    "one column": "alpha\n1\n2\n",
+    "ragged rows": "alpha,CL\n1,2\n3,4,5\n",
+    "a column named twice": "alpha,CL,alpha\n1,2,3\n",
+    "an unnamed column (a written index)": ",alpha,CL\n0,1,2\n",
+    "TOML": '[design]\nkind = "ccd"\nruns = 12\n',
+    "a JSON model": json.dumps({"response": "CL", "terms": ["1", "alpha"]}, indent=1),
+}
+
+
+@pytest.mark.parametrize("name", CSV_TABLES)
+def test_a_csv_table_is_replaced_by_a_csv_output(tmp_path, name):
+    path = tmp_path / "t.csv"
+    path.write_text(CSV_TABLES[name], encoding="utf-8")
+    assert outputs.has_signature(path, "csv")
+    assert check_output(path, "csv") == path
+
+
+@pytest.mark.parametrize("name", NOT_CSV_TABLES)
+def test_a_text_file_that_is_no_csv_table_is_not_replaced_by_one(tmp_path, name):
+    path = tmp_path / "t.csv"
+    path.write_text(NOT_CSV_TABLES[name], encoding="utf-8")
+    assert not outputs.has_signature(path, "csv")
+    with pytest.raises(BadInput, match="not a CSV file written by tunnelsid"):
+        check_output(path, "csv")
+    assert check_output(path, "csv", force=True) == path
+
+
+def test_the_csv_files_tunnelsid_writes_are_its_own_to_replace(inputs, tmp_path):
+    """The design matrix and the database's tidy CSV pass the signature they are checked by
+    when written again."""
+    repo = Path(__file__).resolve().parents[1]
+    matrix, tidy = tmp_path / "m.csv", tmp_path / "db.csv"
+    for _ in range(2):
+        assert (
+            main(["design", str(repo / "designs" / "ccd_alpha_beta.toml"), "-o", str(matrix)]) == 0
+        )
+        assert main(["export", str(inputs / "db.nc"), "-o", str(tidy)]) == 0
+    assert outputs.has_signature(matrix, "csv") and outputs.has_signature(tidy, "csv")
+
+
 def test_check_output_signatures():
     """What each kind accepts to replace: its format, an empty file, nothing else."""
     import tempfile

@@ -3,11 +3,11 @@
 Every writer names the kind of thing it writes (``netcdf``, ``json``, ``csv``, ``html``,
 ``xml``, ``zarr``) and :func:`check_output` refuses to replace anything that is not that
 kind's earlier output: a file must carry the format's own signature (the HDF5/netCDF magic
-bytes, a JSON object, text for CSV, an HTML or XML start), a folder tunnelsid's marker file
-(:data:`MARKER`) or the zarr signature (``.zgroup``, ``zarr.json``). ``force=True`` (the
-commands' ``--force``) overrides that; a directory where a file is to be written is refused
-always. :func:`child_path` keeps names given by options (an aircraft name) under the output
-folder.
+bytes, a JSON object, a CSV table's header and rows, an HTML or XML start), a folder
+tunnelsid's marker file (:data:`MARKER`) or the zarr signature (``.zgroup``,
+``zarr.json``). ``force=True`` (the commands' ``--force``) overrides that; a directory where
+a file is to be written is refused always. :func:`child_path` keeps names given by options
+(an aircraft name) under the output folder.
 
 :class:`atomic_dir` replaces a folder with no instant at which neither the old nor the new one
 exists: the new folder is built beside it and swapped in with ``renameat2(RENAME_EXCHANGE)``
@@ -71,17 +71,42 @@ def has_signature(path: Path, kind: str) -> bool:
     if b"\x00" in head:
         return False
     try:
-        text = head.decode("utf-8", errors="strict").lstrip("\ufeff \t\r\n").lower()
+        text = head.decode("utf-8", errors="strict").lstrip("\ufeff \t\r\n")
     except UnicodeDecodeError:
         # a multi-byte character cut at the end of the block is still text
-        text = head[:-4].decode("utf-8", errors="replace").lstrip("\ufeff \t\r\n").lower()
+        text = head[:-4].decode("utf-8", errors="replace").lstrip("\ufeff \t\r\n")
     if kind == "json":
         return text.startswith("{")
     if kind == "html":
-        return text.startswith(("<!doctype html", "<html"))
+        return text.lower().startswith(("<!doctype html", "<html"))
     if kind == "xml":
         return text.startswith("<")
-    return kind == "csv"
+    if kind == "csv":
+        return _csv_table(text, complete=len(head) < _HEAD)
+    return False
+
+
+def _csv_table(text: str, *, complete: bool) -> bool:
+    """True when ``text`` (the start of a file; ``complete``: all of it) reads as the CSV
+    table :func:`tunnelsid.data.load` takes and tunnelsid writes: a header of two or more
+    distinct, non-empty, comma-separated column names, then rows of as many fields (blank
+    lines passed over). Of a longer file only the complete lines of its start count; white
+    space alone holds nothing to lose."""
+    import csv
+    import io
+
+    if not complete and "\n" in text:
+        text = text[: text.rindex("\n") + 1]  # the last line is cut: not judged
+    try:
+        rows = [r for r in csv.reader(io.StringIO(text)) if r]
+    except csv.Error:
+        return False
+    if not rows:
+        return True
+    names = [n.strip() for n in rows[0]]
+    if len(names) < 2 or not all(names) or len(set(names)) < len(names):
+        return False
+    return all(len(r) == len(names) for r in rows[1:])
 
 
 def check_output(
