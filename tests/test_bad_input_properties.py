@@ -24,7 +24,7 @@ import numpy as np
 import pandas as pd
 import tomli_w
 from conftest import SIM_RIG
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from tunnelsid.cli import main
@@ -99,12 +99,15 @@ def mutated(draw, base: dict) -> dict:
     return doc
 
 
-def toml_text(doc: dict) -> str | None:
-    """The document as TOML (None when TOML cannot hold it: an empty key path)."""
+def toml_text(doc: dict) -> str:
+    """The document as TOML; an example TOML cannot hold (an empty key path) is rejected
+    (``hypothesis.assume``: it does not count as a tested example)."""
     try:
-        return tomli_w.dumps(doc)
+        text = tomli_w.dumps(doc)
     except (TypeError, ValueError):
-        return None
+        text = None
+    assume(text is not None)
+    return text
 
 
 def assert_contract(argv: list[str]) -> int:
@@ -121,24 +124,26 @@ def assert_contract(argv: list[str]) -> int:
     runtime = [str(w.message) for w in caught if issubclass(w.category, RuntimeWarning)]
     assert code in (0, 2), (argv, code, text)
     assert "Traceback" not in text, text
+    assert not runtime, (argv, code, text, runtime)  # accepted or refused, no warning
     if code == 2:
         lines = text.strip().splitlines()
         assert len(lines) == 1 and ": error: " in lines[0], text
-        assert not runtime, (text, runtime)
     else:
         json.loads(out.getvalue())  # --json: exactly one object on stdout
     return code
 
 
 def assert_reader_contract(read, path: Path) -> None:
-    """A reader either returns or raises BadInput with a one-line message."""
+    """A reader either returns or raises BadInput with a one-line message; no RuntimeWarning
+    either way."""
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         try:
             read(path)
         except BadInput as exc:
             assert "\n" not in str(exc) and str(exc), str(exc)
-            assert not [w for w in caught if issubclass(w.category, RuntimeWarning)]
+    runtime = [str(w.message) for w in caught if issubclass(w.category, RuntimeWarning)]
+    assert not runtime, (path.read_text(encoding="utf-8"), runtime)
 
 
 # ------------------------------------------------------------------ design specs
@@ -156,8 +161,6 @@ DESIGN = {
 @given(spec=mutated(DESIGN))
 def test_design_specs_either_work_or_are_refused_by_the_contract(spec):
     text = toml_text(spec)
-    if text is None:
-        return
     with tempfile.TemporaryDirectory() as d:
         path = Path(d) / "spec.toml"
         path.write_text(text, encoding="utf-8")
@@ -185,8 +188,6 @@ def test_campaign_files_are_read_or_refused_by_the_contract(doc):
     from tunnelsid.rig import load_rig_file
 
     text = toml_text(doc)
-    if text is None:
-        return
 
     def read(path):
         cfg = load_campaign(path)
@@ -210,8 +211,6 @@ def test_rig_files_are_read_or_refused_by_the_contract(doc):
     from tunnelsid.rig import load_rig_file
 
     text = toml_text(doc)
-    if text is None:
-        return
     with tempfile.TemporaryDirectory() as d:
         path = Path(d) / "rig.toml"
         path.write_text(text, encoding="utf-8")
@@ -243,8 +242,6 @@ MODEL = {
 
 def _database(grid: dict, model: dict) -> None:
     text = toml_text(grid)
-    if text is None:
-        return
     with tempfile.TemporaryDirectory() as d:
         (Path(d) / "grid.toml").write_text(text, encoding="utf-8")
         (Path(d) / "m.json").write_text(json.dumps(model), encoding="utf-8")
