@@ -94,6 +94,57 @@ def test_nan_or_text_model_coefficients_are_bad_input(
     assert not (tmp_path / "db.nc").exists()
 
 
+@pytest.mark.parametrize(
+    "ranges, needles",
+    [
+        ({"alpha": [8.0]}, ("ranges.alpha", "expected 2 numbers")),
+        ({"alpha": [8.0, -4.0]}, ("ranges.alpha", "low 8 is above high -4")),
+        ({"alpha": ["x", 8.0]}, ("ranges.alpha[0]", "'x'")),
+        ({"alpha": [float("nan"), 8.0]}, ("ranges.alpha[0]", "nan")),
+        ([-4.0, 8.0], ("ranges", "[low, high] pairs")),
+    ],
+)
+def test_model_ranges_that_are_no_low_high_pairs_are_bad_input(
+    table, model, tmp_path, capsys, ranges, needles
+):
+    """The box of the fitted data a model file states is read as [low, high] per variable
+    (the database's support and extrapolation flag use it)."""
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps({**model, "ranges": ranges}))
+    grid = tmp_path / "grid.toml"
+    grid.write_text("[grid.alpha]\nvalues = [0.0, 4.0]\n")
+    code, err = run_cli(["database", path, "--grid", grid, "-o", tmp_path / "db.nc"], capsys)
+    assert_bad_input(code, err, str(path), *needles)
+    assert not (tmp_path / "db.nc").exists()
+
+
+@pytest.mark.parametrize("response", [":", "C L", "1CL", "CL/2"])
+def test_a_model_response_that_cannot_name_a_database_variable_is_bad_input(
+    model, tmp_path, capsys, response
+):
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps({**model, "response": response}))
+    grid = tmp_path / "grid.toml"
+    grid.write_text("[grid.alpha]\nvalues = [0.0, 4.0]\n")
+    code, err = run_cli(["database", path, "--grid", grid, "-o", tmp_path / "db.nc"], capsys)
+    assert_bad_input(code, err, "response", repr(response), "expected a variable name")
+    assert not (tmp_path / "db.nc").exists()
+
+
+def test_a_point_the_fit_passes_through_is_fitted_without_a_warning(tmp_path, capsys):
+    """One alpha a billion degrees out has leverage 1 (the line passes through it): its
+    studentised residual and Cook's distance are undefined (null), not an overflow.
+    (The table and value hypothesis found in test_bad_input_properties.)"""
+    rng = np.random.default_rng(9)
+    df = pd.DataFrame({"alpha": rng.uniform(-4, 12, 24), "beta": rng.uniform(-4, 4, 24)})
+    df["CL"] = 0.1 + 0.08 * df.alpha + rng.normal(0, 1e-3, 24)
+    df.loc[0, "alpha"] = 1252820736.0
+    path = tmp_path / "far.csv"
+    df.to_csv(path, index=False)
+    code, err = run_cli(["fit", path, "--response", "CL", "--terms", "1,alpha", "--json"], capsys)
+    assert code == 0, err
+
+
 def test_a_directory_where_a_model_file_is_expected(table, tmp_path, capsys):
     code, err = run_cli(["diagnose", table, "--model", tmp_path], capsys)
     assert_bad_input(code, err, str(tmp_path), "is a directory")

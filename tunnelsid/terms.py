@@ -24,9 +24,15 @@ from .errors import BadInput
 _NAME = r"[A-Za-z_][A-Za-z0-9_]*"
 _UNSIGNED = r"(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?"
 _NUMBER = r"[+-]?" + _UNSIGNED
+_NAME_RE = re.compile(rf"^{_NAME}$")
 _POWER_RE = re.compile(rf"^({_NAME})(?:\^(\d+))?$")
 _HINGE_UP_RE = re.compile(rf"^max\(\s*({_NAME})\s*([+-])\s*({_UNSIGNED})\s*,\s*0\s*\)(?:\^(\d+))?$")
 _HINGE_DOWN_RE = re.compile(rf"^max\(\s*({_NUMBER})\s*-\s*({_NAME})\s*,\s*0\s*\)(?:\^(\d+))?$")
+
+
+def is_name(text: Any) -> bool:
+    """True for a variable name a term can hold: a letter or _, then letters, digits, _."""
+    return isinstance(text, str) and _NAME_RE.match(text) is not None
 
 
 def format_number(x: float) -> str:

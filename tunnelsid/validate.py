@@ -77,6 +77,22 @@ def optional_number(v: Any, where: str) -> float:
     return float(v)
 
 
+def value_ranges(v: Any, where: str) -> dict[str, list[float]]:
+    """A model's ``ranges`` (the box of its fitted data): ``{name: [low, high]}``, finite,
+    low <= high; null or absent: none."""
+    if v is None:
+        return {}
+    if not isinstance(v, dict):
+        raise BadInput(f"{where}: expected a table of [low, high] pairs, got {_quote(v)}")
+    out = {}
+    for name, pair in v.items():
+        lo, hi = numbers(pair, f"{where}.{name}", size=2)
+        if lo > hi:
+            raise BadInput(f"{where}.{name}: low {lo:g} is above high {hi:g}")
+        out[str(name)] = [lo, hi]
+    return out
+
+
 def _quote(v: Any, limit: int = 60) -> str:
     """``repr(v)`` cut to ``limit`` characters (a message stays one short line)."""
     text = repr(v)

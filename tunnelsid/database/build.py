@@ -60,7 +60,7 @@ from ..errors import BadInput
 from ..model.linear import covariance_factor, interval_half_width, t_quantile
 from ..outputs import atomic_dir, check_output
 from ..tables import lookup
-from ..terms import CompiledTerms, Term, design_matrix, term_variables
+from ..terms import CompiledTerms, Term, design_matrix, is_name, term_variables
 from ..validate import json_plain
 from .grid import RATES, Grid, load_grid
 
@@ -571,6 +571,11 @@ def plan_database(
         response = str(getattr(model, "response", ""))
         if not response:
             raise BadInput(f"database: model {model!r} has no response name")
+        if not is_name(response):  # it names the database's variables (netCDF, DAVE-ML IDs)
+            raise BadInput(
+                f"database: model response {response!r}: expected a variable name"
+                " (a letter or _, then letters, digits, _)"
+            )
         needed = _model_variables(model)
         rates = [v for v in needed if v in RATES and v not in inputs]
         missing = [v for v in needed if v not in inputs and v not in RATES]

@@ -44,7 +44,7 @@ import xarray as xr
 from .. import data as tsdata
 from ..errors import BadInput
 from ..terms import Term, design_matrix, parse_terms, term_variables
-from ..validate import json_plain
+from ..validate import json_plain, value_ranges
 from . import indicial_lag as lag
 
 DEG = math.pi / 180.0
@@ -459,7 +459,7 @@ class IndicialModel:
             noise_sigma=obj.get("noise_sigma"),
             n_runs=int(obj.get("n_runs", 0)),
             n_samples=int(obj.get("n_samples", 0)),
-            ranges={k: list(v) for k, v in (obj.get("ranges") or {}).items()},
+            ranges=value_ranges(obj.get("ranges"), f"{what}: ranges"),
             info=dict(obj.get("info") or {}),
         )
 

@@ -20,7 +20,7 @@ from scipy import stats
 from .. import data as tsdata
 from ..errors import BadInput
 from ..terms import Term, design_matrix, parse_terms, term_variables
-from ..validate import json_plain, numbers, optional_number
+from ..validate import json_plain, numbers, optional_number, value_ranges
 from . import stats as mstats
 
 
@@ -247,7 +247,7 @@ class Model:
             noise_sigma=obj.get("noise_sigma"),
             press=obj.get("press"),
             lack_of_fit=obj.get("lack_of_fit"),
-            ranges={k: list(v) for k, v in (obj.get("ranges") or {}).items()},
+            ranges=value_ranges(obj.get("ranges"), f"{what}: ranges"),
             info=dict(obj.get("info") or {}),
             history=list(obj.get("history") or []),
             confirmation=obj.get("confirmation"),

@@ -224,7 +224,7 @@ def influence(Q: np.ndarray, resid: np.ndarray, dof: int) -> dict[str, np.ndarra
     h = np.einsum("ij,ij->i", Q, Q)
     rss = float(resid @ resid)
     one_h = np.clip(1.0 - h, 1e-300, None)
-    with np.errstate(divide="ignore", invalid="ignore"):
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         s2 = rss / dof if dof > 0 else np.nan
         internal = resid / np.sqrt(s2 * one_h)
         if dof > 1:
@@ -236,6 +236,7 @@ def influence(Q: np.ndarray, resid: np.ndarray, dof: int) -> dict[str, np.ndarra
     exact = h > 1 - 1e-10  # points the fit passes through: residual is zero by construction
     internal[exact] = np.nan
     external[exact] = np.nan
+    cooks[exact] = np.nan
     return {"leverage": h, "studentised": internal, "external": external, "cooks": cooks}
 
 
