@@ -93,6 +93,14 @@ def value_ranges(v: Any, where: str) -> dict[str, list[float]]:
     return out
 
 
+def finite_or_none(x: Any) -> float | None:
+    """``x`` as a float; None when it is None, NaN or infinite (what JSON holds as null)."""
+    if x is None:
+        return None
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
 def _quote(v: Any, limit: int = 60) -> str:
     """``repr(v)`` cut to ``limit`` characters (a message stays one short line)."""
     text = repr(v)

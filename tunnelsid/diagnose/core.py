@@ -26,7 +26,7 @@ from ..errors import BadInput
 from ..model.history import history_rows, refit_with
 from ..model.linear import Model
 from ..terms import Term, design_matrix, format_number, parse_terms, term_variables
-from ..validate import json_plain
+from ..validate import finite_or_none, json_plain
 from .derived import LAG_NAME, derive_columns
 from .search import Searcher, build_families, column_roles, describe, nice_step
 
@@ -73,19 +73,19 @@ class Suggestion:
             "kind": self.kind,
             "variables": list(self.variables),
             "terms": [str(t) for t in self.terms],
-            "rms_after": _f(self.rms_after),
-            "pse_after": _f(self.pse_after),
-            "validation_rms_after": _f(self.validation_rms_after),
-            "p_value": _f(self.p_value),
+            "rms_after": finite_or_none(self.rms_after),
+            "pse_after": finite_or_none(self.pse_after),
+            "validation_rms_after": finite_or_none(self.validation_rms_after),
+            "p_value": finite_or_none(self.p_value),
             "significant": bool(self.significant),
-            "p_single": _f(self.p_single),
-            "F": _f(self.F),
+            "p_single": finite_or_none(self.p_single),
+            "F": finite_or_none(self.F),
             "df": [int(self.df[0]), int(self.df[1])],
             "test_against": self.test_against,
-            "explained": _f(self.explained),
-            "knot": _f(self.knot),
+            "explained": finite_or_none(self.explained),
+            "knot": finite_or_none(self.knot),
             "aliases": list(self.aliases),
-            "confirmation_rms_after": _f(self.confirmation_rms_after),
+            "confirmation_rms_after": finite_or_none(self.confirmation_rms_after),
         }
 
 
@@ -248,9 +248,9 @@ class Diagnosis:
         # the base version's noise and lack of fit as this diagnosis measured them (its
         # replicate groups also separate the sweep directions)
         if self.lack_of_fit is not None:
-            model.history[-1]["lack_of_fit_p"] = _f(self.lack_of_fit["p"])
+            model.history[-1]["lack_of_fit_p"] = finite_or_none(self.lack_of_fit["p"])
         if self.noise_sigma is not None:
-            model.history[-1]["noise_sigma"] = _f(self.noise_sigma)
+            model.history[-1]["noise_sigma"] = finite_or_none(self.noise_sigma)
         return model
 
     # -- output --------------------------------------------------------------------------
@@ -258,13 +258,16 @@ class Diagnosis:
         """The CONVENTIONS "Diagnosis" shape, plus statement, counts and the history."""
         lof = None
         if self.lack_of_fit:
-            lof = {k: _f(v) if isinstance(v, float) else v for k, v in self.lack_of_fit.items()}
+            lof = {
+                k: finite_or_none(v) if isinstance(v, float) else v
+                for k, v in self.lack_of_fit.items()
+            }
         return {
             "response": self.response,
             "n_points": int(self.frame.shape[0]),
             "model_terms": [str(t) for t in self.model.terms],
-            "rms_residual": _f(self.rms_residual),
-            "noise_sigma": _f(self.noise_sigma),
+            "rms_residual": finite_or_none(self.rms_residual),
+            "noise_sigma": finite_or_none(self.noise_sigma),
             "outliers": [json_plain({k: o[k] for k in OUTLIER_KEYS}) for o in self.outliers],
             "noise": "replicates" if self.noise_sigma is not None else tsdata.NO_REPLICATES,
             "weights": json_plain(self.weights),
@@ -1063,10 +1066,3 @@ def as_frame(data: Any) -> pd.DataFrame:
         df = ds[keep].to_dataframe().reset_index()
         return df
     raise BadInput(f"data: expected a point dimension or (run, time), got dims {dict(ds.sizes)}")
-
-
-def _f(x: Any) -> float | None:
-    if x is None:
-        return None
-    x = float(x)
-    return x if math.isfinite(x) else None

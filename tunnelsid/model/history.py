@@ -15,6 +15,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from ..terms import Term
+from ..validate import finite_or_none
 from .linear import Model, fit_terms
 
 
@@ -26,7 +27,7 @@ def version_entry(model: Model, label: str | None = None) -> dict[str, Any]:
     """
     press_rms = None
     if model.press is not None and model.n_points > 0:
-        press_rms = _finite(math.sqrt(model.press / model.n_points))
+        press_rms = finite_or_none(math.sqrt(model.press / model.n_points))
     lof = model.lack_of_fit or {}
     if label is None:
         label = model.info.get("label") or ("start" if not model.history else None)
@@ -35,13 +36,13 @@ def version_entry(model: Model, label: str | None = None) -> dict[str, Any]:
         "label": str(label),
         "terms": [str(t) for t in model.terms],
         "n_terms": len(model.terms),
-        "rms_fit": _finite(model.rms_fit),
-        "pse": _finite(model.pse),
+        "rms_fit": finite_or_none(model.rms_fit),
+        "pse": finite_or_none(model.pse),
         "press_rms": press_rms,
         "validation_rms": press_rms,
-        "lack_of_fit_p": _finite(lof.get("p")),
-        "noise_sigma": _finite(model.noise_sigma),
-        "confirmation_rms": _finite((model.confirmation or {}).get("rms")),
+        "lack_of_fit_p": finite_or_none(lof.get("p")),
+        "noise_sigma": finite_or_none(model.noise_sigma),
+        "confirmation_rms": finite_or_none((model.confirmation or {}).get("rms")),
     }
 
 
@@ -88,10 +89,3 @@ def refit_with(
     if source:
         new.info["added_from"] = source
     return new
-
-
-def _finite(x: Any) -> float | None:
-    if x is None:
-        return None
-    x = float(x)
-    return x if math.isfinite(x) else None

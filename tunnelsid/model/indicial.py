@@ -44,7 +44,7 @@ import xarray as xr
 from .. import data as tsdata
 from ..errors import BadInput
 from ..terms import Term, design_matrix, parse_terms, term_variables
-from ..validate import json_plain, value_ranges
+from ..validate import finite_or_none, json_plain, value_ranges
 from . import indicial_lag as lag
 
 DEG = math.pi / 180.0
@@ -505,10 +505,6 @@ class IndicialModel:
 
     def __str__(self) -> str:
         return self.summary()
-
-
-def finite_or_none(x: float | None) -> float | None:
-    return None if x is None or not np.isfinite(x) else float(x)
 
 
 def _list_or_none(x: np.ndarray | None) -> list[float] | None:

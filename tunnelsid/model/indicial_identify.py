@@ -31,6 +31,7 @@ from scipy import signal
 
 from ..errors import BadInput
 from ..terms import Term, design_matrix, parse_terms, polynomial_terms, term_variables
+from ..validate import finite_or_none
 from . import indicial_lag as lag
 from . import stats as mstats
 from .indicial import (
@@ -39,7 +40,6 @@ from .indicial import (
     IndicialModel,
     Part,
     dynamic_runs,
-    finite_or_none,
     part_from_json,
 )
 from .linear import Model
