@@ -437,15 +437,22 @@ class BaseRig:
         }
         return samples_to_dataset(data, attrs)
 
-    def _watch_samples(self, data: Mapping[str, np.ndarray]) -> None:
-        problem = reading_problem(data, self.config)
-        if problem:
-            self._fault(f"bad readings from the rig: {problem}; the samples are not used")
+    def _watch_loads(self, data: Mapping[str, np.ndarray]) -> None:
+        """The safety layer's verdict on the balance loads of acquired samples: a warning
+        event, or a trip (SafetyAbort) past the abort limit."""
         level, message, info = self.safety.assess(data)
         if level == "warn":
             self._event("warn", message, loads_pct=info)
         elif level == "abort":
             self.trip(message, loads_pct=info)
+
+    def _watch_samples(self, data: Mapping[str, np.ndarray]) -> None:
+        """Bad readings are a RigFault; then :meth:`_watch_loads`, then the flow: a fan trip
+        or a qbar loss is a RigFault."""
+        problem = reading_problem(data, self.config)
+        if problem:
+            self._fault(f"bad readings from the rig: {problem}; the samples are not used")
+        self._watch_loads(data)
         q_cmd = self.commanded.get("qbar", 0.0)
         if q_cmd > 0 and len(data.get("qbar", ())) and self._plc_status().get("flow_fault"):
             self._fault(

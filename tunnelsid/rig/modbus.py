@@ -505,11 +505,7 @@ class ModbusRig(BaseRig):
             data = self._record(duration, rate, layout=layout)
             where = self.where
         dropped = int(data.pop("_dropped"))
-        level, message, info = self.safety.assess(data)  # loads on the raw fast samples
-        if level == "warn":
-            self._event("warn", message, loads_pct=info)
-        elif level == "abort":
-            self.trip(message, loads_pct=info)
+        self._watch_loads(data)  # loads on the raw fast samples
         return samples_to_dataset(data, {"rate": rate, "dropped": dropped, "rig": where})
 
     def move(
