@@ -236,6 +236,39 @@ def test_jsbsim_files_escape_names_and_descriptions(tmp_path, wind_db):
     )
 
 
+JSBSIM_TABLE = """<aerodynamics><axis name="LIFT"><function name="aero/f"><product>
+<property>aero/qbar-psf</property><table>
+<independentVar lookup="row">aero/alpha-deg</independentVar>
+<independentVar lookup="column">fcs/elevator-pos-deg</independentVar>{third}
+{data}
+</table></product></function></axis></aerodynamics>"""
+BETA = '<independentVar lookup="table">aero/beta-deg</independentVar>'
+
+
+@pytest.mark.parametrize(
+    "third, data, needle",
+    [
+        ("", "<tableData>\n-10 10\n0 1 2\n5 3\n</tableData>", "a 2-D table is a row"),
+        ("", "<tableData></tableData>", "a 2-D table is a row"),
+        ("", "<tableData>\n-10 10\n0 1 x\n</tableData>", "not a list of numbers"),
+        (BETA, '<tableData breakPoint="x">\n-10 10\n0 1 2\n</tableData>', "breakPoint"),
+    ],
+)
+def test_a_jsbsim_table_that_is_no_table_is_bad_input(tmp_path, third, data, needle):
+    """A JSBSim file read as a prior: a ragged or empty 2-D table, text among its numbers
+    or a breakpoint that is no number is a one-line BadInput naming the file."""
+    path = tmp_path / "aero.xml"
+    path.write_text(JSBSIM_TABLE.format(third=third, data=data), encoding="utf-8")
+    state = {"aero/qbar-psf": 1.0, "aero/alpha-deg": np.array([1.0])}
+    state |= {"fcs/elevator-pos-deg": np.array([0.0]), "aero/beta-deg": np.array([0.0])}
+    with pytest.raises(BadInput, match=needle) as info:
+        read_jsbsim_aero(path).evaluate(state)
+    assert "aero.xml" in str(info.value) and "\n" not in str(info.value)
+    good = "<tableData>\n-10 10\n0 1 2\n5 3 4\n</tableData>"  # the same table, well formed
+    path.write_text(JSBSIM_TABLE.format(third="", data=good), encoding="utf-8")
+    np.testing.assert_allclose(read_jsbsim_aero(path).evaluate(state)["LIFT"], [1.9])
+
+
 def test_reader_reads_the_exported_aerodynamics_back_as_the_database_coefficients(
     tmp_path, wind_db
 ):

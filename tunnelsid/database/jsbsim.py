@@ -38,7 +38,7 @@ import xarray as xr
 from .. import data as tsdata
 from ..errors import BadInput
 from ..tables import lookup
-from .daveml.elements import sub_element
+from .daveml.elements import numbers, sub_element
 from .grid import RATES
 
 FT_PER_M = 1.0 / 0.3048
@@ -395,13 +395,6 @@ class JSBSimTable:
         return lookup(self.breakpoints, self.values, inputs)
 
 
-def _numbers(text: str | None, where: str) -> list[float]:
-    try:
-        return [float(t) for t in (text or "").split()]
-    except ValueError:
-        raise BadInput(f"{where}: tableData holds text that is not a number") from None
-
-
 def _parse_table(el: ET.Element, where: str) -> JSBSimTable:
     ivars = el.findall("independentVar")
     order = {"row": 0, "column": 1, "table": 2}
@@ -415,17 +408,21 @@ def _parse_table(el: ET.Element, where: str) -> JSBSimTable:
     if not ivars or not datas:
         raise BadInput(f"{where}: a table needs independentVar and tableData")
 
+    data = f"{where}: tableData"
+
     def two_d(text: str | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        rows = [r for r in (text or "").strip().splitlines() if r.strip()]
-        cols = np.array(_numbers(rows[0], where))
-        body = np.array([_numbers(r, where) for r in rows[1:]])
-        if body.ndim != 2 or body.shape[1] != cols.size + 1:
-            raise BadInput(f"{where}: 2-D tableData rows must hold a breakpoint + {cols.size}")
-        return body[:, 0], cols, body[:, 1:]
+        rows = [numbers(r, data) for r in (text or "").strip().splitlines() if r.strip()]
+        if len(rows) < 2 or any(r.size != rows[0].size + 1 for r in rows[1:]):
+            raise BadInput(
+                f"{data}: a 2-D table is a row of column breakpoints, then rows of a"
+                " breakpoint and one value per column"
+            )
+        body = np.array(rows[1:])
+        return body[:, 0], rows[0], body[:, 1:]
 
     if len(ivars) == 1:
-        v = np.array(_numbers(datas[0].text, where))
-        if v.size % 2:
+        v = numbers(datas[0].text or "", data)
+        if v.size == 0 or v.size % 2:
             raise BadInput(f"{where}: 1-D tableData must hold breakpoint/value pairs")
         v = v.reshape(-1, 2)
         return JSBSimTable(props, [v[:, 0]], v[:, 1])
@@ -437,7 +434,10 @@ def _parse_table(el: ET.Element, where: str) -> JSBSimTable:
     for d in datas:
         if d.get("breakPoint") is None:
             raise BadInput(f"{where}: 3-D tableData needs breakPoint attributes")
-        tbps.append(float(d.get("breakPoint")))
+        bp = numbers(d.get("breakPoint"), f"{data} breakPoint")
+        if bp.size != 1:
+            raise BadInput(f"{data} breakPoint {d.get('breakPoint')!r}: expected one number")
+        tbps.append(float(bp[0]))
         r, c, v = two_d(d.text)
         slabs.append(v)
     return JSBSimTable(props, [r, c, np.array(tbps)], np.stack(slabs, axis=-1))
