@@ -238,6 +238,10 @@ def test_calibrate_cli_prints_the_json_and_fails_a_model_that_misses_the_balance
     with sqlite3.connect(tmp_path / "o" / "journal.sqlite") as db:
         states = {s for (s,) in db.execute("SELECT DISTINCT state FROM steps")}
     assert states == {"reduced"}
+    capsys.readouterr()
+    assert main(["check", str(tmp_path / "o"), "--json"]) == 0  # verified as a campaign's
+    report = json.loads(capsys.readouterr().out)
+    assert report["status"] == "complete" and report["problems"] == []
 
 
 def test_a_killed_calibration_resumes_without_retaking_a_loading(tmp_path):
@@ -365,7 +369,7 @@ def test_a_calibration_resume_refuses_a_raw_file_that_is_not_the_one_recorded(
     changed after the journal recorded its SHA-256 is refused with one line naming it, and
     the refused resume takes no loading and writes no file."""
     from tunnelsid.calibrate import load_schedule, run_schedule
-    from tunnelsid.campaign.folder import raw_name
+    from tunnelsid.campaign.folder import folder_report, raw_name
 
     schedule = write_schedule(tmp_path, linear=True)
     spec = load_schedule(schedule)
@@ -382,6 +386,7 @@ def test_a_calibration_resume_refuses_a_raw_file_that_is_not_the_one_recorded(
     out = tmp_path / "o"
     with pytest.raises(KeyboardInterrupt), Dies(load_rig_file(SIM_RIG), seed=1, hold=0.1) as st:
         run_schedule(spec, out, st)
+    assert folder_report(out)["status"] == "resumable"  # `tunnelsid check` reads it too
     raw = out / raw_name(3)
     data = raw.read_bytes()
     if damage == "tampered":  # one byte of the samples changed, the size kept
@@ -397,6 +402,8 @@ def test_a_calibration_resume_refuses_a_raw_file_that_is_not_the_one_recorded(
         }
 
     before = files()
+    report = folder_report(out)
+    assert report["status"] == "inconsistent" and "raw/step_00003.nc" in report["problems"][0]
     argv = ["calibrate", str(schedule), "--out", str(out), "--resume", "--seed", "2"]
     assert main(argv) == 2
     err = capsys.readouterr().err.strip()

@@ -80,7 +80,9 @@ def run_schedule(
             tsdata.write_text(out / "schedule.toml", spec.text)
         tsdata.write_text(out / "schedule.csv", table.to_csv(index=False))
         journal = Journal(journal_path, create=True)
-        journal.add_steps(_steps(table), meta={"kind": "balance calibration", "name": spec.name})
+        # the schedule is the plan: `tunnelsid check` verifies the folder as a campaign's
+        meta = {"kind": "balance calibration", "name": spec.name, "planned": True}
+        journal.add_steps(_steps(table), meta=meta)
     try:
         lock = FolderLock(out).acquire()  # one process takes the steps (BadInput naming it)
     except BaseException:
