@@ -160,3 +160,63 @@ def test_point_diagnostics_of_a_weighted_model_studentise_as_the_fit():
     plain = ts.fit(df, response="CL", terms=TERMS, weights=None).diagnostics(df)
     tp = plain["studentised"].to_numpy()
     assert np.std(tp[low]) / np.std(tp[high]) > 4.0
+
+
+def _band(n: int, level: float, tail: float = 0.001) -> tuple[int, int]:
+    """Counts inside a level-bound that n independent trials give with probability
+    1 - 2 tail when the bound is honest (Binomial(n, level) quantiles)."""
+    from scipy import stats
+
+    return int(stats.binom.ppf(tail, n, level)), int(stats.binom.isf(tail, n, level))
+
+
+def test_prediction_bounds_of_a_qbar_noise_fit_hold_new_points_at_low_and_high_qbar():
+    # the 95 % prediction interval of a weighted fit is that of a new point at its own qbar:
+    # sigma (qbar / qbar_reference)^k, the exponent's uncertainty carried by the t's dof.
+    # 200 independent tables, one new measurement at 600 Pa and one at 6000 Pa from each:
+    # each count inside must lie in the Binomial(200, 0.95) band (0.1 % each side); the
+    # noise of a point of average weight would put the 600 Pa point outside 2 times in 3.
+    trials = 200
+    inside = {600.0: 0, 6000.0: 0}
+    for seed in range(trials):
+        df, _ = qbar_table(seed)
+        model = ts.fit(df, response="CL", terms=TERMS)
+        rng = np.random.default_rng(10_000 + seed)
+        new = pd.DataFrame(
+            {
+                "alpha": rng.uniform(-4, 18, 2),
+                "beta": rng.uniform(-8, 8, 2),
+                "de": rng.uniform(-15, 15, 2),
+                "qbar": list(inside),
+            }
+        )
+        y = truth(new.alpha, new.beta, new.de) + rng.normal(0, 1, 2) * SIGMA * Q_REF / new.qbar
+        lo, hi = model.interval(new, 0.95, "prediction")
+        for q, ok in zip(inside, (y >= lo) & (y <= hi), strict=True):
+            inside[q] += int(ok)
+    low, high = _band(trials, 0.95)
+    assert all(low <= c <= high for c in inside.values()), (inside, (low, high))
+
+
+def test_a_database_of_a_weighted_fit_states_the_qbar_of_its_prediction_bounds():
+    from tunnelsid.database import build_database
+
+    df, _ = qbar_table()
+    model = ts.fit(df, response="CL", terms=TERMS)
+    q_ref = model.info["weights"]["qbar_reference"]
+    grid = {
+        "grid": {
+            "alpha": {"values": [0.0, 8.0]},
+            "beta": {"values": [0.0, 4.0]},
+            "de": {"values": [-5.0, 5.0]},
+        }
+    }
+    at_ref = build_database([model], grid)
+    low_q = build_database([model], {**grid, "fixed": {"qbar": 600.0}})
+    cells = at_ref[["alpha", "beta", "de"]].to_dataframe().reset_index()
+    for db, q in ((at_ref, q_ref), (low_q, 600.0)):
+        lo, hi = model.interval(cells.assign(qbar=q), 0.95, "prediction")
+        np.testing.assert_allclose(db["CL_upper"].values.ravel(), hi, rtol=1e-10)
+        np.testing.assert_allclose(db["CL_lower"].values.ravel(), lo, rtol=1e-10)
+    assert f"qbar = {q_ref:.4g} Pa" in at_ref["CL_upper"].attrs["prediction_noise"]
+    assert "each point's qbar" in low_q["CL_upper"].attrs["prediction_noise"]

@@ -57,7 +57,7 @@ from scipy import stats
 from .. import __version__
 from .. import data as tsdata
 from ..errors import BadInput
-from ..model.linear import covariance_factor, interval_half_width, t_quantile
+from ..model.linear import covariance_factor, interval_half_width, prediction_t, t_quantile
 from ..outputs import atomic_dir, check_output
 from ..tables import lookup
 from ..terms import CompiledTerms, Term, design_matrix, is_name, term_variables
@@ -213,6 +213,10 @@ class _LinearPart:
     sigma: float
     t: float
     noise: bool
+    #: the model's weight rule (``info['weights']``): the noise of a new point at each cell
+    weights: Mapping[str, Any] | None = None
+    level: float = 0.95
+    dof: int = 1
 
     def evaluate(self, cells: Mapping[str, np.ndarray], n: int, bounds: bool):
         if not self.terms:
@@ -224,7 +228,26 @@ class _LinearPart:
         y = self.coefficients @ X.T
         if not bounds:
             return y, None
-        return y, interval_half_width(X, self.factor, self.t, self.sigma if self.noise else 0.0)
+        if not self.noise:
+            return y, interval_half_width(X, self.factor, self.t, 0.0)
+        from ..model.weights import VARIANCE_VARIABLE, log_noise_variance, noise_scale
+
+        given = {k: np.broadcast_to(cells[k], (n,)) for k in cells if k == VARIANCE_VARIABLE}
+        scale, _ = noise_scale(self.weights, given)
+        noise = self.sigma if scale is None else self.sigma * scale
+        t = self.t
+        extra = log_noise_variance(self.weights, given)
+        if np.any(extra):  # the t of Model.interval (tunnelsid.model.linear.prediction_t)
+            cov_var = interval_half_width(X, self.factor, 1.0) ** 2
+            t = prediction_t(self.level, self.dof, cov_var, np.asarray(noise) ** 2, extra)
+        return y, interval_half_width(X, self.factor, t, noise)
+
+    def noise_text(self, grid_inputs: Sequence[str]) -> str:
+        """At what noise the prediction bounds are (for the bounds' attrs)."""
+        from ..model.weights import VARIANCE_VARIABLE, noise_scale
+
+        frame = {VARIANCE_VARIABLE: np.ones(1)} if VARIANCE_VARIABLE in grid_inputs else {}
+        return noise_scale(self.weights, frame)[1]
 
 
 @dataclass
@@ -484,6 +507,12 @@ class DatabasePlan:
                         "interval": interval,
                         "level": float(self.level),
                     }
+                    noisy = next(
+                        (p for p in var.parts if isinstance(p, _LinearPart) and p.noise), None
+                    )
+                    if noisy is not None and var.kind == "value":
+                        inputs = [d.name for d in self.grid.dims] + list(self.grid.fixed)
+                        out[f"{var.name}_{side}"]["prediction_noise"] = noisy.noise_text(inputs)
                     if "confirmation_coverage_95" in conf:
                         out[f"{var.name}_{side}"]["confirmation_coverage_95"] = conf[
                             "confirmation_coverage_95"
@@ -715,6 +744,9 @@ def _add_linear(model, value: _Variable, rates, variables, level) -> None:
                 float(model.sigma),
                 t,
                 first,
+                (getattr(model, "info", None) or {}).get("weights"),
+                0.95 if level is None else float(level),
+                int(getattr(model, "dof", 1)),
             )
         )
     for rate in rates:

@@ -8,8 +8,9 @@ compared with the model's own 95 % prediction interval ``yhat_i +- t_{dof} s_pre
 
 Two tests of "the errors are larger than the model's prediction intervals allow":
 
-- joint: ``F = e' V^-1 e / n`` with ``V = X_c Cov X_c' + s^2 I`` the covariance of the
-  confirmation errors under the model (they share the estimated coefficients). With a
+- joint: ``F = e' V^-1 e / n`` with ``V = X_c Cov X_c' + S`` the covariance of the
+  confirmation errors under the model (they share the estimated coefficients; ``S`` the
+  noise variances of the points, s^2 I for equal weights). With a
   correct model and normal noise ``F ~ F(n, dof)`` (s^2 is independent of the errors);
   ``sum (e_i / s_pred,i)^2`` is the chi-square of the issue's wording, reported as ``chi2``;
 - coverage: the count of points inside their 95 % intervals against Binomial(n, 0.95),
@@ -40,7 +41,8 @@ MAX_LISTED = 10
 
 def confirmation_errors(model: Any, rows: Any) -> pd.DataFrame:
     """Per confirmation point: the model's variables, ``observed``, ``predicted``, ``error``,
-    ``s_pred`` (prediction standard error), ``lower``/``upper`` (95 % prediction interval),
+    ``s_pred`` (prediction standard error), ``s_noise`` (the noise of a new point there,
+    :meth:`~tunnelsid.model.linear.Model.noise_at`), ``lower``/``upper`` (95 % prediction interval),
     ``z = error / s_pred`` and ``inside``. Rows with a non-finite value in the response or a
     model variable are dropped (``attrs["n_excluded"]`` counts them)."""
     frame = tsdata.to_frame(rows).reset_index(drop=True)
@@ -67,6 +69,7 @@ def confirmation_errors(model: Any, rows: Any) -> pd.DataFrame:
     out["predicted"] = predicted
     out["error"] = e
     out["s_pred"] = s_pred
+    out["s_noise"] = np.broadcast_to(np.asarray(model.noise_at(frame), dtype=float), y.shape)
     out["lower"] = lower
     out["upper"] = upper
     out["z"] = z
@@ -126,7 +129,8 @@ def confirmation_statistics(
         z = errors["z"].to_numpy(dtype=float)
         out["chi2"] = float(np.sum(z**2))
         Xc = design_matrix(model.terms, errors)
-        V = Xc @ np.asarray(model.covariance, dtype=float) @ Xc.T + model.sigma**2 * np.eye(n)
+        s_noise = errors["s_noise"].to_numpy(dtype=float)
+        V = Xc @ np.asarray(model.covariance, dtype=float) @ Xc.T + np.diag(s_noise**2)
         F = float(e @ np.linalg.solve(V, e)) / n
         out["F"] = F
         out["p_value"] = float(stats.f.sf(F, n, model.dof))

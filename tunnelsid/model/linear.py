@@ -100,10 +100,32 @@ class Model:
             raise BadInput(f"interval level {level}: must be between 0 and 1")
         X = self.design_matrix(data)
         factor = covariance_factor(self._covariance(coloured))
-        noise = self.sigma if kind == "prediction" else 0.0
-        half = interval_half_width(X, factor, t_quantile(self.dof, level), noise)
+        noise = self.noise_at(data) if kind == "prediction" else 0.0
+        t = t_quantile(self.dof, level)
+        if kind == "prediction":
+            from .weights import log_noise_variance
+
+            extra = log_noise_variance(self.info.get("weights"), _table(data))
+            if np.any(extra):
+                cov_var = interval_half_width(X, factor, 1.0) ** 2
+                t = prediction_t(level, self.dof, cov_var, np.asarray(noise) ** 2, extra)
+        half = interval_half_width(X, factor, t, noise)
         y = X @ self.coefficients
         return y - half, y + half
+
+    def noise_at(self, data: Any) -> float | np.ndarray:
+        """The standard deviation of a new measurement's noise at each row of ``data``: the
+        model's ``sigma`` for equal weights; for a weighted model sigma / sqrt(w(x)) by the
+        fit's own weight rule (a variance model in qbar at the rows' qbar,
+        :func:`tunnelsid.model.weights.noise_scale`), so that a prediction interval at low
+        dynamic pressure is as wide as the noise there."""
+        from .weights import noise_scale
+
+        weights = self.info.get("weights")
+        if (weights or {}).get("source", "equal") == "equal":
+            return self.sigma
+        scale, _ = noise_scale(weights, _table(data))
+        return self.sigma if scale is None else self.sigma * scale
 
     def diagnostics(self, data: Any, weights: str | np.ndarray | None = "auto") -> Any:
         """Per-point residual diagnostics on ``data`` (a pandas DataFrame, one row per point).
@@ -370,6 +392,27 @@ def t_quantile(dof: int, level: float) -> float:
     return float(stats.t.ppf(0.5 + level / 2.0, max(int(dof), 1)))
 
 
+def prediction_t(
+    level: float,
+    dof: int,
+    cov_var: np.ndarray,
+    noise_var: np.ndarray,
+    log_noise_var: np.ndarray | float = 0.0,
+) -> float | np.ndarray:
+    """The t quantile of a prediction interval whose noise variance rests, besides s^2 with
+    ``dof`` degrees of freedom, on estimated weight parameters adding ``log_noise_var`` to
+    var(log noise^2) (:func:`tunnelsid.model.weights.log_noise_variance`): with V = x' Cov x
+    + noise^2, var(log V) = 2/dof + (noise^2 / V)^2 log_noise_var, and t at the effective
+    dof v = 2 / var(log V) (Satterthwaite: var(log chi^2_v / v) ~ 2 / v). Plain t_{dof}
+    when nothing else is estimated."""
+    extra = np.asarray(log_noise_var, dtype=float)
+    if not np.any(extra) or dof < 1:
+        return t_quantile(dof, level)
+    share = np.asarray(noise_var, dtype=float) / np.maximum(cov_var + noise_var, 1e-300)
+    v = 2.0 / (2.0 / dof + share**2 * extra)
+    return stats.t.ppf(0.5 + level / 2.0, v)
+
+
 def covariance_factor(cov: np.ndarray) -> np.ndarray:
     """A with A A' = Cov (symmetric eigen-factor, robust to a singular Cov)."""
     cov = 0.5 * (np.asarray(cov, dtype=float) + np.asarray(cov, dtype=float).T)
@@ -379,16 +422,18 @@ def covariance_factor(cov: np.ndarray) -> np.ndarray:
 
 
 def interval_half_width(
-    X: np.ndarray, factor: np.ndarray, t: float, noise_sigma: float = 0.0
+    X: np.ndarray, factor: np.ndarray, t: float, noise_sigma: float | np.ndarray = 0.0
 ) -> np.ndarray:
     """The one interval rule: half width t sqrt(x' Cov x + s^2) at each row x of ``X``, with
     ``factor`` A (A A' = Cov, :func:`covariance_factor`) so that x' Cov x = |A' x|^2;
-    ``noise_sigma`` s for a prediction interval (a new point), 0 for a confidence interval
+    ``noise_sigma`` s for a prediction interval (a new point; one value, or one per row when
+    the noise differs between points, :meth:`Model.noise_at`), 0 for a confidence interval
     (the mean). Works on X' (terms x rows): BLAS runs along the long axis."""
     Z = factor.T @ np.asarray(X).T
     var = np.einsum("ji,ji->i", Z, Z)
-    if noise_sigma:
-        var += float(noise_sigma) ** 2
+    noise = np.asarray(noise_sigma, dtype=float)
+    if np.any(noise):
+        var = var + noise**2
     return t * np.sqrt(var)
 
 

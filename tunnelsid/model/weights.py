@@ -119,7 +119,11 @@ def noise_weights(
             info = {"test": "Bartlett", "p_value": p, "column": std_col, "count": count_col}
             if p < level:
                 w = m / s**2
-                return w / w.mean(), {**info, "source": "standard errors of the point means"}
+                return w / w.mean(), {
+                    **info,
+                    "source": "standard errors of the point means",
+                    "mean_inverse_variance": float(w.mean()),
+                }
             return None, {**info, "source": "equal"}
     if groups is None:
         return None, {"source": "equal", "test": None, "reason": "no replicate groups"}
@@ -151,11 +155,19 @@ def noise_weights(
         if p >= level:
             return None, {**info, "source": "equal"}
         w = q ** (-2.0 * k)
-        return w / w.mean(), {
+        mean_w = float(w.mean())
+        # the exponent's standard error from the expected information of the profile
+        # likelihood: I(k) = 2 sum v_g (x_g - xbar_v)^2, x = log qbar, xbar_v v-weighted
+        xc = lq - float(np.sum(dof * lq) / np.sum(dof))
+        k_se = float(1.0 / np.sqrt(2.0 * float(np.sum(dof * xc**2))))
+        return w / mean_w, {
             **info,
             "source": "variance model in qbar",
             "model": "sigma = c qbar^k",
             "exponent": k,
+            "exponent_std_error": k_se,
+            # the qbar of a point of weight 1, whose noise is the model's sigma
+            "qbar_reference": float(mean_w ** (-1.0 / (2.0 * k))) if k else float(q.mean()),
         }
     bf = brown_forsythe(y, groups)
     if bf is None:
@@ -170,6 +182,65 @@ def noise_weights(
         return None, {**info, "source": "equal"}
     why = "no qbar column" if q is None else "qbar hardly differs between the groups"
     return None, {**info, "source": "equal", "reason": f"unequal noise, but {why}"}
+
+
+def noise_scale(info: dict[str, Any] | None, frame: Any) -> tuple[np.ndarray | None, str]:
+    """The noise of a new point at each row of ``frame`` (anything columns are read from by
+    name) relative to a weighted model's
+    ``sigma`` (that of a point of weight 1): 1 / sqrt(w(x)) with the fit's own weight rule
+    and normaliser, and a sentence saying at what noise the bounds are.
+
+    - variance model in qbar: (qbar / qbar_reference)^k at the rows' ``qbar``; where the
+      rows have no qbar, at ``qbar_reference`` (a scalar 1, and the sentence says so);
+    - standard errors of the point means: se_i sqrt(mean 1/se^2 of the fit) from the rows'
+      ``<R>_std`` and sample count, where they have them, else 1 (a point of the fit's
+      average weight, the sentence says so);
+    - equal or given weights: None (the model's sigma everywhere; given weights cannot be
+      extended to new points, the sentence says so).
+    """
+    info = info or {}
+    src = info.get("source", "equal")
+    if src == "variance model in qbar":
+        k, q_ref = float(info["exponent"]), info.get("qbar_reference")
+        if q_ref is None:  # a model written before the reference was recorded
+            return None, "noise of a point of the fit's average weight (no qbar reference)"
+        if VARIANCE_VARIABLE in getattr(frame, "columns", frame):
+            q = np.asarray(frame[VARIANCE_VARIABLE], dtype=float).reshape(-1)
+            if not (np.all(np.isfinite(q)) and np.all(q > 0)):
+                raise BadInput(f"{VARIANCE_VARIABLE}: must be positive and finite for the bounds")
+            return (q / float(q_ref)) ** k, "noise at each point's qbar (sigma = c qbar^k)"
+        return (
+            None,
+            f"noise of a new point at qbar = {float(q_ref):.4g} Pa (sigma = c qbar^{k:.2f});"
+            " give qbar for the noise at another dynamic pressure",
+        )
+    if src == "standard errors of the point means":
+        std, count = info.get("column"), info.get("count")
+        mean_w = info.get("mean_inverse_variance")
+        cols = getattr(frame, "columns", frame)
+        if mean_w is not None and std in cols and count in cols:
+            s = np.asarray(frame[std], dtype=float).reshape(-1)
+            m = np.asarray(frame[count], dtype=float).reshape(-1)
+            if np.all(np.isfinite(s)) and np.all(s > 0) and np.all(m >= 1):
+                return s / np.sqrt(m) * np.sqrt(float(mean_w)), "noise from each point's own se"
+        return None, "noise of a point of the fit's average weight (no se given for new points)"
+    if src == "given":
+        return None, "noise of a point of weight 1 (given weights are not known at new points)"
+    return None, "equal noise"
+
+
+def log_noise_variance(info: dict[str, Any] | None, frame: Any) -> np.ndarray | float:
+    """The variance of log sigma^2(x) / sigma^2 that the weight rule's estimated parameters
+    add at each row (0 where nothing is estimated): for the variance model in qbar,
+    (2 ln(qbar / qbar_reference))^2 se(k)^2, the delta method on sigma^2 (qbar/q_ref)^(2k)."""
+    info = info or {}
+    if info.get("source") != "variance model in qbar" or not info.get("exponent_std_error"):
+        return 0.0
+    q_ref = info.get("qbar_reference")
+    if q_ref is None or VARIANCE_VARIABLE not in getattr(frame, "columns", frame):
+        return 0.0
+    q = np.asarray(frame[VARIANCE_VARIABLE], dtype=float).reshape(-1)
+    return (2.0 * np.log(q / float(q_ref)) * float(info["exponent_std_error"])) ** 2
 
 
 def weights_text(info: dict[str, Any] | None) -> str:
