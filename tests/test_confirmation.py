@@ -96,8 +96,14 @@ def test_coverage_and_prediction_errors_follow_the_straight_line_closed_form():
     n = x.size
     b1 = np.sum((x - x.mean()) * (y - y.mean())) / np.sum((x - x.mean()) ** 2)
     b0 = y.mean() - b1 * x.mean()
-    s = np.sqrt(np.sum((y - b0 - b1 * x) ** 2) / (n - 2))
-    s_pred = s * np.sqrt(1 + 1 / n + (x0 - x.mean()) ** 2 / np.sum((x - x.mean()) ** 2))
+    resid = y - b0 - b1 * x
+    s = np.sqrt(np.sum(resid**2) / (n - 2))
+    # the model error the leave-one-out errors show beyond the noise (linear.model_error)
+    h = 1 / n + (x - x.mean()) ** 2 / np.sum((x - x.mean()) ** 2)
+    tau2 = max(np.mean((resid / (1 - h)) ** 2) - s**2 * np.mean(1 / (1 - h)), 0.0)
+    s_pred = np.sqrt(
+        s**2 * (1 + 1 / n + (x0 - x.mean()) ** 2 / np.sum((x - x.mean()) ** 2)) + tau2
+    )
     e = y0 - (b0 + b1 * x0)
     inside = np.abs(e) <= stats.t.ppf(0.975, n - 2) * s_pred
     errors = confirmation_errors(m, conf)

@@ -131,6 +131,12 @@ def _t_quantile(model: Any, level: float) -> float:
     return t_quantile(dof, level)
 
 
+def _model_error(model: Any, kind: str) -> float:
+    """tau^2 of a value's bounds for the model's form (0 for a model without it)."""
+    get = getattr(model, "model_error_variance", None)
+    return float(get(kind)) if callable(get) else 0.0
+
+
 def _strip(term: Term, rate: str) -> Term:
     """``term`` with one plain factor ``rate`` removed (term = rate * result)."""
     return Term(tuple(f for f in term.factors if not (f.var == rate and f.knot is None)))
@@ -217,6 +223,8 @@ class _LinearPart:
     weights: Mapping[str, Any] | None = None
     level: float = 0.95
     dof: int = 1
+    #: tau^2 of the model's form (Model.model_error_variance) added at every cell
+    model_error: float = 0.0
 
     def evaluate(self, cells: Mapping[str, np.ndarray], n: int, bounds: bool):
         if not self.terms:
@@ -229,7 +237,7 @@ class _LinearPart:
         if not bounds:
             return y, None
         if not self.noise:
-            return y, interval_half_width(X, self.factor, self.t, 0.0)
+            return y, interval_half_width(X, self.factor, self.t, np.sqrt(self.model_error))
         from ..model.weights import VARIANCE_VARIABLE, log_noise_variance, noise_scale
 
         given = {k: np.broadcast_to(cells[k], (n,)) for k in cells if k == VARIANCE_VARIABLE}
@@ -240,6 +248,8 @@ class _LinearPart:
         if np.any(extra):  # the t of Model.interval (tunnelsid.model.linear.prediction_t)
             cov_var = interval_half_width(X, self.factor, 1.0) ** 2
             t = prediction_t(self.level, self.dof, cov_var, np.asarray(noise) ** 2, extra)
+        if self.model_error:
+            noise = np.sqrt(np.asarray(noise, dtype=float) ** 2 + self.model_error)
         return y, interval_half_width(X, self.factor, t, noise)
 
     def noise_text(self, grid_inputs: Sequence[str]) -> str:
@@ -747,6 +757,7 @@ def _add_linear(model, value: _Variable, rates, variables, level) -> None:
                 (getattr(model, "info", None) or {}).get("weights"),
                 0.95 if level is None else float(level),
                 int(getattr(model, "dof", 1)),
+                _model_error(model, "prediction" if first else "confidence"),
             )
         )
     for rate in rates:

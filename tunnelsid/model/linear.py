@@ -91,8 +91,10 @@ class Model:
     ) -> tuple[np.ndarray, np.ndarray]:
         """Lower and upper bounds: confidence (of the mean) or prediction (of a new point).
 
-        half width = t_{dof} * sqrt(x' Cov x (+ s^2 for prediction)); ``coloured`` uses the
-        Eq. 25 covariance.
+        half width = t_{dof} * sqrt(x' Cov x + tau^2 (+ s^2 for prediction)): tau^2 the
+        model error the leave-one-out errors show (:func:`model_error`; for the mean it
+        needs replicates to be separated from the noise), s the noise of a new point there
+        (:meth:`noise_at`); ``coloured`` uses the Eq. 25 covariance.
         """
         if kind not in ("prediction", "confidence"):
             raise BadInput(f"interval kind {kind!r}: expected prediction or confidence")
@@ -109,9 +111,18 @@ class Model:
             if np.any(extra):
                 cov_var = interval_half_width(X, factor, 1.0) ** 2
                 t = prediction_t(level, self.dof, cov_var, np.asarray(noise) ** 2, extra)
+        tau2 = self.model_error_variance(kind)
+        if tau2:
+            noise = np.sqrt(np.asarray(noise, dtype=float) ** 2 + tau2)
         half = interval_half_width(X, factor, t, noise)
         y = X @ self.coefficients
         return y - half, y + half
+
+    def model_error_variance(self, kind: str = "prediction") -> float:
+        """tau^2 the bounds of ``kind`` add for the model's form (:func:`model_error`,
+        ``info['model_error']``; 0 for a model that carries none)."""
+        me = self.info.get("model_error") or {}
+        return float(me.get(f"{kind}_variance") or 0.0)
 
     def noise_at(self, data: Any) -> float | np.ndarray:
         """The standard deviation of a new measurement's noise at each row of ``data``: the
@@ -296,6 +307,9 @@ class Model:
         ]
         if info.get("press_rms") is not None:
             lines.append(f"  PRESS rms (leave-one-out) {info['press_rms']:.4g}")
+        me = info.get("model_error")
+        if me:
+            lines.append("  " + model_error_line(me))
         if info.get("weights"):
             from .weights import weights_text
 
@@ -384,6 +398,21 @@ def confirmation_line(c: dict[str, Any]) -> str:
         text += f"; joint test p = {c['p_value']:.2g}, coverage test p = {c['p_coverage']:.2g}"
     if c.get("fails_between_points"):
         text += ": the model FAILS between the tested points"
+    return text
+
+
+def model_error_line(me: dict[str, Any]) -> str:
+    """One line stating the model error the bounds carry (``info['model_error']``)."""
+    pred, conf = me.get("prediction_variance") or 0.0, me.get("confidence_variance") or 0.0
+    text = (
+        f"model error in the bounds (leave-one-out, beyond noise): rms {np.sqrt(pred):.3g}"
+        f" in the prediction bounds, {np.sqrt(conf):.3g} in the confidence bounds"
+    )
+    if not me.get("confidence_honest"):
+        text += (
+            "; no replicates: the confidence bounds of the mean hold the truth only where the"
+            " model's form is right (the noise and the model error cannot be told apart)"
+        )
     return text
 
 
@@ -830,6 +859,7 @@ def assemble(
         "replicate_forced": [f for f in replicate_forced if f in group_vars],
         "replicate_tolerance": _tolerance_json(replicate_tolerance),
         "press_rms": None if press is None else float(np.sqrt(press / n)),
+        "model_error": model_error(press, infl["leverage"], fields["sigma"], fields["noise_sigma"]),
         "max_leverage": float(np.max(infl["leverage"])) if n else None,
         **mstats.outliers(
             _flag_outliers(X, y, infl["external"], dof, weights), np.flatnonzero(mask)
@@ -848,6 +878,48 @@ def assemble(
         info["residual_correlation"] = {**cinfo, "order": order_by}
     info["collinearity"] = mstats.collinearity(Xw, terms, R)
     return Model(response, list(terms), theta, **fields, press=press, ranges=ranges, info=info)
+
+
+def model_error(
+    press: float | None,
+    leverage: np.ndarray,
+    sigma: float,
+    noise_sigma: float | None,
+) -> dict[str, Any] | None:
+    """The model error the leave-one-out errors show beyond noise and estimation: the
+    variance every bound adds for the model's form (None without PRESS).
+
+    A leave-one-out error e_i / (1 - h_i) has expectation sigma^2 / (1 - h_i) + b_(i)^2,
+    b_(i) the model's bias at x_i when fitted without it, so
+
+        tau^2 = max(PRESS / N - s_n^2 mean 1 / (1 - h_i), 0)
+
+    estimates the mean squared bias at points the fit did not see. ``prediction``: with
+    s_n = the residual sigma (whose s^2 already holds the bias at the fitted points), added
+    to x' Cov x + s^2; ``confidence``: with s_n = the replicates' pure-error sigma (the bias
+    is then separated from the noise), added to x' Cov x. Without replicates the noise and
+    the bias cannot be told apart: the confidence variance is the prediction one and the
+    bounds of the mean hold the truth only where the model's form is right
+    (``confidence_honest`` false, the summary says so). Zero, up to sampling error, when
+    the model is right."""
+    if press is None or not np.isfinite(press) or leverage.size == 0 or not sigma > 0:
+        return None
+    loo = float(press) / leverage.size
+    inflation = float(np.mean(1.0 / np.clip(1.0 - leverage, 1e-300, None)))
+    pred = max(loo - sigma**2 * inflation, 0.0)
+    out = {
+        "loo_mean_square": loo,
+        "inflation": inflation,
+        "prediction_variance": float(pred),
+        "confidence_variance": float(pred),
+        "confidence_honest": False,
+        "source": "residual (no replicates)",
+    }
+    if noise_sigma:
+        out["confidence_variance"] = float(max(loo - noise_sigma**2 * inflation, 0.0))
+        out["confidence_honest"] = True
+        out["source"] = "replicates"
+    return out
 
 
 def summary_statistics(
