@@ -101,9 +101,7 @@ def test_coverage_and_prediction_errors_follow_the_straight_line_closed_form():
     # the model error the leave-one-out errors show beyond the noise (linear.model_error)
     h = 1 / n + (x - x.mean()) ** 2 / np.sum((x - x.mean()) ** 2)
     tau2 = max(np.mean((resid / (1 - h)) ** 2) - s**2 * np.mean(1 / (1 - h)), 0.0)
-    s_pred = np.sqrt(
-        s**2 * (1 + 1 / n + (x0 - x.mean()) ** 2 / np.sum((x - x.mean()) ** 2)) + tau2
-    )
+    s_pred = np.sqrt(s**2 * (1 + 1 / n + (x0 - x.mean()) ** 2 / np.sum((x - x.mean()) ** 2)) + tau2)
     e = y0 - (b0 + b1 * x0)
     inside = np.abs(e) <= stats.t.ppf(0.975, n - 2) * s_pred
     errors = confirmation_errors(m, conf)
@@ -116,9 +114,9 @@ def test_coverage_and_prediction_errors_follow_the_straight_line_closed_form():
     assert c["rms"] == pytest.approx(np.sqrt(np.mean(e**2)))
     assert c["chi2"] == pytest.approx(np.sum((e / s_pred) ** 2))
     assert c["p_coverage"] == pytest.approx(stats.binom.cdf(inside.sum(), 5, 0.95))
-    # the joint test: e' V^-1 e / n with V = s^2 (I + X0 (X'X)^-1 X0') ~ F(n0, n - 2)
+    # the joint test: e' V^-1 e / n with V = s^2 (I + X0 (X'X)^-1 X0') + tau^2 I ~ F(n0, n - 2)
     X, X0 = np.column_stack([np.ones(n), x]), np.column_stack([np.ones(5), x0])
-    V = s**2 * (np.eye(5) + X0 @ np.linalg.inv(X.T @ X) @ X0.T)
+    V = s**2 * (np.eye(5) + X0 @ np.linalg.inv(X.T @ X) @ X0.T) + tau2 * np.eye(5)
     F = e @ np.linalg.solve(V, e) / 5
     assert c["F"] == pytest.approx(F) and c["p_value"] == pytest.approx(stats.f.sf(F, 5, n - 2))
     listed = [o["where"]["x"] for o in c["outside"]]

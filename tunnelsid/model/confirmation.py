@@ -4,13 +4,14 @@ In-sample statistics (rms fit, PSE, PRESS, lack of fit on replicates) cannot see
 of a model between the levels of a design. Confirmation points (held out of every fit, see
 ``tunnelsid.data.split_confirmation``) can: at each one the error ``e_i = y_i - yhat_i`` is
 compared with the model's own 95 % prediction interval ``yhat_i +- t_{dof} s_pred,i``,
-``s_pred,i^2 = x_i' Cov x_i + s^2``.
+``s_pred,i^2 = x_i' Cov x_i + s^2 + tau^2``.
 
 Two tests of "the errors are larger than the model's prediction intervals allow":
 
 - joint: ``F = e' V^-1 e / n`` with ``V = X_c Cov X_c' + S`` the covariance of the
   confirmation errors under the model (they share the estimated coefficients; ``S`` the
-  noise variances of the points, s^2 I for equal weights). With a
+  noise variances of the points, s^2 I for equal weights, plus the model error tau^2 I the
+  intervals carry, :func:`tunnelsid.model.linear.model_error`). With a
   correct model and normal noise ``F ~ F(n, dof)`` (s^2 is independent of the errors);
   ``sum (e_i / s_pred,i)^2`` is the chi-square of the issue's wording, reported as ``chi2``;
 - coverage: the count of points inside their 95 % intervals against Binomial(n, 0.95),
@@ -130,7 +131,9 @@ def confirmation_statistics(
         out["chi2"] = float(np.sum(z**2))
         Xc = design_matrix(model.terms, errors)
         s_noise = errors["s_noise"].to_numpy(dtype=float)
-        V = Xc @ np.asarray(model.covariance, dtype=float) @ Xc.T + np.diag(s_noise**2)
+        tau = getattr(model, "model_error_variance", None)
+        tau2 = float(tau("prediction")) if callable(tau) else 0.0
+        V = Xc @ np.asarray(model.covariance, dtype=float) @ Xc.T + np.diag(s_noise**2 + tau2)
         F = float(e @ np.linalg.solve(V, e)) / n
         out["F"] = F
         out["p_value"] = float(stats.f.sf(F, n, model.dof))
