@@ -12,12 +12,27 @@ stall near alpha 14 deg, python truth kind), over alpha -4..20, beta -10..10, de
   final round's family (leave-one-out error).
 
 Printed for CL, CD and Cm: rms error against the truth at random points of the region,
-the coverage of the 95 % prediction intervals (of a new measurement: truth plus the
-tunnel's own error, its offset and scatter measured against the truth at the campaign's
-fitted points, noise and drift as any new point carries them) and of the 95 % confidence
-intervals (of the truth itself), the points used (confirmation points included) and the
-tunnel time, with ratios to OFAT. Targets (issue 12): points <= 1/3, error <= OFAT's for
-all three, prediction coverage 90-99 %, tunnel time <= 0.5 x OFAT's.
+the coverage of the 95 % prediction intervals of new measurements (a third campaign of
+``--measured-points`` random points taken in the same tunnel after the others, so each
+carries the tunnel's own errors as any new point does: noise, drift, the zeros and the
+balance's systematic errors) with the Binomial 99 % band an honest bound gives for that
+count, the coverage of the 95 % confidence intervals of the truth itself (which the
+tunnel's systematic error, a bias the model rightly reproduces, keeps below 95 %), the
+points used (confirmation points included) and the tunnel time, with ratios to OFAT.
+Targets (issue 12): points <= 1/3, error <= OFAT's for all three, prediction coverage
+90-99 %, tunnel time <= 0.5 x OFAT's.
+
+A new measurement is not the truth plus white noise of the campaign's scatter against the
+truth (as this benchmark once counted): that scatter holds the tunnel's systematic error
+(for Cm a part linear in alpha of about half the noise), which a new point carries too and
+the model reproduces; counting it as noise of the new point double-counted it. Measured
+new points are what a user meets. They are taken in random order, with larger travel
+between points than the travel-ordered design: their error against the truth is larger
+than at the fitted points (Cm sd 6.6e-5 against 4.9e-5 in one run; the confirmation points,
+inserted at random places, 5.9e-5), so the prediction bounds, whose noise is that of the
+fitted points, hold fewer of them (Cm 87 %, CL 93 %, CD 96 % of 200). The confirmation
+statistics show the same excess (Cm rms 7.1e-5 against the 5.8e-5 the bounds claim, 90 %
+inside) but 20 points cannot make it significant.
 
 The runs use the rig of ``rigs/sim.toml`` on a virtual clock (speed 0); by default with the
 tests' fast servos and fan (``tests/conftest.fast_rig_text``), so it takes minutes, and the
@@ -25,7 +40,8 @@ tunnel time is then predicted for the real rates of ``rigs/sim.toml`` from the s
 were run (``tunnelsid.campaign.timing``, checked against the simulated clock by
 tests/test_campaign_timing.py); ``--real-rates`` runs on the real rates and measures it.
 
-    python benchmarks/bench_tunnel_time.py [--real-rates] [--test-points 2000] [--out DIR]
+    python benchmarks/bench_tunnel_time.py [--real-rates] [--test-points 2000]
+        [--measured-points 200] [--out DIR]
 """
 
 from __future__ import annotations
@@ -39,6 +55,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+from scipy import stats
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
@@ -113,6 +130,20 @@ def run_ofat(tmp: Path, rig: Path):
     return tsdata.to_frame(tsdata.load(tmp / "ofat")), tmp / "ofat", cfg
 
 
+def run_measured(tmp: Path, rig: Path, points: pd.DataFrame) -> pd.DataFrame:
+    """New measurements: ``points`` taken as a plain campaign in the same tunnel."""
+    matrix = points.copy()
+    matrix["run_order"] = np.arange(1, len(matrix) + 1)
+    matrix.to_csv(tmp / "measured.csv", index=False)
+    raw = base_campaign(rig, "new measurements")
+    raw["design"] = {"matrix": str(tmp / "measured.csv")}
+    for key in ("confirmation", "live", "stop"):
+        raw.pop(key, None)
+    cfg = campaign_from_dict(raw, tmp / "measured.toml", repr(raw))
+    _run(cfg, tmp / "measured")
+    return tsdata.to_frame(tsdata.load(tmp / "measured"))
+
+
 def run_sequential(tmp: Path, rig: Path):
     raw = base_campaign(rig, "sequential")
     cfg = campaign_from_dict(raw, tmp / "sequential.toml", repr(raw))
@@ -141,6 +172,9 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--real-rates", action="store_true", help="run on rigs/sim.toml's rates")
     ap.add_argument("--test-points", type=int, default=2000)
+    ap.add_argument(
+        "--measured-points", type=int, default=200, help="new measurements for the PI coverage"
+    )
     ap.add_argument("--out", default=None, help="keep the campaign folders here")
     args = ap.parse_args()
     tmp = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="bench_tunnel_"))
@@ -161,6 +195,10 @@ def main() -> int:
     t0 = time.perf_counter()
     seq, seq_dir, seq_json, seq_cfg = run_sequential(tmp, rig)
     t_seq = time.perf_counter() - t0
+    n_meas = args.measured_points
+    where = pd.DataFrame({f: rng.uniform(*RANGES[f], n_meas) for f in FACTORS})
+    measured = run_measured(tmp, rig, where)
+    band = [int(stats.binom.ppf(q, len(measured), 0.95)) for q in (0.005, 0.995)]
 
     fit_rows, held = tsdata.split_confirmation(seq)
     live = {"max_order": seq_cfg.live.max_order, "splines": seq_cfg.live.splines}
@@ -176,8 +214,8 @@ def main() -> int:
         m = fam[name]
         err_seq = m.predict(test) - true[r]
         err_ofat = ofat_predict(ofat, r, test) - true[r]
-        new_measurement = true[r] + offset + rng.normal(0.0, scatter, len(test))
-        lo, hi = m.interval(test, 0.95, "prediction")
+        lo, hi = m.interval(measured, 0.95, "prediction")
+        new_measurement = measured[r].to_numpy(dtype=float)
         clo, chi = m.interval(test, 0.95, "confidence")
         rows.append(
             {
@@ -185,7 +223,9 @@ def main() -> int:
                 "model": f"{name} ({len(m.terms)} terms)",
                 "rms OFAT": np.sqrt(np.mean(err_ofat**2)),
                 "rms sequential": np.sqrt(np.mean(err_seq**2)),
-                "PI coverage": np.mean((new_measurement >= lo) & (new_measurement <= hi)),
+                "PI coverage (measured)": np.mean(
+                    (new_measurement >= lo) & (new_measurement <= hi)
+                ),
                 "CI coverage of truth": np.mean((true[r] >= clo) & (true[r] <= chi)),
                 "noise sigma (replicates)": m.noise_sigma,
                 "tunnel error (offset, scatter)": f"{offset:.1e}, {scatter:.1e}",
@@ -212,6 +252,10 @@ def main() -> int:
     with pd.option_context("display.width", 200, "display.float_format", "{:.3g}".format):
         print(table.to_string(index=False))
     print(
+        f"  PI coverage: {len(measured)} new measurements; an honest 95 % bound holds"
+        f" {band[0]}-{band[1]} of them (Binomial, 99 %)"
+    )
+    print(
         f"  points: OFAT {n_ofat}, sequential {n_seq} ({held is not None and len(held) or 0}"
         f" confirmation) -> ratio {n_seq / n_ofat:.3f} (target <= 0.333)"
     )
@@ -228,7 +272,7 @@ def main() -> int:
     ok = (
         n_seq <= n_ofat / 3
         and bool((table["error ratio"] <= 1.0).all())
-        and bool(table["PI coverage"].between(0.90, 0.99).all())
+        and bool(table["PI coverage (measured)"].between(0.90, 0.99).all())
         and ratio <= 0.5
     )
     print(f"  targets {'met' if ok else 'NOT met'}")
