@@ -11,7 +11,7 @@ import json
 
 import numpy as np
 import pytest
-from test_replicates import SIGMA, chi2_bounds, foreign_table
+from test_replicates import SIGMA, chi2_bounds, foreign_table, truth
 
 import tunnelsid as ts
 from tunnelsid.cli import main
@@ -110,3 +110,97 @@ def test_the_report_marks_the_outliers(tmp_path):
     path = write_diagnosis(ts.diagnose(df, model), tmp_path / "r.html")
     html = path.read_text(encoding="utf-8")
     assert "outlier (set aside)" in html and "Outliers (set aside in the tests" in html
+
+
+def facility_table(seed: int, decimals: int | None = None):
+    """foreign_table with what another facility's file holds: a NaN reading, two spikes
+    of 15 sigma and a channel frozen for 5 points (4 repeats of the reading before).
+    Returns the table and the rows that are wrong."""
+    df, _ = foreign_table(seed)
+    rng = np.random.default_rng(seed + 100)
+    rows = rng.choice(np.arange(2, len(df) - 6), 3, replace=False)
+    df.loc[rows[0], "CL"] = np.nan
+    spikes = [r for r in range(len(df)) if r not in range(rows[1], rows[1] + 5)]
+    spikes = rng.choice([r for r in spikes if r != rows[0]], 2, replace=False)
+    df.loc[spikes, "CL"] += 15 * SIGMA * rng.choice([-1.0, 1.0], 2)
+    stuck = [r for r in range(rows[1] + 1, rows[1] + 5) if r not in spikes and r != rows[0]]
+    df.loc[stuck, "CL"] = df.loc[rows[1], "CL"]
+    if decimals is not None:
+        df["CL"] = df["CL"].round(decimals)
+    return df, sorted({*map(int, spikes), *stuck})
+
+
+def test_outliers_after_a_nan_row_are_named_by_the_datas_rows():
+    # a NaN row left out by exclude_nonfinite shifts the fitted rows; the MOF fit names
+    # (and fit --exclude-outliers sets aside) the data's own rows, not their neighbours
+    df, row = spiked()
+    df.loc[row - 5, "CL"] = np.nan
+    model = ts.fit(df, "CL", factors=FACTORS, max_order=2, exclude_nonfinite=True)
+    assert model.info["outlier_rows"] == [row]
+    assert [o["row"] for o in model.info["outliers"]] == [row]
+    clean = ts.fit(
+        df, "CL", factors=FACTORS, max_order=2, exclude_nonfinite=True, exclude_outliers=True
+    )
+    assert [e["row"] for e in clean.info["excluded_outliers"]] == [row]
+
+
+def test_a_frozen_channel_is_named_and_set_aside_with_the_spikes():
+    df, wrong = facility_table(4, decimals=5)
+    model = ts.fit(df, "CL", terms="1,alpha,alpha^2,beta,de,alpha*beta", exclude_nonfinite=True)
+    frozen = [st["row"] for st in model.info["stuck_readings"]]
+    assert frozen and set(frozen) <= set(wrong)
+    assert "stuck readings" in model.summary()
+    clean = ts.fit(
+        df,
+        "CL",
+        terms="1,alpha,alpha^2,beta,de,alpha*beta",
+        exclude_nonfinite=True,
+        exclude_outliers=True,
+    )
+    assert sorted(e["row"] for e in clean.info["excluded_outliers"]) == wrong
+    assert not clean.info["n_outliers"] and not clean.info["stuck_readings"]
+    lo, hi = chi2_bounds(clean.dof)
+    assert lo < clean.sigma < hi
+
+
+def test_a_response_that_is_noise_at_the_tables_resolution_has_no_stuck_readings():
+    # CY at beta = 0 written to 4 decimals: equal neighbours are what the rounding gives
+    rng = np.random.default_rng(2)
+    df = foreign_table(2)[0]
+    df["CY"] = np.round(rng.normal(0.0, 1e-4, len(df)), 4)
+    model = ts.fit(df, "CY", terms="1,alpha")
+    assert model.info["stuck_readings"] == []
+
+
+def test_prediction_and_confidence_bounds_hold_on_a_facilitys_table_with_bad_points():
+    # 60 tables with a NaN, two spikes and a frozen channel, MOF fits with
+    # exclude_nonfinite and exclude_outliers: at one random point of each, the counts
+    # inside the 95 % and the 50 % bounds lie in their Binomial(60, level) bands (0.1 %
+    # each side; the 50 % band catches bounds too wide). Set aside by shifted rows (the NaN
+    # row) and in one round, the bad points kept widened the prediction bounds (60 of 60
+    # inside) and biased the mean.
+    from scipy import stats
+
+    trials = 60
+    rng = np.random.default_rng(9)
+    held = {(kind, level): 0 for kind in ("prediction", "confidence") for level in (0.95, 0.5)}
+    for seed in range(trials):
+        df, _ = facility_table(seed)
+        model = ts.fit(
+            df,
+            "CL",
+            factors=FACTORS,
+            max_order=2,
+            exclude_nonfinite=True,
+            exclude_outliers=True,
+        )
+        at = {"alpha": [rng.uniform(-4, 18)], "beta": [rng.uniform(-8, 8)]}
+        at["de"] = [rng.uniform(-15, 15)]
+        true = float(truth(at["alpha"][0], at["beta"][0], at["de"][0]))
+        value = {"prediction": true + rng.normal(0.0, SIGMA), "confidence": true}
+        for kind, level in held:
+            lo, hi = model.interval(at, level, kind)
+            held[kind, level] += int(lo[0] <= value[kind] <= hi[0])
+    for (kind, level), count in held.items():
+        low, high = (int(stats.binom.ppf(q, trials, level)) for q in (0.001, 0.999))
+        assert low <= count <= high, (kind, level, count, (low, high))

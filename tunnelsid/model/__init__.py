@@ -112,28 +112,67 @@ def fit(
         return _fit_streamed(data, response, factors, max_order, terms, scheduler, options)
     data = _table(data)  # a path is read once, for the fit and for the outliers' labels
     model = _fit_once(data, response, factors, max_order, terms, confirm, **options)
-    if not exclude_outliers or not model.info.get("n_outliers"):
+    if not exclude_outliers or not _flagged(model):
         return model
     from .. import data as tsdata
     from .history import version_entry
 
     frame = tsdata.to_frame(data)
-    fitted = np.flatnonzero(~tsdata.confirmation_mask(frame))  # data rows of the fit rows
-    rows = [int(fitted[r]) for r in model.info["outlier_rows"]]
-    labels = tsdata.point_labels(data, rows)
-    excluded = [
-        {**o, "row": r, "point": lab}
-        for o, r, lab in zip(model.info["outliers"], rows, labels, strict=False)
-    ]
-    kept = frame.drop(index=frame.index[rows]).reset_index(drop=True)
-    new = _fit_once(kept, response, factors, max_order, terms, confirm, **options)
-    new.history = [*model.history, version_entry(model, "all points")]
-    new.info["excluded_outliers"] = excluded
-    shown = ", ".join(
-        f"point {e['point']}" if e["point"] is not None else f"row {e['row']}" for e in excluded
-    )
-    new.info["label"] = f"excluding {len(rows)} outliers ({shown})"
-    return new
+    original = np.arange(len(frame))  # data rows of the rows kept so far
+    excluded: list[dict[str, Any]] = []
+    history = [*model.history]
+    n_frozen = 0
+    for round_ in range(1, MAX_EXCLUSION_ROUNDS + 1):
+        history.append(version_entry(model, "all points" if round_ == 1 else model.info["label"]))
+        fitted = original[np.flatnonzero(~tsdata.confirmation_mask(frame))]
+        rows = [int(fitted[r]) for r in model.info["outlier_rows"]]
+        excluded += [
+            {**o, "row": r, "point": lab}
+            for o, r, lab in zip(
+                model.info["outliers"], rows, tsdata.point_labels(data, rows), strict=False
+            )
+        ]
+        stuck = [
+            st
+            for st in model.info.get("stuck_readings") or []
+            if int(fitted[st["row"]]) not in rows
+        ]
+        frozen = [int(fitted[st["row"]]) for st in stuck]
+        excluded += [  # repeats of a frozen channel (tunnelsid.model.stats.stuck_readings)
+            {
+                **st,
+                "kind": "stuck reading",
+                "row": r,
+                "first_row": int(fitted[st["first_row"]]),
+                "point": lab,
+            }
+            for st, r, lab in zip(stuck, frozen, tsdata.point_labels(data, frozen), strict=True)
+        ]
+        n_frozen += len(frozen)
+        drop = np.isin(original, rows + frozen)
+        frame = frame.loc[~drop].reset_index(drop=True)
+        original = original[~drop]
+        model = _fit_once(frame, response, factors, max_order, terms, confirm, **options)
+        shown = ", ".join(
+            f"point {e['point']}" if e["point"] is not None else f"row {e['row']}" for e in excluded
+        )
+        model.info["label"] = f"excluding {len(excluded)} outliers ({shown})" + (
+            f", {n_frozen} of them stuck readings" if n_frozen else ""
+        )
+        if not _flagged(model):
+            break
+    model.history = history
+    model.info["excluded_outliers"] = excluded
+    return model
+
+
+#: exclude_outliers fits again without the flagged points until none is flagged, at most
+#: this many times (a gross bad point can hide smaller ones behind the noise it adds).
+MAX_EXCLUSION_ROUNDS = 4
+
+
+def _flagged(model: Model) -> bool:
+    return bool(model.info.get("n_outliers") or model.info.get("stuck_readings"))
 
 
 def _fit_once(data, response, factors, max_order, terms, confirm, **options) -> Model:

@@ -364,6 +364,14 @@ class Model:
                 f"  {info['n_outliers']} outliers (externally studentised, Bonferroni over the"
                 f" points at {mstats.OUTLIER_LEVEL:g}): {shown}"
             )
+        if info.get("stuck_readings"):
+            st = info["stuck_readings"]
+            first = sorted({x["first_row"] for x in st})
+            lines.append(
+                f"  {len(st)} stuck readings (the same value as the point before, improbable at"
+                f" this noise and resolution; runs after rows {', '.join(map(str, first[:8]))}):"
+                " exclude_outliers / --exclude-outliers sets them aside"
+            )
         if info.get("excluded_outliers"):
             lines.append(f"  fitted {info.get('label', 'without outliers')}, set aside as outliers")
         se_c = self.std_errors_coloured
@@ -859,12 +867,26 @@ def assemble(
         "replicate_forced": [f for f in replicate_forced if f in group_vars],
         "replicate_tolerance": _tolerance_json(replicate_tolerance),
         "press_rms": None if press is None else float(np.sqrt(press / n)),
-        "model_error": model_error(press, infl["leverage"], fields["sigma"], fields["noise_sigma"]),
+        "model_error": model_error(
+            press,
+            n,
+            float(np.mean(1.0 / np.clip(1.0 - infl["leverage"], 1e-300, None))) if n else 0.0,
+            fields["sigma"],
+            fields["noise_sigma"],
+        ),
         "max_leverage": float(np.max(infl["leverage"])) if n else None,
         **mstats.outliers(
             _flag_outliers(X, y, infl["external"], dof, weights), np.flatnonzero(mask)
         ),
         "weights": dict(weights_info or {"source": "equal", "test": None}),
+        "stuck_readings": [
+            {
+                **st,
+                "row": int(np.flatnonzero(mask)[st["row"]]),
+                "first_row": int(np.flatnonzero(mask)[st["first_row"]]),
+            }
+            for st in mstats.stuck_readings(y, order, fields["sigma"])
+        ],
     }
     if dof > 0:
         cov_c, cinfo = mstats.coloured_covariance(Xw[order], resid[order], xtx_inv)
@@ -882,7 +904,8 @@ def assemble(
 
 def model_error(
     press: float | None,
-    leverage: np.ndarray,
+    n: int,
+    inflation: float,
     sigma: float,
     noise_sigma: float | None,
 ) -> dict[str, Any] | None:
@@ -894,7 +917,8 @@ def model_error(
 
         tau^2 = max(PRESS / N - s_n^2 mean 1 / (1 - h_i), 0)
 
-    estimates the mean squared bias at points the fit did not see. ``prediction``: with
+    estimates the mean squared bias at points the fit did not see (``inflation`` the mean
+    of 1 / (1 - h_i) over the N points). ``prediction``: with
     s_n = the residual sigma (whose s^2 already holds the bias at the fitted points), added
     to x' Cov x + s^2; ``confidence``: with s_n = the replicates' pure-error sigma (the bias
     is then separated from the noise), added to x' Cov x. Without replicates the noise and
@@ -902,10 +926,9 @@ def model_error(
     bounds of the mean hold the truth only where the model's form is right
     (``confidence_honest`` false, the summary says so). Zero, up to sampling error, when
     the model is right."""
-    if press is None or not np.isfinite(press) or leverage.size == 0 or not sigma > 0:
+    if press is None or not np.isfinite(press) or n == 0 or not sigma > 0:
         return None
-    loo = float(press) / leverage.size
-    inflation = float(np.mean(1.0 / np.clip(1.0 - leverage, 1e-300, None)))
+    loo = float(press) / n
     pred = max(loo - sigma**2 * inflation, 0.0)
     out = {
         "loo_mean_square": loo,

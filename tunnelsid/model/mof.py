@@ -202,10 +202,23 @@ def fit_mof(
     model.info["replicate_factors_named"] = None if replicate_factors is None else list(group_vars)
     model.info["replicate_forced"] = list(factors)  # a diagnosis groups by them too
     model.info["n_excluded"] = int((~mask).sum())
+    _rows_of_data(model.info, np.flatnonzero(mask))
     opts.record(model.info, sel, basis, spline_info)
     from .confirmation import attach_confirmation
 
     return attach_confirmation(model, held_out)
+
+
+def _rows_of_data(info: dict[str, Any], rows: np.ndarray) -> None:
+    """The flagged points' rows (outliers, stuck readings) of the fitted rows re-expressed
+    as rows of the data given (``rows``: the data row of each fitted row; rows with NaN
+    left out by ``exclude_nonfinite`` shift the others)."""
+    info["outlier_rows"] = [int(rows[r]) for r in info.get("outlier_rows", [])]
+    info["outliers"] = [{**o, "row": int(rows[o["row"]])} for o in info.get("outliers", [])]
+    info["stuck_readings"] = [
+        {**st, "row": int(rows[st["row"]]), "first_row": int(rows[st["first_row"]])}
+        for st in info.get("stuck_readings", [])
+    ]
 
 
 @dataclass(frozen=True)

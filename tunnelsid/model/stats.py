@@ -307,6 +307,71 @@ def outlier_test(
     return out
 
 
+def stuck_readings(
+    y: np.ndarray, order: np.ndarray, sigma: float, *, level: float = OUTLIER_LEVEL
+) -> list[dict[str, Any]]:
+    """Readings of a frozen channel: runs of consecutive points (in acquisition ``order``)
+    whose response is the very same number.
+
+    Two readings with noise sigma agree to the data's resolution q (:func:`resolution`:
+    the decimal step its values are written in) with probability about
+    q / (2 sqrt(pi) sigma); a run of k equal readings has probability (that)^(k - 1). A run
+    is flagged when N times it is below ``level`` (Bonferroni over the N points a run can
+    start at); its repeats (all but the first, the last reading before the channel froze)
+    are returned, rows of ``y``: ``row``, ``first_row``, ``run`` (k), ``value``,
+    ``p_value``. Coarsely rounded tables
+    need longer runs; a response that is noise about a constant at the resolution is
+    never flagged."""
+    y = np.asarray(y, dtype=float)
+    n = y.size
+    if n < 3 or np.unique(y).size < 2 or not sigma > 0:
+        return []
+    q = resolution(y)
+    agree = min(1.0, q / (2.0 * np.sqrt(np.pi) * sigma))
+    yo = y[np.asarray(order)]
+    out: list[dict[str, Any]] = []
+    start = 0
+    for i in range(1, n + 1):
+        if i < n and yo[i] == yo[start]:
+            continue
+        k = i - start
+        if k >= 2:
+            p = min(1.0, n * agree ** (k - 1))
+            if p < level:
+                first = int(order[start])
+                out += [
+                    {
+                        "row": int(order[j]),
+                        "first_row": first,
+                        "run": int(k),
+                        "value": float(yo[start]),
+                        "p_value": float(p),
+                    }
+                    for j in range(start + 1, i)
+                ]
+        start = i
+    return out
+
+
+def resolution(values: np.ndarray) -> float:
+    """The step values are written in: 10^-d for the fewest decimals d <= 15 that hold
+    every finite value exactly (a table rounded to 4 decimals: 1e-4), else the spacing of
+    doubles at the largest |value| (full precision)."""
+    v = np.asarray(values, dtype=float)
+    v = v[np.isfinite(v)]
+    if v.size == 0:
+        return 0.0
+    top = float(np.max(np.abs(v)))
+    for d in range(16):
+        scaled = v * 10.0**d
+        tol = 8.0 * np.finfo(float).eps * np.maximum(1.0, np.abs(scaled))
+        if np.all(np.abs(scaled - np.round(scaled)) <= tol):
+            return 10.0**-d
+        if 10.0**-d < 1e3 * np.spacing(top):
+            break
+    return float(np.spacing(top))
+
+
 def outliers(flagged: Sequence[dict[str, Any]], index: np.ndarray | None = None) -> dict[str, Any]:
     """``Model.info`` entries of :func:`outlier_test`'s points (rows mapped by ``index``)."""
     idx = None if index is None else np.asarray(index)

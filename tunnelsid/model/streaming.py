@@ -55,7 +55,14 @@ from ..replicates import SettingCells, setting_cells, setting_tolerance
 from ..terms import Term, design_matrix, parse_terms, term_variables
 from . import stats as mstats
 from .candidates import CandidateBasis
-from .linear import Model, _tolerance_json, check_rank, check_terms, summary_statistics
+from .linear import (
+    Model,
+    _tolerance_json,
+    check_rank,
+    check_terms,
+    model_error,
+    summary_statistics,
+)
 from .mof import MofOptions
 from .sufficient import CHUNK_ROWS, SufficientStatistics
 
@@ -93,6 +100,7 @@ class Scan:
     distinct: dict[str, np.ndarray | None] = field(default_factory=dict)
     order: dict[str, list] = field(default_factory=dict)  # col -> [first, last, increasing, finite]
     ok_per_chunk: list[int] = field(default_factory=list)
+    rows_per_chunk: list[int] = field(default_factory=list)  # less the confirmation points
     integer: dict[str, bool] = field(default_factory=dict)  # every finite value an integer
     spreads: dict[str, tuple | None] = field(default_factory=dict)  # <f>_std: (values, counts)
 
@@ -136,6 +144,7 @@ class Scan:
             a[2] = a[2] and inc
             a[3] = a[3] and fin
         self.ok_per_chunk += other.ok_per_chunk
+        self.rows_per_chunk += other.rows_per_chunk
         for c, v in other.integer.items():
             self.integer[c] = self.integer.get(c, True) and v
         for c, d in other.spreads.items():
@@ -184,6 +193,7 @@ class RowStats:
     rss: float = 0.0
     tss: float = 0.0
     press: float = 0.0
+    inflation: float = 0.0  # sum_i 1 / (1 - h_i) (linear.model_error)
     exact: bool = False
     max_h: float = -np.inf
     xtx: np.ndarray | None = None
@@ -213,6 +223,7 @@ class RowStats:
         out = RowStats(self.p, L, K)
         out.n = self.n + b.n
         out.rss, out.tss, out.press = self.rss + b.rss, self.tss + b.tss, self.press + b.press
+        out.inflation = self.inflation + b.inflation
         out.exact = self.exact or b.exact
         out.max_h = max(self.max_h, b.max_h)
         out.xtx = self.xtx + b.xtx
@@ -330,7 +341,11 @@ def _scan(cols: dict[str, np.ndarray], prob: _Problem, label: str) -> Scan:
     ok = prob.finite(cols, label)
     held_mask = prob.held_out(cols, label)
     held = int(held_mask.sum())
-    out = Scan(n_rows=int(ok.size) - held, ok_per_chunk=[int(ok.sum())])
+    out = Scan(
+        n_rows=int(ok.size) - held,
+        ok_per_chunk=[int(ok.sum())],
+        rows_per_chunk=[int(ok.size) - held],
+    )
     out.held_out = held
     if held:
         out.held_rows = {c: cols[c][held_mask] for c in prob.columns()}
@@ -442,10 +457,14 @@ def _rows(cols: dict[str, np.ndarray], prob: _Problem, fit: _Fitted, offset: int
     out.tss = float(np.sum((y - fit.mean_y) ** 2))
     out.exact = bool(np.any(h >= 1 - 1e-10))
     out.press = float(np.sum((e / (1.0 - h)) ** 2)) if not out.exact else 0.0
+    out.inflation = float(np.sum(1.0 / one_h))
     out.max_h = float(h.max())
     u2 = e**2 / one_h
     cand = np.flatnonzero((u2 > fit.t_cut2) & (h <= 1 - 1e-10))
-    out.candidates = [(offset + int(i), float(e[i] / np.sqrt(one_h[i])), float(e[i])) for i in cand]
+    where = np.flatnonzero(ok[~prob.held_out(cols, label)])  # data rows of the fitted rows
+    out.candidates = [
+        (offset + int(where[i]), float(e[i] / np.sqrt(one_h[i])), float(e[i])) for i in cand
+    ]
     L = fit.max_lag
     out.auto = mstats.lag_products(e, L)
     out.head_e, out.tail_e = e[:L].copy(), (e[-L:].copy() if L else e[:0])
@@ -707,7 +726,8 @@ def fit_streamed(
         and not groups.lost
         and [model_terms[j] for j in covar_terms] != prob.covariates,
     )
-    offsets = np.concatenate([[0], np.cumsum(scan.ok_per_chunk)[:-1]]).astype(int)
+    # outliers are named by rows of the data (less its confirmation points), NaN rows counted
+    offsets = np.concatenate([[0], np.cumsum(scan.rows_per_chunk)[:-1]]).astype(int)
     row_cols = prob.columns(*key_cols)
 
     def rows_pass(fitted: _Fitted, columns: list[str], name: str) -> RowStats:
@@ -914,6 +934,9 @@ def _assemble_streamed(
         "replicate_forced": [],
         "replicate_tolerance": _tolerance_json(replicate_tolerance),
         "press_rms": None if press is None else float(np.sqrt(press / n)),
+        "model_error": model_error(
+            press, n, rows.inflation / n, fields["sigma"], fields["noise_sigma"]
+        ),
         "max_leverage": float(rows.max_h) if n else None,
         **outl,
         "weights": {"source": "equal", "test": None},
