@@ -244,23 +244,30 @@ def test_calibrate_cli_prints_the_json_and_fails_a_model_that_misses_the_balance
     assert report["status"] == "complete" and report["problems"] == []
 
 
-def test_a_killed_calibration_resumes_without_retaking_a_loading(tmp_path):
-    from tunnelsid.calibrate import load_schedule, run_schedule
-
-    spec = load_schedule(write_schedule(tmp_path, linear=True))
-    cfg = load_rig_file(SIM_RIG)
+def killed_after(spec, out: Path, n: int) -> None:
+    """Run ``spec`` into ``out`` on a stand killed (KeyboardInterrupt) at its n+1-th
+    acquisition: n loadings taken, the next one in flight."""
+    from tunnelsid.calibrate import run_schedule
 
     class Dies(SimStand):
         taken = 0
 
         def acquire(self, duration, rate):
-            if Dies.taken == 30:
+            if Dies.taken == n:
                 raise KeyboardInterrupt("killed")
             Dies.taken += 1
             return super().acquire(duration, rate)
 
-    with pytest.raises(KeyboardInterrupt), Dies(cfg, seed=1, hold=0.1) as stand:
-        run_schedule(spec, tmp_path / "o", stand)
+    with pytest.raises(KeyboardInterrupt), Dies(load_rig_file(SIM_RIG), seed=1, hold=0.1) as st:
+        run_schedule(spec, out, st)
+
+
+def test_a_killed_calibration_resumes_without_retaking_a_loading(tmp_path):
+    from tunnelsid.calibrate import load_schedule, run_schedule
+
+    spec = load_schedule(write_schedule(tmp_path, linear=True))
+    cfg = load_rig_file(SIM_RIG)
+    killed_after(spec, tmp_path / "o", 30)
     with SimStand(cfg, seed=2, hold=0.1) as stand:
         loadings = run_schedule(spec, tmp_path / "o", stand, resume=True)
     schedule = pd.read_csv(tmp_path / "o" / "schedule.csv")
@@ -336,14 +343,8 @@ def test_a_calibration_folder_is_taken_by_one_run_at_a_time_and_its_files_checks
 
     spec = load_schedule(write_schedule(tmp_path, linear=True))
     cfg = load_rig_file(SIM_RIG)
-
-    class Interrupted(SimStand):
-        def acquire(self, duration, rate):
-            raise KeyboardInterrupt("stopped after the schedule was written")
-
     out = tmp_path / "o"
-    with pytest.raises(KeyboardInterrupt), Interrupted(cfg, seed=1, hold=0.1) as stand:
-        run_schedule(spec, out, stand)
+    killed_after(spec, out, 0)  # stopped once the schedule was written
 
     def states():
         with sqlite3.connect(out / "journal.sqlite") as db:
@@ -368,24 +369,13 @@ def test_a_calibration_resume_refuses_a_raw_file_that_is_not_the_one_recorded(
     """As a campaign's resume does, a calibration's verifies its folder first: a raw file
     changed after the journal recorded its SHA-256 is refused with one line naming it, and
     the refused resume takes no loading and writes no file."""
-    from tunnelsid.calibrate import load_schedule, run_schedule
+    from tunnelsid.calibrate import load_schedule
     from tunnelsid.campaign.folder import folder_report, raw_name
 
     schedule = write_schedule(tmp_path, linear=True)
     spec = load_schedule(schedule)
-
-    class Dies(SimStand):
-        taken = 0
-
-        def acquire(self, duration, rate):
-            if Dies.taken == 6:
-                raise KeyboardInterrupt("killed")
-            Dies.taken += 1
-            return super().acquire(duration, rate)
-
     out = tmp_path / "o"
-    with pytest.raises(KeyboardInterrupt), Dies(load_rig_file(SIM_RIG), seed=1, hold=0.1) as st:
-        run_schedule(spec, out, st)
+    killed_after(spec, out, 6)
     assert folder_report(out)["status"] == "resumable"  # `tunnelsid check` reads it too
     raw = out / raw_name(3)
     data = raw.read_bytes()
