@@ -40,6 +40,9 @@ KINDS = {
     "zarr": "zarr store",
     "folder": "tunnelsid output folder",
 }
+#: The journal of a campaign or calibration folder (``campaign.journal.Journal.FILE``): a
+#: folder that holds one holds measured data and is never an output's place.
+JOURNAL = "journal.sqlite"
 _NAME_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]*$")
 _HEAD = 4096
 
@@ -115,7 +118,9 @@ def check_output(
     """``path`` if a ``kind`` may be written there, else :class:`BadInput` (exit 2).
 
     Refused: a directory where a file goes; a file where a folder goes; an existing file or
-    folder that is not the kind's earlier output (unless ``force``); a parent that is a file.
+    folder that is not the kind's earlier output (unless ``force``); a parent that is a file;
+    a path inside a campaign or calibration folder (:func:`measured_folder`), or a file or
+    store in its place (unless ``force``: what is there is the run's, never an output).
     """
     if kind not in KINDS:
         raise ValueError(f"output kind {kind!r}, expected one of {', '.join(KINDS)}")
@@ -127,6 +132,16 @@ def check_output(
             if not parent.is_dir():
                 raise BadInput(f"{what} {str(path)!r}: {parent} is a file, not a folder")
             break
+    owner = None if force else measured_folder(p)
+    if owner == p.resolve() and kind == "folder":
+        owner = None  # a command's own folder (calibrate, regenerate) is written into, not over
+    if owner is not None:  # a file there is the run's, never another command's earlier output
+        where = "is" if owner == p.resolve() else "lies in"
+        raise BadInput(
+            f"{what} {str(path)!r}: {where} the campaign folder {owner} (its journal and raw"
+            " samples are measured data: only the run that owns it writes there); write it"
+            " elsewhere (--force to override)"
+        )
     if not p.exists() and not p.is_symlink():
         return p
     if not folder_kind and p.is_dir():
@@ -145,6 +160,16 @@ def check_output(
         f"{what} {str(path)!r}: exists and is not a {desc} written by tunnelsid ({why});"
         " refusing to replace it (--force to override)"
     )
+
+
+def measured_folder(path: str | os.PathLike) -> Path | None:
+    """The campaign or calibration folder (one holding a :data:`JOURNAL`) that ``path`` is
+    or lies in, None when there is none."""
+    p = Path(path).resolve()
+    for folder in (p, *p.parents):
+        if (folder / JOURNAL).is_file():
+            return folder
+    return None
 
 
 def child_path(root: str | os.PathLike, name: str, what: str) -> Path:

@@ -7,8 +7,10 @@
   it. Every step the journal says was acquired has its raw file, with the SHA-256 recorded
   when it was written; every raw file on disk belongs to a step the journal recorded (only
   the one step in flight at a kill may have samples the journal has not recorded yet); the
-  point table holds no point the journal does not. Any disagreement (a journal emptied or
-  rolled back by a lost ``-wal`` file, raw files replaced or deleted) is reported, and
+  point table holds no point the journal does not; the copies ``campaign.toml`` and
+  ``rig.toml`` (which the re-reduction reads) are the files the campaign was run with (their
+  SHA-256 in the journal's meta). Any disagreement (a journal emptied or rolled back by a
+  lost ``-wal`` file, raw files replaced or deleted, a copy edited) is reported, and
   ``run --resume`` refuses instead of taking measured points again.
 - :func:`folder_report`: the state of a folder for ``tunnelsid check DIR``.
 """
@@ -159,6 +161,13 @@ def verify_folder(
     """Every way the journal and the files of ``folder`` disagree (empty: they agree).
     ``points``: :func:`stored_points` when the caller has read it."""
     problems: list[str] = []
+    meta = journal.meta()
+    for name, key in (("campaign.toml", "campaign_sha256"), ("rig.toml", "rig_sha256")):
+        copy = folder / name  # the files as run: the re-reduction reads them
+        if meta.get(key) and not copy.is_file():
+            problems.append(f"{name} (the file the campaign was run with) is missing")
+        elif meta.get(key) and checksums and file_sha256(copy) != meta[key]:
+            problems.append(f"{name} differs from the file the campaign was run with")
     steps = {s.id: s for s in journal.steps()}
     recorded = journal.raw_checksums()
     in_flight = [s.id for s in steps.values() if s.state in ("commanded", "settled")]

@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import BadInput
+from ..outputs import JOURNAL
 
 #: Version of the tables below, recorded as ``meta.schema_version``: 1 the first journals
 #: (no version row), 2 adds ``steps.raw_sha256``.
@@ -116,17 +117,26 @@ def file_sha256(path: str | Path) -> str:
     return h.hexdigest()
 
 
+def _json(text: str, where: str) -> Any:
+    """A JSON value of the journal; BadInput naming ``where`` when it is not JSON (a journal
+    edited by hand, or cut short so that SQLite's own check still passes)."""
+    try:
+        return json.loads(text)
+    except (TypeError, ValueError) as exc:
+        raise BadInput(f"{where} is not valid JSON ({exc}): the journal is damaged") from None
+
+
 def _step(row: tuple) -> Step:
     values = list(row)
-    values[9] = json.loads(values[9])
-    values[15] = json.loads(values[15]) if values[15] else None
+    values[9] = _json(values[9], f"step {values[0]} setpoints")
+    values[15] = _json(values[15], f"step {values[0]} reduced row") if values[15] else None
     return Step(*values)
 
 
 class Journal:
     """The journal of one campaign folder (``DIR/journal.sqlite``)."""
 
-    FILE = "journal.sqlite"
+    FILE = JOURNAL
 
     def __init__(self, path: str | Path, *, create: bool = False) -> None:
         self.path = Path(path)
@@ -193,6 +203,13 @@ class Journal:
     def __exit__(self, *exc: Any) -> None:
         self.close()
 
+    def _read(self, reader: Any, *args: Any, **kwargs: Any) -> Any:
+        """``reader(self.db, ...)``, a damaged value's BadInput naming this journal."""
+        try:
+            return reader(self.db, *args, **kwargs)
+        except BadInput as exc:
+            raise BadInput(f"journal {self.path}: {exc}") from None
+
     # -- transactions -------------------------------------------------------------------
     def _tx(self, statements: Iterable[tuple[str, tuple]]) -> None:
         """Run statements in one transaction: all of them land, or none."""
@@ -214,7 +231,7 @@ class Journal:
         )
 
     def meta(self) -> dict[str, Any]:
-        return read_meta(self.db)
+        return self._read(read_meta)
 
     # -- steps --------------------------------------------------------------------------
     def add_steps(self, steps: Iterable[Mapping[str, Any]], meta: Mapping[str, Any] | None = None):
@@ -251,7 +268,7 @@ class Journal:
     ) -> list[Step]:
         """Steps matching ``where`` (an SQL condition on the columns) in step order
         (``last``: newest first), at most ``limit``."""
-        return read_steps(self.db, where, params, last=last, limit=limit)
+        return self._read(read_steps, where, params, last=last, limit=limit)
 
     def step(self, step_id: int) -> Step:
         return self.steps("WHERE id = ?", (step_id,))[0]
@@ -328,7 +345,7 @@ class Journal:
         return {"t": t, "step": step, "kind": kind, "message": message, "detail": detail}
 
     def events(self) -> list[dict[str, Any]]:
-        return read_events(self.db)
+        return self._read(read_events)
 
 
 # -- reading, also on a read-only connection (the live page) ---------------------------------
@@ -340,7 +357,7 @@ def open_read_only(path: str | Path) -> sqlite3.Connection:
 
 
 def read_meta(db: sqlite3.Connection) -> dict[str, Any]:
-    return {k: json.loads(v) for k, v in db.execute("SELECT key, value FROM meta")}
+    return {k: _json(v, f"meta {k}") for k, v in db.execute("SELECT key, value FROM meta")}
 
 
 def read_steps(
@@ -370,7 +387,7 @@ def read_events(db: sqlite3.Connection) -> list[dict[str, Any]]:
                 "step": step,
                 "kind": kind,
                 "message": message,
-                "detail": json.loads(detail) if detail else None,
+                "detail": _json(detail, "event detail") if detail else None,
             }
         )
     return out

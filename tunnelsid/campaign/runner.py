@@ -330,6 +330,7 @@ class _Runner:
                 "campaign_sha256": cfg.sha256,
                 "campaign_source": str(cfg.source),
                 "rig_source": str(self.rig_file),
+                "rig_sha256": file_sha256(out / "rig.toml"),
                 "design_source": str(cfg.design.get("matrix") or cfg.design.get("spec_source")),
                 "factors": factors,
                 "ranges": ranges,

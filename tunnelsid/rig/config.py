@@ -763,6 +763,11 @@ def rig_config_from_dict(raw: Mapping[str, Any], source: str = "<rig>") -> RigCo
     for k in ("tau", "rate", "turbulence_tau", "cooling_tau", "balance_tau", "p0", "T_amb"):
         if flow[k] <= 0:
             raise BadInput(f"{w}.{k}: must be > 0")
+    if not flow["loss_threshold"] < 1:  # a fraction of the commanded qbar
+        raise BadInput(
+            f"{w}.loss_threshold: {flow['loss_threshold']!r} must be below 1 (a fraction of"
+            " the commanded qbar: every acquisition would be a loss of dynamic pressure)"
+        )
 
     env = _table(raw, "envelope", source)
     _known(env, {"combined"}, f"{source}: envelope")
