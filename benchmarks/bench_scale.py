@@ -84,11 +84,12 @@ def case_fit(n: int, scheduler: str | None = None) -> dict:
 
     ds = generated(n)
     base = _rss_mib()
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     model = ts.fit(ds, "CZ", factors=FACTORS, max_order=4, scheduler=scheduler, noise_sigma=SIGMA)
     wall = time.perf_counter() - t0
     return {
         "wall_s": wall,
+        "cpu_s": time.process_time() - c0,
         "peak_above_start_mib": _rss_mib() - base,
         "terms": len(model.terms),
         "passes": model.info["streamed"]["passes"],
@@ -103,18 +104,26 @@ def case_baseline(n: int) -> dict:
     basis = CandidateBasis.build(FACTORS, 4, RANGES)
     ds = generated(n)
     base = _rss_mib()
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     G = np.zeros((basis.n_candidates, basis.n_candidates))
+    X = np.empty((CHUNK_ROWS, basis.n_candidates), order="F")  # as the accumulator's block
     t_gen = 0.0
     for chunk in open_chunked(ds).chunks:  # the fit's chunks, read as the fit reads them
         g0 = time.perf_counter()
         part = chunk.load(FACTORS)
         t_gen += time.perf_counter() - g0
-        for a in range(0, part[FACTORS[0]].size, CHUNK_ROWS):  # the accumulator's block
-            X = basis.evaluate({c: v[a : a + CHUNK_ROWS] for c, v in part.items()})
-            G += X.T @ X
+        for a in range(0, part[FACTORS[0]].size, CHUNK_ROWS):
+            block = {c: v[a : a + CHUNK_ROWS] for c, v in part.items()}
+            rows = block[FACTORS[0]].size
+            basis.evaluate(block, out=X[:rows])
+            G += X[:rows].T @ X[:rows]
     wall = time.perf_counter() - t0
-    return {"wall_s": wall, "generate_s": t_gen, "peak_above_start_mib": _rss_mib() - base}
+    return {
+        "wall_s": wall,
+        "cpu_s": time.process_time() - c0,
+        "generate_s": t_gen,
+        "peak_above_start_mib": _rss_mib() - base,
+    }
 
 
 def case_cluster(n: int, workers: int) -> dict:
@@ -246,7 +255,11 @@ def main() -> None:
             f" peak +{base['peak_above_start_mib']:.0f} MiB"
         )
         ratio = fit["wall_s"] / base["wall_s"]
-        print(f"RATIO time fit / (candidates + Gram) = {ratio:.2f} (target <= 2); {_load()}")
+        cpu = fit["cpu_s"] / base["cpu_s"]
+        print(
+            f"RATIO time fit / (candidates + Gram) = {ratio:.2f} (target <= 2; CPU time"
+            f" {fit['cpu_s']:.1f} s / {base['cpu_s']:.1f} s = {cpu:.2f}); {_load()}"
+        )
     if not args.skip_cluster:
         n = int(args.cluster_n)
         one = run_case("cluster", n, 1)

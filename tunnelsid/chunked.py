@@ -48,7 +48,8 @@ class Chunk:
         if any(hasattr(a, "dask") for a in arrays):
             import dask
 
-            arrays = dask.compute(*arrays, scheduler="sync")
+            # not optimised: the store's whole graph would be walked for every chunk
+            arrays = dask.compute(*arrays, scheduler="sync", optimize_graph=False)
         return {c: _floats(a, c, self.label) for c, a in zip(columns, arrays, strict=True)}
 
     def delayed(self, columns: Sequence[str]) -> Any:

@@ -52,7 +52,7 @@ from .. import data as tsdata
 from ..chunked import ChunkedTable
 from ..errors import BadInput
 from ..replicates import SettingCells, setting_cells, setting_tolerance
-from ..terms import Term, design_matrix, parse_terms, term_variables
+from ..terms import CompiledTerms, Term, design_matrix, parse_terms, term_variables
 from . import stats as mstats
 from .candidates import CandidateBasis
 from .linear import (
@@ -436,7 +436,8 @@ def _rows(cols: dict[str, np.ndarray], prob: _Problem, fit: _Fitted, offset: int
     out = RowStats(p, fit.max_lag, fit.x_lags)
     if n == 0:
         return out
-    X = design_matrix(fit.terms, sub)
+    # columns written whole (Fortran order): the terms are evaluated column by column
+    X = CompiledTerms(fit.terms).evaluate(sub, n, out=np.empty((n, p), order="F"))
     K = fit.x_lags
     out.n = n
     out.head_x, out.tail_x = X[:K].copy(), X[-K:].copy() if K else X[:0]
