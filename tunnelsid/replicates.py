@@ -198,8 +198,8 @@ def touching_pairs(cells: np.ndarray, linked: np.ndarray) -> tuple[np.ndarray, n
     by 0 or 1 along each of the L measured factors (along a factor, values c and c + 1 share
     floor(c / 2) or floor((c + 1) / 2)); the rows sharing a coarse cell are found by one sort
     per grid, consecutive ones paired. Coarse cells are hashed (a linear code updated by one
-    addition per grid, then mixed); a hash shared by different coarse cells is detected and
-    those rows are grouped exactly."""
+    addition per grid, then :func:`_coarse_hash`); a hash shared by different coarse cells
+    is detected and those rows are grouped exactly."""
     cells = np.asarray(cells, dtype=np.int64)
     m, k = cells.shape
     none = np.zeros(0, dtype=np.intp)
@@ -209,24 +209,31 @@ def touching_pairs(cells: np.ndarray, linked: np.ndarray) -> tuple[np.ndarray, n
     lin = np.flatnonzero(linked)
     low = c.copy()
     low[:, lin] >>= 1  # every measured factor's coarse cell in the unshifted grid
-    high = (c[:, lin] + 1) >> 1  # ... and in the grid shifted by one
     mult = _mix((np.arange(k, dtype=np.uint64) + np.uint64(1)) * _M1) | np.uint64(1)
     with np.errstate(over="ignore"):
         code = (low.view(np.uint64) * mult).sum(axis=1, dtype=np.uint64)
-        step = (high - low[:, lin]).view(np.uint64) * mult[lin]  # 0 or the factor's multiplier
+        # ... and shifted by one: the code changes by 0 or the factor's multiplier
+        step = (((c[:, lin] + 1) >> 1) - low[:, lin]).view(np.uint64) * mult[lin]
     bits = int(m - 1).bit_length()
     index = np.uint64((1 << bits) - 1)
     rows = np.arange(m, dtype=np.uint64)
-    coarse = low.copy()
+    shift = np.zeros(k, dtype=np.int64)  # the grid's shift along each factor
     out_i, out_j = [], []
+
+    def coarse(r: np.ndarray) -> np.ndarray:  # the coarse cells of rows r in this grid
+        out = c[r].copy()
+        out[:, lin] = (out[:, lin] + shift[lin]) >> 1
+        return out
+
     for s in range(1 << lin.size):  # Gray code: one factor's shift changes per grid
         if s:
             b = (s & -s).bit_length() - 1
-            on = (s ^ (s >> 1)) >> b & 1
+            shift[lin[b]] = (s ^ (s >> 1)) >> b & 1
             with np.errstate(over="ignore"):
-                code = code + step[:, b] if on else code - step[:, b]
-            coarse[:, lin[b]] = high[:, b] if on else low[:, lin[b]]
-        tagged = (_mix(code) & ~index) | rows
+                code = code + step[:, b] if shift[lin[b]] else code - step[:, b]
+        tagged = _coarse_hash(code)
+        tagged &= ~index
+        tagged |= rows
         tagged.sort()
         top = tagged & ~index
         same = np.flatnonzero(top[1:] == top[:-1])
@@ -234,12 +241,12 @@ def touching_pairs(cells: np.ndarray, linked: np.ndarray) -> tuple[np.ndarray, n
             continue
         i = (tagged[same] & index).astype(np.intp)
         j = (tagged[same + 1] & index).astype(np.intp)
-        good = np.all(coarse[i] == coarse[j], axis=1)
+        good = np.all(coarse(i) == coarse(j), axis=1)
         if not good.all():  # a hash shared by different coarse cells: group those exactly
             run = np.cumsum(np.r_[True, top[1:] != top[:-1]])
             bad = np.isin(run, run[same[~good]])
             who = (tagged[bad] & index).astype(np.intp)
-            _, code_of = np.unique(coarse[who], axis=0, return_inverse=True)
+            _, code_of = np.unique(coarse(who), axis=0, return_inverse=True)
             order = np.argsort(code_of.ravel(), kind="stable")
             twin = np.flatnonzero(np.diff(code_of.ravel()[order]) == 0)
             i = np.concatenate([i[good], who[order[twin]]])
@@ -249,6 +256,13 @@ def touching_pairs(cells: np.ndarray, linked: np.ndarray) -> tuple[np.ndarray, n
     if not out_i:
         return none, none
     return np.concatenate(out_i), np.concatenate(out_j)
+
+
+def _coarse_hash(code: np.ndarray) -> np.ndarray:
+    """The coarse cells' linear code made non-linear (one xor-shift and one multiply: the
+    top bits of the result order the cells)."""
+    with np.errstate(over="ignore"):
+        return (code ^ (code >> np.uint64(29))) * _M2
 
 
 def pure_error_from_within(within: np.ndarray, norms: np.ndarray, df: int) -> tuple[float, int]:
