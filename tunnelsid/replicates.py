@@ -370,25 +370,25 @@ class SettingCells:
         span = cells.max(axis=0) - c0 + 1
         if float(np.prod(span.astype(float))) > 2.0 * n:
             return cls._grouped(cells, np.ones(n), v, None, x, x, sumsq, cap)
-        box = np.ravel_multi_index(tuple((cells - c0).T), tuple(span))
-        occupied = np.flatnonzero(np.bincount(box, minlength=int(np.prod(span))))
-        g = occupied.size
-        if g > cap:
+        box = (cells - c0) @ np.cumprod(np.r_[1, span[:0:-1]])[::-1]  # row-major index
+        size = int(np.prod(span))
+        cnt = np.bincount(box, minlength=size).astype(float)
+        occupied = np.flatnonzero(cnt)
+        if occupied.size > cap:
             return cls.untracked(f"more than {cap} distinct settings", k, m)
-        where = np.empty(int(np.prod(span)), dtype=np.intp)
-        where[occupied] = np.arange(g)
-        inv = where[box]
-        cnt = np.bincount(inv, minlength=g).astype(float)
-        mean = np.column_stack([np.bincount(inv, v[:, j], g) for j in range(m)]) / cnt[:, None]
-        d = v - np.take(mean, inv, axis=0)
-        m2 = np.empty((g, m, m))
+        safe = np.where(cnt > 0, cnt, 1.0)
+        sums = np.column_stack([np.bincount(box, v[:, j], size) for j in range(m)])
+        d = v - np.take(sums / safe[:, None], box, axis=0)  # two passes: exact deviations
+        m2 = np.empty((occupied.size, m, m))
         for i in range(m):
             for j in range(i, m):
-                m2[:, i, j] = m2[:, j, i] = np.bincount(inv, d[:, i] * d[:, j], g)
-        lo, hi = np.full((g, k), np.inf), np.full((g, k), -np.inf)
+                m2[:, i, j] = m2[:, j, i] = np.bincount(box, d[:, i] * d[:, j], size)[occupied]
+        lo, hi = np.full((size, k), np.inf), np.full((size, k), -np.inf)
         for j in range(k):
-            np.minimum.at(lo[:, j], inv, x[:, j])
-            np.maximum.at(hi[:, j], inv, x[:, j])
+            np.minimum.at(lo[:, j], box, x[:, j])
+            np.maximum.at(hi[:, j], box, x[:, j])
+        mean = sums[occupied] / cnt[occupied, None]
+        cnt, lo, hi = cnt[occupied], lo[occupied], hi[occupied]
         coords = np.column_stack(np.unravel_index(occupied, tuple(span))) + c0
         return cls._grouped(coords, cnt, mean, m2, lo, hi, sumsq, cap)
 
