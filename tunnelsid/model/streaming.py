@@ -18,11 +18,13 @@ an exact, ordered merge of small partial results:
    response and the covariates; the terms are selected (MOF) and the coefficients solved
    from these alone;
 3. **rows**: residuals, leverage h = x'(X'X)^-1 x, PRESS, externally studentised residuals
-   (outliers), X'X of the terms, the residual autocovariance r_0..r_Lmax and the lag products
-   C_k = sum x_i x_{i+k}' for k <= 8 across chunk seams; the replicate cells again only when
-   the selected model's covariate terms differ from the candidates' (pure error of the
-   response less the covariate terms);
-4. only when the residuals stay correlated beyond 8 lags: C_k up to the lag Eq. 25 keeps.
+   (outliers), X'X of the terms, the residual autocovariance r_0..r_Lmax and, in the chunks
+   whose residuals look correlated at lag 1 (|r_1 / r_0| at least the white-noise band of
+   the whole data), the lag products C_k = sum x_i x_{i+k}' for k <= 8 across chunk seams;
+   the replicate cells again only when the selected model's covariate terms differ from the
+   candidates' (pure error of the response less the covariate terms);
+4. only when the lag window needs C_k beyond 8 lags, or some chunk did not take them (its
+   residuals looked white): C_k up to the lag Eq. 25 keeps.
 
 The model carries the same terms, coefficients and statistics as the in-memory fit to
 rounding (``tests/test_model_streaming.py``), plus ``info['streamed']``. Differences, by
@@ -198,7 +200,7 @@ class RowStats:
     max_h: float = -np.inf
     xtx: np.ndarray | None = None
     auto: np.ndarray | None = None  # sum_i e_i e_{i+k}, k = 0..max_lag
-    lagged: np.ndarray | None = None  # (x_lags, p, p): sum_i x_i x_{i+k}'
+    lagged: np.ndarray | None = None  # (x_lags, p, p): sum_i x_i x_{i+k}'; None: not all
     head_e: np.ndarray = field(default_factory=lambda: np.zeros(0))
     tail_e: np.ndarray = field(default_factory=lambda: np.zeros(0))
     head_x: np.ndarray | None = None
@@ -228,7 +230,7 @@ class RowStats:
         out.max_h = max(self.max_h, b.max_h)
         out.xtx = self.xtx + b.xtx
         out.auto = auto
-        if K:
+        if K and self.lagged is not None and b.lagged is not None:
             lagged = self.lagged + b.lagged
             W = np.concatenate([self.tail_x, b.head_x])
             a = self.tail_x.shape[0]
@@ -238,6 +240,7 @@ class RowStats:
                 if lo < hi:
                     lagged[k - 1] += W[lo:hi].T @ W[lo + k : hi + k]
             out.lagged = lagged
+        if K:
             out.head_x = np.concatenate([self.head_x, b.head_x])[:K]
             out.tail_x = np.concatenate([self.tail_x, b.tail_x])[-K:]
         out.head_e = np.concatenate([self.head_e, b.head_e])[:L]
@@ -425,6 +428,7 @@ class _Fitted:
     max_lag: int
     x_lags: int
     rows_only_lags: bool = False  # pass 4: only the lag products
+    probe_band: float = 0.0  # lag products only in chunks whose |r_1 / r_0| reaches this
     groups: bool = True  # the rows pass forms the replicate groups (covariate terms)
 
 
@@ -441,12 +445,15 @@ def _rows(cols: dict[str, np.ndarray], prob: _Problem, fit: _Fitted, offset: int
     K = fit.x_lags
     out.n = n
     out.head_x, out.tail_x = X[:K].copy(), X[-K:].copy() if K else X[:0]
-    if K:
-        out.lagged = np.stack(
+    out.xtx = X.T @ X
+
+    def lag_products() -> np.ndarray:
+        return np.stack(
             [X[: n - k].T @ X[k:] if k < n else np.zeros((p, p)) for k in range(1, K + 1)]
         )
-    out.xtx = X.T @ X
+
     if fit.rows_only_lags:
+        out.lagged = lag_products() if K else None
         out.auto = np.zeros(fit.max_lag + 1)
         return out
     y = sub[prob.response]
@@ -469,6 +476,11 @@ def _rows(cols: dict[str, np.ndarray], prob: _Problem, fit: _Fitted, offset: int
     L = fit.max_lag
     out.auto = mstats.lag_products(e, L)
     out.head_e, out.tail_e = e[:L].copy(), (e[-L:].copy() if L else e[:0])
+    # the probe's lag products where this chunk's residuals look correlated (else the fit
+    # takes them in pass 4 should the whole data's window need them)
+    s0, s1 = out.auto[0], (out.auto[1] if L else 0.0)
+    if K and (fit.probe_band <= 0 or (s0 > 0 and abs(s1) >= fit.probe_band * s0)):
+        out.lagged = lag_products()
     if prob.key_columns and fit.groups:  # the response, then the covariate terms' columns
         out.groups = prob.group_cells(cols, ok, np.column_stack([y, X[:, fit.covar_terms]]))
     return out
@@ -723,6 +735,7 @@ def fit_streamed(
         covar_terms,
         max_lag,
         min(PROBE_LAGS, max_lag),
+        probe_band=2.0 / np.sqrt(n),  # the white-noise band of mstats.parzen_window
         groups=groups is not None
         and not groups.lost
         and [model_terms[j] for j in covar_terms] != prob.covariates,
@@ -749,7 +762,8 @@ def fit_streamed(
     r_auto = rows.auto / n
     r_win, L = mstats.parzen_window(r_auto, n) if max_lag else (r_auto[:1], 0)
     lagged = list(rows.lagged[:L]) if L and rows.lagged is not None else []
-    if L > fit.x_lags:  # pass 4: the lag products the window needs beyond the probe
+    if L > fit.x_lags or (L and rows.lagged is None):  # pass 4: lag products the window
+        # needs beyond the probe, or that chunks whose residuals looked white did not take
         fit4 = _Fitted(
             model_terms, fit.theta, chol_inv, mean_y, np.inf, [], max_lag, L, rows_only_lags=True
         )
