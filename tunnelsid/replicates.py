@@ -450,13 +450,20 @@ class SettingCells:
             why,
         )
 
+    @staticmethod
+    def distinct(parts: list[SettingCells]) -> int:
+        """How many distinct cells ``parts`` hold together (their hashes counted)."""
+        if not parts:
+            return 0
+        both = np.sort(np.concatenate([c.hash for c in parts]))
+        return int(both.size and 1 + np.count_nonzero(both[1:] != both[:-1]))
+
     def merge(self, other: SettingCells) -> SettingCells:
         k, m = self.cells.shape[1], self.mean.shape[1]
         if self.lost or other.lost:
             return SettingCells.untracked(self.lost or other.lost, k, m)
         if len(self.hash) + len(other.hash) > self.cap:  # count the hashes before the rest
-            both = np.sort(np.concatenate([self.hash, other.hash]))
-            if 1 + int(np.count_nonzero(both[1:] != both[:-1])) > self.cap:
+            if SettingCells.distinct([self, other]) > self.cap:
                 return SettingCells.untracked(f"more than {self.cap} distinct settings", k, m)
         return SettingCells._grouped(
             np.concatenate([self.cells, other.cells]),

@@ -512,6 +512,7 @@ def _run(
             size += runs[-1][0]
             part = _merge(runs.pop()[1], part)
         runs.append([size, part])
+        _settle(runs)
 
     def merged() -> list:
         return [r[1] for r in runs]
@@ -556,6 +557,25 @@ def _run(
             if progress:
                 progress(name, nxt_merge, total)
     return result()
+
+
+def _settle(runs: list[list]) -> None:
+    """The statistics pass's replicate cells are lost as soon as the runs together hold
+    more than their cap of distinct settings, not only when two runs merge: no run keeps
+    them (bounded memory) and later chunks form none."""
+    parts = [r[1] for r in runs]
+    if not parts or not isinstance(parts[0], tuple):
+        return
+    groups = [g for _, g, _ in parts if g is not None]
+    if not groups or any(g.lost for g in groups):
+        return
+    cap = groups[0].cap
+    if sum(len(g.hash) for g in groups) > cap and SettingCells.distinct(groups) > cap:
+        k, m = groups[0].cells.shape[1], groups[0].mean.shape[1]
+        lost = SettingCells.untracked(f"more than {cap} distinct settings", k, m)
+        for r in runs:
+            acc, g, levels = r[1]
+            r[1] = (acc, None if g is None else lost, levels)
 
 
 def _lost(merged: list[tuple]) -> tuple[str | None, dict[str, str | None]]:
