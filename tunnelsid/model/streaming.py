@@ -19,8 +19,8 @@ an exact, ordered merge of small partial results:
    from these alone;
 3. **rows**: residuals, leverage h = x'(X'X)^-1 x, PRESS, externally studentised residuals
    (outliers), X'X of the terms, the residual autocovariance r_0..r_Lmax and, in the chunks
-   whose residuals look correlated at lag 1 (|r_1 / r_0| at least the white-noise band of
-   the whole data), the lag products C_k = sum x_i x_{i+k}' for k <= 8 across chunk seams;
+   whose residuals look correlated at lag 1 (|r_1 / r_0| outside the chunk's white-noise
+   band 2 / sqrt(rows)), the lag products C_k = sum x_i x_{i+k}' for k <= 8 across chunk seams;
    the replicate cells again only when the selected model's covariate terms differ from the
    candidates' (pure error of the response less the covariate terms);
 4. only when the lag window needs C_k beyond 8 lags, or some chunk did not take them (its
@@ -215,13 +215,13 @@ class RowStats:
         if self.n == 0:
             return b
         L, K = self.max_lag, self.x_lags
-        auto = self.auto + b.auto
-        w = np.concatenate([self.tail_e, b.head_e])
-        a = self.tail_e.size
-        for k in range(1, L + 1):  # pairs i in the tail of self, i + k in the head of b
-            lo, hi = max(a - k, 0), min(a, w.size - k)
-            if lo < hi:
-                auto[k] += float(w[lo:hi] @ w[lo + k : hi + k])
+        # pairs i in the tail of self, i + k in the head of b: the lag products of the two
+        # together less those within each
+        t, h = self.tail_e, b.head_e
+        seam = mstats.lag_products(np.concatenate([t, h]), L)
+        seam -= mstats.lag_products(t, L) + mstats.lag_products(h, L)
+        seam[0] = 0.0
+        auto = self.auto + b.auto + seam
         out = RowStats(self.p, L, K)
         out.n = self.n + b.n
         out.rss, out.tss, out.press = self.rss + b.rss, self.tss + b.tss, self.press + b.press
@@ -428,7 +428,6 @@ class _Fitted:
     max_lag: int
     x_lags: int
     rows_only_lags: bool = False  # pass 4: only the lag products
-    probe_band: float = 0.0  # lag products only in chunks whose |r_1 / r_0| reaches this
     groups: bool = True  # the rows pass forms the replicate groups (covariate terms)
 
 
@@ -476,10 +475,11 @@ def _rows(cols: dict[str, np.ndarray], prob: _Problem, fit: _Fitted, offset: int
     L = fit.max_lag
     out.auto = mstats.lag_products(e, L)
     out.head_e, out.tail_e = e[:L].copy(), (e[-L:].copy() if L else e[:0])
-    # the probe's lag products where this chunk's residuals look correlated (else the fit
-    # takes them in pass 4 should the whole data's window need them)
+    # the probe's lag products where this chunk's residuals look correlated, |r_1 / r_0|
+    # outside its white-noise band (else the fit takes them in pass 4 should the whole
+    # data's window need them)
     s0, s1 = out.auto[0], (out.auto[1] if L else 0.0)
-    if K and (fit.probe_band <= 0 or (s0 > 0 and abs(s1) >= fit.probe_band * s0)):
+    if K and s0 > 0 and abs(s1) >= 2.0 / np.sqrt(n) * s0:
         out.lagged = lag_products()
     if prob.key_columns and fit.groups:  # the response, then the covariate terms' columns
         out.groups = prob.group_cells(cols, ok, np.column_stack([y, X[:, fit.covar_terms]]))
@@ -755,7 +755,6 @@ def fit_streamed(
         covar_terms,
         max_lag,
         min(PROBE_LAGS, max_lag),
-        probe_band=2.0 / np.sqrt(n),  # the white-noise band of mstats.parzen_window
         groups=groups is not None
         and not groups.lost
         and [model_terms[j] for j in covar_terms] != prob.covariates,
