@@ -410,6 +410,41 @@ class SettingCells:
         if g == hs.size:
             m2 = np.zeros((hs.size, m, m)) if m2_in is None else m2_in
             return cls(h, cells, cnt_in, mean_in, m2, lo, hi, sumsq, cap=cap)
+        twice = np.unique(hs[1:][~first[1:]])  # the hashes of rows that repeat a cell
+        rep = np.isin(h, twice) if 8 * twice.size < hs.size else None
+        if rep is not None and 4 * np.count_nonzero(rep) < hs.size:
+            # few rows repeat a cell: add those up, keep the others as they are
+            m2 = np.zeros((hs.size, m, m)) if m2_in is None else m2_in
+            added = cls._grouped(
+                cells[rep],
+                cnt_in[rep],
+                mean_in[rep],
+                m2[rep],
+                lo[rep],
+                hi[rep],
+                sumsq,
+                cap,
+                h=h[rep],
+            )
+            if added.lost:
+                return added
+            alone = ~rep
+            return cls(
+                *(
+                    np.concatenate([a[alone], b])
+                    for a, b in (
+                        (h, added.hash),
+                        (cells, added.cells),
+                        (cnt_in, added.count),
+                        (mean_in, added.mean),
+                        (m2, added.m2),
+                        (lo, added.lo),
+                        (hi, added.hi),
+                    )
+                ),
+                sumsq,
+                cap=cap,
+            )
         order = np.argsort(h)
         starts = np.flatnonzero(first)
 
