@@ -111,11 +111,9 @@ def test_coloured_residuals_longer_than_a_chunk_take_a_fourth_pass_and_match():
     assert_same_model(memory, streamed)
 
 
-@pytest.mark.parametrize(("rows", "passes"), [(600, 3), (150, 4)])
-def test_short_correlation_takes_the_probe_lags_or_a_fourth_pass_and_matches(rows, passes):
-    # AR(1) rho 0.15: a window of 5 lags. Chunks whose own residuals look correlated at lag
-    # 1 take the lag products of the probe; with chunks of 150 one looks white, so the
-    # products come from a fourth pass: the coloured standard errors match either way
+def test_short_correlation_takes_the_probe_lags_in_three_passes_and_matches():
+    # AR(1) rho 0.15: a window of 5 lags, within the 8 the rows pass takes in every chunk
+    # (chunks of 150 rows: some look white on their own)
     df = _table(seed=3, n=3000)
     rng = np.random.default_rng(9)
     w, e = rng.normal(0, 0.003, 3000), np.zeros(3000)
@@ -124,9 +122,9 @@ def test_short_correlation_takes_the_probe_lags_or_a_fourth_pass_and_matches(row
     df["CL"] = 0.1 + 0.08 * df.alpha - 0.001 * df.alpha**2 + 0.002 * df.alpha * df.beta + e
     terms = ["1", "alpha", "alpha^2", "alpha*beta"]
     memory = fit(df, "CL", terms=terms)
-    streamed = fit(tsdata.from_frame(df).chunk({"point": rows}), "CL", terms=terms)
+    streamed = fit(tsdata.from_frame(df).chunk({"point": 150}), "CL", terms=terms)
     assert memory.info["residual_correlation"]["lags"] == 5
-    assert streamed.info["streamed"]["passes"] == passes
+    assert streamed.info["streamed"]["passes"] == 3
     assert_same_model(memory, streamed)
 
 

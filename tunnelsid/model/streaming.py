@@ -18,13 +18,12 @@ an exact, ordered merge of small partial results:
    response and the covariates; the terms are selected (MOF) and the coefficients solved
    from these alone;
 3. **rows**: residuals, leverage h = x'(X'X)^-1 x, PRESS, externally studentised residuals
-   (outliers), X'X of the terms, the residual autocovariance r_0..r_Lmax and, in the chunks
-   whose residuals look correlated at lag 1 (|r_1 / r_0| outside the chunk's white-noise
-   band 2 / sqrt(rows)), the lag products C_k = sum x_i x_{i+k}' for k <= 8 across chunk seams;
-   the replicate cells again only when the selected model's covariate terms differ from the
-   candidates' (pure error of the response less the covariate terms);
-4. only when the lag window needs C_k beyond 8 lags, or some chunk did not take them (its
-   residuals looked white): C_k up to the lag Eq. 25 keeps.
+   (outliers), X'X of the terms, the residual autocovariance r_0..r_Lmax and the lag products
+   C_k = sum x_i x_{i+k}' for k <= 8 across chunk seams (every chunk: residuals rarely look
+   white in every chunk when the whole data's do not); the replicate cells again only when
+   the selected model's covariate terms differ from the candidates' (pure error of the
+   response less the covariate terms);
+4. only when the residuals stay correlated beyond 8 lags: C_k up to the lag Eq. 25 keeps.
 
 The model carries the same terms, coefficients and statistics as the in-memory fit to
 rounding (``tests/test_model_streaming.py``), plus ``info['streamed']``. Differences, by
@@ -200,7 +199,7 @@ class RowStats:
     max_h: float = -np.inf
     xtx: np.ndarray | None = None
     auto: np.ndarray | None = None  # sum_i e_i e_{i+k}, k = 0..max_lag
-    lagged: np.ndarray | None = None  # (x_lags, p, p): sum_i x_i x_{i+k}'; None: not all
+    lagged: np.ndarray | None = None  # (x_lags, p, p): sum_i x_i x_{i+k}'
     head_e: np.ndarray = field(default_factory=lambda: np.zeros(0))
     tail_e: np.ndarray = field(default_factory=lambda: np.zeros(0))
     head_x: np.ndarray | None = None
@@ -230,7 +229,7 @@ class RowStats:
         out.max_h = max(self.max_h, b.max_h)
         out.xtx = self.xtx + b.xtx
         out.auto = auto
-        if K and self.lagged is not None and b.lagged is not None:
+        if K:
             lagged = self.lagged + b.lagged
             W = np.concatenate([self.tail_x, b.head_x])
             a = self.tail_x.shape[0]
@@ -240,7 +239,6 @@ class RowStats:
                 if lo < hi:
                     lagged[k - 1] += W[lo:hi].T @ W[lo + k : hi + k]
             out.lagged = lagged
-        if K:
             out.head_x = np.concatenate([self.head_x, b.head_x])[:K]
             out.tail_x = np.concatenate([self.tail_x, b.tail_x])[-K:]
         out.head_e = np.concatenate([self.head_e, b.head_e])[:L]
@@ -475,11 +473,7 @@ def _rows(cols: dict[str, np.ndarray], prob: _Problem, fit: _Fitted, offset: int
     L = fit.max_lag
     out.auto = mstats.lag_products(e, L)
     out.head_e, out.tail_e = e[:L].copy(), (e[-L:].copy() if L else e[:0])
-    # the probe's lag products where this chunk's residuals look correlated, |r_1 / r_0|
-    # outside its white-noise band (else the fit takes them in pass 4 should the whole
-    # data's window need them)
-    s0, s1 = out.auto[0], (out.auto[1] if L else 0.0)
-    if K and s0 > 0 and abs(s1) >= 2.0 / np.sqrt(n) * s0:
+    if K:
         out.lagged = lag_products()
     if prob.key_columns and fit.groups:  # the response, then the covariate terms' columns
         out.groups = prob.group_cells(cols, ok, np.column_stack([y, X[:, fit.covar_terms]]))
@@ -781,8 +775,7 @@ def fit_streamed(
     r_auto = rows.auto / n
     r_win, L = mstats.parzen_window(r_auto, n) if max_lag else (r_auto[:1], 0)
     lagged = list(rows.lagged[:L]) if L and rows.lagged is not None else []
-    if L > fit.x_lags or (L and rows.lagged is None):  # pass 4: lag products the window
-        # needs beyond the probe, or that chunks whose residuals looked white did not take
+    if L > fit.x_lags:  # pass 4: the lag products the window needs beyond the probe
         fit4 = _Fitted(
             model_terms, fit.theta, chol_inv, mean_y, np.inf, [], max_lag, L, rows_only_lags=True
         )
