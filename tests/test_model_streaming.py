@@ -286,6 +286,22 @@ def test_row_statistics_merge_lag_products_across_the_seam():
     np.testing.assert_allclose(merged.auto, part(e).auto, rtol=1e-12)
 
 
+def test_a_chunk_reads_its_own_blocks_and_slices_columns_held_in_memory():
+    import dask
+
+    ds = xr.Dataset({"a": ("point", np.arange(10.0)), "b": ("point", 2 * np.arange(10.0))})
+    ds = ds.chunk({"point": 4}).assign(c=("point", 3 * np.arange(10.0)))  # c not dask
+    chunks = open_chunked(ds).chunks
+    assert [(c.start, c.stop) for c in chunks] == [(0, 4), (4, 8), (8, 10)]
+    for chunk in chunks:
+        rows = np.arange(chunk.start, chunk.stop, dtype=float)
+        want = {"c": 3 * rows, "a": rows, "b": 2 * rows}
+        for got in (chunk.load(list(want)), dask.compute(chunk.delayed(list(want)))[0]):
+            assert list(got) == list(want)
+            for name, values in want.items():
+                np.testing.assert_array_equal(got[name], values)
+
+
 def test_open_chunked_names_what_it_cannot_read(tmp_path):
     with pytest.raises(BadInput, match="no such file"):
         open_chunked([tmp_path / "missing.nc"])

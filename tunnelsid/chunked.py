@@ -36,6 +36,7 @@ class Chunk:
     start: int
     stop: int | None  # None: to the end (a CSV file, whose rows are counted when read)
     label: str
+    blocks: _Blocks | None = None  # a dask-backed Dataset's graph, shared by its chunks
 
     def load(self, columns: Sequence[str]) -> dict[str, np.ndarray]:
         """The chunk's ``columns`` as float arrays (reads the file here)."""
@@ -44,12 +45,22 @@ class Chunk:
         if isinstance(self.table, pd.DataFrame):
             part = self.table.iloc[self.start : self.stop]
             return {c: _floats(part[c].to_numpy(), c, self.label) for c in columns}
-        arrays = [self.table[c].data[self.start : self.stop] for c in columns]
-        if any(hasattr(a, "dask") for a in arrays):
-            import dask
+        keys = self.blocks.keys(columns, self.start, self.stop) if self.blocks else None
+        if keys is not None:  # one block of each dask column: its own tasks only
+            from dask.local import get_sync
 
-            # not optimised: the store's whole graph would be walked for every chunk
-            arrays = dask.compute(*arrays, scheduler="sync", optimize_graph=False)
+            wanted = [k for k in keys if k is not None]
+            got = iter(get_sync(self.blocks.subgraph(wanted), wanted) if wanted else ())
+            arrays = [
+                next(got) if k is not None else self.table[c].data[self.start : self.stop]
+                for c, k in zip(columns, keys, strict=True)
+            ]
+        else:
+            arrays = [self.table[c].data[self.start : self.stop] for c in columns]
+            if any(hasattr(a, "dask") for a in arrays):
+                import dask
+
+                arrays = dask.compute(*arrays, scheduler="sync", optimize_graph=False)
         return {c: _floats(a, c, self.label) for c, a in zip(columns, arrays, strict=True)}
 
     def delayed(self, columns: Sequence[str]) -> Any:
@@ -64,8 +75,60 @@ class Chunk:
             return dask.delayed(_as_columns)(
                 columns, self.label, *[part[c].to_numpy() for c in columns]
             )
-        arrays = [self.table[c].data[self.start : self.stop] for c in columns]
+        keys = self.blocks.keys(columns, self.start, self.stop) if self.blocks else None
+        if keys is not None:  # one block of each column: its own tasks only
+            from dask.delayed import Delayed
+
+            sub = self.blocks.subgraph([k for k in keys if k is not None])
+            arrays = [
+                Delayed(k, sub) if k is not None else self.table[c].data[self.start : self.stop]
+                for c, k in zip(columns, keys, strict=True)
+            ]
+        else:
+            arrays = [self.table[c].data[self.start : self.stop] for c in columns]
         return dask.delayed(_as_columns, pure=True)(columns, self.label, *arrays)
+
+
+class _Blocks:
+    """The dask graph of a Dataset's point variables, materialised once, and the subgraph
+    of single blocks: a chunk that is one block of every column it reads costs its own
+    tasks, not a walk of the store's whole graph (which grows with the chunks: quadratic
+    in N over a fit)."""
+
+    def __init__(self, table: xr.Dataset) -> None:
+        self.table = table
+        self._graph: dict | None = None
+        self._bounds: dict[str, np.ndarray] = {}
+
+    def keys(self, columns: Sequence[str], start: int, stop: int | None) -> list | None:
+        """The key of each column's block spanning exactly rows start:stop (None for a
+        column held in memory), else None."""
+        keys = []
+        for c in columns:
+            a = self.table[c].data
+            if not hasattr(a, "dask"):
+                keys.append(None)
+                continue
+            if a.ndim != 1:
+                return None
+            if c not in self._bounds:
+                self._bounds[c] = np.concatenate([[0], np.cumsum(a.chunks[0])])
+            b = self._bounds[c]
+            j = int(np.searchsorted(b, start))
+            if j >= b.size - 1 or b[j] != start or b[j + 1] != stop:
+                return None
+            keys.append((a.name, j))
+        return keys
+
+    def subgraph(self, keys: list) -> dict:
+        from dask.optimization import cull
+
+        if self._graph is None:
+            self._graph = {}
+            for v in self.table.variables.values():
+                if hasattr(v.data, "dask"):
+                    self._graph.update(v.data.__dask_graph__())
+        return cull(self._graph, keys)[0]
 
 
 def _floats(values: Any, column: str, label: str) -> np.ndarray:
@@ -135,7 +198,10 @@ def open_chunked(data: Any, *, rows: int = READ_ROWS) -> ChunkedTable:
                 chunks.append(Chunk(table, 0, None, label))
                 continue
             step = _chunk_rows(table, int(rows))
-            chunks += [Chunk(table, a, min(a + step, n), label) for a in range(0, n, max(step, 1))]
+            blocks = _Blocks(table) if is_chunked(table) and isinstance(table, xr.Dataset) else None
+            chunks += [
+                Chunk(table, a, min(a + step, n), label, blocks) for a in range(0, n, max(step, 1))
+            ]
     if not chunks:
         raise BadInput(f"DATA: {', '.join(labels) or 'the sources'} hold no rows")
     what = labels[0] if len(labels) == 1 else f"{len(labels)} tables ({labels[0]}, ...)"
