@@ -25,23 +25,17 @@ Targets (issue 12): points <= 1/3, error <= OFAT's for all three, prediction cov
 A new measurement is not the truth plus white noise of the campaign's scatter against the
 truth (as this benchmark once counted): that scatter holds the tunnel's systematic error
 (for Cm a part linear in alpha of about half the noise), which a new point carries too and
-the model reproduces; counting it as noise of the new point double-counted it. Measured
-new points are what a user meets. They are taken in random order, with larger travel
-between points than the travel-ordered design: their error against the truth is larger
-than at the fitted points (Cm sd 6.6e-5 against 4.9e-5 in one run; the confirmation points,
-inserted at random places, 5.9e-5), so the prediction bounds, whose noise is that of the
-fitted points, hold fewer of them (Cm 87 %, CL 93 %, CD 96 % of 200). The confirmation
-statistics show the same excess (Cm rms 7.1e-5 against the 5.8e-5 the bounds claim, 90 %
-inside) but 20 points cannot make it significant.
-
-The runs use the rig of ``rigs/sim.toml`` on a virtual clock (speed 0); by default with the
-tests' fast servos and fan (``tests/conftest.fast_rig_text``), so it takes minutes, and the
-tunnel time is then predicted for the real rates of ``rigs/sim.toml`` from the steps that
-were run (``tunnelsid.campaign.timing``, checked against the simulated clock by
-tests/test_campaign_timing.py); ``--real-rates`` runs on the real rates and measures it.
-
-    python benchmarks/bench_tunnel_time.py [--real-rates] [--test-points 2000]
-        [--measured-points 200] [--out DIR]
+the model reproduces; counting it as noise of the new point double-counted it (Cm 89.4 %).
+Measured new points are what a user meets; here they come from a second campaign, a new
+occasion in the same tunnel. Their error against the truth is larger than at the fitted
+points (Cm sd 6.6e-5 against 4.9e-5 in one run): not the travel between points or where
+they lie, but the offsets each wind-off zero gives its block of 20 points (the sd of the
+block means about the alpha trend, 4.8e-5 against 2.5e-5 in the sequential campaign), a
+between-occasion error that one campaign's 9 blocks estimate poorly, while the bounds' t
+takes the N - p dof of independent residuals. So the prediction bounds hold fewer of them
+(Cm 87 %, CL 93 %, CD 96 % of 200). The confirmation points, taken between the fitted ones,
+show the same excess (Cm rms 7.1e-5 against the 5.8e-5 the bounds claim, 90 % inside), but
+20 points cannot make it significant.
 """
 
 from __future__ import annotations

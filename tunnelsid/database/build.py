@@ -751,7 +751,7 @@ def _add_linear(model, value: _Variable, rates, variables, level) -> None:
                 [terms[j] for j in static_idx],
                 coef[static_idx],
                 covariance_factor(cov[np.ix_(static_idx, static_idx)]),
-                float(model.sigma),
+                float(getattr(model, "prediction_sigma", model.sigma)),
                 t,
                 first,
                 (getattr(model, "info", None) or {}).get("weights"),

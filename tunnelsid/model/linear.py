@@ -125,18 +125,27 @@ class Model:
         return float(me.get(f"{kind}_variance") or 0.0)
 
     def noise_at(self, data: Any) -> float | np.ndarray:
-        """The standard deviation of a new measurement's noise at each row of ``data``: the
-        model's ``sigma`` for equal weights; for a weighted model sigma / sqrt(w(x)) by the
+        """The standard deviation of a new measurement's noise at each row of ``data``:
+        :attr:`prediction_sigma` for equal weights; for a weighted model sigma / sqrt(w(x)) by the
         fit's own weight rule (a variance model in qbar at the rows' qbar,
         :func:`tunnelsid.model.weights.noise_scale`), so that a prediction interval at low
         dynamic pressure is as wide as the noise there."""
         from .weights import noise_scale
 
         weights = self.info.get("weights")
+        sigma = self.prediction_sigma
         if (weights or {}).get("source", "equal") == "equal":
-            return self.sigma
+            return sigma
         scale, _ = noise_scale(weights, _table(data))
-        return self.sigma if scale is None else self.sigma * scale
+        return sigma if scale is None else sigma * scale
+
+    @property
+    def prediction_sigma(self) -> float:
+        """The noise sigma of a new point (of weight 1) in the prediction bounds: the
+        replicates' pure error where the model error is separated from it
+        (``info['model_error']``, :func:`model_error`), else the residual sigma."""
+        me = self.info.get("model_error") or {}
+        return float(me.get("prediction_sigma") or self.sigma)
 
     def diagnostics(self, data: Any, weights: str | np.ndarray | None = "auto") -> Any:
         """Per-point residual diagnostics on ``data`` (a pandas DataFrame, one row per point).
@@ -412,14 +421,24 @@ def confirmation_line(c: dict[str, Any]) -> str:
 def model_error_line(me: dict[str, Any]) -> str:
     """One line stating the model error the bounds carry (``info['model_error']``)."""
     pred, conf = me.get("prediction_variance") or 0.0, me.get("confidence_variance") or 0.0
-    text = (
-        f"model error in the bounds (leave-one-out, beyond noise): rms {np.sqrt(pred):.3g}"
-        f" in the prediction bounds, {np.sqrt(conf):.3g} in the confidence bounds"
-    )
-    if not me.get("confidence_honest"):
-        text += (
-            "; no replicates: the confidence bounds of the mean hold the truth only where the"
-            " model's form is right (the noise and the model error cannot be told apart)"
+    if me.get("source") == "residual (lack of fit not significant)":
+        text = (
+            f"model error in the bounds (leave-one-out, beyond the residual): rms"
+            f" {np.sqrt(pred):.3g}; the replicates' lack of fit is not significant"
+            f" (p >= {LOF_LEVEL:g}): noise and model error pooled in the residual"
+        )
+    elif me.get("confidence_honest"):
+        text = (
+            f"model error in the bounds (leave-one-out, beyond the pure error): rms"
+            f" {np.sqrt(conf):.3g}; prediction bounds add the replicates' noise sigma"
+            f" {me['prediction_sigma']:.4g}"
+        )
+    else:
+        text = (
+            f"model error in the bounds (leave-one-out, beyond the residual): rms"
+            f" {np.sqrt(pred):.3g}; no replicates: the confidence bounds of the mean hold the"
+            " truth only where the model's form is right (the noise and the model error"
+            " cannot be told apart)"
         )
     return text
 
@@ -873,6 +892,7 @@ def assemble(
             float(np.mean(1.0 / np.clip(1.0 - infl["leverage"], 1e-300, None))) if n else 0.0,
             fields["sigma"],
             fields["noise_sigma"],
+            fields["lack_of_fit"],
         ),
         "max_leverage": float(np.max(infl["leverage"])) if n else None,
         **mstats.outliers(
@@ -902,12 +922,18 @@ def assemble(
     return Model(response, list(terms), theta, **fields, press=press, ranges=ranges, info=info)
 
 
+#: Level of the lack-of-fit test below which the bounds take their noise from the pure
+#: error and their model error from it (a pretest: where it passes, the residual pools both).
+LOF_LEVEL = 0.05
+
+
 def model_error(
     press: float | None,
     n: int,
     inflation: float,
     sigma: float,
     noise_sigma: float | None,
+    lack_of_fit: dict[str, Any] | None = None,
 ) -> dict[str, Any] | None:
     """The model error the leave-one-out errors show beyond noise and estimation: the
     variance every bound adds for the model's form (None without PRESS).
@@ -918,14 +944,17 @@ def model_error(
         tau^2 = max(PRESS / N - s_n^2 mean 1 / (1 - h_i), 0)
 
     estimates the mean squared bias at points the fit did not see (``inflation`` the mean
-    of 1 / (1 - h_i) over the N points). ``prediction``: with
-    s_n = the residual sigma (whose s^2 already holds the bias at the fitted points), added
-    to x' Cov x + s^2; ``confidence``: with s_n = the replicates' pure-error sigma (the bias
-    is then separated from the noise), added to x' Cov x. Without replicates the noise and
-    the bias cannot be told apart: the confidence variance is the prediction one and the
-    bounds of the mean hold the truth only where the model's form is right
-    (``confidence_honest`` false, the summary says so). Zero, up to sampling error, when
-    the model is right."""
+    of 1 / (1 - h_i) over the N points). When the replicates' lack-of-fit test rejects the
+    model's form (p < :data:`LOF_LEVEL`), s_n is the pure-error sigma (the bias is then
+    separated from the noise): the confidence bounds are x' Cov x + tau^2 and the
+    prediction bounds add the noise of a new point, s_pe^2 (``prediction_sigma``), to them.
+    Else s_n is the residual sigma (whose s^2 pools the noise and the bias at the fitted
+    points; the classical pooling when the lack of fit is not significant) and the
+    prediction bounds are x' Cov x + s^2 + tau^2. Without a lack-of-fit test (no
+    replicates) the noise and the bias cannot be told apart: the confidence variance is the
+    same tau^2 and the bounds of the mean hold the truth only where the model's form is
+    right (``confidence_honest`` false, the summary says so). tau^2 is zero, up to
+    sampling error, when the model is right."""
     if press is None or not np.isfinite(press) or n == 0 or not sigma > 0:
         return None
     loo = float(press) / n
@@ -934,14 +963,22 @@ def model_error(
         "loo_mean_square": loo,
         "inflation": inflation,
         "prediction_variance": float(pred),
+        "prediction_sigma": float(sigma),
         "confidence_variance": float(pred),
         "confidence_honest": False,
         "source": "residual (no replicates)",
     }
-    if noise_sigma:
-        out["confidence_variance"] = float(max(loo - noise_sigma**2 * inflation, 0.0))
-        out["confidence_honest"] = True
-        out["source"] = "replicates"
+    if noise_sigma and lack_of_fit:
+        out.update(confidence_honest=True, source="residual (lack of fit not significant)")
+    if noise_sigma and lack_of_fit and lack_of_fit["p"] < LOF_LEVEL:
+        conf = float(max(loo - noise_sigma**2 * inflation, 0.0))
+        out.update(
+            confidence_variance=conf,
+            prediction_variance=conf,
+            prediction_sigma=float(noise_sigma),
+            confidence_honest=True,
+            source="replicates",
+        )
     return out
 
 

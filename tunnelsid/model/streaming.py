@@ -962,7 +962,12 @@ def _assemble_streamed(
         "replicate_tolerance": _tolerance_json(replicate_tolerance),
         "press_rms": None if press is None else float(np.sqrt(press / n)),
         "model_error": model_error(
-            press, n, rows.inflation / n, fields["sigma"], fields["noise_sigma"]
+            press,
+            n,
+            rows.inflation / n,
+            fields["sigma"],
+            fields["noise_sigma"],
+            fields["lack_of_fit"],
         ),
         "max_leverage": float(rows.max_h) if n else None,
         **outl,
