@@ -423,9 +423,9 @@ def model_error_line(me: dict[str, Any]) -> str:
     pred, conf = me.get("prediction_variance") or 0.0, me.get("confidence_variance") or 0.0
     if me.get("source") == "residual (lack of fit not significant)":
         text = (
-            f"model error in the bounds (leave-one-out, beyond the residual): rms"
-            f" {np.sqrt(pred):.3g}; the replicates' lack of fit is not significant"
-            f" (p >= {LOF_LEVEL:g}): noise and model error pooled in the residual"
+            f"model error in the bounds (leave-one-out): rms {np.sqrt(conf):.3g} beyond the"
+            f" pure error in the confidence bounds, {np.sqrt(pred):.3g} beyond the residual in"
+            f" the prediction bounds (lack of fit not significant, p >= {LOF_LEVEL:g})"
         )
     elif me.get("confidence_honest"):
         text = (
@@ -944,17 +944,18 @@ def model_error(
         tau^2 = max(PRESS / N - s_n^2 mean 1 / (1 - h_i), 0)
 
     estimates the mean squared bias at points the fit did not see (``inflation`` the mean
-    of 1 / (1 - h_i) over the N points). When the replicates' lack-of-fit test rejects the
-    model's form (p < :data:`LOF_LEVEL`), s_n is the pure-error sigma (the bias is then
-    separated from the noise): the confidence bounds are x' Cov x + tau^2 and the
-    prediction bounds add the noise of a new point, s_pe^2 (``prediction_sigma``), to them.
-    Else s_n is the residual sigma (whose s^2 pools the noise and the bias at the fitted
-    points; the classical pooling when the lack of fit is not significant) and the
-    prediction bounds are x' Cov x + s^2 + tau^2. Without a lack-of-fit test (no
-    replicates) the noise and the bias cannot be told apart: the confidence variance is the
-    same tau^2 and the bounds of the mean hold the truth only where the model's form is
-    right (``confidence_honest`` false, the summary says so). tau^2 is zero, up to
-    sampling error, when the model is right."""
+    of 1 / (1 - h_i) over the N points). With replicates (a lack-of-fit test) the
+    confidence bounds are x' Cov x + tau^2 with s_n the pure-error sigma (the bias is then
+    separated from the noise). When that test rejects the model's form (p <
+    :data:`LOF_LEVEL`) the prediction bounds add the noise of a new point, s_pe^2
+    (``prediction_sigma``), to them; else s_n is the residual sigma (whose s^2 pools the
+    noise and the bias at the fitted points, the classical pooling when the lack of fit is
+    not significant) and the prediction bounds are x' Cov x + s^2 + tau^2. Without a
+    lack-of-fit test (no replicates) the noise and the bias cannot be told apart: the
+    confidence variance is the residual's tau^2 and the bounds of the mean hold the truth
+    only where the model's form is right (``confidence_honest`` false, the summary says
+    so). tau^2 is zero, up to sampling error, when the model is right (with few pure-error
+    dof its clipped estimate leaves the confidence bounds somewhat wide)."""
     if press is None or not np.isfinite(press) or n == 0 or not sigma > 0:
         return None
     loo = float(press) / n
@@ -968,16 +969,17 @@ def model_error(
         "confidence_honest": False,
         "source": "residual (no replicates)",
     }
-    if noise_sigma and lack_of_fit:
-        out.update(confidence_honest=True, source="residual (lack of fit not significant)")
-    if noise_sigma and lack_of_fit and lack_of_fit["p"] < LOF_LEVEL:
-        conf = float(max(loo - noise_sigma**2 * inflation, 0.0))
+    if not (noise_sigma and lack_of_fit):
+        return out
+    conf = float(max(loo - noise_sigma**2 * inflation, 0.0))
+    out.update(
+        confidence_variance=conf,
+        confidence_honest=True,
+        source="residual (lack of fit not significant)",
+    )
+    if lack_of_fit["p"] < LOF_LEVEL:
         out.update(
-            confidence_variance=conf,
-            prediction_variance=conf,
-            prediction_sigma=float(noise_sigma),
-            confidence_honest=True,
-            source="replicates",
+            prediction_variance=conf, prediction_sigma=float(noise_sigma), source="replicates"
         )
     return out
 
