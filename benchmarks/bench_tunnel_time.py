@@ -33,7 +33,8 @@ they lie, but the offsets each wind-off zero gives its block of 20 points (the s
 block means about the alpha trend, 4.8e-5 against 2.5e-5 in the sequential campaign), a
 between-occasion error that one campaign's 9 blocks estimate poorly, while the bounds' t
 takes the N - p dof of independent residuals. So the prediction bounds hold fewer of them
-(Cm 87 %, CL 93 %, CD 96 % of 200). The confirmation points, taken between the fitted ones,
+(Cm 87 %, CL 94 %, CD 98 % of 200; the confidence bounds hold the truth
+at 93, 98 and 97 % of 2000 random points). The confirmation points, taken between the fitted ones,
 show the same excess (Cm rms 7.1e-5 against the 5.8e-5 the bounds claim, 90 % inside), but
 20 points cannot make it significant.
 """
