@@ -14,6 +14,8 @@ from __future__ import annotations
 import contextlib
 import errno
 import json
+import os
+import signal
 import sqlite3
 from pathlib import Path
 
@@ -188,3 +190,48 @@ def test_a_disk_that_fills_mid_run_still_makes_the_served_tunnel_safe(
     assert result.status == "complete"
     assert sorted(ts.load(out).run_order.values.tolist()) == SMALL.run_order.tolist()
     assert (steps_table(out).acquisitions == 1).all()
+
+
+@pytest.mark.network
+def test_a_stop_signal_during_a_write_of_the_folder_waits_for_the_write(
+    tmp_path, monkeypatch, capsys
+):
+    """A SIGTERM raised inside the netCDF writer left its lock held: the clean-up waited on
+    it for ever, the wind on. A stop signal now acts at once only while the run waits on the
+    rig; one that comes during a write of the folder stops the run right after the write
+    (the step's samples kept and recorded, not taken again)."""
+    from tunnelsid.campaign import runner as runner_module
+    from tunnelsid.cli import main
+
+    real_raw, written = runner_module.write_raw, []
+
+    def write_raw(ds, path):
+        written.append(path)
+        if len(written) == 4:
+            os.kill(os.getpid(), signal.SIGTERM)  # arrives as the write begins
+        real_raw(ds, path)
+
+    campaign = write_campaign(
+        tmp_path,
+        SMALL,
+        campaign=f'name = "sig"\nrig = "{CLIENT_RIG}"',
+        tares="alpha = [-4.0, 12.0]",
+    )
+    out = tmp_path / "out"
+    with served(tmp_path, "tcp") as (handle, link):
+        monkeypatch.setattr(runner_module, "write_raw", write_raw)
+        code = main(["run", str(campaign), "--out", str(out), "--port", str(handle.port)])
+        err = capsys.readouterr().err
+        assert code == 3 and "stopped by SIGTERM" in err and "safe sequence done" in err, err
+        commands = handle.tunnel.commands
+        assert commands["qbar"] == 0.0 and commands["alpha"] == 0.0
+        steps = steps_table(out)
+        interrupted = steps[steps.raw == f"raw/{written[3].name}"]
+        assert len(interrupted) == 1 and interrupted.state.iloc[0] in ("acquired", "reduced")
+        assert len(written) == 4  # and nothing was taken after it
+        monkeypatch.setattr(runner_module, "write_raw", real_raw)
+        with link() as rig:
+            result = run_campaign(campaign, out, resume=True, rig=rig, progress=False)
+    assert result.status == "complete"
+    steps = steps_table(out)
+    assert (steps.acquisitions == 1).all() and (steps.attempts == 1).all()  # none taken twice

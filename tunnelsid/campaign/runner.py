@@ -19,13 +19,15 @@ One process per folder: the run holds ``DIR/.tunnelsid.lock`` (``flock``, releas
 kernel however the process ends). Every way a run can stop after the rig is connected (a rig
 fault or safety trip, SIGTERM, SIGINT, SIGHUP, an OSError writing the folder, an unexpected
 exception) runs the rig's safe sequence, records a ``stop`` or ``fault`` event and leaves
-the folder resumable; rig faults, signals and a folder that cannot be written raise
-:class:`RigFault` (exit 3), bad input :class:`BadInput` (exit 2), anything else propagates
-(exit 1, "internal error").
+the folder resumable (a signal acts at once while the run waits on the rig, else right
+after the write of the folder it came in); rig faults, signals and a folder that cannot be
+written raise :class:`RigFault` (exit 3), bad input :class:`BadInput` (exit 2), anything
+else propagates (exit 1, "internal error").
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -186,6 +188,8 @@ class _Runner:
         self._session_t0: float | None = None  # rig clock at this session's first sample
         self._made_safe = False  # the safe sequence ran for the error being raised
         self._stopping = False  # stopping: further signals wait for the safe sequence
+        self._interruptible = 0  # > 0 while waiting on the rig: a stop signal raises at once
+        self._pending_signal: int | None = None  # a stop signal that came during a write
         self.lock = self._lock_folder(out, resume)
         try:
             self.journal = self._open_folder(resume)
@@ -382,10 +386,43 @@ class _Runner:
             return {}
 
         def handler(signum: int, frame: Any) -> None:
-            if not self._stopping:  # a second signal must not break the safe sequence
-                raise _Signal(signum)
+            if self._stopping:  # a second signal must not break the safe sequence
+                return
+            if not self._interruptible:  # writing the folder: stop at the next safe point
+                self._pending_signal = signum
+                return
+            raise _Signal(signum)
 
         return {s: signal.signal(s, handler) for s in STOP_SIGNALS}
+
+    @contextlib.contextmanager
+    def _rig_wait(self):
+        """A wait on the rig (settling, acquiring), where a stop signal acts at once. Anywhere
+        else (the journal, raw files, points.nc) it waits for the next of these or the next
+        step: an exception raised inside a library's write can leave its lock held (the
+        netCDF writer's: the run hung with the wind on) or the write half done."""
+        self._check_stop()
+        self._interruptible += 1
+        try:
+            yield
+        finally:
+            self._interruptible -= 1
+
+    @contextlib.contextmanager
+    def _uninterrupted(self):
+        """Writing the folder from inside a rig wait (a rig event recorded)."""
+        saved, self._interruptible = self._interruptible, 0
+        try:
+            yield
+        finally:
+            self._interruptible = saved
+        if saved:
+            self._check_stop()
+
+    def _check_stop(self) -> None:
+        """Act on a stop signal that came while the folder was being written."""
+        if self._pending_signal is not None and not self._stopping:
+            raise _Signal(self._pending_signal)
 
     def _abort(self, exc: BaseException) -> BaseException:
         """The run is stopping on ``exc``: make the tunnel safe (unless done for this very
@@ -431,7 +468,8 @@ class _Runner:
         steps = self.journal.steps()
         self._check_envelope(steps)
         if self.rig is None:
-            self.rig = self._open_rig()
+            with self._rig_wait():
+                self.rig = self._open_rig()
         self._event("session", "campaign session started", detail={"resume": self.taken})
         self.units = self.journal.meta().get("units") or self._channel_units()
         self.journal.set_meta({"units": self.units, "settle_rule": self._settle_rule()})
@@ -518,7 +556,8 @@ class _Runner:
             return
         detail = {k: v for k, v in ev.items() if k not in ("kind", "message")}
         try:
-            self._event(f"rig-{ev['kind']}", str(ev.get("message", "")), self._step_id, detail)
+            with self._uninterrupted():
+                self._event(f"rig-{ev['kind']}", str(ev.get("message", "")), self._step_id, detail)
         except Exception as exc:  # noqa: BLE001 - a full disk must not stop the safe sequence
             sys.stderr.write(
                 f"tunnelsid run: rig-{ev['kind']}: {ev.get('message', '')} (not recorded:"
@@ -550,6 +589,7 @@ class _Runner:
         status = "complete"
         try:
             while True:
+                self._check_stop()
                 step = self.journal.next_step()
                 if step is None:
                     added = self._maybe_augment()
@@ -617,19 +657,22 @@ class _Runner:
     def _take(self, step: Step) -> xr.Dataset:
         """Command, settle and acquire one step; returns the raw record written to disk."""
         rig, acq = self.rig, self.cfg.acquisition
-        health = rig.health()
+        with self._rig_wait():
+            health = rig.health()
         if not health.ok:
             raise RigFault(f"rig not healthy before step {step.id}: {'; '.join(health.faults)}")
         setpoints = step.setpoints
         sweep = self._sweep(step)
         self.journal.commanded(step.id, sweep)
         step = self.journal.step(step.id)
-        rig.set(setpoints).wait()  # the rig's settle rule (campaign changes applied at open)
+        with self._rig_wait():
+            rig.set(setpoints).wait()  # the rig's settle rule (campaign changes applied at open)
         self.journal.settled(step.id)
         samples = acq.samples
         if step.kind == "zero" and self.cfg.zeros.samples:
             samples = self.cfg.zeros.samples
-        data = rig.acquire(samples / acq.rate, acq.rate)
+        with self._rig_wait():
+            data = rig.acquire(samples / acq.rate, acq.rate)
         raw = step_raw(data, step, self._campaign_time_offset(data))
         name = raw_name(step.id)
         try:
