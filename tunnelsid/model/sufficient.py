@@ -189,10 +189,14 @@ class SufficientStatistics:
         if self.z_shift is None:
             self.z_shift = float(np.mean(z))
         step = self.chunk_rows
+        # one block for every slice (columns contiguous): a fresh 33 MB block per slice is
+        # fresh pages per slice where the allocator returns freed memory at once (dask's
+        # workers run with MALLOC_TRIM_THRESHOLD_=65536)
+        block = np.empty((min(step, n), self.n_candidates + 1), order="F")
         for start in range(0, n, step):
             part = {v: x[start : start + step] for v, x in cols.items()}
             m = part[self.response].size
-            A = np.empty((m, self.n_candidates + 1), order="F")  # columns contiguous
+            A = block[:m]
             self.basis.evaluate(part, out=A[:, :-1])
             A[:, -1] = part[self.response] - self.z_shift
             self._add_rows(A)
