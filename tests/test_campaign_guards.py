@@ -13,8 +13,10 @@ internal error.
 from __future__ import annotations
 
 import contextlib
+import os
 import shutil
 import sqlite3
+import stat
 import tomllib
 from pathlib import Path
 
@@ -135,3 +137,22 @@ def test_a_loss_threshold_that_is_not_a_fraction_is_bad_input():
     text = fast_rig_text().replace("loss_threshold = 0.5", "loss_threshold = 5")
     with pytest.raises(BadInput, match=r"flow.loss_threshold: 5\.0 must be below 1"):
         load_rig_file(tomllib.loads(text))
+
+
+def test_an_atomic_write_syncs_its_folder_after_the_rename(tmp_path, monkeypatch):
+    """A power cut after the journal records a raw file must find the file: its data is
+    synced before the rename, and the rename (the folder's entry) after it."""
+    from tunnelsid import data as tsdata
+
+    real, synced = os.fsync, []
+
+    def fsync(fd):
+        st = os.fstat(fd)
+        synced.append((stat.S_ISDIR(st.st_mode), st.st_ino, (tmp_path / "raw.nc").exists()))
+        real(fd)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+    tsdata.write_text(tmp_path / "raw.nc", "samples\n")
+    folder = os.stat(tmp_path).st_ino
+    data = (False, os.stat(tmp_path / "raw.nc").st_ino, False)  # the file, before the rename
+    assert synced.index(data) < synced.index((True, folder, True))  # the folder, after it

@@ -788,6 +788,23 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     except BaseException:
         tmp_path.unlink(missing_ok=True)
         raise
+    fsync_folder(path.parent)  # the rename itself survives a power cut (before the journal
+    # records the file: a raw file the journal calls acquired is on disk, not just renamed)
+
+
+def fsync_folder(folder: str | os.PathLike) -> None:
+    """Make the entries of ``folder`` (a rename into it) durable; a filesystem that cannot
+    sync a directory is left as it is."""
+    try:
+        fd = os.open(folder, os.O_RDONLY | os.O_DIRECTORY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
 
 
 def current_umask() -> int:
