@@ -249,9 +249,9 @@ def test_hull_support_in_bounded_blocks_is_the_delaunay_answer(monkeypatch, bloc
     # marks exactly the cells outside scipy's Delaunay triangulation of the same points
     from scipy.spatial import Delaunay
 
-    import tunnelsid.database.build as build
+    import tunnelsid.database.support as support
 
-    monkeypatch.setattr(build, "HULL_BLOCK", block)
+    monkeypatch.setattr(support, "HULL_BLOCK", block)
     rng = np.random.default_rng(5)
     pts = pd.DataFrame(
         {
@@ -275,7 +275,7 @@ def test_hull_support_in_bounded_blocks_is_the_delaunay_answer(monkeypatch, bloc
     outside = Delaunay(pts[["alpha", "de", "beta"]].to_numpy()).find_simplex(cells) < 0
     assert 0 < outside.sum() < outside.size
     np.testing.assert_array_equal(db.extrapolated.values.reshape(-1), outside.astype(np.int8))
-    hull = build._Hull(pts[["alpha", "de", "beta"]].to_numpy(), ["alpha", "de", "beta"])
+    hull = support._Hull(pts[["alpha", "de", "beta"]].to_numpy(), ["alpha", "de", "beta"])
     scattered = {"alpha": cells[:, 0], "de": cells[:, 1], "beta": cells[:, 2]}
     np.testing.assert_array_equal(hull.contains(scattered, len(cells)), ~outside)
 
