@@ -91,7 +91,6 @@ CANDIDATE_FRACTION = 0.9
 class Scan:
     """Pass 1: what the data holds before anything is fitted."""
 
-    n_rows: int = 0  # rows less the confirmation points
     held_out: int = 0
     held_rows: dict[str, np.ndarray] = field(default_factory=dict)  # confirmation points
     lo: dict[str, float] = field(default_factory=dict)
@@ -106,7 +105,6 @@ class Scan:
     spreads: dict[str, tuple | None] = field(default_factory=dict)  # <f>_std: (values, counts)
 
     def merge(self, other: Scan) -> Scan:
-        self.n_rows += other.n_rows
         self.held_out += other.held_out
         if other.held_rows:
             if self.held_out > CONFIRMATION_CAP:
@@ -162,6 +160,11 @@ class Scan:
     def n_ok(self) -> int:
         """The rows fitted."""
         return sum(self.ok_per_chunk)
+
+    @property
+    def n_rows(self) -> int:
+        """The rows read, less the confirmation points."""
+        return sum(self.rows_per_chunk)
 
     def median(self, column: str) -> float | None:
         """The median of a spread column over the fitted rows (exact: from its distinct
@@ -343,7 +346,6 @@ def _scan(cols: dict[str, np.ndarray], prob: _Problem, label: str) -> Scan:
     held_mask = prob.held_out(cols, label)
     held = int(held_mask.sum())
     out = Scan(
-        n_rows=int(ok.size) - held,
         ok_per_chunk=[int(ok.sum())],
         rows_per_chunk=[int(ok.size) - held],
     )
