@@ -113,30 +113,28 @@ def _run(cfg, folder: Path) -> dict:
     return run_campaign(cfg, folder, resume=resume, progress=False).to_json()
 
 
-def run_ofat(tmp: Path, rig: Path):
-    matrix = ofat_matrix()
-    matrix.to_csv(tmp / "ofat.csv", index=False)
-    raw = base_campaign(rig, "OFAT polars")
-    raw["design"] = {"matrix": str(tmp / "ofat.csv")}
+def run_matrix(tmp: Path, rig: Path, matrix: pd.DataFrame, name: str, stem: str):
+    """``matrix`` run as a plain campaign (no confirmation points, live page or stop rule)
+    into ``tmp/stem``: (its point table, the folder, the campaign config)."""
+    matrix.to_csv(tmp / f"{stem}.csv", index=False)
+    raw = base_campaign(rig, name)
+    raw["design"] = {"matrix": str(tmp / f"{stem}.csv")}
     for key in ("confirmation", "live", "stop"):
         raw.pop(key, None)
-    cfg = campaign_from_dict(raw, tmp / "ofat.toml", repr(raw))
-    _run(cfg, tmp / "ofat")
-    return tsdata.to_frame(tsdata.load(tmp / "ofat")), tmp / "ofat", cfg
+    cfg = campaign_from_dict(raw, tmp / f"{stem}.toml", repr(raw))
+    _run(cfg, tmp / stem)
+    return tsdata.to_frame(tsdata.load(tmp / stem)), tmp / stem, cfg
+
+
+def run_ofat(tmp: Path, rig: Path):
+    return run_matrix(tmp, rig, ofat_matrix(), "OFAT polars", "ofat")
 
 
 def run_measured(tmp: Path, rig: Path, points: pd.DataFrame) -> pd.DataFrame:
     """New measurements: ``points`` taken as a plain campaign in the same tunnel."""
     matrix = points.copy()
     matrix["run_order"] = np.arange(1, len(matrix) + 1)
-    matrix.to_csv(tmp / "measured.csv", index=False)
-    raw = base_campaign(rig, "new measurements")
-    raw["design"] = {"matrix": str(tmp / "measured.csv")}
-    for key in ("confirmation", "live", "stop"):
-        raw.pop(key, None)
-    cfg = campaign_from_dict(raw, tmp / "measured.toml", repr(raw))
-    _run(cfg, tmp / "measured")
-    return tsdata.to_frame(tsdata.load(tmp / "measured"))
+    return run_matrix(tmp, rig, matrix, "new measurements", "measured")[0]
 
 
 def run_sequential(tmp: Path, rig: Path):
