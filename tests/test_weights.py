@@ -220,3 +220,27 @@ def test_a_database_of_a_weighted_fit_states_the_qbar_of_its_prediction_bounds()
         np.testing.assert_allclose(db["CL_lower"].values.ravel(), lo, rtol=1e-10)
     assert f"qbar = {q_ref:.4g} Pa" in at_ref["CL_upper"].attrs["prediction_noise"]
     assert "each point's qbar" in low_q["CL_upper"].attrs["prediction_noise"]
+
+
+def test_a_bound_is_never_nan_however_uncertain_the_noise_exponent():
+    # The t of a qbar-noise model's prediction bound takes the exponent's uncertainty into
+    # its dof (Satterthwaite); an exponent known not at all (se inf, as a hand-written
+    # model may say) at the reference qbar, where the noise rests on no exponent, once gave
+    # 0 * inf = NaN, and elsewhere dof 0 (t NaN). The bound stays finite: at q_ref the
+    # plain t_dof, elsewhere at least t_1.
+    from scipy import stats
+
+    df, _ = qbar_table()
+    model = ts.fit(df, response="CL", terms=TERMS)
+    w = model.info["weights"]
+    q_ref = w["qbar_reference"]
+    at = pd.DataFrame({"alpha": [4.0] * 3, "beta": [0.0] * 3, "de": [0.0] * 3})
+    at["qbar"] = [q_ref, 600.0, 6000.0]
+    w["exponent_std_error"] = 0.0  # the exponent known: t_dof everywhere
+    lo0, hi0 = model.interval(at, 0.95, "prediction")
+    w["exponent_std_error"] = float("inf")
+    lo, hi = model.interval(at, 0.95, "prediction")
+    assert np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))
+    assert hi[0] - lo[0] == pytest.approx(hi0[0] - lo0[0], rel=1e-12)
+    t1 = stats.t.ppf(0.975, 1) / stats.t.ppf(0.975, model.dof)
+    np.testing.assert_allclose((hi - lo)[1:], t1 * (hi0 - lo0)[1:], rtol=1e-9)

@@ -459,13 +459,16 @@ def prediction_t(
     ``dof`` degrees of freedom, on estimated weight parameters adding ``log_noise_var`` to
     var(log noise^2) (:func:`tunnelsid.model.weights.log_noise_variance`): with V = x' Cov x
     + noise^2, var(log V) = 2/dof + (noise^2 / V)^2 log_noise_var, and t at the effective
-    dof v = 2 / var(log V) (Satterthwaite: var(log chi^2_v / v) ~ 2 / v). Plain t_{dof}
-    when nothing else is estimated."""
+    dof v = 2 / var(log V) (Satterthwaite: var(log chi^2_v / v) ~ 2 / v), at least 1 as
+    in :func:`t_quantile` (an infinite ``log_noise_var`` gives t_1, never NaN). Plain
+    t_{dof} when nothing else is estimated."""
     extra = np.asarray(log_noise_var, dtype=float)
     if not np.any(extra) or dof < 1:
         return t_quantile(dof, level)
     share = np.asarray(noise_var, dtype=float) / np.maximum(cov_var + noise_var, 1e-300)
-    v = 2.0 / (2.0 / dof + share**2 * extra)
+    with np.errstate(invalid="ignore"):
+        spread = np.where(share > 0, share**2 * extra, 0.0)
+    v = np.maximum(2.0 / (2.0 / dof + spread), 1.0)
     return stats.t.ppf(0.5 + level / 2.0, v)
 
 
@@ -876,6 +879,7 @@ def assemble(
     means = {v: float(frame[v].mean()) for v in variables}
 
     order, order_by = mstats.acquisition_order(frame)
+    rows = np.flatnonzero(mask)  # the data row of each fitted row
     info: dict[str, Any] = {
         "method": method,
         "means": means,  # of each variable over the fitted points (covariate references)
@@ -889,22 +893,16 @@ def assemble(
         "model_error": model_error(
             press,
             n,
-            float(np.mean(1.0 / np.clip(1.0 - infl["leverage"], 1e-300, None))) if n else 0.0,
+            float(np.mean(1.0 / infl["one_minus_leverage"])) if n else 0.0,
             fields["sigma"],
             fields["noise_sigma"],
             fields["lack_of_fit"],
         ),
         "max_leverage": float(np.max(infl["leverage"])) if n else None,
-        **mstats.outliers(
-            _flag_outliers(X, y, infl["external"], dof, weights), np.flatnonzero(mask)
-        ),
+        **mstats.outliers(_flag_outliers(X, y, infl["external"], dof, weights), rows),
         "weights": dict(weights_info or {"source": "equal", "test": None}),
         "stuck_readings": [
-            {
-                **st,
-                "row": int(np.flatnonzero(mask)[st["row"]]),
-                "first_row": int(np.flatnonzero(mask)[st["first_row"]]),
-            }
+            {**st, "row": int(rows[st["row"]]), "first_row": int(rows[st["first_row"]])}
             for st in mstats.stuck_readings(y, order, fields["sigma"])
         ],
     }

@@ -218,7 +218,8 @@ def influence(Q: np.ndarray, resid: np.ndarray, dof: int) -> dict[str, np.ndarra
 
     h_ii = |Q_i|^2; internal r_i = e_i / (s sqrt(1 - h_ii)); external (deleted)
     t_i = e_i / (s_(i) sqrt(1 - h_ii)) with s_(i)^2 = ((N-p) s^2 - e_i^2/(1-h_ii)) / (N-p-1);
-    Cook's D_i = r_i^2 h_ii / (p (1 - h_ii)).
+    Cook's D_i = r_i^2 h_ii / (p (1 - h_ii)); ``one_minus_leverage`` 1 - h_ii clipped at
+    1e-300 (the one clip every 1 / (1 - h) uses).
     """
     n, p = Q.shape
     h = np.einsum("ij,ij->i", Q, Q)
@@ -237,7 +238,13 @@ def influence(Q: np.ndarray, resid: np.ndarray, dof: int) -> dict[str, np.ndarra
     internal[exact] = np.nan
     external[exact] = np.nan
     cooks[exact] = np.nan
-    return {"leverage": h, "studentised": internal, "external": external, "cooks": cooks}
+    return {
+        "leverage": h,
+        "one_minus_leverage": one_h,  # 1 - h_ii, clipped above 0
+        "studentised": internal,
+        "external": external,
+        "cooks": cooks,
+    }
 
 
 def press(resid: np.ndarray, leverage: np.ndarray) -> float | None:

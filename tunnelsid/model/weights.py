@@ -158,6 +158,7 @@ def noise_weights(
         mean_w = float(w.mean())
         # the exponent's standard error from the expected information of the profile
         # likelihood: I(k) = 2 sum v_g (x_g - xbar_v)^2, x = log qbar, xbar_v v-weighted
+        # (> 0: qbar differs between the groups by 20 % or more, checked above)
         xc = lq - float(np.sum(dof * lq) / np.sum(dof))
         k_se = float(1.0 / np.sqrt(2.0 * float(np.sum(dof * xc**2))))
         return w / mean_w, {
@@ -240,7 +241,10 @@ def log_noise_variance(info: dict[str, Any] | None, frame: Any) -> np.ndarray | 
     if q_ref is None or VARIANCE_VARIABLE not in getattr(frame, "columns", frame):
         return 0.0
     q = np.asarray(frame[VARIANCE_VARIABLE], dtype=float).reshape(-1)
-    return (2.0 * np.log(q / float(q_ref)) * float(info["exponent_std_error"])) ** 2
+    log_ratio = 2.0 * np.log(q / float(q_ref))
+    with np.errstate(invalid="ignore"):  # at q_ref the noise rests on no exponent: 0
+        out = (log_ratio * float(info["exponent_std_error"])) ** 2
+    return np.where(log_ratio == 0.0, 0.0, out)
 
 
 def weights_text(info: dict[str, Any] | None) -> str:
