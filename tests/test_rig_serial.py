@@ -68,6 +68,9 @@ def test_serial_line_rig_reads_the_stream():
         ds = rig.acquire(0.2, 1000.0)
         assert ds.sizes["sample"] == 200 and ds.attrs["dropped"] == 0
         assert "bridge_PM" in ds and rig.health().ok
+        h.tunnel.inject("frozen_readings", channel="bridge_PM")
+        with pytest.raises(RigFault, match="bad readings from the balance stream .* bridge_PM"):
+            rig.acquire(0.05, 1000.0)
         rig.close()
 
 
@@ -131,5 +134,27 @@ def test_modbus_rig_takes_fast_balance_samples_from_the_stream():
         assert "T_balance" in ds and ds.attrs["rig"] == h.stream_pty
         h.tunnel.inject("balance_overload", component="YM", pct=140.0)
         with pytest.raises(Exception, match="YM at 1[34]\\d% of capacity"):
+            rig.acquire_stream(0.05, 1000.0)
+        rig.close()
+
+
+@pytest.mark.parametrize("path", ["stream", "modbus window"])
+@pytest.mark.parametrize(
+    "fault, words",
+    [
+        ("nan_readings", "bridge_NF is not finite"),
+        ("frozen_readings", "bridge_NF reads .* on all 50 samples"),
+    ],
+)
+def test_fast_balance_samples_with_bad_readings_are_a_rig_fault(path, fault, words):
+    """A failed or frozen conditioner is a rig fault on the high-rate acquisition too, as
+    on every other one: its samples are never handed on as a measurement."""
+    stream = path == "stream"
+    with serve_in_background(RIG, port=0, stream_pty=stream, truth=linear_truth, speed=1) as h:
+        link = {"stream_port": h.stream_pty} if stream else {}
+        rig = open_rig(RIG, port=h.port, timeout=2.0, **link)
+        assert rig.acquire_stream(0.05, 1000.0).sizes["sample"] == 50
+        h.tunnel.inject(fault)
+        with pytest.raises(RigFault, match=f"bad readings from the rig: {words}"):
             rig.acquire_stream(0.05, 1000.0)
         rig.close()

@@ -496,7 +496,9 @@ class ModbusRig(BaseRig):
     def acquire_stream(self, duration: float, rate: float, layout: int = 1) -> xr.Dataset:
         """High-rate acquisition of the bridges: from the balance conditioner's serial stream
         when the rig file names ``transport.stream_port`` (at the stream's own rate), else
-        through the Modbus sample window with the bridges-only layout."""
+        through the Modbus sample window with the bridges-only layout. Bad readings (NaN,
+        inf, a frozen bridge) are a RigFault as on every acquisition, then the loads are
+        watched (``_watch_samples``)."""
         if self.stream is not None:
             n = max(1, int(round(duration * rate)))
             data = self.stream.acquire(n)
@@ -505,7 +507,7 @@ class ModbusRig(BaseRig):
             data = self._record(duration, rate, layout=layout)
             where = self.where
         dropped = int(data.pop("_dropped"))
-        self._watch_loads(data)  # loads on the raw fast samples
+        self._watch_samples(data)  # readings, then loads on the raw fast samples
         return samples_to_dataset(data, {"rate": rate, "dropped": dropped, "rig": where})
 
     def move(
