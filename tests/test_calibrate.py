@@ -400,3 +400,193 @@ def test_a_calibration_resume_refuses_a_raw_file_that_is_not_the_one_recorded(
     assert len(err.splitlines()) == 1 and "raw/step_00003.nc" in err, err
     assert "differs from the one the journal recorded" in err
     assert files() == before  # nothing taken, nothing written
+
+
+def test_a_stand_that_reads_nan_or_a_frozen_bridge_is_a_rig_fault():
+    """The stand's acquisitions are checked as every rig acquisition is: a failed or
+    frozen conditioner gives no loading to fit."""
+    raw = tomllib.loads(SIM_RIG.read_text(encoding="utf-8"))
+    for fault, words in (("nan_readings", "is not finite"), ("frozen_readings", "reads")):
+        raw["faults"] = {fault: {"channel": "bridge_PM"}}
+        with SimStand(raw, seed=1, hold=0.1) as stand:
+            stand.set({"NF": 100.0}).wait()
+            with pytest.raises(RigFault, match=f"calibration stand: bridge_PM {words}"):
+                stand.acquire(0.25, 200.0)
+
+
+def test_a_new_calibration_folder_is_locked_before_anything_is_written_in_it(tmp_path):
+    """Two runs started on one new folder: the one that locks it first keeps it. The other,
+    which looked at the folder before the first created it, is refused naming the holder
+    and writes nothing there (it once wrote its schedule and a second plan into the
+    first's journal before it asked for the lock)."""
+    from tunnelsid.calibrate import load_schedule, run_schedule
+    from tunnelsid.campaign.folder import FolderLock
+
+    spec = load_schedule(write_schedule(tmp_path, linear=True))
+    out, other = tmp_path / "o", []
+
+    class Raced(SimStand):  # the other run takes the folder while this one sizes its loads
+        racing = False
+
+        @property
+        def capacity(self):
+            if self.racing and not other:
+                out.mkdir()
+                other.append(FolderLock(out).acquire())
+            return self.tunnel.capacity
+
+        @capacity.setter
+        def capacity(self, value):
+            pass
+
+    with Raced(load_rig_file(SIM_RIG), seed=1, hold=0.1) as stand:
+        stand.racing = True
+        with pytest.raises(BadInput, match=f"in use by another tunnelsid run \\(pid {os.getpid()}"):
+            run_schedule(spec, out, stand)
+    assert [p.name for p in out.iterdir()] == [".tunnelsid.lock"]
+    other[0].release()
+
+
+def test_the_loadings_table_is_written_while_the_folder_is_locked(tmp_path, monkeypatch):
+    from tunnelsid import data as tsdata
+    from tunnelsid.calibrate import load_schedule, run_schedule
+    from tunnelsid.campaign.folder import lock_holder
+
+    spec = load_schedule(write_schedule(tmp_path, linear=True))
+    out, holders = tmp_path / "o", {}
+    real = tsdata.write_text
+
+    def write_text(path, text):
+        holders[Path(path).name] = lock_holder(out)
+        return real(path, text)
+
+    monkeypatch.setattr(tsdata, "write_text", write_text)
+    with SimStand(load_rig_file(SIM_RIG), seed=1, hold=0.1) as stand:
+        run_schedule(spec, out, stand)
+    pid = str(os.getpid())
+    assert holders == {"schedule.toml": pid, "schedule.csv": pid, "loadings.csv": pid}
+    assert lock_holder(out) is None  # released at the end
+
+
+def edit_meta(out: Path, key: str) -> None:
+    """Delete a meta key of the folder's journal, as an older version left it."""
+    db = sqlite3.connect(out / "journal.sqlite")
+    with db:
+        db.execute("DELETE FROM meta WHERE key = ?", (key,))
+    db.close()
+
+
+@pytest.mark.parametrize("older", [False, True], ids=["checksummed", "older-folder"])
+@pytest.mark.parametrize(
+    "damage, words",
+    [
+        ("garbage", "not a readable CSV"),
+        ("cut short", "steps, the journal's plan"),
+        ("edited load", "row 4 is not step 3 of the journal's plan"),
+    ],
+)
+def test_a_calibration_resume_refuses_a_schedule_csv_that_is_not_the_one_run(
+    tmp_path, capsys, damage, words, older
+):
+    """schedule.csv is the plan as run (the loadings table reads its series): a resume
+    refuses one that was damaged or edited, exit 2 with one line naming it, and takes and
+    writes nothing. A folder with its SHA-256 in the journal says it differs; an older one,
+    without it, is compared row by row with the journal's plan."""
+    from tunnelsid.calibrate import load_schedule
+
+    schedule = write_schedule(tmp_path, linear=True)
+    out = tmp_path / "o"
+    killed_after(load_schedule(schedule), out, 5)
+    csv = out / "schedule.csv"
+    text = csv.read_text(encoding="utf-8")
+    lines = text.splitlines(keepends=True)
+    if damage == "garbage":
+        csv.write_bytes(b"\xff\xfe\x00garbage\n\x00\x01")
+    elif damage == "cut short":
+        csv.write_text("".join(lines[: len(lines) // 2]), encoding="utf-8")
+    else:  # one load of step 3 changed by hand
+        head, row = lines[0].rstrip("\n").split(","), lines[4].rstrip("\n").split(",")
+        j = next(i for i, c in enumerate(head) if c in COMPONENTS and float(row[i]) != 0.0)
+        row[j] = repr(float(row[j]) * 1.01)
+        lines[4] = ",".join(row) + "\n"
+        csv.write_text("".join(lines), encoding="utf-8")
+    if older:
+        edit_meta(out, "schedule_sha256")
+    before = {str(p): p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file()}
+    argv = ["calibrate", str(schedule), "--out", str(out), "--resume", "--seed", "2"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "schedule.csv" in err, err
+    if older:
+        assert words in err, err
+    else:
+        assert "schedule.csv differs from the file the calibration was run with" in err, err
+    after = {str(p): p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file()}
+    assert after == before  # nothing taken, nothing written
+
+
+def test_a_disk_that_fills_during_a_calibration_stops_it_safely_and_resume_finishes_it(
+    tmp_path, monkeypatch, capsys
+):
+    """A raw file that cannot be written (a full disk) stops the calibration as it stops
+    a campaign: the stand unloaded, exit 3 naming the file, and a resume takes only the
+    loading whose samples were lost."""
+    import errno
+
+    from tunnelsid import data as tsdata
+    from tunnelsid.calibrate import load_schedule, run_schedule
+
+    schedule = write_schedule(tmp_path, linear=True)
+    out, real, calls = tmp_path / "o", tsdata.write_netcdf, []
+
+    def write_netcdf(ds, path, **kw):
+        calls.append(path)
+        if len(calls) == 5:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real(ds, path, **kw)
+
+    monkeypatch.setattr(tsdata, "write_netcdf", write_netcdf)
+    argv = ["calibrate", str(schedule), "--out", str(out), "--seed", "2"]
+    assert main(argv) == 3
+    err = capsys.readouterr().err.strip()
+    assert err.splitlines()[-1].startswith("tunnelsid calibrate: error: writing the"), err
+    assert "writing the calibration folder failed" in err and "raw/step_00004.nc" in err
+    assert "No space left on device" in err and "resume with --resume" in err
+    monkeypatch.setattr(tsdata, "write_netcdf", real)
+    with SimStand(load_rig_file(SIM_RIG), seed=2, hold=0.1) as stand:
+        loadings = run_schedule(load_schedule(schedule), out, stand, resume=True)
+        assert not np.any(stand.applied)  # unloaded at the end
+    assert len(loadings) == (pd.read_csv(out / "schedule.csv").role != "zero").sum()
+    with sqlite3.connect(out / "journal.sqlite") as db:
+        attempts = dict(db.execute("SELECT id, attempts FROM steps"))
+    assert attempts[4] == 2 and all(a == 1 for sid, a in attempts.items() if sid != 4)
+
+
+def test_a_calibration_stopped_before_its_plan_was_committed_starts_afresh_on_resume(
+    tmp_path, monkeypatch
+):
+    """A disk that fills while the folder is being created (schedule.csv refused) leaves
+    no journal: the exit-3 message's "resume with --resume" holds, the resume creating the
+    folder afresh since nothing was measured."""
+    import errno
+
+    from tunnelsid import data as tsdata
+    from tunnelsid.calibrate import load_schedule, run_schedule
+
+    spec = load_schedule(write_schedule(tmp_path, linear=True))
+    out, real = tmp_path / "o", tsdata.write_text
+
+    def write_text(path, text):
+        if Path(path).name == "schedule.csv":
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real(path, text)
+
+    monkeypatch.setattr(tsdata, "write_text", write_text)
+    with SimStand(load_rig_file(SIM_RIG), seed=2, hold=0.1) as stand:
+        with pytest.raises(RigFault, match="schedule.csv: OSError: .*No space left"):
+            run_schedule(spec, out, stand)
+    assert not (out / "journal.sqlite").exists()
+    monkeypatch.setattr(tsdata, "write_text", real)
+    with SimStand(load_rig_file(SIM_RIG), seed=2, hold=0.1) as stand:
+        loadings = run_schedule(spec, out, stand, resume=True)
+    assert len(loadings) == (pd.read_csv(out / "schedule.csv").role != "zero").sum()

@@ -8,19 +8,25 @@
   when it was written; every raw file on disk belongs to a step the journal recorded (only
   the one step in flight at a kill may have samples the journal has not recorded yet); the
   point table holds no point the journal does not; the copies ``campaign.toml`` and
-  ``rig.toml`` (which the re-reduction reads) are the files the campaign was run with (their
-  SHA-256 in the journal's meta). Any disagreement (a journal emptied or rolled back by a
-  lost ``-wal`` file, raw files replaced or deleted, a copy edited) is reported, and
-  ``run --resume`` refuses instead of taking measured points again.
+  ``rig.toml`` (which the re-reduction reads; a calibration's ``schedule.csv``) are the
+  files the run used (their SHA-256 in the journal's meta, :data:`COPIES`). Any
+  disagreement (a journal emptied or rolled back by a lost ``-wal`` file, raw files
+  replaced or deleted, a copy edited) is reported, and ``run --resume`` refuses instead of
+  taking measured points again.
 - :func:`folder_report`: the state of a folder for ``tunnelsid check DIR``.
+- :func:`writing`: a failed write of the folder (a full disk, a read-only or removed folder)
+  is a :class:`FolderWriteError` naming the file; a run stops on it the safe way (exit 3).
 """
 
 from __future__ import annotations
 
+import contextlib
 import fcntl
 import os
 import re
+import shutil
 from collections import Counter
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -29,6 +35,13 @@ from ..outputs import remove_stale_temps, temp_target, temporary_files
 from .journal import STATES, Journal, file_sha256
 
 LOCK_FILE = ".tunnelsid.lock"
+#: The files a run keeps as it ran them and the journal meta key of each one's SHA-256
+#: (a campaign's copies the re-reduction reads; a calibration's schedule of steps).
+COPIES = (
+    ("campaign.toml", "campaign_sha256"),
+    ("rig.toml", "rig_sha256"),
+    ("schedule.csv", "schedule_sha256"),
+)
 _RAW_RE = re.compile(r"^step_(\d+)\.nc$")
 
 
@@ -36,6 +49,31 @@ def raw_name(step_id: int) -> str:
     """The raw-samples file of journal step ``step_id``, relative to the folder (what
     :data:`_RAW_RE` reads back)."""
     return f"raw/step_{int(step_id):05d}.nc"
+
+
+class FolderWriteError(Exception):
+    """Writing a run's folder failed (disk full, read-only, removed); the message names the
+    file (:func:`write_failure`)."""
+
+
+def write_failure(path: Path, exc: BaseException) -> str:
+    """What a failed write of the folder says: the file, the error (netCDF reports a full
+    disk as a RuntimeError "HDF error") and the space left on that disk."""
+    try:
+        free = f"{shutil.disk_usage(path.parent).free / 1e6:.3g} MB free there"
+    except OSError:
+        free = "free space unknown"
+    return f"{path}: {type(exc).__name__}: {exc} ({free})"
+
+
+@contextlib.contextmanager
+def writing(path: Path) -> Iterator[None]:
+    """A write of ``path`` in a run's folder: an OSError, or the RuntimeError the netCDF
+    library raises for one, is a :class:`FolderWriteError` naming the file."""
+    try:
+        yield
+    except (OSError, RuntimeError) as exc:
+        raise FolderWriteError(write_failure(path, exc)) from exc
 
 
 class FolderLock:
@@ -162,12 +200,13 @@ def verify_folder(
     ``points``: :func:`stored_points` when the caller has read it."""
     problems: list[str] = []
     meta = journal.meta()
-    for name, key in (("campaign.toml", "campaign_sha256"), ("rig.toml", "rig_sha256")):
+    run = "calibration" if meta.get("kind") == "balance calibration" else "campaign"
+    for name, key in COPIES:
         copy = folder / name  # the files as run: the re-reduction reads them
         if meta.get(key) and not copy.is_file():
-            problems.append(f"{name} (the file the campaign was run with) is missing")
+            problems.append(f"{name} (the file the {run} was run with) is missing")
         elif meta.get(key) and checksums and file_sha256(copy) != meta[key]:
-            problems.append(f"{name} differs from the file the campaign was run with")
+            problems.append(f"{name} differs from the file the {run} was run with")
     steps = {s.id: s for s in journal.steps()}
     recorded = journal.raw_checksums()
     in_flight = [s.id for s in steps.values() if s.state in ("commanded", "settled")]

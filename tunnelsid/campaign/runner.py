@@ -31,7 +31,6 @@ import contextlib
 import json
 import math
 import os
-import shutil
 import signal
 import sqlite3
 import sys
@@ -55,12 +54,14 @@ from .config import CampaignConfig, load_campaign
 from .folder import (
     LOCK_FILE,
     FolderLock,
+    FolderWriteError,
     measured_data,
     only_creation_files,
     raw_name,
     remove_if_only_lock,
     remove_partial_writes,
     require_consistent,
+    writing,
 )
 from .journal import Journal, Step, file_sha256
 from .live import LiveModel, candidate_points, live_terms, targets_met
@@ -91,10 +92,6 @@ class _Signal(BaseException):
 
     def __init__(self, signum: int) -> None:
         super().__init__(signal.Signals(signum).name)
-
-
-class FolderWriteError(Exception):
-    """Writing the campaign folder failed (disk full, read-only, removed)."""
 
 
 @dataclass
@@ -675,11 +672,9 @@ class _Runner:
             data = rig.acquire(samples / acq.rate, acq.rate)
         raw = step_raw(data, step, self._campaign_time_offset(data))
         name = raw_name(step.id)
-        try:
+        with writing(self.out / name):  # the folder, not the rig: not a link error
             write_raw(raw, self.out / name)
             sha = file_sha256(self.out / name)
-        except (OSError, RuntimeError) as exc:  # the folder, not the rig: not a link error
-            raise FolderWriteError(_write_failure(self.out / name, exc)) from exc
         self.journal.acquired(step.id, name, sha)
         self.taken += 1
         return raw
@@ -955,10 +950,8 @@ class _Runner:
     # -- outputs ------------------------------------------------------------------------
     def write_points(self) -> xr.Dataset:
         self._last_write = time.monotonic()
-        try:
+        with writing(self.out / "points.nc"):
             return write_points(self.out, self.journal, self.ctx, self.units, self.live_reports)
-        except (OSError, RuntimeError) as exc:
-            raise FolderWriteError(_write_failure(self.out / "points.nc", exc)) from exc
 
 
 # --------------------------------------------------------------------------- helpers
@@ -1003,16 +996,6 @@ def _postfix(report: dict[str, Any]) -> str:
         where = ",".join(f"{k}={v:.3g}" for k, v in mv["where"].items())
         parts.append(f"max var at {where}")
     return "; ".join(parts) or "live model: too few points yet"
-
-
-def _write_failure(path: Path, exc: BaseException) -> str:
-    """What a failed write of the folder says: the file, the error (netCDF reports a full
-    disk as a RuntimeError "HDF error") and the space left on that disk."""
-    try:
-        free = f"{shutil.disk_usage(path.parent).free / 1e6:.3g} MB free there"
-    except OSError:
-        free = "free space unknown"
-    return f"{path}: {type(exc).__name__}: {exc} ({free})"
 
 
 def _quiet_close(rig: Any) -> None:

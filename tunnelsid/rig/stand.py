@@ -26,7 +26,14 @@ import xarray as xr
 
 from ..balance import BRIDGES, COMPONENTS
 from ..errors import BadInput, RigFault, SafetyAbort
-from .base import BaseRig, DoneStatus, SettleRule, SettleStatus, samples_to_dataset
+from .base import (
+    BaseRig,
+    DoneStatus,
+    SettleRule,
+    SettleStatus,
+    reading_problem,
+    samples_to_dataset,
+)
 from .config import RigConfig, load_rig_file
 from .protocol import ChannelInfo, Health
 from .sim import SimTunnel
@@ -172,6 +179,9 @@ class SimStand:
         if not (duration > 0 and rate > 0):
             raise BadInput(f"acquire: duration {duration!r} s and rate {rate!r} Hz must be > 0")
         data = self._measured(self.tunnel.record(duration, rate))
+        problem = reading_problem(data, self.config)
+        if problem:  # as on every acquisition: a failed or frozen conditioner
+            raise RigFault(f"bad readings from the calibration stand: {problem}")
         ds = samples_to_dataset(data, {"rate": float(rate), "source": "calibration stand"})
         for c in COMPONENTS:
             ds[c].attrs.update(units=self.setpoint_units[c], long_name=f"applied {c}")

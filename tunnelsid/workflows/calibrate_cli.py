@@ -30,15 +30,22 @@ def run_calibrate(args: argparse.Namespace) -> int:
     from ..calibrate import calibrate
     from ..report.calibration import calibration_report
 
+    line = [False]  # a progress line is open on stderr (an error starts on its own line)
+
     def progress(done: int, total: int) -> None:
         if not args.json:
             sys.stderr.write(f"\rcalibration: {done} / {total} steps")
+            line[0] = done != total
             if done == total:
                 sys.stderr.write("\n")
 
-    result = calibrate(
-        args.schedule, args.out, resume=args.resume, seed=args.seed, progress=progress
-    )
+    try:
+        result = calibrate(
+            args.schedule, args.out, resume=args.resume, seed=args.seed, progress=progress
+        )
+    finally:
+        if line[0]:
+            sys.stderr.write("\n")
     report = calibration_report(result.fit, result.loadings, result.out_dir / "calibration.html")
     payload = {**result.to_json(), "report": str(report)}
     check = result.fit.check
