@@ -111,6 +111,28 @@ def test_a_command_writing_a_folder_never_writes_into_one_that_is_not_its_own(
         assert "SCHEDULE.toml" in err and "--out" not in err
 
 
+def test_a_calibration_folder_is_replaced_by_no_other_writer(tmp_path, capsys):
+    """A calibration folder carries the output marker and a journal: the marker made it
+    look like any tunnelsid output folder, so an atomic folder writer given it (or
+    ``regenerate --out``) replaced it, measured samples and all. Only the command that owns
+    the journal (``calibrate``, which checks the folder by it) is let past the check."""
+    target = tmp_path / "cal"
+    files = campaign_like(target)
+    (target / MARKER).write_text("tunnelsid calibrate\n", encoding="utf-8")
+    with pytest.raises(BadInput, match="is the campaign folder"):
+        check_output(target, "folder")
+    with pytest.raises(BadInput, match="is the campaign folder"):
+        with atomic_dir(target) as tmp:
+            (tmp / "new.txt").write_text("replacement", encoding="utf-8")
+    assert intact(target, files) and not (target / "new.txt").exists()
+    argv = ["regenerate", "DIR", "--spec", "REGEN.toml", "--out", str(target)]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "is the campaign folder" in err
+    assert intact(target, files)
+    assert check_output(target, "folder", owns_journal=True) == target
+
+
 def test_a_zarr_export_replaces_its_own_earlier_store(inputs, tmp_path):
     target = tmp_path / "db.zarr"
     for _ in range(2):

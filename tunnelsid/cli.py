@@ -104,6 +104,9 @@ OUTPUTS: dict[tuple[str, str], str | None] = {
     ("calibrate", "out"): "folder",
     ("regenerate", "out"): "folder",
 }
+#: Outputs that are a journalled folder of the command's own (it checks one it is given by
+#: its journal): :func:`tunnelsid.outputs.check_output`'s ``owns_journal``.
+JOURNAL_OWNERS = {("calibrate", "out")}
 _SUFFIX_KINDS = {
     ".csv": "csv",
     ".nc": "netcdf",
@@ -132,7 +135,13 @@ def _check_outputs(args: argparse.Namespace) -> None:
         kind = kind or _SUFFIX_KINDS.get(Path(value).suffix.lower())
         if kind:
             flag = "--" + dest if dest in ("html", "figure", "out") else "-o"
-            check_output(value, kind, force=bool(getattr(args, "force", False)), what=flag)
+            check_output(
+                value,
+                kind,
+                force=bool(getattr(args, "force", False)),
+                what=flag,
+                owns_journal=(command, dest) in JOURNAL_OWNERS,
+            )
 
 
 def build_parser() -> argparse.ArgumentParser:

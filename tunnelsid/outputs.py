@@ -113,14 +113,22 @@ def _csv_table(text: str, *, complete: bool) -> bool:
 
 
 def check_output(
-    path: str | os.PathLike, kind: str, *, force: bool = False, what: str = "-o"
+    path: str | os.PathLike,
+    kind: str,
+    *,
+    force: bool = False,
+    what: str = "-o",
+    owns_journal: bool = False,
 ) -> Path:
     """``path`` if a ``kind`` may be written there, else :class:`BadInput` (exit 2).
 
     Refused: a directory where a file goes; a file where a folder goes; an existing file or
     folder that is not the kind's earlier output (unless ``force``); a parent that is a file;
-    a path inside a campaign or calibration folder (:func:`measured_folder`), or a file or
-    store in its place (unless ``force``: what is there is the run's, never an output).
+    a path inside a campaign or calibration folder (:func:`measured_folder`), or a file,
+    store or folder in its place (unless ``force``: what is there is the run's, never an
+    output). ``owns_journal``: the writer is the command whose journal such a folder holds
+    (``calibrate --out``: it checks the folder by its journal itself), so the folder itself
+    is not refused here; no other writer, an :class:`atomic_dir` least of all, gets it.
     """
     if kind not in KINDS:
         raise ValueError(f"output kind {kind!r}, expected one of {', '.join(KINDS)}")
@@ -133,8 +141,8 @@ def check_output(
                 raise BadInput(f"{what} {str(path)!r}: {parent} is a file, not a folder")
             break
     owner = None if force else measured_folder(p)
-    if owner == p.resolve() and kind == "folder":
-        owner = None  # a command's own folder (calibrate, regenerate) is written into, not over
+    if owner == p.resolve() and kind == "folder" and owns_journal:
+        owner = None  # the command's own journalled folder: written into, never over
     if owner is not None:  # a file there is the run's, never another command's earlier output
         where = "is" if owner == p.resolve() else "lies in"
         raise BadInput(
