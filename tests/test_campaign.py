@@ -692,3 +692,57 @@ def test_a_campaign_connects_the_rig_it_opens_once(tmp_path, monkeypatch):
     result = run_campaign(path, tmp_path / "out", rig=rig_file, progress=False)
     assert result.status == "complete"
     assert len(connects) == 1
+
+
+@pytest.mark.parametrize("where", ["final points write", "augment decision"])
+def test_a_stop_signal_at_the_end_of_a_campaign_stops_it_and_resume_finishes_it(
+    tmp_path, monkeypatch, where
+):
+    """A SIGTERM that comes while the run writes its last points.nc, or while it decides
+    that no more points are to be added, waits for that work (a signal acts at once only
+    in a rig wait) and then stops the run as any stop signal does: it once set a flag that
+    nothing read, and the run reported complete. The resume finishes the campaign, takes
+    no point again and gives the verdict on the PSE target an uninterrupted run gives."""
+    import signal
+
+    from tunnelsid.campaign import runner as runner_module
+    from tunnelsid.errors import RigFault
+
+    path = write_augmenting_campaign(tmp_path)
+    out, sent = tmp_path / "out", []
+
+    def send_once():
+        if not sent:
+            sent.append(True)
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    if where == "final points write":
+        real = runner_module.write_points
+
+        def write_points(folder, journal, *args):
+            if all(s.done for s in journal.steps()):
+                send_once()
+            return real(folder, journal, *args)
+
+        monkeypatch.setattr(runner_module, "write_points", write_points)
+    else:
+        real = runner_module._Runner._maybe_augment
+
+        def maybe_augment(self):
+            added = real(self)
+            if not added:  # the design and its round are done: nothing more to add
+                send_once()
+            return added
+
+        monkeypatch.setattr(runner_module._Runner, "_maybe_augment", maybe_augment)
+    with pytest.raises(RigFault, match="stopped by SIGTERM - safe sequence done"):
+        run_campaign(path, out, rig=fast_rig(), progress=False)
+    assert sent
+    events = [json.loads(line) for line in (out / "events.log").read_text().splitlines()]
+    assert events[-1]["kind"] == "stop" and "stopped by SIGTERM" in events[-1]["message"]
+    assert not any("session ended" in e["message"] for e in events)
+    monkeypatch.undo()
+    result = run_campaign(path, out, resume=True, rig=fast_rig(), progress=False)
+    assert result.status == "complete: PSE target not met" and result.taken == 0
+    assert ts.load(out).sizes["point"] == 5 + 3
+    assert (steps_table(out).acquisitions == 1).all()

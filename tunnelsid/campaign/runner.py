@@ -475,9 +475,11 @@ class _Runner:
         self.live = self._live_model(steps)
         self.t_offset = self._time_offset(steps)
         status = self._loop()
+        self._check_stop()  # one that came in the last writes or the augment decision
         occupancy = self.occupancy()
         self.journal.set_meta({"occupancy": occupancy})
         ds = self.write_points()
+        self._check_stop()  # a stopped run is never reported complete
         self._event("session", f"campaign session ended: {status}")
         return CampaignResult(
             out_dir=self.out,
@@ -610,7 +612,8 @@ class _Runner:
         verdict = self.journal.meta().get("strategy_status")
         if status == "complete" and verdict:
             status = f"complete: {verdict}"
-        if status == "complete" and self.cfg.stop.pse_target and self.live_reports:
+        # the verdict on the points measured, in whichever session they were
+        if status == "complete" and self.cfg.stop.pse_target and self.live.rows:
             if not targets_met(self.live_fit(), self.cfg.stop.pse_target):
                 status = "complete: PSE target not met"
         return status
