@@ -128,6 +128,10 @@ def test_a_raw_file_that_differs_from_its_recorded_checksum_is_refused(tmp_path,
     assert code == 2 and f"raw/{raws[1].name}" in err and "differs" in err
     report = folder_report(out)
     assert report["status"] == "inconsistent" and len(report["problems"]) == 1
+    assert main(["reduce", str(out)]) == 2  # the re-reduction, in the same words, as itself
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("tunnelsid reduce: error: reduce: the journal") and "differs" in err
+    assert err.endswith(f"refusing to re-reduce: see tunnelsid check {out}")
 
 
 def test_a_missing_raw_file_of_an_acquired_step_is_refused(tmp_path, capsys):
@@ -230,6 +234,38 @@ def test_a_resume_removes_temporary_files_a_kill_left(tmp_path):
     run_campaign(campaign, out, resume=True, rig=fast_rig(), progress=False)
     assert not any(p.exists() for p in leftovers)
     assert folder_report(out)["temporary_files"] == []
+
+
+def test_the_temporary_files_of_a_folder_are_removed_with_one_listing_of_it(tmp_path, monkeypatch):
+    """remove_partial_writes lists the folder and raw/ once each, however many temporary
+    files a crashing loop left (it listed the folder again for every one of them), and
+    puts back an old copy that a replacement killed between its renames had set aside."""
+    from tunnelsid.campaign.folder import partial_writes, remove_partial_writes
+
+    out = tmp_path / "out"
+    (out / "raw").mkdir(parents=True)
+    for i in range(300):
+        (out / "raw" / f"{temp_prefix(out / raw_name(i))}k1ll.nc").write_bytes(b"partial")
+    (out / "points.csv").write_text("a,b\n1,2\n", encoding="utf-8")
+    (out / f"{temp_prefix(out / 'points.csv')}k1ll.csv").write_bytes(b"a,")
+    (out / f".points.nc.old-{os.getpid()}").write_bytes(b"the points before")
+    listed = []
+    real = Path.iterdir
+
+    def iterdir(self):
+        listed.append(self.name)
+        return real(self)
+
+    monkeypatch.setattr(Path, "iterdir", iterdir)
+    remove_partial_writes(out)
+    monkeypatch.undo()
+    assert sorted(listed) == ["out", "raw"]
+    assert partial_writes(out) == [] and sorted(p.name for p in out.iterdir()) == [
+        "points.csv",
+        "points.nc",
+        "raw",
+    ]
+    assert (out / "points.nc").read_bytes() == b"the points before"
 
 
 # ------------------------------------------------------------------ one process per folder

@@ -239,15 +239,30 @@ def remove_stale_temps(path: str | os.PathLike, *, live_too: bool = False) -> No
     of writers still running (for a caller that holds the folder's lock, so none is)."""
     path = Path(path)
     for p in temporary_files(path.parent):
-        m = _TEMP_RE.match(p.name)
-        if m["name"] != path.name or (not live_too and _pid_alive(int(m["pid"]))):
-            continue
-        if m["kind"] == "old" and not path.exists():
-            os.replace(p, path)  # the old output comes back: the replacement never happened
-        elif p.is_dir() and not p.is_symlink():
-            shutil.rmtree(p, ignore_errors=True)
-        else:
-            p.unlink(missing_ok=True)
+        if _TEMP_RE.match(p.name)["name"] == path.name:
+            _remove_temp(p, live_too)
+
+
+def remove_temporary_files(folder: str | os.PathLike, *, live_too: bool = False) -> None:
+    """:func:`remove_stale_temps` for every path of ``folder`` at once: the folder is listed
+    once, whatever the number of temporary files in it."""
+    for p in temporary_files(folder):
+        _remove_temp(p, live_too)
+
+
+def _remove_temp(p: Path, live_too: bool) -> None:
+    """Remove one temporary file or folder (restore a ``.NAME.old-PID`` whose ``NAME`` is
+    gone), unless its writer is alive and not ``live_too``."""
+    m = _TEMP_RE.match(p.name)
+    if not live_too and _pid_alive(int(m["pid"])):
+        return
+    path = p.with_name(m["name"])
+    if m["kind"] == "old" and not path.exists():
+        os.replace(p, path)  # the old output comes back: the replacement never happened
+    elif p.is_dir() and not p.is_symlink():
+        shutil.rmtree(p, ignore_errors=True)
+    else:
+        p.unlink(missing_ok=True)
 
 
 # --------------------------------------------------------------------------- folders

@@ -31,7 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import BadInput
-from ..outputs import remove_stale_temps, temp_target, temporary_files
+from ..outputs import remove_temporary_files, temporary_files
 from .journal import STATES, Journal, file_sha256
 
 LOCK_FILE = ".tunnelsid.lock"
@@ -247,15 +247,18 @@ def verify_folder(
     return problems
 
 
-def require_consistent(folder: Path, journal: Journal, refuse: str) -> None:
-    """Refuse a resume of ``folder`` whose journal and files disagree (:func:`verify_folder`,
-    checksums included): BadInput, one line with the first disagreement (naming its file),
-    how many more, then ``refuse`` (what the refusal protects)."""
+def require_consistent(
+    folder: Path, journal: Journal, refuse: str, *, what: str = "--resume"
+) -> None:
+    """Refuse to use ``folder`` when its journal and files disagree (:func:`verify_folder`,
+    checksums included): BadInput, one line starting ``what`` (the command or option
+    refused: a resume, a re-reduction) with the first disagreement (naming its file), how
+    many more, then ``refuse`` (what the refusal protects)."""
     problems = verify_folder(folder, journal)
     if problems:
         more = f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""
         raise BadInput(
-            f"--resume: the journal {folder / Journal.FILE} disagrees with the folder:"
+            f"{what}: the journal {folder / Journal.FILE} disagrees with the folder:"
             f" {problems[0]}{more}{refuse}"
         )
 
@@ -324,9 +327,11 @@ def partial_writes(folder: Path) -> list[Path]:
 
 
 def remove_partial_writes(folder: Path) -> None:
-    """Remove :func:`partial_writes` (call with the folder locked: no writer is live)."""
-    for target in sorted({temp_target(p) for p in partial_writes(folder)}):
-        remove_stale_temps(target, live_too=True)
+    """Remove :func:`partial_writes` (call with the folder locked: no writer is live): each
+    folder is listed once, then every temporary file it held is removed, or restored when
+    it is the old copy of a file a killed replacement had not put back."""
+    for where in (folder, folder / "raw"):
+        remove_temporary_files(where, live_too=True)
 
 
 def remove_if_only_lock(out: Path) -> None:

@@ -34,7 +34,7 @@ from ..reduce import (
     reduce_points,
 )
 from ..reduce.chain import reduction_attrs
-from .folder import verify_folder
+from .folder import require_consistent
 from .journal import Journal, Step
 from .plan import CONFIRMATION
 
@@ -388,7 +388,7 @@ def reduce_campaign(
     polars, data points in step order). With the folder's own settings the result equals
     its points.nc; ``reduction`` (a ``[reduction]`` table, optionally with ``tares_mode``)
     re-reduces with other settings, e.g. the wall corrections switched on. A folder whose
-    journal disagrees with its raw files (:func:`.folder.verify_folder`: a raw file changed,
+    journal disagrees with its raw files (:func:`.folder.require_consistent`: a raw file changed,
     missing or unknown) is refused (BadInput). ``zeros``:
     "previous" (as live: the last wind-off zero before each point) or "interpolate"
     (linear in time between the zeros that bracket each point: the balance's thermal drift
@@ -412,13 +412,9 @@ def reduce_campaign(
     cfg = reduction_config(settings, load_rig_file(folder / "rig.toml"), tares_mode)
     rows = []
     with Journal(folder / Journal.FILE) as journal:
-        problems = verify_folder(folder, journal)
-        if problems:  # the samples are not the ones the journal recorded as measured
-            more = f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""
-            raise BadInput(
-                f"reduce: the journal {folder / Journal.FILE} disagrees with the folder:"
-                f" {problems[0]}{more}; refusing to re-reduce: see tunnelsid check {folder}"
-            )
+        # the samples must be the ones the journal recorded as measured
+        refuse = f"; refusing to re-reduce: see tunnelsid check {folder}"
+        require_consistent(folder, journal, refuse, what="reduce")
         meta = journal.meta()
         steps = list(journal.steps("WHERE state IN ('acquired', 'reduced') AND raw IS NOT NULL"))
         ctx = ReductionContext(cfg, _zero_track(folder, steps) if zeros == "interpolate" else None)
