@@ -234,7 +234,10 @@ def test_calibrate_cli_prints_the_json_and_fails_a_model_that_misses_the_balance
     assert all(set(COMPONENTS) <= set(t) for t in out["terms"].values())
     assert (tmp_path / "o" / "calibration.html").stat().st_size > 10000
     assert (tmp_path / "o" / "balance.toml").is_file()
-    assert check_output(tmp_path / "o", "folder") == tmp_path / "o"  # marked as tunnelsid's
+    # marked as tunnelsid's, and calibrate's alone: no other folder writer replaces it
+    assert check_output(tmp_path / "o", "folder", owns_journal=True) == tmp_path / "o"
+    with pytest.raises(BadInput, match="is the campaign folder"):
+        check_output(tmp_path / "o", "folder")
     with sqlite3.connect(tmp_path / "o" / "journal.sqlite") as db:
         states = {s for (s,) in db.execute("SELECT DISTINCT state FROM steps")}
     assert states == {"reduced"}
