@@ -304,7 +304,9 @@ def test_touching_pairs_connect_what_a_brute_force_search_connects(monkeypatch, 
     if hash_bits < 64:
         mix = replicates._coarse_hash
         keep = np.uint64(64 - hash_bits)
-        monkeypatch.setattr(replicates, "_coarse_hash", lambda h: (mix(h) >> keep) << keep)
+        monkeypatch.setattr(
+            replicates, "_coarse_hash", lambda h, out=None: (mix(h) >> keep) << keep
+        )
     rng = np.random.default_rng(24)
     for _ in range(40):
         k = int(rng.integers(1, 5))

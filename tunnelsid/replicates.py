@@ -148,15 +148,13 @@ def link_cells(
     labels = np.arange(m, dtype=np.int64)
     if m < 2 or not linked.any():
         return labels
-    live = _may_touch(cells, linked)  # cells that can touch another at all
-    i, j = touching_pairs(cells[live], linked)
-    r = live[i]
-    if not r.size:
+    i, j = touching_pairs(cells, linked)
+    if not i.size:
         return labels
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
-    graph = coo_matrix((np.ones(r.size), (r, live[j])), shape=(m, m))
+    graph = coo_matrix((np.ones(i.size), (i, j)), shape=(m, m))
     _, labels = connected_components(graph, directed=False)
     labels = labels.astype(np.int64)
     g = labels.max() + 1
@@ -172,27 +170,112 @@ def link_cells(
     return np.where(chained[labels], -1, labels)
 
 
-def _may_touch(cells: np.ndarray, linked: np.ndarray) -> np.ndarray:
-    """Indices of the distinct cells that may touch another: those whose projection on
-    every factor but the last measured one is shared with, or touches, another cell's (two
-    touching cells touch in every projection). On scattered data in several measured
-    factors this leaves few cells for the full neighbour search."""
-    m = len(cells)
-    lin = np.flatnonzero(linked)
-    if lin.size < 2:
-        return np.arange(m)
-    keep = np.ones(cells.shape[1], dtype=bool)
-    keep[lin[-1]] = False
-    i, j = touching_pairs(cells[:, keep], linked[keep])
-    near = np.zeros(m, dtype=bool)
-    near[i] = near[j] = True
-    return np.flatnonzero(near)
+#: Rows sharing a coarse cell of a diagonal grid (:func:`touching_pairs`) are tested pair
+#: by pair when at most this many share it; more (dense settings) go to the side-2 grids.
+RUN_CAP = 4
 
 
 def touching_pairs(cells: np.ndarray, linked: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Pairs (i, j) of rows of ``cells`` (m, k) that touch (equal in the exact factors, at
     most one cell apart in every measured one), enough to connect every group of touching
     rows: the graph of the pairs has the components of the touching graph.
+
+    Two touching rows share a cell of side L + 1 in one of the L + 1 grids shifted by
+    t = 0..L along all L measured factors at once (Chan's shifted grids): along one factor
+    the values a and a + 1 are split only by the shift t = L - (a mod (L + 1)), so at most
+    L shifts split the pair in some factor and one of the L + 1 keeps it whole. The rows
+    sharing a coarse cell are found by one sort of the coarse cells' hashes per grid (a
+    hash shared by different coarse cells only adds candidates); those of a run of at most
+    :data:`RUN_CAP` rows are tested pair by pair, the rows of longer runs (dense settings)
+    are paired among themselves by :func:`_side2_pairs`. A touching pair is either tested
+    in the grid that keeps it whole or has both rows there, so the components are exact."""
+    cells = np.asarray(cells, dtype=np.int64)
+    linked = np.asarray(linked, dtype=bool)
+    m, k = cells.shape
+    none = np.zeros(0, dtype=np.intp)
+    lin = np.flatnonzero(linked)
+    if m < 2 or lin.size == 0:
+        return _side2_pairs(cells, linked) if m >= 2 else (none, none)
+    side = lin.size + 1
+    mult = _mix((np.arange(k, dtype=np.uint64) + np.uint64(1)) * _M1) | np.uint64(1)
+    cols = np.asfortranarray(cells)  # column by column: no (m, k) temporaries
+    code = np.zeros(m, dtype=np.uint64)  # the coarse cells of the grid t = 0, hashed
+    rems = []  # each measured factor's cell modulo the side
+    for d in range(k):
+        col = cols[:, d] - cols[:, d].min()
+        if linked[d]:
+            q = col // side
+            rems.append((col - q * side).astype(np.uint8))
+            col = q
+        with np.errstate(over="ignore"):
+            code += col.view(np.uint64) * mult[d]
+    # the grid t steps a measured factor's coarse cell up by one where its remainder is at
+    # least side - t; with few factors the code's step is looked up from all the remainders
+    table = side**lin.size <= 1 << 16
+    if table:
+        combo = np.zeros(m, dtype=np.int64)
+        for r in rems:
+            combo *= side
+            combo += r
+        combos = np.arange(side**lin.size)
+        digits = [(combos // side ** (lin.size - 1 - b)) % side for b in range(lin.size)]
+    bits = int(m - 1).bit_length()
+    index = np.uint64((1 << bits) - 1)
+    rows = np.arange(m, dtype=np.uint64)
+    grid = np.empty(m, dtype=np.uint64)
+    tagged = np.empty(m, dtype=np.uint64)
+    top = np.empty(m, dtype=np.uint64)
+    dense = np.zeros(m, dtype=bool)  # rows of a run longer than RUN_CAP in some grid
+    out_i, out_j = [], []
+    for t in range(side):
+        with np.errstate(over="ignore"):
+            if table:
+                step = np.zeros(combos.size, dtype=np.uint64)
+                for r, d in zip(digits, lin, strict=True):
+                    step[r >= side - t] += mult[d]
+                np.add(code, np.take(step, combo), out=grid)
+            else:
+                grid[:] = code
+                for r, d in zip(rems, lin, strict=True):
+                    grid[r >= side - t] += mult[d]
+        tagged = _coarse_hash(grid, out=tagged)
+        tagged &= ~index
+        tagged |= rows
+        tagged.sort()
+        np.bitwise_and(tagged, ~index, out=top)
+        same = np.flatnonzero(top[1:] == top[:-1])  # positions a, a + 1 share a hash
+        if not same.size:
+            continue
+        pos = np.union1d(same, same + 1)  # positions in runs of two or more
+        joined = np.zeros(m, dtype=bool)
+        joined[same] = True
+        cont = np.zeros(pos.size, dtype=bool)
+        cont[1:] = joined[pos[1:] - 1]
+        run = np.cumsum(~cont) - 1
+        length = np.bincount(run)[run]
+        who = (tagged[pos] & index).astype(np.intp)
+        dense[who[length > RUN_CAP]] = True
+        short = length <= RUN_CAP
+        for lag in range(1, RUN_CAP):
+            a = np.flatnonzero(short[:-lag] & (run[lag:] == run[:-lag]))
+            if not a.size:
+                break
+            out_i.append(who[a])
+            out_j.append(who[a + lag])
+    i = np.concatenate(out_i) if out_i else none
+    j = np.concatenate(out_j) if out_j else none
+    gap = np.abs(cells[i] - cells[j])
+    touch = np.all(np.where(linked, gap <= 1, gap == 0), axis=1)
+    i, j = i[touch], j[touch]
+    if dense.any():
+        rows_d = np.flatnonzero(dense)
+        di, dj = _side2_pairs(cells[rows_d], linked)
+        i, j = np.concatenate([i, rows_d[di]]), np.concatenate([j, rows_d[dj]])
+    return i, j
+
+
+def _side2_pairs(cells: np.ndarray, linked: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`touching_pairs` for dense rows, by 2^L grids of side 2.
 
     Two cells touch exactly when they share a cell of side 2 in one of the 2^L grids shifted
     by 0 or 1 along each of the L measured factors (along a factor, values c and c + 1 share
@@ -258,11 +341,13 @@ def touching_pairs(cells: np.ndarray, linked: np.ndarray) -> tuple[np.ndarray, n
     return np.concatenate(out_i), np.concatenate(out_j)
 
 
-def _coarse_hash(code: np.ndarray) -> np.ndarray:
+def _coarse_hash(code: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
     """The coarse cells' linear code made non-linear (one xor-shift and one multiply: the
-    top bits of the result order the cells)."""
+    top bits of the result order the cells); ``out``: where to write it."""
+    out = np.right_shift(code, np.uint64(29), out=out)
+    np.bitwise_xor(out, code, out=out)
     with np.errstate(over="ignore"):
-        return (code ^ (code >> np.uint64(29))) * _M2
+        return np.multiply(out, _M2, out=out)
 
 
 def pure_error_from_within(within: np.ndarray, norms: np.ndarray, df: int) -> tuple[float, int]:

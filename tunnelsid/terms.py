@@ -407,7 +407,7 @@ class CompiledTerms:
             x = (x - c) / h
         v = hinge(x, knot, direction)
         top = int(self.exponents[:, b].max(initial=0))
-        pw = [np.ones_like(v), v]
+        pw = [np.ones(1), v]  # the power 0 (only the few-rows path reads it, broadcast)
         for _ in range(2, top + 1):
             pw.append(pw[-1] * v)
         return pw
@@ -453,6 +453,6 @@ class CompiledTerms:
             if v != var:
                 continue
             pw = self._powers(get, b)
-            P = np.stack(pw, axis=1)
+            P = np.stack([np.broadcast_to(v, values.shape) for v in pw], axis=1)
             G *= P[:, self.exponents[:, b]]
         return G

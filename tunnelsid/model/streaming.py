@@ -19,11 +19,13 @@ an exact, ordered merge of small partial results:
    from these alone;
 3. **rows**: residuals, leverage h = x'(X'X)^-1 x, PRESS, externally studentised residuals
    (outliers), X'X of the terms, the residual autocovariance r_0..r_Lmax and the lag products
-   C_k = sum x_i x_{i+k}' for k <= 8 across chunk seams (every chunk: residuals rarely look
-   white in every chunk when the whole data's do not); the replicate cells again only when
+   C_k = sum x_i x_{i+k}' for k <= :data:`PROBE_LAGS` across chunk seams (every chunk:
+   residuals rarely look white in every chunk when the whole data's do not); the replicate
+   cells again only when
    the selected model's covariate terms differ from the candidates' (pure error of the
    response less the covariate terms);
-4. only when the residuals stay correlated beyond 8 lags: C_k up to the lag Eq. 25 keeps.
+4. only when the window takes more than :data:`PROBE_LAGS` lags: C_k up to the lag Eq. 25
+   keeps.
 
 The model carries the same terms, coefficients and statistics as the in-memory fit to
 rounding (``tests/test_model_streaming.py``), plus ``info['streamed']``. Differences, by
@@ -67,8 +69,11 @@ from .linear import (
 from .mof import MofOptions
 from .sufficient import CHUNK_ROWS, SufficientStatistics
 
-#: Lag products C_k accumulated in the rows pass; more lags need one more pass.
-PROBE_LAGS = 8
+#: Lag products C_k accumulated in the rows pass; more lags need one more pass. The window
+#: (:func:`tunnelsid.model.stats.parzen_window`) takes 5 x (the last lag before the white-noise
+#: band) lags, or all of them: 0, 5, 10, ... or the cap, so a sixth to ninth lag would only
+#: serve caps of 6 to 9 (fewer than 40 rows).
+PROBE_LAGS = 5
 #: Residual autocovariance lags a streamed fit accumulates (the in-memory rule's cap is N/4;
 #: a window reaching further is capped here and says so in ``residual_correlation``).
 STREAM_LAGS = 2048
@@ -309,17 +314,15 @@ class _Problem:
         """Which key columns are measured (touching cells link)."""
         return ~np.asarray(self.key_exact, dtype=bool)
 
-    def cells(
-        self, cols: Mapping[str, np.ndarray], ok: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(cells, x, fin) of the fitted rows: the tolerance-quantised keys of
+    def cells(self, sub: Mapping[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(cells, x, fin) of the fitted rows ``sub``: the tolerance-quantised keys of
         :func:`tunnelsid.replicates.setting_cells` (the rule of
         :func:`tunnelsid.data.replicate_groups`, anchored and scaled by the whole data's
         smallest value and tolerance), the key values, and which fitted rows have every key
         finite (the others stand alone)."""
-        x = np.column_stack([cols[c][ok] for c in self.key_columns])
+        x = np.column_stack([sub[c] for c in self.key_columns])
         fin = np.all(np.isfinite(x), axis=1)
-        x = x[fin]
+        x = x if fin.all() else x[fin]
         cells = np.column_stack(
             [
                 setting_cells(x[:, d], lo, tol, exact)
@@ -330,15 +333,18 @@ class _Problem:
         )
         return cells, x, fin
 
-    def group_cells(
-        self, cols: Mapping[str, np.ndarray], ok: np.ndarray, values: np.ndarray
-    ) -> SettingCells:
-        """The replicate cells of the fitted rows with ``values`` (n_ok, m) per row."""
-        cells, x, fin = self.cells(cols, ok)
-        v = np.asarray(values, dtype=float).reshape(int(ok.sum()), -1)
-        out = SettingCells.of(cells, v[fin], x, cap=GROUP_CAP)
+    def group_cells(self, sub: Mapping[str, np.ndarray], values: np.ndarray) -> SettingCells:
+        """The replicate cells of the fitted rows ``sub`` with ``values`` (n_ok, m) per row."""
+        cells, x, fin = self.cells(sub)
+        v = np.asarray(values, dtype=float).reshape(len(fin), -1)
+        out = SettingCells.of(cells, v if fin.all() else v[fin], x, cap=GROUP_CAP)
         out.sumsq = (v * v).sum(0)  # every fitted row: the covariates' norms
         return out
+
+
+def _fitted_rows(cols: Mapping[str, np.ndarray], ok: np.ndarray) -> dict[str, np.ndarray]:
+    """The columns at the fitted rows (the chunk's own arrays when every row is fitted)."""
+    return dict(cols) if ok.all() else {v: x[ok] for v, x in cols.items()}
 
 
 def _scan(cols: dict[str, np.ndarray], prob: _Problem, label: str) -> Scan:
@@ -354,28 +360,27 @@ def _scan(cols: dict[str, np.ndarray], prob: _Problem, label: str) -> Scan:
         out.held_rows = {c: cols[c][held_mask] for c in prob.columns()}
     if not out.n_ok:
         return out
-    for c, x in cols.items():
-        xo = x[ok]
-        fin = xo[np.isfinite(xo)]
+    sub = _fitted_rows(cols, ok)
+    for c, x in sub.items():
+        fin = x if np.isfinite(x).all() else x[np.isfinite(x)]
         if fin.size:
             out.lo[c], out.hi[c] = float(fin.min()), float(fin.max())
-    out.sum_z = float(cols[prob.response][ok].sum())
+    out.sum_z = float(sub[prob.response].sum())
     if prob.extra:
-        sub = {v: x[ok] for v, x in cols.items()}
         out.extra_ss = np.array([float(np.sum(t.evaluate(sub, out.n_ok) ** 2)) for t in prob.extra])
     for c in prob.group_candidates:
-        u = tsdata.distinct_values(cols[c][ok])
+        u = tsdata.distinct_values(sub[c])
         out.distinct[c] = None if u.size > DISTINCT_CAP else u
     for c in prob.integer_columns:
-        x = cols[c][ok]
+        x = sub[c]
         x = x[np.isfinite(x)]
         out.integer[c] = bool(np.all(x == np.round(x)))
     for c in prob.spread_columns:
-        x = cols[c][ok]
+        x = sub[c]
         u, counts = np.unique(x[np.isfinite(x)], return_counts=True)
         out.spreads[c] = None if u.size > DISTINCT_CAP else (u, counts.astype(float))
     for c in prob.order_columns:
-        x = cols[c][ok]
+        x = sub[c]
         fin = bool(np.all(np.isfinite(x)))
         inc = bool(np.all(np.diff(x) >= 0)) if fin else False
         out.order[c] = [float(x[0]), float(x[-1]), inc, fin]
@@ -393,8 +398,8 @@ def _statistics(
     not formed), for the replicate cells and each factor's levels."""
     ok = prob.finite(cols, label)
     acc = copy.deepcopy(acc)  # the empty template is shared by every chunk's task
-    sub = {v: cols[v][ok] for v in prob.needed}
-    acc.update(sub)
+    sub = _fitted_rows(cols, ok)
+    acc.update({v: sub[v] for v in prob.needed})
     groups, levels = None, {}
     k, m = len(prob.key_columns), 1 + len(prob.covariates)
     if prob.key_columns and lost[0]:
@@ -402,13 +407,13 @@ def _statistics(
     elif prob.key_columns:
         z = sub[prob.response] - acc.z_shift
         covar = design_matrix(prob.covariates, sub) if prob.covariates else np.zeros((z.size, 0))
-        groups = prob.group_cells(cols, ok, np.column_stack([z, covar]))
+        groups = prob.group_cells(sub, np.column_stack([z, covar]))
     for f, i, tol in prob.level_keys:  # a factor's levels: its groups alone, valued at
         if lost[1].get(f):  # the mean setting (mof.factor_levels)
             levels[f] = SettingCells.untracked(lost[1][f])
         else:
-            x = cols[prob.key_columns[i]][ok]
-            x = x[np.isfinite(x)]
+            x = sub[prob.key_columns[i]]
+            x = x if np.isfinite(x).all() else x[np.isfinite(x)]
             exact = prob.key_exact[i]
             cells = setting_cells(x, prob.key_lo[i], tol, exact)[:, None]
             levels[f] = SettingCells.of(cells, x, x, cap=LEVELS_CAP)
@@ -433,7 +438,7 @@ class _Fitted:
 
 def _rows(cols: dict[str, np.ndarray], prob: _Problem, fit: _Fitted, offset: int, label: str):
     ok = prob.finite(cols, label)
-    sub = {v: x[ok] for v, x in cols.items()}
+    sub = _fitted_rows(cols, ok)
     n = int(ok.sum())
     p = len(fit.terms)
     out = RowStats(p, fit.max_lag, fit.x_lags)
@@ -478,7 +483,7 @@ def _rows(cols: dict[str, np.ndarray], prob: _Problem, fit: _Fitted, offset: int
     if K:
         out.lagged = lag_products()
     if prob.key_columns and fit.groups:  # the response, then the covariate terms' columns
-        out.groups = prob.group_cells(cols, ok, np.column_stack([y, X[:, fit.covar_terms]]))
+        out.groups = prob.group_cells(sub, np.column_stack([y, X[:, fit.covar_terms]]))
     return out
 
 
