@@ -367,3 +367,28 @@ def test_a_streamed_table_that_is_not_numbers_is_one_line_of_bad_input(tmp_path,
     frame = pd.DataFrame({"alpha": [1.0, 2.0, 3.0], "CL": ["0.1", "x", "0.3"]})
     with pytest.raises(BadInput, match="column 'CL' is not numeric"):
         fit(frame, "CL", terms=["1", "alpha"], stream=True)
+
+
+def test_replicates_among_scattered_settings_split_across_chunks_and_files_are_found(tmp_path):
+    # 5 measured factors, scattered: each factor alone repeats within its tolerance (about
+    # 10 points per cell of 0.5 % of the range) but the joint settings do not, but for 40
+    # planted replicate pairs whose twins sit 700 rows on: in another chunk, 10 in the other
+    # file
+    rng = np.random.default_rng(31)
+    names = ["alpha", "beta", "de", "da", "dr"]
+    X = rng.uniform(-10, 10, (2000, 5))
+    sources = np.r_[rng.permutation(300)[:30], 400 + rng.permutation(300)[:10]]
+    X[sources + 700] = X[sources] + rng.normal(0, 0.005, (40, 5))
+    df = pd.DataFrame(X, columns=names)
+    df["CL"] = 0.1 + 0.08 * df.alpha + 0.01 * df.beta * df.de + rng.normal(0, 0.003, 2000)
+    terms = ["1", "alpha", "beta*de", "da", "dr"]
+    memory = fit(df, "CL", terms=terms)
+    assert memory.info["df_pure_error"] == 40
+    for part, rows in (("a", slice(0, 1000)), ("b", slice(1000, 2000))):
+        tsdata.write_table(df.iloc[rows].reset_index(drop=True), tmp_path / f"{part}.nc")
+    files = fit([tmp_path / "a.nc", tmp_path / "b.nc"], "CL", terms=terms, read_rows=300)
+    assert files.info["streamed"]["chunks"] == 8
+    np.testing.assert_allclose(files.coefficients, memory.coefficients, rtol=RTOL)
+    assert files.info["df_pure_error"] == 40
+    assert files.noise_sigma == pytest.approx(memory.noise_sigma, rel=1e-9)
+    assert files.lack_of_fit["F"] == pytest.approx(memory.lack_of_fit["F"], rel=1e-9)

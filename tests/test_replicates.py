@@ -322,3 +322,31 @@ def test_touching_pairs_connect_what_a_brute_force_search_connects(monkeypatch, 
         graph = coo_matrix((np.ones(i.size), (i, j)), shape=(len(cells), len(cells)))
         _, got = connected_components(graph, directed=False)
         assert _same_partition(got, want)
+
+
+@pytest.mark.parametrize("k", [5, 7])
+def test_scattered_cells_in_many_factors_touch_as_a_brute_force_search_finds(k):
+    # sparse cells in k measured factors (the diagonal grids pair the few rows sharing a
+    # coarse cell; 7 factors step the grids without the remainder table), planted touching
+    # pairs and a triple, and a dense block whose rows go to the side-2 grids
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    from tunnelsid import replicates
+
+    rng = np.random.default_rng(25 + k)
+    scattered = rng.integers(0, 60, (1500, k))
+    planted = scattered[:40] + rng.integers(-1, 2, (40, k))
+    triple = np.vstack([scattered[50] + 1, scattered[50] - 1])  # both touch 50, not each other
+    dense = rng.integers(0, 3, (200, k)) + 100
+    cells = np.unique(np.vstack([scattered, planted, triple, dense]), axis=0)
+    linked = np.ones(k, dtype=bool)
+    i, j = replicates.touching_pairs(cells, linked)
+    d = np.abs(cells[:, None, :] - cells[None, :, :])
+    touch = np.all(d <= 1, axis=2)
+    assert touch[i, j].all() and (i != j).all()
+    _, want = connected_components(touch, directed=False)
+    graph = coo_matrix((np.ones(i.size), (i, j)), shape=(len(cells), len(cells)))
+    _, got = connected_components(graph, directed=False)
+    assert _same_partition(got, want)
+    assert np.bincount(want).max() > 100 and (np.bincount(want) == 2).sum() >= 30

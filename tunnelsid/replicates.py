@@ -24,6 +24,7 @@ streamed fit applies steps 3 and 4 to the whole data without holding its rows.
 from __future__ import annotations
 
 import itertools
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -413,6 +414,9 @@ def key_hash(keys: np.ndarray) -> np.ndarray:
 
 #: At most this many occupied cells (distinct settings) are tracked by default.
 CELL_CAP = 1 << 20
+#: The per-cell arrays of :class:`SettingCells`, in the order :meth:`SettingCells._grouped`
+#: takes them.
+_CELL_FIELDS = ("cells", "count", "mean", "m2", "lo", "hi")
 
 
 @dataclass
@@ -579,22 +583,28 @@ class SettingCells:
         return int(both.size and 1 + np.count_nonzero(both[1:] != both[:-1]))
 
     def merge(self, other: SettingCells) -> SettingCells:
-        k, m = self.cells.shape[1], self.mean.shape[1]
-        if self.lost or other.lost:
-            return SettingCells.untracked(self.lost or other.lost, k, m)
-        if len(self.hash) + len(other.hash) > self.cap:  # count the hashes before the rest
-            if SettingCells.distinct([self, other]) > self.cap:
-                return SettingCells.untracked(f"more than {self.cap} distinct settings", k, m)
+        return SettingCells.merge_all([self, other])
+
+    @staticmethod
+    def merge_all(parts: Sequence[SettingCells]) -> SettingCells:
+        """The cells of ``parts`` (in order) together: one concatenation, one grouping by
+        hash; untracked (the first part's reason) when a part is, or beyond the cap."""
+        first = parts[0]
+        k, m = first.cells.shape[1], first.mean.shape[1]
+        lost = next((p.lost for p in parts if p.lost), None)
+        if lost:
+            return SettingCells.untracked(lost, k, m)
+        if len(parts) == 1:
+            return first
+        cap = first.cap
+        if sum(len(p.hash) for p in parts) > cap:  # count the hashes before the rest
+            if SettingCells.distinct(list(parts)) > cap:
+                return SettingCells.untracked(f"more than {cap} distinct settings", k, m)
         return SettingCells._grouped(
-            np.concatenate([self.cells, other.cells]),
-            np.concatenate([self.count, other.count]),
-            np.concatenate([self.mean, other.mean]),
-            np.concatenate([self.m2, other.m2]),
-            np.concatenate([self.lo, other.lo]),
-            np.concatenate([self.hi, other.hi]),
-            self.sumsq + other.sumsq,
-            self.cap,
-            h=np.concatenate([self.hash, other.hash]),
+            *(np.concatenate([getattr(p, f) for p in parts]) for f in _CELL_FIELDS),
+            sum(p.sumsq for p in parts),
+            cap,
+            h=np.concatenate([p.hash for p in parts]),
         )
 
     def groups(self, linked: np.ndarray, tol: np.ndarray) -> np.ndarray:
@@ -661,3 +671,29 @@ class SettingCells:
             return None
         _, mean, _ = self.group_moments(linked, tol)
         return mean[:, 0]
+
+
+@dataclass
+class CellParts:
+    """:class:`SettingCells` of consecutive chunks, merged lazily: :meth:`merge` lists the
+    parts, concatenated and grouped once (:meth:`SettingCells.merge_all`) when together
+    they hold more than the cap of cells (bounded memory) or when :meth:`total` is asked
+    for, instead of at every merge of an ordered tree of chunks (each chunk's cells are
+    then copied about once instead of log2(chunks) times)."""
+
+    parts: list[SettingCells]
+
+    @property
+    def lost(self) -> str | None:
+        """Why the cells are not tracked (the first part's reason), or None."""
+        return next((p.lost for p in self.parts if p.lost), None)
+
+    def merge(self, other: CellParts) -> CellParts:
+        parts = self.parts + other.parts
+        if any(p.lost for p in parts) or sum(len(p.hash) for p in parts) > parts[0].cap:
+            parts = [SettingCells.merge_all(parts)]
+        return CellParts(parts)
+
+    def total(self) -> SettingCells:
+        """All the parts' cells as one :class:`SettingCells`."""
+        return SettingCells.merge_all(self.parts)

@@ -54,7 +54,7 @@ from scipy import stats
 from .. import data as tsdata
 from ..chunked import ChunkedTable
 from ..errors import BadInput
-from ..replicates import SettingCells, setting_cells, setting_tolerance
+from ..replicates import CellParts, SettingCells, setting_cells, setting_tolerance
 from ..terms import CompiledTerms, Term, design_matrix, parse_terms, term_variables
 from . import stats as mstats
 from .candidates import CandidateBasis
@@ -213,7 +213,7 @@ class RowStats:
     head_x: np.ndarray | None = None
     tail_x: np.ndarray | None = None
     candidates: list[tuple[int, float, float]] = field(default_factory=list)  # (i, u, e)
-    groups: SettingCells | None = None
+    groups: CellParts | None = None
 
     def merge(self, b: RowStats) -> RowStats:
         """``self`` followed by ``b`` in acquisition order (lag products across the seam)."""
@@ -393,7 +393,7 @@ def _statistics(
     acc: SufficientStatistics,
     lost: tuple[str | None, dict[str, str | None]],
     label: str,
-) -> tuple[SufficientStatistics, SettingCells | None, dict[str, SettingCells]]:
+) -> tuple[SufficientStatistics, CellParts | None, dict[str, SettingCells]]:
     """``lost``: why the cells merged so far stopped being tracked (then this chunk's are
     not formed), for the replicate cells and each factor's levels."""
     ok = prob.finite(cols, label)
@@ -403,11 +403,11 @@ def _statistics(
     groups, levels = None, {}
     k, m = len(prob.key_columns), 1 + len(prob.covariates)
     if prob.key_columns and lost[0]:
-        groups = SettingCells.untracked(lost[0], k, m)
+        groups = CellParts([SettingCells.untracked(lost[0], k, m)])
     elif prob.key_columns:
         z = sub[prob.response] - acc.z_shift
         covar = design_matrix(prob.covariates, sub) if prob.covariates else np.zeros((z.size, 0))
-        groups = prob.group_cells(sub, np.column_stack([z, covar]))
+        groups = CellParts([prob.group_cells(sub, np.column_stack([z, covar]))])
     for f, i, tol in prob.level_keys:  # a factor's levels: its groups alone, valued at
         if lost[1].get(f):  # the mean setting (mof.factor_levels)
             levels[f] = SettingCells.untracked(lost[1][f])
@@ -483,7 +483,8 @@ def _rows(cols: dict[str, np.ndarray], prob: _Problem, fit: _Fitted, offset: int
     if K:
         out.lagged = lag_products()
     if prob.key_columns and fit.groups:  # the response, then the covariate terms' columns
-        out.groups = prob.group_cells(sub, np.column_stack([y, X[:, fit.covar_terms]]))
+        cells = prob.group_cells(sub, np.column_stack([y, X[:, fit.covar_terms]]))
+        out.groups = CellParts([cells])
     return out
 
 
@@ -567,13 +568,13 @@ def _settle(runs: list[list]) -> None:
     parts = [r[1] for r in runs]
     if not parts or not isinstance(parts[0], tuple):
         return
-    groups = [g for _, g, _ in parts if g is not None]
+    groups = [c for _, g, _ in parts if g is not None for c in g.parts]
     if not groups or any(g.lost for g in groups):
         return
     cap = groups[0].cap
     if sum(len(g.hash) for g in groups) > cap and SettingCells.distinct(groups) > cap:
         k, m = groups[0].cells.shape[1], groups[0].mean.shape[1]
-        lost = SettingCells.untracked(f"more than {cap} distinct settings", k, m)
+        lost = CellParts([SettingCells.untracked(f"more than {cap} distinct settings", k, m)])
         for r in runs:
             acc, g, levels = r[1]
             r[1] = (acc, None if g is None else lost, levels)
@@ -599,7 +600,7 @@ def _n_workers(client: Any) -> int:
 
 
 def _merge(a: Any, b: Any) -> Any:
-    if isinstance(a, tuple):  # (SufficientStatistics, SettingCells | None, levels)
+    if isinstance(a, tuple):  # (SufficientStatistics, CellParts | None, levels)
         acc = a[0].merge(b[0])
         groups = a[1].merge(b[1]) if a[1] is not None and b[1] is not None else None
         return acc, groups, {f: g.merge(b[2][f]) for f, g in a[2].items()}
@@ -726,6 +727,7 @@ def fit_streamed(
         progress=progress,
         name="statistics",
     )
+    groups = None if groups is None else groups.total()
     # levels (mof.factor_levels) where tracked; a factor with more than LEVELS_CAP levels
     # supports every power and hinge of the candidates, so it is left unrestricted
     levels = {}
@@ -802,7 +804,7 @@ def fit_streamed(
         xtx_inv,
         group_vars,
         pure=(
-            rows.groups.pure_error(prob.linked, np.array(prob.key_tol))
+            rows.groups.total().pure_error(prob.linked, np.array(prob.key_tol))
             if rows.groups is not None
             else pure
         ),
