@@ -392,3 +392,32 @@ def test_replicates_among_scattered_settings_split_across_chunks_and_files_are_f
     assert files.info["df_pure_error"] == 40
     assert files.noise_sigma == pytest.approx(memory.noise_sigma, rel=1e-9)
     assert files.lack_of_fit["F"] == pytest.approx(memory.lack_of_fit["F"], rel=1e-9)
+
+
+def test_a_factor_swept_as_a_continuum_is_left_unrestricted_as_in_memory(monkeypatch):
+    # alpha swept densely (a chain of settings in every chunk: its cells stop being formed
+    # after the first chunk), beta at 3 levels (beta^3 unsupported), both measured
+    from tunnelsid.model import streaming
+
+    formed = []
+    of = streaming.SettingCells.of
+    monkeypatch.setattr(
+        streaming.SettingCells, "of", lambda *a, **k: formed.append(a[0].shape) or of(*a, **k)
+    )
+    rng = np.random.default_rng(32)
+    n = 2400
+    alpha = np.tile(np.linspace(-4, 20, 800), 3) + rng.normal(0, 0.01, n)
+    beta = np.repeat([-5.0, 0.0, 5.0], 800) + rng.normal(0, 0.01, n)
+    df = pd.DataFrame({"alpha": alpha, "beta": beta})
+    df["CL"] = 0.1 + 0.08 * alpha - 0.001 * alpha**2 + 0.002 * alpha * beta
+    df["CL"] += rng.normal(0, 0.003, n)
+    memory = fit(df, "CL", factors=FACTORS, max_order=3, weights=None)
+    formed.clear()
+    streamed = fit(tsdata.from_frame(df).chunk({"point": 400}), "CL", factors=FACTORS)
+    unsupported = memory.info["selection"]["unsupported_candidates"]
+    assert "beta^3" in unsupported and not any("alpha^" in t for t in unsupported)
+    assert streamed.info["selection"]["unsupported_candidates"] == unsupported
+    np.testing.assert_allclose(streamed.coefficients, memory.coefficients, rtol=RTOL)
+    assert [str(t) for t in streamed.terms] == [str(t) for t in memory.terms]
+    # 6 chunks: the joint cells and beta's levels in each, alpha's in the first only
+    assert len(formed) == 6 + 6 + 1

@@ -412,6 +412,12 @@ def key_hash(keys: np.ndarray) -> np.ndarray:
     return h.view(np.int64)
 
 
+def _member(h: np.ndarray, sorted_values: np.ndarray) -> np.ndarray:
+    """Which entries of ``h`` are among ``sorted_values`` (sorted, unique; few)."""
+    i = np.clip(np.searchsorted(sorted_values, h), 0, max(sorted_values.size - 1, 0))
+    return sorted_values[i] == h if sorted_values.size else np.zeros(h.size, dtype=bool)
+
+
 #: At most this many occupied cells (distinct settings) are tracked by default.
 CELL_CAP = 1 << 20
 #: The per-cell arrays of :class:`SettingCells`, in the order :meth:`SettingCells._grouped`
@@ -500,40 +506,12 @@ class SettingCells:
             m2 = np.zeros((hs.size, m, m)) if m2_in is None else m2_in
             return cls(h, cells, cnt_in, mean_in, m2, lo, hi, sumsq, cap=cap)
         twice = np.unique(hs[1:][~first[1:]])  # the hashes of rows that repeat a cell
-        rep = np.isin(h, twice) if 8 * twice.size < hs.size else None
+        rep = _member(h, twice) if 8 * twice.size < hs.size else None
         if rep is not None and 4 * np.count_nonzero(rep) < hs.size:
             # few rows repeat a cell: add those up, keep the others as they are
             m2 = np.zeros((hs.size, m, m)) if m2_in is None else m2_in
-            added = cls._grouped(
-                cells[rep],
-                cnt_in[rep],
-                mean_in[rep],
-                m2[rep],
-                lo[rep],
-                hi[rep],
-                sumsq,
-                cap,
-                h=h[rep],
-            )
-            if added.lost:
-                return added
-            alone = ~rep
-            return cls(
-                *(
-                    np.concatenate([a[alone], b])
-                    for a, b in (
-                        (h, added.hash),
-                        (cells, added.cells),
-                        (cnt_in, added.count),
-                        (mean_in, added.mean),
-                        (m2, added.m2),
-                        (lo, added.lo),
-                        (hi, added.hi),
-                    )
-                ),
-                sumsq,
-                cap=cap,
-            )
+            rows = cls(h, cells, cnt_in, mean_in, m2, lo, hi, sumsq, cap=cap)
+            return cls._few_repeats([rows], rep, sumsq, cap)
         order = np.argsort(h)
         starts = np.flatnonzero(first)
 
@@ -587,8 +565,8 @@ class SettingCells:
 
     @staticmethod
     def merge_all(parts: Sequence[SettingCells]) -> SettingCells:
-        """The cells of ``parts`` (in order) together: one concatenation, one grouping by
-        hash; untracked (the first part's reason) when a part is, or beyond the cap."""
+        """The cells of ``parts`` (in order) together, grouped by hash and copied once;
+        untracked (the first part's reason) when a part is, or beyond the cap."""
         first = parts[0]
         k, m = first.cells.shape[1], first.mean.shape[1]
         lost = next((p.lost for p in parts if p.lost), None)
@@ -597,15 +575,66 @@ class SettingCells:
         if len(parts) == 1:
             return first
         cap = first.cap
-        if sum(len(p.hash) for p in parts) > cap:  # count the hashes before the rest
-            if SettingCells.distinct(list(parts)) > cap:
-                return SettingCells.untracked(f"more than {cap} distinct settings", k, m)
+        sumsq = sum(p.sumsq for p in parts)
+        h = np.concatenate([p.hash for p in parts])
+        hs = np.sort(h)
+        again = hs[1:] == hs[:-1]
+        if h.size - int(np.count_nonzero(again)) > cap:
+            return SettingCells.untracked(f"more than {cap} distinct settings", k, m)
+        if not again.any():  # no cell in two parts
+            return SettingCells._joined(parts, [None] * len(parts), None, sumsq, cap)
+        rep = _member(h, np.unique(hs[1:][again]))
+        if 4 * np.count_nonzero(rep) < h.size:
+            return SettingCells._few_repeats(parts, rep, sumsq, cap)
+        every = SettingCells._joined(parts, [None] * len(parts), None, sumsq, cap)
         return SettingCells._grouped(
-            *(np.concatenate([getattr(p, f) for p in parts]) for f in _CELL_FIELDS),
-            sum(p.sumsq for p in parts),
-            cap,
-            h=np.concatenate([p.hash for p in parts]),
+            *(getattr(every, f) for f in _CELL_FIELDS), sumsq, cap, h=every.hash
         )
+
+    @classmethod
+    def _few_repeats(
+        cls, parts: Sequence[SettingCells], rep: np.ndarray, sumsq: np.ndarray, cap: int
+    ) -> SettingCells:
+        """``parts`` (their rows in order) whose rows ``rep`` share cells with others: those
+        added up (:meth:`_grouped`), the others kept as they are."""
+        ends = np.cumsum([len(p.hash) for p in parts])[:-1]
+        masks = np.split(rep, ends)
+        few = cls._joined(parts, masks, None, sumsq, cap)
+        added = cls._grouped(*(getattr(few, f) for f in _CELL_FIELDS), sumsq, cap, h=few.hash)
+        if added.lost:
+            return added
+        return cls._joined(parts, [~r for r in masks], added, sumsq, cap)
+
+    @classmethod
+    def _joined(
+        cls,
+        parts: Sequence[SettingCells],
+        keep: Sequence[np.ndarray | None],
+        added: SettingCells | None,
+        sumsq: np.ndarray,
+        cap: int,
+    ) -> SettingCells:
+        """The rows ``keep`` (a mask per part, None: all) of ``parts``, then ``added``'s,
+        written once into new arrays (no hash is looked at)."""
+        tail = [] if added is None else [added]
+        rows = [None if w is None else np.flatnonzero(w) for w in keep]
+        sizes = [len(p.hash) if r is None else r.size for p, r in zip(parts, rows, strict=True)]
+        total = sum(sizes) + sum(len(a.hash) for a in tail)
+        out = []
+        for f in ("hash", *_CELL_FIELDS):
+            like = getattr(parts[0], f)
+            arr = np.empty((total, *like.shape[1:]), dtype=like.dtype)
+            a = 0
+            for p, r, size in zip(parts, rows, sizes, strict=True):
+                if r is None:
+                    arr[a : a + size] = getattr(p, f)
+                else:  # a gather of whole rows
+                    np.take(getattr(p, f), r, axis=0, out=arr[a : a + size])
+                a += size
+            for t in tail:
+                arr[a:] = getattr(t, f)
+            out.append(arr)
+        return cls(*out, sumsq, cap=cap)
 
     def groups(self, linked: np.ndarray, tol: np.ndarray) -> np.ndarray:
         """Group label of each cell (:func:`link_cells`; -1: its points stand alone); when

@@ -416,7 +416,13 @@ def _statistics(
             x = x if np.isfinite(x).all() else x[np.isfinite(x)]
             exact = prob.key_exact[i]
             cells = setting_cells(x, prob.key_lo[i], tol, exact)[:, None]
-            levels[f] = SettingCells.of(cells, x, x, cap=LEVELS_CAP)
+            own = SettingCells.of(cells, x, x, cap=LEVELS_CAP)
+            # a chain (settings closer than the tolerance spreading over more than two of
+            # it) only grows as chunks merge, and leaves the factor unrestricted: the later
+            # chunks need not form its cells
+            if not own.lost and (own.groups(~np.array([exact]), np.array([tol])) < 0).any():
+                own = SettingCells.untracked("its settings form a chain")
+            levels[f] = own
     return acc, groups, levels
 
 
@@ -473,10 +479,11 @@ def _rows(cols: dict[str, np.ndarray], prob: _Problem, fit: _Fitted, offset: int
     out.max_h = float(h.max())
     u2 = e**2 / one_h
     cand = np.flatnonzero((u2 > fit.t_cut2) & (h <= 1 - 1e-10))
-    where = np.flatnonzero(ok[~prob.held_out(cols, label)])  # data rows of the fitted rows
-    out.candidates = [
-        (offset + int(where[i]), float(e[i] / np.sqrt(one_h[i])), float(e[i])) for i in cand
-    ]
+    if cand.size:
+        where = np.flatnonzero(ok[~prob.held_out(cols, label)])  # data rows of fitted rows
+        out.candidates = [
+            (offset + int(where[i]), float(e[i] / np.sqrt(one_h[i])), float(e[i])) for i in cand
+        ]
     L = fit.max_lag
     out.auto = mstats.lag_products(e, L)
     out.head_e, out.tail_e = e[:L].copy(), (e[-L:].copy() if L else e[:0])
