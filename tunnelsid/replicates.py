@@ -78,8 +78,11 @@ def setting_cells(x: np.ndarray, lo: float, tol: float, exact: bool) -> np.ndarr
     share it), floor((x - lo) / tol) for measured ones (neighbours are linked later);
     ``lo`` is the factor's smallest finite value over the data. Non-finite x give 0."""
     x = np.asarray(x, dtype=float)
-    scaled = (np.where(np.isfinite(x), x, lo) - lo) / tol
-    return (np.round(scaled) if exact else np.floor(scaled)).astype(np.int64)
+    fin = np.isfinite(x)
+    scaled = x - lo if fin.all() else np.where(fin, x, lo) - lo
+    scaled /= tol
+    cells = np.round(scaled, out=scaled) if exact else np.floor(scaled, out=scaled)
+    return cells.astype(np.int64)
 
 
 def cell_keys(cells: np.ndarray, linked: np.ndarray) -> tuple[np.ndarray, list[int] | None]:

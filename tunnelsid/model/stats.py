@@ -65,15 +65,17 @@ def residual_autocovariance(
 
 def lag_products(v: np.ndarray, max_lag: int) -> np.ndarray:
     """s_k = sum_i v_i v_{i+k} for k = 0..max_lag (0 where k reaches past the series), by
-    FFT (zero-padded to at least twice the length: no wrap-around)."""
+    FFT (zero-padded to at least the length plus the lags: no wrap-around into them)."""
+    from scipy import fft
+
     v = np.asarray(v, dtype=float)
     out = np.zeros(max_lag + 1)
     top = min(max_lag, v.size - 1)
     if top < 0:
         return out
-    nfft = 1 << int(np.ceil(np.log2(2 * v.size)))
-    f = np.fft.rfft(v, nfft)
-    out[: top + 1] = np.fft.irfft(f * np.conj(f), nfft)[: top + 1]
+    nfft = fft.next_fast_len(v.size + top + 1, real=True)
+    f = fft.rfft(v, nfft)
+    out[: top + 1] = fft.irfft(f.real**2 + f.imag**2, nfft)[: top + 1]
     return out
 
 
