@@ -16,6 +16,7 @@ from scipy import stats
 import tunnelsid as ts
 from tunnelsid import data as tsdata
 from tunnelsid.errors import BadInput
+from tunnelsid.replicates import CellParts
 
 SIGMA = 0.002  # true noise of the response
 JITTER = 0.01  # deg: positioning repeatability of the measured factors
@@ -204,13 +205,15 @@ def _streamed_groups(df: pd.DataFrame, factors: list[str], values: np.ndarray, s
     cells = np.column_stack(
         [setting_cells(X[:, d], lo[d], tols[d], exact[d]) for d in range(len(factors))]
     )
-    merged = None
-    for start in range(0, len(df), step):
-        part = slice(start, start + step)
-        chunk = SettingCells.of(cells[part], values[part], X[part])
-        merged = chunk if merged is None else merged.merge(chunk)
+    parts = [
+        SettingCells.of(cells[a : a + step], values[a : a + step], X[a : a + step])
+        for a in range(0, len(df), step)
+    ]
+    merged = parts[0]
+    for chunk in parts[1:]:
+        merged = merged.merge(chunk)
     linked = ~np.asarray(exact)
-    return merged, merged.row_groups(cells, linked, tols), linked, tols
+    return merged, merged.row_groups(cells, linked, tols), linked, tols, parts
 
 
 def _same_partition(a: np.ndarray, b: np.ndarray) -> bool:
@@ -243,7 +246,9 @@ def test_cells_merged_chunk_by_chunk_give_the_groups_and_pure_error_of_the_table
     factors = ["alpha", "beta", "block"]
     labels = tsdata.replicate_groups(df, factors)
     y, T = df.CL.to_numpy(), df["T"].to_numpy()
-    merged, streamed, linked, tol = _streamed_groups(df, factors, np.column_stack([y, T]), 37)
+    merged, streamed, linked, tol, parts = _streamed_groups(
+        df, factors, np.column_stack([y, T]), 37
+    )
     assert _same_partition(labels, streamed)
     alone = np.bincount(labels)[labels] == 1
     assert alone[df.alpha.between(11.9, 14.1)].all()  # the sweep stands alone
@@ -256,6 +261,18 @@ def test_cells_merged_chunk_by_chunk_give_the_groups_and_pure_error_of_the_table
         )
         assert got[1] == ref[1] > 0
         assert got[0] == pytest.approx(ref[0], rel=1e-9)
+    # the parts as they are (replicates.CellParts: a setting in several chunks listed once
+    # per chunk) give the same groups' pure error, with measured factors and with exact ones
+    # alone (equal cells of two chunks: one group, not linked by touching)
+    ref = tsdata.pure_error(y, labels, T[:, None])
+    got = CellParts(parts).pure_error(linked, tol)
+    assert got[1] == ref[1] and got[0] == pytest.approx(ref[0], rel=1e-9)
+    exact = ["beta", "block"]
+    _, _, linked, tol, parts = _streamed_groups(df, exact, np.column_stack([y, T]), 37)
+    ref = tsdata.pure_error(y, tsdata.replicate_groups(df, exact), T[:, None])
+    got = CellParts(parts).pure_error(linked, tol)
+    assert not linked.any() and got[1] == ref[1] > 0 and len(parts) > 1
+    assert got[0] == pytest.approx(ref[0], rel=1e-9)
 
 
 def test_readback_spread_sets_the_tolerance_of_a_streamed_fit_as_in_memory():

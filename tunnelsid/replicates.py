@@ -24,8 +24,9 @@ streamed fit applies steps 3 and 4 to the whole data without holding its rows.
 from __future__ import annotations
 
 import itertools
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import pandas as pd
@@ -141,11 +142,14 @@ def link_cells(
     tol: np.ndarray,
     lo: np.ndarray | None = None,
     hi: np.ndarray | None = None,
+    *,
+    ranges: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]] | None = None,
 ) -> np.ndarray:
     """Group label of each of the m distinct occupied ``cells`` (m, k): touching cells are
     one group (connected components); -1 for the cells of a group spreading over more than
     two tolerances in a measured factor (its points stand alone). ``lo`` / ``hi`` (m, k):
-    each cell's smallest and largest value of each factor (needed for measured factors)."""
+    each cell's smallest and largest value of each factor (needed for measured factors),
+    or ``ranges(rows)``: those of the given cells (only the cells of linked groups)."""
     cells = np.asarray(cells, dtype=np.int64)
     linked = np.asarray(linked, dtype=bool)
     m = len(cells)
@@ -164,12 +168,13 @@ def link_cells(
     g = labels.max() + 1
     # only a group of several cells can spread over more than two tolerances
     several = np.flatnonzero(np.bincount(labels, minlength=g)[labels] > 1)
+    lo_s, hi_s = ranges(several) if ranges is not None else (lo[several], hi[several])
     chained = np.zeros(g, dtype=bool)
     for d in np.flatnonzero(linked):
         gmin = np.full(g, np.inf)
         gmax = np.full(g, -np.inf)
-        np.minimum.at(gmin, labels[several], lo[several, d])
-        np.maximum.at(gmax, labels[several], hi[several, d])
+        np.minimum.at(gmin, labels[several], lo_s[:, d])
+        np.maximum.at(gmax, labels[several], hi_s[:, d])
         chained |= gmax - gmin > 2.0 * float(tol[d]) * (1 + 1e-9)
     return np.where(chained[labels], -1, labels)
 
@@ -428,8 +433,83 @@ CELL_CAP = 1 << 20
 _CELL_FIELDS = ("cells", "count", "mean", "m2", "lo", "hi")
 
 
+class _Grouping:
+    """The groups of occupied cells and their pooled moments (steps 3 and 4 of the rule),
+    from ``cells`` (m, k), ``count`` (m,), ``sumsq``, ``lost`` and ``take`` (the rows of
+    the other per-cell arrays); a cell may be listed more than once (in several parts of
+    :class:`CellParts`): equal cells touch, so they are one group, pooled alike."""
+
+    cells: np.ndarray
+    count: np.ndarray
+    sumsq: np.ndarray
+    lost: str | None
+    repeated: bool = False  # a cell may be listed more than once
+
+    def take(self, field: str, rows: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+    def groups(self, linked: np.ndarray, tol: np.ndarray) -> np.ndarray:
+        """Group label of each cell (:func:`link_cells`; -1: its points stand alone); when
+        some factor never repeats (:func:`never_repeats`) every cell is its own group."""
+        linked = np.asarray(linked, dtype=bool)
+        for d in range(self.cells.shape[1]):
+            if never_repeats(self.cells[:, d], not linked[d], self.count):
+                return np.arange(len(self.count), dtype=np.int64)
+        if not linked.any() and self.repeated:  # no linking: equal cells of two parts
+            return np.unique(self.cells, axis=0, return_inverse=True)[1].ravel().astype(np.int64)
+        return link_cells(
+            self.cells, linked, tol, ranges=lambda r: (self.take("lo", r), self.take("hi", r))
+        )
+
+    def group_moments(
+        self, linked: np.ndarray, tol: np.ndarray, *, singles: bool = True
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(count, mean (G, m), pooled within-group cross products (m, m)) of the groups;
+        the cells of chained groups are left out (their points stand alone), and without
+        ``singles`` the groups of one point (which add nothing to the pure error)."""
+        labels = self.groups(linked, tol)
+        keep = labels >= 0
+        if not singles:
+            cells_in = np.bincount(labels[keep], minlength=len(labels))
+            keep &= (self.count > 1) | (cells_in[np.where(keep, labels, 0)] > 1)
+        inv, uniq = pd.factorize(labels[keep])
+        rows = np.flatnonzero(keep)
+        cnt_in, mean_in = self.count[rows], self.take("mean", rows)
+        g, m = uniq.size, mean_in.shape[1]
+        cnt = np.bincount(inv, weights=cnt_in, minlength=g)
+        mean = (
+            np.column_stack(
+                [np.bincount(inv, weights=cnt_in * mean_in[:, j], minlength=g) for j in range(m)]
+            ).reshape(g, m)
+            / np.where(cnt > 0, cnt, 1.0)[:, None]
+        )
+        d = (mean_in - mean[inv]) * np.sqrt(cnt_in)[:, None]
+        within = self.take("m2", rows).sum(axis=0) + d.T @ d
+        return cnt, mean, within
+
+    def pure_error(self, linked: np.ndarray, tol: np.ndarray) -> tuple[float, int]:
+        """(SS_pe, df_pe) of the first value with the others (covariates) regressed out
+        within the groups, as :func:`tunnelsid.data.pure_error`; (0, 0) when lost."""
+        if self.lost or not len(self.count):
+            return 0.0, 0
+        cnt, _, within = self.group_moments(linked, tol, singles=False)
+        df = int(round(cnt.sum())) - len(cnt)
+        return pure_error_from_within(within, np.sqrt(self.sumsq[1:]), df)
+
+    def group_means(self, linked: np.ndarray, tol: np.ndarray) -> np.ndarray | None:
+        """The mean of the first value in each group (a factor's levels), or None when a
+        group was chained (its points' own values are not kept) or cells were lost."""
+        if self.lost:
+            return None
+        labels = self.groups(linked, tol)
+        if (labels < 0).any():
+            return None
+        _, mean, _ = self.group_moments(linked, tol)
+        return mean[:, 0]
+
+
 @dataclass
-class SettingCells:
+class SettingCells(_Grouping):
     """Per occupied cell (the tolerance-quantised key of :func:`setting_cells`): its
     coordinates, count, the mean of values v (the response, then covariates), their
     within-cell cross products, and the smallest and largest grouping value per factor.
@@ -639,15 +719,6 @@ class SettingCells:
             out.append(arr)
         return cls(*out, sumsq, cap=cap)
 
-    def groups(self, linked: np.ndarray, tol: np.ndarray) -> np.ndarray:
-        """Group label of each cell (:func:`link_cells`; -1: its points stand alone); when
-        some factor never repeats (:func:`never_repeats`) every cell is its own group."""
-        linked = np.asarray(linked, dtype=bool)
-        for d in range(self.cells.shape[1]):
-            if never_repeats(self.cells[:, d], not linked[d], self.count):
-                return np.arange(len(self.count), dtype=np.int64)
-        return link_cells(self.cells, linked, tol, self.lo, self.hi)
-
     def row_groups(self, cells: np.ndarray, linked: np.ndarray, tol: np.ndarray) -> np.ndarray:
         """The group label of rows with coordinates ``cells`` (n, k) among these cells (-1:
         the row stands alone, or its cell is not one of them)."""
@@ -659,64 +730,26 @@ class SettingCells:
         found = hs[i] == h1 if len(hs) else np.zeros(len(h1), dtype=bool)
         return np.where(found, labels[order[i]] if len(hs) else -1, -1)
 
-    def group_moments(
-        self, linked: np.ndarray, tol: np.ndarray, *, singles: bool = True
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(count, mean (G, m), pooled within-group cross products (m, m)) of the groups;
-        the cells of chained groups are left out (their points stand alone), and without
-        ``singles`` the groups of one point (which add nothing to the pure error)."""
-        labels = self.groups(linked, tol)
-        keep = labels >= 0
-        if not singles:
-            cells_in = np.bincount(labels[keep], minlength=len(labels))
-            keep &= (self.count > 1) | (cells_in[np.where(keep, labels, 0)] > 1)
-        inv, uniq = pd.factorize(labels[keep])
-        g, m = uniq.size, self.mean.shape[1]
-        cnt_in, mean_in = self.count[keep], self.mean[keep]
-        cnt = np.bincount(inv, weights=cnt_in, minlength=g)
-        mean = (
-            np.column_stack(
-                [np.bincount(inv, weights=cnt_in * mean_in[:, j], minlength=g) for j in range(m)]
-            ).reshape(g, m)
-            / np.where(cnt > 0, cnt, 1.0)[:, None]
-        )
-        d = (mean_in - mean[inv]) * np.sqrt(cnt_in)[:, None]
-        within = self.m2[keep].sum(axis=0) + d.T @ d
-        return cnt, mean, within
-
-    def pure_error(self, linked: np.ndarray, tol: np.ndarray) -> tuple[float, int]:
-        """(SS_pe, df_pe) of the first value with the others (covariates) regressed out
-        within the groups, as :func:`tunnelsid.data.pure_error`; (0, 0) when lost."""
-        if self.lost or not len(self.count):
-            return 0.0, 0
-        cnt, _, within = self.group_moments(linked, tol, singles=False)
-        df = int(round(cnt.sum())) - len(cnt)
-        return pure_error_from_within(within, np.sqrt(self.sumsq[1:]), df)
-
-    def group_means(self, linked: np.ndarray, tol: np.ndarray) -> np.ndarray | None:
-        """The mean of the first value in each group (a factor's levels), or None when a
-        group was chained (its points' own values are not kept) or cells were lost."""
-        if self.lost:
-            return None
-        labels = self.groups(linked, tol)
-        if (labels < 0).any():
-            return None
-        _, mean, _ = self.group_moments(linked, tol)
-        return mean[:, 0]
+    def take(self, field: str, rows: np.ndarray) -> np.ndarray:
+        """The ``rows`` of one per-cell array (``lo``, ``hi``, ``mean``, ``m2``)."""
+        return getattr(self, field)[rows]
 
 
 @dataclass
-class CellParts:
+class CellParts(_Grouping):
     """:class:`SettingCells` of consecutive chunks, merged lazily: :meth:`merge` lists the
     parts, concatenated and grouped once (:meth:`SettingCells.merge_all`) when together
     they hold more than the cap of cells (bounded memory) or when :meth:`total` is asked
-    for, instead of at every merge of an ordered tree of chunks (each chunk's cells are
-    then copied about once instead of log2(chunks) times)."""
+    for, instead of at every merge of an ordered tree of chunks. The groups and the pure
+    error (:class:`_Grouping`) are found on the parts as they are: only the cells'
+    coordinates and counts are concatenated, the other values gathered for the cells of
+    groups; a cell in several parts is one group with itself, pooled as merged cells."""
 
     parts: list[SettingCells]
+    repeated = True
 
     @property
-    def lost(self) -> str | None:
+    def lost(self) -> str | None:  # type: ignore[override]
         """Why the cells are not tracked (the first part's reason), or None."""
         return next((p.lost for p in self.parts if p.lost), None)
 
@@ -729,3 +762,37 @@ class CellParts:
     def total(self) -> SettingCells:
         """All the parts' cells as one :class:`SettingCells`."""
         return SettingCells.merge_all(self.parts)
+
+    @cached_property
+    def cells(self) -> np.ndarray:  # type: ignore[override]
+        if len(self.parts) == 1:
+            return self.parts[0].cells
+        k = self.parts[0].cells.shape[1]
+        out = np.empty((sum(len(p.hash) for p in self.parts), k), dtype=np.int64, order="F")
+        for (a, b), p in zip(self._spans, self.parts, strict=True):
+            out[a:b] = p.cells
+        return out
+
+    @cached_property
+    def count(self) -> np.ndarray:  # type: ignore[override]
+        return np.concatenate([p.count for p in self.parts])
+
+    @property
+    def sumsq(self) -> np.ndarray:  # type: ignore[override]
+        return sum(p.sumsq for p in self.parts)
+
+    @cached_property
+    def _spans(self) -> list[tuple[int, int]]:
+        ends = np.cumsum([len(p.hash) for p in self.parts])
+        return list(zip(np.r_[0, ends[:-1]].tolist(), ends.tolist(), strict=True))
+
+    def take(self, field: str, rows: np.ndarray) -> np.ndarray:
+        """The ``rows`` (of the parts listed in order) of one per-cell array."""
+        if len(self.parts) == 1:
+            return self.parts[0].take(field, rows)
+        like = getattr(self.parts[0], field)
+        out = np.empty((len(rows), *like.shape[1:]), dtype=like.dtype)
+        for (a, b), p in zip(self._spans, self.parts, strict=True):
+            sel = (rows >= a) & (rows < b)
+            out[sel] = getattr(p, field)[rows[sel] - a]
+        return out

@@ -734,7 +734,6 @@ def fit_streamed(
         progress=progress,
         name="statistics",
     )
-    groups = None if groups is None else groups.total()
     # levels (mof.factor_levels) where tracked; a factor with more than LEVELS_CAP levels
     # supports every power and hinge of the candidates, so it is left unrestricted
     levels = {}
@@ -811,7 +810,7 @@ def fit_streamed(
         xtx_inv,
         group_vars,
         pure=(
-            rows.groups.total().pure_error(prob.linked, np.array(prob.key_tol))
+            rows.groups.pure_error(prob.linked, np.array(prob.key_tol))
             if rows.groups is not None
             else pure
         ),
