@@ -412,7 +412,7 @@ def _mix(h: np.ndarray) -> np.ndarray:
 def key_hash(keys: np.ndarray) -> np.ndarray:
     """A 64-bit hash of each row of integer ``keys`` (N, k): rows are grouped by a 1-D sort
     instead of a sort of rows (the keys themselves are compared to rule out a collision)."""
-    k = np.ascontiguousarray(keys, dtype=np.int64).view(np.uint64)
+    k = np.asarray(keys, dtype=np.int64).view(np.uint64)  # column by column: any order
     h = np.full(k.shape[0], np.uint64(0x243F6A8885A308D3))
     with np.errstate(over="ignore"):
         for j in range(k.shape[1]):

@@ -320,17 +320,18 @@ class _Problem:
         :func:`tunnelsid.data.replicate_groups`, anchored and scaled by the whole data's
         smallest value and tolerance), the key values, and which fitted rows have every key
         finite (the others stand alone)."""
-        x = np.column_stack([sub[c] for c in self.key_columns])
-        fin = np.all(np.isfinite(x), axis=1)
-        x = x if fin.all() else x[fin]
-        cells = np.column_stack(
-            [
-                setting_cells(x[:, d], lo, tol, exact)
-                for d, (lo, tol, exact) in enumerate(
-                    zip(self.key_lo, self.key_tol, self.key_exact, strict=True)
-                )
-            ]
-        )
+        keys = [sub[c] for c in self.key_columns]
+        fin = np.ones(keys[0].size, dtype=bool)
+        for v in keys:
+            fin &= np.isfinite(v)
+        if not fin.all():
+            keys = [v[fin] for v in keys]
+        x = np.column_stack(keys)
+        cells = np.empty(x.shape, dtype=np.int64, order="F")  # column by column
+        for d, (lo, tol, exact) in enumerate(
+            zip(self.key_lo, self.key_tol, self.key_exact, strict=True)
+        ):
+            cells[:, d] = setting_cells(keys[d], lo, tol, exact)
         return cells, x, fin
 
     def group_cells(self, sub: Mapping[str, np.ndarray], values: np.ndarray) -> SettingCells:
