@@ -255,9 +255,11 @@ def touching_pairs(cells: np.ndarray, linked: np.ndarray) -> tuple[np.ndarray, n
         same = np.flatnonzero(top[1:] == top[:-1])  # positions a, a + 1 share a hash
         if not same.size:
             continue
-        pos = np.union1d(same, same + 1)  # positions in runs of two or more
-        joined = np.zeros(m, dtype=bool)
+        joined = np.zeros(m, dtype=bool)  # position a shares its hash with a + 1
         joined[same] = True
+        inrun = joined.copy()
+        inrun[same + 1] = True
+        pos = np.flatnonzero(inrun)  # positions in runs of two or more
         cont = np.zeros(pos.size, dtype=bool)
         cont[1:] = joined[pos[1:] - 1]
         run = np.cumsum(~cont) - 1
@@ -273,8 +275,10 @@ def touching_pairs(cells: np.ndarray, linked: np.ndarray) -> tuple[np.ndarray, n
             out_j.append(who[a + lag])
     i = np.concatenate(out_i) if out_i else none
     j = np.concatenate(out_j) if out_j else none
-    gap = np.abs(cells[i] - cells[j])
-    touch = np.all(np.where(linked, gap <= 1, gap == 0), axis=1)
+    touch = np.ones(i.size, dtype=bool)
+    for d in range(k):
+        gap = np.abs(cols[i, d] - cols[j, d])
+        touch &= gap <= 1 if linked[d] else gap == 0
     i, j = i[touch], j[touch]
     if dense.any():
         rows_d = np.flatnonzero(dense)
