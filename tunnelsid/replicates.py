@@ -750,7 +750,11 @@ class CellParts(_Grouping):
     groups; a cell in several parts is one group with itself, pooled as merged cells."""
 
     parts: list[SettingCells]
-    repeated = True
+
+    @property
+    def repeated(self) -> bool:  # type: ignore[override]
+        """Whether a cell may be listed more than once (in two parts)."""
+        return len(self.parts) > 1
 
     @property
     def lost(self) -> str | None:  # type: ignore[override]
