@@ -2,13 +2,15 @@
 database support test on 1e7 cells.
 
     python benchmarks/bench_scale.py [--n 1000000 10000000] [--huge] [--workers 2]
-                                     [--support-cells 10000000] [--skip-cluster]
+                                     [--support-cells 10000000] [--skip-cluster] [--repeat R]
 
 The data are generated chunk by chunk (a dask-backed Dataset whose every 2^18-row chunk is
 drawn from its own seed), so no size ever exists in memory: 5 factors, total order 4 (126
 candidates), a 12-term truth with noise, a monotone ``time``. Each measurement runs in a
 fresh subprocess and reports its wall time and its peak resident memory above the
-interpreter's after imports (``ru_maxrss``), so the numbers do not leak into each other.
+interpreter's after imports (``ru_maxrss``), so the numbers do not leak into each other;
+``--repeat R`` runs the fit and the baseline R times each, interleaved, and compares the
+best of each (every run is printed).
 
 - ``fit``: ``ts.fit(dataset, ...)`` streamed (scan, statistics, rows passes), in process;
 - ``baseline``: the same chunks (read once each, as the fit reads them) turned into the
@@ -229,6 +231,13 @@ def main() -> None:
     p.add_argument("--n", type=float, nargs="+", default=[1e6, 1e7])
     p.add_argument("--huge", action="store_true", help="also N = 1e8 (about 20 min here)")
     p.add_argument("--workers", type=int, default=2)
+    p.add_argument(
+        "--repeat",
+        type=int,
+        default=1,
+        help="runs of the fit and the baseline, interleaved;"
+        " the best of each is compared (load only ever adds time)",
+    )
     p.add_argument("--cluster-n", type=float, default=4e6, help="rows for the worker scaling")
     p.add_argument("--skip-cluster", action="store_true")
     p.add_argument("--support-cells", type=float, default=1e7)
@@ -245,20 +254,33 @@ def main() -> None:
     print(f"cores {cores}, {_load()} (on a shared machine timings are noisy)")
     sizes = [int(n) for n in args.n] + ([int(1e8)] if args.huge else [])
     for n in sizes:
-        fit = run_case("fit", n)
-        base = run_case("baseline", n)
+        fits, bases = [], []
+        for _ in range(args.repeat):  # interleaved: a change of load hits both alike
+            fits.append(run_case("fit", n))
+            bases.append(run_case("baseline", n))
+        fit = min(fits, key=lambda r: r["wall_s"])
+        base = min(bases, key=lambda r: r["wall_s"])
         print(
             f"N = {n:.0e}: streamed fit {fit['wall_s']:.1f} s ({fit['passes']} passes,"
-            f" {fit['terms']} terms), peak +{fit['peak_above_start_mib']:.0f} MiB;"
-            f" candidates + one Gram product {base['wall_s']:.1f} s"
+            f" {fit['terms']} terms), peak +{max(r['peak_above_start_mib'] for r in fits):.0f}"
+            f" MiB; candidates + one Gram product {base['wall_s']:.1f} s"
             f" (of which generating the chunks {base['generate_s']:.1f} s),"
-            f" peak +{base['peak_above_start_mib']:.0f} MiB"
+            f" peak +{max(r['peak_above_start_mib'] for r in bases):.0f} MiB"
         )
+        if args.repeat > 1:
+            print(
+                f"  best of {args.repeat}, interleaved: fit "
+                + " ".join(f"{r['wall_s']:.1f}" for r in fits)
+                + " s; baseline "
+                + " ".join(f"{r['wall_s']:.1f}" for r in bases)
+                + " s"
+            )
         ratio = fit["wall_s"] / base["wall_s"]
-        cpu = fit["cpu_s"] / base["cpu_s"]
+        cpu = min(r["cpu_s"] for r in fits) / min(r["cpu_s"] for r in bases)
         print(
             f"RATIO time fit / (candidates + Gram) = {ratio:.2f} (target <= 2; CPU time"
-            f" {fit['cpu_s']:.1f} s / {base['cpu_s']:.1f} s = {cpu:.2f}); {_load()}"
+            f" {fit['cpu_s']:.1f} s / {base['cpu_s']:.1f} s, best CPU ratio {cpu:.2f});"
+            f" {_load()}"
         )
     if not args.skip_cluster:
         n = int(args.cluster_n)
