@@ -103,7 +103,11 @@ def test_coverage_and_prediction_errors_follow_the_straight_line_closed_form():
     tau2 = max(np.mean((resid / (1 - h)) ** 2) - s**2 * np.mean(1 / (1 - h)), 0.0)
     s_pred = np.sqrt(s**2 * (1 + 1 / n + (x0 - x.mean()) ** 2 / np.sum((x - x.mean()) ** 2)) + tau2)
     e = y0 - (b0 + b1 * x0)
-    inside = np.abs(e) <= stats.t.ppf(0.975, n - 2) * s_pred
+    # t at the Satterthwaite dof of s_pred^2: its s^2 part on n - 2 dof, tau^2 on the
+    # dof the model gives it (linear.model_error, tested in test_model_stats)
+    nu_tau = m.info["model_error"]["prediction_variance_dof"] if tau2 else np.inf
+    nu = 2 * s_pred**4 / (2 * (s_pred**2 - tau2) ** 2 / (n - 2) + 2 * tau2**2 / nu_tau)
+    inside = np.abs(e) <= stats.t.ppf(0.975, nu) * s_pred
     errors = confirmation_errors(m, conf)
     np.testing.assert_allclose(errors.s_pred, s_pred, rtol=1e-10)
     np.testing.assert_allclose(errors.error, e, rtol=1e-10, atol=1e-12)
@@ -114,11 +118,15 @@ def test_coverage_and_prediction_errors_follow_the_straight_line_closed_form():
     assert c["rms"] == pytest.approx(np.sqrt(np.mean(e**2)))
     assert c["chi2"] == pytest.approx(np.sum((e / s_pred) ** 2))
     assert c["p_coverage"] == pytest.approx(stats.binom.cdf(inside.sum(), 5, 0.95))
-    # the joint test: e' V^-1 e / n with V = s^2 (I + X0 (X'X)^-1 X0') + tau^2 I ~ F(n0, n - 2)
+    # the joint test: e' V^-1 e / n with V = s^2 (I + X0 (X'X)^-1 X0') + tau^2 I against
+    # F(n0, nu) at the Satterthwaite dof of the points' mean s_pred^2 (n - 2 when tau = 0)
     X, X0 = np.column_stack([np.ones(n), x]), np.column_stack([np.ones(5), x0])
     V = s**2 * (np.eye(5) + X0 @ np.linalg.inv(X.T @ X) @ X0.T) + tau2 * np.eye(5)
     F = e @ np.linalg.solve(V, e) / 5
-    assert c["F"] == pytest.approx(F) and c["p_value"] == pytest.approx(stats.f.sf(F, 5, n - 2))
+    v = np.mean(s_pred**2)
+    nu_mean = 2 * v**2 / (2 * (v - tau2) ** 2 / (n - 2) + 2 * tau2**2 / nu_tau)
+    assert c["F"] == pytest.approx(F)
+    assert c["p_value"] == pytest.approx(stats.f.sf(F, 5, nu_mean), rel=1e-9)
     listed = [o["where"]["x"] for o in c["outside"]]
     assert listed == sorted(x0[~inside], key=lambda v: -abs(e[x0 == v][0] / s_pred[x0 == v][0]))
 

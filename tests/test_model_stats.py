@@ -178,16 +178,62 @@ def test_hysteresis_between_sweep_directions_is_lack_of_fit_not_noise():
 
 
 def test_the_one_interval_rule_is_t_times_the_root_of_x_cov_x_plus_noise():
-    from tunnelsid.model.linear import covariance_factor, interval_half_width
+    from scipy import stats as st
+
+    from tunnelsid.model.linear import BoundRule, covariance_factor, covariance_variance
 
     rng = np.random.default_rng(1)
     A = rng.normal(size=(4, 4))
     cov = A @ A.T * 1e-4
     X = rng.normal(size=(50, 4))
-    direct = 2.1 * np.sqrt(np.einsum("ij,jk,ik->i", X, cov, X) + 0.03**2)
-    got = interval_half_width(X, covariance_factor(cov), 2.1, 0.03)
-    np.testing.assert_allclose(got, direct, rtol=1e-12)
-    confidence = interval_half_width(X, covariance_factor(cov), 2.1)
+    xcx = np.einsum("ij,jk,ik->i", X, cov, X)
+    cv = covariance_variance(X, covariance_factor(cov))
+    np.testing.assert_allclose(cv, xcx, rtol=1e-12)
+    rule = BoundRule(0.03, 20)  # the residual's sigma and dof, nothing else estimated
+    np.testing.assert_allclose(rule.variance(cv, 0.03**2), xcx + 0.03**2, rtol=1e-12)
+    assert rule.t(0.95, cv, 0.03**2) == st.t.ppf(0.975, 20)
+    np.testing.assert_allclose(rule.variance(cv), xcx, rtol=1e-12)
+
+
+def test_the_bounds_dof_is_satterthwaites_over_the_estimated_parts():
+    # x' Cov x on the residual (30 dof), the noise of a new point on the pure error (4 dof),
+    # tau^2 with 12: nu = 2 s^4 / (2 b^2 / 30 + 2 s_x^4 / 4 + 2 tau^4 / 12)
+    from scipy import stats as st
+
+    from tunnelsid.model.linear import BoundRule
+
+    rule = BoundRule(0.02, 4, cov_dof=30, tau2=0.01**2, tau2_dof=12)
+    b = np.array([1e-6, 1e-4, 1e-3])
+    v = b + 0.02**2 + 0.01**2
+    nu = 2 * v**2 / (2 * b**2 / 30 + 2 * 0.02**4 / 4 + 2 * 0.01**4 / 12)
+    np.testing.assert_allclose(rule.dof_at(b, 0.02**2), nu, rtol=1e-12)
+    np.testing.assert_allclose(rule.t(0.95, b, 0.02**2), st.t.ppf(0.975, nu), rtol=1e-12)
+    # one estimate under both parts (the residual): (b + s_x^2) together, its dof alone
+    shared = BoundRule(0.02, 30)
+    assert shared.dof_at(b, 0.02**2) == 30
+    # a confidence bound on the pure error's tau^2 (no new point's noise)
+    conf = BoundRule(0.02, 4, cov_dof=30, tau2=0.01**2, tau2_dof=12)
+    vc = b + 0.01**2
     np.testing.assert_allclose(
-        confidence, 2.1 * np.sqrt(np.einsum("ij,jk,ik->i", X, cov, X)), rtol=1e-12
+        conf.dof_at(b), 2 * vc**2 / (2 * b**2 / 30 + 2 * 0.01**4 / 12), rtol=1e-12
     )
+
+
+def test_the_model_errors_dof_comes_from_the_spread_of_the_leave_one_out_errors():
+    # tau^2 = mean d_i, d_i = u_i - c e_i^2 (u = (e / (1 - h))^2, c = m N / (N - p)) with
+    # the residual's noise; its dof nu = 2 (tau^2 + m s^2)^2 / (var(d) / N)
+    rng = np.random.default_rng(4)
+    x = rng.uniform(-4, 20, 80)
+    df = pd.DataFrame({"alpha": x, "CL": np.tanh((x - 8) / 3) + rng.normal(0, 0.01, x.size)})
+    model = fit_terms(df, "CL", "1,alpha,alpha^2", replicate_factors=[])  # no replicates
+    me = model.info["model_error"]
+    X = model.design_matrix(df)
+    e = df.CL.to_numpy() - X @ model.coefficients
+    h = np.einsum("ij,jk,ik->i", X, model.covariance / model.sigma**2, X)
+    n, p = X.shape
+    m = np.mean(1 / (1 - h))
+    d = (e / (1 - h)) ** 2 - m * n / (n - p) * e**2
+    assert me["prediction_variance"] == pytest.approx(d.mean(), rel=1e-9)
+    nu = 2 * (d.mean() + m * model.sigma**2) ** 2 / (d.var() / n)
+    assert me["prediction_variance_dof"] == pytest.approx(nu, rel=1e-6)
+    assert me["prediction_dof"] == n - p and me["confidence_dof"] == n - p

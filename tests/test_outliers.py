@@ -17,6 +17,7 @@ import tunnelsid as ts
 from tunnelsid.cli import main
 
 FACTORS = ["alpha", "beta", "de"]
+TERMS = "1,alpha,alpha^2,beta,de,alpha*beta"
 
 
 def spiked(seed: int = 1, at_replicate: bool = False):
@@ -142,6 +143,22 @@ def test_outliers_after_a_nan_row_are_named_by_the_datas_rows():
         df, "CL", factors=FACTORS, max_order=2, exclude_nonfinite=True, exclude_outliers=True
     )
     assert [e["row"] for e in clean.info["excluded_outliers"]] == [row]
+
+
+@pytest.mark.parametrize("fit", ["terms", "mof"])
+def test_outliers_and_stuck_readings_after_confirmation_points_are_the_datas_rows(fit):
+    # confirmation points ahead of the bad rows are held out of the fit: the fitted rows
+    # shift, the rows named (in one fit, and set aside by exclude_outliers) must not
+    df, wrong = facility_table(4, decimals=5)
+    df["confirmation"] = 0
+    df.loc[[0, 1], "confirmation"] = 1  # rows ahead of every bad row (they start at 2)
+    how = {"terms": TERMS} if fit == "terms" else {"factors": FACTORS, "max_order": 2}
+    model = ts.fit(df, "CL", exclude_nonfinite=True, **how)
+    named = [*model.info["outlier_rows"], *(st["row"] for st in model.info["stuck_readings"])]
+    assert named and set(named) <= set(wrong)
+    assert model.confirmation["n"] == 2
+    clean = ts.fit(df, "CL", exclude_nonfinite=True, exclude_outliers=True, **how)
+    assert sorted(e["row"] for e in clean.info["excluded_outliers"]) == wrong
 
 
 def test_a_frozen_channel_is_named_and_set_aside_with_the_spikes():

@@ -226,8 +226,8 @@ def test_a_bound_is_never_nan_however_uncertain_the_noise_exponent():
     # The t of a qbar-noise model's prediction bound takes the exponent's uncertainty into
     # its dof (Satterthwaite); an exponent known not at all (se inf, as a hand-written
     # model may say) at the reference qbar, where the noise rests on no exponent, once gave
-    # 0 * inf = NaN, and elsewhere dof 0 (t NaN). The bound stays finite: at q_ref the
-    # plain t_dof, elsewhere at least t_1.
+    # 0 * inf = NaN, and elsewhere dof 0 (t NaN). The bound stays finite: at q_ref the t
+    # of a known exponent, elsewhere t_1 (the least dof a t quantile takes).
     from scipy import stats
 
     df, _ = qbar_table()
@@ -236,11 +236,12 @@ def test_a_bound_is_never_nan_however_uncertain_the_noise_exponent():
     q_ref = w["qbar_reference"]
     at = pd.DataFrame({"alpha": [4.0] * 3, "beta": [0.0] * 3, "de": [0.0] * 3})
     at["qbar"] = [q_ref, 600.0, 6000.0]
-    w["exponent_std_error"] = 0.0  # the exponent known: t_dof everywhere
-    lo0, hi0 = model.interval(at, 0.95, "prediction")
+    w["exponent_std_error"] = 0.0  # the exponent known
+    _, s0, t0 = model.interval_parts(at, 0.95, "prediction")
     w["exponent_std_error"] = float("inf")
+    _, s, t = model.interval_parts(at, 0.95, "prediction")
     lo, hi = model.interval(at, 0.95, "prediction")
     assert np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))
-    assert hi[0] - lo[0] == pytest.approx(hi0[0] - lo0[0], rel=1e-12)
-    t1 = stats.t.ppf(0.975, 1) / stats.t.ppf(0.975, model.dof)
-    np.testing.assert_allclose((hi - lo)[1:], t1 * (hi0 - lo0)[1:], rtol=1e-9)
+    np.testing.assert_allclose(s, s0, rtol=1e-12)  # the variance does not change, its t does
+    assert t[0] == pytest.approx(t0[0], rel=1e-12)
+    np.testing.assert_allclose(t[1:], stats.t.ppf(0.975, 1), rtol=1e-12)

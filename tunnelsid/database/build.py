@@ -5,9 +5,11 @@ For each response R the database holds, on the grid's dimensions:
 - ``R``: the sum of the models of R (a static model plus increments such as a partitioned
   model's pieces or a dynamic part), evaluated at every cell;
 - ``R_lower`` / ``R_upper``: the prediction-interval bounds at ``level``. One linear model
-  gives ``y +- t_{dof} sqrt(x' Cov x + s^2)``; for a sum of independent parts the half width
-  is ``sqrt(sum_i t_i^2 x_i' Cov_i x_i + t_1^2 s_1^2)``: the noise of a new point enters
-  once, from the first model given for R;
+  gives ``y +- t sqrt(c x' Cov x + s^2 + tau^2)`` (the model's
+  :class:`tunnelsid.model.linear.BoundRule`, as ``Model.interval``); for a sum of
+  independent parts the half widths add in quadrature, each part's with its own t: the
+  noise of a new point enters once, from the first model given for R (its prediction rule;
+  the others' confidence rule);
 - ``R_<rate>`` for every rate input (``p_hat``, ``q_hat``, ``r_hat``) a model uses that is
   neither a breakpoint nor fixed: the damping derivative ``dR/d<rate>`` (terms linear in the
   rate, with the rate factor removed) and its confidence bounds ``R_<rate>_lower/_upper``;
@@ -56,7 +58,7 @@ from scipy import stats
 from .. import __version__
 from .. import data as tsdata
 from ..errors import BadInput
-from ..model.linear import covariance_factor, interval_half_width, prediction_t, t_quantile
+from ..model.linear import BoundRule, covariance_factor, covariance_variance, noise_at
 from ..outputs import atomic_dir, check_output
 from ..tables import lookup
 from ..terms import Term, design_matrix, is_name
@@ -111,17 +113,6 @@ def _is_linear(model: Any) -> bool:
     return all(hasattr(model, a) for a in ("terms", "coefficients", "covariance", "sigma"))
 
 
-def _t_quantile(model: Any, level: float) -> float:
-    dof = int(getattr(model, "dof", getattr(model, "n_points", 0) - len(model.terms)))
-    return t_quantile(dof, level)
-
-
-def _model_error(model: Any, kind: str) -> float:
-    """tau^2 of a value's bounds for the model's form (0 for a model without it)."""
-    get = getattr(model, "model_error_variance", None)
-    return float(get(kind)) if callable(get) else 0.0
-
-
 def _strip(term: Term, rate: str) -> Term:
     """``term`` with one plain factor ``rate`` removed (term = rate * result)."""
     return Term(tuple(f for f in term.factors if not (f.var == rate and f.knot is None)))
@@ -129,20 +120,18 @@ def _strip(term: Term, rate: str) -> Term:
 
 @dataclass
 class _LinearPart:
-    """sum_j c_j term_j with covariance; ``noise`` adds s^2 (prediction) or not (confidence)."""
+    """sum_j c_j term_j with covariance A A'; its bound by the model's
+    :class:`~tunnelsid.model.linear.BoundRule` (``noise``: with the noise of a new point,
+    prediction, or without, confidence)."""
 
     terms: list[Term]
     coefficients: np.ndarray
     factor: np.ndarray  # A, A A' = Cov of these coefficients
-    sigma: float
-    t: float
+    rule: BoundRule
     noise: bool
     #: the model's weight rule (``info['weights']``): the noise of a new point at each cell
     weights: Mapping[str, Any] | None = None
     level: float = 0.95
-    dof: int = 1
-    #: tau^2 of the model's form (Model.model_error_variance) added at every cell
-    model_error: float = 0.0
 
     def evaluate(self, cells: Mapping[str, np.ndarray], n: int, bounds: bool):
         if not self.terms:
@@ -154,21 +143,17 @@ class _LinearPart:
         y = self.coefficients @ X.T
         if not bounds:
             return y, None
-        if not self.noise:
-            return y, interval_half_width(X, self.factor, self.t, np.sqrt(self.model_error))
-        from ..model.weights import VARIANCE_VARIABLE, log_noise_variance, noise_scale
+        cov_var = covariance_variance(X, self.factor)
+        noise_var: float | np.ndarray = 0.0
+        log_noise_var: float | np.ndarray = 0.0
+        if self.noise:
+            from ..model.weights import VARIANCE_VARIABLE, log_noise_variance
 
-        given = {k: np.broadcast_to(cells[k], (n,)) for k in cells if k == VARIANCE_VARIABLE}
-        scale, _ = noise_scale(self.weights, given)
-        noise = self.sigma if scale is None else self.sigma * scale
-        t = self.t
-        extra = log_noise_variance(self.weights, given)
-        if np.any(extra):  # the t of Model.interval (tunnelsid.model.linear.prediction_t)
-            cov_var = interval_half_width(X, self.factor, 1.0) ** 2
-            t = prediction_t(self.level, self.dof, cov_var, np.asarray(noise) ** 2, extra)
-        if self.model_error:
-            noise = np.sqrt(np.asarray(noise, dtype=float) ** 2 + self.model_error)
-        return y, interval_half_width(X, self.factor, t, noise)
+            given = {k: np.broadcast_to(cells[k], (n,)) for k in cells if k == VARIANCE_VARIABLE}
+            noise_var = np.asarray(noise_at(self.rule.sigma, self.weights, given)) ** 2
+            log_noise_var = log_noise_variance(self.weights, given)
+        t = self.rule.t(self.level, cov_var, noise_var, log_noise_var)
+        return y, t * np.sqrt(self.rule.variance(cov_var, noise_var))
 
     def noise_text(self, grid_inputs: Sequence[str]) -> str:
         """At what noise the prediction bounds are (for the bounds' attrs)."""
@@ -521,7 +506,7 @@ def _add_linear(model, value: _Variable, rates, variables, level) -> None:
     terms = list(model.terms)
     coef = np.asarray(model.coefficients, dtype=float)
     cov = np.asarray(model.covariance, dtype=float)
-    t = _t_quantile(model, level) if level is not None else 0.0
+    lev = 0.95 if level is None else float(level)
     rate_set = set(rates)
     static_idx = [j for j, term in enumerate(terms) if not rate_set & set(term.variables)]
     first = not value.parts  # the noise of a new point enters once, from the first model
@@ -531,15 +516,15 @@ def _add_linear(model, value: _Variable, rates, variables, level) -> None:
                 [terms[j] for j in static_idx],
                 coef[static_idx],
                 covariance_factor(cov[np.ix_(static_idx, static_idx)]),
-                float(getattr(model, "prediction_sigma", model.sigma)),
-                t,
+                BoundRule.of(model, "prediction" if first else "confidence"),
                 first,
                 (getattr(model, "info", None) or {}).get("weights"),
-                0.95 if level is None else float(level),
-                int(getattr(model, "dof", 1)),
-                _model_error(model, "prediction" if first else "confidence"),
+                lev,
             )
         )
+    # a damping derivative's bounds: x' Cov x of its coefficients at the model's t_dof (the
+    # model error is measured on the values, not on their derivatives)
+    derivative = BoundRule.plain(model)
     for rate in rates:
         idx = [j for j, term in enumerate(terms) if rate in term.variables]
         for j in idx:
@@ -562,9 +547,9 @@ def _add_linear(model, value: _Variable, rates, variables, level) -> None:
                 [_strip(terms[j], rate) for j in idx],
                 coef[idx],
                 covariance_factor(cov[np.ix_(idx, idx)]),
-                0.0,
-                t,
+                derivative,
                 False,
+                level=lev,
             )
         )
 

@@ -124,35 +124,24 @@ def fit(
     n_frozen = 0
     for round_ in range(1, MAX_EXCLUSION_ROUNDS + 1):
         history.append(version_entry(model, "all points" if round_ == 1 else model.info["label"]))
-        fitted = original[np.flatnonzero(~tsdata.confirmation_mask(frame))]
-        rows = [int(fitted[r]) for r in model.info["outlier_rows"]]
+        rows = [int(r) for r in model.info["outlier_rows"]]  # rows of the data as given
         excluded += [
-            {**o, "row": r, "point": lab}
-            for o, r, lab in zip(
-                model.info["outliers"], rows, tsdata.point_labels(data, rows), strict=False
-            )
+            {**o, "point": lab}
+            for o, lab in zip(model.info["outliers"], tsdata.point_labels(data, rows), strict=False)
         ]
-        stuck = [
-            st
-            for st in model.info.get("stuck_readings") or []
-            if int(fitted[st["row"]]) not in rows
-        ]
-        frozen = [int(fitted[st["row"]]) for st in stuck]
+        stuck = [st for st in model.info.get("stuck_readings") or [] if st["row"] not in rows]
+        frozen = [int(st["row"]) for st in stuck]
         excluded += [  # repeats of a frozen channel (tunnelsid.model.stats.stuck_readings)
-            {
-                **st,
-                "kind": "stuck reading",
-                "row": r,
-                "first_row": int(fitted[st["first_row"]]),
-                "point": lab,
-            }
-            for st, r, lab in zip(stuck, frozen, tsdata.point_labels(data, frozen), strict=True)
+            {**st, "kind": "stuck reading", "point": lab}
+            for st, lab in zip(stuck, tsdata.point_labels(data, frozen), strict=True)
         ]
         n_frozen += len(frozen)
         drop = np.isin(original, rows + frozen)
         frame = frame.loc[~drop].reset_index(drop=True)
         original = original[~drop]
-        model = _fit_once(frame, response, factors, max_order, terms, confirm, **options)
+        model = _fit_once(
+            frame, response, factors, max_order, terms, confirm, data_rows=original, **options
+        )
         shown = ", ".join(
             f"point {e['point']}" if e["point"] is not None else f"row {e['row']}" for e in excluded
         )

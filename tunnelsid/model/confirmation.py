@@ -3,16 +3,19 @@
 In-sample statistics (rms fit, PSE, PRESS, lack of fit on replicates) cannot see the error
 of a model between the levels of a design. Confirmation points (held out of every fit, see
 ``tunnelsid.data.split_confirmation``) can: at each one the error ``e_i = y_i - yhat_i`` is
-compared with the model's own 95 % prediction interval ``yhat_i +- t_{dof} s_pred,i``,
-``s_pred,i^2 = x_i' Cov x_i + s^2 + tau^2``.
+compared with the model's own 95 % prediction interval ``yhat_i +- t s_pred,i``,
+``s_pred,i^2 = x_i' Cov x_i + s_x^2 + tau^2`` (:class:`tunnelsid.model.linear.BoundRule`).
 
 Two tests of "the errors are larger than the model's prediction intervals allow":
 
 - joint: ``F = e' V^-1 e / n`` with ``V = X_c Cov X_c' + S`` the covariance of the
   confirmation errors under the model (they share the estimated coefficients; ``S`` the
   noise variances of the points, s^2 I for equal weights, plus the model error tau^2 I the
-  intervals carry, :func:`tunnelsid.model.linear.model_error`). With a
-  correct model and normal noise ``F ~ F(n, dof)`` (s^2 is independent of the errors);
+  intervals carry, :func:`tunnelsid.model.linear.model_error`). With a correct model
+  and normal noise ``F ~ F(n, dof)`` (s^2 is independent of the errors), dof that of the
+  bounds' noise estimate (the residual's, or the pure error's);
+  with a model error or a weight rule in the bounds, the Satterthwaite dof of the bounds'
+  variance at the points' mean variance components (:meth:`BoundRule.dof_at`, approximate);
   ``sum (e_i / s_pred,i)^2`` is the chi-square of the issue's wording, reported as ``chi2``;
 - coverage: the count of points inside their 95 % intervals against Binomial(n, 0.95),
   one-sided (too few inside); approximate, since the errors are weakly correlated.
@@ -55,10 +58,8 @@ def confirmation_errors(model: Any, rows: Any) -> pd.DataFrame:
     ok = np.all(np.isfinite(values), axis=1)
     frame = frame.loc[ok].reset_index(drop=True)
     y = frame[model.response].to_numpy(dtype=float)
-    predicted = model.predict(frame)
-    lower, upper = model.interval(frame, COVERAGE_LEVEL, "prediction")
-    t = float(stats.t.ppf(0.5 + COVERAGE_LEVEL / 2, max(model.dof, 1)))
-    s_pred = (upper - lower) / (2.0 * t)
+    predicted, s_pred, t = model.interval_parts(frame, COVERAGE_LEVEL, "prediction")
+    lower, upper = predicted - t * s_pred, predicted + t * s_pred
     e = y - predicted
     with np.errstate(divide="ignore", invalid="ignore"):
         z = np.where(s_pred > 0, e / s_pred, np.inf * np.sign(e))
@@ -131,12 +132,22 @@ def confirmation_statistics(
         out["chi2"] = float(np.sum(z**2))
         Xc = design_matrix(model.terms, errors)
         s_noise = errors["s_noise"].to_numpy(dtype=float)
-        tau = getattr(model, "model_error_variance", None)
-        tau2 = float(tau("prediction")) if callable(tau) else 0.0
-        V = Xc @ np.asarray(model.covariance, dtype=float) @ Xc.T + np.diag(s_noise**2 + tau2)
+        rule = model.bound_rule("prediction")
+        cov = np.asarray(model.covariance, dtype=float)
+        V = Xc @ cov @ Xc.T + np.diag(s_noise**2 + rule.tau2)
         F = float(e @ np.linalg.solve(V, e)) / n
+        # the reference's second dof: the Satterthwaite dof of the bounds' variance at the
+        # points' mean variance components (the residual dof when nothing else is estimated)
+        dof = float(
+            rule.dof_at(
+                float(np.mean(np.einsum("ij,jk,ik->i", Xc, cov, Xc))),
+                float(np.mean(s_noise**2)),
+                float(np.mean(_log_noise_variance(model, errors))),
+            )
+        )
         out["F"] = F
-        out["p_value"] = float(stats.f.sf(F, n, model.dof))
+        out["df"] = [n, int(dof) if dof.is_integer() else round(dof, 1)]
+        out["p_value"] = float(stats.f.sf(F, n, dof))
     p = [v for v in (out["p_value"], out["p_coverage"]) if v is not None]
     out["fails_between_points"] = bool(p and min(p) < level)
     order = np.argsort(-np.abs(errors["z"].to_numpy(dtype=float)))
@@ -157,6 +168,13 @@ def confirmation_statistics(
             }
         )
     return out
+
+
+def _log_noise_variance(model: Any, rows: pd.DataFrame) -> np.ndarray | float:
+    """What a weighted model's estimated weight rule adds to var(log s_x^2) at ``rows``."""
+    from .weights import log_noise_variance
+
+    return log_noise_variance((getattr(model, "info", None) or {}).get("weights"), rows)
 
 
 def attach_confirmation(model: Any, rows: pd.DataFrame | None, *, source: str = "campaign") -> Any:

@@ -91,61 +91,61 @@ class Model:
     ) -> tuple[np.ndarray, np.ndarray]:
         """Lower and upper bounds: confidence (of the mean) or prediction (of a new point).
 
-        half width = t_{dof} * sqrt(x' Cov x + tau^2 (+ s^2 for prediction)): tau^2 the
-        model error the leave-one-out errors show (:func:`model_error`; for the mean it
-        needs replicates to be separated from the noise), s the noise of a new point there
-        (:meth:`noise_at`); ``coloured`` uses the Eq. 25 covariance.
+        yhat -+ t s with s and t of :meth:`interval_parts` (the one bound rule,
+        :class:`BoundRule`); ``coloured`` uses the Eq. 25 covariance.
         """
+        y, s, t = self.interval_parts(data, level, kind, coloured=coloured)
+        half = t * s
+        return y - half, y + half
+
+    def interval_parts(
+        self, data: Any, level: float = 0.95, kind: str = "prediction", *, coloured: bool = False
+    ) -> tuple[np.ndarray, np.ndarray, float | np.ndarray]:
+        """(yhat, s, t) at every row of ``data``: the bound is yhat -+ t s with
+
+            s^2 = x' Cov x + tau^2 (+ s_x^2 for prediction)
+
+        by :class:`BoundRule` (tau^2 the model error the leave-one-out errors show, s_x the
+        noise of a new point there, :meth:`noise_at`) and t at the Satterthwaite dof of that
+        sum (:meth:`BoundRule.dof_at`)."""
         if kind not in ("prediction", "confidence"):
             raise BadInput(f"interval kind {kind!r}: expected prediction or confidence")
         if not 0 < level < 1:
             raise BadInput(f"interval level {level}: must be between 0 and 1")
         X = self.design_matrix(data)
-        factor = covariance_factor(self._covariance(coloured))
-        noise = self.noise_at(data) if kind == "prediction" else 0.0
-        t = t_quantile(self.dof, level)
+        cov_var = covariance_variance(X, covariance_factor(self._covariance(coloured)))
+        rule = self.bound_rule(kind)
+        noise_var: float | np.ndarray = 0.0
+        log_noise_var: float | np.ndarray = 0.0
         if kind == "prediction":
             from .weights import log_noise_variance
 
-            extra = log_noise_variance(self.info.get("weights"), _table(data))
-            if np.any(extra):
-                cov_var = interval_half_width(X, factor, 1.0) ** 2
-                t = prediction_t(level, self.dof, cov_var, np.asarray(noise) ** 2, extra)
-        tau2 = self.model_error_variance(kind)
-        if tau2:
-            noise = np.sqrt(np.asarray(noise, dtype=float) ** 2 + tau2)
-        half = interval_half_width(X, factor, t, noise)
-        y = X @ self.coefficients
-        return y - half, y + half
+            noise_var = np.asarray(self.noise_at(data), dtype=float) ** 2
+            log_noise_var = log_noise_variance(self.info.get("weights"), _table(data))
+        s = np.sqrt(rule.variance(cov_var, noise_var))
+        return X @ self.coefficients, s, rule.t(level, cov_var, noise_var, log_noise_var)
+
+    def bound_rule(self, kind: str = "prediction") -> BoundRule:
+        """The :class:`BoundRule` of this model's bounds of ``kind``."""
+        return BoundRule.of(self, kind)
 
     def model_error_variance(self, kind: str = "prediction") -> float:
         """tau^2 the bounds of ``kind`` add for the model's form (:func:`model_error`,
         ``info['model_error']``; 0 for a model that carries none)."""
-        me = self.info.get("model_error") or {}
-        return float(me.get(f"{kind}_variance") or 0.0)
+        return self.bound_rule(kind).tau2
 
     def noise_at(self, data: Any) -> float | np.ndarray:
-        """The standard deviation of a new measurement's noise at each row of ``data``:
-        :attr:`prediction_sigma` for equal weights; for a weighted model sigma / sqrt(w(x)) by the
-        fit's own weight rule (a variance model in qbar at the rows' qbar,
-        :func:`tunnelsid.model.weights.noise_scale`), so that a prediction interval at low
-        dynamic pressure is as wide as the noise there."""
-        from .weights import noise_scale
-
-        weights = self.info.get("weights")
-        sigma = self.prediction_sigma
-        if (weights or {}).get("source", "equal") == "equal":
-            return sigma
-        scale, _ = noise_scale(weights, _table(data))
-        return sigma if scale is None else sigma * scale
+        """The standard deviation of a new measurement's noise at each row of ``data``
+        (:func:`noise_at` of :attr:`prediction_sigma` and the fit's weight rule), so that
+        a prediction interval at low dynamic pressure is as wide as the noise there."""
+        return noise_at(self.prediction_sigma, self.info.get("weights"), _table(data))
 
     @property
     def prediction_sigma(self) -> float:
         """The noise sigma of a new point (of weight 1) in the prediction bounds: the
         replicates' pure error where the model error is separated from it
         (``info['model_error']``, :func:`model_error`), else the residual sigma."""
-        me = self.info.get("model_error") or {}
-        return float(me.get("prediction_sigma") or self.sigma)
+        return self.bound_rule("prediction").sigma
 
     def diagnostics(self, data: Any, weights: str | np.ndarray | None = "auto") -> Any:
         """Per-point residual diagnostics on ``data`` (a pandas DataFrame, one row per point).
@@ -448,30 +448,6 @@ def t_quantile(dof: int, level: float) -> float:
     return float(stats.t.ppf(0.5 + level / 2.0, max(int(dof), 1)))
 
 
-def prediction_t(
-    level: float,
-    dof: int,
-    cov_var: np.ndarray,
-    noise_var: np.ndarray,
-    log_noise_var: np.ndarray | float = 0.0,
-) -> float | np.ndarray:
-    """The t quantile of a prediction interval whose noise variance rests, besides s^2 with
-    ``dof`` degrees of freedom, on estimated weight parameters adding ``log_noise_var`` to
-    var(log noise^2) (:func:`tunnelsid.model.weights.log_noise_variance`): with V = x' Cov x
-    + noise^2, var(log V) = 2/dof + (noise^2 / V)^2 log_noise_var, and t at the effective
-    dof v = 2 / var(log V) (Satterthwaite: var(log chi^2_v / v) ~ 2 / v), at least 1 as
-    in :func:`t_quantile` (an infinite ``log_noise_var`` gives t_1, never NaN). Plain
-    t_{dof} when nothing else is estimated."""
-    extra = np.asarray(log_noise_var, dtype=float)
-    if not np.any(extra) or dof < 1:
-        return t_quantile(dof, level)
-    share = np.asarray(noise_var, dtype=float) / np.maximum(cov_var + noise_var, 1e-300)
-    with np.errstate(invalid="ignore"):
-        spread = np.where(share > 0, share**2 * extra, 0.0)
-    v = np.maximum(2.0 / (2.0 / dof + spread), 1.0)
-    return stats.t.ppf(0.5 + level / 2.0, v)
-
-
 def covariance_factor(cov: np.ndarray) -> np.ndarray:
     """A with A A' = Cov (symmetric eigen-factor, robust to a singular Cov)."""
     cov = 0.5 * (np.asarray(cov, dtype=float) + np.asarray(cov, dtype=float).T)
@@ -480,20 +456,12 @@ def covariance_factor(cov: np.ndarray) -> np.ndarray:
     return v[:, keep] * np.sqrt(w[keep])
 
 
-def interval_half_width(
-    X: np.ndarray, factor: np.ndarray, t: float, noise_sigma: float | np.ndarray = 0.0
-) -> np.ndarray:
-    """The one interval rule: half width t sqrt(x' Cov x + s^2) at each row x of ``X``, with
-    ``factor`` A (A A' = Cov, :func:`covariance_factor`) so that x' Cov x = |A' x|^2;
-    ``noise_sigma`` s for a prediction interval (a new point; one value, or one per row when
-    the noise differs between points, :meth:`Model.noise_at`), 0 for a confidence interval
-    (the mean). Works on X' (terms x rows): BLAS runs along the long axis."""
+def covariance_variance(X: np.ndarray, factor: np.ndarray) -> np.ndarray:
+    """x' Cov x at each row x of ``X``, with ``factor`` A (A A' = Cov,
+    :func:`covariance_factor`) so that x' Cov x = |A' x|^2. Works on X' (terms x rows): BLAS
+    runs along the long axis."""
     Z = factor.T @ np.asarray(X).T
-    var = np.einsum("ji,ji->i", Z, Z)
-    noise = np.asarray(noise_sigma, dtype=float)
-    if np.any(noise):
-        var = var + noise**2
-    return t * np.sqrt(var)
+    return np.einsum("ji,ji->i", Z, Z)
 
 
 def _table(data: Any):
@@ -678,6 +646,7 @@ def fit_terms(
     replicate_tolerance: float | Mapping[str, float] | None = None,
     replicate_forced: Sequence[str] = (),
     weights: str | np.ndarray | None = "auto",
+    data_rows: np.ndarray | None = None,
 ) -> Model:
     """Least squares on explicit terms, with the statistics every fit carries.
 
@@ -698,9 +667,13 @@ def fit_terms(
     the coloured-residual standard errors (Eq. 25), collinearity diagnostics, outliers and
     leverage summary (see :mod:`tunnelsid.model.stats`). Confirmation points in ``data``
     (``tunnelsid.data.split_confirmation``) are not fitted: ``model.confirmation`` holds how
-    the model predicts them.
+    the model predicts them. Flagged points (``info['outliers']``, ``stuck_readings``) are
+    named by their row of ``data`` as given, or by ``data_rows`` (the row each row of
+    ``data`` stands for, e.g. in a table with rows set aside).
     """
-    data, held_out = tsdata.split_confirmation(_table(data))
+    data = _table(data)
+    rows = fitted_rows(data, data_rows)
+    data, held_out = tsdata.split_confirmation(data)
     frame, mask, terms, X, y = prepare(data, response, terms, exclude_nonfinite=exclude_nonfinite)
     group_vars = replicate_group_vars(frame, terms, replicate_factors, replicate_forced)
     groups = tsdata.replicate_groups(frame, group_vars, replicate_tolerance) if group_vars else None
@@ -718,10 +691,22 @@ def fit_terms(
         replicate_tolerance=replicate_tolerance,
         replicate_forced=replicate_forced,
         weights=weights,
+        data_rows=rows[mask],
     )
     from .confirmation import attach_confirmation
 
     return attach_confirmation(model, held_out)
+
+
+def fitted_rows(data: Any, data_rows: np.ndarray | None = None) -> np.ndarray:
+    """The row of the data as given (``data_rows``: the row each row of ``data`` stands
+    for; default 0..N-1) of each row of ``data`` a fit may use: all but its confirmation
+    points (:func:`tunnelsid.data.confirmation_mask`)."""
+    n = len(tsdata.to_frame(data))
+    rows = np.arange(n) if data_rows is None else np.asarray(data_rows, dtype=int).ravel()
+    if rows.size != n:
+        raise BadInput(f"data_rows: {rows.size} rows for a table of {n}")
+    return rows[~tsdata.confirmation_mask(data)]
 
 
 def fit_prepared(
@@ -739,10 +724,13 @@ def fit_prepared(
     replicate_tolerance: float | Mapping[str, float] | None = None,
     replicate_forced: Sequence[str] = (),
     weights: str | np.ndarray | None = "auto",
+    data_rows: np.ndarray | None = None,
 ) -> Model:
     """The least-squares fit of :func:`fit_terms` on inputs already validated by
     :func:`prepare` (``frame`` its fitted rows, ``mask`` which data rows they are) and the
-    replicate ``groups`` of those rows already formed (None: no replicate factors)."""
+    replicate ``groups`` of those rows already formed (None: no replicate factors);
+    ``data_rows``: the row of the data as given of each fitted row (default the rows of
+    ``mask``), the one index flagged points are named by."""
     w, winfo = resolve_weights(frame, response, weights, groups, mask)
     sw = np.ones(len(y)) if w is None else np.sqrt(w)
     Q, R = _qr_checked(X * sw[:, None], terms)
@@ -769,6 +757,7 @@ def fit_prepared(
         groups=groups,
         weights=w,
         weights_info=winfo,
+        data_rows=data_rows,
     )
 
 
@@ -841,6 +830,7 @@ def assemble(
     groups: np.ndarray | None = None,
     weights: np.ndarray | None = None,
     weights_info: dict[str, Any] | None = None,
+    data_rows: np.ndarray | None = None,
 ) -> Model:
     """The :class:`Model` of coefficients ``theta`` on ``X``, with every statistic.
 
@@ -848,7 +838,8 @@ def assemble(
     lack of fit, coloured standard errors, collinearity, studentised residuals. ``covariance``
     replaces s^2 (X'X)^-1 (mixed estimation); ``Q`` (thin Q of sqrt(w) X) gives the hat
     matrix; ``groups`` the replicate groups when already formed; ``weights`` (mean 1) make
-    every statistic that of the weighted residuals sqrt(w) e.
+    every statistic that of the weighted residuals sqrt(w) e; ``data_rows`` (default the
+    rows of ``mask``) name the flagged points by their row of the data as given.
     """
     n, p = X.shape
     variables = term_variables(terms)
@@ -879,7 +870,7 @@ def assemble(
     means = {v: float(frame[v].mean()) for v in variables}
 
     order, order_by = mstats.acquisition_order(frame)
-    rows = np.flatnonzero(mask)  # the data row of each fitted row
+    rows = np.flatnonzero(mask) if data_rows is None else np.asarray(data_rows, dtype=int)
     info: dict[str, Any] = {
         "method": method,
         "means": means,  # of each variable over the fitted points (covariate references)
@@ -897,6 +888,8 @@ def assemble(
             fields["sigma"],
             fields["noise_sigma"],
             fields["lack_of_fit"],
+            dof=dof,
+            moments=loo_moments(resid, infl["one_minus_leverage"]),
         ),
         "max_leverage": float(np.max(infl["leverage"])) if n else None,
         **mstats.outliers(_flag_outliers(X, y, infl["external"], dof, weights), rows),
@@ -925,6 +918,33 @@ def assemble(
 LOF_LEVEL = 0.05
 
 
+def _model_dof(model: Any) -> int:
+    """N - p of a linear model (its ``dof``, else from ``n_points`` and ``terms``)."""
+    dof = getattr(model, "dof", None)
+    return int(getattr(model, "n_points", 0)) - len(model.terms) if dof is None else int(dof)
+
+
+def noise_at(sigma: float, weights: Mapping[str, Any] | None, frame: Any) -> float | np.ndarray:
+    """The standard deviation of a new measurement's noise at each row of ``frame`` for a
+    model whose point of weight 1 has noise ``sigma``: sigma for equal weights, else sigma
+    / sqrt(w(x)) by the fit's own weight rule ``weights`` (``info['weights']``; a variance
+    model in qbar at the rows' qbar, :func:`tunnelsid.model.weights.noise_scale`)."""
+    from .weights import noise_scale
+
+    if (weights or {}).get("source", "equal") == "equal":
+        return sigma
+    scale, _ = noise_scale(dict(weights), frame)
+    return sigma if scale is None else sigma * scale
+
+
+def loo_moments(resid: np.ndarray, one_minus_h: np.ndarray) -> np.ndarray:
+    """The sums :func:`model_error` takes the spread of the leave-one-out errors from, with
+    u_i = (e_i / (1 - h_i))^2: [sum u_i^2, sum u_i e_i^2, sum e_i^4] (chunk-additive)."""
+    e2 = np.asarray(resid, dtype=float) ** 2
+    u = e2 / np.asarray(one_minus_h, dtype=float) ** 2
+    return np.array([float(u @ u), float(u @ e2), float(e2 @ e2)])
+
+
 def model_error(
     press: float | None,
     n: int,
@@ -932,54 +952,193 @@ def model_error(
     sigma: float,
     noise_sigma: float | None,
     lack_of_fit: dict[str, Any] | None = None,
+    *,
+    dof: int | None = None,
+    moments: np.ndarray | None = None,
 ) -> dict[str, Any] | None:
-    """The model error the leave-one-out errors show beyond noise and estimation: the
-    variance every bound adds for the model's form (None without PRESS).
+    """The model error the leave-one-out errors show beyond noise and estimation, and the
+    noise estimate and degrees of freedom of each kind of bound (None without PRESS).
 
     A leave-one-out error e_i / (1 - h_i) has expectation sigma^2 / (1 - h_i) + b_(i)^2,
-    b_(i) the model's bias at x_i when fitted without it, so
+    b_(i) the model's bias at x_i when fitted without it, so with L = PRESS / N and m =
+    ``inflation`` (the mean of 1 / (1 - h_i) over the N points)
 
-        tau^2 = max(PRESS / N - s_n^2 mean 1 / (1 - h_i), 0)
+        tau^2 = max(L - m s_n^2, 0)
 
-    estimates the mean squared bias at points the fit did not see (``inflation`` the mean
-    of 1 / (1 - h_i) over the N points). With replicates (a lack-of-fit test) the
-    confidence bounds are x' Cov x + tau^2 with s_n the pure-error sigma (the bias is then
-    separated from the noise). When that test rejects the model's form (p <
-    :data:`LOF_LEVEL`) the prediction bounds add the noise of a new point, s_pe^2
-    (``prediction_sigma``), to them; else s_n is the residual sigma (whose s^2 pools the
-    noise and the bias at the fitted points, the classical pooling when the lack of fit is
-    not significant) and the prediction bounds are x' Cov x + s^2 + tau^2. Without a
-    lack-of-fit test (no replicates) the noise and the bias cannot be told apart: the
-    confidence variance is the residual's tau^2 and the bounds of the mean hold the truth
-    only where the model's form is right (``confidence_honest`` false, the summary says
-    so). tau^2 is zero, up to sampling error, when the model is right (with few pure-error
-    dof its clipped estimate leaves the confidence bounds somewhat wide)."""
+    estimates the mean squared bias at points the fit did not see. Per kind of bound
+    (``confidence``, ``prediction``) the dict holds ``<kind>_sigma`` s_n (the noise
+    estimate its tau^2 and a new point's noise rest on), ``<kind>_dof`` (its dof),
+    ``<kind>_variance`` tau^2 and ``<kind>_variance_dof`` (the dof :class:`BoundRule`
+    gives tau^2, None when it is 0):
+
+    - with replicates (a lack-of-fit test) the confidence bounds take s_n = s_pe, the pure
+      error with df_pe dof (the bias is then separated from the noise); when that test
+      rejects the model's form (p < :data:`LOF_LEVEL`) so do the prediction bounds
+      (``source`` ``replicates``); else the prediction bounds take the residual s with N - p
+      dof, which pools the noise and the bias at the fitted points (the classical pooling
+      when the lack of fit is not significant);
+    - without replicates both take the residual: the noise and the bias cannot be told
+      apart, and the bounds of the mean hold the truth only where the model's form is
+      right (``confidence_honest`` false, the summary says so).
+
+    The dof of tau^2 is that of the mean square L it is the excess of,
+    nu_tau = 2 (tau^2 + m s_n^2)^2 / var(tau^2), where var(tau^2) comes from the spread of
+    the leave-one-out errors (``moments``, :func:`loo_moments`): tau^2 is the mean of
+    d_i = u_i - c e_i^2 over the points, u_i = (e_i / (1 - h_i))^2, c = m N / (N - p) with
+    the residual s_n (s^2 = sum e^2 / (N - p) is then part of each d_i), var(tau^2) =
+    var(d) / N; with the pure error, d_i = u_i and var(tau^2) = var(u) / N + m^2 2 s_pe^4 /
+    df_pe (s_pe independent of the between-setting errors). A bias in a few points (a stall
+    break) spreads the u_i and lowers nu_tau; a right model's tau^2 is zero up to sampling,
+    and its share of the bound with it. Without ``moments`` tau^2 is taken as known."""
     if press is None or not np.isfinite(press) or n == 0 or not sigma > 0:
         return None
     loo = float(press) / n
-    pred = max(loo - sigma**2 * inflation, 0.0)
-    out = {
-        "loo_mean_square": loo,
-        "inflation": inflation,
-        "prediction_variance": float(pred),
-        "prediction_sigma": float(sigma),
-        "confidence_variance": float(pred),
-        "confidence_honest": False,
-        "source": "residual (no replicates)",
-    }
-    if not (noise_sigma and lack_of_fit):
-        return out
-    conf = float(max(loo - noise_sigma**2 * inflation, 0.0))
-    out.update(
-        confidence_variance=conf,
-        confidence_honest=True,
-        source="residual (lack of fit not significant)",
-    )
-    if lack_of_fit["p"] < LOF_LEVEL:
-        out.update(
-            prediction_variance=conf, prediction_sigma=float(noise_sigma), source="replicates"
-        )
+    dof = n - 1 if dof is None else int(dof)
+    pe = bool(noise_sigma and lack_of_fit)
+    df_pe = int(lack_of_fit["df_pe"]) if pe else 0
+
+    def kind(s_n: float, dof_n: int, pure: bool) -> dict[str, Any]:
+        tau2 = max(loo - s_n**2 * inflation, 0.0)
+        nu = None
+        if tau2 > 0 and moments is not None and n > 1:
+            uu, ue, ee = (float(x) for x in moments)
+            if pure:
+                var = (uu / n - loo**2) / n + inflation**2 * 2.0 * s_n**4 / max(df_pe, 1)
+            else:  # mean d = L - c rss / N = L - m s^2
+                c = inflation * n / max(dof, 1)
+                mean_d = loo - inflation * s_n**2
+                var = ((uu - 2.0 * c * ue + c**2 * ee) / n - mean_d**2) / n
+            if var > 0:
+                nu = float(2.0 * (tau2 + inflation * s_n**2) ** 2 / var)
+        return {
+            "sigma": float(s_n),
+            "dof": int(dof_n),
+            "variance": float(tau2),
+            "variance_dof": nu,
+        }
+
+    residual = kind(sigma, dof, False)
+    confidence = prediction = residual
+    source = "residual (no replicates)"
+    if pe:
+        confidence = kind(float(noise_sigma), df_pe, True)
+        source = "residual (lack of fit not significant)"
+        if lack_of_fit["p"] < LOF_LEVEL:
+            prediction, source = confidence, "replicates"
+    out: dict[str, Any] = {"loo_mean_square": loo, "inflation": inflation}
+    for name, k in (("prediction", prediction), ("confidence", confidence)):
+        out.update({f"{name}_{key}": value for key, value in k.items()})
+    out.update(confidence_honest=pe, source=source)
     return out
+
+
+@dataclass(frozen=True)
+class BoundRule:
+    """The one rule of a linear model's bounds of one kind (confidence or prediction):
+
+        s^2(x) = x' Cov x + s_x^2 + tau^2,     half width t_nu(x) s(x)
+
+    with Cov the model's covariance (s^2 (X'X)^-1, s the residual sigma), s_x the noise of a
+    new point (0 for confidence; ``sigma`` s_n, or s_n / sqrt(w(x)) for a weighted fit) and
+    tau^2 the model error (:func:`model_error`). ``Model.interval``, the confirmation tests
+    and the database all use it.
+
+    The dof nu(x) is Satterthwaite's over the estimated parts, treated as independent:
+    x' Cov x (resting on s^2, dof ``cov_dof``), the new point's noise s_x^2 (dof ``dof``; one
+    part with x' Cov x when s_n is the residual s), tau^2 (dof ``tau2_dof``) and the weight
+    rule's parameters (``log_noise_var``, the variance they add to log s_x^2):
+
+        var(s^2) = 2 (x' Cov x)^2 / cov_dof + 2 s_x^4 / dof + 2 tau^4 / tau2_dof
+                   + s_x^4 log_noise_var     (2 (x' Cov x + s_x^2)^2 / dof when shared),
+        nu = 2 s^4 / var(s^2),
+
+    at least 1 (as :func:`t_quantile`); nu = dof when nothing else is estimated.
+
+    x' Cov x keeps the residual s^2 even where the pure error s_pe is the bounds' noise and
+    tau^2 carries the bias: s^2 then holds the bias at the fitted points too, but the
+    leave-one-out tau^2 understates the bias at new points where a model's form fails in
+    one region (measured on the stall's and the F-16's Cm: by 10-50 %), and scaling x' Cov
+    x by s_pe^2 / s^2 lowered their coverage from 92-96 % to 91-93 % of nominal 95 %
+    (``benchmarks/bench_coverage.py``)."""
+
+    sigma: float  # s_n, the noise of a new point of weight 1
+    dof: float  # of s_n^2
+    cov_dof: float | None = None  # of x' Cov x; None: s_n is the residual s (shared)
+    tau2: float = 0.0
+    tau2_dof: float = np.inf
+
+    @classmethod
+    def of(cls, model: Any, kind: str = "prediction") -> BoundRule:
+        """The rule of ``model``'s bounds of ``kind`` (``info['model_error']``; a model
+        without one, or written before its dofs were recorded: the residual dof, tau^2
+        known)."""
+        s = float(getattr(model, "sigma", 0.0) or 0.0)
+        dof = float(_model_dof(model))
+        me = (getattr(model, "info", None) or {}).get("model_error") or {}
+        tau2 = float(me.get(f"{kind}_variance") or 0.0)
+        sigma = float(me.get(f"{kind}_sigma") or s)
+        if me.get(f"{kind}_dof") is None:
+            return cls(sigma, dof, None if sigma == s else dof, tau2)
+        nu = me.get(f"{kind}_variance_dof")
+        shared = sigma == s and float(me[f"{kind}_dof"]) == dof
+        return cls(
+            sigma,
+            float(me[f"{kind}_dof"]),
+            None if shared else dof,
+            tau2,
+            np.inf if nu is None else float(nu),
+        )
+
+    @classmethod
+    def plain(cls, model: Any) -> BoundRule:
+        """x' Cov x as it is at the model's residual t_dof, no model error (the bounds of
+        its damping derivatives)."""
+        return cls(float(getattr(model, "sigma", 0.0) or 0.0), float(_model_dof(model)))
+
+    def variance(self, cov_var: np.ndarray, noise_var: float | np.ndarray = 0.0) -> np.ndarray:
+        """s^2 = x' Cov x + s_x^2 + tau^2 from ``cov_var`` x' Cov x and ``noise_var``
+        s_x^2."""
+        return np.asarray(cov_var, dtype=float) + noise_var + self.tau2
+
+    def dof_at(
+        self,
+        cov_var: np.ndarray,
+        noise_var: float | np.ndarray = 0.0,
+        log_noise_var: float | np.ndarray = 0.0,
+    ) -> float | np.ndarray:
+        """The Satterthwaite dof nu of s^2 at each point (see the class)."""
+        extra = np.asarray(log_noise_var, dtype=float)
+        shared = self.cov_dof is None or self.cov_dof == self.dof
+        if shared and not self.tau2 and not np.any(extra):
+            return self.dof
+        b = np.asarray(cov_var, dtype=float)
+        nv = np.asarray(noise_var, dtype=float)
+        if shared:
+            spread = 2.0 * (b + nv) ** 2 / max(self.dof, 1.0)
+        else:
+            spread = 2.0 * b**2 / max(self.cov_dof, 1.0) + 2.0 * nv**2 / max(self.dof, 1.0)
+        spread = spread + 2.0 * self.tau2**2 / self.tau2_dof
+        if np.any(extra):
+            with np.errstate(invalid="ignore"):
+                spread = spread + np.where(nv > 0, nv**2 * extra, 0.0)
+        v = b + nv + self.tau2
+        with np.errstate(divide="ignore", invalid="ignore"):
+            nu = np.where(spread > 0, 2.0 * v**2 / spread, np.inf)
+        return np.maximum(nu, 1.0)
+
+    def t(
+        self,
+        level: float,
+        cov_var: np.ndarray,
+        noise_var: float | np.ndarray = 0.0,
+        log_noise_var: float | np.ndarray = 0.0,
+    ) -> float | np.ndarray:
+        """The two-sided t quantile at ``level`` and :meth:`dof_at`."""
+        nu = self.dof_at(cov_var, noise_var, log_noise_var)
+        if np.ndim(nu) == 0 and float(nu).is_integer():
+            return t_quantile(int(nu), level)
+        t = stats.t.ppf(0.5 + level / 2.0, np.maximum(nu, 1.0))
+        return float(t) if np.ndim(t) == 0 else t
 
 
 def summary_statistics(

@@ -36,6 +36,7 @@ from .linear import (
     _table,
     finite_rows,
     fit_prepared,
+    fitted_rows,
     prepare,
     replicate_pure_error,
     resolve_weights,
@@ -69,6 +70,7 @@ def fit_mof(
     replicate_factors: Sequence[str] | None = None,
     replicate_tolerance: float | Mapping[str, float] | None = None,
     weights: str | np.ndarray | None = "auto",
+    data_rows: np.ndarray | None = None,
 ) -> Model:
     """Select and fit a polynomial model of ``response`` in ``factors`` by MOF with PSE.
 
@@ -96,9 +98,13 @@ def fit_mof(
     ``replicate_factors`` (default ``tunnelsid.data.design_factors`` of ``factors``) within
     ``replicate_tolerance`` (see :func:`tunnelsid.data.replicate_groups`). ``weights`` as
     in :func:`tunnelsid.model.fit_terms` (default the rule of :mod:`tunnelsid.model.weights`);
-    a weighted selection works on sqrt(w)-scaled rows.
+    a weighted selection works on sqrt(w)-scaled rows. ``data_rows`` as in
+    :func:`tunnelsid.model.fit_terms` (the row of the data as given flagged points are
+    named by).
     """
-    table, held_out = tsdata.split_confirmation(_table(data))
+    table = _table(data)
+    rows = fitted_rows(table, data_rows)
+    table, held_out = tsdata.split_confirmation(table)
     frame = tsdata.to_frame(table)
     opts = MofOptions.of(
         factors,
@@ -197,28 +203,16 @@ def fit_mof(
         replicate_factors=group_vars,
         replicate_tolerance=replicate_tolerance,
         weights=w if w is not None else None,
+        data_rows=rows[mask][fit_mask],
     )
     model.info["weights"] = winfo
     model.info["replicate_factors_named"] = None if replicate_factors is None else list(group_vars)
     model.info["replicate_forced"] = list(factors)  # a diagnosis groups by them too
     model.info["n_excluded"] = int((~mask).sum())
-    _rows_of_data(model.info, np.flatnonzero(mask))
     opts.record(model.info, sel, basis, spline_info)
     from .confirmation import attach_confirmation
 
     return attach_confirmation(model, held_out)
-
-
-def _rows_of_data(info: dict[str, Any], rows: np.ndarray) -> None:
-    """The flagged points' rows (outliers, stuck readings) of the fitted rows re-expressed
-    as rows of the data given (``rows``: the data row of each fitted row; rows with NaN
-    left out by ``exclude_nonfinite`` shift the others)."""
-    info["outlier_rows"] = [int(rows[r]) for r in info.get("outlier_rows", [])]
-    info["outliers"] = [{**o, "row": int(rows[o["row"]])} for o in info.get("outliers", [])]
-    info["stuck_readings"] = [
-        {**st, "row": int(rows[st["row"]]), "first_row": int(rows[st["first_row"]])}
-        for st in info.get("stuck_readings", [])
-    ]
 
 
 @dataclass(frozen=True)

@@ -63,6 +63,7 @@ from .linear import (
     _tolerance_json,
     check_rank,
     check_terms,
+    loo_moments,
     model_error,
     summary_statistics,
 )
@@ -105,7 +106,7 @@ class Scan:
     distinct: dict[str, np.ndarray | None] = field(default_factory=dict)
     order: dict[str, list] = field(default_factory=dict)  # col -> [first, last, increasing, finite]
     ok_per_chunk: list[int] = field(default_factory=list)
-    rows_per_chunk: list[int] = field(default_factory=list)  # less the confirmation points
+    rows_per_chunk: list[int] = field(default_factory=list)  # every row read
     integer: dict[str, bool] = field(default_factory=dict)  # every finite value an integer
     spreads: dict[str, tuple | None] = field(default_factory=dict)  # <f>_std: (values, counts)
 
@@ -169,7 +170,7 @@ class Scan:
     @property
     def n_rows(self) -> int:
         """The rows read, less the confirmation points."""
-        return sum(self.rows_per_chunk)
+        return sum(self.rows_per_chunk) - self.held_out
 
     def median(self, column: str) -> float | None:
         """The median of a spread column over the fitted rows (exact: from its distinct
@@ -203,6 +204,7 @@ class RowStats:
     tss: float = 0.0
     press: float = 0.0
     inflation: float = 0.0  # sum_i 1 / (1 - h_i) (linear.model_error)
+    loo_moments: np.ndarray = field(default_factory=lambda: np.zeros(3))  # linear.loo_moments
     exact: bool = False
     max_h: float = -np.inf
     xtx: np.ndarray | None = None
@@ -233,6 +235,7 @@ class RowStats:
         out.n = self.n + b.n
         out.rss, out.tss, out.press = self.rss + b.rss, self.tss + b.tss, self.press + b.press
         out.inflation = self.inflation + b.inflation
+        out.loo_moments = self.loo_moments + b.loo_moments
         out.exact = self.exact or b.exact
         out.max_h = max(self.max_h, b.max_h)
         out.xtx = self.xtx + b.xtx
@@ -354,7 +357,7 @@ def _scan(cols: dict[str, np.ndarray], prob: _Problem, label: str) -> Scan:
     held = int(held_mask.sum())
     out = Scan(
         ok_per_chunk=[int(ok.sum())],
-        rows_per_chunk=[int(ok.size) - held],
+        rows_per_chunk=[int(ok.size)],
     )
     out.held_out = held
     if held:
@@ -477,11 +480,12 @@ def _rows(cols: dict[str, np.ndarray], prob: _Problem, fit: _Fitted, offset: int
     out.exact = bool(np.any(h >= 1 - 1e-10))
     out.press = float(np.sum((e / (1.0 - h)) ** 2)) if not out.exact else 0.0
     out.inflation = float(np.sum(1.0 / one_h))
+    out.loo_moments = loo_moments(e, one_h)
     out.max_h = float(h.max())
     u2 = e**2 / one_h
     cand = np.flatnonzero((u2 > fit.t_cut2) & (h <= 1 - 1e-10))
     if cand.size:
-        where = np.flatnonzero(ok[~prob.held_out(cols, label)])  # data rows of fitted rows
+        where = np.flatnonzero(ok)  # the chunk's rows of the fitted rows
         out.candidates = [
             (offset + int(where[i]), float(e[i] / np.sqrt(one_h[i])), float(e[i])) for i in cand
         ]
@@ -769,7 +773,8 @@ def fit_streamed(
         and not groups.lost
         and [model_terms[j] for j in covar_terms] != prob.covariates,
     )
-    # outliers are named by rows of the data (less its confirmation points), NaN rows counted
+    # outliers are named by rows of the data as given (NaN rows and confirmation points
+    # counted)
     offsets = np.concatenate([[0], np.cumsum(scan.rows_per_chunk)[:-1]]).astype(int)
     row_cols = prob.columns(*key_cols)
 
@@ -984,6 +989,8 @@ def _assemble_streamed(
             fields["sigma"],
             fields["noise_sigma"],
             fields["lack_of_fit"],
+            dof=dof,
+            moments=rows.loo_moments,
         ),
         "max_leverage": float(rows.max_h) if n else None,
         **outl,
