@@ -889,7 +889,7 @@ def assemble(
             fields["noise_sigma"],
             fields["lack_of_fit"],
             dof=dof,
-            moments=loo_moments(resid, infl["one_minus_leverage"]),
+            moments=None if press is None else loo_moments(resid, infl["one_minus_leverage"]),
         ),
         "max_leverage": float(np.max(infl["leverage"])) if n else None,
         **mstats.outliers(_flag_outliers(X, y, infl["external"], dof, weights), rows),

@@ -480,7 +480,8 @@ def _rows(cols: dict[str, np.ndarray], prob: _Problem, fit: _Fitted, offset: int
     out.exact = bool(np.any(h >= 1 - 1e-10))
     out.press = float(np.sum((e / (1.0 - h)) ** 2)) if not out.exact else 0.0
     out.inflation = float(np.sum(1.0 / one_h))
-    out.loo_moments = loo_moments(e, one_h)
+    if not out.exact:  # no PRESS (a point of leverage 1): no model error either
+        out.loo_moments = loo_moments(e, one_h)
     out.max_h = float(h.max())
     u2 = e**2 / one_h
     cand = np.flatnonzero((u2 > fit.t_cut2) & (h <= 1 - 1e-10))
