@@ -5,7 +5,7 @@ For each response R the database holds, on the grid's dimensions:
 - ``R``: the sum of the models of R (a static model plus increments such as a partitioned
   model's pieces or a dynamic part), evaluated at every cell;
 - ``R_lower`` / ``R_upper``: the prediction-interval bounds at ``level``. One linear model
-  gives ``y +- t sqrt(c x' Cov x + s^2 + tau^2)`` (the model's
+  gives ``y +- t sqrt(x' Cov x + s^2 + tau^2)`` (the model's
   :class:`tunnelsid.model.linear.BoundRule`, as ``Model.interval``); for a sum of
   independent parts the half widths add in quadrature, each part's with its own t: the
   noise of a new point enters once, from the first model given for R (its prediction rule;
