@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 import pandas as pd
+import pytest
 from scipy import stats
 
 import tunnelsid as ts
@@ -86,3 +87,30 @@ def test_a_right_model_adds_no_model_error_beyond_sampling():
         df["CL"] = 0.1 + 0.08 * df.alpha - 0.0006 * df.beta**2 + rng.normal(0, SIGMA, len(df))
         model = ts.fit(df, "CL", terms=["1", "alpha", "beta^2"])
         assert np.sqrt(model.info["model_error"]["prediction_variance"]) < SIGMA / 3
+
+
+def test_the_database_and_the_confirmation_points_use_the_models_own_bound_rule():
+    # a stall table with replicates: the prediction bounds rest on the pure error (df_pe
+    # dof), x' Cov x on the residual (N - p) and tau^2 on its own dof; the database cells
+    # and the confirmation points get exactly Model.interval's bounds
+    from tunnelsid.database import build_database
+    from tunnelsid.model.confirmation import confirmation_errors
+
+    rng = np.random.default_rng(21)
+    df = lhs_table(rng)
+    df["CL"] = stall_lift(df) + rng.normal(0.0, SIGMA, len(df))
+    model = ts.fit(df, "CL", factors=list(RANGES), max_order=3)
+    rule = model.bound_rule("prediction")
+    assert model.lack_of_fit["p"] < 0.05 and rule.dof == model.lack_of_fit["df_pe"]
+    assert rule.cov_dof == model.dof and rule.tau2 > 0 and np.isfinite(rule.tau2_dof)
+    grid = {"grid": {k: {"values": [lo, 0.5 * (lo + hi), hi]} for k, (lo, hi) in RANGES.items()}}
+    db = build_database([model], grid)
+    cells = db[list(RANGES)].to_dataframe().reset_index()[list(RANGES)]
+    lo, hi = model.interval(cells, 0.95, "prediction")
+    np.testing.assert_allclose(db["CL_lower"].values.ravel(), lo, rtol=1e-12)
+    np.testing.assert_allclose(db["CL_upper"].values.ravel(), hi, rtol=1e-12)
+    at = random_point(rng, df).assign(CL=0.5)
+    e = confirmation_errors(model, at)
+    lo1, hi1 = model.interval(at, 0.95, "prediction")
+    assert e.lower[0] == pytest.approx(lo1[0], rel=1e-12)
+    assert e.upper[0] == pytest.approx(hi1[0], rel=1e-12)
