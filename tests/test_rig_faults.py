@@ -17,6 +17,7 @@ import json
 import os
 import signal
 import sqlite3
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -73,20 +74,21 @@ def inject_after(rig, n: int, inject) -> object:
 
 @pytest.mark.network
 @pytest.mark.parametrize(
-    "transport, fault, words",
+    "transport, fault, channel, words",
     [
-        ("tcp", "nan_readings", "bridge_NF is not finite"),
-        ("rtu-pty", "nan_readings", "bridge_NF is not finite"),
-        ("tcp", "frozen_readings", "bridge_NF reads"),
+        ("tcp", "nan_readings", "bridge_NF", "bridge_NF is not finite"),
+        ("rtu-pty", "nan_readings", "bridge_NF", "bridge_NF is not finite"),
+        ("tcp", "frozen_readings", "bridge_NF", "bridge_NF reads"),
+        ("tcp", "frozen_readings", "qbar", "qbar reads"),  # the rig file's documented example
     ],
 )
-def test_a_failed_or_frozen_bridge_stops_the_campaign_safely_and_resume_retakes_the_point(
-    tmp_path, transport, fault, words
+def test_a_failed_or_frozen_sensor_stops_the_campaign_safely_and_resume_retakes_the_point(
+    tmp_path, transport, fault, channel, words
 ):
     campaign = write_campaign(tmp_path, SMALL, tares="alpha = [-4.0, 12.0]")
     out = tmp_path / "out"
     with served(tmp_path, transport) as (handle, link):
-        rig = inject_after(link(), 3, lambda: handle.tunnel.inject(fault))
+        rig = inject_after(link(), 3, lambda: handle.tunnel.inject(fault, channel=channel))
         with pytest.raises(RigFault, match=words):
             run_campaign(campaign, out, rig=rig, progress=False)
         rig.close()  # a rig passed in stays open: ours, to close (a pty is locked while open)
@@ -95,7 +97,11 @@ def test_a_failed_or_frozen_bridge_stops_the_campaign_safely_and_resume_retakes_
         events = [json.loads(line) for line in (out / "events.log").read_text().splitlines()]
         faults = [e for e in events if e["kind"] == "fault"]
         assert len(faults) == 1 and words in faults[0]["message"]
-        assert faults[0]["detail"]["safe_sequence"] == "done"
+        safe = faults[0]["detail"]["safe_sequence"]
+        if channel == "qbar":  # wind off commanded, which the frozen transducer cannot confirm
+            assert safe.startswith("failed: RigFault: did not settle") and "qbar at" in safe
+        else:
+            assert safe == "done"
         partial = ts.load(out)
         assert 0 < partial.sizes["point"] < len(SMALL)
         assert np.isfinite(partial.CL.values).all()  # no worthless point was stored
@@ -132,6 +138,54 @@ def test_samples_lost_on_the_link_are_no_fault_but_all_lost_is():
     assert "all 40 samples lost" in reading_problem(gone, cfg)
     one = {**data, "qbar": np.where(np.arange(n) == 7, np.inf, data["qbar"])}
     assert "qbar is not finite (NaN or inf) on 1 of 40" in reading_problem(one, cfg)
+
+
+def test_a_channel_is_frozen_only_where_the_rig_file_gives_it_noise():
+    """A channel that reads one value on every sample is a frozen sensor where the rig
+    file describes its noise (the bridges, the axes, qbar, T0, T_balance, p0), and is
+    legitimately constant where it gives none, or a noise finer than the float32 the
+    samples travel in."""
+    cfg = load_rig_file(REPO / "rigs" / "sim.toml")
+    rng = np.random.default_rng(1)
+    n = 40
+    data = {"time": np.arange(n) * 0.01, "sweep": np.zeros(n)}
+    noise = {"qbar": 0.2, "T0": 0.02, "T_balance": 0.02, "p0": 2.0, "alpha": 0.003}
+    level = {"qbar": 800.0, "T0": 293.0, "T_balance": 293.0, "p0": 101325.0, "alpha": 4.0}
+    for name, sigma in noise.items():
+        data[name] = level[name] + rng.normal(0.0, sigma, n)
+    for c in ("NF", "AF", "SF", "RM", "PM", "YM"):
+        data[f"bridge_{c}"] = 0.1 + rng.normal(0, 4e-4, n)
+    assert reading_problem(data, cfg) is None
+    for name, units in (("qbar", "Pa"), ("T0", "K"), ("p0", "Pa"), ("alpha", "deg")):
+        frozen = {**data, name: np.full(n, data[name][0])}
+        assert f"{name} reads {data[name][0]:.7g} {units} on all 40 samples" in reading_problem(
+            frozen, cfg
+        )
+    raw = tomllib.loads((REPO / "rigs" / "sim.toml").read_text(encoding="utf-8"))
+    raw["flow"].update(noise_qbar=0.0, noise_T=0.0, noise_p0=1e-4)  # p0: below float32's step
+    quiet = load_rig_file(raw)
+    still = {**data, "qbar": np.zeros(n), "T0": np.full(n, 293.15), "p0": np.full(n, 101325.0)}
+    assert reading_problem(still, quiet) is None
+    assert "qbar reads 0 Pa" in reading_problem(still, cfg)
+
+
+def test_the_simulators_frozen_flow_channels_are_rig_faults_and_quiet_ones_are_not():
+    """The documented ``frozen_readings = {channel = "qbar"}`` (or T0) fault stops an
+    acquisition; a simulated tunnel whose flow channels have no noise acquires at wind off
+    (qbar exactly 0, T0 and p0 constant) without a fault."""
+    for channel, units in (("qbar", "Pa"), ("T0", "K")):
+        rig = fast_rig(frozen_readings={"channel": channel})
+        with pytest.raises(
+            RigFault, match=f"bad readings from the rig: {channel} reads .* {units}"
+        ):
+            rig.acquire(0.2, 250.0)
+        rig.close()
+    raw = tomllib.loads(fast_rig_text())
+    raw["flow"].update(noise_qbar=0.0, turbulence=0.0, noise_T=0.0, noise_p0=0.0, heating=0.0)
+    rig = open_rig(raw, truth=truth)
+    ds = rig.acquire(0.2, 250.0)
+    assert np.all(ds.qbar.values == 0.0) and np.ptp(ds.p0.values) == 0.0
+    rig.close()
 
 
 @pytest.mark.network

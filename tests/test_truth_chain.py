@@ -54,7 +54,7 @@ def quiet_rig_table(*, linear_calibration: bool) -> dict[str, Any]:
         bal["C2"] = [[0.0] * 21 for _ in range(6)]
     for axis in table["axes"].values():
         axis["noise"] = 0.0
-    table["flow"].update(turbulence=0.0, noise_T=0.0, noise_p0=0.0)
+    table["flow"].update(turbulence=0.0, noise_qbar=0.0, noise_T=0.0, noise_p0=0.0)
     table["sim"]["speed"] = 0.0
     return table
 

@@ -52,8 +52,25 @@ def trajectory_arrays(trajectory: Any) -> tuple[np.ndarray, np.ndarray]:
     return t, a
 
 
-#: Fewest samples on which a bridge that reads the same value every time counts as frozen.
+#: Fewest samples on which a channel that reads the same value every time counts as frozen.
 FROZEN_MIN_SAMPLES = 8
+#: A channel is judged frozen only where its noise is at least this many steps of the
+#: float32 the samples travel in (a finer noise may legitimately read one value).
+FROZEN_MIN_STEPS = 10
+
+
+def channel_noise(config: RigConfig) -> dict[str, float]:
+    """Rms noise per raw sample of each measured channel, as the rig file describes it:
+    ``[balance] noise`` (the bridges, mV/V), ``[axes.<name>] noise`` (the readbacks, deg),
+    ``[flow] noise_qbar`` (Pa), ``noise_T`` (T0 and T_balance, K) and ``noise_p0`` (Pa).
+    A channel without noise here (0, or not listed) may legitimately read constant."""
+    noise = dict(zip(BRIDGES, config.balance.get("noise", ()), strict=False))
+    noise.update({name: axis.noise for name, axis in config.axes.items()})
+    flow = config.flow
+    noise["qbar"] = flow.get("noise_qbar", 0.0)
+    noise["T0"] = noise["T_balance"] = flow.get("noise_T", 0.0)
+    noise["p0"] = flow.get("noise_p0", 0.0)
+    return {name: float(v) for name, v in noise.items()}
 
 
 def reading_problem(data: Mapping[str, np.ndarray], config: RigConfig) -> str | None:
@@ -61,9 +78,11 @@ def reading_problem(data: Mapping[str, np.ndarray], config: RigConfig) -> str | 
 
     A sample lost on the link is a row of NaN in every channel (the driver keeps the time
     base) and is no problem unless every sample was lost. A non-finite value on a sample
-    that arrived is a failed sensor or conditioner; a balance bridge that reads exactly the
-    same value on at least :data:`FROZEN_MIN_SAMPLES` samples, on a balance whose rig file
-    gives it noise, is a frozen conditioner (real bridges always scatter).
+    that arrived is a failed sensor or conditioner. A channel that reads exactly the same
+    value on at least :data:`FROZEN_MIN_SAMPLES` samples, where the rig file gives it noise
+    (:func:`channel_noise`) of at least :data:`FROZEN_MIN_STEPS` float32 steps at that
+    value, is a frozen sensor or conditioner (a noisy channel always scatters); a channel
+    without noise is never judged so.
     """
     channels = {
         k: np.asarray(v, dtype=float)
@@ -85,17 +104,19 @@ def reading_problem(data: Mapping[str, np.ndarray], config: RigConfig) -> str | 
                 f"{name} is not finite (NaN or inf) on {int(bad.sum())} of {int((~lost).sum())}"
                 " samples (a failed sensor or conditioner?)"
             )
-    noise = dict(zip(BRIDGES, config.balance.get("noise", ()), strict=False))
-    for name in BRIDGES:
-        values = channels.get(name)
-        if values is None or float(noise.get(name, 0.0)) <= 0:
-            continue
+    noise = channel_noise(config)
+    for name, values in channels.items():
+        sigma = noise.get(name, 0.0)
         kept = values[~lost]
-        if kept.size >= FROZEN_MIN_SAMPLES and np.all(kept == kept[0]):
-            return (
-                f"{name} reads {kept[0]:.7g} mV/V on all {kept.size} samples, where the"
-                f" balance's noise is {float(noise[name]):g} mV/V (a frozen conditioner?)"
-            )
+        if sigma <= 0 or kept.size < FROZEN_MIN_SAMPLES or not np.all(kept == kept[0]):
+            continue
+        if sigma < FROZEN_MIN_STEPS * float(np.spacing(np.float32(abs(kept[0])))):
+            continue  # the noise is finer than the samples can show
+        units = SAMPLE_UNITS.get(name, "")
+        return (
+            f"{name} reads {kept[0]:.7g} {units} on all {kept.size} samples, where the rig"
+            f" file gives it a noise of {sigma:g} {units} (a frozen sensor or conditioner?)"
+        )
     return None
 
 
@@ -541,6 +562,7 @@ __all__ = [
     "SettleRule",
     "SettleStatus",
     "SETPOINTS",
+    "channel_noise",
     "reading_problem",
     "samples_to_dataset",
     "trajectory_arrays",

@@ -68,8 +68,12 @@ transport keys, ``[sim]`` keys, ``truth``, ``faults``, ``effects`` or ``unsteady
     time), ``tolerance`` (relative, for settling), ``p0`` (Pa), ``T_amb`` (K), ``heating``
     (K/s of T0 rise at ``q_ref``), ``q_ref`` (Pa), ``cooling_tau`` (s), ``balance_tau`` (s, lag
     of T_balance behind T0), ``loss_threshold`` (relative: qbar below this fraction of the
-    command during an acquisition is a loss of dynamic pressure), ``noise_T`` (K rms),
-    ``noise_p0`` (Pa rms).
+    command during an acquisition is a loss of dynamic pressure), ``noise_qbar`` (Pa rms of
+    the qbar transducer, besides the turbulence), ``noise_T`` (K rms of T0 and T_balance),
+    ``noise_p0`` (Pa rms). These noises, with ``[balance] noise`` and ``[axes.*] noise``,
+    are also what tells a frozen sensor from a quiet one: a channel given noise that reads
+    one value on every sample of an acquisition is a rig fault
+    (``tunnelsid.rig.base.reading_problem``); give 0 for one that may read constant.
 
 ``[envelope]``
     ``combined``: a list of linear inequalities ``{name, coefficients = {alpha = 1, beta = 1},
@@ -747,6 +751,7 @@ def rig_config_from_dict(raw: Mapping[str, Any], source: str = "<rig>") -> RigCo
         "cooling_tau": 1800.0,
         "balance_tau": 300.0,
         "loss_threshold": 0.5,
+        "noise_qbar": 0.2,
         "noise_T": 0.02,
         "noise_p0": 2.0,
     }

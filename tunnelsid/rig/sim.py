@@ -567,7 +567,8 @@ class SimTunnel:
         out = {"time": self.t}
         for i, ax in enumerate(self._axes):
             out[ax.name] = row[1 + i] + float(self.rng.standard_normal()) * ax.noise
-        out["qbar"] = max(row[2 + len(AXES)], 0.0) + float(self.rng.standard_normal()) * 0.2
+        noise = self.config.flow["noise_qbar"]
+        out["qbar"] = max(row[2 + len(AXES)], 0.0) + float(self.rng.standard_normal()) * noise
         return self._bad_readings(out)
 
     def measure(self, rows: list[tuple], dynamic: bool = False) -> dict[str, np.ndarray]:
@@ -650,7 +651,7 @@ class SimTunnel:
         out: dict[str, np.ndarray] = {"time": t}
         for ax in self._axes:
             out[ax.name] = pos[ax.name] + self.rng.standard_normal(n) * ax.noise
-        out["qbar"] = qbar + self.rng.standard_normal(n) * 0.2
+        out["qbar"] = qbar + self.rng.standard_normal(n) * cfg.flow["noise_qbar"]
         for j, name in enumerate(BRIDGES):
             out[name] = R[:, j]
         fl = cfg.flow
