@@ -100,6 +100,36 @@ def test_a_journal_emptied_to_zero_bytes_is_refused_and_no_raw_file_is_touched(t
     assert _digests(out) == before and file_sha256(out / "points.nc") == points
 
 
+@pytest.mark.parametrize(
+    "key, value",
+    [
+        ("factors", '"alpha"'),  # a name where a list of names goes
+        ("augment_rounds", '"two"'),
+        ("ranges", "[-4, 12]"),
+        ("candidates", '{"alpha": 1}'),
+        ("schema_version", '"x"'),
+    ],
+)
+def test_a_journal_meta_value_of_the_wrong_type_is_refused_naming_the_key(
+    tmp_path, capsys, key, value
+):
+    """A meta value edited by hand to the wrong type was an internal error (exit 1, a
+    traceback's last line) on resume; it is bad input, one line naming the journal, the
+    key and the value, and nothing is taken or written."""
+    campaign, out = _half_run(tmp_path)
+    db = sqlite3.connect(out / "journal.sqlite")
+    with db:
+        db.execute("UPDATE meta SET value = ? WHERE key = ?", (value, key))
+    db.close()
+    before, points = _digests(out), file_sha256(out / "points.nc")
+    code, err = _resume_cli(campaign, out, capsys)
+    assert code == 2 and len(err.strip().splitlines()) == 1, err
+    assert f"journal.sqlite: meta {key} = {value}: expected" in err, err
+    assert _digests(out) == before and file_sha256(out / "points.nc") == points
+    assert main(["check", str(out)]) == 2  # `tunnelsid check` says the same
+    assert f"meta {key} = {value}" in capsys.readouterr().err
+
+
 def test_a_lost_wal_file_is_refused_naming_what_disagrees(tmp_path, capsys):
     """The main file alone, copied while the run held its transactions in the WAL, is what
     a lost -wal file leaves: a journal older than the raw files and points.nc."""

@@ -168,7 +168,15 @@ class Journal:
         """Bring an older journal's tables to :data:`SCHEMA_VERSION`; refuse a newer one."""
         row = self.db.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()
         columns = {r[1] for r in self.db.execute("PRAGMA table_info(steps)")}
-        version = int(json.loads(row[0])) if row else (2 if "raw_sha256" in columns else 1)
+        if row is None:
+            version = 2 if "raw_sha256" in columns else 1
+        else:
+            version = _json(row[0], f"journal {self.path}: meta schema_version")
+            if not _is(version, META_TYPES["schema_version"]):
+                raise BadInput(
+                    f"journal {self.path}: meta schema_version = {row[0][:80]}: expected"
+                    f" {_KIND_WORDS['count']} (the journal was edited by hand?)"
+                )
         if version > SCHEMA_VERSION:
             raise BadInput(
                 f"journal {self.path}: schema version {version} is newer than this tunnelsid"
@@ -357,7 +365,102 @@ def open_read_only(path: str | Path) -> sqlite3.Connection:
 
 
 def read_meta(db: sqlite3.Connection) -> dict[str, Any]:
-    return {k: _json(v, f"meta {k}") for k, v in db.execute("SELECT key, value FROM meta")}
+    """The journal's meta, every value of a known key checked (:data:`META_TYPES`)."""
+    meta = {k: _json(v, f"meta {k}") for k, v in db.execute("SELECT key, value FROM meta")}
+    for key, value in meta.items():
+        kind = META_TYPES.get(key)
+        if kind is not None and not _is(value, kind):
+            raise BadInput(
+                f"meta {key} = {json.dumps(value)[:80]}: expected {_KIND_WORDS[kind]}"
+                " (the journal was edited by hand?)"
+            )
+    return meta
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool)
+
+
+def _is(value: Any, kind: str) -> bool:
+    """True when a meta ``value`` is of ``kind`` (a name of :data:`_KIND_WORDS`)."""
+    if kind == "text":
+        return isinstance(value, str)
+    if kind == "flag":
+        return isinstance(value, bool)
+    if kind == "count":
+        return isinstance(value, int) and not isinstance(value, bool) and value >= 0
+    if kind == "number":
+        return _is_number(value)
+    if kind == "table":
+        return isinstance(value, dict)
+    if kind == "table or null":
+        return value is None or isinstance(value, dict)
+    if kind == "list":
+        return isinstance(value, list)
+    if kind == "names":
+        return isinstance(value, list) and all(isinstance(v, str) for v in value)
+    if kind == "units":
+        return isinstance(value, dict) and all(
+            v is None or isinstance(v, str) for v in value.values()
+        )
+    if kind == "ranges":
+        return isinstance(value, dict) and all(
+            isinstance(r, list) and len(r) == 2 and all(_is_number(x) for x in r)
+            for r in value.values()
+        )
+    if kind == "rows":
+        return isinstance(value, list) and all(
+            isinstance(r, list) and all(_is_number(x) for x in r) for r in value
+        )
+    raise ValueError(kind)
+
+
+_KIND_WORDS = {
+    "text": "a string",
+    "flag": "true or false",
+    "count": "a whole number >= 0",
+    "number": "a number",
+    "table": "a JSON object",
+    "table or null": "a JSON object or null",
+    "list": "a list",
+    "names": "a list of names",
+    "units": "an object of channel -> unit text (or null)",
+    "ranges": "an object of factor -> [low, high]",
+    "rows": "a list of rows of numbers",
+}
+
+#: The type of every meta value the runner, the calibration and the readers use (other
+#: keys pass untouched): a journal edited by hand is refused naming the key and the value.
+META_TYPES = {
+    "schema_version": "count",
+    "planned": "flag",
+    "kind": "text",
+    "name": "text",
+    "campaign": "text",
+    "campaign_sha256": "text",
+    "campaign_source": "text",
+    "rig_source": "text",
+    "rig_sha256": "text",
+    "schedule_sha256": "text",
+    "design_source": "text",
+    "software": "text",
+    "factors": "names",
+    "ranges": "ranges",
+    "candidates": "rows",
+    "terms": "names",
+    "n_design": "count",
+    "confirmation": "table",
+    "design_figures": "table",
+    "occupancy_predicted": "table",
+    "occupancy": "table",
+    "augment_rounds": "count",
+    "tare_groups": "count",
+    "created": "number",
+    "units": "units",
+    "settle_rule": "table or null",
+    "strategy_rounds": "list",
+    "strategy_status": "text",
+}
 
 
 def read_steps(
