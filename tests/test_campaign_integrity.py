@@ -411,6 +411,63 @@ def test_a_stop_signal_makes_the_served_tunnel_safe_exits_3_and_resumes(tmp_path
         _finish(campaign, out, handle)
 
 
+#: A `tunnelsid run` that sends itself SIGTERM while it plans the campaign (the folder not
+#: written yet) or while it reaches the rig.
+STARTUP_STOP = """
+import os, signal, sys
+from tunnelsid.campaign import runner
+from tunnelsid.cli import main
+
+def stop_here(real):
+    def call(*args, **kwargs):
+        os.kill(os.getpid(), signal.SIGTERM)
+        return real(*args, **kwargs)
+    return call
+
+if sys.argv[1] == "planning":
+    runner.load_test_matrix = stop_here(runner.load_test_matrix)
+elif sys.argv[1] == "reaching the rig":
+    runner._Runner._open_rig = stop_here(runner._Runner._open_rig)
+else:  # creating the folder: its files written, its journal not yet
+    runner.tare_groups = stop_here(runner.tare_groups)
+sys.exit(main(sys.argv[2:]))
+"""
+
+
+@pytest.mark.parametrize("where", ["planning", "reaching the rig", "creating the folder"])
+def test_a_stop_signal_during_start_up_exits_3_with_nothing_half_written(tmp_path, where):
+    """A SIGTERM before the tunnel moves once met the default handler (the process gone,
+    exit -15, whatever the folder held). It stops the run as any stop signal does: exit 3
+    and one line. One that comes while the campaign is planned or the rig reached stops it
+    before the folder is written (the new folder removed); one that comes while the folder
+    is written stops it once its journal holds the plan (a stop event, every step pending,
+    and the resume takes every point once)."""
+    campaign = write_campaign(tmp_path, SMALL, tares="alpha = [-4.0, 12.0]")
+    out = tmp_path / "out"
+    argv = [where, "run", str(campaign), "--out", str(out), "--json"]
+    proc = subprocess.run(
+        [sys.executable, "-c", STARTUP_STOP, *argv],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=REPO,
+    )
+    err = proc.stderr.strip()
+    assert proc.returncode == 3 and len(err.splitlines()) == 1, err
+    assert "stopped by SIGTERM" in err and proc.stdout == ""
+    if where != "creating the folder":
+        assert "before the tunnel moved" in err and not out.exists()
+        return
+    assert "resume with --resume" in err
+    steps = steps_table(out)
+    assert (steps.state == "pending").all() and (steps.attempts == 0).all()
+    events = [json.loads(line) for line in (out / "events.log").read_text().splitlines()]
+    assert [e["kind"] for e in events] == ["rig-safe", "stop"]  # the safe sequence, then
+    assert "stopped by SIGTERM" in events[1]["message"]  # the stop, and nothing else
+    result = run_campaign(campaign, out, resume=True, rig=fast_rig(), progress=False)
+    assert result.status == "complete" and (steps_table(out).acquisitions == 1).all()
+
+
 def _reduced(out: Path) -> int:
     """Steps the journal has reduced so far (0 before it exists)."""
     try:

@@ -187,13 +187,24 @@ class _Runner:
         self._stopping = False  # stopping: further signals wait for the safe sequence
         self._interruptible = 0  # > 0 while waiting on the rig: a stop signal raises at once
         self._pending_signal: int | None = None  # a stop signal that came during a write
-        self.lock = self._lock_folder(out, resume)
+        # from the first instant: a stop signal while the folder is created or the rig
+        # reached is a stop as any other, never the default handler's half-written exit
+        self._previous_handlers = self._install_signal_handlers()
+        try:
+            self.lock = self._lock_folder(out, resume)
+        except BaseException:
+            self._restore_signal_handlers()
+            raise
         try:
             self.journal = self._open_folder(resume)
-        except BaseException:
+        except BaseException as exc:
             self._close_rig()
             self._unlock(failed=True)
-            raise
+            self._restore_signal_handlers()
+            stop = self._start_stopped(exc)
+            if stop is exc:
+                raise
+            raise stop from None
         meta = self.journal.meta()
         self.factors: list[str] = meta["factors"]
         self.candidates = pd.DataFrame(meta["candidates"], columns=self.factors)
@@ -305,7 +316,8 @@ class _Runner:
         matrix = with_confirmation(matrix, factors, design_obj, n_conf, cfg.confirmation.seed)
         steps = plan_steps(cfg, matrix, factors)
         self._check_envelope_dicts(steps)  # a bad matrix is refused before anything exists
-        self.rig = self._open_rig()  # and a rig that cannot be reached leaves no folder
+        with self._rig_wait():  # a stop signal while the rig is reached acts at once
+            self.rig = self._open_rig()  # and a rig that cannot be reached leaves no folder
         (out / "raw").mkdir(exist_ok=True)
         tsdata.write_text(out / "campaign.toml", cfg.text or cfg.source.read_text("utf-8"))
         tsdata.write_text(out / "rig.toml", self.rig_file.read_text(encoding="utf-8"))
@@ -359,7 +371,6 @@ class _Runner:
 
     # -- the run ------------------------------------------------------------------------
     def run(self) -> CampaignResult:
-        previous = self._install_signal_handlers()
         try:
             try:
                 return self._run()
@@ -370,11 +381,34 @@ class _Runner:
                 raise stop from exc
         finally:
             self._closed = True
-            for signum, handler in previous.items():
-                signal.signal(signum, handler)
+            self._restore_signal_handlers()
             self._close_rig()
             self.journal.close()
             self._unlock()
+
+    def _restore_signal_handlers(self) -> None:
+        for signum, handler in self._previous_handlers.items():
+            signal.signal(signum, handler)
+        self._previous_handlers = {}
+
+    def _start_stopped(self, exc: BaseException) -> BaseException:
+        """The error a start that failed on ``exc`` raises: a stop signal (one that came
+        while the rig was being reached; the tunnel has not moved) is a stop as any other,
+        RigFault (exit 3), with nothing measured and nothing half-written."""
+        if not isinstance(exc, _Signal):
+            return exc
+        journal = self.out / Journal.FILE
+        where = (
+            f"the campaign folder {self.out} is consistent: resume with --resume"
+            if journal.exists()
+            else f"no campaign folder was left at {self.out}: run it again"
+            if not self.out.exists()
+            else f"the folder {self.out} holds no journal yet: run it again with --resume"
+        )
+        return RigFault(
+            f"stopped by {exc.args[0]} while the campaign was starting, before the tunnel"
+            f" moved: nothing measured; {where}"
+        )
 
     def _install_signal_handlers(self) -> dict[int, Any]:
         """SIGTERM, SIGINT and SIGHUP stop the run the safe way (main thread only: signal
@@ -461,6 +495,7 @@ class _Runner:
         sys.stderr.write(f"tunnelsid run: stop: {message}\n")
 
     def _run(self) -> CampaignResult:
+        self._check_stop()  # one that came while the folder was created: before anything else
         remove_partial_writes(self.out)
         steps = self.journal.steps()
         self._check_envelope(steps)
