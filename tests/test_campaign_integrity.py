@@ -130,6 +130,33 @@ def test_a_journal_meta_value_of_the_wrong_type_is_refused_naming_the_key(
     assert f"meta {key} = {value}" in capsys.readouterr().err
 
 
+def test_a_garbage_points_table_is_kept_aside_and_rebuilt_from_the_journal(tmp_path, capsys):
+    """points.nc is derived (the journal's reduced rows, the raw files): an unreadable one
+    made resume refuse a folder it can rebuild. `tunnelsid check` says a resume mends it,
+    the resume renames it to points.unreadable-<UTC time>.nc (never deleted), writes
+    points.nc again before the tunnel moves, records a repair event and finishes; no point
+    is taken again."""
+    campaign, out = _half_run(tmp_path)
+    n_before = len(steps_table(out).query("kind == 'data' and state == 'reduced'"))
+    garbage = b"\x89HDF\r\n\x1a\n" + b"\x00cut short by a bad copy" * 10
+    (out / "points.nc").write_bytes(garbage)
+    assert main(["check", str(out), "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["status"] == "resumable" and report["problems"] == []
+    assert "unreadable point table" in report["repairs"][0] and "--resume" in report["repairs"][0]
+    code, err = _resume_cli(campaign, out, capsys)
+    assert code == 0, err
+    aside = sorted(out.glob("points.unreadable-*.nc"))
+    assert len(aside) == 1 and aside[0].read_bytes() == garbage
+    assert sorted(ts.load(out).run_order.values.tolist()) == SMALL.run_order.tolist()
+    events = [json.loads(line) for line in (out / "events.log").read_text().splitlines()]
+    repairs = [e for e in events if e["kind"] == "repair"]
+    assert len(repairs) == 1 and aside[0].name in repairs[0]["message"]
+    steps = steps_table(out)
+    assert (steps.acquisitions == 1).all() and n_before > 0
+    assert folder_report(out)["status"] == "complete"
+
+
 def test_a_lost_wal_file_is_refused_naming_what_disagrees(tmp_path, capsys):
     """The main file alone, copied while the run held its transactions in the WAL, is what
     a lost -wal file leaves: a journal older than the raw files and points.nc."""

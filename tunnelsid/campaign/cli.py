@@ -166,6 +166,7 @@ def run_check(args: argparse.Namespace) -> int:
     if report["temporary_files"]:
         lines.append(f"  {len(report['temporary_files'])} temporary files (removed at --resume)")
     lines += [f"  problem: {p}" for p in report["problems"]]
+    lines += [f"  to repair: {p}" for p in report.get("repairs", [])]
     emit(args, report, "\n".join(lines))
     if report["status"] == "inconsistent":
         sys.stderr.write(f"tunnelsid check: error: {args.dir}: {report['problems'][0]}\n")

@@ -25,11 +25,13 @@ import fcntl
 import os
 import re
 import shutil
+import time
 from collections import Counter
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+from ..data import fsync_folder
 from ..errors import BadInput
 from ..outputs import remove_temporary_files, temporary_files
 from .journal import STATES, Journal, file_sha256
@@ -235,7 +237,12 @@ def verify_folder(
     if len(in_flight) > 1:
         problems.append(f"steps {in_flight} are all in flight (one process at a time takes one)")
     reduced = {s.id for s in steps.values() if s.kind == "data" and s.state == "reduced"}
-    n, point_steps = stored_points(folder) if points is None else points
+    if points is None:
+        try:
+            points = stored_points(folder)
+        except BadInput:  # derived from the journal and raw/: a resume rebuilds it
+            points = (0, None)
+    n, point_steps = points
     if point_steps is not None:
         unknown = sorted(set(point_steps) - reduced)
         if unknown:
@@ -245,6 +252,28 @@ def verify_folder(
     elif n > len(reduced):
         problems.append(f"points.nc holds {n} points but the journal only {len(reduced)}")
     return problems
+
+
+def set_aside_unreadable_points(folder: Path) -> str | None:
+    """Rename an unreadable ``points.nc`` to ``points.unreadable-<UTC time>.nc`` beside it
+    (never deleted: it is the user's file, if a derived one) so that the run rebuilds it
+    from the journal and the raw files; what was done, None when the table was readable or
+    absent. Call with the folder locked and the journal verified."""
+    path = folder / "points.nc"
+    try:
+        stored_points(folder)
+        return None
+    except BadInput as exc:
+        why = str(exc)
+    stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+    aside = folder / f"points.unreadable-{stamp}.nc"
+    k = 1
+    while aside.exists():
+        k += 1
+        aside = folder / f"points.unreadable-{stamp}-{k}.nc"
+    os.replace(path, aside)
+    fsync_folder(folder)
+    return f"{why}: kept as {aside.name}, points.nc rebuilt from the journal and raw/"
 
 
 def require_consistent(
@@ -269,14 +298,15 @@ def folder_report(folder: str | os.PathLike, *, checksums: bool = True) -> dict[
 
     ``status``: "complete", "resumable" (consistent, steps left), "running" (another process
     holds the lock), "not started" (no plan yet, nothing measured) or "inconsistent"
-    (``problems`` says why; ``run --resume`` refuses such a folder).
+    (``problems`` says why; ``run --resume`` refuses such a folder). ``repairs``: what a
+    resume mends (an unreadable points.nc, rebuilt from the journal).
     """
     folder = Path(folder)
     if not folder.exists():
         raise BadInput(f"check: {folder}: no such folder")
     if not folder.is_dir():
         raise BadInput(f"check: {folder}: not a folder (expected a campaign folder)")
-    report: dict[str, Any] = {"dir": str(folder), "problems": []}
+    report: dict[str, Any] = {"dir": str(folder), "problems": [], "repairs": []}
     report["locked_by"] = lock_holder(folder)
     report["temporary_files"] = [str(p.relative_to(folder)) for p in partial_writes(folder)]
     jpath = folder / Journal.FILE
@@ -293,7 +323,11 @@ def folder_report(folder: str | os.PathLike, *, checksums: bool = True) -> dict[
         report["journal"] = {"ok": False}
         return report
     with journal:
-        points = stored_points(folder)  # read once, for the checks and the count
+        try:
+            points = stored_points(folder)  # read once, for the checks and the count
+        except BadInput as exc:  # derived: `run --resume` rebuilds it (the file kept aside)
+            points = (0, None)
+            report["repairs"].append(f"{exc}: run --resume rebuilds it from the journal")
         meta = journal.meta()
         counts = Counter(s.state for s in journal.steps())
         kinds = Counter(s.kind for s in journal.steps() if s.state == "reduced")

@@ -61,6 +61,7 @@ from .folder import (
     remove_if_only_lock,
     remove_partial_writes,
     require_consistent,
+    set_aside_unreadable_points,
     writing,
 )
 from .journal import Journal, Step, file_sha256
@@ -187,6 +188,7 @@ class _Runner:
         self._stopping = False  # stopping: further signals wait for the safe sequence
         self._interruptible = 0  # > 0 while waiting on the rig: a stop signal raises at once
         self._pending_signal: int | None = None  # a stop signal that came during a write
+        self._points_repair: str | None = None  # an unreadable points.nc set aside
         # from the first instant: a stop signal while the folder is created or the rig
         # reached is a stop as any other, never the default handler's half-written exit
         self._previous_handlers = self._install_signal_handlers()
@@ -288,7 +290,8 @@ class _Runner:
                 )
             try:
                 require_consistent(out, journal, refuse)
-            except BadInput:
+                self._points_repair = set_aside_unreadable_points(out)
+            except BaseException:
                 journal.close()
                 raise
             return journal
@@ -509,6 +512,9 @@ class _Runner:
         replay(self.ctx, steps)
         self.live = self._live_model(steps)
         self.t_offset = self._time_offset(steps)
+        if self._points_repair:  # rebuilt before the tunnel moves, and said so
+            self.write_points()
+            self._event("repair", self._points_repair)
         status = self._loop()
         self._check_stop()  # one that came in the last writes or the augment decision
         occupancy = self.occupancy()
