@@ -593,3 +593,16 @@ def test_a_calibration_stopped_before_its_plan_was_committed_starts_afresh_on_re
     with SimStand(load_rig_file(SIM_RIG), seed=2, hold=0.1) as stand:
         loadings = run_schedule(spec, out, stand, resume=True)
     assert len(loadings) == (pd.read_csv(out / "schedule.csv").role != "zero").sum()
+
+
+def test_a_schedule_the_stand_cannot_take_leaves_no_folder(tmp_path):
+    """The schedule is built for the stand's balance before the folder is made: bad input
+    there (a balance without capacity) is refused with no folder left behind."""
+    from tunnelsid.calibrate import load_schedule, run_schedule
+
+    spec = load_schedule(write_schedule(tmp_path, linear=True))
+    with SimStand(load_rig_file(SIM_RIG), seed=1, hold=0.1) as stand:
+        stand.capacity = np.zeros(6)
+        with pytest.raises(BadInput, match="balance capacity"):
+            run_schedule(spec, tmp_path / "o", stand)
+    assert not (tmp_path / "o").exists()

@@ -32,6 +32,7 @@ from ..campaign.folder import (
     FolderLock,
     FolderWriteError,
     raw_name,
+    remove_if_only_lock,
     remove_partial_writes,
     require_consistent,
     write_failure,
@@ -82,15 +83,17 @@ def run_schedule(
     if resume and not out.is_dir():
         raise BadInput(f"--resume {str(out)!r}: no such calibration folder")
     capacity = np.asarray(stand.capacity, dtype=float)
+    table = None if resume else build_schedule(spec, capacity)  # bad input: no folder made
+    created = not out.exists()
     out.mkdir(parents=True, exist_ok=True)
     lock = FolderLock(out).acquire()  # one process takes the steps (BadInput naming it)
+    journal: Journal | None = None
     try:
-        journal: Journal | None = None
         try:
             if resume and not _only_creation_files(out):
                 journal, table = _reopen(out)
             else:
-                table = build_schedule(spec, capacity)
+                table = build_schedule(spec, capacity) if table is None else table
                 journal = _create(spec, out, table, resume)
             _take_steps(spec, out, stand, journal, progress)
             loadings = loadings_table(out, table, journal)
@@ -106,6 +109,8 @@ def run_schedule(
             if journal is not None:
                 journal.close()
     finally:
+        if created and journal is None:
+            remove_if_only_lock(out)  # a run that wrote nothing leaves no folder
         lock.release()
     return loadings
 
