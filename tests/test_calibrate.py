@@ -606,3 +606,35 @@ def test_a_schedule_the_stand_cannot_take_leaves_no_folder(tmp_path):
         with pytest.raises(BadInput, match="balance capacity"):
             run_schedule(spec, tmp_path / "o", stand)
     assert not (tmp_path / "o").exists()
+
+
+def test_the_fit_outputs_a_full_disk_refused_are_written_by_the_resume(
+    tmp_path, monkeypatch, capsys
+):
+    """balance.toml and calibration.json derive from the journal: a write of them that
+    fails names the file (exit 1: every loading is measured and recorded), and
+    `calibrate --resume` takes no loading and writes them."""
+    import errno
+
+    from tunnelsid import data as tsdata
+
+    schedule, out, real = write_schedule(tmp_path, linear=True), tmp_path / "o", tsdata.write_text
+
+    def write_text(path, text):
+        if Path(path).name == "balance.toml":
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real(path, text)
+
+    monkeypatch.setattr(tsdata, "write_text", write_text)
+    argv = ["calibrate", str(schedule), "--out", str(out), "--seed", "2", "--json"]
+    assert main(argv) == 1
+    err = capsys.readouterr().err.strip()
+    assert f"{out / 'balance.toml'}: OSError" in err and "No space left" in err, err
+    monkeypatch.undo()
+    with sqlite3.connect(out / "journal.sqlite") as db:
+        before = db.execute("SELECT id, attempts FROM steps").fetchall()
+    main([*argv, "--resume"])
+    assert tomllib.loads((out / "balance.toml").read_text(encoding="utf-8"))["balance"]["C1"]
+    assert json.loads((out / "calibration.json").read_text(encoding="utf-8"))["check_loads"]
+    with sqlite3.connect(out / "journal.sqlite") as db:
+        assert db.execute("SELECT id, attempts FROM steps").fetchall() == before

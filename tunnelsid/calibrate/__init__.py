@@ -21,6 +21,7 @@ from typing import Any
 import tomli_w
 
 from .. import data as tsdata
+from ..campaign.folder import writing
 from ..errors import BadInput
 from ..validate import json_plain
 from .fit import BalanceFit, CheckResult, fit_calibration, predict_loads
@@ -113,11 +114,14 @@ def calibrate(
         tolerance_pct=spec.tolerance_pct,
     )
     out = Path(out_dir)
-    balance_file = tsdata.write_text(
-        out / "balance.toml", balance_toml(fit, {"schedule": spec.name, "rig": str(spec.rig)})
-    )
-    tsdata.write_text(
-        out / "calibration.json",
-        json.dumps(json_plain(fit.to_json()), indent=1, allow_nan=False),
-    )
+    # derived from the journal (a --resume writes them again): a failed write names its file
+    with writing(out / "balance.toml"):
+        balance_file = tsdata.write_text(
+            out / "balance.toml", balance_toml(fit, {"schedule": spec.name, "rig": str(spec.rig)})
+        )
+    with writing(out / "calibration.json"):
+        tsdata.write_text(
+            out / "calibration.json",
+            json.dumps(json_plain(fit.to_json()), indent=1, allow_nan=False),
+        )
     return CalibrationResult(out_dir=out, fit=fit, loadings=loadings, balance_file=balance_file)
