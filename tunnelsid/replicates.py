@@ -162,21 +162,27 @@ def link_cells(
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
-    graph = coo_matrix((np.ones(i.size), (i, j)), shape=(m, m))
-    _, labels = connected_components(graph, directed=False)
-    labels = labels.astype(np.int64)
-    g = labels.max() + 1
-    # only a group of several cells can spread over more than two tolerances
-    several = np.flatnonzero(np.bincount(labels, minlength=g)[labels] > 1)
+    # components among the cells that touch another (each group labelled by its first cell)
+    nodes, ends = np.unique(np.concatenate([i, j]), return_inverse=True)
+    ends = ends.ravel()
+    graph = coo_matrix((np.ones(i.size), (ends[: i.size], ends[i.size :])), shape=(nodes.size,) * 2)
+    n_comp, comp = connected_components(graph, directed=False)
+    first = np.full(n_comp, m, dtype=np.int64)
+    np.minimum.at(first, comp, nodes)
+    labels[nodes] = first[comp]
+    # only a group of several cells (the nodes') can spread over more than two tolerances
+    several = nodes
     lo_s, hi_s = ranges(several) if ranges is not None else (lo[several], hi[several])
+    g = n_comp
     chained = np.zeros(g, dtype=bool)
     for d in np.flatnonzero(linked):
         gmin = np.full(g, np.inf)
         gmax = np.full(g, -np.inf)
-        np.minimum.at(gmin, labels[several], lo_s[:, d])
-        np.maximum.at(gmax, labels[several], hi_s[:, d])
+        np.minimum.at(gmin, comp, lo_s[:, d])
+        np.maximum.at(gmax, comp, hi_s[:, d])
         chained |= gmax - gmin > 2.0 * float(tol[d]) * (1 + 1e-9)
-    return np.where(chained[labels], -1, labels)
+    labels[nodes[chained[comp]]] = -1
+    return labels
 
 
 #: Rows sharing a coarse cell of a diagonal grid (:func:`touching_pairs`) are tested pair
