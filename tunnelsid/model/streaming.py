@@ -43,7 +43,6 @@ depend on the number of workers or the order tasks finish.
 
 from __future__ import annotations
 
-import copy
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -401,7 +400,7 @@ def _statistics(
     """``lost``: why the cells merged so far stopped being tracked (then this chunk's are
     not formed), for the replicate cells and each factor's levels."""
     ok = prob.finite(cols, label)
-    acc = copy.deepcopy(acc)  # the empty template is shared by every chunk's task
+    acc = acc.fresh()  # the empty template is shared by every chunk's task
     sub = _fitted_rows(cols, ok)
     acc.update({v: sub[v] for v in prob.needed})
     groups, levels = None, {}

@@ -95,6 +95,19 @@ class SufficientStatistics:
         self.lo = np.full(len(basis.factors), np.inf)
         self.hi = np.full(len(basis.factors), -np.inf)
 
+    def fresh(self) -> SufficientStatistics:
+        """An empty accumulator on the same candidates (the basis object shared, with its
+        compiled terms), method, response shift and slice length."""
+        if self._basis is None:
+            return copy.deepcopy(self)
+        return SufficientStatistics(
+            self._basis,
+            self.response,
+            method=self.method,
+            z_shift=self.z_shift,
+            chunk_rows=self.chunk_rows,
+        )
+
     @property
     def basis(self) -> CandidateBasis:
         """The candidates; without ``ranges`` they are fixed by the first chunk added."""
