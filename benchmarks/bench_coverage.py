@@ -18,9 +18,9 @@ over the n = trials x points counts understates the spread; the one over the tri
 (``se``, printed) is the conservative one. Wall time: about 1 s per 10 trials and truth.
 
 Measured (200 trials x 20 points, seed 1; CI and PI in %, with and without replicates):
-poly 97.3 / 94.8 and 95.3 / 94.9, stall CL 96.0 / 95.8 and 42.0 / 98.9, stall Cm 92.4 /
-92.8 and 63.5 / 95.0, tanh 97.4 / 97.4 and 35.0 / 99.9, |beta| 98.3 / 97.1 and 33.0 / 96.6,
-F-16 Cm 92.5 / 93.2 and 36.6 / 95.1. Without replicates the bounds of the mean assume the
+poly 97.7 / 94.9 and 95.7 / 94.9, stall CL 96.0 / 95.8 and 46.9 / 98.9, stall Cm 92.5 /
+92.9 and 68.7 / 95.1, tanh 97.4 / 97.4 and 39.2 / 99.9, |beta| 98.6 / 97.3 and 34.3 / 96.6,
+F-16 Cm 93.2 / 93.4 and 38.0 / 95.1. Without replicates the bounds of the mean assume the
 model's form (``confidence_honest`` false); where the form fails in one region (the stall's
 and the F-16's Cm) the leave-one-out model error understates the bias at new points.
 """

@@ -40,3 +40,7 @@ def test_fit_refuses_an_unknown_option_by_name_and_takes_the_fitters_own():
         ts.fit(data, response="CL", terms="1,alpha", prune=False)  # a MOF option, not LS
     assert len(ts.fit(data, response="CL", factors=["alpha"], max_terms=2).terms) <= 2
     assert ts.fit(data, response="CL", terms="1,alpha", method="ls").info["method"] == "ls"
+    for extra in ({}, {"exclude_outliers": True}):  # the fitters' internal row map is no option
+        with pytest.raises(BadInput, match=r"unknown option 'data_rows'"):
+            ts.fit(data, response="CL", terms="1,alpha", data_rows=np.arange(13) + 5, **extra)
+    assert "data_rows" not in str(exc.value)

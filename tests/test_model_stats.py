@@ -221,7 +221,7 @@ def test_the_bounds_dof_is_satterthwaites_over_the_estimated_parts():
 
 def test_the_model_errors_dof_comes_from_the_spread_of_the_leave_one_out_errors():
     # tau^2 = mean d_i, d_i = u_i - c e_i^2 (u = (e / (1 - h))^2, c = m N / (N - p)) with
-    # the residual's noise; its dof nu = 2 (tau^2 + m s^2)^2 / (var(d) / N)
+    # the residual's noise; Satterthwaite's dof for it nu = 2 tau^4 / (var(d) / N)
     rng = np.random.default_rng(4)
     x = rng.uniform(-4, 20, 80)
     df = pd.DataFrame({"alpha": x, "CL": np.tanh((x - 8) / 3) + rng.normal(0, 0.01, x.size)})
@@ -234,6 +234,23 @@ def test_the_model_errors_dof_comes_from_the_spread_of_the_leave_one_out_errors(
     m = np.mean(1 / (1 - h))
     d = (e / (1 - h)) ** 2 - m * n / (n - p) * e**2
     assert me["prediction_variance"] == pytest.approx(d.mean(), rel=1e-9)
-    nu = 2 * (d.mean() + m * model.sigma**2) ** 2 / (d.var() / n)
-    assert me["prediction_variance_dof"] == pytest.approx(nu, rel=1e-6)
+    assert me["prediction_variance_dof"] == pytest.approx(2 * d.mean() ** 2 / (d.var() / n))
     assert me["prediction_dof"] == n - p and me["confidence_dof"] == n - p
+
+
+def test_the_model_errors_dof_matches_how_much_tau2_varies_between_repeated_campaigns():
+    # The bound adds 2 tau^4 / nu for the uncertainty of tau^2: over repeated tables of one
+    # truth that must be var(tau^2). 300 repeats: the sd of tau^2 is known to ~4 %, the
+    # median of the per-fit estimates sqrt(2 tau^4 / nu) to ~10 % (they spread with tau^2).
+    rng = np.random.default_rng(0)
+    taus, implied = [], []
+    for _ in range(300):
+        x = rng.uniform(-4, 20, 60)
+        y = np.tanh((x - 8) / 6) + rng.normal(0, 0.03, x.size)
+        model = fit_terms(pd.DataFrame({"alpha": x, "CL": y}), "CL", "1,alpha,alpha^2")
+        me = model.info["model_error"]
+        taus.append(me["prediction_variance"])
+        if nu := me["prediction_variance_dof"]:
+            implied.append(np.sqrt(2 * me["prediction_variance"] ** 2 / nu))
+    assert len(implied) > 280  # tau^2 > 0: the quadratic misses the tanh
+    assert np.median(implied) / np.std(taus) == pytest.approx(1.0, abs=0.3)

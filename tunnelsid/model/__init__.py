@@ -111,7 +111,7 @@ def fit(
             factors = [f.strip() for f in factors.split(",") if f.strip()]
         return _fit_streamed(data, response, factors, max_order, terms, scheduler, options)
     data = _table(data)  # a path is read once, for the fit and for the outliers' labels
-    model = _fit_once(data, response, factors, max_order, terms, confirm, **options)
+    model = _fit_once(data, response, factors, max_order, terms, confirm, None, **options)
     if not exclude_outliers or not _flagged(model):
         return model
     from .. import data as tsdata
@@ -139,9 +139,7 @@ def fit(
         drop = np.isin(original, rows + frozen)
         frame = frame.loc[~drop].reset_index(drop=True)
         original = original[~drop]
-        model = _fit_once(
-            frame, response, factors, max_order, terms, confirm, data_rows=original, **options
-        )
+        model = _fit_once(frame, response, factors, max_order, terms, confirm, original, **options)
         shown = ", ".join(
             f"point {e['point']}" if e["point"] is not None else f"row {e['row']}" for e in excluded
         )
@@ -164,19 +162,22 @@ def _flagged(model: Model) -> bool:
     return bool(model.info.get("n_outliers") or model.info.get("stuck_readings"))
 
 
-def _fit_once(data, response, factors, max_order, terms, confirm, **options) -> Model:
+def _fit_once(data, response, factors, max_order, terms, confirm, data_rows, /, **options) -> Model:
+    # data_rows (the data's own rows of a table with rows set aside) is fit's, no option
+    hidden = {"data_rows"}
+    rows = {} if data_rows is None else {"data_rows": data_rows}
     if terms is not None:
         if factors is not None:
             raise BadInput("fit: give either factors (MOF selection) or terms, not both")
-        _check_options(fit_terms, options, "least squares on terms")
-        model = fit_terms(data, response, terms, **options)
+        _check_options(fit_terms, options, "least squares on terms", hidden=hidden)
+        model = fit_terms(data, response, terms, **options, **rows)
     else:
         if not factors:
             raise BadInput("fit: give the factors to select terms from, or explicit terms")
         if isinstance(factors, str):
             factors = [f.strip() for f in factors.split(",") if f.strip()]
-        _check_options(fit_mof, options, "MOF selection")
-        model = fit_mof(data, response, list(factors), max_order=max_order or 3, **options)
+        _check_options(fit_mof, options, "MOF selection", hidden=hidden)
+        model = fit_mof(data, response, list(factors), max_order=max_order or 3, **options, **rows)
     if confirm is not None:
         from .. import data as tsdata
         from .confirmation import attach_confirmation

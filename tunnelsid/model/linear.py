@@ -981,9 +981,9 @@ def model_error(
       apart, and the bounds of the mean hold the truth only where the model's form is
       right (``confidence_honest`` false, the summary says so).
 
-    The dof of tau^2 is that of the mean square L it is the excess of,
-    nu_tau = 2 (tau^2 + m s_n^2)^2 / var(tau^2), where var(tau^2) comes from the spread of
-    the leave-one-out errors (``moments``, :func:`loo_moments`): tau^2 is the mean of
+    The dof of tau^2 is Satterthwaite's for it, nu_tau = 2 tau^4 / var(tau^2), so that
+    :class:`BoundRule`'s sum adds 2 tau^4 / nu_tau = var(tau^2); var(tau^2) comes from the
+    spread of the leave-one-out errors (``moments``, :func:`loo_moments`): tau^2 is the mean of
     d_i = u_i - c e_i^2 over the points, u_i = (e_i / (1 - h_i))^2, c = m N / (N - p) with
     the residual s_n (s^2 = sum e^2 / (N - p) is then part of each d_i), var(tau^2) =
     var(d) / N; with the pure error, d_i = u_i and var(tau^2) = var(u) / N + m^2 2 s_pe^4 /
@@ -1009,7 +1009,7 @@ def model_error(
                 mean_d = loo - inflation * s_n**2
                 var = ((uu - 2.0 * c * ue + c**2 * ee) / n - mean_d**2) / n
             if var > 0:
-                nu = float(2.0 * (tau2 + inflation * s_n**2) ** 2 / var)
+                nu = float(2.0 * tau2**2 / var)
         return {
             "sigma": float(s_n),
             "dof": int(dof_n),
