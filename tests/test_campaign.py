@@ -706,6 +706,7 @@ def test_a_stop_signal_at_the_end_of_a_campaign_stops_it_and_resume_finishes_it(
     import signal
 
     from tunnelsid.campaign import runner as runner_module
+    from tunnelsid.campaign.folder import folder_report
     from tunnelsid.errors import RigFault
 
     path = write_augmenting_campaign(tmp_path)
@@ -741,8 +742,10 @@ def test_a_stop_signal_at_the_end_of_a_campaign_stops_it_and_resume_finishes_it(
     events = [json.loads(line) for line in (out / "events.log").read_text().splitlines()]
     assert events[-1]["kind"] == "stop" and "stopped by SIGTERM" in events[-1]["message"]
     assert not any("session ended" in e["message"] for e in events)
+    assert folder_report(out)["status"] == "resumable"  # every step taken, the run not ended
     monkeypatch.undo()
     result = run_campaign(path, out, resume=True, rig=fast_rig(), progress=False)
     assert result.status == "complete: PSE target not met" and result.taken == 0
+    assert folder_report(out)["status"] == "complete"
     assert ts.load(out).sizes["point"] == 5 + 3
     assert (steps_table(out).acquisitions == 1).all()

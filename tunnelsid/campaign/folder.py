@@ -296,7 +296,8 @@ def folder_report(folder: str | os.PathLike, *, checksums: bool = True) -> dict[
     """The state of a campaign folder: journal integrity, steps by state, agreement of the
     journal with ``raw/`` and ``points.nc``, the lock holder, leftover temporary files.
 
-    ``status``: "complete", "resumable" (consistent, steps left), "running" (another process
+    ``status``: "complete", "resumable" (consistent, steps left or its last session not
+    ended: :func:`session_finished`), "running" (another process
     holds the lock), "not started" (no plan yet, nothing measured) or "inconsistent"
     (``problems`` says why; ``run --resume`` refuses such a folder). ``repairs``: what a
     resume mends (an unreadable points.nc, rebuilt from the journal).
@@ -346,11 +347,27 @@ def folder_report(folder: str | os.PathLike, *, checksums: bool = True) -> dict[
         else:
             problems.extend(verify_folder(folder, journal, checksums=checksums, points=points))
             left = sum(n for state, n in counts.items() if state not in ("reduced", "skipped"))
-            report["status"] = "inconsistent" if problems else ("resumable" if left else "complete")
+            done = not left and session_finished(journal)
+            report["status"] = "inconsistent" if problems else ("complete" if done else "resumable")
     if report["locked_by"] and report["status"] != "inconsistent":
         report["status"] = "running"
     report["points"] = points[0]
     return report
+
+
+#: The event the runner records last when a campaign session ends as it should.
+SESSION_ENDED = "campaign session ended"
+
+
+def session_finished(journal: Journal) -> bool:
+    """False when the journal's last session did not end (a stop signal, a fault, a kill
+    after its last step, before its last writes and its augment decision: the resume
+    finishes it); True when it ended, or when the journal records no sessions (a
+    calibration's)."""
+    last = [e for e in journal.events() if e["kind"] in ("session", "stop", "fault")]
+    if not any(e["kind"] == "session" for e in last):
+        return True
+    return last[-1]["kind"] == "session" and last[-1]["message"].startswith(SESSION_ENDED)
 
 
 def partial_writes(folder: Path) -> list[Path]:

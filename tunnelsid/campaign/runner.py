@@ -53,6 +53,7 @@ from .augment import existing_points, round_steps, tare_groups, travel_ordered
 from .config import CampaignConfig, load_campaign
 from .folder import (
     LOCK_FILE,
+    SESSION_ENDED,
     FolderLock,
     FolderWriteError,
     measured_data,
@@ -521,7 +522,7 @@ class _Runner:
         self.journal.set_meta({"occupancy": occupancy})
         ds = self.write_points()
         self._check_stop()  # a stopped run is never reported complete
-        self._event("session", f"campaign session ended: {status}")
+        self._event("session", f"{SESSION_ENDED}: {status}")
         return CampaignResult(
             out_dir=self.out,
             dataset=ds,
