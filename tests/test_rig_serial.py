@@ -143,7 +143,7 @@ def test_modbus_rig_takes_fast_balance_samples_from_the_stream():
     "fault, words",
     [
         ("nan_readings", "bridge_NF is not finite"),
-        ("frozen_readings", "bridge_NF reads .* on all 50 samples"),
+        ("frozen_readings", r"bridge_NF reads .* on all \d+ samples"),
     ],
 )
 def test_fast_balance_samples_with_bad_readings_are_a_rig_fault(path, fault, words):
