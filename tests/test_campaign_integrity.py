@@ -107,6 +107,7 @@ def test_a_journal_emptied_to_zero_bytes_is_refused_and_no_raw_file_is_touched(t
         ("augment_rounds", '"two"'),
         ("ranges", "[-4, 12]"),
         ("candidates", '{"alpha": 1}'),
+        ("candidates", "[[1.0, 2.0, 3.0]]"),  # a row of three numbers for two factors
         ("schema_version", '"x"'),
     ],
 )
@@ -124,8 +125,11 @@ def test_a_journal_meta_value_of_the_wrong_type_is_refused_naming_the_key(
     before, points = _digests(out), file_sha256(out / "points.nc")
     code, err = _resume_cli(campaign, out, capsys)
     assert code == 2 and len(err.strip().splitlines()) == 1, err
-    assert f"journal.sqlite: meta {key} = {value}: expected" in err, err
     assert _digests(out) == before and file_sha256(out / "points.nc") == points
+    if value.startswith("[["):  # the type is right, the shape is not: the run says so
+        assert "journal.sqlite: meta candidates holds the row [1.0, 2.0, 3.0]" in err, err
+        return
+    assert f"journal.sqlite: meta {key} = {value}: expected" in err, err
     assert main(["check", str(out)]) == 2  # `tunnelsid check` says the same
     assert f"meta {key} = {value}" in capsys.readouterr().err
 

@@ -200,7 +200,12 @@ class _Runner:
             raise
         try:
             self.journal = self._open_folder(resume)
+            meta = self.journal.meta()
+            self.factors: list[str] = meta["factors"]
+            self.candidates = _candidates(meta, self.journal.path)
         except BaseException as exc:
+            if self.journal is not None:
+                self.journal.close()
             self._close_rig()
             self._unlock(failed=True)
             self._restore_signal_handlers()
@@ -208,9 +213,6 @@ class _Runner:
             if stop is exc:
                 raise
             raise stop from None
-        meta = self.journal.meta()
-        self.factors: list[str] = meta["factors"]
-        self.candidates = pd.DataFrame(meta["candidates"], columns=self.factors)
 
     def _close_rig(self) -> None:
         if self.rig is None:
@@ -1009,6 +1011,19 @@ def _ranges(design_obj: Any, matrix: pd.DataFrame, factors: list[str]) -> dict[s
         f: [float(x) for x in space_ranges.get(f, (matrix[f].min(), matrix[f].max()))]
         for f in factors
     }
+
+
+def _candidates(meta: dict[str, Any], journal: Path) -> pd.DataFrame:
+    """The live model's candidate points of the journal's meta, one column per factor
+    (BadInput naming the journal for rows of another length: a journal edited by hand)."""
+    factors, rows = meta["factors"], meta["candidates"]
+    bad = next((r for r in rows if len(r) != len(factors)), None)
+    if bad is not None:
+        raise BadInput(
+            f"journal {journal}: meta candidates holds the row {bad!r}: expected"
+            f" {len(factors)} numbers, one per factor {factors} (the journal was edited by hand?)"
+        )
+    return pd.DataFrame(rows, columns=factors)
 
 
 def _terms(meta: dict[str, Any]):
