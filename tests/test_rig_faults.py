@@ -167,6 +167,16 @@ def test_a_channel_is_frozen_only_where_the_rig_file_gives_it_noise():
     still = {**data, "qbar": np.zeros(n), "T0": np.full(n, 293.15), "p0": np.full(n, 101325.0)}
     assert reading_problem(still, quiet) is None
     assert "qbar reads 0 Pa" in reading_problem(still, cfg)
+    # a rig file that states no noise for them (a real rig's: a PT100 transmitter held
+    # between updates, a stationary encoder) is never judged by the simulator's defaults
+    for key in ("noise_qbar", "noise_T", "noise_p0"):
+        del raw["flow"][key]
+    del raw["axes"]["alpha"]["noise"]
+    unstated = load_rig_file(raw)
+    assert unstated.flow["noise_T"] > 0 and unstated.axes["alpha"].noise > 0  # the defaults
+    held = {**still, "alpha": np.full(n, 4.0)}
+    assert reading_problem(held, unstated) is None
+    assert "bridge_NF reads" in reading_problem({**held, "bridge_NF": np.full(n, 0.1)}, unstated)
 
 
 def test_the_simulators_frozen_flow_channels_are_rig_faults_and_quiet_ones_are_not():

@@ -60,17 +60,37 @@ FROZEN_MIN_STEPS = 10
 
 
 def channel_noise(config: RigConfig) -> dict[str, float]:
-    """Rms noise per raw sample of each measured channel, as the rig file describes it:
+    """Rms noise per raw sample of each measured channel the rig file states a noise for:
     ``[balance] noise`` (the bridges, mV/V), ``[axes.<name>] noise`` (the readbacks, deg),
     ``[flow] noise_qbar`` (Pa), ``noise_T`` (T0 and T_balance, K) and ``noise_p0`` (Pa).
-    A channel without noise here (0, or not listed) may legitimately read constant."""
-    noise = dict(zip(BRIDGES, config.balance.get("noise", ()), strict=False))
-    noise.update({name: axis.noise for name, axis in config.axes.items()})
-    flow = config.flow
-    noise["qbar"] = flow.get("noise_qbar", 0.0)
-    noise["T0"] = noise["T_balance"] = flow.get("noise_T", 0.0)
-    noise["p0"] = flow.get("noise_p0", 0.0)
+
+    Only the file's own values count: the simulator's defaults describe its sensors, not a
+    real rig's, whose slow registers (a PT100, a barometer, a held encoder readback) may
+    read one value over a whole acquisition. A channel without a stated noise (or 0) may
+    legitimately read constant."""
+    raw = config.raw
+    stated_balance = "noise" in _section(raw, "balance")
+    noise = (
+        dict(zip(BRIDGES, config.balance.get("noise", ()), strict=False)) if stated_balance else {}
+    )
+    axes = _section(raw, "axes")
+    noise.update(
+        {name: a.noise for name, a in config.axes.items() if "noise" in _section(axes, name)}
+    )
+    flow = _section(raw, "flow")
+    for key, channels in (
+        ("noise_qbar", ("qbar",)),
+        ("noise_T", ("T0", "T_balance")),
+        ("noise_p0", ("p0",)),
+    ):
+        if key in flow:
+            noise.update(dict.fromkeys(channels, config.flow[key]))
     return {name: float(v) for name, v in noise.items()}
+
+
+def _section(raw: Mapping[str, Any], key: str) -> Mapping[str, Any]:
+    value = raw.get(key) if isinstance(raw, Mapping) else None
+    return value if isinstance(value, Mapping) else {}
 
 
 def reading_problem(data: Mapping[str, np.ndarray], config: RigConfig) -> str | None:

@@ -71,9 +71,10 @@ transport keys, ``[sim]`` keys, ``truth``, ``faults``, ``effects`` or ``unsteady
     command during an acquisition is a loss of dynamic pressure), ``noise_qbar`` (Pa rms of
     the qbar transducer, besides the turbulence), ``noise_T`` (K rms of T0 and T_balance),
     ``noise_p0`` (Pa rms). These noises, with ``[balance] noise`` and ``[axes.*] noise``,
-    are also what tells a frozen sensor from a quiet one: a channel given noise that reads
-    one value on every sample of an acquisition is a rig fault
-    (``tunnelsid.rig.base.reading_problem``); give 0 for one that may read constant.
+    are also what tells a frozen sensor from a quiet one: a channel the file gives noise
+    (stated in the file: the defaults, the simulator's, never count) that reads one value on
+    every sample of an acquisition is a rig fault (``tunnelsid.rig.base.reading_problem``);
+    give 0, or no noise, for one that may read constant.
 
 ``[envelope]``
     ``combined``: a list of linear inequalities ``{name, coefficients = {alpha = 1, beta = 1},
