@@ -445,18 +445,19 @@ def test_a_stop_signal_makes_the_served_tunnel_safe_exits_3_and_resumes(tmp_path
 #: A `tunnelsid run` that sends itself SIGTERM while it plans the campaign (the folder not
 #: written yet) or while it reaches the rig.
 STARTUP_STOP = """
-import os, signal, sys
+import os, signal, sys, time
 from tunnelsid.campaign import runner
 from tunnelsid.cli import main
 
-def stop_here(real):
+def stop_here(real, then_work=0.0):
     def call(*args, **kwargs):
         os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(then_work)  # a long optimal-design search goes on after the signal
         return real(*args, **kwargs)
     return call
 
 if sys.argv[1] == "planning":
-    runner.load_test_matrix = stop_here(runner.load_test_matrix)
+    runner.load_test_matrix = stop_here(runner.load_test_matrix, then_work=300.0)
 elif sys.argv[1] == "reaching the rig":
     runner._Runner._open_rig = stop_here(runner._Runner._open_rig)
 else:  # creating the folder: its files written, its journal not yet
@@ -470,9 +471,10 @@ def test_a_stop_signal_during_start_up_exits_3_with_nothing_half_written(tmp_pat
     """A SIGTERM before the tunnel moves once met the default handler (the process gone,
     exit -15, whatever the folder held). It stops the run as any stop signal does: exit 3
     and one line. One that comes while the campaign is planned or the rig reached stops it
-    before the folder is written (the new folder removed); one that comes while the folder
-    is written stops it once its journal holds the plan (a stop event, every step pending,
-    and the resume takes every point once)."""
+    at once, before the folder is written (the new folder removed; a planning that would
+    go on for 300 s more is cut short, within the subprocess's 120 s); one that comes while
+    the folder is written stops it once its journal holds the plan (a stop event, every
+    step pending, and the resume takes every point once)."""
     campaign = write_campaign(tmp_path, SMALL, tares="alpha = [-4.0, 12.0]")
     out = tmp_path / "out"
     argv = [where, "run", str(campaign), "--out", str(out), "--json"]

@@ -312,17 +312,18 @@ class _Runner:
     def _create(self, out: Path) -> Journal:
         """Plan the campaign, check it against the envelope, then create the folder."""
         cfg = self.cfg
-        matrix, factors, design_obj = load_test_matrix(cfg, self.rig_config)
-        if cfg.stop.criterion == "live":
-            from .sequential import check_start
+        with self._rig_wait():  # nothing written yet: a stop signal acts at once (a long
+            # optimal-design search is stopped by Ctrl-C, not run to its end)
+            matrix, factors, design_obj = load_test_matrix(cfg, self.rig_config)
+            if cfg.stop.criterion == "live":
+                from .sequential import check_start
 
-            check_start(matrix, factors, cfg.live.max_order, cfg.live.splines)
-        n_design = int((matrix["confirmation"] == 0).sum())
-        n_conf = cfg.confirmation.count(n_design)
-        matrix = with_confirmation(matrix, factors, design_obj, n_conf, cfg.confirmation.seed)
-        steps = plan_steps(cfg, matrix, factors)
-        self._check_envelope_dicts(steps)  # a bad matrix is refused before anything exists
-        with self._rig_wait():  # a stop signal while the rig is reached acts at once
+                check_start(matrix, factors, cfg.live.max_order, cfg.live.splines)
+            n_design = int((matrix["confirmation"] == 0).sum())
+            n_conf = cfg.confirmation.count(n_design)
+            matrix = with_confirmation(matrix, factors, design_obj, n_conf, cfg.confirmation.seed)
+            steps = plan_steps(cfg, matrix, factors)
+            self._check_envelope_dicts(steps)  # a bad matrix is refused before anything exists
             self.rig = self._open_rig()  # and a rig that cannot be reached leaves no folder
         (out / "raw").mkdir(exist_ok=True)
         tsdata.write_text(out / "campaign.toml", cfg.text or cfg.source.read_text("utf-8"))
@@ -434,7 +435,8 @@ class _Runner:
 
     @contextlib.contextmanager
     def _rig_wait(self):
-        """A wait on the rig (settling, acquiring), where a stop signal acts at once. Anywhere
+        """A wait on the rig (settling, acquiring; or the planning, before anything is
+        written), where a stop signal acts at once. Anywhere
         else (the journal, raw files, points.nc) it waits for the next of these or the next
         step: an exception raised inside a library's write can leave its lock held (the
         netCDF writer's: the run hung with the wind on) or the write half done."""
