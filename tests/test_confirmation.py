@@ -98,13 +98,13 @@ def test_coverage_and_prediction_errors_follow_the_straight_line_closed_form():
     b0 = y.mean() - b1 * x.mean()
     resid = y - b0 - b1 * x
     s = np.sqrt(np.sum(resid**2) / (n - 2))
-    # the model error the leave-one-out errors show beyond the noise (linear.model_error)
+    # the model error the leave-one-out errors show beyond the noise (bounds.model_error)
     h = 1 / n + (x - x.mean()) ** 2 / np.sum((x - x.mean()) ** 2)
     tau2 = max(np.mean((resid / (1 - h)) ** 2) - s**2 * np.mean(1 / (1 - h)), 0.0)
     s_pred = np.sqrt(s**2 * (1 + 1 / n + (x0 - x.mean()) ** 2 / np.sum((x - x.mean()) ** 2)) + tau2)
     e = y0 - (b0 + b1 * x0)
     # t at the Satterthwaite dof of s_pred^2: its s^2 part on n - 2 dof, tau^2 on the
-    # dof the model gives it (linear.model_error, tested in test_model_stats)
+    # dof the model gives it (bounds.model_error, tested in test_model_stats)
     nu_tau = m.info["model_error"]["prediction_variance_dof"] if tau2 else np.inf
     nu = 2 * s_pred**4 / (2 * (s_pred**2 - tau2) ** 2 / (n - 2) + 2 * tau2**2 / nu_tau)
     inside = np.abs(e) <= stats.t.ppf(0.975, nu) * s_pred

@@ -180,7 +180,8 @@ def test_hysteresis_between_sweep_directions_is_lack_of_fit_not_noise():
 def test_the_one_interval_rule_is_t_times_the_root_of_x_cov_x_plus_noise():
     from scipy import stats as st
 
-    from tunnelsid.model.linear import BoundRule, covariance_factor, covariance_variance
+    from tunnelsid.model.bounds import BoundRule
+    from tunnelsid.model.linear import covariance_factor, covariance_variance
 
     rng = np.random.default_rng(1)
     A = rng.normal(size=(4, 4))
@@ -200,7 +201,7 @@ def test_the_bounds_dof_is_satterthwaites_over_the_estimated_parts():
     # tau^2 with 12: nu = 2 s^4 / (2 b^2 / 30 + 2 s_x^4 / 4 + 2 tau^4 / 12)
     from scipy import stats as st
 
-    from tunnelsid.model.linear import BoundRule
+    from tunnelsid.model.bounds import BoundRule
 
     rule = BoundRule(0.02, 4, cov_dof=30, tau2=0.01**2, tau2_dof=12)
     b = np.array([1e-6, 1e-4, 1e-3])

@@ -6,7 +6,7 @@ For each response R the database holds, on the grid's dimensions:
   model's pieces or a dynamic part), evaluated at every cell;
 - ``R_lower`` / ``R_upper``: the prediction-interval bounds at ``level``. One linear model
   gives ``y +- t sqrt(x' Cov x + s^2 + tau^2)`` (the model's
-  :class:`tunnelsid.model.linear.BoundRule`, as ``Model.interval``); for a sum of
+  :class:`tunnelsid.model.bounds.BoundRule`, as ``Model.interval``); for a sum of
   independent parts the half widths add in quadrature, each part's with its own t: the
   noise of a new point enters once, from the first model given for R (its prediction rule;
   the others' confidence rule);
@@ -58,7 +58,8 @@ from scipy import stats
 from .. import __version__
 from .. import data as tsdata
 from ..errors import BadInput
-from ..model.linear import BoundRule, covariance_factor, covariance_variance, noise_at
+from ..model.bounds import BoundRule, noise_at
+from ..model.linear import covariance_factor, covariance_variance
 from ..outputs import atomic_dir, check_output
 from ..tables import lookup
 from ..terms import Term, design_matrix, is_name
@@ -121,7 +122,7 @@ def _strip(term: Term, rate: str) -> Term:
 @dataclass
 class _LinearPart:
     """sum_j c_j term_j with covariance A A'; its bound by the model's
-    :class:`~tunnelsid.model.linear.BoundRule` (``noise``: with the noise of a new point,
+    :class:`~tunnelsid.model.bounds.BoundRule` (``noise``: with the noise of a new point,
     prediction, or without, confidence)."""
 
     terms: list[Term]

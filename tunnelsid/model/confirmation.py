@@ -4,14 +4,14 @@ In-sample statistics (rms fit, PSE, PRESS, lack of fit on replicates) cannot see
 of a model between the levels of a design. Confirmation points (held out of every fit, see
 ``tunnelsid.data.split_confirmation``) can: at each one the error ``e_i = y_i - yhat_i`` is
 compared with the model's own 95 % prediction interval ``yhat_i +- t s_pred,i``,
-``s_pred,i^2 = x_i' Cov x_i + s_x^2 + tau^2`` (:class:`tunnelsid.model.linear.BoundRule`).
+``s_pred,i^2 = x_i' Cov x_i + s_x^2 + tau^2`` (:class:`tunnelsid.model.bounds.BoundRule`).
 
 Two tests of "the errors are larger than the model's prediction intervals allow":
 
 - joint: ``F = e' V^-1 e / n`` with ``V = X_c Cov X_c' + S`` the covariance of the
   confirmation errors under the model (they share the estimated coefficients; ``S`` the
   noise variances of the points, s^2 I for equal weights, plus the model error tau^2 I the
-  intervals carry, :func:`tunnelsid.model.linear.model_error`). With a correct model
+  intervals carry, :func:`tunnelsid.model.bounds.model_error`). With a correct model
   and normal noise ``F ~ F(n, dof)`` (s^2 is independent of the errors), dof that of the
   bounds' noise estimate (the residual's, or the pure error's);
   with a model error or a weight rule in the bounds, the Satterthwaite dof of the bounds'

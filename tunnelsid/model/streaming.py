@@ -56,14 +56,13 @@ from ..errors import BadInput
 from ..replicates import CellParts, SettingCells, setting_cells, setting_tolerance
 from ..terms import CompiledTerms, Term, design_matrix, parse_terms, term_variables
 from . import stats as mstats
+from .bounds import loo_moments, model_error
 from .candidates import CandidateBasis
 from .linear import (
     Model,
     _tolerance_json,
     check_rank,
     check_terms,
-    loo_moments,
-    model_error,
     summary_statistics,
 )
 from .mof import MofOptions
@@ -202,8 +201,8 @@ class RowStats:
     rss: float = 0.0
     tss: float = 0.0
     press: float = 0.0
-    inflation: float = 0.0  # sum_i 1 / (1 - h_i) (linear.model_error)
-    loo_moments: np.ndarray = field(default_factory=lambda: np.zeros(3))  # linear.loo_moments
+    inflation: float = 0.0  # sum_i 1 / (1 - h_i) (bounds.model_error)
+    loo_moments: np.ndarray = field(default_factory=lambda: np.zeros(3))  # bounds.loo_moments
     exact: bool = False
     max_h: float = -np.inf
     xtx: np.ndarray | None = None
