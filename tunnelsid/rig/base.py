@@ -140,6 +140,16 @@ def reading_problem(data: Mapping[str, np.ndarray], config: RigConfig) -> str | 
     return None
 
 
+def bad_readings(data: Mapping[str, np.ndarray], config: RigConfig, source: str) -> str | None:
+    """The rig fault's message for an acquisition from ``source`` (the rig, a balance stream,
+    the calibration stand) whose samples cannot be a measurement (:func:`reading_problem`),
+    None when they can."""
+    problem = reading_problem(data, config)
+    if problem is None:
+        return None
+    return f"bad readings from {source}: {problem}; the samples are not used"
+
+
 class DoneStatus:
     """A status that is already complete."""
 
@@ -490,9 +500,8 @@ class BaseRig:
     def _watch_samples(self, data: Mapping[str, np.ndarray]) -> None:
         """Bad readings are a RigFault; then :meth:`_watch_loads`, then the flow: a fan trip
         or a qbar loss is a RigFault."""
-        problem = reading_problem(data, self.config)
-        if problem:
-            self._fault(f"bad readings from the rig: {problem}; the samples are not used")
+        if message := bad_readings(data, self.config, "the rig"):
+            self._fault(message)
         self._watch_loads(data)
         q_cmd = self.commanded.get("qbar", 0.0)
         if q_cmd > 0 and len(data.get("qbar", ())) and self._plc_status().get("flow_fault"):
@@ -582,6 +591,7 @@ __all__ = [
     "SettleRule",
     "SettleStatus",
     "SETPOINTS",
+    "bad_readings",
     "channel_noise",
     "reading_problem",
     "samples_to_dataset",

@@ -21,7 +21,7 @@ import numpy as np
 import xarray as xr
 
 from ..errors import BadInput, RigFault
-from .base import DoneStatus, reading_problem, samples_to_dataset
+from .base import DoneStatus, bad_readings, samples_to_dataset
 from .config import COMPONENTS, RigConfig
 from .protocol import ChannelInfo, Health
 
@@ -224,17 +224,13 @@ class SerialRig:
     def acquire(self, duration: float, rate: float | None = None) -> xr.Dataset:
         """``duration`` s of frames at the stream's own rate (``rate``, if given, only sizes
         the request: n = duration * rate). Bad readings (NaN, inf, a frozen bridge) are a
-        RigFault (``base.reading_problem``)."""
+        RigFault (``base.bad_readings``)."""
         rate = float(rate or self.config.sim["stream_rate"])
         n = max(1, int(round(duration * rate)))
         data = self.stream.acquire(n)
         dropped = int(data.pop("_dropped"))
-        problem = reading_problem(data, self.config)
-        if problem:
-            raise RigFault(
-                f"bad readings from the balance stream at {self.stream.port}: {problem};"
-                " the samples are not used"
-            )
+        if message := bad_readings(data, self.config, f"the balance stream at {self.stream.port}"):
+            raise RigFault(message)
         return samples_to_dataset(
             data,
             {"rate": rate, "dropped": dropped, "rig": self.config.source, **self.stream.stats()},

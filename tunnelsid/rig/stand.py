@@ -31,7 +31,7 @@ from .base import (
     DoneStatus,
     SettleRule,
     SettleStatus,
-    reading_problem,
+    bad_readings,
     samples_to_dataset,
 )
 from .config import RigConfig, load_rig_file
@@ -179,9 +179,9 @@ class SimStand:
         if not (duration > 0 and rate > 0):
             raise BadInput(f"acquire: duration {duration!r} s and rate {rate!r} Hz must be > 0")
         data = self._measured(self.tunnel.record(duration, rate))
-        problem = reading_problem(data, self.config)
-        if problem:  # as on every acquisition: a failed or frozen conditioner
-            raise RigFault(f"bad readings from the calibration stand: {problem}")
+        # as on every acquisition: a failed or frozen conditioner
+        if message := bad_readings(data, self.config, "the calibration stand"):
+            raise RigFault(message)
         ds = samples_to_dataset(data, {"rate": float(rate), "source": "calibration stand"})
         for c in COMPONENTS:
             ds[c].attrs.update(units=self.setpoint_units[c], long_name=f"applied {c}")
