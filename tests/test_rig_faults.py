@@ -55,6 +55,18 @@ def served(tmp_path: Path, transport: str):
         handle.stop()
 
 
+def _client_campaign(tmp_path: Path, name: str) -> tuple[Path, Path]:
+    """The small campaign, with its tares, run by ``tunnelsid run`` over the served rig
+    (``CLIENT_RIG``), and its output folder."""
+    campaign = write_campaign(
+        tmp_path,
+        SMALL,
+        campaign=f'name = "{name}"\nrig = "{CLIENT_RIG}"',
+        tares="alpha = [-4.0, 12.0]",
+    )
+    return campaign, tmp_path / "out"
+
+
 def inject_after(rig, n: int, inject) -> object:
     """Call ``inject()`` right after the ``n``-th wind-on set of ``rig`` (the rig itself,
     so the campaign's settle rule and everything else stay the real rig's)."""
@@ -230,13 +242,7 @@ def test_a_disk_that_fills_mid_run_still_makes_the_served_tunnel_safe(
             raise sqlite3.OperationalError("database or disk is full")
         real_tx(self, statements)
 
-    campaign = write_campaign(
-        tmp_path,
-        SMALL,
-        campaign=f'name = "full"\nrig = "{CLIENT_RIG}"',
-        tares="alpha = [-4.0, 12.0]",
-    )
-    out = tmp_path / "out"
+    campaign, out = _client_campaign(tmp_path, "full")
     with served(tmp_path, "tcp") as (handle, link):
         monkeypatch.setattr(runner_module, "write_raw", write_raw)
         monkeypatch.setattr(Journal, "_tx", tx)
@@ -275,13 +281,7 @@ def test_a_stop_signal_during_a_write_of_the_folder_waits_for_the_write(
             os.kill(os.getpid(), signal.SIGTERM)  # arrives as the write begins
         real_raw(ds, path)
 
-    campaign = write_campaign(
-        tmp_path,
-        SMALL,
-        campaign=f'name = "sig"\nrig = "{CLIENT_RIG}"',
-        tares="alpha = [-4.0, 12.0]",
-    )
-    out = tmp_path / "out"
+    campaign, out = _client_campaign(tmp_path, "sig")
     with served(tmp_path, "tcp") as (handle, link):
         monkeypatch.setattr(runner_module, "write_raw", write_raw)
         code = main(["run", str(campaign), "--out", str(out), "--port", str(handle.port)])
